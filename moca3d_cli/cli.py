@@ -1,0 +1,89 @@
+"""The `moca3d` command line: thin Typer commands that parse, validate and call a stage.
+
+`--quiet` and `--debug` are accepted anywhere on the command line. A user error (MocaError) ends
+with one line on stderr and exit 1; `--debug` shows the traceback.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+from . import __version__
+from .console import log, print_table, set_quiet
+from .errors import MocaError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  help="MoCA3D: 3D box corners from one image and a 2D box. "
+                       "Stages: synth, prepare, cache-features, train, eval, predict, demo; status shows an artifact's chain.")
+
+_flags = {"debug": False}
+
+OVERRIDES_HELP = "key=value config overrides (e.g. train.lr=3e-4)"
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"moca3d {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
+                                       help="Print the version and exit.")) -> None:
+    """MoCA3D command-line suite."""
+
+
+@app.command()
+def status(directory: Path = typer.Argument(..., help="An artifact directory (prepared, features, train or eval).")) -> None:
+    """Print the chain of an artifact and whether each link is fresh."""
+    from rich.table import Table
+
+    from .artifacts import chain
+
+    rows = chain(directory)
+    table = Table(title=f"moca3d status {directory}")
+    for col in ("artifact", "kind", "role", "id", "state"):
+        table.add_column(col)
+    for r in rows:
+        table.add_row("  " * r["depth"] + r["path"], r["kind"], r["role"] or "", r["id"].removeprefix("sha256:")[:12], r["state"])
+    print_table(table)
+    if any(r["state"].startswith(("stale", "missing", "broken")) for r in rows):
+        raise typer.Exit(1)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = list(sys.argv[1:] if argv is None else argv)
+    _flags["debug"] = "--debug" in args
+    set_quiet("--quiet" in args or "-q" in args)
+    args = [a for a in args if a not in ("--debug", "--quiet", "-q")]
+    try:
+        rc = app(args=args, prog_name="moca3d", standalone_mode=False)
+    except MocaError as exc:
+        if _flags["debug"]:
+            raise
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except typer.Exit as exc:
+        return exc.exit_code
+    except SystemExit as exc:
+        return exc.code if isinstance(exc.code, int) else 1
+    except Exception as exc:
+        # Usage errors are click exceptions (Typer may vendor click), recognised by their interface.
+        if hasattr(exc, "show") and hasattr(exc, "exit_code") and not _flags["debug"]:
+            exc.show()
+            return exc.exit_code
+        if type(exc).__name__ == "Abort":
+            return 1
+        raise
+    return rc if isinstance(rc, int) else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,196 @@
+"""Typed configs: dataclasses filled from recipe YAML (`pipelines/`) and `key=value` overrides.
+
+A config is a (possibly nested) dataclass. `load_config(Cls, recipe, overrides)` reads the YAML,
+applies dotted overrides (`train.lr=3e-4`, `model.d_model=128`), and rejects unknown keys and wrong
+types with a message that lists the valid keys. `to_dict` gives the resolved form saved with every
+artifact.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from importlib import resources
+from pathlib import Path
+from typing import Any, TypeVar
+
+import yaml
+
+from .errors import MocaError
+
+C = TypeVar("C")
+
+RECIPES_PACKAGE = "moca3d_cli.pipelines"
+
+
+def recipe_path(name_or_path: str | Path) -> Path:
+    """A recipe given as a path, or by name (`demo`, `omni3d_paper`) from the packaged `pipelines/`."""
+    p = Path(name_or_path)
+    if p.exists():
+        return p
+    stem = p.name[:-5] if p.name.endswith(".yaml") else p.name
+    packaged = resources.files(RECIPES_PACKAGE) / f"{stem}.yaml"
+    if packaged.is_file():
+        return Path(str(packaged))
+    known = sorted(f.name[:-5] for f in resources.files(RECIPES_PACKAGE).iterdir() if f.name.endswith(".yaml"))
+    raise MocaError(f"{name_or_path}: recipe not found (a YAML path, or one of: {', '.join(known)})")
+
+
+def read_yaml(path: Path) -> dict:
+    try:
+        data = yaml.safe_load(Path(path).read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise MocaError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
+    if not isinstance(data, dict):
+        raise MocaError(f"{path}: the recipe must be a mapping of keys to values")
+    return data
+
+
+def parse_overrides(pairs: list[str] | None) -> dict:
+    """`["a.b=1", "c=x"]` -> nested dict with YAML-typed values."""
+    out: dict = {}
+    for pair in pairs or []:
+        if "=" not in pair:
+            raise MocaError(f"override '{pair}': expected key=value (e.g. train.lr=3e-4)")
+        key, raw = pair.split("=", 1)
+        try:
+            value = yaml.safe_load(raw) if raw != "" else ""
+        except yaml.YAMLError:
+            value = raw
+        node = out
+        parts = key.strip().split(".")
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise MocaError(f"override '{pair}': '{part}' is set both as a value and as a section")
+        node[parts[-1]] = value
+    return out
+
+
+def deep_merge(base: dict, update: dict) -> dict:
+    out = dict(base)
+    for k, v in update.items():
+        out[k] = deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _coerce(value: Any, tp: Any, key: str, source: str) -> Any:
+    origin = typing.get_origin(tp)
+    if tp is Any:
+        return value
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _coerce(value, arg, key, source)
+            except MocaError as exc:
+                errors.append(str(exc))
+        raise MocaError(errors[0] if errors else f"{source}: '{key}' has the wrong type")
+    if origin is typing.Literal:
+        if value not in typing.get_args(tp):
+            raise MocaError(f"{source}: '{key}' must be one of {list(typing.get_args(tp))}, got {value!r}")
+        return value
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise MocaError(f"{source}: '{key}' must be a section (mapping), got {value!r}")
+        return _build(tp, value, source, prefix=key + ".")
+    if origin in (list, tuple):
+        if not isinstance(value, (list, tuple)):
+            raise MocaError(f"{source}: '{key}' must be a list, got {value!r}")
+        args = typing.get_args(tp)
+        if origin is tuple and args and args[-1] is not Ellipsis:
+            if len(args) != len(value):
+                raise MocaError(f"{source}: '{key}' must have {len(args)} items, got {len(value)}")
+            return tuple(_coerce(v, a, key, source) for v, a in zip(value, args))
+        inner = args[0] if args else Any
+        seq = [_coerce(v, inner, key, source) for v in value]
+        return tuple(seq) if origin is tuple else seq
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise MocaError(f"{source}: '{key}' must be a mapping, got {value!r}")
+        return dict(value)
+    if tp is float:
+        if isinstance(value, str):  # YAML 1.1 reads `2e-4` (no dot) as a string
+            try:
+                value = float(value)
+            except ValueError:
+                pass
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise MocaError(f"{source}: '{key}' must be a number, got {value!r}")
+        return float(value)
+    if tp is int:
+        if isinstance(value, bool) or not (isinstance(value, int) or (isinstance(value, float) and value.is_integer())):
+            raise MocaError(f"{source}: '{key}' must be an integer, got {value!r}")
+        return int(value)
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise MocaError(f"{source}: '{key}' must be true or false, got {value!r}")
+        return value
+    if tp is str:
+        if not isinstance(value, (str, int, float)) or isinstance(value, bool):
+            raise MocaError(f"{source}: '{key}' must be a string, got {value!r}")
+        return str(value)
+    return value
+
+
+def _build(cls: type[C], data: dict, source: str, prefix: str = "") -> C:
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = [k for k in data if k not in fields]
+    if unknown:
+        raise MocaError(f"{source}: unknown key '{prefix}{unknown[0]}' (valid keys: "
+                        f"{', '.join(prefix + k for k in fields)})")
+    kwargs = {}
+    for name, f in fields.items():
+        if name in data:
+            kwargs[name] = _coerce(data[name], hints[name], prefix + name, source)
+        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            raise MocaError(f"{source}: missing key '{prefix}{name}'")
+    return cls(**kwargs)
+
+
+def from_dict(cls: type[C], data: dict, source: str = "config") -> C:
+    return _build(cls, data, source)
+
+
+def load_config(cls: type[C], recipe: str | Path | None = None, overrides: list[str] | dict | None = None,
+                section: str | None = None) -> C:
+    """Build `cls` from a recipe (optionally one `section` of it) with overrides applied on top.
+
+    Overrides are relative to `cls` (i.e. `lr=1e-3`, or `train.lr=1e-3` for a whole-recipe class).
+    """
+    data: dict = {}
+    source = "config"
+    if recipe is not None:
+        path = recipe_path(recipe)
+        source = str(path)
+        data = read_yaml(path)
+        if section is not None:
+            data = data.get(section, {}) or {}
+    over = overrides if isinstance(overrides, dict) else parse_overrides(overrides)
+    if over:
+        source = f"{source} + overrides" if recipe is not None else "overrides"
+    return _build(cls, deep_merge(data, over), source)
+
+
+def to_dict(cfg: Any) -> Any:
+    """The resolved config as plain data (tuples become lists) for YAML/JSON."""
+    if dataclasses.is_dataclass(cfg):
+        return {f.name: to_dict(getattr(cfg, f.name)) for f in dataclasses.fields(cfg)}
+    if isinstance(cfg, (list, tuple)):
+        return [to_dict(v) for v in cfg]
+    if isinstance(cfg, dict):
+        return {k: to_dict(v) for k, v in cfg.items()}
+    if isinstance(cfg, Path):
+        return str(cfg)
+    return cfg
+
+
+def dump_yaml(cfg: Any) -> str:
+    return yaml.safe_dump(to_dict(cfg), sort_keys=False)

@@ -1,0 +1,5 @@
+"""Pure geometry (no I/O): camera, letterbox, corner ordering, cuboid fitting, 3D box IoU."""
+
+from .camera import depth_to_virtual, project, unproject, virtual_scale, virtual_to_depth
+from .corners import FLIP_INDEX, canonical_order
+from .letterbox import LETTERBOX_SIZE, Letterbox, letterbox, letterbox_arrays, letterbox_image, padding_masks

@@ -194,3 +194,26 @@ def to_dict(cfg: Any) -> Any:
 
 def dump_yaml(cfg: Any) -> str:
     return yaml.safe_dump(to_dict(cfg), sort_keys=False)
+
+
+def load_sections(recipe: str | Path | None, overrides: list[str] | None, sections: dict[str, type]) -> dict:
+    """Several sections of one recipe, e.g. {"model": ModelConfig, "train": TrainConfig}.
+
+    Overrides use full dotted paths (`train.lr=3e-4`); a path into a section this stage does not
+    read is an error that lists the sections it does read.
+    """
+    data: dict = {}
+    source = "config"
+    if recipe is not None:
+        path = recipe_path(recipe)
+        source = str(path)
+        data = read_yaml(path)
+    over = parse_overrides(overrides)
+    for key in over:
+        if key not in sections:
+            raise MocaError(f"override '{key}': this command reads the sections {', '.join(sections)} "
+                            f"(e.g. {next(iter(sections))}.KEY=VALUE)")
+    if over:
+        source = f"{source} + overrides"
+    return {name: _build(cls, deep_merge(data.get(name) or {}, over.get(name, {})), source, prefix=name + ".")
+            for name, cls in sections.items()}

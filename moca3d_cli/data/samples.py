@@ -1,0 +1,170 @@
+"""`prepared/samples.h5`: the training/eval table, one row per kept annotation (DESIGN §5).
+
+Rows reference an image table (`images/` group) by `image_index`; training, feature caching and
+evaluation read this file, never the annotation JSON.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from ..artifacts import read_manifest
+from ..errors import MocaError
+
+SAMPLES_FILE = "samples.h5"
+
+# Row datasets: name -> (dtype, per-row shape). Strings are stored as variable-length UTF-8.
+ROW_FIELDS = {
+    "ann_id": (np.int64, ()),
+    "image_index": (np.int64, ()),
+    "dataset": (str, ()),
+    "split": (str, ()),
+    "corners_norm": (np.float32, (8, 2)),
+    "box_norm": (np.float32, (4,)),
+    "depth_virtual": (np.float32, (8,)),
+    "depth_m": (np.float32, (8,)),
+    "K": (np.float32, (3, 3)),
+    "bbox3d_cam": (np.float32, (8, 3)),
+    "corner_order": (np.int8, (8,)),
+    "letterbox": (np.float32, (4,)),
+    "box_px": (np.float32, (4,)),
+    "box_source": (str, ()),
+}
+IMAGE_FIELDS = {
+    "file_path": (str, ()),
+    "width": (np.int64, ()),
+    "height": (np.int64, ()),
+    "image_id": (np.int64, ()),
+}
+
+
+@dataclass
+class Samples:
+    """Kept annotations as arrays (M rows) plus the image table (I rows) they index into.
+
+    corners_norm / box_norm are in [0, 1] of the 512 letterbox frame (canonical corner order);
+    depth_virtual = max(Z, 1e-3)·H/f_y and depth_m = Z in the same order; bbox3d_cam stays in
+    Omni3D vertex order and `bbox3d_cam[i, corner_order[i]]` is canonical; letterbox = scale,
+    pad_left, pad_top, 0; box_px is the tight box in original pixels, box_source where it came from.
+    """
+
+    ann_id: np.ndarray
+    image_index: np.ndarray
+    dataset: np.ndarray
+    split: np.ndarray
+    corners_norm: np.ndarray
+    box_norm: np.ndarray
+    depth_virtual: np.ndarray
+    depth_m: np.ndarray
+    K: np.ndarray
+    bbox3d_cam: np.ndarray
+    corner_order: np.ndarray
+    letterbox: np.ndarray
+    box_px: np.ndarray
+    box_source: np.ndarray
+    file_path: np.ndarray
+    width: np.ndarray
+    height: np.ndarray
+    image_id: np.ndarray
+    images_root: str
+
+    def __len__(self) -> int:
+        return int(self.ann_id.shape[0])
+
+    @property
+    def num_images(self) -> int:
+        return int(self.file_path.shape[0])
+
+    def select(self, rows) -> "Samples":
+        """Rows by boolean mask or indices; the image table is kept whole so image_index stays valid."""
+        rows = np.asarray(rows)
+        if rows.dtype == bool and rows.shape != (len(self),):
+            raise ValueError(f"mask has shape {rows.shape}, expected ({len(self)},)")
+        return dataclasses.replace(self, **{name: getattr(self, name)[rows] for name in ROW_FIELDS})
+
+    def image_path(self, row: int) -> Path:
+        """The image file of one row, resolved against `images_root`."""
+        return Path(self.images_root) / str(self.file_path[self.image_index[row]])
+
+    def validate(self) -> None:
+        m, i = len(self), self.num_images
+        for name, (dtype, shape) in ROW_FIELDS.items():
+            arr = getattr(self, name)
+            if arr.shape != (m,) + shape:
+                raise ValueError(f"samples field '{name}' has shape {arr.shape}, expected {(m,) + shape}")
+        for name, (dtype, shape) in IMAGE_FIELDS.items():
+            if getattr(self, name).shape != (i,):
+                raise ValueError(f"samples image field '{name}' has shape {getattr(self, name).shape}, expected ({i},)")
+        if m and (self.image_index.min() < 0 or self.image_index.max() >= i):
+            raise ValueError("samples field 'image_index' points outside the image table")
+
+
+def _write(group: h5py.Group, name: str, values: np.ndarray, dtype) -> None:
+    if dtype is str:
+        group.create_dataset(name, data=np.asarray(values, dtype=object), dtype=h5py.string_dtype("utf-8"))
+    else:
+        arr = np.ascontiguousarray(values, dtype=dtype)
+        chunks = (min(len(arr), 65536),) + arr.shape[1:] if len(arr) else None
+        group.create_dataset(name, data=arr, chunks=chunks)
+
+
+def write_samples(path: Path, samples: Samples) -> None:
+    """Write the table to `path` (HDF5); `images_root` becomes a root attribute."""
+    samples.validate()
+    with h5py.File(path, "w") as f:
+        f.attrs["images_root"] = str(samples.images_root)
+        for name, (dtype, _) in ROW_FIELDS.items():
+            _write(f, name, getattr(samples, name), dtype)
+        images = f.create_group("images")
+        for name, (dtype, _) in IMAGE_FIELDS.items():
+            _write(images, name, getattr(samples, name), dtype)
+
+
+def _read(group: h5py.Group, name: str, dtype, path: Path) -> np.ndarray:
+    if name not in group:
+        raise MocaError(f"{path}: dataset '{group.name.rstrip('/')}/{name}' missing; rebuild it with `moca3d prepare`")
+    ds = group[name]
+    if dtype is str:
+        return np.asarray(ds.asstr()[...], dtype=str)
+    return np.asarray(ds[...], dtype=dtype)
+
+
+def read_samples(prepared_dir_or_h5: str | Path, split: str | None = None) -> Samples:
+    """The samples of a prepared artifact (its directory, checked by manifest, or the .h5 itself).
+
+    With `split`, only that split's rows; the image table is unchanged.
+    """
+    path = Path(prepared_dir_or_h5)
+    if path.is_dir():
+        read_manifest(path, "prepared")
+        path = path / SAMPLES_FILE
+    if not path.is_file():
+        raise MocaError(f"{path}: not found; pass a prepared directory made by `moca3d prepare`")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as exc:
+        raise MocaError(f"{path}: not a readable HDF5 file ({exc})") from None
+    with f:
+        if "images" not in f:
+            raise MocaError(f"{path}: group 'images' missing; rebuild it with `moca3d prepare`")
+        rows = {name: _read(f, name, dtype, path) for name, (dtype, _) in ROW_FIELDS.items()}
+        images = {name: _read(f["images"], name, dtype, path) for name, (dtype, _) in IMAGE_FIELDS.items()}
+        root = f.attrs.get("images_root")
+        if root is None:
+            raise MocaError(f"{path}: root attribute 'images_root' missing; rebuild it with `moca3d prepare`")
+    samples = Samples(**rows, **images, images_root=str(root))
+    try:
+        samples.validate()
+    except ValueError as exc:
+        raise MocaError(f"{path}: {exc}") from None
+    if split is not None:
+        present = sorted(set(samples.split.tolist()))
+        if split not in present:
+            raise MocaError(f"{path}: no samples in split '{split}' (splits present: {', '.join(present) or 'none'})")
+        samples = samples.select(samples.split == split)
+    return samples

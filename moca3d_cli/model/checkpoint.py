@@ -1,0 +1,186 @@
+"""Checkpoints: safetensors with the reference's state-dict names, our config in the metadata.
+
+`load_model` reads our files, the reference's `moca3d.safetensors` and its `torch.save`d state
+dicts. A file without our metadata gets its sizes from the tensor shapes and the paper's values
+for everything else; keys and shapes are then checked strictly.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from pathlib import Path
+from typing import Any, Mapping
+
+import torch
+from torch import nn
+
+from ..config import from_dict, to_dict
+from ..errors import MocaError
+from .config import MoCA3DConfig
+from .moca3d import MoCA3D, build_model
+
+FORMAT_KEY = "moca3d.format"
+CONFIG_KEY = "moca3d.model_config"
+FORMAT_VERSION = "1"
+_WRAPPER_PREFIXES = ("module.", "_orig_mod.", "model.")
+
+
+def unwrap(model: nn.Module) -> nn.Module:
+    """The network inside DDP / EMA (`.module`) or torch.compile (`._orig_mod`) wrappers."""
+    while True:
+        inner = getattr(model, "module", None) or getattr(model, "_orig_mod", None)
+        if not isinstance(inner, nn.Module):
+            return model
+        model = inner
+
+
+def save_checkpoint(path, model: nn.Module, config: MoCA3DConfig | None = None,
+                    metadata: Mapping[str, Any] | None = None) -> Path:
+    """Write `model`'s state dict to `path` (safetensors) atomically: a temporary sibling, then rename.
+
+    `metadata` values that are not strings are stored as JSON.
+    """
+    from safetensors.torch import save_file
+
+    net = unwrap(model)
+    config = config or getattr(net, "config", None)
+    if config is None:
+        raise ValueError("save_checkpoint needs the model's MoCA3DConfig")
+    meta = {str(k): v if isinstance(v, str) else json.dumps(v) for k, v in (metadata or {}).items()}
+    meta.update({FORMAT_KEY: FORMAT_VERSION, CONFIG_KEY: json.dumps(to_dict(config))})
+    state = {k: v.detach().to("cpu").contiguous() for k, v in net.state_dict().items()}
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        save_file(state, str(tmp), metadata=meta)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
+
+
+def read_metadata(path) -> dict[str, str]:
+    """The safetensors metadata of a checkpoint ({} for files without any)."""
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework="pt") as f:
+        return dict(f.metadata() or {})
+
+
+def _read(path_or_state_dict) -> tuple[dict[str, torch.Tensor], dict[str, str], str]:
+    if isinstance(path_or_state_dict, Mapping):
+        return _tensors(dict(path_or_state_dict), "state dict"), {}, "state dict"
+    path = Path(path_or_state_dict)
+    source = str(path)
+    if not path.is_file():
+        raise MocaError(f"{source}: checkpoint not found (a .safetensors file or a torch.save'd state dict)")
+    with open(path, "rb") as fh:
+        head = fh.read(2)
+    # torch.save writes a zip ("PK") or, in the legacy format, a pickle (0x80); anything else is tried as safetensors.
+    if not (head.startswith(b"PK") or head[:1] == b"\x80"):
+        from safetensors.torch import load_file
+        try:
+            return load_file(str(path)), read_metadata(path), source
+        except Exception as exc:
+            raise MocaError(f"{source}: neither a safetensors file nor a torch.save'd state dict "
+                            f"({str(exc).splitlines()[0][:200]})") from None
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise MocaError(f"{source}: not a readable checkpoint ({str(exc).splitlines()[0][:200]})") from None
+    if isinstance(obj, Mapping):
+        for key in ("state_dict", "model"):
+            if isinstance(obj.get(key), Mapping):
+                obj = obj[key]
+                break
+    if not isinstance(obj, Mapping):
+        raise MocaError(f"{source}: holds a {type(obj).__name__}, expected a state dict of tensors")
+    return _tensors(dict(obj), source), {}, source
+
+
+def _tensors(state: dict, source: str) -> dict[str, torch.Tensor]:
+    bad = [k for k, v in state.items() if not isinstance(v, torch.Tensor)]
+    if bad:
+        raise MocaError(f"{source}: entry '{bad[0]}' is not a tensor; expected a state dict of tensors")
+    # DDP ('module.'), torch.compile ('_orig_mod.') and wrapper ('model.') prefixes, as the reference strips them.
+    while state and all(any(k.startswith(p) for p in _WRAPPER_PREFIXES) for k in state):
+        state = {next(k[len(p):] for p in _WRAPPER_PREFIXES if k.startswith(p)): v for k, v in state.items()}
+    return state
+
+
+def _count_layers(state, prefix: str) -> int:
+    idx = {int(m.group(1)) for k in state if (m := re.match(re.escape(prefix) + r"(\d+)\.", k))}
+    return max(idx) + 1 if idx else 0
+
+
+def infer_config(state: Mapping[str, torch.Tensor], source: str = "state dict") -> MoCA3DConfig:
+    """Sizes from tensor shapes (channels, d_model, layer counts, FFN, heatmap stages, head);
+    the paper's defaults for what shapes cannot tell (heads, dropout, augmentation)."""
+    for key in ("conv1x1.weight", "transformer_encoder.layers.0.linear1.weight"):
+        if key not in state:
+            raise MocaError(f"{source}: missing key '{key}' — not a MoCA3D checkpoint")
+    conv = state["conv1x1.weight"]
+    cfg = {"d_model": int(conv.shape[0]), "feature_channels": int(conv.shape[1]),
+           "encoder_layers": _count_layers(state, "transformer_encoder.layers."),
+           "decoder_layers": _count_layers(state, "transformer_decoder.layers."),
+           "dim_feedforward": int(state["transformer_encoder.layers.0.linear1.weight"].shape[0])}
+    if any(k.startswith("direct_head.") for k in state):
+        cfg["head"] = "direct"
+        compress = state.get("direct_head.compress.0.weight")
+        hidden = state.get("direct_head.mlp.0.weight")
+        if compress is not None and hidden is not None:
+            cfg["direct_compress_channels"] = int(compress.shape[0])
+            cfg["direct_hidden"] = int(hidden.shape[0])
+            cfg["direct_roi_size"] = int(round((hidden.shape[1] / compress.shape[0]) ** 0.5))
+    else:
+        stages = len({m.group(1) for k in state if (m := re.match(r"upsample\.up(\d+)\.", k))})
+        defaults = MoCA3DConfig()
+        cfg["heatmap_size"] = defaults.feature_grid * 2 ** stages if stages else defaults.heatmap_size
+    return from_dict(MoCA3DConfig, cfg, source)
+
+
+def load_model(path_or_state_dict, **config_overrides) -> MoCA3D:
+    """A MoCA3D network in eval mode from a checkpoint path or a state dict.
+
+    `config_overrides` replace config fields (e.g. `nhead=4`, `soft_argmax_mask_padding=True`);
+    an override that changes a tensor's shape fails the strict key/shape check.
+    """
+    state, meta, source = _read(path_or_state_dict)
+    if CONFIG_KEY in meta:
+        try:
+            recorded = json.loads(meta[CONFIG_KEY])
+        except json.JSONDecodeError:
+            raise MocaError(f"{source}: metadata '{CONFIG_KEY}' is not valid JSON") from None
+        config = from_dict(MoCA3DConfig, recorded, f"{source} metadata")
+    else:
+        config = infer_config(state, source)
+    if config_overrides:
+        config = from_dict(MoCA3DConfig, {**to_dict(config), **config_overrides}, f"{source} + overrides")
+    if CONFIG_KEY not in meta and config.d_model % config.nhead:
+        raise MocaError(f"{source}: d_model {config.d_model} is not divisible by {config.nhead} heads and the "
+                        f"file does not record its head count; pass nhead=N")
+    config.validate(source)
+    model = build_model(config)
+    check_state_dict(model, state, source)
+    model.load_state_dict(state, strict=True)
+    return model.eval()
+
+
+def check_state_dict(model: nn.Module, state: Mapping[str, torch.Tensor], source: str) -> None:
+    """MocaError naming the first missing or unexpected key, or the first shape mismatch."""
+    expected = model.state_dict()
+    missing = [k for k in expected if k not in state]
+    extra = [k for k in state if k not in expected]
+    more = lambda items: f" (and {len(items) - 1} more)" if len(items) > 1 else ""  # noqa: E731
+    if missing:
+        raise MocaError(f"{source}: missing key '{missing[0]}'{more(missing)} for this model config")
+    if extra:
+        raise MocaError(f"{source}: unexpected key '{extra[0]}'{more(extra)} for this model config")
+    for key, ref in expected.items():
+        if tuple(state[key].shape) != tuple(ref.shape):
+            raise MocaError(f"{source}: key '{key}' has shape {list(state[key].shape)}, "
+                            f"the model config expects {list(ref.shape)}")
+

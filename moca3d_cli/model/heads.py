@@ -1,0 +1,32 @@
+"""Dense prediction heads: per-corner heatmaps (sigmoid) and per-corner virtual-depth maps (softplus)."""
+
+from __future__ import annotations
+
+from torch import nn
+
+HEATMAPS = "corner heatmaps"   # the reference's ModuleDict keys, spaces included (state-dict names)
+DEPTHS = "corner depths"
+NUM_CORNERS = 8
+
+
+def _head(channels: int, final: nn.Module) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(channels, channels, 3, padding=1), nn.ReLU(),
+                         nn.Conv2d(channels, NUM_CORNERS, 1), final)
+
+
+class DenseHeads(nn.Module):
+    """Conv3×3 → ReLU → Conv1×1 → activation. Conv biases start at 0, the heatmap's last at
+    `heatmap_bias` so that initial heatmaps are ≈ sigmoid(−2.19) = 0.1, not 0.5."""
+
+    def __init__(self, channels: int, heatmap_bias: float = -2.19):
+        super().__init__()
+        self.heads_dict = nn.ModuleDict({HEATMAPS: _head(channels, nn.Sigmoid()),
+                                         DEPTHS: _head(channels, nn.Softplus())})
+        for head in self.heads_dict.values():
+            for m in head.modules():
+                if isinstance(m, nn.Conv2d):
+                    nn.init.zeros_(m.bias)
+        self.heads_dict[HEATMAPS][2].bias.data.fill_(heatmap_bias)
+
+    def forward(self, x):
+        return {role: head(x) for role, head in self.heads_dict.items()}

@@ -1,0 +1,124 @@
+"""MoCA3D: 3D box corners (heatmaps + soft-argmax) and per-corner virtual depths from a frozen
+DINOv3 feature map and a 2D box.
+
+features ─conv1x1─(+ gated box prior)─┬─ token masking ─ encoder ─ decoder(× box tokens) ─┐
+                                      └──────────────── skip ───────────────────────────── fusion ─ up1 ─ up2 ─ heads
+Attribute names are the reference's state-dict prefixes, so its 203-key checkpoints load as they are.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ..errors import MocaError
+from .box_embedding import BoxEmbedding
+from .box_prior import PRIOR_CHANNELS, box_prior_map
+from .config import MoCA3DConfig
+from .direct import DirectHead
+from .heads import DEPTHS, HEATMAPS, DenseHeads
+from .position_encoding import PositionEmbeddingSine
+from .soft_argmax import SoftArgmax2D, sample_depths
+from .token_masking import sample_keep_mask
+from .transformer import (TransformerDecoder, TransformerDecoderLayer, TransformerEncoder,
+                          TransformerEncoderLayer, guard_key_padding, patch_padding_mask)
+from .upsample import UpsampleLayer
+
+
+class MoCA3D(nn.Module):
+    def __init__(self, config: MoCA3DConfig):
+        super().__init__()
+        cfg = self.config = config.validate()
+        d = cfg.d_model
+        self.conv1x1 = nn.Conv2d(cfg.feature_channels, d, kernel_size=1)
+        layer_args = (d, cfg.nhead, cfg.dim_feedforward, cfg.dropout, cfg.activation)
+        self.transformer_encoder = TransformerEncoder(TransformerEncoderLayer(*layer_args), cfg.encoder_layers)
+        self.transformer_decoder = TransformerDecoder(TransformerDecoderLayer(*layer_args), cfg.decoder_layers)
+        self.position_encoding = PositionEmbeddingSine(d // 2, cfg.pe_temperature)
+        self.box_embedding = BoxEmbedding(d, cfg.box_pe_temperature)
+        if cfg.head == "heatmap":
+            self.upsample = UpsampleLayer(d, d, cfg.upsample_stages, cfg.activation)
+            self.prediction_heads = DenseHeads(self.upsample.out_channels, cfg.heatmap_bias_init)
+            self.soft_argmax = SoftArgmax2D(cfg.soft_argmax_beta, cfg.soft_argmax_mask_padding)
+        else:
+            self.upsample = UpsampleLayer(d, d, 0, cfg.activation)
+            self.direct_head = DirectHead(d, cfg.direct_roi_size, cfg.direct_compress_channels, cfg.direct_hidden,
+                                          cfg.input_size, cfg.direct_max_depth)
+        self.box_prior_proj = nn.Sequential(nn.Conv2d(PRIOR_CHANNELS, d, 1), nn.ReLU(inplace=True), nn.Conv2d(d, d, 1))
+        self.box_prior_alpha_logit = nn.Parameter(torch.tensor(float(cfg.box_prior_init_logit)))
+        if not cfg.use_box_prior:
+            # Kept (frozen) so the checkpoint has the same keys with or without the prior.
+            self.box_prior_proj.requires_grad_(False)
+            self.box_prior_alpha_logit.requires_grad_(False)
+
+    def forward(self, features: torch.Tensor, box_norm: torch.Tensor, padding_mask: torch.Tensor,
+                return_decoder_feat: bool = False) -> dict[str, torch.Tensor]:
+        """features (B, C, 32, 32), box_norm (B, 4) x1,y1,x2,y2 in [0, 1] of the letterbox,
+        padding_mask (B, 512, 512) bool (True = padding) -> dict of `heatmaps` (B,8,128,128),
+        `depth_maps` (B,8,128,128), `corners_px` (B,8,2) letterbox pixels, `depths_virtual` (B,8)
+        [+ `decoder_feat` (B,d,32,32)]. The direct head returns corners_px and depths_virtual only."""
+        self._check_inputs(features, box_norm, padding_mask)
+        cfg = self.config
+        x = self.conv1x1(features)
+        B, C, H, W = x.shape
+        if cfg.use_box_prior:
+            prior = box_prior_map(box_norm, H, W, cfg.box_prior_clamp, dtype=x.dtype)
+            if self.training and cfg.box_prior_dropout > 0.0:
+                # Dropping the map (not the projection) still lets the projection biases through.
+                drop = torch.rand((B, 1, 1, 1) if cfg.augment_per_sample else (), device=x.device) < cfg.box_prior_dropout
+                prior = torch.where(drop, torch.zeros_like(prior), prior)
+            x = x + torch.sigmoid(self.box_prior_alpha_logit) * self.box_prior_proj(prior)
+        skip = x  # the skip path sees the features before token masking
+
+        keep = None
+        if self.training and cfg.token_mask_prob > 0.0:
+            keep = sample_keep_mask(B, H, W, x.device, cfg.token_mask_prob, cfg.mask_block_prob,
+                                    cfg.block_mask_hw, cfg.augment_per_sample)
+            x = x * keep.to(x.dtype)
+            if cfg.mask_scale_by_keep_ratio:
+                x = x / keep.to(x.dtype).mean(dim=(1, 2, 3), keepdim=True).clamp(min=1e-6)
+
+        pos = self.position_encoding(x).flatten(2).permute(2, 0, 1)          # (HW, B, C)
+        key_padding = patch_padding_mask(padding_mask, (H, W))
+        if keep is not None and cfg.exclude_masked_token_attn:
+            key_padding = key_padding | ~keep.flatten(1)
+        key_padding = guard_key_padding(key_padding)
+        box_tokens = self.box_embedding(box_norm).permute(1, 0, 2)           # (9, B, C)
+
+        tokens = self.transformer_encoder(x.flatten(2).permute(2, 0, 1), key_padding, pos)
+        tokens = self.transformer_decoder(tokens, box_tokens, key_padding, pos)
+        decoder_feat = tokens.permute(1, 2, 0).reshape(B, C, H, W)
+
+        fused = self.upsample(decoder_feat, skip)
+        if cfg.head == "direct":
+            out = self.direct_head(fused, box_norm)
+        else:
+            maps = self.prediction_heads(fused)
+            hm_h, hm_w = maps[HEATMAPS].shape[-2:]
+            valid = 1.0 - F.interpolate(padding_mask[:, None].float(), size=(hm_h, hm_w), mode="nearest")
+            heatmaps = maps[HEATMAPS] * valid
+            coords = self.soft_argmax(heatmaps, valid)
+            out = {"heatmaps": heatmaps, "depth_maps": maps[DEPTHS],
+                   "corners_px": coords * (cfg.input_size / hm_w),
+                   "depths_virtual": sample_depths(maps[DEPTHS], coords)}
+        if return_decoder_feat:
+            out["decoder_feat"] = decoder_feat
+        return out
+
+    def _check_inputs(self, features, box_norm, padding_mask) -> None:
+        C = self.config.feature_channels
+        if features.ndim != 4 or features.shape[1] != C:
+            raise MocaError(f"model input: features have shape {tuple(features.shape)}, this model expects "
+                            f"(B, {C}, H, W) — features from another backbone than the model was built for?")
+        B, _, H, W = features.shape
+        if tuple(box_norm.shape) != (B, 4):
+            raise MocaError(f"model input: box_norm has shape {tuple(box_norm.shape)}, expected ({B}, 4)")
+        if padding_mask.ndim != 3 or padding_mask.shape[0] != B or padding_mask.shape[1] % H or padding_mask.shape[2] % W:
+            raise MocaError(f"model input: padding_mask has shape {tuple(padding_mask.shape)}, expected "
+                            f"({B}, S, S) with S a multiple of the feature grid {H}")
+
+
+def build_model(config: MoCA3DConfig | None = None) -> MoCA3D:
+    """A freshly initialised network (training mode) for `config` (default: the paper's)."""
+    return MoCA3D(config or MoCA3DConfig())

@@ -101,3 +101,20 @@ def test_amp_choice():
     fp16 = resolve_amp("fp16", cpu)
     assert fp16.needs_scaler and fp16.scaler().is_enabled()
     assert not resolve_amp("auto", cpu).scaler().is_enabled()
+
+
+def test_param_groups_match_the_reference_table(reference):
+    import json
+
+    from moca3d_cli.model import MoCA3DConfig, build_model
+    from moca3d_cli.training import param_groups
+
+    ref = json.loads((reference / "official_state_dict.json").read_text())["optimizer_param_groups_tools_train_py"]
+    groups = param_groups(build_model(MoCA3DConfig()), 2e-4, 0.02, {"transformer_decoder": 1.5, "box_embedding": 2.0},
+                          ["position_encoding", "box_embedding"])
+    assert len(groups) == len(ref) == 5
+    for g, r in zip(groups, ref):
+        assert g["names"] == r["names"]
+        assert g["weight_decay"] == r["weight_decay"] and g["lr_scale"] == r["lr_scale"]
+        assert math.isclose(g["lr"], r["lr"])
+        assert sum(p.numel() for p in g["params"]) == r["num_elements"]

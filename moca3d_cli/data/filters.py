@@ -1,0 +1,110 @@
+"""Which annotations become samples: the reference's rule set (spec/data_eval.md §b), vectorised.
+
+Every dropped annotation gets exactly one reason, the first rule it fails in `REASONS` order
+(the reference's order, with our structural drops first). Thresholds come from the recipe's
+`prepare:` section; nothing here has a default.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import MocaError
+
+QUALITIES = ("Good", "Moderate", "Poor")
+
+REASONS = (
+    "missing_image",       # image_id not in the file's images
+    "corner_z_le_0",       # a bbox3D_cam corner at or behind the camera plane cannot be projected
+    "ignore_name",
+    "quality_good",        # a quality group the recipe does not keep: 8 corners inside,
+    "quality_moderate",    # 4-7 inside,
+    "quality_poor",        # 0-3 inside
+    "no_tight_box",        # bbox2D_tight missing and --box-fill none
+    "box_fill_failed",     # missing, and the projected/SAM2 completion gave no box
+    "behind_camera",
+    "invalid_3d",          # valid3D false
+    "dimensions",          # a dimension <= 0
+    "max_depth",           # center_cam z beyond max_depth_m
+    "lidar_pts",           # == 0 (-1 = not available passes)
+    "segmentation_pts",    # == 0
+    "depth_error",
+    "truncation",
+    "visibility",
+    "box_height",          # tight-box height outside (min_height_frac, max_height_frac) of H
+    "min_area",            # tight-box area after resizing the longest side to area_image_size
+)
+REASON_INDEX = {name: i for i, name in enumerate(REASONS)}
+KEPT = -1
+
+
+@dataclass
+class FilterConfig:
+    """The thresholds (Cube R-CNN Base.yaml values in MoCA3D's rule set for the paper recipe)."""
+
+    qualities: list[str]        # quality groups kept ("Good" only in the reference)
+    ignore_names: list[str]     # category names dropped (dontcare, ignore, void)
+    max_depth_m: float          # drop if center_cam z > this
+    max_depth_error: float      # drop if depth_error > this
+    truncation_thres: float     # drop if truncation >= this
+    visibility_thres: float     # drop if 0 <= visibility <= this
+    min_height_frac: float      # drop if tight-box height <= this · H
+    max_height_frac: float      # drop if tight-box height >= this · H
+    min_area_px: float          # keep if the resized tight box covers at least this many px²
+    area_image_size: int        # the longest image side the area is measured at (the 512 input)
+
+    def check(self, source: str) -> None:
+        bad = [q for q in self.qualities if q not in QUALITIES]
+        if bad or not self.qualities:
+            raise MocaError(f"{source}: 'prepare.qualities' must list some of {', '.join(QUALITIES)}, got {self.qualities}")
+        if self.area_image_size <= 0:
+            raise MocaError(f"{source}: 'prepare.area_image_size' must be positive, got {self.area_image_size}")
+
+
+def quality_index(uv_px: np.ndarray, width: np.ndarray, height: np.ndarray) -> np.ndarray:
+    """(N, 8, 2) projected corners -> (N,) index into QUALITIES: 8 inside Good, 4-7 Moderate, 0-3 Poor.
+
+    Inside means 0 <= u < W and 0 <= v < H on the unrounded floats, in original pixels.
+    """
+    u, v = uv_px[..., 0], uv_px[..., 1]
+    inside = (u >= 0) & (u < width[:, None]) & (v >= 0) & (v < height[:, None])
+    n = inside.sum(axis=1)
+    return np.where(n == 8, 0, np.where(n >= 4, 1, 2)).astype(np.int8)
+
+
+def assign(reason: np.ndarray, name: str, mask: np.ndarray) -> None:
+    """Give `name` to the still-kept rows where `mask` holds (earlier reasons win)."""
+    reason[(reason == KEPT) & mask] = REASON_INDEX[name]
+
+
+def apply_pre_box_rules(cfg: FilterConfig, reason, found_image, corner_z_bad, category_name, quality) -> None:
+    """The rules that come before the tight box is needed (box completion runs only on survivors)."""
+    assign(reason, "missing_image", ~found_image)
+    assign(reason, "corner_z_le_0", corner_z_bad)
+    assign(reason, "ignore_name", np.isin(category_name, np.asarray(cfg.ignore_names, dtype=str)))
+    for i, name in enumerate(QUALITIES):
+        if name not in cfg.qualities:
+            assign(reason, f"quality_{name.lower()}", quality == i)
+
+
+def apply_post_box_rules(cfg: FilterConfig, reason, ann, box_px, width, height) -> None:
+    """The reference's remaining rules, on the (possibly completed) tight box and the image size."""
+    assign(reason, "behind_camera", ann.behind_camera)
+    assign(reason, "invalid_3d", ~ann.valid3D)
+    assign(reason, "dimensions", (ann.dimensions <= 0).any(axis=1))
+    assign(reason, "max_depth", ann.center_cam[:, 2] > cfg.max_depth_m)
+    assign(reason, "lidar_pts", ann.lidar_pts == 0)
+    assign(reason, "segmentation_pts", ann.segmentation_pts == 0)
+    assign(reason, "depth_error", ann.depth_error > cfg.max_depth_error)
+    assign(reason, "truncation", ann.truncation >= cfg.truncation_thres)
+    assign(reason, "visibility", (ann.visibility >= 0) & (ann.visibility <= cfg.visibility_thres))
+    h = box_px[:, 3] - box_px[:, 1]
+    H = height.astype(np.float64)
+    assign(reason, "box_height", (h <= cfg.min_height_frac * H) | (h >= cfg.max_height_frac * H))
+    # The reference scales the box corners first, then measures: keep that order for exact ties.
+    scale = cfg.area_image_size / np.maximum(width, height).astype(np.float64)
+    scaled = box_px * scale[:, None]
+    area = (scaled[:, 2] - scaled[:, 0]) * (scaled[:, 3] - scaled[:, 1])
+    assign(reason, "min_area", ~(area >= cfg.min_area_px))

@@ -1,0 +1,346 @@
+"""`moca3d prepare`: Omni3D JSONs -> prepared/ (annotations in MoCA3D format, samples.h5, report).
+
+Per file, everything after parsing is vectorised over its annotations: projection of
+`bbox3D_cam` with K, quality groups, the canonical corner order, the filters, letterbox targets
+and virtual depth. Only box completion (per image, SAM2) and the JSON write touch records one by one.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal, Optional
+
+import numpy as np
+
+from ..artifacts import input_ref, publish
+from ..config import to_dict
+from ..console import log, print_table, progress_bar
+from ..data.filters import (KEPT, QUALITIES, REASONS, FilterConfig, apply_post_box_rules, apply_pre_box_rules,
+                            assign, quality_index)
+from ..data.omni3d import FILE_NAME, SPLITS, Omni3DFile, dumps, find_json_files, read_omni3d
+from ..data.samples import SAMPLES_FILE, Samples, write_samples
+from ..errors import MocaError
+from ..geometry import LETTERBOX_SIZE, canonical_order, depth_to_virtual, letterbox_arrays, project
+
+BOX_SOURCES = ("annotated", "projected", "sam2")
+
+
+@dataclass
+class PrepareConfig(FilterConfig):
+    """The recipe's `prepare:` section: the filter thresholds (required) and how to complete boxes."""
+
+    box_fill: Literal["none", "projected", "sam2"] = "none"
+    sam2_checkpoint: Optional[str] = None
+    device: Optional[str] = None
+    splits: list[str] = field(default_factory=lambda: ["train", "val", "test"])
+
+
+@dataclass
+class FileResult:
+    """One input file after projection, ordering and filtering; arrays hold the kept rows only."""
+
+    file: Omni3DFile
+    kept: np.ndarray            # (M,) indices into the file's annotations
+    reason: np.ndarray          # (N,) index into REASONS, KEPT for kept rows
+    quality: np.ndarray         # (N,) index into QUALITIES
+    uv_px: np.ndarray           # (M, 8, 2) canonical order, original pixels
+    depth_m: np.ndarray         # (M, 8) canonical order
+    order: np.ndarray           # (M, 8) Omni3D vertex index of each canonical corner
+    box_px: np.ndarray          # (M, 4) tight box (annotated or completed)
+    box_source: np.ndarray      # (M,) str
+    image_row: np.ndarray       # (M,) row in the file's image table
+
+    def counts(self) -> dict:
+        n_reason = np.bincount(self.reason[self.reason != KEPT], minlength=len(REASONS))
+        return {
+            "file": str(self.file.path), "source": self.file.source, "split": self.file.split,
+            "annotations": int(len(self.reason)), "kept": int(len(self.kept)),
+            "dropped": {name: int(c) for name, c in zip(REASONS, n_reason) if c},
+            "quality": {q: int(c) for q, c in zip(QUALITIES, np.bincount(self.quality, minlength=3))},
+            "box_source": {s: int((self.box_source == s).sum()) for s in BOX_SOURCES},
+        }
+
+
+@dataclass
+class PrepareResult:
+    out: Path
+    manifest: dict
+    report: dict
+    timings_s: dict             # parse, process (vectorised + box completion), write
+
+
+def _image_rows(file: Omni3DFile) -> tuple[np.ndarray, np.ndarray]:
+    """Each annotation's row in the image table (meaningless where missing), and whether its image exists."""
+    ids = file.images.image_id
+    wanted = file.annotations.image_id
+    if not len(ids):
+        return np.zeros(len(wanted), dtype=np.int64), np.zeros(len(wanted), dtype=bool)
+    order = np.argsort(ids, kind="stable")
+    rows = order[np.minimum(np.searchsorted(ids[order], wanted), len(ids) - 1)]
+    return rows, ids[rows] == wanted
+
+
+def projected_boxes(uv_px: np.ndarray, width: np.ndarray, height: np.ndarray, lo: float, hi_offset: float):
+    """Box of the 8 projected corners clamped to [lo, W - hi_offset] x [lo, H - hi_offset]; ok where non-degenerate."""
+    x1 = np.clip(uv_px[..., 0].min(axis=-1), lo, width - hi_offset)
+    x2 = np.clip(uv_px[..., 0].max(axis=-1), lo, width - hi_offset)
+    y1 = np.clip(uv_px[..., 1].min(axis=-1), lo, height - hi_offset)
+    y2 = np.clip(uv_px[..., 1].max(axis=-1), lo, height - hi_offset)
+    box = np.stack([x1, y1, x2, y2], axis=-1)
+    return box, (x2 > x1) & (y2 > y1)
+
+
+def _sam2_boxes(file: Omni3DFile, candidates: np.ndarray, image_row: np.ndarray, uv_px: np.ndarray,
+                filler, images_root: Path) -> tuple[np.ndarray, np.ndarray]:
+    """SAM2 boxes for `candidates` (annotation indices), one filler call per image."""
+    from ..data.images import load_image_rgb
+
+    boxes = np.full((len(candidates), 4), -1.0)
+    ok = np.zeros(len(candidates), dtype=bool)
+    rows = image_row[candidates]
+    W = file.images.width[rows].astype(np.float64)
+    H = file.images.height[rows].astype(np.float64)
+    # Prompt as the reference: projected-corner box clamped to [0, W-1] x [0, H-1], degenerate = failed.
+    prompts, valid = projected_boxes(uv_px[candidates], W, H, 0.0, 1.0)
+    by_image = np.argsort(rows, kind="stable")
+    starts = np.flatnonzero(np.r_[True, rows[by_image][1:] != rows[by_image][:-1]]) if len(rows) else []
+    groups = np.split(by_image, starts[1:]) if len(rows) else []
+    with progress_bar(len(groups), f"SAM2 boxes {file.name}", unit="images") as bar:
+        for group in groups:
+            group = group[valid[group]]
+            if len(group):
+                row = int(rows[group[0]])
+                path = images_root / file.images.file_path[row]
+                image = load_image_rgb(path)
+                if image.shape[:2] != (file.images.height[row], file.images.width[row]):
+                    raise MocaError(f"{path}: image is {image.shape[1]}x{image.shape[0]} but {file.path} says "
+                                    f"{file.images.width[row]}x{file.images.height[row]}; boxes would not line up")
+                b, good = filler.boxes(image, prompts[group])
+                boxes[group], ok[group] = b, good
+            bar.advance(1)
+    return boxes, ok
+
+
+def process_file(file: Omni3DFile, cfg: PrepareConfig, filler=None, images_root: Path | None = None) -> FileResult:
+    """Project, order, complete boxes and filter one file's annotations (all vectorised but SAM2)."""
+    ann = file.annotations
+    n = len(ann)
+    image_row, found = _image_rows(file)
+    # Rows without an image read an extra identity camera of 1x1 px; the first rule drops them.
+    lookup = np.where(found, image_row, len(file.images.image_id))
+    K = np.concatenate([file.images.K, np.eye(3)[None]])[lookup]
+    W = np.append(file.images.width, 1)[lookup]
+    H = np.append(file.images.height, 1)[lookup]
+    z = ann.bbox3d_cam[..., 2]
+    corner_z_bad = (z <= 0).any(axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = project(ann.bbox3d_cam, K)
+    quality = quality_index(uv, W, H)
+    order = canonical_order(uv)
+
+    reason = np.full(n, KEPT, dtype=np.int16)
+    apply_pre_box_rules(cfg, reason, found, corner_z_bad, ann.category_name, quality)
+
+    box_px = ann.tight_px.copy()
+    source = np.where(ann.has_tight, "annotated", "").astype("<U9")
+    candidates = np.flatnonzero(~ann.has_tight & (reason == KEPT))
+    if cfg.box_fill == "none":
+        assign(reason, "no_tight_box", ~ann.has_tight)
+    else:
+        if cfg.box_fill == "projected":
+            filled, ok = projected_boxes(uv[candidates], W[candidates].astype(np.float64),
+                                         H[candidates].astype(np.float64), 0.0, 0.0)
+        else:
+            filled, ok = _sam2_boxes(file, candidates, image_row, uv, filler, images_root)
+        box_px[candidates[ok]] = filled[ok]
+        source[candidates[ok]] = cfg.box_fill
+        assign(reason, "box_fill_failed", source == "")
+    apply_post_box_rules(cfg, reason, ann, box_px, W, H)
+
+    kept = np.flatnonzero(reason == KEPT)
+    order_k = order[kept]
+    return FileResult(
+        file=file, kept=kept, reason=reason, quality=quality,
+        uv_px=np.take_along_axis(uv[kept], order_k[..., None], axis=1),
+        depth_m=np.take_along_axis(z[kept], order_k, axis=1),
+        order=order_k, box_px=box_px[kept], box_source=source[kept], image_row=image_row[kept],
+    )
+
+
+def annotation_records(result: FileResult) -> list[dict]:
+    """The kept annotations in the reference's MoCA3D format, plus corner_order and bbox2D_tight_source."""
+    anns = result.file.data["annotations"]
+    q_names = np.asarray(QUALITIES)[result.quality[result.kept]].tolist()
+    out = []
+    for i, uvs, depth, q, order, src, box in zip(result.kept.tolist(), result.uv_px.tolist(),
+                                                 result.depth_m.tolist(), q_names, result.order.tolist(),
+                                                 result.box_source.tolist(), result.box_px.tolist()):
+        a = dict(anns[i])
+        a["projected_corners"] = [{"u": u, "v": v} for u, v in uvs]
+        a["depth"] = depth
+        a["quality"] = q
+        a["corner_order"] = order
+        a["bbox2D_tight_source"] = src
+        if src != "annotated":
+            a["bbox2D_tight"] = box
+        out.append(a)
+    return out
+
+
+def build_samples(results: list[FileResult], images_root: Path) -> Samples:
+    """Concatenate the kept rows of all files; the image table is the unique file paths, sorted."""
+    paths = np.concatenate([np.asarray(r.file.images.file_path, dtype=object)[r.image_row] for r in results]).astype(str)
+    table, image_index = np.unique(paths, return_inverse=True)
+    first = np.zeros(len(table), dtype=np.int64)
+    first[image_index[::-1]] = np.arange(len(paths))[::-1]     # first row showing each image
+
+    def cat(fn, dtype=None):
+        parts = [fn(r) for r in results]
+        return np.concatenate(parts).astype(dtype) if dtype else np.concatenate(parts)
+
+    width = cat(lambda r: r.file.images.width[r.image_row], np.int64)
+    height = cat(lambda r: r.file.images.height[r.image_row], np.int64)
+    image_id = cat(lambda r: r.file.images.image_id[r.image_row], np.int64)
+    for name, arr in (("width", width), ("height", height)):
+        clash = arr != arr[first][image_index]
+        if clash.any():
+            i = int(np.flatnonzero(clash)[0])
+            raise MocaError(f"image '{paths[i]}': two input files give it different {name}s; fix the JSONs")
+    K = cat(lambda r: r.file.images.K[r.image_row])
+    uv = cat(lambda r: r.uv_px)
+    box = cat(lambda r: r.box_px)
+    depth_m = cat(lambda r: r.depth_m)
+    scale, new_w, new_h, pad_left, pad_top = letterbox_arrays(width, height)
+    offset = np.stack([pad_left, pad_top], axis=-1).astype(np.float64)
+    corners_norm = (uv * scale[:, None, None] + offset[:, None, :]) / LETTERBOX_SIZE
+    box_norm = (box.reshape(-1, 2, 2) * scale[:, None, None] + offset[:, None, :]).reshape(-1, 4) / LETTERBOX_SIZE
+    lb = np.stack([scale, pad_left, pad_top, np.zeros_like(scale)], axis=-1)
+    return Samples(
+        ann_id=cat(lambda r: r.file.annotations.ann_id[r.kept], np.int64),
+        image_index=image_index.astype(np.int64),
+        dataset=cat(lambda r: np.full(len(r.kept), r.file.source, dtype=object)).astype(str),
+        split=cat(lambda r: np.full(len(r.kept), r.file.split, dtype=object)).astype(str),
+        corners_norm=corners_norm.astype(np.float32),
+        box_norm=box_norm.astype(np.float32),
+        depth_virtual=depth_to_virtual(depth_m, height, K[:, 1, 1]).astype(np.float32),
+        depth_m=depth_m.astype(np.float32),
+        K=K.astype(np.float32),
+        bbox3d_cam=cat(lambda r: r.file.annotations.bbox3d_cam[r.kept]).astype(np.float32),
+        corner_order=cat(lambda r: r.order, np.int8),
+        letterbox=lb.astype(np.float32),
+        box_px=box.astype(np.float32),
+        box_source=cat(lambda r: r.box_source).astype(str),
+        file_path=table,
+        width=width[first], height=height[first], image_id=image_id[first],
+        images_root=str(images_root),
+    )
+
+
+def read_inputs(paths, splits) -> list[Omni3DFile]:
+    """Parse and validate every input file of the chosen splits; any structural fault stops here."""
+    files = []
+    for path in find_json_files(paths):
+        m = FILE_NAME.match(path.name)
+        if m and m["split"] not in splits:
+            continue
+        f = read_omni3d(path)
+        if f.split in splits:
+            files.append(f)
+    if not files:
+        raise MocaError(f"{', '.join(map(str, paths))}: no annotation file of the splits {', '.join(splits)}")
+    names: dict = {}
+    for f in files:
+        if f.name in names:
+            raise MocaError(f"{f.path}: gives {f.name} like {names[f.name]}; pass each <Source>_<split> once")
+        names[f.name] = f.path
+    ids = np.concatenate([f.annotations.ann_id for f in files])
+    owner = np.concatenate([np.full(len(f.annotations), i) for i, f in enumerate(files)])
+    order = np.argsort(ids, kind="stable")
+    dup = np.flatnonzero(ids[order][1:] == ids[order][:-1])
+    if dup.size:
+        a, b = order[dup[0]], order[dup[0] + 1]
+        raise MocaError(f"{files[owner[b]].path}: annotation {ids[b]} field 'id' is also used in "
+                        f"{files[owner[a]].path}; annotation ids must be unique across files")
+    return files
+
+
+def _report_table(report: dict):
+    from rich.table import Table
+
+    table = Table(title="moca3d prepare: annotations kept, and dropped by the first rule they fail")
+    for col, justify in (("source", "left"), ("split", "left"), ("in", "right"), ("kept", "right"),
+                         ("dropped by reason", "left")):
+        table.add_column(col, justify=justify, overflow="fold")
+    for row in report["files"] + [report["total"]]:
+        reasons = ", ".join(f"{r} {n}" for r, n in row["dropped"].items()) or "-"
+        table.add_row(row["source"], row["split"], str(row["annotations"]), str(row["kept"]), reasons)
+    return table
+
+
+def _total(counts: list[dict]) -> dict:
+    total = {"source": "total", "split": "", "annotations": 0, "kept": 0, "dropped": {},
+             "quality": dict.fromkeys(QUALITIES, 0), "box_source": dict.fromkeys(BOX_SOURCES, 0)}
+    for c in counts:
+        total["annotations"] += c["annotations"]
+        total["kept"] += c["kept"]
+        for key in ("dropped", "quality", "box_source"):
+            for k, v in c[key].items():
+                total[key][k] = total[key].get(k, 0) + v
+    total["dropped"] = {r: total["dropped"][r] for r in REASONS if total["dropped"].get(r)}
+    return total
+
+
+def run_prepare(cfg: PrepareConfig, omni3d: list, images_root: Path, out: Path, overwrite: bool = False,
+                source: str = "config") -> PrepareResult:
+    """Build the prepared artifact at `out` from Omni3D annotation files/folders `omni3d`."""
+    cfg.check(source)
+    unknown = [s for s in cfg.splits if s not in SPLITS]
+    if unknown or not cfg.splits:
+        raise MocaError(f"{source}: 'prepare.splits' must list some of {', '.join(SPLITS)}, got {cfg.splits}")
+    images_root = Path(images_root)
+    if not images_root.is_dir():
+        raise MocaError(f"{images_root}: --images-root is not a folder (the folder file_path is relative to)")
+    images_root = images_root.resolve()
+    if cfg.box_fill == "sam2" and not cfg.sam2_checkpoint:
+        raise MocaError("--box-fill sam2 needs --sam2 CKPT (an original sam2.1_hiera_*.pt or a Hugging Face SAM2 folder)")
+    out = Path(out)
+    if out.exists() and not overwrite and any(out.iterdir()):
+        raise MocaError(f"{out}: already exists; choose another --out or pass --overwrite")
+
+    t0 = time.perf_counter()
+    files = read_inputs(omni3d, cfg.splits)
+    inputs = [input_ref(f.name, f.path) for f in files]
+    t1 = time.perf_counter()
+
+    filler = None
+    if cfg.box_fill == "sam2":
+        inputs.append(input_ref("sam2", Path(cfg.sam2_checkpoint)))
+        from ..data.boxfill import Sam2BoxFiller
+
+        filler = Sam2BoxFiller(cfg.sam2_checkpoint, device=cfg.device)
+    results = [process_file(f, cfg, filler, images_root) for f in files]
+    samples = build_samples(results, images_root)
+    counts = [r.counts() for r in results]
+    report = {"reasons": list(REASONS), "files": counts, "total": _total(counts),
+              "images": samples.num_images, "samples": len(samples)}
+    t2 = time.perf_counter()
+
+    params = {**to_dict(cfg), "images_root": str(images_root)}
+    with publish(out, "prepared", params, inputs, overwrite=overwrite) as pub:
+        (pub.path / "annotations").mkdir()
+        for r in results:
+            data = dict(r.file.data)
+            data["annotations"] = annotation_records(r)
+            (pub.path / "annotations" / f"{r.file.name}.json").write_bytes(dumps(data))
+        write_samples(pub.path / SAMPLES_FILE, samples)
+        (pub.path / "report.json").write_text(json.dumps(report, indent=2) + "\n")
+        pub.stats = {"samples": len(samples), "images": samples.num_images,
+                     "annotations": report["total"]["annotations"], "dropped": report["total"]["dropped"]}
+    t3 = time.perf_counter()
+
+    print_table(_report_table(report))
+    log(f"prepared {len(samples)} samples on {samples.num_images} images -> {out}")
+    return PrepareResult(out, pub.manifest, report, {"parse": t1 - t0, "process": t2 - t1, "write": t3 - t2})

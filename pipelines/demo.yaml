@@ -1,2 +1,49 @@
 # The demo recipe: a small model and a short schedule that learns on `moca3d synth` data on a CPU
 # in a few minutes. Same sections as omni3d_paper.yaml.
+
+# moca3d prepare: the paper's thresholds; synth leaves some tight boxes out (as ARKitScenes,
+# nuScenes and Objectron do), which the demo completes from the projected corners.
+prepare:
+  qualities: [Good]
+  ignore_names: [dontcare, ignore, void]
+  max_depth_m: 1.0e+8
+  max_depth_error: 0.5
+  truncation_thres: 0.75
+  visibility_thres: 0.25
+  min_height_frac: 0.05
+  max_height_frac: 1.5
+  min_area_px: 1024
+  area_image_size: 512
+  box_fill: projected
+  splits: [train, val, test]
+
+# moca3d train: a short schedule for a CPU.
+train:
+  seed: 0
+  epochs: 6
+  epoch_length: 1024
+  warmup_epochs: 1
+  batch_size: 16
+  effective_batch_size: 32
+  lr: 1.0e-3
+  weight_decay: 0.02
+  lr_multipliers: {transformer_decoder: 1.5, box_embedding: 2.0}
+  no_decay: [position_encoding, box_embedding]
+  clip_grad_norm: 20.0
+  ema_decay: 0.99
+  amp: auto
+  device: auto
+  num_workers: 0
+  datasets: []
+  train_split: train
+  val_split: val
+  val_samples: 256
+  val_batch_size: 64
+
+aug:
+  enabled: true
+  flip_prob: 0.4
+  rotation_deg: 10.0
+  feature_noise_sigma: 0.01
+  box_jitter_sigma: 0.02
+  noise_start_epoch: 3

@@ -3,3 +3,5 @@
 from .camera import depth_to_virtual, project, unproject, virtual_scale, virtual_to_depth
 from .corners import FLIP_INDEX, canonical_order
 from .letterbox import LETTERBOX_SIZE, Letterbox, letterbox, letterbox_arrays, letterbox_image, padding_masks
+from .cuboid import infer_vertex_order, kabsch_cuboid, linear_assignment, pca_cuboid, rectify_cuboid
+from .iou3d import box3d_iou, box3d_overlap, box3d_validity, box3d_volume

@@ -1,0 +1,222 @@
+"""Exact IoU of oriented 3D boxes (convex hexahedra with planar faces), batched in numpy.
+
+Boxes are (N, 8, 3) corner arrays in Omni3D / pytorch3d vertex order (v0..v3 one face, v4..v7 the
+opposite one, vi+4 opposite vi), the order `pytorch3d.ops.box3d_overlap` takes. Any convex
+hexahedron with planar faces works, not only cuboids.
+
+The intersection of two convex polyhedra is bounded by the faces of each clipped by the other's
+half-spaces. Each face polygon is clipped (Sutherland–Hodgman, fixed-size arrays, all pairs at
+once) against the 6 planes of the other box, and the volume follows from the divergence theorem,
+V = Σ_faces (n·x₀)·area / 3. A face of B lying in a face plane of A with the same outward normal is
+dropped, since A's face already covers the shared region.
+
+Boxes that are not convex hexahedra in this vertex order are reported by `box3d_validity` and give
+NaN, never an exception.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+# The six faces as vertex cycles (pytorch3d's `_box_planes`).
+FACES = np.array([[0, 1, 2, 3], [3, 2, 6, 7], [0, 1, 5, 4], [0, 3, 7, 4], [1, 2, 6, 5], [4, 5, 6, 7]])
+
+INVALID_REASONS = ("non-finite", "zero volume", "degenerate face", "non-planar face", "wrong vertex order")
+
+
+def _scale(corners: np.ndarray) -> np.ndarray:
+    """Box size (N,): the largest vertex distance from the centroid, times 2 (≈ space diagonal)."""
+    c = corners - corners.mean(axis=1, keepdims=True)
+    return 2.0 * np.sqrt((c ** 2).sum(-1).max(axis=1))
+
+
+def _face_planes(corners: np.ndarray):
+    """Outward unit normals (N, 6, 3) and offsets (N, 6) with n·x = d on each face, plus face vertices.
+
+    The normal is the cross product of the diagonals (exact for planar quads, a least-squares-like
+    fit otherwise), oriented away from the box centroid whatever the winding.
+    """
+    q = corners[:, FACES]                                            # (N, 6, 4, 3)
+    n = np.cross(q[:, :, 2] - q[:, :, 0], q[:, :, 3] - q[:, :, 1])
+    n = n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-300)
+    d = np.einsum("nfc,nfc->nf", n, q.mean(axis=2))
+    inward = np.einsum("nfc,nc->nf", n, corners.mean(axis=1)) > d
+    sign = np.where(inward, -1.0, 1.0)
+    return n * sign[..., None], d * sign, q
+
+
+def _quad_areas(q: np.ndarray, n: np.ndarray) -> np.ndarray:
+    return 0.5 * np.abs(np.einsum("nfc,nfc->nf", np.cross(q[:, :, 2] - q[:, :, 0], q[:, :, 3] - q[:, :, 1]), n))
+
+
+def box3d_validity(corners: np.ndarray, planar_rtol: float = 1e-4, min_area: float = 1e-8):
+    """(N, 8, 3) -> (valid (N,) bool, reason (N,) str, '' when valid).
+
+    Reasons, first that applies: non-finite; zero volume (volume ≤ 1e-9·size³); degenerate face (a
+    triangle of a face with area ≤ 1e-9·size² or ≤ min_area, the reference's absolute floor in
+    the corners' units squared, m²); non-planar face (a vertex farther than
+    planar_rtol·size from its face plane — the reference uses an absolute 1e-4 m); wrong vertex
+    order (a face is not a convex quad, or the other vertices are not all strictly on the inner
+    side of each face plane — e.g. another dataset's corner order, whose "faces" are diagonals).
+    size ≈ the space diagonal. Mirrored (left-handed) orders of a valid box are accepted.
+    """
+    x = np.asarray(corners, dtype=np.float64)
+    n_boxes = x.shape[0]
+    reason = np.full(n_boxes, "", dtype=object)
+    finite = np.isfinite(x).all(axis=(1, 2))
+    reason[~finite] = "non-finite"
+    x = np.where(finite[:, None, None], x, 0.0)
+    x = x - x.mean(axis=1, keepdims=True)
+    size = np.maximum(_scale(x), 1e-300)
+    n, d, q = _face_planes(x)
+    volume = (d * _quad_areas(q, n)).sum(axis=1) / 3.0
+
+    tri = np.concatenate([np.cross(q[:, :, 1] - q[:, :, 0], q[:, :, 2] - q[:, :, 0]),
+                          np.cross(q[:, :, 2] - q[:, :, 0], q[:, :, 3] - q[:, :, 0])], axis=1)
+    tri_area = 0.5 * np.linalg.norm(tri, axis=-1).min(axis=1)
+    off_plane = np.abs(np.einsum("nfkc,nfc->nfk", q, n) - d[..., None]).max(axis=(1, 2))
+
+    # Convex quad: every turn along the cycle has the same sense as the diagonal normal.
+    edges = np.roll(q, -1, axis=2) - q
+    turns = np.cross(edges, np.roll(edges, -1, axis=2))
+    winding = np.cross(q[:, :, 2] - q[:, :, 0], q[:, :, 3] - q[:, :, 1])
+    convex_quads = (np.einsum("nfkc,nfc->nfk", turns, winding) > 0).all(axis=(1, 2))
+    # Supporting planes: the 4 vertices off each face lie strictly inside.
+    off_face = np.ones((6, 8), dtype=bool)
+    off_face[np.arange(6)[:, None], FACES] = False
+    s = np.einsum("nkc,nfc->nfk", x, n) - d[..., None]
+    supporting = ((s < -1e-6 * size[:, None, None]) | ~off_face[None]).all(axis=(1, 2))
+
+    checks = [("zero volume", volume <= 1e-9 * size ** 3),
+              ("degenerate face", tri_area <= np.maximum(1e-9 * size ** 2, min_area)),
+              ("non-planar face", off_plane > planar_rtol * size),
+              ("wrong vertex order", ~(convex_quads & supporting))]
+    for name, bad in checks:
+        reason[(reason == "") & bad] = name
+    return reason == "", reason.astype(str)
+
+
+def box3d_volume(corners: np.ndarray) -> np.ndarray:
+    """(N, 8, 3) -> (N,) volumes; NaN for boxes `box3d_validity` rejects."""
+    x = np.asarray(corners, dtype=np.float64)
+    valid, _ = box3d_validity(x)
+    x = np.where(valid[:, None, None], x, 0.0)
+    x = x - x.mean(axis=1, keepdims=True)
+    n, d, q = _face_planes(x)
+    return np.where(valid, (d * _quad_areas(q, n)).sum(axis=1) / 3.0, np.nan)
+
+
+def _dot(poly: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """(M, W, 3) · (M, 3) -> (M, W); explicit, as einsum is slow for a length-3 contraction."""
+    return poly[..., 0] * n[:, None, 0] + poly[..., 1] * n[:, None, 1] + poly[..., 2] * n[:, None, 2]
+
+
+def _clip(poly: np.ndarray, count: np.ndarray, n: np.ndarray, d: np.ndarray, eps: np.ndarray):
+    """Clip closed convex polygons (M, W, 3) to the half-spaces n·x ≤ d + eps (Sutherland–Hodgman).
+
+    `poly[m, :count[m]]` are the vertices and `poly[m, count[m]]` repeats the first, so each edge is
+    (slot i, slot i + 1) without a gather. Returns the clipped polygons in the same form (one slot
+    wider) and their counts.
+    """
+    m, w = poly.shape[0], poly.shape[1] - 1
+    s = _dot(poly, n) - d[:, None]
+    inside = s <= eps[:, None]
+    live = np.arange(w) < count[:, None]
+    s_p, s_q = s[:, :-1], s[:, 1:]
+    keep_vertex = live & inside[:, :-1]
+    crossing = live & (inside[:, :-1] != inside[:, 1:])
+    t = np.clip(s_p / np.where(crossing, s_p - s_q, 1.0), 0.0, 1.0)
+    point = poly[:, :-1] + t[..., None] * (poly[:, 1:] - poly[:, :-1])
+    # Each vertex emits itself if inside, then the crossing point of its outgoing edge if any;
+    # kept candidates, in order, fill each row's first slots.
+    cand = np.stack([poly[:, :-1], point], axis=2).reshape(m, 2 * w, 3)
+    keep = np.stack([keep_vertex, crossing], axis=2).reshape(m, 2 * w)
+    new_count = keep.sum(axis=1)
+    out = np.zeros((m, w + 2, 3))
+    out[np.arange(w + 2) < new_count[:, None]] = cand[keep]
+    out[np.arange(m), new_count] = out[:, 0]
+    return out, new_count
+
+
+def _polygon_areas(poly: np.ndarray, count: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """Areas (M,) of closed planar polygons (M, W, 3) with normals n (M, 3)."""
+    cr = np.cross(poly[:, :-1], poly[:, 1:])
+    cr = np.where((np.arange(poly.shape[1] - 1) < count[:, None])[..., None], cr, 0.0).sum(axis=1)
+    return 0.5 * np.abs(np.einsum("mc,mc->m", cr, n))
+
+
+def _overlap_chunk(a: np.ndarray, b: np.ndarray):
+    shift = a.mean(axis=1, keepdims=True)                           # small coordinates: no cancellation far from the origin
+    a, b = a - shift, b - shift
+    eps = 1e-8 * np.maximum(_scale(a), _scale(b))
+    na, da, qa = _face_planes(a)
+    nb, db, qb = _face_planes(b)
+    vol_a = (da * _quad_areas(qa, na)).sum(axis=1) / 3.0
+    vol_b = (db * _quad_areas(qb, nb)).sum(axis=1) / 3.0
+
+    # B's face j duplicates A's face i: same orientation and each face's vertices on the other's plane.
+    on_a = np.abs(np.einsum("njkc,nic->nijk", qb, na) - da[:, :, None, None]).max(axis=-1) <= eps[:, None, None]
+    on_b = np.abs(np.einsum("nikc,njc->nijk", qa, nb) - db[:, None, :, None]).max(axis=-1) <= eps[:, None, None]
+    same = (np.einsum("nic,njc->nij", na, nb) > 0) & on_a & on_b
+    keep_b = ~same.any(axis=1)                                      # (N, 6)
+
+    # Working set: one row per face polygon (A's 6 faces, then B's non-duplicate ones).
+    m = a.shape[0]
+    pair = np.concatenate([np.repeat(np.arange(m), 6), np.repeat(np.arange(m), 6)[keep_b.ravel()]])
+    quads = np.concatenate([qa.reshape(-1, 4, 3), qb.reshape(-1, 4, 3)[keep_b.ravel()]])
+    own_n = np.concatenate([na.reshape(-1, 3), nb.reshape(-1, 3)[keep_b.ravel()]])
+    own_d = np.concatenate([da.ravel(), db.ravel()[keep_b.ravel()]])
+    clip_n = np.concatenate([np.repeat(nb, 6, axis=0), np.repeat(na, 6, axis=0)[keep_b.ravel()]])
+    clip_d = np.concatenate([np.repeat(db, 6, axis=0), np.repeat(da, 6, axis=0)[keep_b.ravel()]])
+    poly = np.concatenate([quads, quads[:, :1]], axis=1)
+    count = np.full(poly.shape[0], 4)
+    for k in range(6):
+        e = eps[pair]
+        s = _dot(poly, clip_n[:, k]) - clip_d[:, k, None]
+        live = np.arange(poly.shape[1]) < count[:, None]
+        inside = s <= e[:, None]
+        survives = (live & inside).any(axis=1)
+        cut = survives & (live & ~inside).any(axis=1)
+        if cut.any():
+            clipped, clipped_count = _clip(poly[cut], count[cut], clip_n[cut, k], clip_d[cut, k], e[cut])
+            width = clipped.shape[1]
+            grown = np.zeros((poly.shape[0], width, 3))
+            grown[:, :poly.shape[1]] = poly
+            grown[cut] = clipped
+            poly = grown
+            count = count.copy()
+            count[cut] = clipped_count
+        rows = survives & (count > 0)
+        poly, count, pair = poly[rows], count[rows], pair[rows]
+        own_n, own_d, clip_n, clip_d = own_n[rows], own_d[rows], clip_n[rows], clip_d[rows]
+        width = int(count.max()) + 1 if count.size else 1
+        poly = poly[:, :width]
+    inter = np.bincount(pair, weights=own_d * _polygon_areas(poly, count, own_n), minlength=m) / 3.0
+    inter = np.clip(inter, 0.0, np.minimum(vol_a, vol_b))
+    return inter, inter / (vol_a + vol_b - inter)
+
+
+def box3d_overlap(a: np.ndarray, b: np.ndarray, chunk: int = 8192):
+    """Pairwise (row-by-row) overlap of (N, 8, 3) boxes -> (intersection volume (N,), IoU (N,)).
+
+    Both are NaN where either box is invalid (see `box3d_validity`).
+    """
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    if a.shape != b.shape or a.ndim != 3 or a.shape[1:] != (8, 3):
+        raise ValueError(f"box3d_overlap expects two (N, 8, 3) arrays, got {a.shape} and {b.shape}")
+    valid = box3d_validity(a)[0] & box3d_validity(b)[0]
+    inter = np.where(valid, 0.0, np.nan)
+    iou = inter.copy()
+    # Boxes whose axis-aligned bounds are apart do not overlap: no clipping needed.
+    apart = ((a.min(axis=1) > b.max(axis=1)) | (b.min(axis=1) > a.max(axis=1))).any(axis=1)
+    rows = np.flatnonzero(valid & ~apart)
+    for start in range(0, rows.size, chunk):
+        r = rows[start:start + chunk]
+        inter[r], iou[r] = _overlap_chunk(a[r], b[r])
+    return inter, iou
+
+
+def box3d_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(N, 8, 3), (N, 8, 3) in Omni3D vertex order -> (N,) IoU of a[i] and b[i]; NaN if either is invalid."""
+    return box3d_overlap(a, b)[1]

@@ -11,6 +11,7 @@ from safetensors.torch import load_file, save_file
 
 from moca3d_cli.data.boxfill import Sam2BoxFiller, mask_boxes
 from moca3d_cli.errors import MocaError
+from moca3d_cli.model import sam2 as sam2_module
 from moca3d_cli.model.sam2 import convert_to_hf, load_sam2, preprocess
 
 ATOL = 1e-5
@@ -43,8 +44,18 @@ def hf_dir(tiny_pt, tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
+def hf(hf_dir):
+    return load_sam2(hf_dir, device="cpu")
+
+
+@pytest.fixture(scope="module")
 def encoded(original, fixtures):
     return original.set_image(fixtures["image"])
+
+
+@pytest.fixture(scope="module")
+def encoded_hf(hf, fixtures):
+    return hf.set_image(fixtures["image"])
 
 
 def _check_reference(predictor, image, io):
@@ -75,20 +86,24 @@ def test_stability_fallback_off_gives_token0_output(tiny_pt, fixtures):
     torch.testing.assert_close(out.iou_predictions, io["nodynamic_iou_predictions"], atol=ATOL, rtol=0)
 
 
-def test_hf_folder_reproduces_reference(hf_dir, fixtures):
+def test_hf_folder_reproduces_reference(hf_dir, hf, fixtures):
     assert (hf_dir / "config.json").is_file() and (hf_dir / "model.safetensors").is_file()
-    p = load_sam2(hf_dir, device="cpu")
-    assert type(p).__name__ == "HFSam2" and p.dynamic_multimask
-    _check_reference(p, fixtures["image"], fixtures["io"])
+    assert type(hf).__name__ == "HFSam2" and hf.dynamic_multimask  # carried over from the original config
+    _check_reference(hf, fixtures["image"], fixtures["io"])
 
 
-def test_batch_equals_one_by_one(original, encoded, fixtures):
+@pytest.mark.parametrize("fmt", ["original", "hf"])
+def test_batch_equals_one_by_one(fmt, original, encoded, hf, encoded_hf, monkeypatch):
+    predictor, feats = (original, encoded) if fmt == "original" else (hf, encoded_hf)
     boxes = np.array([[170, 120, 460, 370], [10, 20, 200, 150], [300.5, 200.25, 639, 479], [0, 0, 80, 60]],
                      dtype=np.float32)
-    batch = original.predict_boxes(encoded, boxes)
+    batch = predictor.predict_boxes(feats, boxes)
     assert batch.masks.shape == (4, 480, 640) and batch.low_res_masks.shape == (4, 256, 256)
+    monkeypatch.setattr(sam2_module, "DECODE_BATCH", 3)  # a batch of 3, then a batch of 1
+    split = predictor.predict_boxes(feats, boxes)
+    torch.testing.assert_close(split.low_res_masks, batch.low_res_masks, atol=ATOL, rtol=0)
     for i, box in enumerate(boxes):
-        one = original.predict_boxes(encoded, box[None])
+        one = predictor.predict_boxes(feats, box[None])
         torch.testing.assert_close(batch.low_res_masks[i], one.low_res_masks[0], atol=ATOL, rtol=0)
         torch.testing.assert_close(batch.iou_predictions[i], one.iou_predictions[0], atol=ATOL, rtol=0)
         assert torch.equal(batch.masks[i], one.masks[0])

@@ -32,6 +32,9 @@ from ..errors import MocaError
 IMAGE_MEAN = (0.485, 0.456, 0.406)
 IMAGE_STD = (0.229, 0.224, 0.225)
 LOGIT_CLAMP = 32.0  # the predictor returns low-res logits clamped to ±32
+# Prompts of one image are decoded together, up to this many per batch: the decoder repeats the
+# image embedding per prompt, so a Hiera-L batch of 32 already takes ~0.9 GiB more on CPU.
+DECODE_BATCH = 32
 _UPSAMPLE_CHUNK = 16  # masks upsampled to full size this many at a time, to bound memory
 
 # official file names (sam2.1_hiera_large.pt) and the config names (sam2.1_hiera_l.yaml)
@@ -81,11 +84,10 @@ def boxes_to_input(boxes_px: torch.Tensor, orig_hw: tuple[int, int], size: int) 
 class Sam2Predictor:
     """Box-prompted SAM2 on one image at a time; subclasses wrap one implementation."""
 
-    def __init__(self, model: torch.nn.Module, device: torch.device, image_size: int, source: str):
+    def __init__(self, model: torch.nn.Module, device: torch.device, image_size: int):
         self.model = model.to(device).eval()
         self.device = device
         self.image_size = image_size
-        self.source = source
 
     @property
     def dynamic_multimask(self) -> bool:
@@ -103,13 +105,15 @@ class Sam2Predictor:
 
     @torch.inference_mode()
     def predict_boxes(self, image: Sam2Image, boxes_px) -> Sam2Masks:
-        """All boxes (N, 4) x1,y1,x2,y2 in original pixels, decoded in one batch."""
+        """Boxes (N, 4) x1,y1,x2,y2 in original pixels, decoded in batches of up to DECODE_BATCH."""
         boxes = torch.as_tensor(np.asarray(boxes_px, dtype=np.float32).reshape(-1, 4), device=self.device)
         if boxes.shape[0] == 0:
-            h, w = image.orig_hw
-            return Sam2Masks(torch.zeros(0, h, w, dtype=torch.bool), torch.zeros(0, 256, 256), torch.zeros(0))
+            h, w, lo = *image.orig_hw, self.image_size // 4
+            return Sam2Masks(torch.zeros(0, h, w, dtype=torch.bool), torch.zeros(0, lo, lo), torch.zeros(0))
         coords = boxes_to_input(boxes, image.orig_hw, self.image_size)
-        low_res, iou = self._decode(image, coords)  # (N, 1, h, w), (N, 1)
+        decoded = [self._decode(image, chunk) for chunk in coords.split(DECODE_BATCH)]
+        low_res = torch.cat([d[0] for d in decoded])  # (N, 1, h, w)
+        iou = torch.cat([d[1] for d in decoded])      # (N, 1)
         masks = torch.cat([F.interpolate(chunk.float(), image.orig_hw, mode="bilinear", align_corners=False) > 0
                            for chunk in low_res.split(_UPSAMPLE_CHUNK)])
         return Sam2Masks(masks[:, 0].cpu(), low_res[:, 0].clamp(-LOGIT_CLAMP, LOGIT_CLAMP).cpu(), iou[:, 0].cpu())
@@ -193,6 +197,16 @@ def load_sam2(path, device=None, config_path=None, dynamic_multimask: bool | Non
     return predictor
 
 
+def _require_sam2(ckpt_path) -> None:
+    try:
+        import hydra  # noqa: F401
+        import sam2  # noqa: F401  (also initialises hydra's config search path)
+    except ImportError as e:
+        raise MocaError(f"{ckpt_path}: original SAM2 checkpoints need the sam2 package ({e.name} is missing): "
+                        "pip install 'moca3d-cli[sam2]' && SAM2_BUILD_CUDA=0 pip install --no-build-isolation "
+                        "--no-deps sam2==1.1.0, or convert it to a Hugging Face folder elsewhere") from None
+
+
 def original_config_path(ckpt_path, config_path=None) -> Path:
     """The Hydra config of an original checkpoint: explicit, `<stem>.yaml` beside it, or by name."""
     ckpt_path = Path(ckpt_path)
@@ -209,7 +223,8 @@ def original_config_path(ckpt_path, config_path=None) -> Path:
         raise MocaError(f"{ckpt_path}: cannot tell which SAM2 config it needs; put its config beside it "
                         f"as {sibling.name}, pass the config file, or keep the official name "
                         "(sam2.1_hiera_tiny|small|base_plus|large.pt)")
-    import sam2  # lazy: only original checkpoints need the sam2 package and hydra
+    _require_sam2(ckpt_path)
+    import sam2
 
     version, size = match.group(1), _SIZE_CODES[match.group(2)]
     packaged = Path(sam2.__file__).parent / "configs" / version / f"{version}_hiera_{size}.yaml"
@@ -277,12 +292,13 @@ def check_state_dict(ckpt_path, model: torch.nn.Module, sd: dict, config_path) -
 
 
 def _load_original(ckpt_path: Path, device: torch.device, config_path=None) -> OriginalSam2:
+    _require_sam2(ckpt_path)
     sd = read_original_state_dict(ckpt_path)
     config_path = original_config_path(ckpt_path, config_path)
     model = build_original_model(config_path)
     check_state_dict(ckpt_path, model, sd, config_path)
     model.load_state_dict(sd, strict=True)
-    return OriginalSam2(model, device, int(model.image_size), str(ckpt_path))
+    return OriginalSam2(model, device, int(model.image_size))
 
 
 @contextmanager
@@ -327,7 +343,7 @@ def _load_hf(directory: Path, device: torch.device) -> HFSam2:
     if problems:
         raise MocaError(f"{weights}: does not match {config_file.name}: {'; '.join(problems)}")
     image_size = int(model.config.prompt_encoder_config.image_size)
-    return HFSam2(model, device, image_size, str(directory))
+    return HFSam2(model, device, image_size)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -436,6 +452,7 @@ def convert_to_hf(ckpt_path, out_dir, config_path=None) -> Path:
     from transformers import Sam2Model
 
     ckpt_path, out_dir = Path(ckpt_path), Path(out_dir)
+    _require_sam2(ckpt_path)
     sd = read_original_state_dict(ckpt_path)
     config_path = original_config_path(ckpt_path, config_path)
     check_state_dict(ckpt_path, build_original_model(config_path), sd, config_path)

@@ -55,6 +55,43 @@ def status(directory: Path = typer.Argument(..., help="An artifact directory (pr
         raise typer.Exit(1)
 
 
+@app.command()
+def synth(out: Path = typer.Argument(..., help="Output folder: Omni3D/<Source>_<split>.json and the images."),
+          images: int = typer.Option(1000, "--images", min=1, help="Number of images over all sources and splits."),
+          seed: int = typer.Option(0, "--seed", help="Random seed; the same seed gives the same dataset."),
+          overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing OUT.")) -> None:
+    """Write a synthetic dataset in the Omni3D layout (rendered cuboids, every annotation field filled)."""
+    from .data.synth import SynthConfig, write_synth
+
+    write_synth(SynthConfig(images=images, seed=seed), out, overwrite=overwrite)
+
+
+@app.command()
+def prepare(omni3d: List[Path] = typer.Option(..., "--omni3d", help="Omni3D JSON files or folders of <Source>_<split>.json (repeatable)."),
+            images_root: Path = typer.Option(..., "--images-root", help="Folder that the images' file_path is relative to."),
+            out: Path = typer.Option(..., "--out", help="Output prepared/ folder."),
+            box_fill: Optional[str] = typer.Option(None, "--box-fill", help="Missing bbox2D_tight: none | projected | sam2 (default: the recipe's)."),
+            sam2: Optional[Path] = typer.Option(None, "--sam2", help="SAM2 checkpoint for --box-fill sam2 (.pt or Hugging Face folder)."),
+            splits: Optional[List[str]] = typer.Option(None, "--splits", help="Splits to prepare (repeatable; default: the recipe's)."),
+            recipe: str = typer.Option("omni3d_paper", "--recipe", help="Recipe name or YAML path (its prepare: section)."),
+            device: Optional[str] = typer.Option(None, "--device", help="Device for SAM2 (default: CUDA if available)."),
+            overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out."),
+            overrides: Optional[List[str]] = typer.Argument(None, help=OVERRIDES_HELP)) -> None:
+    """Filter, project and order Omni3D annotations into prepared/ (annotations, samples.h5, report)."""
+    from .config import load_sections
+    from .stages.prepare import PrepareConfig, run_prepare
+
+    given = [f"prepare.box_fill={box_fill}"] if box_fill is not None else []
+    if sam2 is not None:
+        given.append(f"prepare.sam2_checkpoint={sam2}")
+    if device is not None:
+        given.append(f"prepare.device={device}")
+    if splits:
+        given.append(f"prepare.splits=[{','.join(splits)}]")
+    cfg = load_sections(recipe, given + list(overrides or []), {"prepare": PrepareConfig})["prepare"]
+    run_prepare(cfg, omni3d, images_root, out, overwrite=overwrite, source=f"recipe {recipe}")
+
+
 def main(argv: list[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
     _flags["debug"] = "--debug" in args

@@ -92,6 +92,21 @@ def prepare(omni3d: List[Path] = typer.Option(..., "--omni3d", help="Omni3D JSON
     run_prepare(cfg, omni3d, images_root, out, overwrite=overwrite, source=f"recipe {recipe}")
 
 
+@app.command("model-info")
+def model_info(args: Optional[List[str]] = typer.Argument(None, metavar="[CKPT] [model.KEY=VALUE ...]",
+                                                          help="A checkpoint (ours or the reference's) and/or model.KEY=VALUE overrides."),
+               recipe: Optional[str] = typer.Option(None, "--recipe", help="Recipe name or YAML path (its model: section).")) -> None:
+    """Print the network's parts with their parameter counts (default: the paper's model)."""
+    from .model.summary import model_info as run_model_info
+
+    given = list(args or [])
+    overrides = [a for a in given if "=" in a and not Path(a).exists()]
+    checkpoints = [a for a in given if a not in overrides]
+    if len(checkpoints) > 1:
+        raise MocaError(f"model-info: one checkpoint at a time, got {', '.join(checkpoints)}")
+    run_model_info(checkpoints[0] if checkpoints else None, recipe, overrides)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
     _flags["debug"] = "--debug" in args

@@ -47,3 +47,18 @@ aug:
   feature_noise_sigma: 0.01
   box_jitter_sigma: 0.02
   noise_start_epoch: 3
+
+# A small network for the tiny demo backbone (64-channel 32×32 features); everything else as the paper.
+model:
+  feature_channels: 64
+  d_model: 128
+  nhead: 4
+  encoder_layers: 2
+  decoder_layers: 2
+  dim_feedforward: 256
+  dropout: 0.1
+  heatmap_size: 128
+
+# The paper's losses over the demo's short schedule (the warm-up is 5% of its epochs).
+loss:
+  schedule: reference

@@ -49,3 +49,49 @@ aug:
   feature_noise_sigma: 0.01
   box_jitter_sigma: 0.02
   noise_start_epoch: 5
+
+# The network (spec/model.md §2–§3): the released model's sizes and in-model augmentation.
+# Keys with "reference" comments keep the reference's behaviour so its checkpoint reproduces.
+model:
+  head: heatmap                  # heatmap (MoCA3D) | direct (regression ablation)
+  feature_channels: 1024         # DINOv3 ViT-L/16
+  d_model: 384
+  nhead: 6
+  encoder_layers: 4
+  decoder_layers: 4
+  dim_feedforward: 1024
+  dropout: 0.15
+  activation: relu
+  input_size: 512
+  patch_size: 16
+  heatmap_size: 128
+  use_box_prior: true
+  box_prior_init_logit: -3.0     # gate sigmoid ≈ 0.047 at init
+  box_prior_clamp: 4.0
+  box_prior_dropout: 0.1
+  token_mask_prob: 0.25
+  mask_block_prob: 0.4
+  block_mask_hw: 4
+  exclude_masked_token_attn: true
+  mask_scale_by_keep_ratio: false
+  augment_per_sample: false      # reference: prior dropout and mask mode drawn once per batch
+  heatmap_bias_init: -2.19
+  soft_argmax_beta: 100.0
+  soft_argmax_mask_padding: false  # reference: padded cells keep softmax weight exp(0)
+
+# Losses (spec/model.md §5). schedule: reference (what the released weights used: fine steps to
+# 2 and depth to 1 after the 5% warm-up, depth ramps to 5) | paper (fine 0→2, depth 0→5).
+loss:
+  schedule: reference
+  start_coarse: 50.0
+  end_coarse: 1.0
+  start_fine: 2.0
+  end_fine: 2.0
+  start_depth: 1.0
+  end_depth: 5.0
+  warmup_threshold: 0.05
+  peak: 50.0
+  threshold: 0.05
+  sigma_scale: 0.2
+  min_denom: 2.0
+  max_depth: 100.0

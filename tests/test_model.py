@@ -173,3 +173,21 @@ def test_init_gate_and_heatmap_bias():
         assert torch.all(t == 0)
     layers = build_model(MoCA3DConfig(**{**SMALL, "encoder_layers": 2})).transformer_encoder.layers
     assert torch.equal(layers[0].linear1.weight, layers[1].linear1.weight)  # deep copies of one layer (DETR)
+
+
+def test_model_info_command(tmp_path, capsys):
+    from moca3d_cli.cli import main
+
+    assert main(["model-info"]) == 0
+    out = capsys.readouterr().out
+    assert "19,038,577" in out and "transformer_decoder" in out and "upsample.up2" in out
+    cfg = MoCA3DConfig(**SMALL)
+    path = save_checkpoint(tmp_path / "small.safetensors", build_model(cfg), cfg)
+    assert main(["model-info", str(path)]) == 0
+    total = sum(p.numel() for p in build_model(cfg).parameters())
+    assert f"{total:,}" in capsys.readouterr().out
+    assert main(["model-info", "--recipe", "demo", "model.head=direct"]) == 0
+    assert "direct_head" in capsys.readouterr().out
+    assert main(["model-info", str(path), "--recipe", "demo"]) == 1
+    assert main(["model-info", "model.nhead=5"]) == 1
+    assert "not divisible by nhead 5" in capsys.readouterr().err

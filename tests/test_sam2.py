@@ -12,7 +12,8 @@ from safetensors.torch import load_file, save_file
 from moca3d_cli.data.boxfill import Sam2BoxFiller, mask_boxes
 from moca3d_cli.errors import MocaError
 from moca3d_cli.model import sam2 as sam2_module
-from moca3d_cli.model.sam2 import convert_to_hf, load_sam2, preprocess
+from moca3d_cli.model.sam2 import (convert_to_hf, hf_config_from_original, load_sam2, original_config_path,
+                                   preprocess, read_original_config)
 
 ATOL = 1e-5
 
@@ -78,10 +79,11 @@ def test_original_pt_reproduces_reference(original, fixtures):
     _check_reference(original, fixtures["image"], fixtures["io"])
 
 
-def test_stability_fallback_off_gives_token0_output(tiny_pt, fixtures):
+def test_stability_fallback_off_gives_token0_output(tiny_pt, fixtures, encoded):
     io = fixtures["io"]
     p = load_sam2(tiny_pt, device="cpu", dynamic_multimask=False)
-    out = p(fixtures["image"], io["box"].numpy()[None])
+    assert not p.dynamic_multimask
+    out = p.predict_boxes(encoded, io["box"].numpy()[None])  # same weights: the encoder output is shared
     torch.testing.assert_close(out.low_res_masks, io["nodynamic_low_res_masks"], atol=ATOL, rtol=0)
     torch.testing.assert_close(out.iou_predictions, io["nodynamic_iou_predictions"], atol=ATOL, rtol=0)
 
@@ -226,3 +228,44 @@ def test_hf_folder_key_errors(tmp_path, hf_dir, change):
         load_sam2(folder, device="cpu")
     msg = _one_line_naming(e, key)
     assert "model.safetensors" in msg and ("missing" if change == "missing" else "wrong shapes") in msg
+
+
+@pytest.mark.parametrize("name, config", [
+    ("sam2.1_hiera_large.pt", "sam2.1/sam2.1_hiera_l.yaml"), ("sam2.1_hiera_base_plus.pt", "sam2.1/sam2.1_hiera_b+.yaml"),
+    ("sam2.1_hiera_s.pt", "sam2.1/sam2.1_hiera_s.yaml"), ("sam2_hiera_tiny.pt", "sam2/sam2_hiera_t.yaml")])
+def test_config_from_official_name(tmp_path, name, config):
+    path = original_config_path(tmp_path / name)
+    assert path.as_posix().endswith("configs/" + config) and path.is_file()
+
+
+def test_packaged_config_keeps_reference_fill_semantics():
+    # the reference's box fill builds with apply_postprocessing=False: no stability fallback
+    cfg = read_original_config(original_config_path("sam2.1_hiera_large.pt"))
+    assert not hf_config_from_original(cfg).mask_decoder_config.dynamic_multimask_via_stability
+
+
+def test_convert_refuses_existing_folder(tiny_pt, hf_dir):
+    with pytest.raises(MocaError) as e:
+        convert_to_hf(tiny_pt, hf_dir)
+    _one_line_naming(e, str(hf_dir))
+
+
+@pytest.mark.slow
+def test_hiera_large_converted_matches_original(tmp_path):
+    """The real Hiera-L architecture (random weights): original and converted HF agree."""
+    from moca3d_cli.model.sam2 import HFSam2, OriginalSam2, build_original_model
+
+    torch.manual_seed(0)
+    model = build_original_model(original_config_path("sam2.1_hiera_large.pt"))
+    ckpt = tmp_path / "sam2.1_hiera_large.pt"
+    torch.save({"model": model.state_dict()}, ckpt)
+    original_l = OriginalSam2(model, torch.device("cpu"), 1024)
+    hf_l = load_sam2(convert_to_hf(ckpt, tmp_path / "hf"), device="cpu")
+    assert isinstance(hf_l, HFSam2) and not hf_l.dynamic_multimask
+    image = np.random.default_rng(0).integers(0, 256, (300, 400, 3), dtype=np.uint8)
+    boxes = np.array([[50, 40, 300, 250], [10, 10, 390, 290]], dtype=np.float32)
+    a, b = original_l.set_image(image), hf_l.set_image(image)
+    torch.testing.assert_close(b.image_embed, a.image_embed, atol=1e-4, rtol=0)
+    out_a, out_b = original_l.predict_boxes(a, boxes), hf_l.predict_boxes(b, boxes)
+    torch.testing.assert_close(out_b.low_res_masks, out_a.low_res_masks, atol=1e-4, rtol=0)
+    torch.testing.assert_close(out_b.iou_predictions, out_a.iou_predictions, atol=1e-5, rtol=0)

@@ -17,7 +17,9 @@ config enables it), logits upsampled to the original size and thresholded at 0.
 from __future__ import annotations
 
 import json
+import os
 import re
+import shutil
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -448,10 +450,16 @@ def hf_state_dict_from_original(sd: dict[str, torch.Tensor]) -> dict[str, torch.
 
 
 def convert_to_hf(ckpt_path, out_dir, config_path=None) -> Path:
-    """Write an original SAM2 checkpoint as a Hugging Face folder that `Sam2Model.from_pretrained` loads."""
+    """Write an original SAM2 checkpoint as a Hugging Face folder that `Sam2Model.from_pretrained` loads.
+
+    Written to a temporary sibling and renamed, so an interrupted conversion leaves no folder that
+    looks complete.
+    """
     from transformers import Sam2Model
 
     ckpt_path, out_dir = Path(ckpt_path), Path(out_dir)
+    if out_dir.exists():
+        raise MocaError(f"{out_dir}: already exists; choose another output folder")
     _require_sam2(ckpt_path)
     sd = read_original_state_dict(ckpt_path)
     config_path = original_config_path(ckpt_path, config_path)
@@ -465,6 +473,11 @@ def convert_to_hf(ckpt_path, out_dir, config_path=None) -> Path:
         raise MocaError(f"{ckpt_path}: conversion to Hugging Face left missing keys {_names(missing)} "
                         f"and unexpected keys {_names(unexpected)}")
     model.load_state_dict(hf_sd, strict=True)
-    with _transformers_silent():
-        model.save_pretrained(out_dir)
+    tmp = out_dir.with_name(f".{out_dir.name}.tmp-{os.getpid()}")
+    try:
+        with _transformers_silent():
+            model.save_pretrained(tmp)
+        tmp.rename(out_dir)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     return out_dir

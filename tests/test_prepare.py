@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import shutil
 
 import h5py
 import numpy as np
@@ -21,10 +22,14 @@ def paper_config(**changes) -> PrepareConfig:
 
 
 @pytest.fixture(scope="module")
-def case(reference):
+def case(reference, tmp_path_factory):
     d = reference / "prepare_case_seed1"
+    # a copy, so the input fingerprint's sha256 sidecar stays out of the reference folder
+    src = tmp_path_factory.mktemp("case") / "input.json"
+    shutil.copy(d / "input.json", src)
     return {
-        "input": d / "input.json",
+        "input": src,
+        "expected_prepared": d / "expected_prepared.json",
         "kept_ids": json.loads((d / "expected_kept_ids.json").read_text()),
         "prepared": {a["id"]: a for a in json.loads((d / "expected_prepared.json").read_text())["annotations"]},
         "targets": {t["id"]: t for t in json.loads((d / "expected_targets.json").read_text())["targets"]},
@@ -153,7 +158,7 @@ def test_box_fill_projected_and_none(case, tmp_path):
 def test_reference_format_input_gives_the_same_samples(case, prepared, tmp_path):
     """The reference pipeline's output (MoCA3D format) is accepted and gives the same kept rows."""
     src = tmp_path / "Synthetic_test.json"
-    src.write_text((case["input"].parent / "expected_prepared.json").read_text())
+    src.write_text(case["expected_prepared"].read_text())
     run_prepare(paper_config(), [tmp_path], tmp_path, tmp_path / "out")
     a, b = read_samples(prepared[0]), read_samples(tmp_path / "out")
     # the two annotations the reference dropped during projection were never going to be kept

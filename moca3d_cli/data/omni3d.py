@@ -30,7 +30,7 @@ _chain = itertools.chain.from_iterable
 
 
 @contextlib.contextmanager
-def _no_gc():
+def no_gc():
     # Building millions of small containers triggers repeated full collections that find nothing.
     enabled = gc.isenabled()
     gc.disable()
@@ -154,10 +154,10 @@ def _vectors(path, items, kind, field, rows, cols, finite=True) -> np.ndarray:
     desc = f"a list of {rows} numbers" if cols is None else f"a list of {rows} lists of {cols} numbers ({rows}x{cols})"
     check = lambda v: _is_matrix(v, rows, cols)  # noqa: E731
     try:
-        if not all(type(v) is list for v in col) or set(map(len, col)) - {rows}:
+        if set(map(type, col)) - {list} or set(map(len, col)) - {rows}:
             raise ValueError
         flat = col if cols is None else list(_chain(col))
-        if cols is not None and (not all(type(v) is list for v in flat) or set(map(len, flat)) - {cols}):
+        if cols is not None and (set(map(type, flat)) - {list} or set(map(len, flat)) - {cols}):
             raise ValueError
         values = list(_chain(flat))
         if set(map(type, values)) - {float, int}:
@@ -214,12 +214,12 @@ def parse_json(path: Path) -> dict:
     except OSError as exc:
         raise MocaError(f"{path}: cannot read ({exc.strerror})") from None
     try:
-        with _no_gc():
+        with no_gc():
             data = orjson.loads(raw)
     except orjson.JSONDecodeError:
         # Python's json writes NaN/Infinity, which orjson rejects; the standard parser reads them.
         try:
-            with _no_gc():
+            with no_gc():
                 data = json.loads(raw)
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             where_ = f" at line {exc.lineno} column {exc.colno}" if isinstance(exc, json.JSONDecodeError) else ""
@@ -251,11 +251,16 @@ def _images(path, images: list) -> Images:
     return Images(image_id, width, height, K, file_path)
 
 
-def _tight_boxes(anns: list) -> tuple[np.ndarray, np.ndarray]:
+def _tight_boxes(path, anns: list) -> tuple[np.ndarray, np.ndarray]:
+    """bbox2D_tight -> (N, 4) with -1 rows where absent or not 4 long, and the has-box mask."""
     missing = [-1.0, -1.0, -1.0, -1.0]
     col = [a.get("bbox2D_tight") for a in anns]
-    col = [b if type(b) is list and len(b) == 4 and all(_is_number(v) for v in b) else missing for b in col]
-    arr = np.fromiter(_chain(col), dtype=np.float64, count=4 * len(col)).reshape(len(col), 4)
+    col = [b if type(b) is list and len(b) == 4 else missing for b in col]
+    values = list(_chain(col))
+    if set(map(type, values)) - {int, float}:
+        _fail(path, anns, "annotation", "bbox2D_tight", "4 numbers x1, y1, x2, y2 (or [-1, -1, -1, -1])",
+              lambda b: not (isinstance(b, list) and len(b) == 4) or all(_is_number(v) for v in b))
+    arr = np.fromiter(values, dtype=np.float64, count=len(values)).reshape(len(col), 4)
     has = (arr >= 0).all(axis=1) & np.isfinite(arr).all(axis=1)
     return arr, has
 
@@ -275,7 +280,7 @@ def _annotations(path, anns: list) -> Annotations:
     def col(field, default, allowed, expected):
         return _scalars(path, anns, kind, field, default, allowed, expected).astype(np.float64 if "f" in allowed else bool)
 
-    tight, has_tight = _tight_boxes(anns)
+    tight, has_tight = _tight_boxes(path, anns)
     return Annotations(
         ann_id=ann_id, image_id=image_id, category_name=np.array(names, dtype=str),
         valid3D=col("valid3D", True, "b", "true or false"),
@@ -312,7 +317,7 @@ def read_omni3d(path: Path) -> Omni3DFile:
     if "categories" in data and not isinstance(data["categories"], list):
         raise MocaError(f"{where(path, None, 'categories')} must be a list, got {type(data['categories']).__name__}")
     source, split = _source_split(path, data)
-    with _no_gc():
+    with no_gc():
         images = _images(path, data["images"])
         anns = _annotations(path, data["annotations"])
         coco = _index(data["images"], data["annotations"])
@@ -321,5 +326,5 @@ def read_omni3d(path: Path) -> Omni3DFile:
 
 def dumps(data: dict) -> bytes:
     """The annotation JSON as written by prepare (compact; numpy scalars/arrays allowed)."""
-    with _no_gc():
+    with no_gc():
         return orjson.dumps(data, option=orjson.OPT_SERIALIZE_NUMPY)

@@ -20,7 +20,7 @@ from ..config import to_dict
 from ..console import log, print_table, progress_bar
 from ..data.filters import (KEPT, QUALITIES, REASONS, FilterConfig, apply_post_box_rules, apply_pre_box_rules,
                             assign, quality_index)
-from ..data.omni3d import FILE_NAME, SPLITS, Omni3DFile, dumps, find_json_files, read_omni3d
+from ..data.omni3d import FILE_NAME, SPLITS, Omni3DFile, dumps, find_json_files, no_gc, read_omni3d
 from ..data.samples import SAMPLES_FILE, Samples, write_samples
 from ..errors import MocaError
 from ..geometry import LETTERBOX_SIZE, canonical_order, depth_to_virtual, letterbox_arrays, project
@@ -69,7 +69,19 @@ class PrepareResult:
     out: Path
     manifest: dict
     report: dict
-    timings_s: dict             # parse, process (vectorised + box completion), write
+    timings_s: dict             # wall seconds of parse, process (vectorised + box completion), write
+    cpu_s: dict                 # the same phases in CPU seconds of this process
+
+
+class _Clock:
+    def __init__(self):
+        self.wall, self.cpu = {}, {}
+        self._t, self._c = time.perf_counter(), time.process_time()
+
+    def lap(self, name: str) -> None:
+        t, c = time.perf_counter(), time.process_time()
+        self.wall[name], self.cpu[name] = t - self._t, c - self._c
+        self._t, self._c = t, c
 
 
 def _image_rows(file: Omni3DFile) -> tuple[np.ndarray, np.ndarray]:
@@ -310,37 +322,38 @@ def run_prepare(cfg: PrepareConfig, omni3d: list, images_root: Path, out: Path, 
     if out.exists() and not overwrite and any(out.iterdir()):
         raise MocaError(f"{out}: already exists; choose another --out or pass --overwrite")
 
-    t0 = time.perf_counter()
-    files = read_inputs(omni3d, cfg.splits)
-    inputs = [input_ref(f.name, f.path) for f in files]
-    t1 = time.perf_counter()
+    clock = _Clock()
+    with no_gc():  # the parsed JSON is millions of objects; each collection would rescan them all
+        files = read_inputs(omni3d, cfg.splits)
+        inputs = [input_ref(f.name, f.path) for f in files]
+        clock.lap("parse")
 
-    filler = None
-    if cfg.box_fill == "sam2":
-        inputs.append(input_ref("sam2", Path(cfg.sam2_checkpoint)))
-        from ..data.boxfill import Sam2BoxFiller
+        filler = None
+        if cfg.box_fill == "sam2":
+            inputs.append(input_ref("sam2", Path(cfg.sam2_checkpoint)))
+            from ..data.boxfill import Sam2BoxFiller
 
-        filler = Sam2BoxFiller(cfg.sam2_checkpoint, device=cfg.device)
-    results = [process_file(f, cfg, filler, images_root) for f in files]
-    samples = build_samples(results, images_root)
-    counts = [r.counts() for r in results]
-    report = {"reasons": list(REASONS), "files": counts, "total": _total(counts),
-              "images": samples.num_images, "samples": len(samples)}
-    t2 = time.perf_counter()
+            filler = Sam2BoxFiller(cfg.sam2_checkpoint, device=cfg.device)
+        results = [process_file(f, cfg, filler, images_root) for f in files]
+        samples = build_samples(results, images_root)
+        counts = [r.counts() for r in results]
+        report = {"reasons": list(REASONS), "files": counts, "total": _total(counts),
+                  "images": samples.num_images, "samples": len(samples)}
+        clock.lap("process")
 
-    params = {**to_dict(cfg), "images_root": str(images_root)}
-    with publish(out, "prepared", params, inputs, overwrite=overwrite) as pub:
-        (pub.path / "annotations").mkdir()
-        for r in results:
-            data = dict(r.file.data)
-            data["annotations"] = annotation_records(r)
-            (pub.path / "annotations" / f"{r.file.name}.json").write_bytes(dumps(data))
-        write_samples(pub.path / SAMPLES_FILE, samples)
-        (pub.path / "report.json").write_text(json.dumps(report, indent=2) + "\n")
-        pub.stats = {"samples": len(samples), "images": samples.num_images,
-                     "annotations": report["total"]["annotations"], "dropped": report["total"]["dropped"]}
-    t3 = time.perf_counter()
+        params = {**to_dict(cfg), "images_root": str(images_root)}
+        with publish(out, "prepared", params, inputs, overwrite=overwrite) as pub:
+            (pub.path / "annotations").mkdir()
+            for r in results:
+                data = dict(r.file.data)
+                data["annotations"] = annotation_records(r)
+                (pub.path / "annotations" / f"{r.file.name}.json").write_bytes(dumps(data))
+            write_samples(pub.path / SAMPLES_FILE, samples)
+            (pub.path / "report.json").write_text(json.dumps(report, indent=2) + "\n")
+            pub.stats = {"samples": len(samples), "images": samples.num_images,
+                         "annotations": report["total"]["annotations"], "dropped": report["total"]["dropped"]}
+        clock.lap("write")
 
     print_table(_report_table(report))
     log(f"prepared {len(samples)} samples on {samples.num_images} images -> {out}")
-    return PrepareResult(out, pub.manifest, report, {"parse": t1 - t0, "process": t2 - t1, "write": t3 - t2})
+    return PrepareResult(out, pub.manifest, report, clock.wall, clock.cpu)

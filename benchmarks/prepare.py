@@ -1,0 +1,136 @@
+"""Throughput of `moca3d prepare` on a large synthetic Omni3D file.
+
+    taskset -c 0 python benchmarks/prepare.py [--annotations 500000] [--per-image 10]
+
+Builds one Omni3D-format JSON with every field Omni3D has (random cuboids in front of varied
+cameras, a share failing the filters), then runs the prepare stage on it in a child process and
+prints annotations/s end to end and per phase (parse + validate, filter + project + order +
+targets, write), in wall-clock and in CPU time (the latter is what one core costs when the machine
+is shared), with the child's peak resident memory. Targets: >= 30,000 annotations/s end to
+end and >= 300,000/s for the vectorised phase on one core.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import orjson
+
+CAMERAS = ((1242, 375, 721.5), (1600, 900, 1266.4), (640, 480, 518.9), (730, 530, 529.5), (480, 640, 590.0),
+           (1440, 1920, 1708.0))
+
+
+def build(path: Path, n_ann: int, per_image: int, seed: int = 0) -> None:
+    rng = np.random.default_rng(seed)
+    n_img = -(-n_ann // per_image)
+    cam = rng.integers(len(CAMERAS), size=n_img)
+    wh_f = np.array(CAMERAS)[cam]
+    images = []
+    for i, (w, h, f) in enumerate(wh_f.tolist()):
+        K = [[f, 0.0, w / 2], [0.0, f, h / 2], [0.0, 0.0, 1.0]]
+        images.append({"id": i, "dataset_id": 1, "width": int(w), "height": int(h),
+                       "file_path": f"Bench/images/{i:07d}.jpg", "K": K, "src_90_rotate": 0, "src_flagged": False})
+    img = np.arange(n_ann) // per_image
+    W, H, F = wh_f[img, 0], wh_f[img, 1], wh_f[img, 2]
+    z = rng.uniform(2, 40, n_ann)
+    u, v = rng.uniform(-0.1, 1.1, n_ann) * W, rng.uniform(0.2, 0.9, n_ann) * H
+    center = np.stack([(u - W / 2) * z / F, (v - H / 2) * z / F, z], axis=1)
+    dims = rng.uniform(0.3, 4.0, (n_ann, 3))
+    yaw = rng.uniform(-np.pi, np.pi, n_ann)
+    c, s = np.cos(yaw), np.sin(yaw)
+    zeros, ones = np.zeros(n_ann), np.ones(n_ann)
+    R = np.stack([np.stack([c, zeros, s], 1), np.stack([zeros, ones, zeros], 1), np.stack([-s, zeros, c], 1)], 1)
+    unit = np.array([[-1, -1, -1], [1, -1, -1], [1, 1, -1], [-1, 1, -1], [-1, -1, 1], [1, -1, 1], [1, 1, 1], [-1, 1, 1]]) / 2
+    local = unit[None] * dims[:, None, [2, 1, 0]]
+    corners = np.einsum("nij,nkj->nki", R, local) + center[:, None]
+    uv = corners[..., :2] * F[:, None, None] / corners[..., 2:] + np.stack([W, H], 1)[:, None] / 2
+    proj = np.concatenate([uv.min(1), uv.max(1)], axis=1)
+    tight = np.clip(proj, 0, None)
+    tight[rng.random(n_ann) < 0.1] = -1
+    cols = {
+        "bbox3D_cam": corners.tolist(), "center_cam": center.tolist(), "dimensions": dims.tolist(),
+        "R_cam": R.tolist(), "bbox2D_tight": tight.tolist(), "bbox2D_proj": proj.tolist(),
+        "bbox2D_trunc": tight.tolist(), "visibility": rng.uniform(0, 1, n_ann).tolist(),
+        "truncation": rng.uniform(0, 1, n_ann).tolist(), "lidar_pts": rng.integers(-1, 500, n_ann).tolist(),
+        "segmentation_pts": rng.integers(-1, 5000, n_ann).tolist(), "depth_error": rng.uniform(-1, 1, n_ann).tolist(),
+    }
+    names = np.array(["car", "chair", "table", "pedestrian", "dontcare"])[rng.integers(5, size=n_ann)].tolist()
+    anns = []
+    for i in range(n_ann):
+        a = {"id": i + 1, "image_id": int(img[i]), "category_name": names[i], "category_id": 0, "valid3D": True,
+             "behind_camera": False}
+        for k, col in cols.items():
+            a[k] = col[i]
+        anns.append(a)
+    data = {"info": {"id": "bench", "source": 1, "name": "Bench", "split": "train", "version": "1", "url": ""},
+            "images": images, "categories": [{"id": 0, "name": "car", "supercategory": ""}], "annotations": anns}
+    path.write_bytes(orjson.dumps(data))
+
+
+def child(json_path: str, out: str) -> None:
+    from moca3d_cli.config import load_sections
+    from moca3d_cli.console import set_quiet
+    from moca3d_cli.stages.prepare import PrepareConfig, run_prepare
+
+    set_quiet(True)
+    cfg = load_sections("omni3d_paper", None, {"prepare": PrepareConfig})["prepare"]
+    t0 = time.perf_counter()
+    result = run_prepare(cfg, [json_path], Path(json_path).parent, out)
+    total = time.perf_counter() - t0
+    print(json.dumps({"timings": result.timings_s, "cpu": result.cpu_s, "total": total, "kept": result.report["total"]["kept"],
+                      "annotations": result.report["total"]["annotations"]}))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--annotations", type=int, default=500_000)
+    ap.add_argument("--per-image", type=int, default=10)
+    ap.add_argument("--child", nargs=2, help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.child:
+        child(*args.child)
+        return
+    with tempfile.TemporaryDirectory() as tmp:
+        src = Path(tmp) / "Bench_train.json"
+        t = time.perf_counter()
+        build(src, args.annotations, args.per_image)
+        print(f"built {args.annotations} annotations ({src.stat().st_size / 1e6:.0f} MB JSON) in "
+              f"{time.perf_counter() - t:.1f}s", flush=True)
+        env = dict(os.environ, PYTHONHASHSEED="0")
+        proc = subprocess.run([sys.executable, __file__, "--child", str(src), str(Path(tmp) / "prepared")],
+                              capture_output=True, text=True, env=env)
+        if proc.returncode:
+            sys.exit(proc.stderr)
+        res = json.loads(proc.stdout.strip().splitlines()[-1])
+        out_bytes = sum(p.stat().st_size for p in (Path(tmp) / "prepared").rglob("*") if p.is_file())
+    peak_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    n = res["annotations"]
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"moca3d prepare: {n:,} annotations, {res['kept']:,} kept, output {out_bytes / 1e6:.0f} MB")
+    for col in ("phase", "wall s", "annotations/s (wall)", "CPU s", "annotations/s (CPU)"):
+        table.add_column(col, justify="right" if col != "phase" else "left")
+    wall, cpu = res["timings"], res["cpu"]
+    phases = [("parse + validate + index", "parse"), ("filter + project + order + targets", "process"),
+              ("write (JSON + samples.h5 + manifest)", "write")]
+    for name, key in phases:
+        table.add_row(name, f"{wall[key]:.2f}", f"{n / wall[key]:,.0f}", f"{cpu[key]:.2f}", f"{n / cpu[key]:,.0f}")
+    cpu_total = sum(cpu.values())
+    table.add_row("end to end", f"{res['total']:.2f}", f"{n / res['total']:,.0f}", f"{cpu_total:.2f}",
+                  f"{n / cpu_total:,.0f}")
+    table.add_row("peak memory (RSS)", f"{peak_mb:,.0f} MB", "", "", "")
+    Console().print(table)
+
+
+if __name__ == "__main__":
+    main()

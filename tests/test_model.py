@@ -98,6 +98,11 @@ def test_sizes_inferred_from_shapes_without_metadata(tmp_path):
         assert getattr(loaded.config, key) == getattr(cfg, key), key
     with pytest.raises(MocaError, match="pass nhead=N"):
         load_model(pth)  # 64 is not divisible by the paper's 6 heads and the file cannot say
+    direct = MoCA3DConfig(**SMALL, head="direct", direct_roi_size=5, direct_compress_channels=16, direct_hidden=32)
+    torch.save(build_model(direct).state_dict(), pth)
+    inferred = load_model(pth, nhead=4).config
+    assert (inferred.head, inferred.direct_roi_size, inferred.direct_compress_channels, inferred.direct_hidden) == \
+        ("direct", 5, 16, 32)
 
 
 def test_strict_keys_and_shapes_are_errors(tmp_path):

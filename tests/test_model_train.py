@@ -6,10 +6,11 @@ import torch
 from moca3d_cli.losses import LossConfig, MoCA3DLoss
 from moca3d_cli.model import MoCA3DConfig, build_model, load_model, save_checkpoint
 
-SMALL = dict(feature_channels=32, d_model=64, nhead=4, encoder_layers=1, decoder_layers=1, dim_feedforward=64)
+SMALL = dict(feature_channels=32, d_model=64, nhead=4, encoder_layers=1, decoder_layers=1, dim_feedforward=64,
+             heatmap_size=64)  # one upsampling stage keeps the steps fast
 
 
-def _batch(B=3, seed=0):
+def _batch(B=2, seed=0):
     g = torch.Generator().manual_seed(seed)
     xy = 0.2 + 0.3 * torch.rand(B, 2, generator=g)
     box = torch.cat([xy, xy + 0.25], dim=1)

@@ -175,7 +175,7 @@ def _shade(color: np.ndarray, normal_cam: np.ndarray) -> tuple:
 def _render_image(rng, src: Source, textures: _Textures):
     """One image: (BGR uint8, image record without id/file_path, object list)."""
     W, H, f0 = src.cameras[int(rng.integers(len(src.cameras)))]
-    f = f0 * rng.uniform(0.98, 1.02)
+    f = float(np.clip(f0 * rng.uniform(0.98, 1.02), 518.0, 1708.0))   # Omni3D's range of focal lengths
     cx, cy = W / 2 + rng.uniform(-0.02, 0.02) * W, H / 2 + rng.uniform(-0.02, 0.02) * H
     K = np.array([[f, 0, cx], [0, f, cy], [0, 0, 1]])
     horizon = cy if src.camera_height_m is not None else -1.0

@@ -124,14 +124,13 @@ def _sam2_boxes(file: Omni3DFile, candidates: np.ndarray, image_row: np.ndarray,
         for group in groups:
             group = group[valid[group]]
             if len(group):
-                row = int(rows[group[0]])
-                path = images_root / file.images.file_path[row]
+                image_record = file.coco.imgs[int(file.annotations.image_id[candidates[group[0]]])]
+                path = images_root / image_record["file_path"]
                 image = load_image_rgb(path)
-                if image.shape[:2] != (file.images.height[row], file.images.width[row]):
+                if image.shape[:2] != (image_record["height"], image_record["width"]):
                     raise MocaError(f"{path}: image is {image.shape[1]}x{image.shape[0]} but {file.path} says "
-                                    f"{file.images.width[row]}x{file.images.height[row]}; boxes would not line up")
-                b, good = filler.boxes(image, prompts[group])
-                boxes[group], ok[group] = b, good
+                                    f"{image_record['width']}x{image_record['height']}; boxes would not line up")
+                boxes[group], ok[group] = filler.boxes(image, prompts[group])
             bar.advance(1)
     return boxes, ok
 

@@ -84,3 +84,13 @@ def test_gradient_flows_to_features():
     features = torch.randn(1, 2, 6, 6, dtype=torch.float64, requires_grad=True)
     rois = torch.tensor([[0, 0.7, 1.2, 4.1, 5.3]], dtype=torch.float64)
     assert torch.autograd.gradcheck(lambda f: roi_align(f, rois, 2, 1.0, 2, True), (features,))
+
+
+def test_bf16_features_keep_float32_sample_positions():
+    g = torch.Generator().manual_seed(1)
+    features = torch.randn(1, 4, 32, 32, generator=g)
+    rois = torch.tensor([[0, 401.3, 377.9, 509.1, 497.6]])       # 512-frame pixels, scale 1/16
+    ref = roi_align(features, rois, 7, 1 / 16, 2, True)
+    low = roi_align(features.bfloat16(), rois, 7, 1 / 16, 2, True)
+    assert low.dtype == torch.bfloat16
+    assert torch.allclose(low.float(), ref, atol=0.03)  # bf16 positions: errors ≈ 0.16

@@ -27,8 +27,8 @@ class DirectHead(nn.Module):
 
     def forward(self, fused: torch.Tensor, box_norm: torch.Tensor) -> dict[str, torch.Tensor]:
         B, _, H, W = fused.shape
-        box_px = box_norm.to(fused.dtype) * self.input_size
-        rois = torch.cat([torch.arange(B, device=fused.device, dtype=fused.dtype)[:, None], box_px], dim=1)
+        box_px = box_norm.float() * self.input_size
+        rois = torch.cat([torch.arange(B, device=fused.device, dtype=torch.float32)[:, None], box_px], dim=1)
         pooled = roi_align(fused, rois, self.roi_size, spatial_scale=W / self.input_size,
                            sampling_ratio=2, aligned=True)
         raw = self.mlp(self.compress(pooled).flatten(1))

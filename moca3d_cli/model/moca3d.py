@@ -63,7 +63,8 @@ class MoCA3D(nn.Module):
         x = self.conv1x1(features)
         B, C, H, W = x.shape
         if cfg.use_box_prior:
-            prior = box_prior_map(box_norm, H, W, cfg.box_prior_clamp, dtype=x.dtype)
+            # In the input's precision, not autocast's: bf16 would quantise the ±4 offsets.
+            prior = box_prior_map(box_norm, H, W, cfg.box_prior_clamp, dtype=features.dtype)
             if self.training and cfg.box_prior_dropout > 0.0:
                 # Dropping the map (not the projection) still lets the projection biases through.
                 drop = torch.rand((B, 1, 1, 1) if cfg.augment_per_sample else (), device=x.device) < cfg.box_prior_dropout

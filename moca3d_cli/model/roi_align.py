@@ -48,7 +48,8 @@ def roi_align(features: torch.Tensor, boxes, output_size, spatial_scale: float =
     (× spatial_scale gives feature coordinates) or a list of (K_i, 4) -> (K, C, ph, pw)."""
     ph, pw = (output_size, output_size) if isinstance(output_size, int) else tuple(output_size)
     N, C, H, W = features.shape
-    rois = _as_rois(boxes, features.device, features.dtype if features.is_floating_point() else torch.float32)
+    # Sample positions in at least float32: in bf16 a 512-px box coordinate would be off by up to 2 px.
+    rois = _as_rois(boxes, features.device, torch.float64 if features.dtype == torch.float64 else torch.float32)
     if rois.shape[0] == 0:
         return features.new_zeros((0, C, ph, pw))
     if sampling_ratio <= 0:

@@ -165,6 +165,8 @@ def test_forward_shapes_and_units():
     assert out["decoder_feat"].shape == (3, 64, 32, 32)
     assert (out["heatmaps"][0, :, :25] == 0).all()  # padding rows (100 px = 25 heatmap rows)
     assert (out["corners_px"] >= 0).all() and (out["corners_px"] <= 4 * 127).all()
+    with torch.no_grad():
+        assert torch.allclose(model(x.half(), box, mask)["heatmaps"], model(x.half().float(), box, mask)["heatmaps"])
     with pytest.raises(MocaError, match=r"features have shape \(3, 32, 32, 32\)"):
         model(x[:, :32], box, mask)
 

@@ -60,6 +60,7 @@ class MoCA3D(nn.Module):
         [+ `decoder_feat` (B,d,32,32)]. The direct head returns corners_px and depths_virtual only."""
         self._check_inputs(features, box_norm, padding_mask)
         cfg = self.config
+        features = features.to(self.conv1x1.weight.dtype)  # e.g. float16 straight from the feature store
         x = self.conv1x1(features)
         B, C, H, W = x.shape
         if cfg.use_box_prior:

@@ -57,6 +57,10 @@ def test_missing_section(tmp_path, capsys, good, section):
     (lambda d: d["images"][4].update(id=1000), "image 1000", "id"),
     (lambda d: d["annotations"][2].update(image_id="1000"), "annotation 100003", "image_id"),
     (lambda d: d["annotations"][2].update(truncation="high"), "annotation 100003", "truncation"),
+    # an optional field left out earlier is fine; the message names the record that is wrong
+    (lambda d: (d["annotations"][0].pop("truncation"), d["annotations"][2].update(truncation=None)),
+     "annotation 100003", "truncation"),
+    (lambda d: d["annotations"][4].update(bbox2D_tight=[1, 2, "3", 4]), "annotation 100005", "bbox2D_tight"),
     (lambda d: d["annotations"][2].update(valid3D="yes"), "annotation 100003", "valid3D"),
     (lambda d: d["annotations"][2].pop("dimensions"), "annotation 100003", "dimensions"),
     (lambda d: d.update(annotations={"a": 1}), None, "annotations"),

@@ -136,10 +136,12 @@ def _is_matrix(x, rows: int, cols: int | None) -> bool:
     return all(isinstance(r, list) and len(r) == cols and all(_is_number(v) for v in r) for r in x)
 
 
-def _fail(path, items, kind, field, expected, check) -> None:
+def _fail(path, items, kind, field, expected, check, optional=False) -> None:
     """Name the first record whose `field` fails `check` (only runs once a column is known bad)."""
     for i, item in enumerate(items):
-        if field not in item and not check(None):
+        if field not in item:
+            if optional:
+                continue
             raise MocaError(f"{where(path, _record(items, i, kind), field)} is missing (must be {expected})")
         value = item.get(field)
         if not check(value):
@@ -172,7 +174,7 @@ def _vectors(path, items, kind, field, rows, cols, finite=True) -> np.ndarray:
 
 
 def _scalars(path, items, kind, field, default, allowed: str, expected: str, required=False) -> np.ndarray:
-    """A scalar field -> (N,) array; `allowed` numpy kinds ('b', 'iu', 'iuf'); missing -> default."""
+    """A scalar field -> (N,) array; `allowed`: 'b' booleans, 'iu' integers, 'iuf' numbers; missing -> default."""
     if required:
         missing = [i for i, item in enumerate(items) if field not in item][:1]
         if missing:
@@ -184,7 +186,7 @@ def _scalars(path, items, kind, field, default, allowed: str, expected: str, req
     ok_types = {"b": {bool}, "iu": {int}, "iuf": {int, float}}[allowed]
     if not types <= ok_types:
         check = lambda v: type(v) in ok_types  # noqa: E731
-        _fail(path, items, kind, field, expected, check)
+        _fail(path, items, kind, field, expected, check, optional=not required)
     return np.array(col)
 
 
@@ -259,7 +261,7 @@ def _tight_boxes(path, anns: list) -> tuple[np.ndarray, np.ndarray]:
     values = list(_chain(col))
     if set(map(type, values)) - {int, float}:
         _fail(path, anns, "annotation", "bbox2D_tight", "4 numbers x1, y1, x2, y2 (or [-1, -1, -1, -1])",
-              lambda b: not (isinstance(b, list) and len(b) == 4) or all(_is_number(v) for v in b))
+              lambda b: not (isinstance(b, list) and len(b) == 4) or all(_is_number(v) for v in b), optional=True)
     arr = np.fromiter(values, dtype=np.float64, count=len(values)).reshape(len(col), 4)
     has = (arr >= 0).all(axis=1) & np.isfinite(arr).all(axis=1)
     return arr, has
@@ -275,7 +277,7 @@ def _annotations(path, anns: list) -> Annotations:
     image_id = _scalars(path, anns, kind, "image_id", None, "iu", "an integer", required=True).astype(np.int64)
     names = [a.get("category_name", "") for a in anns]
     if not all(type(n) is str for n in names):
-        _fail(path, anns, kind, "category_name", "a string", lambda v: v is None or isinstance(v, str))
+        _fail(path, anns, kind, "category_name", "a string", lambda v: isinstance(v, str), optional=True)
 
     def col(field, default, allowed, expected):
         return _scalars(path, anns, kind, field, default, allowed, expected).astype(np.float64 if "f" in allowed else bool)

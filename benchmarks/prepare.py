@@ -83,10 +83,11 @@ def child(json_path: str, out: str) -> None:
 
     set_quiet(True)
     cfg = load_sections("omni3d_paper", None, {"prepare": PrepareConfig})["prepare"]
-    t0 = time.perf_counter()
-    result = run_prepare(cfg, [json_path], Path(json_path).parent, out)
-    total = time.perf_counter() - t0
-    print(json.dumps({"timings": result.timings_s, "cpu": result.cpu_s, "total": total, "kept": result.report["total"]["kept"],
+    t0, c0 = time.perf_counter(), time.process_time()
+    result = run_prepare(cfg, [json_path], Path(json_path).parent, out)   # includes freeing the parsed JSON
+    total, total_cpu = time.perf_counter() - t0, time.process_time() - c0
+    print(json.dumps({"timings": result.timings_s, "cpu": result.cpu_s, "total": total, "total_cpu": total_cpu,
+                      "kept": result.report["total"]["kept"],
                       "annotations": result.report["total"]["annotations"]}))
 
 
@@ -125,8 +126,8 @@ def main() -> None:
               ("write (JSON + samples.h5 + manifest)", "write")]
     for name, key in phases:
         table.add_row(name, f"{wall[key]:.2f}", f"{n / wall[key]:,.0f}", f"{cpu[key]:.2f}", f"{n / cpu[key]:,.0f}")
-    cpu_total = sum(cpu.values())
-    table.add_row("end to end", f"{res['total']:.2f}", f"{n / res['total']:,.0f}", f"{cpu_total:.2f}",
+    cpu_total = res["total_cpu"]
+    table.add_row("end to end (incl. freeing the parsed JSON)", f"{res['total']:.2f}", f"{n / res['total']:,.0f}", f"{cpu_total:.2f}",
                   f"{n / cpu_total:,.0f}")
     table.add_row("peak memory (RSS)", f"{peak_mb:,.0f} MB", "", "", "")
     Console().print(table)

@@ -131,6 +131,16 @@ def test_invalid_boxes_reported_not_raised():
     assert np.isnan(box3d_volume(boxes)[1:]).all()
 
 
+def test_nearly_coincident_faces_float32_ground_truth():
+    """A perfect prediction against float32-stored GT: faces meet at angles of the order of the noise."""
+    rng = np.random.default_rng(5)
+    a = random_boxes(rng, 100) * 4.0 + np.array([0.0, 1.0, 20.0])
+    for b in (a.astype(np.float32).astype(np.float64), a + rng.normal(0.0, 1e-6, a.shape)):
+        expected = np.array([exact_iou_scipy(a[i], b[i]) for i in range(len(a))])
+        np.testing.assert_allclose(box3d_iou(a, b), expected, atol=1e-5)
+        assert box3d_iou(a, b).min() > 0.9999
+
+
 def test_touching_boxes_and_shared_faces():
     unit = 0.5 * TEMPLATE_SIGNS
     touching = unit + np.array([1.0, 0.0, 0.0])

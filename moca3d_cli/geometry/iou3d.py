@@ -5,10 +5,16 @@ opposite one, vi+4 opposite vi), the order `pytorch3d.ops.box3d_overlap` takes. 
 hexahedron with planar faces works, not only cuboids.
 
 The intersection of two convex polyhedra is bounded by the faces of each clipped by the other's
-half-spaces. Each face polygon is clipped (Sutherland–Hodgman, fixed-size arrays, all pairs at
-once) against the 6 planes of the other box, and the volume follows from the divergence theorem,
-V = Σ_faces (n·x₀)·area / 3. A face of B lying in a face plane of A with the same outward normal is
-dropped, since A's face already covers the shared region.
+half-spaces. Each face polygon is clipped (Sutherland–Hodgman, all pairs at once) against the 6
+planes of the other box, and the volume follows from the divergence theorem,
+V = Σ_faces (n·x₀)·area / 3.
+
+Two details keep nearly coincident faces (a prediction that matches float32 ground truth) exact:
+each face is first projected onto its own fitted plane, so that a face of A and a face of B that
+meet at a tiny angle are cut along the same line, P_A ∩ P_B, from both sides (with vertices left
+off-plane by float noise the two cuts disagree by noise / angle); and a face of B that lies in a
+face plane of A with the same outward normal (within 1e-8 of the size) is dropped while that
+face of A is not clipped by it, since A's face then covers the shared region once.
 
 Boxes that are not convex hexahedra in this vertex order are reported by `box3d_validity` and give
 NaN, never an exception.
@@ -111,16 +117,16 @@ def _dot(poly: np.ndarray, n: np.ndarray) -> np.ndarray:
     return poly[..., 0] * n[:, None, 0] + poly[..., 1] * n[:, None, 1] + poly[..., 2] * n[:, None, 2]
 
 
-def _clip(poly: np.ndarray, count: np.ndarray, n: np.ndarray, d: np.ndarray, eps: np.ndarray):
-    """Clip closed convex polygons (M, W, 3) to the half-spaces n·x ≤ d + eps (Sutherland–Hodgman).
+def _clip(poly: np.ndarray, count: np.ndarray, n: np.ndarray, d: np.ndarray):
+    """Clip closed convex polygons (M, W, 3) to the half-spaces n·x ≤ d (Sutherland–Hodgman).
 
     `poly[m, :count[m]]` are the vertices and `poly[m, count[m]]` repeats the first, so each edge is
-    (slot i, slot i + 1) without a gather. Returns the clipped polygons in the same form (one slot
-    wider) and their counts.
+    (slot i, slot i + 1) without a gather. Returns the clipped polygons in the same form and their
+    counts.
     """
     m, w = poly.shape[0], poly.shape[1] - 1
     s = _dot(poly, n) - d[:, None]
-    inside = s <= eps[:, None]
+    inside = s <= 0.0
     live = np.arange(w) < count[:, None]
     s_p, s_q = s[:, :-1], s[:, 1:]
     keep_vertex = live & inside[:, :-1]
@@ -132,8 +138,9 @@ def _clip(poly: np.ndarray, count: np.ndarray, n: np.ndarray, d: np.ndarray, eps
     cand = np.stack([poly[:, :-1], point], axis=2).reshape(m, 2 * w, 3)
     keep = np.stack([keep_vertex, crossing], axis=2).reshape(m, 2 * w)
     new_count = keep.sum(axis=1)
-    out = np.zeros((m, w + 2, 3))
-    out[np.arange(w + 2) < new_count[:, None]] = cand[keep]
+    width = int(new_count.max()) + 1 if m else 1      # convex: at most one vertex more
+    out = np.zeros((m, width, 3))
+    out[np.arange(width) < new_count[:, None]] = cand[keep]
     out[np.arange(m), new_count] = out[:, 0]
     return out, new_count
 
@@ -158,39 +165,41 @@ def _overlap_chunk(a: np.ndarray, b: np.ndarray):
     on_a = np.abs(np.einsum("njkc,nic->nijk", qb, na) - da[:, :, None, None]).max(axis=-1) <= eps[:, None, None]
     on_b = np.abs(np.einsum("nikc,njc->nijk", qa, nb) - db[:, None, :, None]).max(axis=-1) <= eps[:, None, None]
     same = (np.einsum("nic,njc->nij", na, nb) > 0) & on_a & on_b
-    keep_b = ~same.any(axis=1)                                      # (N, 6)
+    keep_b = ~same.any(axis=1).ravel()                              # (N·6,)
 
-    # Working set: one row per face polygon (A's 6 faces, then B's non-duplicate ones).
+    # Working set: one row per face polygon (A's 6 faces, then B's non-duplicate ones), each on its plane.
     m = a.shape[0]
-    pair = np.concatenate([np.repeat(np.arange(m), 6), np.repeat(np.arange(m), 6)[keep_b.ravel()]])
-    quads = np.concatenate([qa.reshape(-1, 4, 3), qb.reshape(-1, 4, 3)[keep_b.ravel()]])
-    own_n = np.concatenate([na.reshape(-1, 3), nb.reshape(-1, 3)[keep_b.ravel()]])
-    own_d = np.concatenate([da.ravel(), db.ravel()[keep_b.ravel()]])
-    clip_n = np.concatenate([np.repeat(nb, 6, axis=0), np.repeat(na, 6, axis=0)[keep_b.ravel()]])
-    clip_d = np.concatenate([np.repeat(db, 6, axis=0), np.repeat(da, 6, axis=0)[keep_b.ravel()]])
+    flat_a = (qa - (np.einsum("nfkc,nfc->nfk", qa, na) - da[..., None])[..., None] * na[:, :, None]).reshape(-1, 4, 3)
+    flat_b = (qb - (np.einsum("nfkc,nfc->nfk", qb, nb) - db[..., None])[..., None] * nb[:, :, None]).reshape(-1, 4, 3)
+    pair = np.concatenate([np.repeat(np.arange(m), 6), np.repeat(np.arange(m), 6)[keep_b]])
+    quads = np.concatenate([flat_a, flat_b[keep_b]])
+    own_n = np.concatenate([na.reshape(-1, 3), nb.reshape(-1, 3)[keep_b]])
+    own_d = np.concatenate([da.ravel(), db.ravel()[keep_b]])
+    # A's face i is not clipped by the plane of a B face it duplicates (d = +inf never cuts).
+    clip_a = np.where(same, np.inf, np.repeat(db[:, None], 6, axis=1)).reshape(-1, 6)
+    clip_n = np.concatenate([np.repeat(nb, 6, axis=0), np.repeat(na, 6, axis=0)[keep_b]])
+    clip_d = np.concatenate([clip_a, np.repeat(da, 6, axis=0)[keep_b]])
     poly = np.concatenate([quads, quads[:, :1]], axis=1)
     count = np.full(poly.shape[0], 4)
     for k in range(6):
-        e = eps[pair]
         s = _dot(poly, clip_n[:, k]) - clip_d[:, k, None]
         live = np.arange(poly.shape[1]) < count[:, None]
-        inside = s <= e[:, None]
+        inside = s <= 0.0
         survives = (live & inside).any(axis=1)
         cut = survives & (live & ~inside).any(axis=1)
         if cut.any():
-            clipped, clipped_count = _clip(poly[cut], count[cut], clip_n[cut, k], clip_d[cut, k], e[cut])
-            width = clipped.shape[1]
-            grown = np.zeros((poly.shape[0], width, 3))
+            clipped, clipped_count = _clip(poly[cut], count[cut], clip_n[cut, k], clip_d[cut, k])
+            grown = np.zeros((poly.shape[0], max(clipped.shape[1], poly.shape[1]), 3))
             grown[:, :poly.shape[1]] = poly
-            grown[cut] = clipped
+            grown[cut] = 0.0
+            grown[cut, :clipped.shape[1]] = clipped
             poly = grown
             count = count.copy()
             count[cut] = clipped_count
         rows = survives & (count > 0)
         poly, count, pair = poly[rows], count[rows], pair[rows]
         own_n, own_d, clip_n, clip_d = own_n[rows], own_d[rows], clip_n[rows], clip_d[rows]
-        width = int(count.max()) + 1 if count.size else 1
-        poly = poly[:, :width]
+        poly = poly[:, :int(count.max()) + 1 if count.size else 1]
     inter = np.bincount(pair, weights=own_d * _polygon_areas(poly, count, own_n), minlength=m) / 3.0
     inter = np.clip(inter, 0.0, np.minimum(vol_a, vol_b))
     return inter, inter / (vol_a + vol_b - inter)

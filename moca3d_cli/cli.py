@@ -92,6 +92,30 @@ def prepare(omni3d: List[Path] = typer.Option(..., "--omni3d", help="Omni3D JSON
     run_prepare(cfg, omni3d, images_root, out, overwrite=overwrite, source=f"recipe {recipe}")
 
 
+@app.command()
+def train(prepared: Path = typer.Option(..., "--prepared", help="prepared/ folder (moca3d prepare)."),
+          features: Path = typer.Option(..., "--features", help="features/ folder of that prepared artifact (moca3d cache-features)."),
+          out: Optional[Path] = typer.Option(None, "--out", help="Run folder (default: runs/train/<recipe>, numbered if taken)."),
+          recipe: Optional[str] = typer.Option(None, "--recipe", help="Recipe name or YAML path (default omni3d_paper; with --resume, the run's config.yaml)."),
+          init: Optional[Path] = typer.Option(None, "--init", help="Start from these weights (any checkpoint load_model accepts)."),
+          resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last checkpoint."),
+          device: Optional[str] = typer.Option(None, "--device", help="cpu, cuda or cuda:N (default: CUDA if available)."),
+          stop_after: Optional[int] = typer.Option(None, "--stop-after", min=1, help="Stop after this many epochs of this invocation (continue later with --resume)."),
+          overrides: Optional[List[str]] = typer.Argument(None, help=OVERRIDES_HELP)) -> None:
+    """Train MoCA3D on cached features; under torchrun --nproc-per-node K it runs DDP."""
+    from .stages.train import default_out, load_recipe, resume_recipe, run_train
+
+    given = ([f"train.device={device}"] if device is not None else []) + list(overrides or [])
+    if resume:
+        if out is None:
+            raise MocaError("--resume: name the run to continue with --out DIR")
+        cfg = load_recipe(recipe, given) if recipe is not None else resume_recipe(out, given)
+    else:
+        cfg = load_recipe(recipe or "omni3d_paper", given)
+        out = out or default_out(recipe or "omni3d_paper")
+    run_train(prepared, features, out, cfg, init=init, resume=resume, stop_after=stop_after)
+
+
 @app.command("model-info")
 def model_info(args: Optional[List[str]] = typer.Argument(None, metavar="[CKPT] [model.KEY=VALUE ...]",
                                                           help="A checkpoint (ours or the reference's) and/or model.KEY=VALUE overrides."),

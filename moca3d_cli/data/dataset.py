@@ -120,8 +120,11 @@ class FeatureSamples(Dataset):
         if self.augment is not None and epoch is not None:
             gen = torch.Generator().manual_seed(_seed(self.seed, epoch, draw))
             item = self.augment(item, epoch, gen)
-        else:  # metric ground truth, for validation; augmented items may have re-ordered corners
+        else:  # what validation metrics need; only meaningful for un-augmented items
             item["depth_m"] = torch.from_numpy(s.depth_m[row].copy())
+            item["K"] = torch.from_numpy(s.K[row].copy())
+            item["letterbox"] = torch.from_numpy(s.letterbox[row].copy())
+            item["bbox3d_cam"] = torch.from_numpy(s.bbox3d_cam[row].copy())
         item["virtual_per_m"] = torch.tensor(self._virtual_per_m[row])
         item["ann_id"] = torch.tensor(int(s.ann_id[row]))
         item["row"] = torch.tensor(int(row))

@@ -131,6 +131,26 @@ def model_info(args: Optional[List[str]] = typer.Argument(None, metavar="[CKPT] 
     run_model_info(checkpoints[0] if checkpoints else None, recipe, overrides)
 
 
+@app.command("eval")
+def eval_(prepared: Path = typer.Option(..., "--prepared", help="prepared/ folder with the ground truth (moca3d prepare)."),
+          out: Path = typer.Option(..., "--out", help="Output eval folder (e.g. runs/eval/NAME)."),
+          checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="MoCA3D weights to run (ours or the reference's)."),
+          features: Optional[Path] = typer.Option(None, "--features", help="features/ folder of the prepared artifact (with --checkpoint)."),
+          predictions: Optional[Path] = typer.Option(None, "--predictions", help="JSON lines from any model: ann_id + corners_px + depths_m, or ann_id + bbox3d_cam."),
+          split: Optional[str] = typer.Option(None, "--split", help="Split to score (default: the recipe's, test)."),
+          device: Optional[str] = typer.Option(None, "--device", help="cpu, cuda or cuda:N (default: CUDA if available)."),
+          recipe: Optional[str] = typer.Option(None, "--recipe", help="Recipe name or YAML path (its eval: section)."),
+          overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out."),
+          overrides: Optional[List[str]] = typer.Argument(None, help=OVERRIDES_HELP)) -> None:
+    """Score a checkpoint or a predictions file: PAG_uv, PAG_d, NHD, IoU3D per dataset and pooled."""
+    from .config import load_sections
+    from .stages.evaluate import EvalConfig, run_eval
+
+    given = [f"eval.{k}={v}" for k, v in (("split", split), ("device", device)) if v is not None]
+    cfg = load_sections(recipe, given + list(overrides or []), {"eval": EvalConfig})["eval"]
+    run_eval(cfg, prepared, out, checkpoint=checkpoint, features=features, predictions=predictions, overwrite=overwrite)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
     _flags["debug"] = "--debug" in args

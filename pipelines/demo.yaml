@@ -62,3 +62,13 @@ model:
 # The paper's losses over the demo's short schedule (the warm-up is 5% of its epochs).
 loss:
   schedule: reference
+
+# moca3d eval: the demo's test split on a CPU.
+eval:
+  split: test
+  datasets: []
+  batch_size: 64
+  device: auto
+  num_workers: 0
+  rectify: reference
+  baseline_height_m: 1.0

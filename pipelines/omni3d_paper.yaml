@@ -95,3 +95,14 @@ loss:
   sigma_scale: 0.2
   min_denom: 2.0
   max_depth: 100.0
+
+# moca3d eval (spec/data_eval.md §e): the reference's protocol on the test split. rectify:
+# reference (its IoU3D rectification, mirrored-yaw order inference included) | corrected.
+eval:
+  split: test
+  datasets: []                   # empty = every source in the split
+  batch_size: 64
+  device: auto
+  num_workers: 2
+  rectify: reference
+  baseline_height_m: 1.0         # box_corners baseline: depth of an object this tall filling its 2D box

@@ -89,10 +89,13 @@ def instance_metrics(pred_uv_px512: np.ndarray, pred_depth_m: np.ndarray, gt_uv_
     cuboid = np.full_like(points, np.nan)
     cuboid[finite] = rectify_cuboid(points[finite], reference_yaw)
     iou = box3d_overlap(cuboid, gt_box)[1]
-    valid_pred, reason_pred = box3d_validity(cuboid)
-    valid_gt, reason_gt = box3d_validity(gt_box)
-    reason = np.where(valid_pred, np.where(valid_gt, "", np.char.add("GT: ", reason_gt)),
-                      np.char.add("prediction: ", reason_pred))
+    valid = ~np.isnan(iou)
+    reason = np.full(len(iou), "", dtype=object)
+    bad = np.flatnonzero(~valid)
+    if bad.size:                                   # why, for the few that are invalid
+        ok_pred, why_pred = box3d_validity(cuboid[bad])
+        why_gt = box3d_validity(gt_box[bad])[1]
+        reason[bad] = np.where(ok_pred, np.char.add("GT: ", why_gt), np.char.add("prediction: ", why_pred))
 
     return {
         "pag_uv_px512": dist_uv.mean(axis=1),
@@ -107,7 +110,7 @@ def instance_metrics(pred_uv_px512: np.ndarray, pred_depth_m: np.ndarray, gt_uv_
         "match_3d": match_3d,
         "pred_points_cam": points,
         "pred_cuboid_cam": cuboid,
-        "iou3d_valid": valid_pred & valid_gt,
+        "iou3d_valid": valid,
         "iou3d_invalid_reason": reason.astype(str),
     }
 

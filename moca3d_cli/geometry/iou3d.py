@@ -117,26 +117,28 @@ def _dot(poly: np.ndarray, n: np.ndarray) -> np.ndarray:
     return poly[..., 0] * n[:, None, 0] + poly[..., 1] * n[:, None, 1] + poly[..., 2] * n[:, None, 2]
 
 
-def _clip(poly: np.ndarray, count: np.ndarray, n: np.ndarray, d: np.ndarray):
-    """Clip closed convex polygons (M, W, 3) to the half-spaces n·x ≤ d (Sutherland–Hodgman).
+def _clip(poly: np.ndarray, count: np.ndarray, s: np.ndarray):
+    """Clip closed convex polygons (M, W, 3) to the half-spaces s ≤ 0 (Sutherland–Hodgman), given
+    each slot's signed distance s (M, W) to the plane.
 
     `poly[m, :count[m]]` are the vertices and `poly[m, count[m]]` repeats the first, so each edge is
     (slot i, slot i + 1) without a gather. Returns the clipped polygons in the same form and their
     counts.
     """
     m, w = poly.shape[0], poly.shape[1] - 1
-    s = _dot(poly, n) - d[:, None]
     inside = s <= 0.0
     live = np.arange(w) < count[:, None]
     s_p, s_q = s[:, :-1], s[:, 1:]
-    keep_vertex = live & inside[:, :-1]
     crossing = live & (inside[:, :-1] != inside[:, 1:])
     t = np.clip(s_p / np.where(crossing, s_p - s_q, 1.0), 0.0, 1.0)
-    point = poly[:, :-1] + t[..., None] * (poly[:, 1:] - poly[:, :-1])
     # Each vertex emits itself if inside, then the crossing point of its outgoing edge if any;
     # kept candidates, in order, fill each row's first slots.
-    cand = np.stack([poly[:, :-1], point], axis=2).reshape(m, 2 * w, 3)
-    keep = np.stack([keep_vertex, crossing], axis=2).reshape(m, 2 * w)
+    cand = np.empty((m, 2 * w, 3))
+    cand[:, 0::2] = poly[:, :-1]
+    cand[:, 1::2] = poly[:, :-1] + t[..., None] * (poly[:, 1:] - poly[:, :-1])
+    keep = np.empty((m, 2 * w), dtype=bool)
+    keep[:, 0::2] = live & inside[:, :-1]
+    keep[:, 1::2] = crossing
     new_count = keep.sum(axis=1)
     width = int(new_count.max()) + 1 if m else 1      # convex: at most one vertex more
     out = np.zeros((m, width, 3))
@@ -146,10 +148,12 @@ def _clip(poly: np.ndarray, count: np.ndarray, n: np.ndarray, d: np.ndarray):
 
 
 def _polygon_areas(poly: np.ndarray, count: np.ndarray, n: np.ndarray) -> np.ndarray:
-    """Areas (M,) of closed planar polygons (M, W, 3) with normals n (M, 3)."""
-    cr = np.cross(poly[:, :-1], poly[:, 1:])
-    cr = np.where((np.arange(poly.shape[1] - 1) < count[:, None])[..., None], cr, 0.0).sum(axis=1)
-    return 0.5 * np.abs(np.einsum("mc,mc->m", cr, n))
+    """Areas (M,) of closed planar polygons (M, W, 3) with normals n (M, 3): ½ |Σ n·(p_i × p_i+1)|."""
+    a, b = poly[:, :-1], poly[:, 1:]
+    triple = (n[:, None, 0] * (a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1])
+              + n[:, None, 1] * (a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2])
+              + n[:, None, 2] * (a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]))
+    return 0.5 * np.abs(np.where(np.arange(poly.shape[1] - 1) < count[:, None], triple, 0.0).sum(axis=1))
 
 
 def _overlap_chunk(a: np.ndarray, b: np.ndarray):
@@ -179,28 +183,36 @@ def _overlap_chunk(a: np.ndarray, b: np.ndarray):
     clip_a = np.where(same, np.inf, np.repeat(db[:, None], 6, axis=1)).reshape(-1, 6)
     clip_n = np.concatenate([np.repeat(nb, 6, axis=0), np.repeat(na, 6, axis=0)[keep_b]])
     clip_d = np.concatenate([clip_a, np.repeat(da, 6, axis=0)[keep_b]])
-    poly = np.concatenate([quads, quads[:, :1]], axis=1)
-    count = np.full(poly.shape[0], 4)
+
+    # Polygons live in a buffer with spare slots; `src` maps its rows to the polygons above. Rows
+    # emptied by a clip keep count 0 until enough of them pile up to be worth compacting away.
+    poly = np.zeros((quads.shape[0], 8, 3))
+    poly[:, :4], poly[:, 4] = quads, quads[:, 0]
+    count = np.full(quads.shape[0], 4)
+    src = np.arange(quads.shape[0])
     for k in range(6):
-        s = _dot(poly, clip_n[:, k]) - clip_d[:, k, None]
-        live = np.arange(poly.shape[1]) < count[:, None]
+        if not count.size:
+            break
+        n_k, d_k = clip_n[src, k], clip_d[src, k]
+        width = int(count.max()) + 1
+        s = _dot(poly[:, :width], n_k) - d_k[:, None]
+        live = np.arange(width) < count[:, None]
         inside = s <= 0.0
         survives = (live & inside).any(axis=1)
-        cut = survives & (live & ~inside).any(axis=1)
-        if cut.any():
-            clipped, clipped_count = _clip(poly[cut], count[cut], clip_n[cut, k], clip_d[cut, k])
-            grown = np.zeros((poly.shape[0], max(clipped.shape[1], poly.shape[1]), 3))
-            grown[:, :poly.shape[1]] = poly
-            grown[cut] = 0.0
-            grown[cut, :clipped.shape[1]] = clipped
-            poly = grown
-            count = count.copy()
+        cut = np.flatnonzero(survives & (live & ~inside).any(axis=1))
+        if cut.size:
+            clipped, clipped_count = _clip(poly[cut, :width], count[cut], s[cut])
+            if clipped.shape[1] > poly.shape[1]:
+                poly = np.concatenate([poly, np.zeros((poly.shape[0], clipped.shape[1] - poly.shape[1], 3))], axis=1)
+            poly[cut, :clipped.shape[1]] = clipped
             count[cut] = clipped_count
-        rows = survives & (count > 0)
-        poly, count, pair = poly[rows], count[rows], pair[rows]
-        own_n, own_d, clip_n, clip_d = own_n[rows], own_d[rows], clip_n[rows], clip_d[rows]
-        poly = poly[:, :int(count.max()) + 1 if count.size else 1]
-    inter = np.bincount(pair, weights=own_d * _polygon_areas(poly, count, own_n), minlength=m) / 3.0
+        count[~survives] = 0
+        if (count == 0).mean() > 0.25:
+            keep = count > 0
+            poly, count, src = poly[keep], count[keep], src[keep]
+    width = int(count.max()) + 1 if count.size else 1
+    areas = _polygon_areas(poly[:, :width], count, own_n[src])
+    inter = np.bincount(pair[src], weights=own_d[src] * areas, minlength=m) / 3.0
     inter = np.clip(inter, 0.0, np.minimum(vol_a, vol_b))
     return inter, inter / (vol_a + vol_b - inter)
 

@@ -80,7 +80,7 @@ def test_artifact_contents_and_baseline(small_pipeline, tmp_path):
 def _tiny_checkpoint(path, channels):
     torch.manual_seed(0)
     cfg = MoCA3DConfig(feature_channels=channels, d_model=32, nhead=2, encoder_layers=1, decoder_layers=1,
-                       dim_feedforward=64)
+                       dim_feedforward=64, heatmap_size=64)
     return save_checkpoint(path, build_model(cfg).eval(), cfg)
 
 
@@ -170,3 +170,26 @@ def test_usage_errors(small_pipeline, tmp_path, capsys):
     assert "already exists" in capsys.readouterr().err
     assert main(["-q", "eval", "--predictions", str(pred), "--prepared", str(p.prepared), "--out", str(out),
                  "--overwrite"]) == 0
+
+
+@pytest.mark.slow
+def test_torchrun_two_processes_count_each_instance_once(small_pipeline, tmp_path):
+    """`torchrun --nproc-per-node 2 moca3d eval` (gloo on the CPU) gives the single-process numbers."""
+    import os
+    import subprocess
+    import sys
+
+    p = small_pipeline
+    ckpt = _tiny_checkpoint(tmp_path / "tiny.safetensors", p.channels)
+    args = ["eval", "--checkpoint", str(ckpt), "--features", str(p.features), "--prepared", str(p.prepared),
+            "--device", "cpu", "eval.batch_size=3"]
+    assert main([*args, "--out", str(tmp_path / "single")]) == 0
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
+           "-m", "moca3d_cli.cli", *args, "--out", str(tmp_path / "ddp")]
+    run = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
+    single = json.loads((tmp_path / "single" / "metrics.json").read_text())
+    ddp = json.loads((tmp_path / "ddp" / "metrics.json").read_text())
+    assert ddp["total"]["n"] == single["total"]["n"]
+    for key in METRICS:
+        assert ddp["total"][key] == pytest.approx(single["total"][key], rel=1e-6, abs=1e-9), key

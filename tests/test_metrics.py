@@ -153,3 +153,16 @@ def test_pooling_is_instance_weighted():
     for key in list(METRICS) + ["n"] + [nhd_threshold_key(t) for t in NHD_THRESHOLDS]:
         assert key in total
     assert pooled(values, np.array([False, False, False, True]))["pag_d_pct"] == 10.0
+
+
+def test_non_finite_prediction_is_scored_not_raised():
+    rng = np.random.default_rng(5)
+    box, K, uv, z, lb = synthetic_instances(rng, 4)
+    bad_uv = uv.copy()
+    bad_uv[2, 3] = np.nan
+    m = instance_metrics(bad_uv, z, uv, z, K, lb, box)
+    assert np.isnan(m["pag_uv_px512"][2]) and np.isnan(m["nhd"][2])
+    assert m["iou3d"][2] == 0 and m["iou3d_invalid_reason"][2] == "prediction: non-finite"
+    np.testing.assert_allclose(np.delete(m["pag_uv_px512"], 2), 0.0, atol=1e-6)
+    out = pooled(m)
+    assert out["n"] == 4 and out["pag_uv_px512"] == pytest.approx(0.0, abs=1e-6)

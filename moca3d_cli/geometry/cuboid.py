@@ -28,9 +28,12 @@ def linear_assignment(cost: np.ndarray) -> np.ndarray:
     """Minimum-cost perfect matching per instance: cost (N, n, n) -> perm (N, n), row i ↔ column perm[i].
 
     scipy's Hungarian solver per instance (about 2.5 µs for 8×8, so a loop is cheaper than any
-    batched alternative), which also keeps the reference's choice among tied optima.
+    batched alternative), which also keeps the reference's choice among tied optima. Non-finite
+    costs (a NaN prediction) count as huge, so such an instance still gets a permutation.
     """
     cost = np.asarray(cost, dtype=np.float64)
+    if not np.isfinite(cost).all():
+        cost = np.where(np.isfinite(cost), cost, 1e300)
     perm = np.empty(cost.shape[:2], dtype=np.int64)
     for i in range(cost.shape[0]):
         perm[i] = linear_sum_assignment(cost[i])[1]

@@ -21,6 +21,8 @@ from __future__ import annotations
 import csv
 import io
 import json
+import math
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -129,21 +131,26 @@ def _run_model(samples: Samples, checkpoint: Path, features: Path, cfg: EvalConf
         raise MocaError(f"{checkpoint}: the model takes {model.config.feature_channels}-channel features, "
                         f"{features} has {reader.shape[1]}; use the features it was trained on")
     rows = np.flatnonzero(reader.valid[samples.image_index])
-    if rows.size < len(samples):
-        log(f"eval: {len(samples) - rows.size} annotations skipped: their images have no features in {features}")
+    if not rows.size:
+        raise MocaError(f"{features}: none of the {len(samples)} annotations to evaluate has features "
+                        f"(their images failed in cache-features); nothing to score")
     d, device = init_distributed(cfg.device)
     try:
+        if rows.size < len(samples) and d.is_main:
+            log(f"eval: {len(samples) - rows.size} annotations skipped: their images have no features in {features}")
         mine = rows[d.rank::d.world_size]
         model = model.to(device)
         loader = DataLoader(Subset(FeatureSamples(samples, reader), mine.tolist()), batch_size=cfg.batch_size,
                             shuffle=False, num_workers=cfg.num_workers)
         uv, depth = [], []
-        with torch.inference_mode(), progress_bar(len(mine), "eval", "samples") as bar:
+        bar_ctx = progress_bar(len(mine), "eval", "samples") if d.is_main else nullcontext()
+        with torch.inference_mode(), bar_ctx as bar:
             for batch in loader:
                 out = model(batch["features"].to(device), batch["box_norm"].to(device), batch["padding_mask"].to(device))
                 uv.append(out["corners_px"].double().cpu().numpy())
                 depth.append((out["depths_virtual"].double().cpu() / batch["virtual_per_m"].double()[:, None]).numpy())
-                bar.advance(len(batch["row"]))
+                if bar is not None:
+                    bar.advance(len(batch["row"]))
         uv = np.concatenate(uv) if uv else np.zeros((0, 8, 2))
         depth = np.concatenate(depth) if depth else np.zeros((0, 8))
         if d.enabled:
@@ -189,6 +196,15 @@ def _render(tables) -> str:
     for t in tables:
         con.print(t)
     return buf.getvalue()
+
+
+def _json_safe(obj):
+    """NaN (a source whose every value was non-finite) as null: metrics.json stays strict JSON."""
+    if isinstance(obj, dict):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_json_safe(v) for v in obj]
+    return None if isinstance(obj, float) and not math.isfinite(obj) else obj
 
 
 def _csv_rows(summaries: dict) -> tuple[list[str], list[dict]]:
@@ -301,7 +317,7 @@ def run_eval(cfg: EvalConfig, prepared: Path, out: Path, checkpoint: Path | None
               _table(f"baseline {BASELINE} (box corners, depth from a {cfg.baseline_height_m:g} m object)",
                      summaries[BASELINE])]
     with publish(out, "eval", to_dict(cfg), inputs, overwrite=overwrite) as pub:
-        (pub.path / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+        (pub.path / "metrics.json").write_text(json.dumps(_json_safe(metrics), indent=2) + "\n")
         keys, rows = _csv_rows(summaries)
         with open(pub.path / "metrics.csv", "w", newline="") as fh:
             writer = csv.DictWriter(fh, fieldnames=keys)
@@ -316,4 +332,4 @@ def run_eval(cfg: EvalConfig, prepared: Path, out: Path, checkpoint: Path | None
     for t in tables:
         print_table(t)
     log(f"eval: wrote {out}")
-    return metrics
+    return _json_safe(metrics)

@@ -39,6 +39,8 @@ from ..errors import MocaError
 from ..metrics import METRICS, NHD_THRESHOLDS, instance_metrics, nhd_threshold_key, summarize
 
 BASELINE = "box_corners"
+BASELINE_DEFINITION = ("the 8 corners on the tight 2D box's corners (bottom 4 at its bottom-left/right, top 4 at "
+                       "its top-left/right, two each), all at depth f_y * {h:g} m / box height in pixels")
 # Per-instance arrays written to predictions.h5 besides the metrics themselves.
 _INSTANCE_ARRAYS = ("match_uv", "match_3d", "pred_points_cam", "pred_cuboid_cam", "iou3d_valid")
 
@@ -310,7 +312,8 @@ def run_eval(cfg: EvalConfig, prepared: Path, out: Path, checkpoint: Path | None
     summaries = {name: summarize(s.values, samples.dataset) for name, s in scored.items()}
     metrics = {"split": cfg.split, "source": source, "rectify": cfg.rectify,
                **summaries["model"],
-               "baseline": {"name": BASELINE, "baseline_height_m": cfg.baseline_height_m, **summaries[BASELINE]},
+               "baseline": {"name": BASELINE, "definition": BASELINE_DEFINITION.format(h=cfg.baseline_height_m),
+                            **summaries[BASELINE]},
                "nhd_thresholds": list(NHD_THRESHOLDS)}
 
     tables = [_table(f"moca3d eval — {source['kind']} {Path(source['path']).name}, split {cfg.split}", summaries["model"]),

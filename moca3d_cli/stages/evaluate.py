@@ -10,6 +10,10 @@ against the prepared artifact's ground truth, next to a trivial baseline for con
   fills the box). It uses only the box and K, nothing of the GT 3D box or depths; its corners are
   coplanar, so its IoU3D is 0 by construction.
 
+A MoCA3D-Cube checkpoint (one with `cube.` adapter weights) is scored twice: `model` is its
+corners, rectified as any model's, and `cube` its parametric box (NHD on the box's corners, IoU3D
+on the box itself, PAG on its projection).
+
 Output (an artifact of kind "eval"): metrics.json (per dataset and pooled, model and baseline),
 metrics.csv, predictions.h5 (per instance), plots/, table.txt (what was printed).
 Under torchrun every rank runs the model on its own rows (rank::world, no padding) and rank 0
@@ -36,9 +40,10 @@ from ..console import log, print_table, progress_bar
 from ..data.predictions import align_predictions, read_predictions
 from ..data.samples import Samples, read_samples
 from ..errors import MocaError
-from ..metrics import METRICS, NHD_THRESHOLDS, instance_metrics, nhd_threshold_key, summarize
+from ..metrics import METRICS, NHD_THRESHOLDS, instance_metrics, nhd_threshold_key, project_letterboxed, summarize
 
 BASELINE = "box_corners"
+CUBE = "cube"
 BASELINE_DEFINITION = ("the 8 corners on the tight 2D box's corners (bottom 4 at its bottom-left/right, top 4 at "
                        "its top-left/right, two each), all at depth f_y * {h:g} m / box height in pixels")
 # Per-instance arrays written to predictions.h5 besides the metrics themselves.
@@ -54,8 +59,8 @@ class EvalConfig:
     batch_size: int = 64
     device: str = "auto"
     num_workers: int = 0
-    # reference: the published rectification, bug included (mirrored yaw in the PCA order
-    # inference, spec'd in geometry/cuboid.py); corrected: the principal axes themselves.
+    # reference: the published rectification, bug included (the PCA order inference mirrors the
+    # yaw, see geometry/cuboid.py); corrected: it uses the principal axes themselves.
     rectify: Literal["reference", "corrected"] = "reference"
     baseline_height_m: float = 1.0
 
@@ -113,22 +118,24 @@ def _check_features(prepared: Path, features: Path) -> None:
 
 
 def _run_model(samples: Samples, checkpoint: Path, features: Path, cfg: EvalConfig):
-    """Model corners (M, 8, 2) px512 and depths (M, 8) m on rank 0 (None elsewhere), and the rows
-    that were scored (images without features are skipped)."""
+    """Model corners (M, 8, 2) px512, depths (M, 8) m and, for a MoCA3D-Cube checkpoint, its boxes
+    (M, 8, 3) camera frame (else None), on rank 0 (None elsewhere), and the rows that were scored
+    (images without features are skipped)."""
     import torch
     import torch.distributed as dist
     from torch.utils.data import DataLoader, Subset
 
     from ..data.dataset import FeatureSamples
     from ..data.features import FeatureReader
-    from ..model import load_model
+    from ..model import has_cube_head, load_cube_model, load_model
     from ..training import init_distributed, shutdown_distributed
 
     reader = FeatureReader(features)
     if len(reader) != samples.num_images:
         raise MocaError(f"{features}: has {len(reader)} feature maps, the prepared artifact has "
                         f"{samples.num_images} images; rerun `moca3d cache-features`")
-    model = load_model(checkpoint)
+    cube = has_cube_head(checkpoint)
+    model = load_cube_model(checkpoint) if cube else load_model(checkpoint)
     if reader.shape[1] != model.config.feature_channels:
         raise MocaError(f"{checkpoint}: the model takes {model.config.feature_channels}-channel features, "
                         f"{features} has {reader.shape[1]}; use the features it was trained on")
@@ -144,34 +151,46 @@ def _run_model(samples: Samples, checkpoint: Path, features: Path, cfg: EvalConf
         model = model.to(device)
         loader = DataLoader(Subset(FeatureSamples(samples, reader), mine.tolist()), batch_size=cfg.batch_size,
                             shuffle=False, num_workers=cfg.num_workers)
-        uv, depth = [], []
+        uv, depth, boxes = [], [], []
+        inputs = ("features", "box_norm", "padding_mask") + (("K", "letterbox", "virtual_per_m") if cube else ())
         bar_ctx = progress_bar(len(mine), "eval", "samples") if d.is_main else nullcontext()
         with torch.inference_mode(), bar_ctx as bar:
             for batch in loader:
-                out = model(batch["features"].to(device), batch["box_norm"].to(device), batch["padding_mask"].to(device))
+                out = model(*[batch[k].to(device) for k in inputs])
                 uv.append(out["corners_px"].double().cpu().numpy())
+                if cube:
+                    boxes.append(out["cube_corners_m"].double().cpu().numpy())
                 depth.append((out["depths_virtual"].double().cpu() / batch["virtual_per_m"].double()[:, None]).numpy())
                 if bar is not None:
                     bar.advance(len(batch["row"]))
         uv = np.concatenate(uv) if uv else np.zeros((0, 8, 2))
         depth = np.concatenate(depth) if depth else np.zeros((0, 8))
+        boxes = np.concatenate(boxes) if boxes else np.zeros((0, 8, 3))
         if d.enabled:
             gathered = [None] * d.world_size
-            dist.all_gather_object(gathered, (mine, uv, depth))
+            dist.all_gather_object(gathered, (mine, uv, depth, boxes))
             if not d.is_main:
-                return None, None, rows
+                return None, None, None, rows
             mine = np.concatenate([g[0] for g in gathered])
             uv = np.concatenate([g[1] for g in gathered])
             depth = np.concatenate([g[2] for g in gathered])
+            boxes = np.concatenate([g[3] for g in gathered])
     finally:
         shutdown_distributed(d)
     order = np.argsort(mine)                      # back to the rows' order: deterministic output
-    return uv[order], depth[order], rows
+    return uv[order], depth[order], boxes[order] if cube else None, rows
 
 
 def _score(samples: Samples, uv_px512: np.ndarray, depth_m: np.ndarray, cfg: EvalConfig) -> _Scored:
     values = instance_metrics(uv_px512, depth_m, **_ground_truth(samples), reference_yaw=cfg.rectify == "reference")
     return _Scored(uv_px512, depth_m, values)
+
+
+def _score_box(samples: Samples, box_cam: np.ndarray, cfg: EvalConfig) -> _Scored:
+    gt = _ground_truth(samples)
+    uv, depth = project_letterboxed(box_cam, gt["K"], gt["letterbox"])
+    values = instance_metrics(uv, depth, **gt, reference_yaw=cfg.rectify == "reference", pred_box_cam=box_cam)
+    return _Scored(uv, depth, values)
 
 
 def _table(title: str, summary: dict):
@@ -286,11 +305,14 @@ def run_eval(cfg: EvalConfig, prepared: Path, out: Path, checkpoint: Path | None
         raise MocaError("eval: --checkpoint and --features go together (the model runs on cached features)")
     if cfg.baseline_height_m <= 0:
         raise MocaError(f"eval.baseline_height_m must be > 0, got {cfg.baseline_height_m}")
+    if cfg.batch_size < 1 or cfg.num_workers < 0:
+        raise MocaError(f"eval.batch_size must be ≥ 1 and eval.num_workers ≥ 0, got {cfg.batch_size} and {cfg.num_workers}")
     if out.exists() and not overwrite and (out.is_file() or any(out.iterdir())):
         raise MocaError(f"{out}: already exists; choose another --out or pass --overwrite")
 
     inputs = [input_ref("prepared", prepared, "prepared")]
     samples = _select(read_samples(prepared, split=cfg.split), cfg, str(prepared))
+    boxes = None
     if predictions is not None:
         uv, depth = _from_predictions(samples, Path(predictions), cfg.split)
         inputs.append(input_ref("predictions", Path(predictions)))   # after the checks: no sidecar for a bad file
@@ -298,7 +320,7 @@ def run_eval(cfg: EvalConfig, prepared: Path, out: Path, checkpoint: Path | None
     else:
         _check_features(prepared, Path(features))
         inputs += [input_ref("checkpoint", Path(checkpoint)), input_ref("features", Path(features), "features")]
-        uv, depth, rows = _run_model(samples, Path(checkpoint), Path(features), cfg)
+        uv, depth, boxes, rows = _run_model(samples, Path(checkpoint), Path(features), cfg)
         if uv is None:
             return None
         samples = samples.select(rows)
@@ -307,18 +329,26 @@ def run_eval(cfg: EvalConfig, prepared: Path, out: Path, checkpoint: Path | None
         bad = int((~(np.isfinite(uv).all(axis=(1, 2)) & np.isfinite(depth).all(axis=1))).sum())
         log(f"eval: {bad} instances have non-finite predicted corners or depths; they are left out of the means")
 
-    scored = {"model": _score(samples, uv, depth, cfg),
-              BASELINE: _score(samples, *box_corner_baseline(samples, cfg.baseline_height_m), cfg)}
+    scored = {"model": _score(samples, uv, depth, cfg)}
+    if boxes is not None:
+        scored[CUBE] = _score_box(samples, boxes, cfg)
+    scored[BASELINE] = _score(samples, *box_corner_baseline(samples, cfg.baseline_height_m), cfg)
     summaries = {name: summarize(s.values, samples.dataset) for name, s in scored.items()}
     metrics = {"split": cfg.split, "source": source, "rectify": cfg.rectify,
                **summaries["model"],
                "baseline": {"name": BASELINE, "definition": BASELINE_DEFINITION.format(h=cfg.baseline_height_m),
                             **summaries[BASELINE]},
                "nhd_thresholds": list(NHD_THRESHOLDS)}
+    if CUBE in summaries:
+        metrics[CUBE] = {"definition": "MoCA3D-Cube's parametric box: NHD on its corners, IoU3D on the box itself "
+                                       "(no rectification), PAG on its projection", **summaries[CUBE]}
 
     tables = [_table(f"moca3d eval — {source['kind']} {Path(source['path']).name}, split {cfg.split}", summaries["model"]),
               _table(f"baseline {BASELINE} (box corners, depth from a {cfg.baseline_height_m:g} m object)",
                      summaries[BASELINE])]
+    if CUBE in summaries:
+        tables.insert(1, _table("MoCA3D-Cube parametric box (the model's corners, rectified, are the table above)",
+                                summaries[CUBE]))
     with publish(out, "eval", to_dict(cfg), inputs, overwrite=overwrite) as pub:
         (pub.path / "metrics.json").write_text(json.dumps(_json_safe(metrics), indent=2) + "\n")
         keys, rows = _csv_rows(summaries)

@@ -25,8 +25,8 @@ from .config import to_dict
 from .errors import MocaError
 
 MANIFEST = "manifest.json"
-KINDS = ("prepared", "features", "train", "eval")
-SCHEMAS = {"prepared": 1, "features": 1, "train": 1, "eval": 1}
+KINDS = ("prepared", "features", "train", "eval", "predict")
+SCHEMAS = {"prepared": 1, "features": 1, "train": 1, "eval": 1, "predict": 1}
 
 
 def canonical_json(obj: Any) -> str:
@@ -81,19 +81,20 @@ def _git_revision() -> str | None:
 
 
 def environment() -> dict:
+    """Versions of what produced an artifact (read from package metadata: importing torch costs ~1 s)."""
+    from importlib import metadata
+    import sys
+
     env = {"python": platform.python_version(), "platform": platform.platform()}
-    for mod in ("torch", "numpy", "h5py", "transformers"):
+    for dist in ("torch", "numpy", "h5py", "transformers"):
         try:
-            env[mod] = __import__(mod).__version__
-        except Exception:  # noqa: BLE001 - an optional module missing is just not recorded
+            env[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
             pass
-    try:
-        import torch
-        if torch.cuda.is_available():
-            env["cuda"] = torch.version.cuda
-            env["gpu"] = torch.cuda.get_device_name(0)
-    except Exception:  # noqa: BLE001
-        pass
+    torch = sys.modules.get("torch")  # only a stage that already uses torch can have touched CUDA
+    if torch is not None and torch.cuda.is_available():
+        env["cuda"] = torch.version.cuda
+        env["gpu"] = torch.cuda.get_device_name(0)
     return env
 
 

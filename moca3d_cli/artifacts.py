@@ -98,15 +98,30 @@ def environment() -> dict:
     return env
 
 
-def input_ref(role: str, path: Path, kind: str | None = None) -> dict:
-    """Reference to an input: an artifact directory by its manifest id, or a file by its sha256."""
+def fingerprint(path: Path) -> str:
+    """sha256 of a plain input: a file, or a folder that is not an artifact (a Hugging Face model
+    folder is identified by its `model.safetensors`; any other folder by all of its files)."""
     path = Path(path)
-    if path.is_dir():
+    if path.is_file():
+        return cached_sha256(path)
+    weights = path / "model.safetensors"
+    if weights.is_file():
+        return cached_sha256(weights)
+    h = hashlib.sha256()
+    for p in sorted(q for q in path.rglob("*") if q.is_file() and not q.name.endswith(".sha256")):
+        h.update(f"{p.relative_to(path)}:{cached_sha256(p)}\n".encode())
+    return h.hexdigest()
+
+
+def input_ref(role: str, path: Path, kind: str | None = None) -> dict:
+    """Reference to an input: an artifact directory by its manifest id, anything else by its sha256."""
+    path = Path(path)
+    if not path.exists():
+        raise MocaError(f"{path}: not found (input '{role}')")
+    if kind is not None or (path / MANIFEST).is_file():
         manifest = read_manifest(path, kind)
         return {"role": role, "path": str(path.resolve()), "id": manifest["id"], "kind": manifest["kind"]}
-    if path.is_file():
-        return {"role": role, "path": str(path.resolve()), "id": "sha256:" + cached_sha256(path)}
-    raise MocaError(f"{path}: not found (input '{role}')")
+    return {"role": role, "path": str(path.resolve()), "id": "sha256:" + fingerprint(path)}
 
 
 def read_manifest(directory: Path, kind: str | None = None) -> dict:
@@ -223,37 +238,27 @@ def chain(directory: Path, _seen: set | None = None, depth: int = 0) -> list[dic
         p = Path(inp["path"])
         row = {"depth": depth + 1, "path": str(p), "role": inp["role"], "kind": inp.get("kind", "file"),
                "id": inp["id"], "created": None}
+        rows.append(row)
         if not p.exists():
             row["state"] = "missing"
-            rows.append(row)
-            continue
-        if p.is_dir():
+        elif inp["id"].startswith("sha256:"):
+            row["state"] = "fresh" if "sha256:" + fingerprint(p) == inp["id"] else "stale (file changed)"
+        else:
             try:
                 current = read_manifest(p)
             except MocaError as exc:
                 row["state"] = f"broken ({exc})"
-                rows.append(row)
                 continue
             if current["id"] != inp["id"]:
                 row["state"] = "stale (upstream changed since this artifact was made)"
-                rows.append(row)
-            elif str(p.resolve()) not in seen:
-                seen.add(str(p.resolve()))
-                sub = chain(p, seen, depth + 1)
-                sub[0]["role"] = inp["role"]
-                sub[0]["state"] = "fresh"
-                rows.extend(sub)
-                continue
-            else:
+            elif str(p.resolve()) in seen:
                 row["state"] = "fresh"
-                rows.append(row)
-            continue
-        recorded = inp["id"]
-        if recorded.startswith("sha256:"):
-            row["state"] = "fresh" if "sha256:" + cached_sha256(p) == recorded else "stale (file changed)"
-        else:
-            row["state"] = "unchecked"
-        rows.append(row)
+            else:
+                seen.add(str(p.resolve()))
+                rows.pop()
+                sub = chain(p, seen, depth + 1)
+                sub[0]["role"], sub[0]["state"] = inp["role"], "fresh"
+                rows.extend(sub)
     return rows
 
 

@@ -94,3 +94,18 @@ def test_longest_side_512_is_still_padded():
     mask = lb.padding_mask()
     assert mask.shape == (512, 512) and lb.pad_top == 64 and mask[:64].all() and not mask[64:448].any()
     assert (padding_masks([lb.pad_left], [lb.pad_top], [lb.new_w], [lb.new_h])[0] == mask).all()
+
+
+def test_plain_folder_inputs_are_fingerprinted(tmp_path):
+    from moca3d_cli.artifacts import input_ref
+    hf = tmp_path / "hf"
+    hf.mkdir()
+    (hf / "config.json").write_text("{}")
+    (hf / "model.safetensors").write_bytes(b"weights")
+    ref = input_ref("sam2", hf)
+    assert ref["id"].startswith("sha256:")
+    with publish(tmp_path / "p", "prepared", {}, [ref]) as pub:
+        (pub.path / "f").write_text("1")
+    assert chain(tmp_path / "p")[1]["state"] == "fresh"
+    (hf / "model.safetensors").write_bytes(b"other weights")
+    assert chain(tmp_path / "p")[1]["state"].startswith("stale")

@@ -132,6 +132,10 @@ def _malformed(lines):
         "missing annotation": (lines[1:], "no prediction for 1 of", "first: ann_id"),
         "unknown id": (lines + [json.dumps(dict(rec, ann_id=987654321))], f"line {len(lines) + 1}", "987654321"),
         "not an object": (lines[:1] + ["[1, 2]"] + lines[2:], "line 2", "expected a JSON object"),
+        "id too large": (lines[:1] + [json.dumps(dict(rec, ann_id=2 ** 70))] + lines[2:], "line 2 field 'ann_id'",
+                         "expected an integer"),
+        "both forms": (lines[:1] + [json.dumps(dict(rec, bbox3d_cam=[[0, 0, 1]] * 8))] + lines[2:], "line 2",
+                       "not both"),
     }
 
 

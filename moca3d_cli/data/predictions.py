@@ -61,7 +61,7 @@ def _parse(text: str, path: Path, line: int):
     ann_id = record.get("ann_id")
     if ann_id is None:
         raise MocaError(f"{where(path, f'line {line}', 'ann_id')}: missing")
-    if isinstance(ann_id, bool) or not isinstance(ann_id, int):
+    if isinstance(ann_id, bool) or not isinstance(ann_id, int) or not -2 ** 63 <= ann_id < 2 ** 63:
         raise MocaError(f"{where(path, f'line {line}', 'ann_id')}: expected an integer annotation id, got {ann_id!r}")
     has_box, has_corners, has_depths = "bbox3d_cam" in record, "corners_px" in record, "depths_m" in record
     if has_box and (has_corners or has_depths):

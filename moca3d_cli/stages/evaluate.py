@@ -266,10 +266,11 @@ def _plots(directory: Path, scored: dict[str, _Scored], summaries: dict) -> None
              ("nhd", "NHD"), ("iou3d", "IoU3D")]
     fig, axes = plt.subplots(2, 2, figsize=(10, 7))
     for ax, (key, label) in zip(axes.ravel(), shown):
-        for name, s in scored.items():
-            v = s.values[key][np.isfinite(s.values[key])]
-            hi = np.percentile(v, 99) if key != "iou3d" and v.size else 1.0
-            ax.hist(np.clip(v, 0, hi), bins=50, range=(0, max(hi, 1e-9)), alpha=0.6, label=name)
+        values = {name: s.values[key][np.isfinite(s.values[key])] for name, s in scored.items()}
+        # one range for all predictors (the 99th percentile of the largest), so the bars compare
+        hi = 1.0 if key == "iou3d" else max([np.percentile(v, 99) for v in values.values() if v.size] + [1e-9])
+        for name, v in values.items():
+            ax.hist(np.clip(v, 0, hi), bins=50, range=(0, hi), alpha=0.6, label=name)
         ax.set_xlabel(label)
         ax.set_ylabel("instances")
         ax.legend()

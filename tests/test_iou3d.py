@@ -150,6 +150,17 @@ def test_touching_boxes_and_shared_faces():
     np.testing.assert_allclose(box3d_iou(a, b), [0.0, 1 / 3], atol=1e-12)
 
 
+def test_partly_shared_faces_match_the_exact_solver():
+    unit = 0.5 * TEMPLATE_SIGNS
+    others = [unit * [2, 1, 1], unit * [2, 1, 1] + [0.5, 0, 0], unit + [0.5, 0.5, 0], unit * [0.5, 1, 1] + [0.25, 0, 0],
+              unit + [1, 1, 0], unit * [1, 1, 3]]
+    rot = Rotation.from_rotvec([0.3, 0.5, -0.7]).as_matrix()
+    a = np.repeat((unit @ rot.T)[None], len(others), axis=0) + [3.0, 1.0, 7.0]
+    b = np.array([o @ rot.T for o in others]) + [3.0, 1.0, 7.0]
+    np.testing.assert_allclose(box3d_iou(a, b), [0.5, 0.5, 1 / 7, 0.5, 0.0, 1 / 3], atol=1e-12)
+    np.testing.assert_allclose(box3d_iou(a, b), [exact_iou_scipy(a[i], b[i]) for i in range(len(a))], atol=1e-12)
+
+
 def test_shape_is_checked():
     with pytest.raises(ValueError, match=r"\(N, 8, 3\)"):
         box3d_iou(np.zeros((2, 8, 3)), np.zeros((3, 8, 3)))

@@ -165,10 +165,14 @@ def _overlap_chunk(a: np.ndarray, b: np.ndarray):
     vol_a = (da * _quad_areas(qa, na)).sum(axis=1) / 3.0
     vol_b = (db * _quad_areas(qb, nb)).sum(axis=1) / 3.0
 
-    # B's face j duplicates A's face i: same orientation and each face's vertices on the other's plane.
-    on_a = np.abs(np.einsum("njkc,nic->nijk", qb, na) - da[:, :, None, None]).max(axis=-1) <= eps[:, None, None]
-    on_b = np.abs(np.einsum("nikc,njc->nijk", qa, nb) - db[:, None, :, None]).max(axis=-1) <= eps[:, None, None]
-    same = (np.einsum("nic,njc->nij", na, nb) > 0) & on_a & on_b
+    # B's face j duplicates A's face i: same orientation and each face's vertices on the other's
+    # plane (checked only for the few nearly parallel pairs).
+    same = np.zeros((a.shape[0], 6, 6), dtype=bool)
+    n_i, i_i, j_i = np.nonzero(np.einsum("nic,njc->nij", na, nb) > 1.0 - 1e-6)
+    if n_i.size:
+        on_a = np.abs(np.einsum("pkc,pc->pk", qb[n_i, j_i], na[n_i, i_i]) - da[n_i, i_i, None]).max(axis=1)
+        on_b = np.abs(np.einsum("pkc,pc->pk", qa[n_i, i_i], nb[n_i, j_i]) - db[n_i, j_i, None]).max(axis=1)
+        same[n_i, i_i, j_i] = (on_a <= eps[n_i]) & (on_b <= eps[n_i])
     keep_b = ~same.any(axis=1).ravel()                              # (N·6,)
 
     # Working set: one row per face polygon (A's 6 faces, then B's non-duplicate ones), each on its plane.
@@ -176,13 +180,11 @@ def _overlap_chunk(a: np.ndarray, b: np.ndarray):
     flat_a = (qa - (np.einsum("nfkc,nfc->nfk", qa, na) - da[..., None])[..., None] * na[:, :, None]).reshape(-1, 4, 3)
     flat_b = (qb - (np.einsum("nfkc,nfc->nfk", qb, nb) - db[..., None])[..., None] * nb[:, :, None]).reshape(-1, 4, 3)
     pair = np.concatenate([np.repeat(np.arange(m), 6), np.repeat(np.arange(m), 6)[keep_b]])
+    face = np.concatenate([np.tile(np.arange(6), m), np.tile(np.arange(6), m)[keep_b]])
+    side = np.concatenate([np.zeros(6 * m, dtype=np.int64), np.ones(int(keep_b.sum()), dtype=np.int64)])
     quads = np.concatenate([flat_a, flat_b[keep_b]])
-    own_n = np.concatenate([na.reshape(-1, 3), nb.reshape(-1, 3)[keep_b]])
-    own_d = np.concatenate([da.ravel(), db.ravel()[keep_b]])
-    # A's face i is not clipped by the plane of a B face it duplicates (d = +inf never cuts).
-    clip_a = np.where(same, np.inf, np.repeat(db[:, None], 6, axis=1)).reshape(-1, 6)
-    clip_n = np.concatenate([np.repeat(nb, 6, axis=0), np.repeat(na, 6, axis=0)[keep_b]])
-    clip_d = np.concatenate([clip_a, np.repeat(da, 6, axis=0)[keep_b]])
+    # Side 0 polygons (A's faces) are clipped by B's planes, side 1 (B's) by A's.
+    clip_n, clip_d = np.stack([nb, na]), np.stack([db, da])       # (2, N, 6, 3), (2, N, 6)
 
     # Polygons live in a buffer with spare slots; `src` maps its rows to the polygons above. Rows
     # emptied by a clip keep count 0 until enough of them pile up to be worth compacting away.
@@ -193,7 +195,10 @@ def _overlap_chunk(a: np.ndarray, b: np.ndarray):
     for k in range(6):
         if not count.size:
             break
-        n_k, d_k = clip_n[src, k], clip_d[src, k]
+        sd, pr = side[src], pair[src]
+        n_k = clip_n[sd, pr, k]
+        # A's face i is not clipped by the plane of a B face it duplicates (d = +inf never cuts).
+        d_k = np.where((sd == 0) & same[pr, face[src], k], np.inf, clip_d[sd, pr, k])
         width = int(count.max()) + 1
         s = _dot(poly[:, :width], n_k) - d_k[:, None]
         live = np.arange(width) < count[:, None]
@@ -211,8 +216,9 @@ def _overlap_chunk(a: np.ndarray, b: np.ndarray):
             keep = count > 0
             poly, count, src = poly[keep], count[keep], src[keep]
     width = int(count.max()) + 1 if count.size else 1
-    areas = _polygon_areas(poly[:, :width], count, own_n[src])
-    inter = np.bincount(pair[src], weights=own_d[src] * areas, minlength=m) / 3.0
+    own_n, own_d = np.stack([na, nb])[side[src], pair[src], face[src]], np.stack([da, db])[side[src], pair[src], face[src]]
+    areas = _polygon_areas(poly[:, :width], count, own_n)
+    inter = np.bincount(pair[src], weights=own_d * areas, minlength=m) / 3.0
     inter = np.clip(inter, 0.0, np.minimum(vol_a, vol_b))
     return inter, inter / (vol_a + vol_b - inter)
 

@@ -85,9 +85,9 @@ def main() -> None:
     rows.append(("pooling per dataset + total", wall, cpu))
 
     print(f"{n} synthetic instances (6 sources), float64, one process")
-    print(f"{'stage':38s} {'wall s':>8s} {'cpu s':>8s} {'instances/s':>12s}")
+    print(f"{'stage':38s} {'wall s':>8s} {'cpu s':>8s} {'inst/s wall':>12s} {'inst/s cpu':>12s}")
     for name, wall, cpu in rows:
-        print(f"{name:38s} {wall:8.2f} {cpu:8.2f} {n / max(wall, 1e-9):12,.0f}")
+        print(f"{name:38s} {wall:8.2f} {cpu:8.2f} {n / max(wall, 1e-9):12,.0f} {n / max(cpu, 1e-9):12,.0f}")
     wall, cpu = rows[-2][1] + rows[-1][1], rows[-2][2] + rows[-1][2]
     # On a shared machine wall time includes waiting for a core; CPU time is what the work costs.
     load = os.getloadavg()[0]

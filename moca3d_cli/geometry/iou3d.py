@@ -27,8 +27,6 @@ import numpy as np
 # The six faces as vertex cycles (pytorch3d's `_box_planes`).
 FACES = np.array([[0, 1, 2, 3], [3, 2, 6, 7], [0, 1, 5, 4], [0, 3, 7, 4], [1, 2, 6, 5], [4, 5, 6, 7]])
 
-INVALID_REASONS = ("non-finite", "zero volume", "degenerate face", "non-planar face", "wrong vertex order")
-
 
 def _scale(corners: np.ndarray) -> np.ndarray:
     """Box size (N,): the largest vertex distance from the centroid, times 2 (≈ space diagonal)."""

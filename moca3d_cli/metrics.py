@@ -15,6 +15,9 @@ Per instance (one annotation), with the reference's definitions (spec/data_eval.
   inference + Kabsch with per-axis scale) against GT `bbox3D_cam`; 0 where either box is invalid,
   as the reference.
 
+A predictor that outputs a box (MoCA3D-Cube) passes it as `pred_box_cam`: NHD then matches its
+corners and IoU3D takes the box itself, with no rectification; PAG uses its projection.
+
 Pooling is over instances (a dataset's instances; all instances for the total), as the reference:
 the total is instance-weighted, not a mean of dataset means.
 """
@@ -23,7 +26,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .geometry.camera import unproject
+from .geometry.camera import project, unproject
 from .geometry.cuboid import linear_assignment, pairwise_distances, rectify_cuboid
 from .geometry.iou3d import box3d_overlap, box3d_validity
 
@@ -46,13 +49,20 @@ def unproject_letterboxed(uv_px512: np.ndarray, depth_m: np.ndarray, K: np.ndarr
     return unproject(uv_px, depth_m, K)
 
 
+def project_letterboxed(points_cam: np.ndarray, K: np.ndarray, letterbox: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Camera points (N, 8, 3) -> corners (N, 8, 2) in 512-letterbox pixels and their depths (N, 8) m."""
+    lb = np.asarray(letterbox, dtype=np.float64)
+    uv_px = project(points_cam, K)
+    return uv_px * lb[:, 0, None, None] + lb[:, None, 1:3], np.asarray(points_cam, dtype=np.float64)[..., 2]
+
+
 def _gather(x: np.ndarray, index: np.ndarray) -> np.ndarray:
     return np.take_along_axis(x, index if x.ndim == 2 else index[..., None], axis=1)
 
 
 def instance_metrics(pred_uv_px512: np.ndarray, pred_depth_m: np.ndarray, gt_uv_px512: np.ndarray,
                      gt_depth_m: np.ndarray, K: np.ndarray, letterbox: np.ndarray, gt_bbox3d_cam: np.ndarray,
-                     reference_yaw: bool = True) -> dict:
+                     reference_yaw: bool = True, pred_box_cam: np.ndarray | None = None) -> dict:
     """Per-instance metrics for N instances.
 
     pred_uv_px512 / gt_uv_px512 (N, 8, 2) in the 512 letterbox frame (GT in canonical order, the
@@ -63,6 +73,8 @@ def instance_metrics(pred_uv_px512: np.ndarray, pred_depth_m: np.ndarray, gt_uv_
     corner match_uv[i]), `match_3d` (N, 8) (GT vertex i ↔ predicted corner match_3d[i]),
     `pred_points_cam` (N, 8, 3) the unprojected corners, `pred_cuboid_cam` (N, 8, 3) the rectified
     box (Omni3D order), and `iou3d_valid` (N,) / `iou3d_invalid_reason` (N,) for that box vs GT.
+    With `pred_box_cam` (N, 8, 3), a predicted box in Omni3D vertex order, the points and the
+    cuboid are that box.
     """
     pred_uv = np.asarray(pred_uv_px512, dtype=np.float64)
     gt_uv = np.asarray(gt_uv_px512, dtype=np.float64)
@@ -77,7 +89,8 @@ def instance_metrics(pred_uv_px512: np.ndarray, pred_depth_m: np.ndarray, gt_uv_
     naive_uv = np.linalg.norm(pred_uv - gt_uv, axis=-1)
     dz = np.abs(_gather(pred_z, match_uv) - gt_z)
 
-    points = unproject_letterboxed(pred_uv, pred_z, K, letterbox)
+    points = (unproject_letterboxed(pred_uv, pred_z, K, letterbox) if pred_box_cam is None
+              else np.asarray(pred_box_cam, dtype=np.float64))
     cost_3d = pairwise_distances(gt_box, points)
     match_3d = linear_assignment(cost_3d)
     dist_3d = np.take_along_axis(cost_3d, match_3d[..., None], axis=2)[..., 0]
@@ -85,9 +98,12 @@ def instance_metrics(pred_uv_px512: np.ndarray, pred_depth_m: np.ndarray, gt_uv_
     diagonal = np.where(diagonal < 1e-6, 1.0, diagonal)
     nhd = dist_3d.mean(axis=1) / diagonal
 
-    finite = np.isfinite(points).all(axis=(1, 2))
-    cuboid = np.full_like(points, np.nan)
-    cuboid[finite] = rectify_cuboid(points[finite], reference_yaw)
+    if pred_box_cam is None:
+        finite = np.isfinite(points).all(axis=(1, 2))
+        cuboid = np.full_like(points, np.nan)
+        cuboid[finite] = rectify_cuboid(points[finite], reference_yaw)
+    else:
+        cuboid = points
     iou = box3d_overlap(cuboid, gt_box)[1]
     valid = ~np.isnan(iou)
     reason = np.full(len(iou), "", dtype=object)

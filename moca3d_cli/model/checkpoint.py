@@ -3,6 +3,10 @@
 `load_model` reads our files, the reference's `moca3d.safetensors` and its `torch.save`d state
 dicts. A file without our metadata gets its sizes from the tensor shapes and the paper's values
 for everything else; keys and shapes are then checked strictly.
+
+A MoCA3D-Cube checkpoint is a MoCA3D one (the same 203 keys) plus the adapter's weights under
+`cube.` and its config under the metadata key `moca3d.cube_config`: `load_model` reads the MoCA3D
+part of it, `load_cube_model` the whole.
 """
 
 from __future__ import annotations
@@ -19,11 +23,14 @@ from torch import nn
 from ..config import from_dict, to_dict
 from ..errors import MocaError
 from .config import MoCA3DConfig
+from .cube import CubeConfig, MoCA3DCube
 from .moca3d import MoCA3D, build_model
 
 FORMAT_KEY = "moca3d.format"
 CONFIG_KEY = "moca3d.model_config"
 FORMAT_VERSION = "1"
+CUBE_PREFIX = "cube."
+CUBE_CONFIG_KEY = "moca3d.cube_config"
 _WRAPPER_PREFIXES = ("module.", "_orig_mod.", "model.")
 
 
@@ -50,7 +57,12 @@ def save_checkpoint(path, model: nn.Module, config: MoCA3DConfig | None = None,
         raise ValueError("save_checkpoint needs the model's MoCA3DConfig")
     meta = {str(k): v if isinstance(v, str) else json.dumps(v) for k, v in (metadata or {}).items()}
     meta.update({FORMAT_KEY: FORMAT_VERSION, CONFIG_KEY: json.dumps(to_dict(config))})
-    state = {k: v.detach().to("cpu").contiguous() for k, v in net.state_dict().items()}
+    state = net.state_dict()
+    if isinstance(net, MoCA3DCube):
+        # MoCA3D's keys unprefixed, as the reference names them; the adapter beside them.
+        state = {**net.moca.state_dict(), **{CUBE_PREFIX + k: v for k, v in net.cube.state_dict().items()}}
+        meta[CUBE_CONFIG_KEY] = json.dumps(to_dict(net.cube.config))
+    state = {k: v.detach().to("cpu").contiguous() for k, v in state.items()}
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
@@ -146,9 +158,15 @@ def load_model(path_or_state_dict, **config_overrides) -> MoCA3D:
     """A MoCA3D network in eval mode from a checkpoint path or a state dict.
 
     `config_overrides` replace config fields (e.g. `nhead=4`, `soft_argmax_mask_padding=True`);
-    an override that changes a tensor's shape fails the strict key/shape check.
+    an override that changes a tensor's shape fails the strict key/shape check. The `cube.` keys
+    of a MoCA3D-Cube checkpoint are left out (`load_cube_model` reads them).
     """
     state, meta, source = _read(path_or_state_dict)
+    return _load_moca({k: v for k, v in state.items() if not k.startswith(CUBE_PREFIX)}, meta, source,
+                      config_overrides)
+
+
+def _load_moca(state, meta: dict, source: str, config_overrides: dict) -> MoCA3D:
     if CONFIG_KEY in meta:
         try:
             recorded = json.loads(meta[CONFIG_KEY])
@@ -166,6 +184,44 @@ def load_model(path_or_state_dict, **config_overrides) -> MoCA3D:
     model = build_model(config)
     check_state_dict(model, state, source)
     model.load_state_dict(state, strict=True)
+    return model.eval()
+
+
+def has_cube_head(path_or_state_dict) -> bool:
+    """Whether a checkpoint holds MoCA3D-Cube adapter weights (`cube.` keys)."""
+    if isinstance(path_or_state_dict, Mapping):
+        return any(str(k).startswith(CUBE_PREFIX) for k in path_or_state_dict)
+    return any(k.startswith(CUBE_PREFIX) for k in _read(path_or_state_dict)[0])
+
+
+def load_cube_model(path_or_state_dict, **config_overrides) -> MoCA3DCube:
+    """MoCA3D with its Cube adapter, in eval mode, from a checkpoint with `cube.` keys.
+
+    `config_overrides` apply to the MoCA3D part, as in `load_model`. A file without the
+    adapter's config metadata gets its sizes from the tensor shapes.
+    """
+    state, meta, source = _read(path_or_state_dict)
+    cube_state = {k[len(CUBE_PREFIX):]: v for k, v in state.items() if k.startswith(CUBE_PREFIX)}
+    if not cube_state:
+        raise MocaError(f"{source}: no MoCA3D-Cube adapter weights ('{CUBE_PREFIX}' keys); this is a plain "
+                        f"MoCA3D checkpoint — train the adapter with `moca3d train --recipe moca3d_cube --init` it")
+    moca = _load_moca({k: v for k, v in state.items() if not k.startswith(CUBE_PREFIX)}, meta, source,
+                      config_overrides)
+    if CUBE_CONFIG_KEY in meta:
+        try:
+            recorded = json.loads(meta[CUBE_CONFIG_KEY])
+        except json.JSONDecodeError:
+            raise MocaError(f"{source}: metadata '{CUBE_CONFIG_KEY}' is not valid JSON") from None
+        cube_config = from_dict(CubeConfig, recorded, f"{source} metadata")
+    else:
+        for key in ("roi_reduce.0.weight", "mlp.1.weight"):
+            if key not in cube_state:
+                raise MocaError(f"{source}: missing key '{CUBE_PREFIX}{key}' — not a MoCA3D-Cube adapter")
+        cube_config = CubeConfig(roi_channels=int(cube_state["roi_reduce.0.weight"].shape[0]),
+                                 hidden=int(cube_state["mlp.1.weight"].shape[0]))
+    model = MoCA3DCube(moca, cube_config.validate(source))
+    check_state_dict(model.cube, cube_state, f"{source} ({CUBE_PREFIX} keys)")
+    model.cube.load_state_dict(cube_state, strict=True)
     return model.eval()
 
 

@@ -116,6 +116,36 @@ def train(prepared: Path = typer.Option(..., "--prepared", help="prepared/ folde
     run_train(prepared, features, out, cfg, init=init, resume=resume, stop_after=stop_after)
 
 
+@app.command("cache-features")
+def cache_features(prepared: Optional[Path] = typer.Option(None, "--prepared", help="prepared/ folder (moca3d prepare)."),
+                   backbone: Optional[Path] = typer.Option(None, "--backbone", help="DINOv3 checkpoint: the original .pth or a Hugging Face folder."),
+                   out: Path = typer.Option(..., "--out", help="Output features/ folder (with --merge: the folder of shards)."),
+                   device: Optional[str] = typer.Option(None, "--device", help="cpu, cuda or cuda:N (default: CUDA if available)."),
+                   batch_size: Optional[int] = typer.Option(None, "--batch-size", min=1, help="Images per forward (default: 1 on CPU, 16 on CUDA)."),
+                   dtype: Optional[str] = typer.Option(None, "--dtype", help="auto | bf16 | fp16 | fp32 compute (default auto: bf16 where native)."),
+                   shard: Optional[str] = typer.Option(None, "--shard", help="I/N: compute slice I of N (default under torchrun: RANK/WORLD_SIZE)."),
+                   resume: bool = typer.Option(False, "--resume", help="Continue a killed or failed run without recomputing finished images."),
+                   skip_bad_images: bool = typer.Option(False, "--skip-bad-images", help="Skip unreadable images (counted in the manifest) instead of failing."),
+                   dry_run: bool = typer.Option(False, "--dry-run", help="Print the image count, bytes on disk and a time estimate; write nothing."),
+                   merge: bool = typer.Option(False, "--merge", help="Join the complete shards in --out into features.h5."),
+                   recipe: Optional[str] = typer.Option(None, "--recipe", help="Recipe name or YAML path (its features: section)."),
+                   overrides: Optional[List[str]] = typer.Argument(None, help=OVERRIDES_HELP)) -> None:
+    """Cache frozen DINOv3 features of every image of a prepared artifact (HDF5, one row per image)."""
+    from .config import load_sections
+    from .stages.cache_features import FeaturesConfig, merge as merge_shards, parse_shard, run_cache_features
+
+    given = [f"features.{k}={v}" for k, v in (("device", device), ("batch_size", batch_size), ("dtype", dtype)) if v is not None]
+    if skip_bad_images:
+        given.append("features.skip_bad_images=true")
+    cfg = load_sections(recipe, given + list(overrides or []), {"features": FeaturesConfig})["features"]
+    if merge:
+        merge_shards(out)
+        return
+    if prepared is None or backbone is None:
+        raise typer.BadParameter("--prepared and --backbone are required (except with --merge)")
+    run_cache_features(prepared, backbone, out, cfg, shard=parse_shard(shard), resume=resume, dry_run=dry_run)
+
+
 @app.command("model-info")
 def model_info(args: Optional[List[str]] = typer.Argument(None, metavar="[CKPT] [model.KEY=VALUE ...]",
                                                           help="A checkpoint (ours or the reference's) and/or model.KEY=VALUE overrides."),

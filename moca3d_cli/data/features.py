@@ -1,0 +1,277 @@
+"""The HDF5 feature store: `features` (N, C, h, w) float16, one chunk per image, plus `file_path` and `valid`.
+
+A store is written by one process per file. Shards (`features-0000i-of-0000N.h5`) are joined by
+`features.h5`, a virtual dataset whose source paths are relative, so the directory can be moved.
+
+Crash safety: an uncompressed store allocates every chunk when it is created, so writing features
+only overwrites raw bytes in place and a kill can never leave the HDF5 metadata half-written.
+Progress lives in a JSON sidecar that is replaced atomically after each block is flushed; rows it
+does not list as done are recomputed on resume.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from ..errors import MocaError
+
+FEATURES_FILE = "features.h5"
+FP16_MAX = float(np.finfo(np.float16).max)
+_SHARD_RE = re.compile(r"^features-(\d{5})-of-(\d{5})\.json$")
+# Attributes that must agree between a store and a run resuming or joining it.
+COMPAT_ATTRS = ("backbone", "checkpoint_sha256", "layer", "image_size", "grid", "mean", "std", "letterbox",
+                "prepared_id", "compute_dtype", "num_images", "compression")
+
+
+def shard_stem(index: int, count: int) -> str:
+    return "features" if count == 1 else f"features-{index:05d}-of-{count:05d}"
+
+
+def shard_rows(num_images: int, index: int, count: int) -> tuple[int, int]:
+    """The contiguous slice [start, stop) of the image table that shard `index` of `count` owns."""
+    return num_images * index // count, num_images * (index + 1) // count
+
+
+def store_bytes(num_images: int, channels: int, grid: tuple[int, int]) -> int:
+    return num_images * channels * grid[0] * grid[1] * 2
+
+
+def _plain(value):
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, bytes):
+        return value.decode()
+    return value
+
+
+def read_attrs(f: h5py.File) -> dict:
+    return {k: _plain(v) for k, v in f.attrs.items()}
+
+
+def atomic_write_json(path: Path, data: dict) -> None:
+    tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(data, indent=1) + "\n")
+    os.replace(tmp, path)
+
+
+def check_compatible(path: Path, stored: dict, wanted: dict) -> None:
+    for key in COMPAT_ATTRS:
+        if key in wanted and _plain(stored.get(key)) != _plain(wanted[key]):
+            raise MocaError(f"{path}: attribute '{key}' is {stored.get(key)!r} but this run has {wanted[key]!r}; "
+                            f"use the same backbone and settings, or another --out")
+
+
+def to_float16(features: np.ndarray, names: list[str]) -> np.ndarray:
+    """float16 copy; a non-finite value or one beyond the fp16 range is an error naming the image."""
+    for feat, name in zip(features, names):
+        if not np.isfinite(feat).all():
+            raise MocaError(f"{name}: the backbone produced non-finite features (NaN/inf); check the checkpoint "
+                            f"or run with --dtype fp32")
+        peak = float(np.abs(feat).max())
+        if peak > FP16_MAX:
+            raise MocaError(f"{name}: feature magnitude {peak:.4g} overflows float16 (max {FP16_MAX:.0f}); "
+                            f"the checkpoint is not a normalised DINOv3")
+    return features.astype(np.float16)
+
+
+def progress_path(store: Path) -> Path:
+    return Path(store).with_suffix(".progress.json")
+
+
+def read_progress(store: Path) -> dict:
+    """{"next": rows before it were all attempted, "failed": {row: reason}} of a store being filled."""
+    p = progress_path(store)
+    return json.loads(p.read_text()) if p.exists() else {"next": 0, "failed": {}}
+
+
+def pending_rows(store: Path, num_rows: int) -> list[int]:
+    """Rows still to compute: earlier failures first (retried), then everything from `next`."""
+    progress = read_progress(store)
+    return sorted(int(r) for r in progress["failed"]) + list(range(int(progress["next"]), num_rows))
+
+
+class StoreWriter:
+    """One store file being filled: rows are written in blocks, flushed, then recorded as done."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        self.progress_path = progress_path(self.path)
+        self._file = h5py.File(self.path, "r+")
+        self._features = self._file["features"]
+        self._valid = self._file["valid"]
+        self.num_rows = int(self._features.shape[0])
+        self.progress = read_progress(self.path)
+
+    @classmethod
+    def create(cls, path: Path, file_paths: list[str], channels: int, grid: tuple[int, int], attrs: dict,
+               compression: str = "none") -> None:
+        """Create the file complete (metadata final, all chunks allocated) under a temporary name, then rename."""
+        path = Path(path)
+        n = len(file_paths)
+        tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
+        dcpl = h5py.h5p.create(h5py.h5p.DATASET_CREATE)
+        dcpl.set_chunk((1, channels) + tuple(grid))
+        if compression == "none":
+            dcpl.set_alloc_time(h5py.h5d.ALLOC_TIME_EARLY)
+            dcpl.set_fill_time(h5py.h5d.FILL_TIME_NEVER)
+        elif compression == "lzf":
+            dcpl.set_filter(h5py.h5z.FILTER_LZF, h5py.h5z.FLAG_OPTIONAL)
+        elif compression == "gzip":
+            dcpl.set_shuffle()
+            dcpl.set_deflate(4)
+        else:
+            raise MocaError(f"compression '{compression}': use none, lzf or gzip")
+        with h5py.File(tmp, "w") as f:
+            f.create_dataset("features", shape=(n, channels) + tuple(grid), dtype=np.float16, dcpl=dcpl)
+            f.create_dataset("file_path", data=np.asarray(file_paths, dtype=object), dtype=h5py.string_dtype("utf-8"))
+            f.create_dataset("valid", data=np.zeros(n, dtype=bool))
+            for k, v in attrs.items():
+                f.attrs[k] = v
+        os.replace(tmp, path)
+        progress_path(path).unlink(missing_ok=True)
+
+    def write(self, rows: list[int], features: np.ndarray) -> None:
+        for r, feat in zip(rows, features):
+            self._features[r] = feat
+            self._valid[r] = True
+
+    def record(self, attempted: list[int], failed: dict[int, str]) -> None:
+        """Flush the written rows, then mark `attempted` done (except `failed`) in the progress sidecar."""
+        self._file.flush()
+        fails = self.progress["failed"]
+        for r in attempted:
+            fails.pop(str(r), None)
+        fails.update({str(r): msg for r, msg in failed.items()})
+        tail = [r for r in attempted if r >= self.progress["next"]]
+        if tail:
+            self.progress["next"] = max(tail) + 1
+        atomic_write_json(self.progress_path, self.progress)
+
+    def close(self) -> None:
+        if self._file.id.valid:
+            self._file.close()
+
+
+def write_shard_manifest(directory: Path, stem: str, info: dict) -> None:
+    atomic_write_json(Path(directory) / f"{stem}.json", info)
+
+
+def shard_manifests(directory: Path) -> dict[int, dict]:
+    """{index: shard manifest} for the complete shards in `directory` (all of one shard count)."""
+    found: dict[int, dict] = {}
+    counts = set()
+    for p in Path(directory).iterdir():
+        m = _SHARD_RE.match(p.name)
+        if m:
+            found[int(m.group(1))] = json.loads(p.read_text())
+            counts.add(int(m.group(2)))
+    if len(counts) > 1:
+        raise MocaError(f"{directory}: shards of different counts ({sorted(counts)}) in one directory")
+    return found
+
+
+def merge_shards(directory: Path, count: int) -> dict:
+    """Join complete shards into `features.h5` (virtual dataset, relative paths). Returns the merged attrs."""
+    directory = Path(directory)
+    shards = shard_manifests(directory)
+    missing = [i for i in range(count) if i not in shards]
+    if missing:
+        listed = ", ".join(str(i) for i in missing[:10]) + (" ..." if len(missing) > 10 else "")
+        raise MocaError(f"{directory}: shards {listed} of {count} are not complete; run them with --shard I/{count} "
+                        f"(--resume continues a started one), then merge")
+    first = shards[0]
+    total = first["attrs"]["num_images"]
+    expect = 0
+    for i in range(count):
+        s = shards[i]
+        check_compatible(directory / s["file"], s["attrs"], first["attrs"])
+        if s["rows"][0] != expect:
+            raise MocaError(f"{directory / s['file']}: rows start at {s['rows'][0]}, expected {expect}")
+        expect = s["rows"][1]
+    if expect != total:
+        raise MocaError(f"{directory}: shards cover {expect} of {total} images")
+    channels, grid = first["channels"], tuple(first["attrs"]["grid"])
+    layout = h5py.VirtualLayout(shape=(total, channels) + grid, dtype=np.float16)
+    file_paths, valid = [], []
+    for i in range(count):
+        s = shards[i]
+        start, stop = s["rows"]
+        with h5py.File(directory / s["file"], "r") as f:
+            file_paths.extend(f["file_path"].asstr()[...].tolist())
+            valid.append(f["valid"][...])
+        # Relative source name: resolved next to features.h5, so the directory can move.
+        layout[start:stop] = h5py.VirtualSource(s["file"], "features", shape=(stop - start, channels) + grid)
+    attrs = {k: v for k, v in first["attrs"].items() if k not in ("row_start", "row_stop")}
+    attrs["num_shards"] = count
+    out = directory / FEATURES_FILE
+    tmp = out.with_name(out.name + f".tmp-{os.getpid()}")
+    with h5py.File(tmp, "w") as f:
+        f.create_virtual_dataset("features", layout, fillvalue=np.float16(np.nan))
+        f.create_dataset("file_path", data=np.asarray(file_paths, dtype=object), dtype=h5py.string_dtype("utf-8"))
+        f.create_dataset("valid", data=np.concatenate(valid))
+        for k, v in attrs.items():
+            f.attrs[k] = v
+    os.replace(tmp, out)
+    return attrs
+
+
+class FeatureReader:
+    """Random access to a feature store; `reader[image_index] -> (C, h, w) float16`.
+
+    The HDF5 file is opened lazily in the process that reads (re-opened after a fork), so the reader
+    pickles and works in DataLoader workers under fork, spawn and forkserver.
+    """
+
+    def __init__(self, features_dir_or_h5: str | Path):
+        path = Path(features_dir_or_h5)
+        if path.is_dir():
+            path = path / FEATURES_FILE
+        if not path.is_file():
+            raise MocaError(f"{path}: no feature store; run `moca3d cache-features` (or merge its shards)")
+        self.path = path
+        try:
+            with self._open() as f:
+                if "features" not in f or "file_path" not in f:
+                    raise MocaError(f"{path}: not a moca3d feature store (datasets 'features', 'file_path' missing)")
+                self.attrs = read_attrs(f)
+                self.shape = tuple(f["features"].shape)
+                self.file_paths = np.asarray(f["file_path"].asstr()[...], dtype=str)
+                self.valid = f["valid"][...] if "valid" in f else np.ones(self.shape[0], dtype=bool)
+        except OSError as exc:
+            raise MocaError(f"{path}: cannot be opened as HDF5 ({exc})") from None
+        self._file = None
+        self._dataset = None
+        self._pid = None
+
+    def _open(self) -> h5py.File:
+        # Default locking, so it never conflicts with other opens of the same file in this process
+        # (HDF5 refuses mixed modes); on NFS/Lustre set HDF5_USE_FILE_LOCKING=FALSE for the whole process.
+        return h5py.File(self.path, "r")
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, index: int) -> np.ndarray:
+        if self._pid != os.getpid():
+            self._file = self._open()
+            self._dataset = self._file["features"]
+            self._pid = os.getpid()
+        return self._dataset[index]
+
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        state.update(_file=None, _dataset=None, _pid=None)
+        return state
+
+    def close(self) -> None:
+        if self._file is not None and self._pid == os.getpid():
+            self._file.close()
+        self._file = self._dataset = self._pid = None

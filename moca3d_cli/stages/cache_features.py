@@ -1,0 +1,278 @@
+"""`moca3d cache-features`: prepared/ + DINOv3 checkpoint -> features/ (HDF5, one row per unique image).
+
+Images are decoded and letterboxed in DataLoader workers while the main process runs the frozen
+backbone. `--shard I/N` (or torchrun's RANK/WORLD_SIZE) computes a contiguous slice into its own
+file; the last shard to finish (or `--merge`) joins them with a virtual dataset. `--resume`
+continues a killed run from its progress record and gives the same bytes as an uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import re
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal, Optional
+
+import h5py
+import numpy as np
+import torch
+
+from ..artifacts import MANIFEST, input_ref, read_manifest, write_manifest
+from ..console import log, progress_bar
+from ..data.features import (FEATURES_FILE, StoreWriter, check_compatible, merge_shards, pending_rows, progress_path,
+                             read_attrs, shard_manifests, shard_rows, shard_stem, store_bytes, to_float16,
+                             write_shard_manifest)
+from ..data.images import IMAGENET_MEAN, IMAGENET_STD, LETTERBOX_RULE, LetterboxedImages, collate_images, worker_init
+from ..data.samples import read_samples
+from ..errors import MocaError
+from ..geometry import LETTERBOX_SIZE
+from ..model.backbone import LAYER, checkpoint_file, dtype_name, load_backbone
+
+CUDA_BATCH = 16
+
+
+@dataclass
+class FeaturesConfig:
+    """The recipe's `features:` section."""
+
+    # None: 1 on CPU (batching gives nothing on a few cores), 16 on CUDA.
+    batch_size: Optional[int] = None
+    num_workers: int = 2
+    dtype: Literal["auto", "bf16", "fp16", "fp32"] = "auto"
+    compression: Literal["none", "lzf", "gzip"] = "none"
+    image_size: int = LETTERBOX_SIZE
+    skip_bad_images: bool = False
+    device: Optional[str] = None
+
+
+def parse_shard(text: str | None) -> tuple[int, int] | None:
+    """`I/N` (0 <= I < N) -> (I, N)."""
+    if text is None:
+        return None
+    try:
+        i, n = (int(v) for v in text.split("/"))
+    except ValueError:
+        raise MocaError(f"--shard '{text}': expected I/N, e.g. 0/4") from None
+    if n < 1 or not 0 <= i < n:
+        raise MocaError(f"--shard '{text}': need 0 <= I < N")
+    return i, n
+
+
+def _launcher_shard() -> tuple[int, int] | None:
+    """torchrun (or any launcher setting RANK/WORLD_SIZE): one shard per process."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    return (int(os.environ.get("RANK", "0")), world) if world > 1 else None
+
+
+def _worker_context() -> str:
+    # Workers forked from this process would inherit its OpenMP/OpenCV thread pools (a child can
+    # deadlock in them) and the store's HDF5 handle with its lock (held past a kill, blocking --resume).
+    methods = mp.get_all_start_methods()
+    return "forkserver" if "forkserver" in methods else "spawn"
+
+
+def _batches(rows: list[int], batch_size: int) -> list[list[int]]:
+    return [rows[i:i + batch_size] for i in range(0, len(rows), batch_size)]
+
+
+def _attrs(backbone, prepared_manifest: dict, cfg: FeaturesConfig, num_images: int) -> dict:
+    grid = cfg.image_size // backbone.patch_size
+    return {
+        "schema": 1, "backbone": backbone.name, "backbone_format": backbone.source_format,
+        "checkpoint_sha256": backbone.checkpoint_sha256, "layer": LAYER, "image_size": cfg.image_size,
+        "patch_size": backbone.patch_size, "grid": [grid, grid], "mean": list(IMAGENET_MEAN), "std": list(IMAGENET_STD),
+        "letterbox": LETTERBOX_RULE, "prepared_id": prepared_manifest["id"], "compute_dtype": dtype_name(backbone.dtype),
+        "num_images": num_images, "compression": cfg.compression,
+    }
+
+
+def _params(attrs: dict, cfg: FeaturesConfig) -> dict:
+    """What decides the content of the store (not device, batch size or workers)."""
+    keep = ("backbone", "layer", "image_size", "mean", "std", "letterbox", "compute_dtype", "compression")
+    return {**{k: attrs[k] for k in keep}, "skip_bad_images": cfg.skip_bad_images}
+
+
+def _inputs(prepared: Path, backbone_path: Path) -> list[dict]:
+    return [input_ref("prepared", prepared, "prepared"), input_ref("backbone", checkpoint_file(backbone_path))]
+
+
+def _finish(out: Path, attrs: dict, cfg: FeaturesConfig, inputs: list[dict], shard_infos: list[dict]) -> dict:
+    bad = [b for s in shard_infos for b in s["bad"]]
+    stats = {"images": attrs["num_images"], "computed": sum(s["computed"] for s in shard_infos),
+             "bad_images": len(bad), "bad": bad, "bytes": sum(s["bytes"] for s in shard_infos),
+             "seconds": round(sum(s["seconds"] for s in shard_infos), 3), "shards": len(shard_infos),
+             "channels": shard_infos[0]["channels"], "grid": attrs["grid"]}
+    return write_manifest(out, "features", _params(attrs, cfg), inputs, stats)
+
+
+def merge(out: Path, cfg: FeaturesConfig | None = None) -> dict:
+    """Join the complete shards in `out` into features.h5 and write the artifact manifest."""
+    out = Path(out)
+    if not out.is_dir():
+        raise MocaError(f"{out}: no such features directory")
+    shards = shard_manifests(out)
+    if not shards:
+        raise MocaError(f"{out}: no complete shards (features-0000i-of-0000N.json) to merge")
+    first = next(iter(shards.values()))
+    count = first["num_shards"]
+    attrs = merge_shards(out, count)
+    cfg = cfg or FeaturesConfig(compression=attrs["compression"], skip_bad_images=first["skip_bad_images"])
+    manifest = _finish(out, attrs, cfg, first["inputs"], [shards[i] for i in range(count)])
+    log(f"merged {count} shards: {attrs['num_images']} images -> {out / FEATURES_FILE}")
+    return manifest
+
+
+def _estimate(backbone, batch: int, size: int) -> float:
+    """Seconds per image of the forward pass, timed on a blank batch after one warm-up."""
+    x = torch.zeros(batch, 3, size, size)
+    backbone.features(x)
+    t0 = time.perf_counter()
+    backbone.features(x)
+    if backbone.device.type == "cuda":
+        torch.cuda.synchronize()
+    return (time.perf_counter() - t0) / batch
+
+
+def run_cache_features(prepared: Path, backbone: Path, out: Path, cfg: FeaturesConfig | None = None,
+                       shard: tuple[int, int] | None = None, resume: bool = False, dry_run: bool = False) -> dict:
+    """Compute the features of every unique image of `prepared` (or of one shard). Returns the stats."""
+    cfg = cfg or FeaturesConfig()
+    prepared, backbone_path, out = Path(prepared), Path(backbone), Path(out)
+    prepared_manifest = read_manifest(prepared, "prepared")
+    samples = read_samples(prepared)
+    shard = shard or _launcher_shard() or (0, 1)
+    index, count = shard
+    device = cfg.device
+    if device is None and "LOCAL_RANK" in os.environ and torch.cuda.is_available():
+        device = f"cuda:{os.environ['LOCAL_RANK']}"
+    if cfg.image_size % 16:
+        raise MocaError(f"features.image_size {cfg.image_size}: must be a multiple of the patch size 16")
+    net = load_backbone(backbone_path, device, cfg.dtype)
+    if cfg.image_size % net.patch_size:
+        raise MocaError(f"features.image_size {cfg.image_size}: not a multiple of the patch size {net.patch_size}")
+    batch_size = cfg.batch_size or (CUDA_BATCH if net.device.type == "cuda" else 1)
+    n_all = samples.num_images
+    start, stop = shard_rows(n_all, index, count)
+    root = Path(samples.images_root)
+    attrs = _attrs(net, prepared_manifest, cfg, n_all)
+    grid = tuple(attrs["grid"])
+    stem = shard_stem(index, count)
+    store_path = out / f"{stem}.h5"
+
+    if dry_run:
+        paths = [root / str(p) for p in samples.file_path[start:stop]]
+        missing = sum(not p.is_file() for p in paths)
+        per_image = _estimate(net, batch_size, cfg.image_size)
+        size = store_bytes(stop - start, net.embed_dim, grid)
+        log(f"cache-features dry run: {stop - start} images (shard {index}/{count} of {n_all}), {missing} missing; "
+            f"{size / 2**30:.2f} GiB on disk ({net.embed_dim}x{grid[0]}x{grid[1]} float16 each); "
+            f"~{per_image:.3g} s/img on {net.device} ({attrs['compute_dtype']}, batch {batch_size}) "
+            f"= ~{per_image * (stop - start) / 3600:.2f} h")
+        return {"images": stop - start, "missing": missing, "bytes": size, "seconds_per_image": per_image,
+                "estimated_seconds": per_image * (stop - start)}
+
+    if (out / MANIFEST).exists():
+        if resume:
+            manifest = read_manifest(out, "features")
+            log(f"{out}: already complete ({manifest['stats'].get('images')} images)")
+            return manifest["stats"]
+        raise MocaError(f"{out}: already exists; choose another --out")
+    done_shard = out / f"{stem}.json" if count > 1 else None
+    if store_path.exists() and not resume:
+        raise MocaError(f"{out}: holds a started store ({store_path.name}); pass --resume to continue it or choose another --out")
+    siblings = [p for p in out.iterdir() if p.name != store_path.name] if out.exists() else []
+    foreign = [p.name for p in siblings if not re.fullmatch(rf"features-\d{{5}}-of-{count:05d}\.(h5|json|progress\.json)", p.name)]
+    if foreign and not resume:
+        raise MocaError(f"{out}: exists and holds {foreign[0]}; choose another --out")
+    for other in siblings:
+        if other.suffix == ".h5":
+            # Shards of one store must agree; finding out at merge time would waste the run.
+            check_compatible(other, _store_attrs(other), attrs)
+    inputs = _inputs(prepared, backbone_path)
+
+    out.mkdir(parents=True, exist_ok=True)
+    if done_shard is not None and done_shard.exists():
+        log(f"{store_path.name}: shard already complete")
+        return _maybe_merge(out, count, cfg)
+    file_paths = [str(p) for p in samples.file_path[start:stop]]
+    if store_path.exists():
+        check_compatible(store_path, _store_attrs(store_path), attrs)
+        if _file_paths(store_path) != file_paths:
+            raise MocaError(f"{store_path}: its image list differs from {prepared}; use another --out")
+    else:
+        StoreWriter.create(store_path, file_paths, net.embed_dim, grid,
+                           {**attrs, "row_start": start, "row_stop": stop}, cfg.compression)
+    info = _compute(store_path, net, samples, root, start, stop, batch_size, cfg)
+    info.update(file=store_path.name, rows=[start, stop], num_shards=count, channels=net.embed_dim,
+                attrs=attrs, inputs=inputs, skip_bad_images=cfg.skip_bad_images,
+                bytes=store_path.stat().st_size)
+    progress_path(store_path).unlink()
+    if count == 1:
+        _finish(out, attrs, cfg, inputs, [info])
+    else:
+        write_shard_manifest(out, stem, info)
+    _summary(info, out)
+    return _maybe_merge(out, count, cfg) if count > 1 else info
+
+
+def _file_paths(store_path: Path) -> list[str]:
+    with h5py.File(store_path, "r") as f:
+        return f["file_path"].asstr()[...].tolist()
+
+
+def _store_attrs(store_path: Path) -> dict:
+    with h5py.File(store_path, "r") as f:
+        return read_attrs(f)
+
+
+def _maybe_merge(out: Path, count: int, cfg: FeaturesConfig) -> dict:
+    """The last shard to finish joins them all (merging twice is harmless: each write is atomic)."""
+    done = shard_manifests(out)
+    if len(done) < count:
+        log(f"{len(done)}/{count} shards complete; the last one to finish merges (or run --merge)")
+        return {"shards_complete": len(done), "shards": count}
+    return merge(out, cfg)["stats"]
+
+
+def _compute(store_path: Path, net, samples, root: Path, start: int, stop: int, batch_size: int,
+             cfg: FeaturesConfig) -> dict:
+    pending = pending_rows(store_path, stop - start)
+    paths = [root / str(p) for p in samples.file_path[start:stop]]
+    dataset = LetterboxedImages(paths, samples.width[start:stop], samples.height[start:stop], cfg.image_size)
+    loader = torch.utils.data.DataLoader(
+        dataset, batch_sampler=_batches(pending, batch_size), collate_fn=collate_images, num_workers=cfg.num_workers,
+        worker_init_fn=worker_init if cfg.num_workers else None, pin_memory=net.device.type == "cuda",
+        prefetch_factor=2 if cfg.num_workers else None,
+        multiprocessing_context=_worker_context() if cfg.num_workers else None)
+    t0 = time.perf_counter()
+    computed = 0
+    batches = iter(loader)
+    writer = StoreWriter(store_path)
+    try:
+        with progress_bar(len(pending), "cache-features", unit="img") as bar:
+            for rows, pixels, failed in batches:
+                if rows:
+                    feats = net.features(pixels).cpu().numpy()
+                    writer.write(rows, to_float16(feats, [str(paths[r]) for r in rows]))
+                    computed += len(rows)
+                writer.record(rows + list(failed), failed)
+                bar.advance(len(rows) + len(failed), bad=len(writer.progress["failed"]))
+    finally:
+        writer.close()
+    seconds = time.perf_counter() - t0
+    failed = {int(r): msg for r, msg in writer.progress["failed"].items()}
+    if failed and not cfg.skip_bad_images:
+        names = "; ".join(failed[r] for r in sorted(failed)[:5])
+        more = f" (and {len(failed) - 5} more)" if len(failed) > 5 else ""
+        raise MocaError(f"{len(failed)} image(s) could not be used: {names}{more}. Fix them and rerun with --resume "
+                        f"(only they are computed), or pass --skip-bad-images")
+    bad = [{"file_path": str(samples.file_path[start + r]), "reason": failed[r]} for r in sorted(failed)]
+    return {"computed": computed, "bad": bad, "seconds": seconds, "img_per_s": computed / max(seconds, 1e-9)}
+
+
+def _summary(info: dict, out: Path) -> None:
+    log(f"cache-features: {info['computed']} images computed, {len(info['bad'])} skipped, "
+        f"{info['bytes'] / 2**30:.3f} GiB, {info['img_per_s']:.2f} img/s -> {out}")

@@ -269,7 +269,7 @@ class _Trainer:
         cfg = recipe.train
         self.init = init
         _check_inputs(prepared, features)
-        self._prepare_out(resume)
+        self._check_out(resume)
         self.plan = _plan(cfg, d.world_size)
 
         samples = read_samples(prepared)
@@ -310,7 +310,6 @@ class _Trainer:
         self.scaler = self.amp.scaler()
         self.criterion = MoCA3DLoss(recipe.loss)
 
-        per_rank = self.plan.samples_per_epoch // d.world_size
         self.sampler = EpochSampler(self.train_samples.dataset, self.train_samples.image_index,
                                     self.plan.samples_per_epoch, cfg.seed, d.rank, d.world_size)
         train_set = FeatureSamples(self.train_samples, reader, FeatureAugment(recipe.aug), cfg.seed)
@@ -319,19 +318,34 @@ class _Trainer:
         val_set = FeatureSamples(val_samples, reader)
         self.val_loader = _loader(val_set, cfg.val_batch_size, list(range(d.rank, len(val_samples), d.world_size)),
                                   cfg.num_workers, cfg.seed, device, drop_last=False)
-        self.per_rank = per_rank
         self.start_epoch, self.rows, self.best = 0, [], None
         if resume:
             self._load_state()
+        self._start_out()
 
     # -- run directory ------------------------------------------------------------------------------
-    def _prepare_out(self, resume: bool) -> None:
+    def _check_out(self, resume: bool) -> None:
+        """Refuse a run folder that cannot be used, before anything in it changes."""
+        out, cfg = self.out, self.recipe.train
+        self._resume_state = None
+        if not resume:
+            if out.exists() and any(out.iterdir()):
+                raise MocaError(f"{out}: already exists; pass --resume to continue it or choose another --out")
+            return
+        path = out / LAST_STATE
+        if not path.is_file():
+            raise MocaError(f"{out}: no {LAST_STATE} to resume from; start the run without --resume")
+        state = torch.load(path, map_location="cpu", weights_only=False)
+        if state["world_size"] != self.d.world_size:
+            raise MocaError(f"{path}: saved by {state['world_size']} processes, resumed with "
+                            f"{self.d.world_size}; resume with the same --nproc-per-node")
+        if state["epoch"] + 1 >= cfg.epochs:
+            raise MocaError(f"{out}: all {cfg.epochs} epochs are done; raise train.epochs to train on")
+        self._resume_state = state
+
+    def _start_out(self) -> None:
+        """The folder, its resolved config.yaml, and no manifest until the schedule is complete."""
         out = self.out
-        if resume:
-            if not (out / LAST_STATE).is_file():
-                raise MocaError(f"{out}: no {LAST_STATE} to resume from; start the run without --resume")
-        elif out.exists() and any(out.iterdir()):
-            raise MocaError(f"{out}: already exists; pass --resume to continue it or choose another --out")
         if self.d.is_main:
             (out / "checkpoints").mkdir(parents=True, exist_ok=True)
             (out / "manifest.json").unlink(missing_ok=True)   # incomplete again until the schedule ends
@@ -346,10 +360,7 @@ class _Trainer:
         model.load_state_dict(state, strict=True)
 
     def _load_state(self) -> None:
-        state = torch.load(self.out / LAST_STATE, map_location="cpu", weights_only=False)
-        if state["world_size"] != self.d.world_size:
-            raise MocaError(f"{self.out / LAST_STATE}: saved by {state['world_size']} processes, resumed with "
-                            f"{self.d.world_size}; resume with the same --nproc-per-node")
+        state, self._resume_state = self._resume_state, None
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
@@ -364,8 +375,6 @@ class _Trainer:
     # -- training -------------------------------------------------------------------------------------
     def fit(self, stop_after: int | None) -> None:
         cfg, d, plan = self.recipe.train, self.d, self.plan
-        if self.start_epoch >= cfg.epochs:
-            raise MocaError(f"{self.out}: all {cfg.epochs} epochs are done; raise train.epochs to train on")
         if d.is_main:
             log(f"train: {len(self.train_samples)} train samples, {len(self.val_loader.dataset)} val; "
                 f"{plan.samples_per_epoch} samples/epoch = {plan.steps_per_epoch} steps × effective batch "
@@ -376,6 +385,7 @@ class _Trainer:
         for epoch in range(self.start_epoch, cfg.epochs):
             t0 = time.perf_counter()
             losses = self._train_epoch(epoch)
+            train_seconds = time.perf_counter() - t0
             val = {"ema": _validate(self.ema.module, self.val_loader, self.device, d)} if self.ema else {}
             val["online"] = _validate(self.model, self.val_loader, self.device, d)
             pick = min(val, key=lambda k: val[k]["pag_uv_px512"])
@@ -383,7 +393,7 @@ class _Trainer:
             row = {"epoch": epoch, "lr": self.optimizer.param_groups[0]["lr"], **losses}
             for which, m in val.items():
                 row.update({f"val_{k}_{which}": v for k, v in m.items()})
-            row["samples_per_s"] = plan.samples_per_epoch / seconds
+            row["train_samples_per_s"] = plan.samples_per_epoch / train_seconds
             row["seconds"] = seconds
             self.rows.append(row)
             improved = self.best is None or val[pick]["pag_uv_px512"] < self.best["val_pag_uv_px512"]
@@ -419,7 +429,7 @@ class _Trainer:
         weights: dict[str, float] = {}
         n_micro = 0
         self.optimizer.zero_grad(set_to_none=True)
-        with progress_bar(self.per_rank if d.is_main else None, f"epoch {epoch + 1}/{cfg.epochs}", "samples") as bar:
+        with progress_bar(plan.samples_per_epoch if d.is_main else None, f"epoch {epoch + 1}/{cfg.epochs}", "samples") as bar:
             for i, batch in enumerate(self.train_loader):
                 b = _to_device(batch, self.device)
                 last_micro = (i + 1) % plan.accum == 0

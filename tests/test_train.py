@@ -66,6 +66,7 @@ def test_run_directory(small_pipeline, tmp_path):
     # A finished run does not resume without more epochs; an existing folder is not overwritten.
     with pytest.raises(MocaError, match="all 2 epochs are done"):
         run_train(p.prepared, p.features, out, resume_recipe(out), resume=True)
+    read_manifest(out, "train")                               # the refused resume left the run as it was
     with pytest.raises(MocaError, match="already exists; pass --resume"):
         run_train(p.prepared, p.features, out, tiny_recipe(p.channels))
 
@@ -155,7 +156,7 @@ def test_init_from_checkpoint_and_cli(small_pipeline, tmp_path, capsys):
     assert main(bad) == 1
     err = capsys.readouterr().err
     assert err.startswith("error: --init") and len(err.strip().splitlines()) == 1
-    assert not (tmp_path / "bad" / "manifest.json").exists()
+    assert not (tmp_path / "bad").exists()
 
 
 @pytest.mark.parametrize("override, message", [
@@ -172,7 +173,7 @@ def test_bad_settings_are_one_line_errors(small_pipeline, tmp_path, capsys, over
     assert main(args) == 1
     err = capsys.readouterr().err
     assert message in err and len(err.strip().splitlines()) == 1
-    assert not (out / "manifest.json").exists()
+    assert not out.exists()                                   # refused before anything was written
 
 
 def test_features_of_another_prepared_artifact_refused(small_pipeline, tmp_path):

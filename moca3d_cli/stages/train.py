@@ -195,22 +195,30 @@ def _plot(out: Path, rows: list[dict]) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    def series(key):
+        return [float(r[key]) if r.get(key) not in (None, "") else math.nan for r in rows]
+
     plots = out / "plots"
     plots.mkdir(exist_ok=True)
     epochs = [int(r["epoch"]) + 1 for r in rows]
-    groups = {"loss": [k for k in rows[-1] if k.startswith("loss")],
-              "val": [k for k in rows[-1] if k.startswith("val_")], "lr": ["lr"]}
-    for name, keys in groups.items():
-        if not keys:
+    columns = list(rows[-1])
+    # One panel per quantity (val: one per metric, EMA and online weights as two lines).
+    metrics = list(dict.fromkeys(k.rsplit("_", 1)[0] for k in columns if k.startswith("val_")))
+    figures = {"loss": [[k for k in columns if k.startswith("loss")]], "lr": [["lr"]],
+               "val": [[k for k in columns if k.rsplit("_", 1)[0] == m] for m in metrics]}
+    for name, panels in figures.items():
+        if not panels or not panels[0]:
             continue
-        fig, ax = plt.subplots(figsize=(6, 4))
-        fig.subplots_adjust(left=0.12, right=0.97, bottom=0.12, top=0.95)
-        for k in keys:
-            ax.plot(epochs, [float(r[k]) for r in rows], marker="o", markersize=2, label=k)
-        ax.set_xlabel("epoch")
-        ax.set_yscale("log" if name == "loss" and all(float(r[k]) > 0 for r in rows for k in keys) else "linear")
-        ax.legend(fontsize=7)
-        ax.grid(alpha=0.3)
+        fig, axes = plt.subplots(len(panels), 1, figsize=(6, 2.6 * len(panels) + 0.6), squeeze=False)
+        fig.subplots_adjust(left=0.13, right=0.97, bottom=0.08, top=0.97, hspace=0.35)
+        for ax, keys in zip(axes[:, 0], panels):
+            for k in keys:
+                ax.plot(epochs, series(k), marker="o", markersize=2, label=k)
+            positive = all(v > 0 for k in keys for v in series(k))
+            ax.set_yscale("log" if name == "loss" and positive else "linear")
+            ax.legend(fontsize=7)
+            ax.grid(alpha=0.3)
+        axes[-1, 0].set_xlabel("epoch")
         tmp = plots / f".{name}.tmp.png"
         fig.savefig(tmp, dpi=100)
         plt.close(fig)

@@ -181,6 +181,52 @@ def eval_(prepared: Path = typer.Option(..., "--prepared", help="prepared/ folde
     run_eval(cfg, prepared, out, checkpoint=checkpoint, features=features, predictions=predictions, overwrite=overwrite)
 
 
+
+@app.command()
+def predict(image: Path = typer.Argument(..., help="An RGB image (any format OpenCV reads)."),
+            box: Optional[List[str]] = typer.Option(None, "--box", help="X1,Y1,X2,Y2 tight 2D box in pixels (repeatable)."),
+            boxes: Optional[Path] = typer.Option(None, "--boxes", help='JSON file: a list of boxes, each 4 numbers x1,y1,x2,y2 or an object {"box": 4 numbers, "id": label}.'),
+            K: Optional[str] = typer.Option(None, "--K", help="FX,FY,CX,CY intrinsics in pixels (default: MoCA3D's virtual camera, flagged as assumed)."),
+            checkpoint: Path = typer.Option(..., "--checkpoint", help="MoCA3D weights (ours or the reference's moca3d.safetensors)."),
+            backbone: Path = typer.Option(..., "--backbone", help="DINOv3 checkpoint the model was trained with (.pth or Hugging Face folder)."),
+            out: Path = typer.Option(..., "--out", help="Output folder: predictions.json, overlay.png (+ heatmaps.png, control/)."),
+            heatmaps: bool = typer.Option(False, "--heatmaps", help="Also write heatmaps.png (each corner's heatmap around its box)."),
+            control: bool = typer.Option(False, "--control", help="Also write control/: per-object edge and depth maps for generation pipelines."),
+            device: Optional[str] = typer.Option(None, "--device", help="cpu, cuda or cuda:N (default: CUDA if available)."),
+            dtype: str = typer.Option("auto", "--dtype", help="Backbone compute dtype: auto | fp32 | bf16 | fp16 (as cache-features)."),
+            overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out.")) -> None:
+    """Corners, depths and a 3D box for each 2D box of one image, with an overlay picture."""
+    from .stages.predict import PredictConfig, parse_K, parse_numbers, read_boxes_file, run_predict
+
+    given = [parse_numbers(b, 4, "--box") for b in box or []]
+    ids = list(range(len(given)))
+    if boxes is not None:
+        more, more_ids = read_boxes_file(boxes)
+        given += more
+        ids += more_ids
+    cfg = PredictConfig(device=device, dtype=dtype, heatmaps=heatmaps, control=control, ids=ids)
+    run_predict(image, given, checkpoint, backbone, out, parse_K(K), cfg, overwrite=overwrite)
+
+
+@app.command()
+def viz(prepared: Path = typer.Argument(..., help="prepared/ folder (moca3d prepare)."),
+        ann_id: int = typer.Option(..., "--ann-id", help="Annotation id (the Omni3D annotation 'id')."),
+        out: Optional[Path] = typer.Option(None, "--out", help="PNG to write (default: viz_ann<ID>.png).")) -> None:
+    """Draw a prepared sample: image, GT cuboid and canonical corner indices, box, and its 512 letterbox."""
+    from .stages.viz import run_viz
+
+    run_viz(prepared, ann_id, out or Path(f"viz_ann{ann_id}.png"))
+
+
+@app.command()
+def demo(out: Path = typer.Option(Path("demo_out"), "--out", help="Folder for every stage's artifact."),
+         quick: bool = typer.Option(False, "--quick", help="A smaller run (under a minute) for CI."),
+         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out.")) -> None:
+    """The whole chain on synthetic data on a CPU: synth, prepare, cache-features, train, eval, predict."""
+    from .stages.demo import run_demo
+
+    run_demo(out, quick=quick, overwrite=overwrite)
+
 def main(argv: list[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
     _flags["debug"] = "--debug" in args

@@ -49,15 +49,17 @@ aug:
   noise_start_epoch: 3
 
 # A small network for the tiny demo backbone (64-channel 32×32 features); everything else as the paper.
+# Sized for a 2-core CPU (`moca3d demo`): one encoder and one decoder layer, 64×64 heatmaps (the
+# 128×128 convolutions cost 2.5× more) and no dropout (attention dropout doubles the step time).
 model:
   feature_channels: 64
-  d_model: 128
-  nhead: 4
-  encoder_layers: 2
-  decoder_layers: 2
-  dim_feedforward: 256
-  dropout: 0.1
-  heatmap_size: 128
+  d_model: 64
+  nhead: 2
+  encoder_layers: 1
+  decoder_layers: 1
+  dim_feedforward: 128
+  dropout: 0.0
+  heatmap_size: 64
 
 # The paper's losses over the demo's short schedule (the warm-up is 5% of its epochs).
 loss:

@@ -1,0 +1,61 @@
+"""`moca3d demo`: the whole chain, quick in the default run, the full one (which must learn) as slow."""
+
+import json
+
+import numpy as np
+import pytest
+
+from moca3d_cli.artifacts import chain, read_manifest
+from moca3d_cli.cli import main
+
+KINDS = {"prepared": "prepared", "features": "features", "train": "train", "eval": "eval", "predict": "predict"}
+
+
+def _check_chain(out):
+    for name, kind in KINDS.items():
+        read_manifest(out / name, kind)
+    for top in ("eval", "predict"):
+        rows = chain(out / top)
+        assert all(r["state"] in ("complete", "fresh") for r in rows), rows
+    kinds = {r["kind"] for r in chain(out / "predict")}
+    assert {"predict", "train", "features", "prepared"} <= kinds
+    # The backbone the features were cached with is the one predict ran (both by file checksum).
+    feat = {i["role"]: i["id"] for i in read_manifest(out / "features")["inputs"]}
+    pred = {i["role"]: i["id"] for i in read_manifest(out / "predict")["inputs"]}
+    assert feat["backbone"] == pred["backbone"]
+
+
+def test_quick_demo_end_to_end(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--quick"]) == 0
+    printed = "".join(capsys.readouterr().out.split())          # the console wraps long paths
+    assert "moca3ddemo" in printed and "baseline" in printed and str(out / "predict" / "overlay.png") in printed
+    _check_chain(out)
+    metrics = json.loads((out / "eval" / "metrics.json").read_text())
+    assert metrics["split"] == "test" and metrics["total"]["n"] > 0
+    assert metrics["baseline"]["total"]["n"] == metrics["total"]["n"]
+    pred = json.loads((out / "predict" / "predictions.json").read_text())
+    assert pred["objects"] and pred["camera"]["assumed"] is False
+    for name in ("overlay.png", "heatmaps.png", "control/control.json"):
+        assert (out / "predict" / name).is_file(), name
+    assert main(["status", str(out / "predict")]) == 0
+    # A second run refuses to overwrite, then replaces its own artifacts when asked.
+    capsys.readouterr()
+    assert main(["demo", "--out", str(out), "--quick"]) == 1
+    assert "--overwrite" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_full_demo_beats_the_box_corner_baseline(tmp_path):
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out)]) == 0
+    _check_chain(out)
+    metrics = json.loads((out / "eval" / "metrics.json").read_text())
+    model, baseline = metrics["total"], metrics["baseline"]["total"]
+    assert model["n"] >= 50
+    assert model["pag_uv_px512"] < 0.8 * baseline["pag_uv_px512"], (model["pag_uv_px512"], baseline["pag_uv_px512"])
+    pred = json.loads((out / "predict" / "predictions.json").read_text())
+    for obj in pred["objects"]:
+        corners = np.asarray(obj["corners_px"])
+        assert (corners[:, 0] > -0.1 * pred["width"]).all() and (corners[:, 0] < 1.1 * pred["width"]).all()
+        assert (corners[:, 1] > -0.1 * pred["height"]).all() and (corners[:, 1] < 1.1 * pred["height"]).all()

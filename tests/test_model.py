@@ -41,11 +41,16 @@ def assert_matches_reference_forward(model, fixture_file) -> None:
     assert (sub4 - fx["output.decoder_feat_sub4"]).abs().max().item() <= 1e-4
 
 
+@pytest.fixture(scope="module")
+def weights_seed0(reference):
+    return reference_weights(reference, 0)
+
+
 @pytest.mark.parametrize("weights_seed", [0])
-def test_forward_matches_reference(reference, tmp_path, weights_seed):
+def test_forward_matches_reference(reference, tmp_path, weights_seed, weights_seed0):
     # Loaded the way the released checkpoint is: a safetensors file without our metadata.
     path = tmp_path / "moca3d.safetensors"
-    save_file(reference_weights(reference, weights_seed), str(path))
+    save_file(weights_seed0 if weights_seed == 0 else reference_weights(reference, weights_seed), str(path))
     model = load_model(path)
     assert not model.training
     assert_matches_reference_forward(model, reference / f"official_forward_seed{weights_seed}.safetensors")
@@ -64,8 +69,8 @@ def test_default_config_has_reference_state_dict(reference, tmp_path):
     assert read_metadata(path)["epoch"] == "3"
 
 
-def test_torch_saved_reference_state_dict_loads(reference, tmp_path):
-    weights = reference_weights(reference, 0)
+def test_torch_saved_reference_state_dict_loads(tmp_path, weights_seed0):
+    weights = weights_seed0
     pth = tmp_path / "best_uv.pth"
     torch.save({f"module.{k}": v for k, v in weights.items()}, pth)  # a DDP-prefixed one, as loaders strip
     model = load_model(pth)

@@ -13,7 +13,7 @@ scaled_dot_product_attention; `need_weights=True` is the reference's call, which
 head-averaged attention map. The fixture test (tests/test_model.py) checks the SDPA path against
 the reference's outputs.
 
-    python benchmarks/model.py [--repeats 3] [--threads N] [--device cpu|cuda] [--quick]
+    python benchmarks/model.py [--repeats 3] [--threads N] [--device cpu|cuda] [--quick] [--models paper,demo]
 """
 
 from __future__ import annotations
@@ -107,6 +107,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--quick", action="store_true", help="batch 1 only, fp32 only")
+    ap.add_argument("--models", default="paper,demo", help="comma-separated: paper, demo")
     ap.add_argument("--case", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.threads:
@@ -120,6 +121,7 @@ def main() -> None:
     cases += [("paper", b, "fp32", "weights") for b in (1, 8)]
     if args.quick:
         cases = [c for c in cases if c[1] == 1 and c[2] == "fp32"]
+    cases = [c for c in cases if c[0] in args.models.split(",")]
     table = Table(title=f"MoCA3D model, {args.device}, {args.threads or torch.get_num_threads()} threads, "
                         f"torch {torch.__version__} (per sample; memory = peak RSS above the loaded model)")
     for col in ("model", "params", "batch", "dtype", "attention", "fwd ms", "fwd+bwd ms", "fwd MB", "fwd+bwd MB"):

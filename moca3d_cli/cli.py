@@ -38,7 +38,7 @@ def _root(version: bool = typer.Option(False, "--version", callback=_version, is
 
 
 @app.command()
-def status(directory: Path = typer.Argument(..., help="An artifact directory (prepared, features, train or eval).")) -> None:
+def status(directory: Path = typer.Argument(..., help="An artifact directory (prepared, features, train, eval or predict).")) -> None:
     """Print the chain of an artifact and whether each link is fresh."""
     from rich.table import Table
 

@@ -1,0 +1,169 @@
+"""Training throughput in feature mode, samples/s:
+
+(a) the data pipeline alone (HDF5 read + augmentation + collate) with 0 and 2 DataLoader workers,
+    on ViT-L-sized features (1024 × 32 × 32 float16 for the paper's model) — target ≥ 300 samples/s;
+(b) one optimizer step (forward, loss, backward, AdamW) for the paper's model and the demo model,
+    on batches already in memory;
+(c) both together: the loader feeding the step, as `moca3d train` runs it.
+
+The data is real: synth -> prepare (the demo recipe), and a feature store in the real HDF5 layout
+holding random values at the paper's size for those images.
+
+    python benchmarks/train.py [--device cpu|cuda] [--batches 20] [--steps 5] [--images 48]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from rich.table import Table
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+
+from fixtures_pipeline import build_pipeline  # noqa: E402  (the tests' synth -> prepare -> features chain)
+
+from moca3d_cli.console import print_table  # noqa: E402
+from moca3d_cli.data.augment import FeatureAugment  # noqa: E402
+from moca3d_cli.data.dataset import EpochSampler, FeatureSamples  # noqa: E402
+from moca3d_cli.data.features import FeatureReader, StoreWriter  # noqa: E402
+from moca3d_cli.data.samples import read_samples  # noqa: E402
+from moca3d_cli.devices import resolve_device  # noqa: E402
+from moca3d_cli.losses import MoCA3DLoss  # noqa: E402
+from moca3d_cli.model import build_model  # noqa: E402
+from moca3d_cli.stages.train import load_recipe  # noqa: E402
+from moca3d_cli.training import param_groups, resolve_amp  # noqa: E402
+
+
+def random_store(path: Path, channels: int, file_paths: list[str], seed: int = 0) -> FeatureReader:
+    """A feature store in the real layout with N(0, 1) maps of `channels` channels, one per image."""
+    num_images = len(file_paths)
+    StoreWriter.create(path, file_paths, channels, (32, 32), {"backbone": "random-benchmark"})
+    writer = StoreWriter(path)
+    rng = np.random.default_rng(seed)
+    for start in range(0, num_images, 8):
+        rows = list(range(start, min(start + 8, num_images)))
+        writer.write(rows, rng.standard_normal((len(rows), channels, 32, 32), dtype=np.float32).astype(np.float16))
+        writer.record(rows, {})
+    writer.close()
+    return FeatureReader(path)
+
+
+def loader(samples, reader, recipe, batch_size: int, workers: int, length: int):
+    sampler = EpochSampler(samples.dataset, samples.image_index, length, seed=0)
+    sampler.set_epoch(recipe.aug.noise_start_epoch)          # every augmentation on
+    ds = FeatureSamples(samples, reader, FeatureAugment(recipe.aug), seed=0)
+    return torch.utils.data.DataLoader(ds, batch_size=batch_size, sampler=sampler, num_workers=workers,
+                                       persistent_workers=workers > 0, drop_last=True)
+
+
+def time_loader(dl, batches: int) -> float:
+    it = iter(dl)
+    next(it)                                                 # worker start-up and first open are not throughput
+    t0 = time.perf_counter()
+    n = 0
+    for _ in range(batches):
+        n += len(next(it)["row"])
+    return n / (time.perf_counter() - t0)
+
+
+def make_step(recipe, device):
+    model = build_model(recipe.model).to(device).train()
+    cfg = recipe.train
+    opt = torch.optim.AdamW([{k: v for k, v in g.items() if k != "names"} for g in
+                             param_groups(model, cfg.lr, cfg.weight_decay, cfg.lr_multipliers, cfg.no_decay)])
+    criterion = MoCA3DLoss(recipe.loss)
+    amp = resolve_amp(cfg.amp, device)
+
+    def step(batch):
+        b = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+        with amp.autocast():
+            out = model(b["features"], b["box_norm"], b["padding_mask"])
+            loss = criterion(out, b, 10, cfg.epochs)["total"]
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip_grad_norm)
+        opt.step()
+        opt.zero_grad(set_to_none=True)
+        return float(loss.detach())
+    return step
+
+
+def sync(device):
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+
+
+def time_steps(step, batches, device) -> float:
+    step(batches[0])
+    sync(device)
+    t0 = time.perf_counter()
+    n = 0
+    for b in batches[1:]:
+        step(b)
+        n += len(b["row"])
+    sync(device)
+    return n / (time.perf_counter() - t0)
+
+
+def time_together(step, dl, steps: int, device) -> float:
+    it = iter(dl)
+    step(next(it))
+    sync(device)
+    t0 = time.perf_counter()
+    n = 0
+    for _ in range(steps):
+        b = next(it)
+        step(b)
+        n += len(b["row"])
+    sync(device)
+    return n / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--device", default=None)
+    ap.add_argument("--batches", type=int, default=20, help="batches timed for the data pipeline")
+    ap.add_argument("--steps", type=int, default=5, help="optimizer steps timed per model")
+    ap.add_argument("--images", type=int, default=48, help="synthetic images (the feature store holds one map each)")
+    args = ap.parse_args()
+    device = resolve_device(args.device)
+    torch.manual_seed(0)
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        p = build_pipeline(tmp, images=args.images)
+        samples = read_samples(p.prepared, "train")
+        paper, demo = load_recipe("omni3d_paper"), load_recipe("demo")
+        stores = {c: random_store(tmp / f"features_{c}.h5", c, samples.file_path.tolist())
+                  for c in {paper.model.feature_channels, demo.model.feature_channels}}
+        reader = stores[paper.model.feature_channels]
+        table = Table(title=f"moca3d train throughput ({device}, torch {torch.__version__}, "
+                            f"{torch.get_num_threads()} threads), samples/s")
+        for col in ("measurement", "batch", "workers", "samples/s"):
+            table.add_column(col, justify="right" if col != "measurement" else "left")
+        bs = paper.train.batch_size
+        for workers in (0, 2):
+            rate = time_loader(loader(samples, reader, paper, bs, workers, bs * (args.batches + 1)), args.batches)
+            table.add_row("(a) data pipeline: HDF5 read + augmentation + collate", str(bs), str(workers), f"{rate:.0f}")
+        # The paper's model trains at batch 2 here: at 8 its CPU activations need ~10 GB.
+        for name, recipe, batch in (("paper model", paper, 2), ("demo model", demo, demo.train.batch_size)):
+            reader = stores[recipe.model.feature_channels]
+            name += f" ({sum(q.numel() for q in build_model(recipe.model).parameters()) / 1e6:.2f}M, " \
+                    f"{recipe.model.feature_channels} ch)"
+            dl = loader(samples, reader, recipe, batch, 0, batch * (args.steps + 1))
+            batches = list(dl)
+            step = make_step(recipe, device)
+            table.add_row(f"(b) training step, {name}", str(batch), "-", f"{time_steps(step, batches, device):.1f}")
+            workers = 2
+            dl = loader(samples, reader, recipe, batch, workers, batch * (args.steps + 2))
+            table.add_row(f"(c) pipeline + step, {name}", str(batch), str(workers),
+                          f"{time_together(step, dl, args.steps, device):.1f}")
+        print_table(table)
+
+
+if __name__ == "__main__":
+    main()

@@ -128,7 +128,7 @@ def cache_features(prepared: Optional[Path] = typer.Option(None, "--prepared", h
                    skip_bad_images: bool = typer.Option(False, "--skip-bad-images", help="Skip unreadable images (counted in the manifest) instead of failing."),
                    dry_run: bool = typer.Option(False, "--dry-run", help="Print the image count, bytes on disk and a time estimate; write nothing."),
                    merge: bool = typer.Option(False, "--merge", help="Join the complete shards in --out into features.h5."),
-                   recipe: Optional[str] = typer.Option(None, "--recipe", help="Recipe name or YAML path (its features: section)."),
+                   recipe: str = typer.Option("omni3d_paper", "--recipe", help="Recipe name or YAML path (its features: section)."),
                    overrides: Optional[List[str]] = typer.Argument(None, help=OVERRIDES_HELP)) -> None:
     """Cache frozen DINOv3 features of every image of a prepared artifact (HDF5, one row per image)."""
     from .config import load_sections

@@ -106,3 +106,14 @@ eval:
   num_workers: 2
   rectify: reference
   baseline_height_m: 1.0         # box_corners baseline: depth of an object this tall filling its 2D box
+
+# moca3d cache-features: frozen DINOv3 ViT-L/16, last block after the final LayerNorm, patch tokens,
+# 512 letterbox -> (1024, 32, 32) float16 per image (2 MiB); the reference computes fp32 and stores bf16.
+features:
+  batch_size: null               # null: 1 on CPU (no batching gain on few cores), 16 on CUDA
+  num_workers: 2                 # decoding/letterboxing processes, overlapped with the forward pass
+  dtype: auto                    # autocast: bf16 on CUDA (fp16 without bf16) and on CPUs with native bf16, else fp32
+  compression: none              # none | lzf | gzip; fp16 features barely compress, and only none is kill-safe
+  image_size: 512
+  skip_bad_images: false         # true: unreadable images are skipped (counted in the manifest), not an error
+  device: null                   # null: CUDA if available (torchrun: cuda:LOCAL_RANK)

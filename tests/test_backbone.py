@@ -12,6 +12,16 @@ from moca3d_cli.errors import MocaError
 from moca3d_cli.model.backbone import convert_original, load_backbone, make_random_original_checkpoint
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    # Tiny models are latency-bound: on a busy machine a second OpenMP thread spins against other
+    # processes and makes each forward ~20x slower. One thread keeps the tests fast everywhere.
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 @pytest.fixture(scope="module")
 def tiny_io(reference):
     return load_file(reference / "backbones" / "dinov3_tiny_io.safetensors")
@@ -108,7 +118,7 @@ def _hf_copy(reference, tmp_path, edit=None):
 
 
 @pytest.mark.parametrize("edit,message", [
-    (lambda t: t.pop("layer.1.attention.q_proj.bias"), "missing key 'model.layer.1.attention.q_proj.bias'"),
+    (lambda t: t.pop("layer.1.attention.q_proj.bias"), "missing key 'layer.1.attention.q_proj.bias'"),
     (lambda t: t.update({"layer.0.attention.k_proj.bias": torch.zeros(64)}), "unexpected key 'layer.0.attention.k_proj.bias'"),
 ])
 def test_hf_directory_is_loaded_strictly(reference, tmp_path, edit, message):

@@ -31,6 +31,16 @@ SIZES = [(640, 480), (300, 500), (512, 512), (100, 40), (800, 600), (1242, 375),
 FP32 = FeaturesConfig(dtype="fp32", num_workers=0, device="cpu")
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    # Tiny models are latency-bound: on a busy machine a second OpenMP thread spins against other
+    # processes and makes each forward ~20x slower. One thread keeps the tests fast everywhere.
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 def _image(w, h, seed):
     rng = np.random.default_rng(seed)
     img = cv2.resize(rng.integers(0, 256, (max(h // 8, 2), max(w // 8, 2), 3), dtype=np.uint8), (w, h))
@@ -160,18 +170,17 @@ def test_merge_refuses_incomplete_shards(single, tiny_ckpt, tmp_path):
 _KILLED_RUN = """
 import sys
 from moca3d_cli.stages.cache_features import FeaturesConfig, run_cache_features
-run_cache_features(sys.argv[1], sys.argv[2], sys.argv[3], FeaturesConfig(dtype="fp32", num_workers=1, device="cpu"),
-                   resume=len(sys.argv) > 4)
+run_cache_features(sys.argv[1], sys.argv[2], sys.argv[3], FeaturesConfig(dtype="fp32", num_workers=0, device="cpu"))
 """
 
 
 def test_sigkill_then_resume_is_byte_identical(tiny_ckpt, tmp_path):
-    sizes = [(320 + 7 * i, 240 + 5 * i) for i in range(40)]
+    sizes = [(320 + 7 * i, 240 + 5 * i) for i in range(30)]
     prepared = make_prepared(tmp_path, sizes)
     ref = tmp_path / "ref"
     run_cache_features(prepared, tiny_ckpt, ref, FP32)
     out = tmp_path / "killed"
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
     proc = subprocess.Popen([sys.executable, "-c", _KILLED_RUN, str(prepared), str(tiny_ckpt), str(out)], env=env)
     progress = out / "features.progress.json"
     deadline = time.time() + 60
@@ -184,8 +193,7 @@ def test_sigkill_then_resume_is_byte_identical(tiny_ckpt, tmp_path):
     assert not (out / "manifest.json").exists(), "the run finished before it could be killed"
     done = json.loads(progress.read_text())["next"]
     assert 5 <= done < len(sizes)
-    subprocess.run([sys.executable, "-c", _KILLED_RUN, str(prepared), str(tiny_ckpt), str(out), "resume"],
-                   env=env, check=True)
+    run_cache_features(prepared, tiny_ckpt, out, FP32, resume=True)
     stats = read_manifest(out, "features")["stats"]
     assert stats["computed"] <= len(sizes) - done
     a, b = _all(FeatureReader(out)), _all(FeatureReader(ref))

@@ -6,7 +6,9 @@ A store is written by one process per file. Shards (`features-0000i-of-0000N.h5`
 Crash safety: an uncompressed store allocates every chunk when it is created, so writing features
 only overwrites raw bytes in place and a kill can never leave the HDF5 metadata half-written.
 Progress lives in a JSON sidecar that is replaced atomically after each block is flushed; rows it
-does not list as done are recomputed on resume.
+does not list as done are recomputed on resume. A compressed store (lzf, gzip) allocates chunks as
+they are written; it is flushed after every block, but HDF5 does not promise that a kill in the
+middle of a write leaves its metadata intact — prefer the default for runs that may be killed.
 """
 
 from __future__ import annotations

@@ -234,8 +234,11 @@ def convert_original(sd: dict, source: str = "checkpoint") -> tuple[dict, dict, 
     return out, kw, origin
 
 
-def _build_strict(config, state: dict, origin: dict, source: str):
-    """DINOv3ViTModel with exactly `state`; no random init (the weights all come from the file)."""
+def _build_strict(config, state: dict, origin, source: str):
+    """DINOv3ViTModel with exactly `state`; no random init (the weights all come from the file).
+
+    `origin(key)` names a transformers key as the checkpoint spells it, for the error messages.
+    """
     from transformers.models.dinov3_vit.modeling_dinov3_vit import DINOv3ViTModel, DINOv3ViTRotaryEmbedding
 
     with torch.device("meta"):
@@ -243,15 +246,15 @@ def _build_strict(config, state: dict, origin: dict, source: str):
     wanted = model.state_dict()
     missing = [k for k in wanted if k not in state]
     if missing:
-        raise MocaError(f"{source}: missing key '{origin.get(missing[0], missing[0])}'"
+        raise MocaError(f"{source}: missing key '{origin(missing[0])}'"
                         + (f" and {len(missing) - 1} more" if len(missing) > 1 else ""))
     unexpected = [k for k in state if k not in wanted]
     if unexpected:
-        raise MocaError(f"{source}: unexpected key '{origin.get(unexpected[0], unexpected[0])}'"
+        raise MocaError(f"{source}: unexpected key '{origin(unexpected[0])}'"
                         + (f" and {len(unexpected) - 1} more" if len(unexpected) > 1 else ""))
     for k, t in state.items():
         if tuple(t.shape) != tuple(wanted[k].shape):
-            raise MocaError(f"{source}: key '{origin.get(k, k)}' has shape {tuple(t.shape)}, the architecture read "
+            raise MocaError(f"{source}: key '{origin(k)}' has shape {tuple(t.shape)}, the architecture read "
                             f"from the checkpoint needs {tuple(wanted[k].shape)}")
     model.load_state_dict(state, strict=True, assign=True)
     # The RoPE frequencies are a non-persistent buffer, so they are not in any file: build them for real.
@@ -273,7 +276,7 @@ def _load_original(path: Path):
     if not isinstance(sd, dict) or not all(isinstance(v, torch.Tensor) for v in sd.values()):
         raise MocaError(f"{path}: not a flat state dict of tensors (expected the original DINOv3 .pth layout)")
     state, kw, origin = convert_original(sd, str(path))
-    return _build_strict(DINOv3ViTConfig(**kw), state, origin, str(path))
+    return _build_strict(DINOv3ViTConfig(**kw), state, lambda k: origin.get(k, k), str(path))
 
 
 def _hf_files(path: Path) -> tuple[Path, Path]:
@@ -303,11 +306,12 @@ def _load_hf(path: Path):
     except (SafetensorError, OSError) as exc:
         raise MocaError(f"{weights}: cannot be read as safetensors ({exc})") from None
     # Hub directories name the encoder layers `layer.N.`; transformers 5 nests them under `model.`.
-    state, origin = {}, {}
-    for k, t in stored.items():
-        hf = "model." + k if k.startswith("layer.") else k
-        state[hf] = t.float()
-        origin[hf] = k
+    hub_style = any(k.startswith("layer.") for k in stored)
+    state = {("model." + k if k.startswith("layer.") else k): t.float() for k, t in stored.items()}
+
+    def origin(key: str) -> str:
+        return key.removeprefix("model.") if hub_style and key.startswith("model.layer.") else key
+
     return _build_strict(config, state, origin, str(weights)), weights
 
 

@@ -29,9 +29,10 @@ from ..data.images import IMAGENET_MEAN, IMAGENET_STD, LETTERBOX_RULE, Letterbox
 from ..data.samples import read_samples
 from ..errors import MocaError
 from ..geometry import LETTERBOX_SIZE
-from ..model.backbone import LAYER, checkpoint_file, dtype_name, load_backbone
+from ..model.backbone import LAYER, dtype_name, load_backbone
 
 CUDA_BATCH = 16
+MERGE_LOCK = ".merge.lock"
 
 
 @dataclass
@@ -89,26 +90,28 @@ def _attrs(backbone, prepared_manifest: dict, cfg: FeaturesConfig, num_images: i
     }
 
 
-def _params(attrs: dict, cfg: FeaturesConfig) -> dict:
-    """What decides the content of the store (not device, batch size or workers)."""
+def _params(attrs: dict, skip_bad_images: bool) -> dict:
+    """What decides the content of the store (not device, batch size, workers or sharding)."""
     keep = ("backbone", "layer", "image_size", "mean", "std", "letterbox", "compute_dtype", "compression")
-    return {**{k: attrs[k] for k in keep}, "skip_bad_images": cfg.skip_bad_images}
+    return {**{k: attrs[k] for k in keep}, "skip_bad_images": skip_bad_images}
 
 
-def _inputs(prepared: Path, backbone_path: Path) -> list[dict]:
-    return [input_ref("prepared", prepared, "prepared"), input_ref("backbone", checkpoint_file(backbone_path))]
+def _inputs(prepared: Path, backbone) -> list[dict]:
+    return [input_ref("prepared", prepared, "prepared"),
+            {"role": "backbone", "path": str(backbone.checkpoint), "id": "sha256:" + backbone.checkpoint_sha256}]
 
 
-def _finish(out: Path, attrs: dict, cfg: FeaturesConfig, inputs: list[dict], shard_infos: list[dict]) -> dict:
+def _finish(out: Path, attrs: dict, inputs: list[dict], shard_infos: list[dict]) -> dict:
     bad = [b for s in shard_infos for b in s["bad"]]
     stats = {"images": attrs["num_images"], "computed": sum(s["computed"] for s in shard_infos),
              "bad_images": len(bad), "bad": bad, "bytes": sum(s["bytes"] for s in shard_infos),
              "seconds": round(sum(s["seconds"] for s in shard_infos), 3), "shards": len(shard_infos),
              "channels": shard_infos[0]["channels"], "grid": attrs["grid"]}
-    return write_manifest(out, "features", _params(attrs, cfg), inputs, stats)
+    skip = any(s["skip_bad_images"] for s in shard_infos)
+    return write_manifest(out, "features", _params(attrs, skip), inputs, stats)
 
 
-def merge(out: Path, cfg: FeaturesConfig | None = None) -> dict:
+def merge(out: Path) -> dict:
     """Join the complete shards in `out` into features.h5 and write the artifact manifest."""
     out = Path(out)
     if not out.is_dir():
@@ -119,8 +122,7 @@ def merge(out: Path, cfg: FeaturesConfig | None = None) -> dict:
     first = next(iter(shards.values()))
     count = first["num_shards"]
     attrs = merge_shards(out, count)
-    cfg = cfg or FeaturesConfig(compression=attrs["compression"], skip_bad_images=first["skip_bad_images"])
-    manifest = _finish(out, attrs, cfg, first["inputs"], [shards[i] for i in range(count)])
+    manifest = _finish(out, attrs, first["inputs"], [shards[i] for i in range(count)])
     log(f"merged {count} shards: {attrs['num_images']} images -> {out / FEATURES_FILE}")
     return manifest
 
@@ -148,8 +150,6 @@ def run_cache_features(prepared: Path, backbone: Path, out: Path, cfg: FeaturesC
     device = cfg.device
     if device is None and "LOCAL_RANK" in os.environ and torch.cuda.is_available():
         device = f"cuda:{os.environ['LOCAL_RANK']}"
-    if cfg.image_size % 16:
-        raise MocaError(f"features.image_size {cfg.image_size}: must be a multiple of the patch size 16")
     net = load_backbone(backbone_path, device, cfg.dtype)
     if cfg.image_size % net.patch_size:
         raise MocaError(f"features.image_size {cfg.image_size}: not a multiple of the patch size {net.patch_size}")
@@ -184,19 +184,23 @@ def run_cache_features(prepared: Path, backbone: Path, out: Path, cfg: FeaturesC
     if store_path.exists() and not resume:
         raise MocaError(f"{out}: holds a started store ({store_path.name}); pass --resume to continue it or choose another --out")
     siblings = [p for p in out.iterdir() if p.name != store_path.name] if out.exists() else []
-    foreign = [p.name for p in siblings if not re.fullmatch(rf"features-\d{{5}}-of-{count:05d}\.(h5|json|progress\.json)", p.name)]
+    # Other shards of the same count (possibly being written right now by another process) may be here.
+    ours = rf"(features-\d{{5}}-of-{count:05d}\.(h5|json|progress\.json)|{MERGE_LOCK})(\.tmp-\d+)?"
+    foreign = [p.name for p in siblings if count == 1 or not re.fullmatch(ours, p.name)]
     if foreign and not resume:
         raise MocaError(f"{out}: exists and holds {foreign[0]}; choose another --out")
     for other in siblings:
-        if other.suffix == ".h5":
+        if other.suffix == ".h5" and count > 1:
             # Shards of one store must agree; finding out at merge time would waste the run.
-            check_compatible(other, _store_attrs(other), attrs)
-    inputs = _inputs(prepared, backbone_path)
+            stored = _sibling_attrs(other)
+            if stored is not None:
+                check_compatible(other, stored, attrs)
+    inputs = _inputs(prepared, net)
 
     out.mkdir(parents=True, exist_ok=True)
     if done_shard is not None and done_shard.exists():
         log(f"{store_path.name}: shard already complete")
-        return _maybe_merge(out, count, cfg)
+        return _maybe_merge(out, count)
     file_paths = [str(p) for p in samples.file_path[start:stop]]
     if store_path.exists():
         check_compatible(store_path, _store_attrs(store_path), attrs)
@@ -211,11 +215,11 @@ def run_cache_features(prepared: Path, backbone: Path, out: Path, cfg: FeaturesC
                 bytes=store_path.stat().st_size)
     progress_path(store_path).unlink()
     if count == 1:
-        _finish(out, attrs, cfg, inputs, [info])
+        _finish(out, attrs, inputs, [info])
     else:
         write_shard_manifest(out, stem, info)
     _summary(info, out)
-    return _maybe_merge(out, count, cfg) if count > 1 else info
+    return _maybe_merge(out, count) if count > 1 else info
 
 
 def _file_paths(store_path: Path) -> list[str]:
@@ -228,13 +232,31 @@ def _store_attrs(store_path: Path) -> dict:
         return read_attrs(f)
 
 
-def _maybe_merge(out: Path, count: int, cfg: FeaturesConfig) -> dict:
-    """The last shard to finish joins them all (merging twice is harmless: each write is atomic)."""
+def _sibling_attrs(store_path: Path) -> dict | None:
+    """Attributes of another shard's store; None while its writer holds it (they never change after creation)."""
+    try:
+        with h5py.File(store_path, "r", locking=False) as f:
+            return read_attrs(f)
+    except OSError:
+        return None
+
+
+def _maybe_merge(out: Path, count: int) -> dict:
+    """The last shard to finish joins them all; a lock keeps two that finish together from both merging."""
     done = shard_manifests(out)
     if len(done) < count:
         log(f"{len(done)}/{count} shards complete; the last one to finish merges (or run --merge)")
         return {"shards_complete": len(done), "shards": count}
-    return merge(out, cfg)["stats"]
+    lock = out / MERGE_LOCK
+    try:
+        os.close(os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+    except FileExistsError:
+        log(f"{out}: another process is merging the shards (if none is, run --merge)")
+        return {"shards_complete": len(done), "shards": count}
+    try:
+        return merge(out)["stats"]
+    finally:
+        lock.unlink(missing_ok=True)
 
 
 def _compute(store_path: Path, net, samples, root: Path, start: int, stop: int, batch_size: int,
@@ -251,9 +273,11 @@ def _compute(store_path: Path, net, samples, root: Path, start: int, stop: int, 
     computed = 0
     batches = iter(loader)
     writer = StoreWriter(store_path)
+    startup = None
     try:
         with progress_bar(len(pending), "cache-features", unit="img") as bar:
             for rows, pixels, failed in batches:
+                startup = time.perf_counter() - t0 if startup is None else startup
                 if rows:
                     feats = net.features(pixels).cpu().numpy()
                     writer.write(rows, to_float16(feats, [str(paths[r]) for r in rows]))
@@ -270,7 +294,8 @@ def _compute(store_path: Path, net, samples, root: Path, start: int, stop: int, 
         raise MocaError(f"{len(failed)} image(s) could not be used: {names}{more}. Fix them and rerun with --resume "
                         f"(only they are computed), or pass --skip-bad-images")
     bad = [{"file_path": str(samples.file_path[start + r]), "reason": failed[r]} for r in sorted(failed)]
-    return {"computed": computed, "bad": bad, "seconds": seconds, "img_per_s": computed / max(seconds, 1e-9)}
+    return {"computed": computed, "bad": bad, "seconds": seconds, "img_per_s": computed / max(seconds, 1e-9),
+            "startup_seconds": startup or 0.0}
 
 
 def _summary(info: dict, out: Path) -> None:

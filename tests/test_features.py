@@ -159,12 +159,23 @@ def test_torchrun_environment_selects_the_shard_and_last_rank_merges(single, tin
     np.testing.assert_array_equal(_all(FeatureReader(out)), _all(FeatureReader(one)))
 
 
-def test_merge_refuses_incomplete_shards(single, tiny_ckpt, tmp_path):
+def test_merge_refuses_incomplete_shards(single, tiny_ckpt, tmp_path, capsys):
     out = tmp_path / "partial"
     run_cache_features(single[0], tiny_ckpt, out, FP32, shard=(1, 3))
     with pytest.raises(MocaError, match="shards 0, 2 of 3 are not complete"):
         merge(out)
+    assert main(["cache-features", "--out", str(out), "--merge"]) == 1
+    assert "shards 0, 2 of 3 are not complete" in capsys.readouterr().err
     assert not (out / "manifest.json").exists()
+
+
+def test_compressed_store_holds_the_same_features(single, tiny_ckpt, tmp_path):
+    prepared, one = single
+    lzf = FeaturesConfig(dtype="fp32", num_workers=0, device="cpu", compression="lzf")
+    run_cache_features(prepared, tiny_ckpt, tmp_path / "lzf", lzf)
+    with h5py.File(tmp_path / "lzf" / "features.h5") as f:
+        assert f["features"].compression == "lzf"
+    np.testing.assert_array_equal(_all(FeatureReader(tmp_path / "lzf")), _all(FeatureReader(one)))
 
 
 _KILLED_RUN = """

@@ -89,13 +89,6 @@ class Backbone(nn.Module):
         patches = tokens[:, self.num_prefix_tokens:].float()
         return patches.transpose(1, 2).reshape(b, self.embed_dim, h // self.patch_size, w // self.patch_size)
 
-    def describe(self) -> dict:
-        c = self.model.config
-        return {"name": self.name, "format": self.source_format, "embed_dim": c.hidden_size,
-                "depth": c.num_hidden_layers, "num_heads": c.num_attention_heads, "patch_size": c.patch_size,
-                "num_register_tokens": c.num_register_tokens, "gated_mlp": bool(c.use_gated_mlp),
-                "checkpoint_sha256": self.checkpoint_sha256}
-
 
 def backbone_name(cfg) -> str:
     size = _SIZE_NAMES.get(cfg.hidden_size)

@@ -17,7 +17,6 @@ from pathlib import Path
 from typing import Literal, Optional
 
 import h5py
-import numpy as np
 import torch
 
 from ..artifacts import MANIFEST, input_ref, read_manifest, write_manifest
@@ -154,6 +153,8 @@ def run_cache_features(prepared: Path, backbone: Path, out: Path, cfg: FeaturesC
     if cfg.image_size % net.patch_size:
         raise MocaError(f"features.image_size {cfg.image_size}: not a multiple of the patch size {net.patch_size}")
     batch_size = cfg.batch_size or (CUDA_BATCH if net.device.type == "cuda" else 1)
+    log(f"backbone {net.name} ({net.source_format}, sha256 {net.checkpoint_sha256[:12]}) on {net.device}, "
+        f"{dtype_name(net.dtype)}, batch {batch_size}")
     n_all = samples.num_images
     start, stop = shard_rows(n_all, index, count)
     root = Path(samples.images_root)

@@ -27,14 +27,15 @@ def tiny_overrides(channels, **train):
     over = {"model.feature_channels": channels, "model.d_model": 16, "model.nhead": 1, "model.encoder_layers": 1,
             "model.decoder_layers": 1, "model.dim_feedforward": 32, "model.dropout": 0.0, "model.heatmap_size": 64,
             "train.epochs": 4, "train.epoch_length": 16, "train.batch_size": 4, "train.effective_batch_size": 8,
-            "train.warmup_epochs": 1, "train.num_workers": 0, "train.val_samples": 8, "train.val_batch_size": 8,
+            "train.warmup_epochs": 1, "train.lr": 1e-3, "train.num_workers": 0, "train.val_samples": 8, "train.val_batch_size": 8,
             "train.ema_decay": 0.9, "train.seed": 0, "train.device": "cpu", "aug.noise_start_epoch": 2}
     over.update({f"train.{k}": v for k, v in train.items()})
     return [f"{k}={v}" for k, v in over.items()]
 
 
 def tiny_recipe(channels, **train):
-    return load_recipe("demo", tiny_overrides(channels, **train))
+    # On the paper's recipe, whose values stay put while the demo recipe is tuned for the CPU.
+    return load_recipe("omni3d_paper", tiny_overrides(channels, **train))
 
 
 def test_run_directory(small_pipeline, tmp_path):
@@ -146,12 +147,12 @@ def test_init_from_checkpoint_and_cli(small_pipeline, tmp_path, capsys):
     ckpt = first / "checkpoints" / "last.safetensors"
     out = tmp_path / "tuned"
     args = ["train", "--prepared", str(p.prepared), "--features", str(p.features), "--out", str(out),
-            "--recipe", "demo", "--init", str(ckpt), *tiny_overrides(p.channels, epochs=1)]
+            "--recipe", "omni3d_paper", "--init", str(ckpt), *tiny_overrides(p.channels, epochs=1)]
     assert main(args + ["--quiet"]) == 0
     assert any(i["role"] == "init" for i in read_manifest(out, "train")["inputs"])
     # A checkpoint of another model size is refused in one line.
     bad = ["train", "--prepared", str(p.prepared), "--features", str(p.features), "--out", str(tmp_path / "bad"),
-           "--recipe", "demo", "--init", str(ckpt), *tiny_overrides(p.channels, epochs=1), "model.d_model=32"]
+           "--recipe", "omni3d_paper", "--init", str(ckpt), *tiny_overrides(p.channels, epochs=1), "model.d_model=32"]
     capsys.readouterr()
     assert main(bad) == 1
     err = capsys.readouterr().err
@@ -169,7 +170,7 @@ def test_bad_settings_are_one_line_errors(small_pipeline, tmp_path, capsys, over
     p = small_pipeline
     out = tmp_path / "run"
     args = ["train", "--prepared", str(p.prepared), "--features", str(p.features), "--out", str(out),
-            "--recipe", "demo", *tiny_overrides(p.channels), override]
+            "--recipe", "omni3d_paper", *tiny_overrides(p.channels), override]
     assert main(args) == 1
     err = capsys.readouterr().err
     assert message in err and len(err.strip().splitlines()) == 1
@@ -198,7 +199,7 @@ def test_ddp_two_processes_gloo(small_pipeline, tmp_path):
     # Effective batch 8 = batch 4 × accumulation 1 × 2 processes.
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
            "-m", "moca3d_cli.cli", "train", "--prepared", str(p.prepared), "--features", str(p.features),
-           "--out", str(out), "--recipe", "demo", *tiny_overrides(p.channels, epochs=2)]
+           "--out", str(out), "--recipe", "omni3d_paper", *tiny_overrides(p.channels, epochs=2)]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     run = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=env)
     assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]

@@ -6,6 +6,11 @@ redraws `plots/`, writes `checkpoints/last.safetensors` (weights, reference key 
 RNG of every rank, sampler, epoch) — the state file is the commit point. `best.safetensors` holds
 the better of EMA and online weights by validation PAG_uv. `manifest.json` comes last, when the
 schedule is complete. Under `torchrun` every rank trains on its shard of each epoch; rank 0 writes.
+
+`train.task: cube` fine-tunes MoCA3D-Cube instead (model/cube.py, cube_loss.py): the network of the
+`--init` checkpoint (its architecture, the recipe's training behaviour) with the Cube adapter on top,
+trained on the Cube loss only; checkpoints hold both (the adapter under `cube.`), and the best one is
+picked by validation IoU3D of the parametric box.
 """
 
 from __future__ import annotations
@@ -34,10 +39,13 @@ from ..data.features import FeatureReader
 from ..data.samples import read_samples
 from ..errors import MocaError
 from ..geometry import LETTERBOX_SIZE
+from ..cube_loss import CubeLoss, CubeLossConfig
 from ..losses import LossConfig, MoCA3DLoss
-from ..metrics import instance_metrics
-from ..model import MoCA3DConfig, build_model, load_model, save_checkpoint
+from ..metrics import instance_metrics, project_letterboxed
+from ..model import (CubeConfig, MoCA3DConfig, MoCA3DCube, build_model, has_cube_head, load_cube_model, load_model,
+                     save_checkpoint, unwrap)
 from ..model.checkpoint import check_state_dict
+from ..model.cube import fine_tune_config
 from ..training import (Dist, ModelEma, build_scheduler, init_distributed, param_groups, resolve_amp,
                         rng_state, seed_everything, set_rng_state, shutdown_distributed)
 
@@ -72,6 +80,8 @@ class TrainConfig:
     val_split: str = "val"
     val_samples: int = 5000
     val_batch_size: int = 64
+    # moca3d: the network on its own losses; cube: MoCA3D-Cube fine-tuned from --init on the Cube loss.
+    task: Literal["moca3d", "cube"] = "moca3d"
 
 
 @dataclass
@@ -82,16 +92,36 @@ class TrainRecipe:
     loss: LossConfig = field(default_factory=LossConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     aug: AugConfig = field(default_factory=AugConfig)
+    cube: CubeConfig = field(default_factory=CubeConfig)
+    cube_loss: CubeLossConfig = field(default_factory=CubeLossConfig)
 
 
-SECTIONS = {"model": MoCA3DConfig, "loss": LossConfig, "train": TrainConfig, "aug": AugConfig}
+SECTIONS = {"model": MoCA3DConfig, "loss": LossConfig, "train": TrainConfig, "aug": AugConfig,
+            "cube": CubeConfig, "cube_loss": CubeLossConfig}
 
 
 def load_recipe(recipe: str | Path | None, overrides: list[str] | None = None) -> TrainRecipe:
     sections = load_sections(recipe_path(recipe) if recipe is not None else None, overrides, SECTIONS)
     out = TrainRecipe(**sections)
     out.model.validate(str(recipe or "model"))
+    if out.train.task == "cube":
+        out.cube.validate(f"{recipe or 'recipe'} cube")
+        aug = out.aug
+        if aug.enabled and (aug.rotation_deg > 0 or aug.flip_prob > 0):
+            # A turned or mirrored feature map has no matching camera-frame box to supervise the cube with.
+            raise MocaError(f"{recipe or 'recipe'}: train.task cube needs aug.rotation_deg 0 and aug.flip_prob 0 "
+                            f"(got {aug.rotation_deg:g}, {aug.flip_prob:g}); feature noise and box jitter may stay")
     return out
+
+
+def cube_recipe(recipe: TrainRecipe, init: Path | None) -> TrainRecipe:
+    """A cube recipe with the `model:` section of the checkpoint it fine-tunes (its architecture and
+    inference settings; the recipe's dropout and masking)."""
+    if init is None:
+        raise MocaError("train.task cube fine-tunes a MoCA3D checkpoint: pass --init CKPT (a `moca3d train` "
+                        "checkpoint or the released moca3d.safetensors)")
+    arch = load_model(init).config
+    return dataclasses.replace(recipe, model=fine_tune_config(arch, recipe.model))
 
 
 def resume_recipe(out: Path, overrides: list[str] | None = None) -> TrainRecipe:
@@ -234,27 +264,40 @@ def _tensorboard(out: Path):
 
 
 VAL_METRICS = ("pag_uv_px512", "pag_d_pct", "nhd", "iou3d")
+CUBE_VAL_METRICS = ("cube_nhd", "cube_iou3d")    # of MoCA3D-Cube's parametric box
+
+
+def model_inputs(b: dict, cube: bool) -> tuple:
+    """The network's positional inputs from a batch (MoCA3D-Cube also takes the camera)."""
+    x = (b["features"], b["box_norm"], b["padding_mask"])
+    return x + (b["K"], b["letterbox"], b["virtual_per_m"]) if cube else x
 
 
 @torch.inference_mode()
 def _validate(model, loader, device: torch.device, d: Dist) -> dict:
     """PAG_uv (Hungarian, 512 px), PAG_d (relative metric depth error, %), NHD and IoU3D, pooled
-    over the instances of every rank."""
+    over the instances of every rank; for MoCA3D-Cube also NHD and IoU3D of its box."""
     was_training = model.training
     model.eval()
-    sums = torch.zeros(len(VAL_METRICS) + 1, dtype=torch.float64)
+    cube = isinstance(unwrap(model), MoCA3DCube)
+    keys = VAL_METRICS + (CUBE_VAL_METRICS if cube else ())
+    sums = torch.zeros(len(keys) + 1, dtype=torch.float64)
     for batch in loader:
         b = _to_device(batch, device)
-        out = model(b["features"], b["box_norm"], b["padding_mask"])
+        out = model(*model_inputs(b, cube))
         depth_m = out["depths_virtual"].float() / b["virtual_per_m"][:, None]
-        m = instance_metrics(out["corners_px"].float().cpu().numpy(), depth_m.cpu().numpy(),
-                             batch["corners_norm"].numpy() * LETTERBOX_SIZE, batch["depth_m"].numpy(),
-                             batch["K"].numpy(), batch["letterbox"].numpy(), batch["bbox3d_cam"].numpy())
-        sums += torch.tensor([float(m[k].sum()) for k in VAL_METRICS] + [len(batch["row"])], dtype=torch.float64)
+        gt = (batch["corners_norm"].numpy() * LETTERBOX_SIZE, batch["depth_m"].numpy(), batch["K"].numpy(),
+              batch["letterbox"].numpy(), batch["bbox3d_cam"].numpy())
+        m = instance_metrics(out["corners_px"].float().cpu().numpy(), depth_m.cpu().numpy(), *gt)
+        if cube:
+            box = out["cube_corners_m"].double().cpu().numpy()
+            mc = instance_metrics(*project_letterboxed(box, gt[2], gt[3]), *gt, pred_box_cam=box)
+            m = {**m, **{f"cube_{k}": mc[k] for k in ("nhd", "iou3d")}}
+        sums += torch.tensor([float(m[k].sum()) for k in keys] + [len(batch["row"])], dtype=torch.float64)
     model.train(was_training)
     sums = d.all_reduce_sum(sums)
     n = max(float(sums[-1]), 1.0)
-    return {k: float(sums[i]) / n for i, k in enumerate(VAL_METRICS)}
+    return {k: float(sums[i]) / n for i, k in enumerate(keys)}
 
 
 def run_train(prepared: Path, features: Path, out: Path, recipe: TrainRecipe, init: Path | None = None,
@@ -276,6 +319,9 @@ class _Trainer:
             prepared, features, out, recipe, d, device
         cfg = recipe.train
         self.init = init
+        self.cube = cfg.task == "cube"
+        if self.cube and not resume:
+            recipe = self.recipe = cube_recipe(recipe, init)
         _check_inputs(prepared, features)
         self._check_out(resume)
         self.plan = _plan(cfg, d.world_size)
@@ -301,6 +347,8 @@ class _Trainer:
 
         seed_everything(cfg.seed + d.rank)
         model = build_model(recipe.model)
+        if self.cube:
+            model = MoCA3DCube(model, recipe.cube)
         if init is not None:
             self._load_init(model, init)
         model.to(device)
@@ -316,7 +364,7 @@ class _Trainer:
         self.scheduler = build_scheduler(self.optimizer, self.plan.steps_per_epoch, cfg.warmup_epochs, cfg.epochs)
         self.amp = resolve_amp(cfg.amp, device)
         self.scaler = self.amp.scaler()
-        self.criterion = MoCA3DLoss(recipe.loss)
+        self.criterion = CubeLoss(recipe.cube_loss) if self.cube else MoCA3DLoss(recipe.loss)
 
         self.sampler = EpochSampler(self.train_samples.dataset, self.train_samples.image_index,
                                     self.plan.samples_per_epoch, cfg.seed, d.rank, d.world_size)
@@ -363,9 +411,24 @@ class _Trainer:
         self.d.barrier()
 
     def _load_init(self, model, init: Path) -> None:
+        net = model.moca if self.cube else model
         state = load_model(init).state_dict()
-        check_state_dict(model, state, f"--init {init} (against this recipe's model: section)")
-        model.load_state_dict(state, strict=True)
+        check_state_dict(net, state, f"--init {init} (against this recipe's model: section)")
+        net.load_state_dict(state, strict=True)
+        if self.cube and has_cube_head(init):   # continue from an adapter too
+            cube_state = load_cube_model(init).cube.state_dict()
+            check_state_dict(model.cube, cube_state, f"--init {init} (its cube. keys against this recipe's cube: section)")
+            model.cube.load_state_dict(cube_state, strict=True)
+
+    def _with_targets(self, batch: dict) -> dict:
+        """The Cube loss's ground truth for a training batch: geometric augmentation is off in cube
+        runs (load_recipe), so each sample's camera and 3D box are its row's."""
+        if not self.cube:
+            return batch
+        rows = batch["row"].numpy()
+        s = self.train_samples
+        return {**batch, "K": torch.from_numpy(s.K[rows]), "letterbox": torch.from_numpy(s.letterbox[rows]),
+                "bbox3d_cam": torch.from_numpy(s.bbox3d_cam[rows])}
 
     def _load_state(self) -> None:
         state, self._resume_state = self._resume_state, None
@@ -390,13 +453,15 @@ class _Trainer:
                 f"{self.amp.name} on {self.device}; sources {self.sampler.weights}")
         tb = _tensorboard(self.out) if d.is_main else None
         done = 0
+        # The weights to keep: lowest PAG_uv; for MoCA3D-Cube highest IoU3D of its box (as the reference).
+        key, sign = ("cube_iou3d", -1.0) if self.cube else ("pag_uv_px512", 1.0)
         for epoch in range(self.start_epoch, cfg.epochs):
             t0 = time.perf_counter()
             losses = self._train_epoch(epoch)
             train_seconds = time.perf_counter() - t0
             val = {"ema": _validate(self.ema.module, self.val_loader, self.device, d)} if self.ema else {}
             val["online"] = _validate(self.model, self.val_loader, self.device, d)
-            pick = min(val, key=lambda k: val[k]["pag_uv_px512"])
+            pick = min(val, key=lambda k: sign * val[k][key])
             seconds = time.perf_counter() - t0
             row = {"epoch": epoch, "lr": self.optimizer.param_groups[0]["lr"], **losses}
             for which, m in val.items():
@@ -404,7 +469,7 @@ class _Trainer:
             row["train_samples_per_s"] = plan.samples_per_epoch / train_seconds
             row["seconds"] = seconds
             self.rows.append(row)
-            improved = self.best is None or val[pick]["pag_uv_px512"] < self.best["val_pag_uv_px512"]
+            improved = self.best is None or sign * val[pick][key] < sign * self.best[f"val_{key}"]
             if improved:
                 self.best = {"epoch": epoch, "weights": pick, **{f"val_{k}": v for k, v in val[pick].items()}}
             rng = self._gather_rng()
@@ -416,7 +481,9 @@ class _Trainer:
                             tb.add_scalar(k, float(v), epoch)
                     tb.flush()
                 log(f"epoch {epoch + 1}/{cfg.epochs}: loss {losses['loss']:.4g}, lr {row['lr']:.3g}, "
-                    + ", ".join(f"{w} PAG_uv {m['pag_uv_px512']:.2f} px PAG_d {m['pag_d_pct']:.1f}%" for w, m in val.items())
+                    + ", ".join(f"{w} PAG_uv {m['pag_uv_px512']:.2f} px PAG_d {m['pag_d_pct']:.1f}%"
+                                + (f" IoU3D cube {m['cube_iou3d']:.3f} corners {m['iou3d']:.3f}" if self.cube else "")
+                                for w, m in val.items())
                     + f", {seconds:.1f} s" + (" (best)" if improved else ""))
             d.barrier()
             done += 1
@@ -439,12 +506,12 @@ class _Trainer:
         self.optimizer.zero_grad(set_to_none=True)
         with progress_bar(plan.samples_per_epoch if d.is_main else None, f"epoch {epoch + 1}/{cfg.epochs}", "samples") as bar:
             for i, batch in enumerate(self.train_loader):
-                b = _to_device(batch, self.device)
+                b = _to_device(self._with_targets(batch), self.device)
                 last_micro = (i + 1) % plan.accum == 0
                 sync = self.ddp_model.no_sync() if d.enabled and not last_micro else nullcontext()
                 with sync:
                     with self.amp.autocast():
-                        outputs = self.ddp_model(b["features"], b["box_norm"], b["padding_mask"])
+                        outputs = self.ddp_model(*model_inputs(b, self.cube))
                         terms = self.criterion(outputs, b, epoch, cfg.epochs)
                     loss = terms["total"]
                     self._check_finite(loss, epoch, i, batch)
@@ -516,5 +583,7 @@ class _Trainer:
         write_manifest(self.out, "train", to_dict(self.recipe), inputs,
                        stats={"epochs": len(self.rows), "best": self.best,
                               "final": {k: v for k, v in last.items()}})
+        score = (f"val IoU3D of the cube {self.best['val_cube_iou3d']:.3f}" if self.cube
+                 else f"val PAG_uv {self.best['val_pag_uv_px512']:.2f} px")
         log(f"train: done; best {self.best['weights']} weights of epoch {self.best['epoch'] + 1} "
-            f"(val PAG_uv {self.best['val_pag_uv_px512']:.2f} px) in {self.out / BEST_WEIGHTS}")
+            f"({score}) in {self.out / BEST_WEIGHTS}")

@@ -9,7 +9,7 @@
 The data is real: synth -> prepare (the demo recipe), and a feature store in the real HDF5 layout
 holding random values at the paper's size for those images.
 
-    python benchmarks/train.py [--device cpu|cuda] [--batches 20] [--steps 5] [--images 48]
+    python benchmarks/train.py [--device cpu|cuda] [--batches 20] [--steps 5] [--images 48] [--parts abc]
 """
 
 from __future__ import annotations
@@ -130,6 +130,7 @@ def main() -> None:
     ap.add_argument("--batches", type=int, default=20, help="batches timed for the data pipeline")
     ap.add_argument("--steps", type=int, default=5, help="optimizer steps timed per model")
     ap.add_argument("--images", type=int, default=48, help="synthetic images (the feature store holds one map each)")
+    ap.add_argument("--parts", default="abc", help="which measurements: any of a, b, c")
     args = ap.parse_args()
     device = resolve_device(args.device)
     torch.manual_seed(0)
@@ -146,22 +147,23 @@ def main() -> None:
         for col in ("measurement", "batch", "workers", "samples/s"):
             table.add_column(col, justify="right" if col != "measurement" else "left")
         bs = paper.train.batch_size
-        for workers in (0, 2):
+        for workers in (0, 2) if "a" in args.parts else ():
             rate = time_loader(loader(samples, reader, paper, bs, workers, bs * (args.batches + 1)), args.batches)
             table.add_row("(a) data pipeline: HDF5 read + augmentation + collate", str(bs), str(workers), f"{rate:.0f}")
         # The paper's model trains at batch 2 here: at 8 its CPU activations need ~10 GB.
-        for name, recipe, batch in (("paper model", paper, 2), ("demo model", demo, demo.train.batch_size)):
+        for name, recipe, batch in (("paper model", paper, 2), ("demo model", demo, demo.train.batch_size)) \
+                if set("bc") & set(args.parts) else ():
             reader = stores[recipe.model.feature_channels]
             name += f" ({sum(q.numel() for q in build_model(recipe.model).parameters()) / 1e6:.2f}M, " \
                     f"{recipe.model.feature_channels} ch)"
-            dl = loader(samples, reader, recipe, batch, 0, batch * (args.steps + 1))
-            batches = list(dl)
             step = make_step(recipe, device)
-            table.add_row(f"(b) training step, {name}", str(batch), "-", f"{time_steps(step, batches, device):.1f}")
-            workers = 2
-            dl = loader(samples, reader, recipe, batch, workers, batch * (args.steps + 2))
-            table.add_row(f"(c) pipeline + step, {name}", str(batch), str(workers),
-                          f"{time_together(step, dl, args.steps, device):.1f}")
+            if "b" in args.parts:
+                batches = list(loader(samples, reader, recipe, batch, 0, batch * (args.steps + 1)))
+                table.add_row(f"(b) training step, {name}", str(batch), "-", f"{time_steps(step, batches, device):.1f}")
+            if "c" in args.parts:
+                dl = loader(samples, reader, recipe, batch, 2, batch * (args.steps + 2))
+                table.add_row(f"(c) pipeline + step, {name}", str(batch), "2",
+                              f"{time_together(step, dl, args.steps, device):.1f}")
         print_table(table)
 
 

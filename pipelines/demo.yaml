@@ -17,15 +17,16 @@ prepare:
   box_fill: projected
   splits: [train, val, test]
 
-# moca3d train: a short schedule for a CPU.
+# moca3d train: a short schedule for a CPU (`moca3d demo`: ~2500 samples). Small batches without
+# accumulation give more optimizer steps for the same CPU time, which is what a short run needs.
 train:
   seed: 0
-  epochs: 6
-  epoch_length: 1024
-  warmup_epochs: 1
-  batch_size: 16
-  effective_batch_size: 32
-  lr: 1.0e-3
+  epochs: 5
+  epoch_length: 512
+  warmup_epochs: 0.25
+  batch_size: 8
+  effective_batch_size: 8
+  lr: 2.0e-3
   weight_decay: 0.02
   lr_multipliers: {transformer_decoder: 1.5, box_embedding: 2.0}
   no_decay: [position_encoding, box_embedding]
@@ -37,7 +38,7 @@ train:
   datasets: []
   train_split: train
   val_split: val
-  val_samples: 256
+  val_samples: 96
   val_batch_size: 64
 
 aug:
@@ -46,7 +47,7 @@ aug:
   rotation_deg: 10.0
   feature_noise_sigma: 0.01
   box_jitter_sigma: 0.02
-  noise_start_epoch: 3
+  noise_start_epoch: 2
 
 # A small network for the tiny demo backbone (64-channel 32×32 features); everything else as the paper.
 # Sized for a 2-core CPU (`moca3d demo`): one encoder and one decoder layer, 64×64 heatmaps (the
@@ -60,10 +61,18 @@ model:
   dim_feedforward: 128
   dropout: 0.0
   heatmap_size: 64
+  # The box-prior gate open from the start (sigmoid 0.95; the paper's −3 gives 0.047): where the
+  # box is is what a short run must learn first.
+  box_prior_init_logit: 3.0
 
-# The paper's losses over the demo's short schedule (the warm-up is 5% of its epochs).
+# The paper's losses, with the corner (fine, soft-argmax L1) term weighted 20 instead of 2 and on
+# from the first step together with depth (the reference switches both on after 5% of training, a
+# whole epoch here). On the demo data, val PAG_uv after 2 epochs: 22 px with these, 40 px without.
 loss:
   schedule: reference
+  warmup_threshold: 0.0
+  start_fine: 20.0
+  end_fine: 20.0
 
 # moca3d eval: the demo's test split on a CPU.
 eval:

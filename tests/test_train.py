@@ -12,7 +12,7 @@ from safetensors.torch import load_file
 from fixtures_pipeline import small_pipeline  # noqa: F401  (session fixture)
 from moca3d_cli.artifacts import read_manifest
 from moca3d_cli.cli import main
-from moca3d_cli.data.augment import AugConfig, FeatureAugment
+from moca3d_cli.data.augment import AugConfig, FeatureAugment, apply_batch
 from moca3d_cli.data.dataset import EpochSampler, FeatureSamples
 from moca3d_cli.data.features import FeatureReader
 from moca3d_cli.data.samples import read_samples
@@ -104,7 +104,7 @@ def test_noise_and_jitter_reach_persistent_workers(small_pipeline):
     clean = FeatureSamples(samples, reader)
     for epoch, noisy in ((0, False), (1, True), (2, True)):
         sampler.set_epoch(epoch)
-        batch = next(iter(loader))
+        batch = apply_batch(next(iter(loader)))          # noise is drawn in the batched half
         ref = torch.stack([clean[int(r)]["features"] for r in batch["row"]])
         box = torch.stack([clean[int(r)]["box_norm"] for r in batch["row"]])
         diff = (batch["features"] - ref).std().item()

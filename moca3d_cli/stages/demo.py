@@ -45,7 +45,7 @@ class DemoSize:
     train: tuple[str, ...]      # overrides on top of the demo recipe
 
 
-FULL = DemoSize(images=600, train=())
+FULL = DemoSize(images=500, train=())
 # CI: the same chain, smaller; it runs end to end but is not expected to learn much.
 QUICK = DemoSize(images=60, train=("train.epochs=2", "train.epoch_length=96", "train.val_samples=32"))
 

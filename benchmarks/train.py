@@ -1,7 +1,12 @@
 """Training throughput in feature mode, samples/s:
 
-(a) the data pipeline alone (HDF5 read + augmentation + collate) with 0 and 2 DataLoader workers,
-    on ViT-L-sized features (1024 × 32 × 32 float16 for the paper's model) — target ≥ 300 samples/s;
+(a) the data pipeline alone with 0 and 2 DataLoader workers, on ViT-L-sized features (1024 × 32 × 32
+    float16 for the paper's model) — target ≥ 300 samples/s: HDF5 read + per-sample augmentation
+    (labels, drawn parameters) in the workers, collate, then the batched augmentation step
+    (augment.apply_batch: rotation/flip/noise of the maps, the 512² masks) on --device, as training
+    runs it. Besides wall-clock samples/s it reports the CPU time of all processes (main + workers)
+    per sample and the rate that CPU time allows on this machine's cores: on a machine shared with
+    other jobs the wall clock measures the neighbours too;
 (b) one optimizer step (forward, loss, backward, AdamW) for the paper's model and the demo model,
     on batches already in memory;
 (c) both together: the loader feeding the step, as `moca3d train` runs it.
@@ -15,6 +20,7 @@ holding random values at the paper's size for those images.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import tempfile
 import time
@@ -29,7 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from fixtures_pipeline import build_pipeline  # noqa: E402  (the tests' synth -> prepare -> features chain)
 
 from moca3d_cli.console import print_table  # noqa: E402
-from moca3d_cli.data.augment import FeatureAugment  # noqa: E402
+from moca3d_cli.data.augment import FeatureAugment, apply_batch  # noqa: E402
 from moca3d_cli.data.dataset import EpochSampler, FeatureSamples  # noqa: E402
 from moca3d_cli.data.features import FeatureReader, StoreWriter  # noqa: E402
 from moca3d_cli.data.samples import read_samples  # noqa: E402
@@ -62,14 +68,31 @@ def loader(samples, reader, recipe, batch_size: int, workers: int, length: int):
                                        persistent_workers=workers > 0, drop_last=True)
 
 
-def time_loader(dl, batches: int) -> float:
+def _cpu_seconds(pids: list[int]) -> float:
+    """utime + stime of other processes (the DataLoader workers), from /proc."""
+    tick = os.sysconf("SC_CLK_TCK")
+    total = 0.0
+    for pid in pids:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        total += (int(fields[11]) + int(fields[12])) / tick
+    return total
+
+
+def time_loader(dl, batches: int, device) -> tuple[float, float]:
+    """(wall-clock samples/s, CPU seconds of all processes per sample) of loader + batched step."""
     it = iter(dl)
-    next(it)                                                 # worker start-up and first open are not throughput
-    t0 = time.perf_counter()
+    apply_batch(next(it), device)                            # worker start-up and first open are not throughput
+    sync(device)
+    pids = [w.pid for w in getattr(it, "_workers", [])]
+    t0, c0, w0 = time.perf_counter(), time.process_time(), _cpu_seconds(pids)
     n = 0
     for _ in range(batches):
-        n += len(next(it)["row"])
-    return n / (time.perf_counter() - t0)
+        n += len(apply_batch(next(it), device)["row"])
+    sync(device)
+    wall = time.perf_counter() - t0
+    cpu = time.process_time() - c0 + _cpu_seconds(pids) - w0
+    return n / wall, cpu / n
 
 
 def make_step(recipe, device):
@@ -81,7 +104,7 @@ def make_step(recipe, device):
     amp = resolve_amp(cfg.amp, device)
 
     def step(batch):
-        b = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+        b = apply_batch(batch, device)                       # moves a batch that already had it
         with amp.autocast():
             out = model(b["features"], b["box_norm"], b["padding_mask"])
             loss = criterion(out, b, 10, cfg.epochs)["total"]
@@ -142,14 +165,18 @@ def main() -> None:
         stores = {c: random_store(tmp / f"features_{c}.h5", c, samples.file_path.tolist())
                   for c in {paper.model.feature_channels, demo.model.feature_channels}}
         reader = stores[paper.model.feature_channels]
+        cores = len(os.sched_getaffinity(0))
         table = Table(title=f"moca3d train throughput ({device}, torch {torch.__version__}, "
                             f"{torch.get_num_threads()} threads), samples/s")
-        for col in ("measurement", "batch", "workers", "samples/s"):
+        for col in ("measurement", "batch", "workers", "samples/s", "CPU ms/sample", f"CPU-bound samples/s ({cores} cores)"):
             table.add_column(col, justify="right" if col != "measurement" else "left")
         bs = paper.train.batch_size
         for workers in (0, 2) if "a" in args.parts else ():
-            rate = time_loader(loader(samples, reader, paper, bs, workers, bs * (args.batches + 1)), args.batches)
-            table.add_row("(a) data pipeline: HDF5 read + augmentation + collate", str(bs), str(workers), f"{rate:.0f}")
+            dl = loader(samples, reader, paper, bs, workers, bs * (args.batches + 1))
+            rate, cpu = time_loader(dl, args.batches, device)
+            # The last column: what the measured CPU time allows if the cores were this job's alone.
+            table.add_row("(a) data pipeline: HDF5 read + worker aug + collate + batched aug", str(bs), str(workers),
+                          f"{rate:.0f}", f"{cpu * 1e3:.2f}", f"{cores / cpu:.0f}")
         # The paper's model trains at batch 2 here: at 8 its CPU activations need ~10 GB.
         for name, recipe, batch in (("paper model", paper, 2), ("demo model", demo, demo.train.batch_size)) \
                 if set("bc") & set(args.parts) else ():
@@ -158,7 +185,7 @@ def main() -> None:
                     f"{recipe.model.feature_channels} ch)"
             step = make_step(recipe, device)
             if "b" in args.parts:
-                batches = list(loader(samples, reader, recipe, batch, 0, batch * (args.steps + 1)))
+                batches = [apply_batch(x, device) for x in loader(samples, reader, recipe, batch, 0, batch * (args.steps + 1))]
                 table.add_row(f"(b) training step, {name}", str(batch), "-", f"{time_steps(step, batches, device):.1f}")
             if "c" in args.parts:
                 dl = loader(samples, reader, recipe, batch, 2, batch * (args.steps + 2))

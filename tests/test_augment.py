@@ -3,7 +3,8 @@
 import numpy as np
 import torch
 
-from moca3d_cli.data.augment import AugConfig, FeatureAugment, box_jitter, hflip, rotate, rotate_points
+from moca3d_cli.data.augment import (AugConfig, FeatureAugment, apply_batch, augment_sample, box_jitter, hflip,
+                                    rotate, rotate_points)
 from moca3d_cli.geometry import canonical_order, letterbox
 
 GRID = 32
@@ -33,6 +34,7 @@ def _sample(corner_at=(0.8, 0.25)):
     return {
         "features": _blob_map(corner_at),
         "padding_mask": torch.as_tensor(lb.padding_mask()),
+        "pad_box": torch.tensor([lb.pad_left, lb.pad_top, lb.new_w, lb.new_h]),
         "corners_norm": corners,
         "depth_virtual": torch.arange(8, dtype=torch.float32) + 10.0,
         "box_norm": torch.tensor([0.28, 0.22, 0.82, 0.74]),
@@ -119,18 +121,29 @@ def test_jitter_keeps_a_valid_box():
         assert (b >= 0).all() and (b <= 1).all() and b[0] <= b[2] and b[1] <= b[3]
 
 
+def _worker_item(sample):
+    """What a DataLoader worker starts from: stored float16 features and the letterbox rectangle."""
+    return {k: v for k, v in sample.items() if k != "padding_mask"} | {"features": sample["features"].half()}
+
+
 def test_noise_and_jitter_only_from_start_epoch_and_reproducible():
     aug = FeatureAugment(AugConfig(flip_prob=0.0, rotation_deg=0.0))
     base = _sample()
-    early = aug(base, 4, torch.Generator().manual_seed(1))
-    late = aug(base, 5, torch.Generator().manual_seed(1))
-    again = aug(base, 5, torch.Generator().manual_seed(1))
-    assert torch.allclose(early["features"], base["features"], atol=1e-6)
+    item = _worker_item(base)
+    clean = item["features"].float()
+    early = augment_sample(aug, item, 4, torch.Generator().manual_seed(1))
+    late = augment_sample(aug, item, 5, torch.Generator().manual_seed(1))
+    again = augment_sample(aug, item, 5, torch.Generator().manual_seed(1))
+    assert early["features"].dtype == torch.float32 and torch.equal(early["features"], clean)
     assert torch.equal(early["box_norm"], base["box_norm"])
-    noise = late["features"] - base["features"]
+    assert torch.equal(early["padding_mask"], base["padding_mask"])
+    noise = late["features"] - clean
     assert 0.005 < float(noise.std()) < 0.015
     assert not torch.equal(late["box_norm"], base["box_norm"])
-    assert torch.equal(late["features"], again["features"])
+    assert torch.equal(late["features"], again["features"]) and torch.equal(late["box_norm"], again["box_norm"])
+    other = augment_sample(aug, item, 5, torch.Generator().manual_seed(2))
+    assert not torch.equal(other["features"], late["features"])     # the noise follows the sample's seed
+    assert not any(k.startswith("aug_") or k == "pad_box" for k in late)
 
 
 def test_flip_probability():
@@ -139,3 +152,91 @@ def test_flip_probability():
     flips = sum(not torch.equal(aug(base, 0, torch.Generator().manual_seed(s))["box_norm"], base["box_norm"])
                 for s in range(400))
     assert abs(flips / 400 - 0.4) < 0.08
+
+
+def test_split_augmentation_moves_labels_with_features():
+    """Labels augmented in the worker, features and mask in the batched step: the blob stays on its corner."""
+    aug = FeatureAugment(AugConfig(flip_prob=0.5, rotation_deg=10.0, noise_start_epoch=99))
+    base = _sample()
+    i0, _ = _blob_corner(base)
+    seen = set()
+    for seed in range(12):
+        out = augment_sample(aug, _worker_item(base), 0, torch.Generator().manual_seed(seed))
+        i, c = _blob_corner(out)
+        err = float(torch.linalg.norm(out["corners_norm"][i] - c))
+        assert err < 0.01, f"seed {seed}: label and feature blob apart by {err:.4f}"
+        assert out["depth_virtual"][i] == base["depth_virtual"][i0]
+        assert out["padding_mask"].shape == (512, 512) and out["padding_mask"].dtype == torch.bool
+        seen.add(bool(out["corners_norm"][:, 0].mean() < 0.5))          # mirrored or not
+    assert seen == {True, False}
+
+
+def test_batched_step_equals_per_sample_rotate_and_flip():
+    """One grid_sample over a batch (flip folded into θ) = rotate then hflip of each sample; the
+    512² masks are exactly the per-sample nearest rotation of the letterbox mask."""
+    aug = FeatureAugment(AugConfig(flip_prob=0.5, rotation_deg=10.0, noise_start_epoch=99))
+    rng = torch.Generator().manual_seed(0)
+    items, refs = [], []
+    for k, (w, h) in enumerate([(640, 480), (480, 640), (500, 500), (1000, 300), (640, 480), (333, 777)]):
+        lb = letterbox(w, h)
+        s = {"features": torch.randn(6, GRID, GRID, generator=rng).half(),
+             "padding_mask": torch.as_tensor(lb.padding_mask()),
+             "pad_box": torch.tensor([lb.pad_left, lb.pad_top, lb.new_w, lb.new_h]),
+             "corners_norm": _sample()["corners_norm"], "depth_virtual": torch.arange(8.0),
+             "box_norm": torch.tensor([0.28, 0.22, 0.82, 0.74])}
+        item = aug(_worker_item(s), 0, torch.Generator().manual_seed(k))
+        ref = {**s, "features": s["features"].float()}
+        if bool(item["aug_rotate"]):
+            ref = rotate(ref, float(item["aug_angle"]))
+        if bool(item["aug_flip"]):
+            ref = hflip(ref)
+        items.append(item)
+        refs.append(ref)
+    assert {bool(i["aug_flip"]) for i in items} == {True, False}
+    batch = apply_batch(torch.utils.data.default_collate(items))
+    for j, ref in enumerate(refs):
+        assert torch.allclose(batch["features"][j], ref["features"], atol=1e-6), j
+        assert torch.equal(batch["padding_mask"][j], ref["padding_mask"]), j
+        for k in ("corners_norm", "depth_virtual", "box_norm"):
+            assert torch.allclose(batch[k][j], ref[k], atol=1e-6), (j, k)
+
+
+def test_batched_step_without_rotation_builds_the_letterbox_mask():
+    aug = FeatureAugment(AugConfig(enabled=False))
+    base = _sample()
+    out = augment_sample(aug, _worker_item(base), 7, torch.Generator().manual_seed(0))
+    assert torch.equal(out["padding_mask"], base["padding_mask"])
+    assert torch.equal(out["features"], base["features"].half().float())
+    assert torch.equal(out["box_norm"], base["box_norm"])
+
+
+def test_batched_step_on_a_mixed_batch():
+    """Items with and without rotation/noise in one batch each get exactly their own treatment."""
+    on = FeatureAugment(AugConfig(flip_prob=1.0, rotation_deg=10.0, noise_start_epoch=0))
+    off = FeatureAugment(AugConfig(enabled=False))
+    base = _worker_item(_sample())
+    items = [on(base, 0, torch.Generator().manual_seed(3)), off(base, 0, torch.Generator().manual_seed(3))]
+    batch = apply_batch(torch.utils.data.default_collate(items))
+    alone = [apply_batch({k: v[None] for k, v in i.items()}) for i in items]
+    for j in range(2):
+        assert torch.equal(batch["features"][j], alone[j]["features"][0]), j
+        assert torch.equal(batch["padding_mask"][j], alone[j]["padding_mask"][0]), j
+    assert torch.equal(batch["features"][1], base["features"].float())
+    assert not torch.equal(batch["padding_mask"][0], batch["padding_mask"][1])
+
+
+def test_cpu_thread_split_equals_one_batched_call():
+    """On a CPU apply_batch works sample by sample over threads; that must not change any value."""
+    aug = FeatureAugment(AugConfig(flip_prob=0.5, rotation_deg=10.0, noise_start_epoch=0))
+    base = _worker_item(_sample())
+    batch = torch.utils.data.default_collate([aug(base, 0, torch.Generator().manual_seed(s)) for s in range(4)])
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        single = apply_batch(batch)                     # one whole-batch pass
+        torch.set_num_threads(2)
+        split = apply_batch(batch)                      # one task per sample
+    finally:
+        torch.set_num_threads(before)
+    assert torch.equal(single["features"], split["features"])
+    assert torch.equal(single["padding_mask"], split["padding_mask"])

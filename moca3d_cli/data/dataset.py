@@ -15,7 +15,7 @@ import torch
 from torch.utils.data import Dataset, Sampler
 
 from ..geometry import letterbox_arrays, padding_masks
-from .augment import FeatureAugment
+from .augment import FeatureAugment, neutral_params
 from .samples import Samples
 
 
@@ -86,8 +86,10 @@ def validation_rows(split: np.ndarray, name: str, max_samples: int, seed: int) -
 
 
 class FeatureSamples(Dataset):
-    """Items for rows of `samples`: features (C, h, w) float32 from `features[image_index]`, the box,
-    the padding mask and the targets. Keys are ints (no augmentation) or sampler keys (row, epoch, draw).
+    """Items for rows of `samples`: features (C, h, w) from `features[image_index]`, the box, the
+    padding mask and the targets. Keys are ints (validation: float32 features, the (512, 512) mask) or
+    sampler keys (row, epoch, draw) (training: stored features, `pad_box` and the `aug_*` fields, which
+    `augment.apply_batch` turns into the augmented float32 features and masks after collate).
 
     `features` is anything indexable by image index returning a (C, h, w) array — the store's reader,
     which opens its file lazily in each process, so this object pickles into workers.
@@ -111,16 +113,24 @@ class FeatureSamples(Dataset):
         s = self.samples
         (pl, pt), (nw, nh) = self._pads[row], self._new_wh[row]
         item = {
-            "features": torch.from_numpy(np.asarray(self.features[int(s.image_index[row])], dtype=np.float32)),
-            "padding_mask": torch.from_numpy(padding_masks(pl, pt, nw, nh)[0]),
             "box_norm": torch.from_numpy(s.box_norm[row].copy()),
             "corners_norm": torch.from_numpy(s.corners_norm[row].copy()),
             "depth_virtual": torch.from_numpy(s.depth_virtual[row].copy()),
         }
-        if self.augment is not None and epoch is not None:
-            gen = torch.Generator().manual_seed(_seed(self.seed, epoch, draw))
-            item = self.augment(item, epoch, gen)
+        features = self.features[int(s.image_index[row])]
+        if epoch is not None:
+            # A training item: features as stored (float16) and the letterbox rectangle; augment.apply_batch
+            # turns them into float32 maps and 512² masks for the whole batch on the training device.
+            item["features"] = torch.from_numpy(np.asarray(features))
+            item["pad_box"] = torch.tensor([pl, pt, nw, nh], dtype=torch.int64)
+            if self.augment is not None:
+                gen = torch.Generator().manual_seed(_seed(self.seed, epoch, draw))
+                item = self.augment(item, epoch, gen)
+            else:
+                item = neutral_params(item)
         else:  # what validation metrics need; only meaningful for un-augmented items
+            item["features"] = torch.from_numpy(np.asarray(features, dtype=np.float32))
+            item["padding_mask"] = torch.from_numpy(padding_masks(pl, pt, nw, nh)[0])
             item["depth_m"] = torch.from_numpy(s.depth_m[row].copy())
             item["K"] = torch.from_numpy(s.K[row].copy())
             item["letterbox"] = torch.from_numpy(s.letterbox[row].copy())

@@ -33,7 +33,7 @@ from torch.utils.data import DataLoader
 from ..artifacts import input_ref, read_manifest, write_manifest
 from ..config import dump_yaml, load_sections, recipe_path, to_dict
 from ..console import log, progress_bar
-from ..data.augment import AugConfig, FeatureAugment
+from ..data.augment import AugConfig, FeatureAugment, apply_batch
 from ..data.dataset import EpochSampler, FeatureSamples, validation_rows
 from ..data.features import FeatureReader
 from ..data.samples import read_samples
@@ -506,7 +506,8 @@ class _Trainer:
         self.optimizer.zero_grad(set_to_none=True)
         with progress_bar(plan.samples_per_epoch if d.is_main else None, f"epoch {epoch + 1}/{cfg.epochs}", "samples") as bar:
             for i, batch in enumerate(self.train_loader):
-                b = _to_device(self._with_targets(batch), self.device)
+                # The batched half of the augmentation (turn, mirror, noise, masks) on the device.
+                b = apply_batch(self._with_targets(batch), self.device)
                 last_micro = (i + 1) % plan.accum == 0
                 sync = self.ddp_model.no_sync() if d.enabled and not last_micro else nullcontext()
                 with sync:

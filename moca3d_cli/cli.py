@@ -220,12 +220,13 @@ def viz(prepared: Path = typer.Argument(..., help="prepared/ folder (moca3d prep
 
 @app.command()
 def demo(out: Path = typer.Option(Path("demo_out"), "--out", help="Folder for every stage's artifact."),
-         quick: bool = typer.Option(False, "--quick", help="A smaller run (under a minute) for CI."),
-         overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out.")) -> None:
-    """The whole chain on synthetic data on a CPU: synth, prepare, cache-features, train, eval, predict."""
+         quick: bool = typer.Option(False, "--quick", help="A smaller run (under a minute) for CI.")) -> None:
+    """The whole chain on synthetic data on a CPU: synth, prepare, cache-features, train, eval, predict.
+
+    An earlier demo's artifacts in --out are replaced; a folder holding anything else is refused."""
     from .stages.demo import run_demo
 
-    run_demo(out, quick=quick, overwrite=overwrite)
+    run_demo(out, quick=quick)
 
 def main(argv: list[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)

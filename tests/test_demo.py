@@ -39,10 +39,11 @@ def test_quick_demo_end_to_end(tmp_path, capsys):
     for name in ("overlay.png", "heatmaps.png", "control/control.json"):
         assert (out / "predict" / name).is_file(), name
     assert main(["status", str(out / "predict")]) == 0
-    # A second run refuses to overwrite, then replaces its own artifacts when asked.
+    # A rerun replaces the demo's own artifacts, but never a folder holding something else.
+    (out / "notes.txt").write_text("mine")
     capsys.readouterr()
     assert main(["demo", "--out", str(out), "--quick"]) == 1
-    assert "--overwrite" in capsys.readouterr().err
+    assert "notes.txt" in capsys.readouterr().err and (out / "notes.txt").is_file() and (out / "eval").is_dir()
 
 
 @pytest.mark.slow
@@ -61,3 +62,20 @@ def test_full_demo_beats_the_box_corner_baseline(tmp_path):
         corners = np.asarray(obj["corners_px"])
         assert (corners[:, 0] > -0.1 * pred["width"]).all() and (corners[:, 0] < 1.1 * pred["width"]).all()
         assert (corners[:, 1] > -0.1 * pred["height"]).all() and (corners[:, 1] < 1.1 * pred["height"]).all()
+
+
+def test_rerun_clears_only_demo_artifacts(tmp_path):
+    from moca3d_cli.errors import MocaError
+    from moca3d_cli.stages.demo import PARTS, _clear
+
+    out = tmp_path / "demo"
+    for name in PARTS:
+        (out / name).mkdir(parents=True) if "." not in name else (out / name).write_text("x")
+    (out / "dinov3_vit_tiny.pth.sha256").write_text("x")
+    _clear(out)
+    assert out.is_dir() and not any(out.iterdir())
+    (out / "train").mkdir()
+    (out / "mine.txt").write_text("x")
+    with pytest.raises(MocaError, match="mine.txt"):
+        _clear(out)
+    assert (out / "train").is_dir()

@@ -50,14 +50,11 @@ FULL = DemoSize(images=500, train=())
 QUICK = DemoSize(images=60, train=("train.epochs=2", "train.epoch_length=96", "train.val_samples=32"))
 
 
-def _clear(out: Path, overwrite: bool) -> None:
+def _clear(out: Path) -> None:
+    """Remove an earlier demo's artifacts (so `make demo` runs again); refuse a folder holding anything else."""
     if not out.exists():
         return
-    present = [p for p in out.iterdir()]
-    if not present:
-        return
-    if not overwrite:
-        raise MocaError(f"{out}: already exists; pass --overwrite to replace its demo artifacts or choose another --out")
+    present = list(out.iterdir())
     # `<file>.sha256` is the checksum cache of the backbone file (artifacts.cached_sha256).
     foreign = [p.name for p in present if p.name.removesuffix(".sha256") not in PARTS]
     if foreign:
@@ -94,7 +91,7 @@ def _final_table(metrics: dict, timings: dict):
     return table, times
 
 
-def run_demo(out: Path = Path("demo_out"), quick: bool = False, overwrite: bool = False, seed: int = 0) -> dict:
+def run_demo(out: Path = Path("demo_out"), quick: bool = False, seed: int = 0) -> dict:
     """Run the chain into `out`; returns {"metrics": eval's metrics.json, "timings_s", "paths"}."""
     from ..stages.cache_features import FeaturesConfig, run_cache_features
     from ..stages.evaluate import EvalConfig, run_eval
@@ -104,7 +101,7 @@ def run_demo(out: Path = Path("demo_out"), quick: bool = False, overwrite: bool 
 
     out = Path(out)
     size = QUICK if quick else FULL
-    _clear(out, overwrite)
+    _clear(out)
     paths = {name.split(".")[0]: out / name for name in PARTS}
     paths["backbone"] = paths.pop("dinov3_vit_tiny")
     recipe = load_recipe(RECIPE, list(size.train))

@@ -33,10 +33,8 @@ from moca3d_cli.losses import LossConfig, MoCA3DLoss  # noqa: E402
 from moca3d_cli.metrics import instance_metrics, project_letterboxed  # noqa: E402
 from moca3d_cli.model import CubeConfig, MoCA3DConfig, MoCA3DCube, build_model  # noqa: E402
 from moca3d_cli.model.cube import CubeHead  # noqa: E402
+from moca3d_cli.stages.train import load_recipe  # noqa: E402
 from moca3d_cli.training import param_groups  # noqa: E402
-
-DEMO = MoCA3DConfig(feature_channels=64, d_model=128, nhead=4, encoder_layers=2, decoder_layers=2,
-                    dim_feedforward=256, dropout=0.1)
 
 
 def boxes(n: int, seed: int = 0) -> np.ndarray:
@@ -144,7 +142,7 @@ def main() -> None:
         table.add_row(name, f"{wall * 1e3:.1f}", f"{cpu * 1e3:.1f}", f"{n / wall:.1f}")
 
     row("(a) adapter + Cube loss, fwd+bwd (d 384)", *adapter_case(n, a.steps, device))
-    for name, cfg in (("paper", MoCA3DConfig()), ("demo", DEMO)):
+    for name, cfg in (("paper", MoCA3DConfig()), ("demo", load_recipe("demo").model)):
         row(f"(b) {name}: MoCA3D step, its own loss", *train_step(cfg, False, n, a.steps, device))
         row(f"(b) {name}: MoCA3D-Cube joint step", *train_step(cfg, True, n, a.steps, device))
     print_table(table)

@@ -113,6 +113,27 @@ def test_cube_recipe_errors(small_pipeline, tmp_path):
 
 
 @pytest.mark.slow
+def test_cube_ddp_two_processes_gloo(small_pipeline, tmp_path):
+    """`torchrun --nproc-per-node 2 moca3d train --recipe moca3d_cube`: every parameter of the joint
+    model gets a gradient (DDP without find_unused_parameters), rank 0 writes."""
+    import os
+    import subprocess
+    import sys
+
+    p = small_pipeline
+    init = tiny_moca(tmp_path / "moca.safetensors", p.channels)
+    out = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
+           "-m", "moca3d_cli.cli", "train", "--prepared", str(p.prepared), "--features", str(p.features),
+           "--out", str(out), "--recipe", "moca3d_cube", "--init", str(init), *cube_overrides()]
+    run = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
+    assert "accumulation 1 × world 2" in run.stdout.replace("\n", " ")
+    assert len(read_results(out / "results.csv")) == 2
+    load_cube_model(out / "checkpoints" / "best.safetensors")
+
+
+@pytest.mark.slow
 def test_cube_box_beats_rectified_corners_on_the_test_split(tmp_path):
     # MoCA3D briefly trained on synthetic data, then the adapter on it: the parametric box's IoU3D on
     # the test split is above that of the network's own corners after rectification.
@@ -124,9 +145,9 @@ def test_cube_box_beats_rectified_corners_on_the_test_split(tmp_path):
               "train.epoch_length": 256, "model.dropout": 0.0, "aug.noise_start_epoch": 2}
     moca = {**common, "model.feature_channels": p.channels, "model.d_model": 32, "model.nhead": 2,
             "model.encoder_layers": 1, "model.decoder_layers": 1, "model.dim_feedforward": 64,
-            "model.heatmap_size": 64, "train.epochs": 6}
+            "model.heatmap_size": 64, "train.epochs": 5}
     run_train(p.prepared, p.features, tmp_path / "moca", load_recipe("demo", [f"{k}={v}" for k, v in moca.items()]))
-    cube = {**common, "train.epochs": 4, "train.lr": 1e-3, "train.ema_decay": 0.99}
+    cube = {**common, "train.epochs": 3, "train.lr": 1e-3, "train.ema_decay": 0.99}
     run_train(p.prepared, p.features, tmp_path / "cube", load_recipe("moca3d_cube", [f"{k}={v}" for k, v in cube.items()]),
               init=tmp_path / "moca" / "checkpoints" / "best.safetensors")
     m = run_eval(EvalConfig(device="cpu"), p.prepared, tmp_path / "eval",

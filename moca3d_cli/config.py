@@ -27,9 +27,11 @@ RECIPES_PACKAGE = "moca3d_cli.pipelines"
 def recipe_path(name_or_path: str | Path) -> Path:
     """A recipe given as a path, or by name (`demo`, `omni3d_paper`) from the packaged `pipelines/`."""
     p = Path(name_or_path)
-    if p.exists():
+    if p.is_file():
         return p
-    stem = p.name[:-5] if p.name.endswith(".yaml") else p.name
+    # not a file here (a folder that happens to share the name does not count): a packaged recipe,
+    # so `--recipe demo` and `--recipe pipelines/demo.yaml` work from any directory
+    stem = p.stem if p.suffix in (".yaml", ".yml") else p.name
     packaged = resources.files(RECIPES_PACKAGE) / f"{stem}.yaml"
     if packaged.is_file():
         return Path(str(packaged))

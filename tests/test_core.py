@@ -109,3 +109,13 @@ def test_plain_folder_inputs_are_fingerprinted(tmp_path):
     assert chain(tmp_path / "p")[1]["state"] == "fresh"
     (hf / "model.safetensors").write_bytes(b"other weights")
     assert chain(tmp_path / "p")[1]["state"].startswith("stale")
+
+
+def test_recipe_by_name_ignores_a_folder_of_that_name(tmp_path, monkeypatch):
+    from moca3d_cli.config import recipe_path
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "demo").mkdir()
+    assert recipe_path("demo").name == "demo.yaml" and recipe_path("demo").is_file()
+    assert recipe_path("pipelines/omni3d_paper.yaml").is_file()
+    with pytest.raises(MocaError, match="recipe not found"):
+        recipe_path("nonexistent")

@@ -305,9 +305,15 @@ def run_train(prepared: Path, features: Path, out: Path, recipe: TrainRecipe, in
     """Train into `out`; returns `out`. `stop_after` ends this invocation after that many epochs,
     leaving a run that `resume=True` continues (for jobs with a time limit)."""
     d, device = init_distributed(recipe.train.device)
+    trainer = None
     try:
-        _Trainer(Path(prepared), Path(features), Path(out), recipe, d, device, init, resume).fit(stop_after)
+        trainer = _Trainer(Path(prepared), Path(features), Path(out), recipe, d, device, init, resume)
+        trainer.fit(stop_after)
     finally:
+        # close the store here: a traceback or a figure can keep the trainer alive after we return,
+        # and an open read handle blocks a later writer of the same file
+        if trainer is not None:
+            trainer.reader.close()
         shutdown_distributed(d)
     return Path(out)
 
@@ -327,7 +333,7 @@ class _Trainer:
         self.plan = _plan(cfg, d.world_size)
 
         samples = read_samples(prepared)
-        reader = FeatureReader(features)
+        reader = self.reader = FeatureReader(features)
         if len(reader) != samples.num_images:
             raise MocaError(f"{features}: has {len(reader)} feature maps, {prepared} has {samples.num_images} images; "
                             f"rerun `moca3d cache-features --prepared {prepared}`")

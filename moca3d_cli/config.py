@@ -1,8 +1,8 @@
 """Typed configs: dataclasses filled from recipe YAML (`pipelines/`) and `key=value` overrides.
 
-A config is a (possibly nested) dataclass. `load_config(Cls, recipe, overrides)` reads the YAML,
-applies dotted overrides (`train.lr=3e-4`, `model.d_model=128`), and rejects unknown keys and wrong
-types with a message that lists the valid keys. `to_dict` gives the resolved form saved with every
+A config is a (possibly nested) dataclass per recipe section. `load_sections(recipe, overrides,
+{"train": TrainConfig, ...})` reads the YAML, applies dotted overrides (`train.lr=3e-4`,
+`model.d_model=128`), and rejects unknown keys and wrong types with a message that lists the valid keys. `to_dict` gives the resolved form saved with every
 artifact.
 """
 
@@ -159,26 +159,6 @@ def _build(cls: type[C], data: dict, source: str, prefix: str = "") -> C:
 
 def from_dict(cls: type[C], data: dict, source: str = "config") -> C:
     return _build(cls, data, source)
-
-
-def load_config(cls: type[C], recipe: str | Path | None = None, overrides: list[str] | dict | None = None,
-                section: str | None = None) -> C:
-    """Build `cls` from a recipe (optionally one `section` of it) with overrides applied on top.
-
-    Overrides are relative to `cls` (i.e. `lr=1e-3`, or `train.lr=1e-3` for a whole-recipe class).
-    """
-    data: dict = {}
-    source = "config"
-    if recipe is not None:
-        path = recipe_path(recipe)
-        source = str(path)
-        data = read_yaml(path)
-        if section is not None:
-            data = data.get(section, {}) or {}
-    over = overrides if isinstance(overrides, dict) else parse_overrides(overrides)
-    if over:
-        source = f"{source} + overrides" if recipe is not None else "overrides"
-    return _build(cls, deep_merge(data, over), source)
 
 
 def to_dict(cfg: Any) -> Any:

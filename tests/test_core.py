@@ -8,7 +8,7 @@ import pytest
 
 from moca3d_cli.artifacts import chain, publish, read_manifest
 from moca3d_cli.cli import main
-from moca3d_cli.config import load_config, parse_overrides
+from moca3d_cli.config import load_sections, parse_overrides
 from moca3d_cli.errors import MocaError
 from moca3d_cli.geometry import canonical_order, letterbox, padding_masks
 
@@ -26,19 +26,21 @@ class Outer:
 
 
 def test_overrides_typed_and_nested():
-    cfg = load_config(Outer, overrides=["inner.lr=3e-4", "inner.layers=4", "name=run"])
+    cfg = load_sections(None, ["o.inner.lr=3e-4", "o.inner.layers=4", "o.name=run"], {"o": Outer})["o"]
     assert cfg.inner.lr == 3e-4 and cfg.inner.layers == 4 and cfg.name == "run"
     assert parse_overrides(["a.b=1"]) == {"a": {"b": 1}}
 
 
 def test_unknown_key_lists_valid_keys():
-    with pytest.raises(MocaError, match=r"unknown key 'inner.lrr'.*inner.lr, inner.layers"):
-        load_config(Outer, overrides=["inner.lrr=1"])
+    with pytest.raises(MocaError, match=r"unknown key 'o.inner.lrr'.*o.inner.lr, o.inner.layers"):
+        load_sections(None, ["o.inner.lrr=1"], {"o": Outer})
+    with pytest.raises(MocaError, match="reads the sections o"):
+        load_sections(None, ["train.lr=1"], {"o": Outer})
 
 
 def test_wrong_type_rejected():
-    with pytest.raises(MocaError, match="'inner.layers' must be an integer"):
-        load_config(Outer, overrides=["inner.layers=abc"])
+    with pytest.raises(MocaError, match="'o.inner.layers' must be an integer"):
+        load_sections(None, ["o.inner.layers=abc"], {"o": Outer})
 
 
 def test_publish_is_atomic_and_id_is_deterministic(tmp_path):

@@ -262,6 +262,17 @@ def chain(directory: Path, _seen: set | None = None, depth: int = 0) -> list[dic
     return rows
 
 
+def check_made_from(artifact: Path, kind: str, upstream: Path, upstream_kind: str) -> tuple[dict, dict]:
+    """Manifests of `artifact` and its `upstream`; refuses an artifact recorded from another upstream."""
+    up = read_manifest(upstream, upstream_kind)
+    down = read_manifest(artifact, kind)
+    for inp in down.get("inputs", []):
+        if inp.get("role") == upstream_kind and inp.get("id") != up["id"]:
+            raise MocaError(f"{artifact}: made from another {upstream_kind} artifact than {upstream} "
+                            f"(id {inp['id'][:12]} vs {up['id'][:12]}); rebuild it from {upstream}")
+    return down, up
+
+
 def check_fresh(directory: Path, recorded: dict) -> None:
     """Refuse an upstream artifact whose id differs from what a downstream artifact recorded."""
     current = read_manifest(directory)

@@ -34,7 +34,7 @@ from typing import Literal
 import h5py
 import numpy as np
 
-from ..artifacts import input_ref, publish, read_manifest
+from ..artifacts import check_made_from, input_ref, publish
 from ..config import to_dict
 from ..console import log, print_table, progress_bar
 from ..data.predictions import align_predictions, read_predictions
@@ -106,15 +106,6 @@ def _from_predictions(samples: Samples, path: Path, split: str) -> tuple[np.ndar
     corners_px, depth_m = align_predictions(read_predictions(path), samples.ann_id, samples.K, split)
     lb = samples.letterbox.astype(np.float64)
     return corners_px * lb[:, None, 0:1] + lb[:, None, 1:3], depth_m
-
-
-def _check_features(prepared: Path, features: Path) -> None:
-    prep = read_manifest(prepared, "prepared")
-    feat = read_manifest(features, "features")
-    for inp in feat.get("inputs", []):
-        if inp.get("role") == "prepared" and inp.get("id") != prep["id"]:
-            raise MocaError(f"{features}: made from another prepared artifact than {prepared}; "
-                            f"rerun `moca3d cache-features --prepared {prepared}`")
 
 
 def _run_model(samples: Samples, checkpoint: Path, features: Path, cfg: EvalConfig):
@@ -319,7 +310,7 @@ def run_eval(cfg: EvalConfig, prepared: Path, out: Path, checkpoint: Path | None
         inputs.append(input_ref("predictions", Path(predictions)))   # after the checks: no sidecar for a bad file
         source = {"kind": "predictions", "path": str(Path(predictions).resolve())}
     else:
-        _check_features(prepared, Path(features))
+        check_made_from(Path(features), "features", prepared, "prepared")
         inputs += [input_ref("checkpoint", Path(checkpoint)), input_ref("features", Path(features), "features")]
         uv, depth, boxes, rows = _run_model(samples, Path(checkpoint), Path(features), cfg)
         if uv is None:

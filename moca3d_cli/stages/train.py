@@ -30,7 +30,7 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader
 
-from ..artifacts import input_ref, read_manifest, write_manifest
+from ..artifacts import check_made_from, input_ref, write_manifest
 from ..config import dump_yaml, load_sections, recipe_path, to_dict
 from ..console import log, progress_bar
 from ..data.augment import AugConfig, FeatureAugment, apply_batch
@@ -160,15 +160,6 @@ def _plan(cfg: TrainConfig, world: int) -> _Plan:
     steps = max(1, math.ceil(cfg.epoch_length / cfg.effective_batch_size))
     return _Plan(accum, steps, steps * cfg.effective_batch_size)
 
-
-def _check_inputs(prepared: Path, features: Path) -> tuple[dict, dict]:
-    prep = read_manifest(prepared, "prepared")
-    feat = read_manifest(features, "features")
-    for inp in feat.get("inputs", []):
-        if inp.get("role") == "prepared" and inp.get("id") != prep["id"]:
-            raise MocaError(f"{features}: made from another prepared artifact than {prepared} "
-                            f"(id {inp['id'][:12]} vs {prep['id'][:12]}); rerun `moca3d cache-features --prepared {prepared}`")
-    return prep, feat
 
 
 def _subset(samples, cfg: TrainConfig, split: str, source: str):
@@ -328,7 +319,7 @@ class _Trainer:
         self.cube = cfg.task == "cube"
         if self.cube and not resume:
             recipe = self.recipe = cube_recipe(recipe, init)
-        _check_inputs(prepared, features)
+        check_made_from(features, "features", prepared, "prepared")
         self._check_out(resume)
         self.plan = _plan(cfg, d.world_size)
 

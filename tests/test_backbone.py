@@ -12,14 +12,7 @@ from moca3d_cli.errors import MocaError
 from moca3d_cli.model.backbone import convert_original, load_backbone, make_random_original_checkpoint
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # Tiny models are latency-bound: on a busy machine a second OpenMP thread spins against other
-    # processes and makes each forward ~20x slower. One thread keeps the tests fast everywhere.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")

@@ -31,14 +31,7 @@ SIZES = [(640, 480), (300, 500), (512, 512), (100, 40), (800, 600), (1242, 375),
 FP32 = FeaturesConfig(dtype="fp32", num_workers=0, device="cpu")
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # Tiny models are latency-bound: on a busy machine a second OpenMP thread spins against other
-    # processes and makes each forward ~20x slower. One thread keeps the tests fast everywhere.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _image(w, h, seed):

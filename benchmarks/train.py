@@ -79,16 +79,17 @@ def _cpu_seconds(pids: list[int]) -> float:
     return total
 
 
-def time_loader(dl, batches: int, device) -> tuple[float, float]:
-    """(wall-clock samples/s, CPU seconds of all processes per sample) of loader + batched step."""
+def time_loader(dl, batches: int, device, batched: bool = True) -> tuple[float, float]:
+    """(wall-clock samples/s, CPU seconds of all processes per sample) of loader (+ batched step)."""
+    finish = (lambda b: apply_batch(b, device)) if batched else (lambda b: b)
     it = iter(dl)
-    apply_batch(next(it), device)                            # worker start-up and first open are not throughput
+    finish(next(it))                                         # worker start-up and first open are not throughput
     sync(device)
     pids = [w.pid for w in getattr(it, "_workers", [])]
     t0, c0, w0 = time.perf_counter(), time.process_time(), _cpu_seconds(pids)
     n = 0
     for _ in range(batches):
-        n += len(apply_batch(next(it), device)["row"])
+        n += len(finish(next(it))["row"])
     sync(device)
     wall = time.perf_counter() - t0
     cpu = time.process_time() - c0 + _cpu_seconds(pids) - w0
@@ -171,11 +172,13 @@ def main() -> None:
         for col in ("measurement", "batch", "workers", "samples/s", "CPU ms/sample", f"CPU-bound samples/s ({cores} cores)"):
             table.add_column(col, justify="right" if col != "measurement" else "left")
         bs = paper.train.batch_size
-        for workers in (0, 2) if "a" in args.parts else ():
+        for batched, workers in [(b, w) for b in (True, False) for w in (0, 2)] if "a" in args.parts else ():
             dl = loader(samples, reader, paper, bs, workers, bs * (args.batches + 1))
-            rate, cpu = time_loader(dl, args.batches, device)
+            rate, cpu = time_loader(dl, args.batches, device, batched)
             # The last column: what the measured CPU time allows if the cores were this job's alone.
-            table.add_row("(a) data pipeline: HDF5 read + worker aug + collate + batched aug", str(bs), str(workers),
+            # Without the batched step: the CPU's share when that step runs on the training GPU.
+            what = "HDF5 read + worker aug + collate" + (" + batched aug" if batched else " (batched aug on the GPU)")
+            table.add_row(f"(a) data pipeline: {what}", str(bs), str(workers),
                           f"{rate:.0f}", f"{cpu * 1e3:.2f}", f"{cores / cpu:.0f}")
         # The paper's model trains at batch 2 here: at 8 its CPU activations need ~10 GB.
         for name, recipe, batch in (("paper model", paper, 2), ("demo model", demo, demo.train.batch_size)) \

@@ -17,11 +17,11 @@ prepare:
   box_fill: projected
   splits: [train, val, test]
 
-# moca3d train: a short schedule for a CPU (`moca3d demo`: ~2500 samples). Small batches without
+# moca3d train: a short schedule for a CPU (`moca3d demo`: ~3000 samples). Small batches without
 # accumulation give more optimizer steps for the same CPU time, which is what a short run needs.
 train:
   seed: 0
-  epochs: 5
+  epochs: 6
   epoch_length: 512
   warmup_epochs: 0.25
   batch_size: 8

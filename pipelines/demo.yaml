@@ -17,11 +17,11 @@ prepare:
   box_fill: projected
   splits: [train, val, test]
 
-# moca3d train: a short schedule for a CPU (`moca3d demo`: ~3000 samples). Small batches without
+# moca3d train: a short schedule for a CPU (`moca3d demo`: ~4600 samples, 9 epochs: the PAG_uv margin over the box-corner baseline is thin at 6). Small batches without
 # accumulation give more optimizer steps for the same CPU time, which is what a short run needs.
 train:
   seed: 0
-  epochs: 6
+  epochs: 9
   epoch_length: 512
   warmup_epochs: 0.25
   batch_size: 8

@@ -54,8 +54,8 @@ def test_full_demo_beats_the_box_corner_baseline(tmp_path):
     metrics = json.loads((out / "eval" / "metrics.json").read_text())
     model, baseline = metrics["total"], metrics["baseline"]["total"]
     assert model["n"] >= 50
-    # Measured: PAG_uv 17.2–19.2 px against the baseline's 19.8 over runs (thin); depth and 3D by far more.
-    assert model["pag_uv_px512"] < baseline["pag_uv_px512"], (model["pag_uv_px512"], baseline["pag_uv_px512"])
+    # Measured: PAG_uv 16.2 px against the baseline's 19.8 (0.82x); depth and 3D by far more.
+    assert model["pag_uv_px512"] < 0.9 * baseline["pag_uv_px512"], (model["pag_uv_px512"], baseline["pag_uv_px512"])
     assert model["pag_d_pct"] < 0.5 * baseline["pag_d_pct"] and model["nhd"] < 0.5 * baseline["nhd"]
     pred = json.loads((out / "predict" / "predictions.json").read_text())
     for obj in pred["objects"]:

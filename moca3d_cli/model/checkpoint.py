@@ -166,13 +166,18 @@ def load_model(path_or_state_dict, **config_overrides) -> MoCA3D:
                       config_overrides)
 
 
+def _recorded_config(meta: dict, key: str, cls, source: str):
+    """A config dataclass stored as JSON in the safetensors metadata under `key`."""
+    try:
+        recorded = json.loads(meta[key])
+    except json.JSONDecodeError:
+        raise MocaError(f"{source}: metadata '{key}' is not valid JSON") from None
+    return from_dict(cls, recorded, f"{source} metadata")
+
+
 def _load_moca(state, meta: dict, source: str, config_overrides: dict) -> MoCA3D:
     if CONFIG_KEY in meta:
-        try:
-            recorded = json.loads(meta[CONFIG_KEY])
-        except json.JSONDecodeError:
-            raise MocaError(f"{source}: metadata '{CONFIG_KEY}' is not valid JSON") from None
-        config = from_dict(MoCA3DConfig, recorded, f"{source} metadata")
+        config = _recorded_config(meta, CONFIG_KEY, MoCA3DConfig, source)
     else:
         config = infer_config(state, source)
     if config_overrides:
@@ -208,11 +213,7 @@ def load_cube_model(path_or_state_dict, **config_overrides) -> MoCA3DCube:
     moca = _load_moca({k: v for k, v in state.items() if not k.startswith(CUBE_PREFIX)}, meta, source,
                       config_overrides)
     if CUBE_CONFIG_KEY in meta:
-        try:
-            recorded = json.loads(meta[CUBE_CONFIG_KEY])
-        except json.JSONDecodeError:
-            raise MocaError(f"{source}: metadata '{CUBE_CONFIG_KEY}' is not valid JSON") from None
-        cube_config = from_dict(CubeConfig, recorded, f"{source} metadata")
+        cube_config = _recorded_config(meta, CUBE_CONFIG_KEY, CubeConfig, source)
     else:
         for key in ("roi_reduce.0.weight", "mlp.1.weight"):
             if key not in cube_state:

@@ -72,7 +72,7 @@ def main():
     ap.add_argument("--device", default=None)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--skip-large", action="store_true")
-    ap.add_argument("--reference", default=str(ROOT.parent / "shared" / "reference"))
+    ap.add_argument("--reference", default=str(ROOT / "tests" / "fixtures"))
     args = ap.parse_args()
     device = resolve_device(args.device)
     rng = np.random.default_rng(0)

@@ -18,9 +18,11 @@ demo: $(VENV)/.installed
 	$(VENV)/bin/moca3d demo
 
 test: $(VENV)/.installed
+	$(VENV)/bin/ruff check .
 	$(PY) -m pytest -q
 
 test-slow: $(VENV)/.installed
+	$(VENV)/bin/ruff check .
 	$(PY) -m pytest -q -m slow
 
 clean:

@@ -17,8 +17,14 @@ import time
 
 import numpy as np
 
-from moca3d_cli.geometry import (box3d_overlap, box3d_validity, letterbox_arrays, linear_assignment, project,
-                                 rectify_cuboid)
+from moca3d_cli.geometry import (
+    box3d_overlap,
+    box3d_validity,
+    letterbox_arrays,
+    linear_assignment,
+    project,
+    rectify_cuboid,
+)
 from moca3d_cli.geometry.cuboid import TEMPLATE_SIGNS, pairwise_distances
 from moca3d_cli.metrics import instance_metrics, summarize, unproject_letterboxed
 
@@ -35,7 +41,8 @@ def synthetic(n: int, seed: int) -> dict:
     K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2], K[:, 2, 2] = f, f, w / 2, h / 2, 1.0
     yaw = rng.uniform(-np.pi, np.pi, n)
     rot = np.zeros((n, 3, 3))
-    rot[:, 0, 0], rot[:, 0, 2], rot[:, 1, 1], rot[:, 2, 0], rot[:, 2, 2] = np.cos(yaw), np.sin(yaw), 1, -np.sin(yaw), np.cos(yaw)
+    rot[:, 0, 0], rot[:, 0, 2], rot[:, 1, 1], rot[:, 2, 0], rot[:, 2, 2] = (np.cos(yaw), np.sin(yaw), 1, -np.sin(yaw),
+                                                                           np.cos(yaw))
     dims = rng.uniform(0.3, 5.0, (n, 3))
     z = rng.uniform(4.0, 40.0, n)
     centre = np.stack([rng.uniform(-0.3, 0.3, n) * z, rng.uniform(-0.1, 0.2, n) * z, z], axis=1)
@@ -68,7 +75,8 @@ def main() -> None:
     points = unproject_letterboxed(d["pred_uv_px512"], d["pred_depth_m"], d["K"], d["letterbox"])
     cuboid = rectify_cuboid(points)
     stages = [
-        ("PAG_uv + PAG_d (2D Hungarian)", lambda: linear_assignment(pairwise_distances(d["gt_uv_px512"], d["pred_uv_px512"]))),
+        ("PAG_uv + PAG_d (2D Hungarian)",
+         lambda: linear_assignment(pairwise_distances(d["gt_uv_px512"], d["pred_uv_px512"]))),
         ("NHD (unproject + 3D Hungarian)", lambda: linear_assignment(pairwise_distances(
             d["gt_bbox3d_cam"], unproject_letterboxed(d["pred_uv_px512"], d["pred_depth_m"], d["K"], d["letterbox"])))),
         ("rectification (PCA order + Kabsch)", lambda: rectify_cuboid(points)),
@@ -95,7 +103,8 @@ def main() -> None:
           f"CPU {cpu * 50000 / n:.2f} s -> {'met' if min(wall, cpu) * 50000 / n <= 10 else 'NOT met'} "
           f"(load average {load:.1f} on {os.cpu_count()} CPUs)")
     print(f"sanity: mean PAG_uv {values['pag_uv_px512'].mean():.2f} px512, PAG_d {values['pag_d_pct'].mean():.2f} %, "
-          f"NHD {values['nhd'].mean():.3f}, IoU3D {values['iou3d'].mean():.3f}, invalid {(~values['iou3d_valid']).sum()}")
+          f"NHD {values['nhd'].mean():.3f}, IoU3D {values['iou3d'].mean():.3f}, "
+          f"invalid {(~values['iou3d_valid']).sum()}")
 
 
 if __name__ == "__main__":

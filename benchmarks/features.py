@@ -143,7 +143,8 @@ def main() -> None:
         write_mib_s, cold, hot = read_rates(tmp, args.store_images, dims["embed_dim"])
         size_mib = args.store_images * dims["embed_dim"] * 32 * 32 * 2 / 2**20
         print(f"\nHDF5 store, {args.store_images} images ({size_mib:.0f} MiB, uncompressed, one chunk per image):")
-        print(f"  write {write_mib_s:.0f} MiB/s; random reads via FeatureReader: cold {cold:.0f} img/s, hot {hot:.0f} img/s")
+        print(f"  write {write_mib_s:.0f} MiB/s; random reads via FeatureReader: cold {cold:.0f} img/s, "
+              f"hot {hot:.0f} img/s")
 
 
 if __name__ == "__main__":

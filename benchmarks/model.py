@@ -131,11 +131,13 @@ def main() -> None:
         log(f"case {i}/{len(cases)}: {' '.join(map(str, case))}")
         cmd = [sys.executable, __file__, "--case", json.dumps(list(case)), "--repeats", str(args.repeats),
                "--device", args.device] + (["--threads", str(args.threads)] if args.threads else [])
-        res = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout.strip().splitlines()[-1])
+        res = json.loads(
+            subprocess.run(cmd, check=True, capture_output=True, text=True).stdout.strip().splitlines()[-1])
         name, batch, dtype, attention = case
         table.add_row(name, f"{params[name]:,}", str(batch), dtype,
                       "SDPA (need_weights=False)" if attention == "sdpa" else "MHA need_weights=True",
-                      f"{res['fwd_ms']:.1f}", f"{res['fwdbwd_ms']:.1f}", f"{res['fwd_mb']:.0f}", f"{res['fwdbwd_mb']:.0f}")
+                      f"{res['fwd_ms']:.1f}", f"{res['fwdbwd_ms']:.1f}", f"{res['fwd_mb']:.0f}",
+                      f"{res['fwdbwd_mb']:.0f}")
     print_table(table)
 
 

@@ -49,7 +49,8 @@ def build(path: Path, n_ann: int, per_image: int, seed: int = 0) -> None:
     c, s = np.cos(yaw), np.sin(yaw)
     zeros, ones = np.zeros(n_ann), np.ones(n_ann)
     R = np.stack([np.stack([c, zeros, s], 1), np.stack([zeros, ones, zeros], 1), np.stack([-s, zeros, c], 1)], 1)
-    unit = np.array([[-1, -1, -1], [1, -1, -1], [1, 1, -1], [-1, 1, -1], [-1, -1, 1], [1, -1, 1], [1, 1, 1], [-1, 1, 1]]) / 2
+    unit = np.array([[-1, -1, -1], [1, -1, -1], [1, 1, -1], [-1, 1, -1],
+                     [-1, -1, 1], [1, -1, 1], [1, 1, 1], [-1, 1, 1]]) / 2
     local = unit[None] * dims[:, None, [2, 1, 0]]
     corners = np.einsum("nij,nkj->nki", R, local) + center[:, None]
     uv = corners[..., :2] * F[:, None, None] / corners[..., 2:] + np.stack([W, H], 1)[:, None] / 2
@@ -127,8 +128,8 @@ def main() -> None:
     for name, key in phases:
         table.add_row(name, f"{wall[key]:.2f}", f"{n / wall[key]:,.0f}", f"{cpu[key]:.2f}", f"{n / cpu[key]:,.0f}")
     cpu_total = res["total_cpu"]
-    table.add_row("end to end (incl. freeing the parsed JSON)", f"{res['total']:.2f}", f"{n / res['total']:,.0f}", f"{cpu_total:.2f}",
-                  f"{n / cpu_total:,.0f}")
+    table.add_row("end to end (incl. freeing the parsed JSON)", f"{res['total']:.2f}", f"{n / res['total']:,.0f}",
+                  f"{cpu_total:.2f}", f"{n / cpu_total:,.0f}")
     table.add_row("peak memory (RSS)", f"{peak_mb:,.0f} MB", "", "", "")
     Console().print(table)
 

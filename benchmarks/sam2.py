@@ -17,17 +17,24 @@ import sys
 import time
 from pathlib import Path
 
-# this script shares its name with the `sam2` package it measures: keep its folder off the import path
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
-
 import numpy as np
 import torch
 from rich.table import Table
 
-from moca3d_cli.console import print_table
-from moca3d_cli.devices import resolve_device
-from moca3d_cli.model.sam2 import (HFSam2, OriginalSam2, build_original_model, hf_config_from_original, load_sam2,
-                                   original_config_path, read_original_config)
+# this script shares its name with the `sam2` package it measures: keep its folder off the import path
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+
+from moca3d_cli.console import print_table  # noqa: E402
+from moca3d_cli.devices import resolve_device  # noqa: E402
+from moca3d_cli.model.sam2 import (  # noqa: E402
+    HFSam2,
+    OriginalSam2,
+    build_original_model,
+    hf_config_from_original,
+    load_sam2,
+    original_config_path,
+    read_original_config,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -86,9 +93,9 @@ def main():
     for name, predictor, load_s in _models(args, device):
         with torch.inference_mode():
             params = sum(p.numel() for p in predictor.model.parameters()) / 1e6
-            enc_s, feats = _time(lambda: predictor.set_image(image), device, args.repeats)
-            one_s, _ = _time(lambda: predictor.predict_boxes(feats, boxes[:1]), device, args.repeats)
-            eight_s, _ = _time(lambda: predictor.predict_boxes(feats, boxes), device, args.repeats)
+            enc_s, feats = _time(lambda p=predictor: p.set_image(image), device, args.repeats)
+            one_s, _ = _time(lambda p=predictor, f=feats: p.predict_boxes(f, boxes[:1]), device, args.repeats)
+            eight_s, _ = _time(lambda p=predictor, f=feats: p.predict_boxes(f, boxes), device, args.repeats)
         rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
         table.add_row(name, f"{params:.1f}", f"{load_s:.2f}", f"{enc_s:.3f}", f"{one_s:.4f}", f"{eight_s:.4f}",
                       f"{eight_s / 8 * 1e3:.1f}", f"{rss:.2f}")

@@ -169,7 +169,8 @@ def main() -> None:
         cores = len(os.sched_getaffinity(0))
         table = Table(title=f"moca3d train throughput ({device}, torch {torch.__version__}, "
                             f"{torch.get_num_threads()} threads), samples/s")
-        for col in ("measurement", "batch", "workers", "samples/s", "CPU ms/sample", f"CPU-bound samples/s ({cores} cores)"):
+        for col in ("measurement", "batch", "workers", "samples/s", "CPU ms/sample",
+                    f"CPU-bound samples/s ({cores} cores)"):
             table.add_column(col, justify="right" if col != "measurement" else "left")
         bs = paper.train.batch_size
         for batched, workers in [(b, w) for b in (True, False) for w in (0, 2)] if "a" in args.parts else ():
@@ -188,7 +189,8 @@ def main() -> None:
                     f"{recipe.model.feature_channels} ch)"
             step = make_step(recipe, device)
             if "b" in args.parts:
-                batches = [apply_batch(x, device) for x in loader(samples, reader, recipe, batch, 0, batch * (args.steps + 1))]
+                batches = [apply_batch(x, device)
+                           for x in loader(samples, reader, recipe, batch, 0, batch * (args.steps + 1))]
                 table.add_row(f"(b) training step, {name}", str(batch), "-", f"{time_steps(step, batches, device):.1f}")
             if "c" in args.parts:
                 dl = loader(samples, reader, recipe, batch, 2, batch * (args.steps + 2))

@@ -82,8 +82,8 @@ def _git_revision() -> str | None:
 
 def environment() -> dict:
     """Versions of what produced an artifact (read from package metadata: importing torch costs ~1 s)."""
-    from importlib import metadata
     import sys
+    from importlib import metadata
 
     env = {"python": platform.python_version(), "platform": platform.platform()}
     for dist in ("torch", "numpy", "h5py", "transformers"):

@@ -18,7 +18,8 @@ from .errors import MocaError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="MoCA3D: 3D box corners from one image and a 2D box. "
-                       "Stages: synth, prepare, cache-features, train, eval, predict, demo; status shows an artifact's chain.")
+                       "Stages: synth, prepare, cache-features, train, eval, predict, demo; "
+                       "status shows an artifact's chain.")
 
 _flags = {"debug": False}
 
@@ -38,7 +39,9 @@ def _root(version: bool = typer.Option(False, "--version", callback=_version, is
 
 
 @app.command()
-def status(directory: Path = typer.Argument(..., help="An artifact directory (prepared, features, train, eval or predict).")) -> None:
+def status(directory: Path = typer.Argument(...,
+                                            help="An artifact directory (prepared, features, train, eval or "
+                                                 "predict).")) -> None:
     """Print the chain of an artifact and whether each link is fresh."""
     from rich.table import Table
 
@@ -49,7 +52,8 @@ def status(directory: Path = typer.Argument(..., help="An artifact directory (pr
     for col in ("artifact", "kind", "role", "id", "state"):
         table.add_column(col)
     for r in rows:
-        table.add_row("  " * r["depth"] + r["path"], r["kind"], r["role"] or "", r["id"].removeprefix("sha256:")[:12], r["state"])
+        table.add_row("  " * r["depth"] + r["path"], r["kind"], r["role"] or "", r["id"].removeprefix("sha256:")[:12],
+                      r["state"])
     print_table(table)
     if any(r["state"].startswith(("stale", "missing", "broken")) for r in rows):
         raise typer.Exit(1)
@@ -67,14 +71,24 @@ def synth(out: Path = typer.Argument(..., help="Output folder: Omni3D/<Source>_<
 
 
 @app.command()
-def prepare(omni3d: List[Path] = typer.Option(..., "--omni3d", help="Omni3D JSON files or folders of <Source>_<split>.json (repeatable)."),
-            images_root: Path = typer.Option(..., "--images-root", help="Folder that the images' file_path is relative to."),
+def prepare(omni3d: List[Path] = typer.Option(..., "--omni3d",
+                                              help="Omni3D JSON files or folders of <Source>_<split>.json "
+                                                   "(repeatable)."),
+            images_root: Path = typer.Option(..., "--images-root",
+                                             help="Folder that the images' file_path is relative to."),
             out: Path = typer.Option(..., "--out", help="Output prepared/ folder."),
-            box_fill: Optional[str] = typer.Option(None, "--box-fill", help="Missing bbox2D_tight: none | projected | sam2 (default: the recipe's)."),
-            sam2: Optional[Path] = typer.Option(None, "--sam2", help="SAM2 checkpoint for --box-fill sam2 (.pt or Hugging Face folder)."),
-            splits: Optional[List[str]] = typer.Option(None, "--splits", help="Splits to prepare (repeatable; default: the recipe's)."),
-            recipe: str = typer.Option("omni3d_paper", "--recipe", help="Recipe name or YAML path (its prepare: section)."),
-            device: Optional[str] = typer.Option(None, "--device", help="Device for SAM2 (default: CUDA if available)."),
+            box_fill: Optional[str] = typer.Option(None, "--box-fill",
+                                                   help="Missing bbox2D_tight: none | projected | sam2 (default: the "
+                                                        "recipe's)."),
+            sam2: Optional[Path] = typer.Option(None, "--sam2",
+                                                help="SAM2 checkpoint for --box-fill sam2 (.pt or Hugging Face "
+                                                     "folder)."),
+            splits: Optional[List[str]] = typer.Option(None, "--splits",
+                                                       help="Splits to prepare (repeatable; default: the recipe's)."),
+            recipe: str = typer.Option("omni3d_paper", "--recipe",
+                                       help="Recipe name or YAML path (its prepare: section)."),
+            device: Optional[str] = typer.Option(None, "--device",
+                                                 help="Device for SAM2 (default: CUDA if available)."),
             overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out."),
             overrides: Optional[List[str]] = typer.Argument(None, help=OVERRIDES_HELP)) -> None:
     """Filter, project and order Omni3D annotations into prepared/ (annotations, samples.h5, report)."""
@@ -94,13 +108,21 @@ def prepare(omni3d: List[Path] = typer.Option(..., "--omni3d", help="Omni3D JSON
 
 @app.command()
 def train(prepared: Path = typer.Option(..., "--prepared", help="prepared/ folder (moca3d prepare)."),
-          features: Path = typer.Option(..., "--features", help="features/ folder of that prepared artifact (moca3d cache-features)."),
-          out: Optional[Path] = typer.Option(None, "--out", help="Run folder (default: runs/train/<recipe>, numbered if taken)."),
-          recipe: Optional[str] = typer.Option(None, "--recipe", help="Recipe name or YAML path (default omni3d_paper; with --resume, the run's config.yaml)."),
-          init: Optional[Path] = typer.Option(None, "--init", help="Start from these weights (any checkpoint load_model accepts)."),
+          features: Path = typer.Option(..., "--features",
+                                        help="features/ folder of that prepared artifact (moca3d cache-features)."),
+          out: Optional[Path] = typer.Option(None, "--out",
+                                             help="Run folder (default: runs/train/<recipe>, numbered if taken)."),
+          recipe: Optional[str] = typer.Option(None, "--recipe",
+                                               help="Recipe name or YAML path (default omni3d_paper; with --resume, "
+                                                    "the run's config.yaml)."),
+          init: Optional[Path] = typer.Option(None, "--init",
+                                              help="Start from these weights (any checkpoint load_model accepts)."),
           resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last checkpoint."),
-          device: Optional[str] = typer.Option(None, "--device", help="cpu, cuda or cuda:N (default: CUDA if available)."),
-          stop_after: Optional[int] = typer.Option(None, "--stop-after", min=1, help="Stop after this many epochs of this invocation (continue later with --resume)."),
+          device: Optional[str] = typer.Option(None, "--device",
+                                               help="cpu, cuda or cuda:N (default: CUDA if available)."),
+          stop_after: Optional[int] = typer.Option(None, "--stop-after", min=1,
+                                                   help="Stop after this many epochs of this invocation (continue "
+                                                        "later with --resume)."),
           overrides: Optional[List[str]] = typer.Argument(None, help=OVERRIDES_HELP)) -> None:
     """Train MoCA3D on cached features; under torchrun --nproc-per-node K it runs DDP."""
     from .stages.train import default_out, load_recipe, resume_recipe, run_train
@@ -117,24 +139,44 @@ def train(prepared: Path = typer.Option(..., "--prepared", help="prepared/ folde
 
 
 @app.command("cache-features")
-def cache_features(prepared: Optional[Path] = typer.Option(None, "--prepared", help="prepared/ folder (moca3d prepare)."),
-                   backbone: Optional[Path] = typer.Option(None, "--backbone", help="DINOv3 checkpoint: the original .pth or a Hugging Face folder."),
-                   out: Path = typer.Option(..., "--out", help="Output features/ folder (with --merge: the folder of shards)."),
-                   device: Optional[str] = typer.Option(None, "--device", help="cpu, cuda or cuda:N (default: CUDA if available)."),
-                   batch_size: Optional[int] = typer.Option(None, "--batch-size", min=1, help="Images per forward (default: 1 on CPU, 16 on CUDA)."),
-                   dtype: Optional[str] = typer.Option(None, "--dtype", help="auto | bf16 | fp16 | fp32 compute (default auto: bf16 where native)."),
-                   shard: Optional[str] = typer.Option(None, "--shard", help="I/N: compute slice I of N (default under torchrun: RANK/WORLD_SIZE)."),
-                   resume: bool = typer.Option(False, "--resume", help="Continue a killed or failed run without recomputing finished images."),
-                   skip_bad_images: bool = typer.Option(False, "--skip-bad-images", help="Skip unreadable images (counted in the manifest) instead of failing."),
-                   dry_run: bool = typer.Option(False, "--dry-run", help="Print the image count, bytes on disk and a time estimate; write nothing."),
-                   merge: bool = typer.Option(False, "--merge", help="Join the complete shards in --out into features.h5."),
-                   recipe: str = typer.Option("omni3d_paper", "--recipe", help="Recipe name or YAML path (its features: section)."),
+def cache_features(prepared: Optional[Path] = typer.Option(None, "--prepared",
+                                                           help="prepared/ folder (moca3d prepare)."),
+                   backbone: Optional[Path] = typer.Option(None, "--backbone",
+                                                           help="DINOv3 checkpoint: the original .pth or a Hugging "
+                                                                "Face folder."),
+                   out: Path = typer.Option(..., "--out",
+                                            help="Output features/ folder (with --merge: the folder of shards)."),
+                   device: Optional[str] = typer.Option(None, "--device",
+                                                        help="cpu, cuda or cuda:N (default: CUDA if available)."),
+                   batch_size: Optional[int] = typer.Option(None, "--batch-size", min=1,
+                                                            help="Images per forward (default: 1 on CPU, 16 on CUDA)."),
+                   dtype: Optional[str] = typer.Option(None, "--dtype",
+                                                       help="auto | bf16 | fp16 | fp32 compute (default auto: bf16 "
+                                                            "where native)."),
+                   shard: Optional[str] = typer.Option(None, "--shard",
+                                                       help="I/N: compute slice I of N (default under torchrun: "
+                                                            "RANK/WORLD_SIZE)."),
+                   resume: bool = typer.Option(False, "--resume",
+                                               help="Continue a killed or failed run without recomputing finished "
+                                                    "images."),
+                   skip_bad_images: bool = typer.Option(False, "--skip-bad-images",
+                                                        help="Skip unreadable images (counted in the manifest) instead "
+                                                             "of failing."),
+                   dry_run: bool = typer.Option(False, "--dry-run",
+                                                help="Print the image count, bytes on disk and a time estimate; write "
+                                                     "nothing."),
+                   merge: bool = typer.Option(False, "--merge",
+                                              help="Join the complete shards in --out into features.h5."),
+                   recipe: str = typer.Option("omni3d_paper", "--recipe",
+                                              help="Recipe name or YAML path (its features: section)."),
                    overrides: Optional[List[str]] = typer.Argument(None, help=OVERRIDES_HELP)) -> None:
     """Cache frozen DINOv3 features of every image of a prepared artifact (HDF5, one row per image)."""
     from .config import load_sections
-    from .stages.cache_features import FeaturesConfig, merge as merge_shards, parse_shard, run_cache_features
+    from .stages.cache_features import FeaturesConfig, parse_shard, run_cache_features
+    from .stages.cache_features import merge as merge_shards
 
-    given = [f"features.{k}={v}" for k, v in (("device", device), ("batch_size", batch_size), ("dtype", dtype)) if v is not None]
+    given = [f"features.{k}={v}" for k, v in (("device", device), ("batch_size", batch_size), ("dtype", dtype))
+             if v is not None]
     if skip_bad_images:
         given.append("features.skip_bad_images=true")
     cfg = load_sections(recipe, given + list(overrides or []), {"features": FeaturesConfig})["features"]
@@ -148,8 +190,10 @@ def cache_features(prepared: Optional[Path] = typer.Option(None, "--prepared", h
 
 @app.command("model-info")
 def model_info(args: Optional[List[str]] = typer.Argument(None, metavar="[CKPT] [model.KEY=VALUE ...]",
-                                                          help="A checkpoint (ours or the reference's) and/or model.KEY=VALUE overrides."),
-               recipe: Optional[str] = typer.Option(None, "--recipe", help="Recipe name or YAML path (its model: section).")) -> None:
+                                                          help="A checkpoint (ours or the reference's) and/or "
+                                                               "model.KEY=VALUE overrides."),
+               recipe: Optional[str] = typer.Option(None, "--recipe",
+                                                    help="Recipe name or YAML path (its model: section).")) -> None:
     """Print the network's parts with their parameter counts (default: the paper's model)."""
     from .model.summary import model_info as run_model_info
 
@@ -162,13 +206,20 @@ def model_info(args: Optional[List[str]] = typer.Argument(None, metavar="[CKPT] 
 
 
 @app.command("eval")
-def eval_(prepared: Path = typer.Option(..., "--prepared", help="prepared/ folder with the ground truth (moca3d prepare)."),
+def eval_(prepared: Path = typer.Option(..., "--prepared",
+                                        help="prepared/ folder with the ground truth (moca3d prepare)."),
           out: Path = typer.Option(..., "--out", help="Output eval folder (e.g. runs/eval/NAME)."),
-          checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="MoCA3D weights to run (ours or the reference's)."),
-          features: Optional[Path] = typer.Option(None, "--features", help="features/ folder of the prepared artifact (with --checkpoint)."),
-          predictions: Optional[Path] = typer.Option(None, "--predictions", help="JSON lines from any model: ann_id + corners_px + depths_m, or ann_id + bbox3d_cam."),
+          checkpoint: Optional[Path] = typer.Option(None, "--checkpoint",
+                                                    help="MoCA3D weights to run (ours or the reference's)."),
+          features: Optional[Path] = typer.Option(None, "--features",
+                                                  help="features/ folder of the prepared artifact (with "
+                                                       "--checkpoint)."),
+          predictions: Optional[Path] = typer.Option(None, "--predictions",
+                                                     help="JSON lines from any model: ann_id + corners_px + depths_m, "
+                                                          "or ann_id + bbox3d_cam."),
           split: Optional[str] = typer.Option(None, "--split", help="Split to score (default: the recipe's, test)."),
-          device: Optional[str] = typer.Option(None, "--device", help="cpu, cuda or cuda:N (default: CUDA if available)."),
+          device: Optional[str] = typer.Option(None, "--device",
+                                               help="cpu, cuda or cuda:N (default: CUDA if available)."),
           recipe: Optional[str] = typer.Option(None, "--recipe", help="Recipe name or YAML path (its eval: section)."),
           overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out."),
           overrides: Optional[List[str]] = typer.Argument(None, help=OVERRIDES_HELP)) -> None:
@@ -184,16 +235,30 @@ def eval_(prepared: Path = typer.Option(..., "--prepared", help="prepared/ folde
 
 @app.command()
 def predict(image: Path = typer.Argument(..., help="An RGB image (any format OpenCV reads)."),
-            box: Optional[List[str]] = typer.Option(None, "--box", help="X1,Y1,X2,Y2 tight 2D box in pixels (repeatable)."),
-            boxes: Optional[Path] = typer.Option(None, "--boxes", help='JSON file: a list of boxes, each 4 numbers x1,y1,x2,y2 or an object {"box": 4 numbers, "id": label}.'),
-            K: Optional[str] = typer.Option(None, "--K", help="FX,FY,CX,CY intrinsics in pixels (default: MoCA3D's virtual camera, flagged as assumed)."),
-            checkpoint: Path = typer.Option(..., "--checkpoint", help="MoCA3D weights (ours or the reference's moca3d.safetensors)."),
-            backbone: Path = typer.Option(..., "--backbone", help="DINOv3 checkpoint the model was trained with (.pth or Hugging Face folder)."),
-            out: Path = typer.Option(..., "--out", help="Output folder: predictions.json, overlay.png (+ heatmaps.png, control/)."),
-            heatmaps: bool = typer.Option(False, "--heatmaps", help="Also write heatmaps.png (each corner's heatmap around its box)."),
-            control: bool = typer.Option(False, "--control", help="Also write control/: per-object edge and depth maps for generation pipelines."),
-            device: Optional[str] = typer.Option(None, "--device", help="cpu, cuda or cuda:N (default: CUDA if available)."),
-            dtype: str = typer.Option("auto", "--dtype", help="Backbone compute dtype: auto | fp32 | bf16 | fp16 (as cache-features)."),
+            box: Optional[List[str]] = typer.Option(None, "--box",
+                                                    help="X1,Y1,X2,Y2 tight 2D box in pixels (repeatable)."),
+            boxes: Optional[Path] = typer.Option(None, "--boxes",
+                                                 help='JSON file: a list of boxes, each 4 numbers x1,y1,x2,y2 or an '
+                                                      'object {"box": 4 numbers, "id": label}.'),
+            K: Optional[str] = typer.Option(None, "--K",
+                                            help="FX,FY,CX,CY intrinsics in pixels (default: MoCA3D's virtual camera, "
+                                                 "flagged as assumed)."),
+            checkpoint: Path = typer.Option(..., "--checkpoint",
+                                            help="MoCA3D weights (ours or the reference's moca3d.safetensors)."),
+            backbone: Path = typer.Option(..., "--backbone",
+                                          help="DINOv3 checkpoint the model was trained with (.pth or Hugging Face "
+                                               "folder)."),
+            out: Path = typer.Option(..., "--out",
+                                     help="Output folder: predictions.json, overlay.png (+ heatmaps.png, control/)."),
+            heatmaps: bool = typer.Option(False, "--heatmaps",
+                                          help="Also write heatmaps.png (each corner's heatmap around its box)."),
+            control: bool = typer.Option(False, "--control",
+                                         help="Also write control/: per-object edge and depth maps for generation "
+                                              "pipelines."),
+            device: Optional[str] = typer.Option(None, "--device",
+                                                 help="cpu, cuda or cuda:N (default: CUDA if available)."),
+            dtype: str = typer.Option("auto", "--dtype",
+                                      help="Backbone compute dtype: auto | fp32 | bf16 | fp16 (as cache-features)."),
             overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out.")) -> None:
     """Corners, depths and a 3D box for each 2D box of one image, with an overlay picture."""
     from .stages.predict import PredictConfig, parse_K, parse_numbers, read_boxes_file, run_predict

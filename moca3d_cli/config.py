@@ -2,8 +2,8 @@
 
 A config is a (possibly nested) dataclass per recipe section. `load_sections(recipe, overrides,
 {"train": TrainConfig, ...})` reads the YAML, applies dotted overrides (`train.lr=3e-4`,
-`model.d_model=128`), and rejects unknown keys and wrong types with a message that lists the valid keys. `to_dict` gives the resolved form saved with every
-artifact.
+`model.d_model=128`), and rejects unknown keys and wrong types with a message that lists the valid keys.
+`to_dict` gives the resolved form saved with every artifact.
 """
 
 from __future__ import annotations
@@ -109,7 +109,7 @@ def _coerce(value: Any, tp: Any, key: str, source: str) -> Any:
         if origin is tuple and args and args[-1] is not Ellipsis:
             if len(args) != len(value):
                 raise MocaError(f"{source}: '{key}' must have {len(args)} items, got {len(value)}")
-            return tuple(_coerce(v, a, key, source) for v, a in zip(value, args))
+            return tuple(_coerce(v, a, key, source) for v, a in zip(value, args, strict=True))
         inner = args[0] if args else Any
         seq = [_coerce(v, inner, key, source) for v in value]
         return tuple(seq) if origin is tuple else seq

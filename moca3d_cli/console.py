@@ -8,8 +8,15 @@ from contextlib import contextmanager
 from typing import Iterable, Iterator, TypeVar
 
 from rich.console import Console
-from rich.progress import (BarColumn, MofNCompleteColumn, Progress, ProgressColumn, TextColumn,
-                           TimeElapsedColumn, TimeRemainingColumn)
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    ProgressColumn,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
 from rich.text import Text
 
 T = TypeVar("T")
@@ -70,8 +77,8 @@ class _Bar:
                 rate = self.done / max(now - self._t0, 1e-9)
                 of = f"/{self.total}" if self.total else ""
                 eta = f" eta {(self.total - self.done) / rate:.0f}s" if self.total and rate > 0 else ""
-                print(f"{self.description}: {self.done}{of} {self.unit} {rate:.1f} {self.unit}/s{eta} {self.postfix}".rstrip(),
-                      flush=True)
+                print(f"{self.description}: {self.done}{of} {self.unit} {rate:.1f} {self.unit}/s{eta} "
+                      f"{self.postfix}".rstrip(), flush=True)
 
     @property
     def rate(self) -> float:

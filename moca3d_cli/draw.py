@@ -135,7 +135,7 @@ def draw_corner_labels(image: np.ndarray, corners_px, rgb, labels=None, scale: f
     s = scale or text_scale(image)
     r = max(2, int(round(3 * s + 1)))
     centre = corners.mean(axis=0)
-    for p, label in zip(corners, labels):
+    for p, label in zip(corners, labels, strict=True):
         cv2.circle(image, _pt(p), r * 16, (0, 0, 0), -1, cv2.LINE_AA, shift=4)
         cv2.circle(image, _pt(p), (r - 1) * 16, rgb, -1, cv2.LINE_AA, shift=4)
         (w, h), _ = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, s, 1)
@@ -192,7 +192,8 @@ def heatmap_montage(image512: np.ndarray, heatmaps: np.ndarray, boxes_px512: np.
         draw_text(out, f"#{i}", (6, y + tile // 2 + 6), color(i), 0.5)
         for j in range(k):
             x = 40 + j * (tile + pad)
-            out[y:y + tile, x:x + tile] = heatmap_tile(image512, heatmaps[i, j], boxes_px512[i], corners_px512[i, j], tile)
+            out[y:y + tile, x:x + tile] = heatmap_tile(image512, heatmaps[i, j], boxes_px512[i], corners_px512[i, j],
+                                                       tile)
     return out
 
 
@@ -222,7 +223,7 @@ def depth_edge_map(shape: tuple[int, int], objects, thickness: int = 2, step_px:
             pts = corners[a] + (corners[b] - corners[a]) * t[:, None]
             tm = (t[:-1] + t[1:]) / 2
             z = 1.0 / (inv[a] + (inv[b] - inv[a]) * tm)
-            segments.extend(zip(z, pts[:-1], pts[1:]))
+            segments.extend(zip(z, pts[:-1], pts[1:], strict=True))
     out = np.zeros(shape, dtype=np.float32)
     for z, p, q in sorted(segments, key=lambda s: -s[0]):
         cv2.line(out, _pt(p), _pt(q), float(z), thickness, cv2.LINE_8, shift=4)

@@ -39,7 +39,8 @@ def nhd_threshold_key(t: float) -> str:
     return f"nhd_le_{t:g}"
 
 
-def unproject_letterboxed(uv_px512: np.ndarray, depth_m: np.ndarray, K: np.ndarray, letterbox: np.ndarray) -> np.ndarray:
+def unproject_letterboxed(uv_px512: np.ndarray, depth_m: np.ndarray, K: np.ndarray,
+                          letterbox: np.ndarray) -> np.ndarray:
     """Corners (N, 8, 2) in 512-letterbox pixels + metric depths (N, 8) -> camera points (N, 8, 3).
 
     `letterbox` rows are samples.h5's (scale, pad_left, pad_top, unused); K is the original image's.

@@ -2,6 +2,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from fixtures_pipeline import Pipeline, build_pipeline
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -23,3 +24,9 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="session")
+def small_pipeline(tmp_path_factory) -> Pipeline:
+    """A small real prepared + features pair, made once per test session (tests/fixtures_pipeline.py)."""
+    return build_pipeline(tmp_path_factory.mktemp("pipeline"))

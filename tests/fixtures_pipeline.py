@@ -1,15 +1,13 @@
 """A small real prepared + features pair, made once per test session: synth -> prepare -> cache-features.
 
-Use it from a test module with `from fixtures_pipeline import small_pipeline  # noqa: F401`; the
-fixture returns a `Pipeline` (paths, plus the tiny backbone's channel count for `model.feature_channels`).
+The session fixture `small_pipeline` (defined in tests/conftest.py, so test modules use it without importing it)
+returns a `Pipeline` (paths, plus the tiny backbone's channel count for `model.feature_channels`).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-
-import pytest
 
 TINY_CHANNELS = 32
 
@@ -44,8 +42,3 @@ def build_pipeline(root: Path, images: int = 48, seed: int = 0) -> Pipeline:
     finally:
         set_quiet(False)
     return Pipeline(root, synth, prepared, features, Path(backbone), TINY_CHANNELS)
-
-
-@pytest.fixture(scope="session")
-def small_pipeline(tmp_path_factory) -> Pipeline:
-    return build_pipeline(tmp_path_factory.mktemp("pipeline"))

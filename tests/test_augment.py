@@ -3,8 +3,16 @@
 import numpy as np
 import torch
 
-from moca3d_cli.data.augment import (AugConfig, FeatureAugment, apply_batch, augment_sample, box_jitter, hflip,
-                                    rotate, rotate_points)
+from moca3d_cli.data.augment import (
+    AugConfig,
+    FeatureAugment,
+    apply_batch,
+    augment_sample,
+    box_jitter,
+    hflip,
+    rotate,
+    rotate_points,
+)
 from moca3d_cli.geometry import canonical_order, letterbox
 
 GRID = 32

@@ -11,7 +11,6 @@ from moca3d_cli.artifacts import sha256_file
 from moca3d_cli.errors import MocaError
 from moca3d_cli.model.backbone import convert_original, load_backbone, make_random_original_checkpoint
 
-
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 
@@ -62,7 +61,8 @@ def test_architecture_read_from_the_checkpoint(tmp_path, heads, ffn, registers):
     backbone = load_backbone(path, device="cpu")
     c = backbone.model.config
     assert (c.hidden_size, c.num_hidden_layers, c.num_attention_heads) == (dim, 3, heads)
-    assert (c.num_register_tokens, c.use_gated_mlp, c.key_bias, c.rope_theta) == (registers, ffn == "swiglu", False, 100.0)
+    assert (c.num_register_tokens, c.use_gated_mlp, c.key_bias, c.rope_theta) == (registers, ffn == "swiglu", False,
+                                                                                   100.0)
     out = backbone.features(torch.randn(1, 3, 32, 64))
     assert out.shape == (1, dim, 2, 4) and torch.isfinite(out).all()
 
@@ -112,7 +112,8 @@ def _hf_copy(reference, tmp_path, edit=None):
 
 @pytest.mark.parametrize("edit,message", [
     (lambda t: t.pop("layer.1.attention.q_proj.bias"), "missing key 'layer.1.attention.q_proj.bias'"),
-    (lambda t: t.update({"layer.0.attention.k_proj.bias": torch.zeros(64)}), "unexpected key 'layer.0.attention.k_proj.bias'"),
+    (lambda t: t.update({"layer.0.attention.k_proj.bias": torch.zeros(64)}),
+     "unexpected key 'layer.0.attention.k_proj.bias'"),
 ])
 def test_hf_directory_is_loaded_strictly(reference, tmp_path, edit, message):
     with pytest.raises(MocaError, match=message):

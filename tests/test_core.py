@@ -84,7 +84,8 @@ def test_reference_letterbox_and_ordering_cases(reference):
     cases = json.loads((reference / "metric_cases.json").read_text())
     for c in cases["letterbox_cases"]:
         lb = letterbox(c["W"], c["H"])
-        assert (lb.scale, lb.new_w, lb.new_h, lb.pad_left, lb.pad_top) == (c["scale"], c["new_w"], c["new_h"], c["pad_left"], c["pad_top"])
+        assert (lb.scale, lb.new_w, lb.new_h, lb.pad_left, lb.pad_top) == (c["scale"], c["new_w"], c["new_h"],
+                                                                           c["pad_left"], c["pad_top"])
     for c in cases["ordering_cases"]:
         order = canonical_order(np.array(c["input_uv"]))
         assert np.array(c["input_uv"])[order].tolist() == c["output_uv"]

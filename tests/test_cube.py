@@ -11,11 +11,27 @@ from moca3d_cli.cube_loss import CubeLoss, chamfer
 from moca3d_cli.data.synth import cuboid_corners, rotation
 from moca3d_cli.errors import MocaError
 from moca3d_cli.geometry import box3d_iou
-from moca3d_cli.geometry.rotation import (allocentric_to_egocentric, box_corners, box_parameters,
-                                          egocentric_to_allocentric, matrix_to_rotation_6d, ray_yaw,
-                                          rotation_6d_to_matrix, yaw_matrix)
-from moca3d_cli.model import (CubeConfig, MoCA3DConfig, MoCA3DCube, build_model, has_cube_head, load_cube_model,
-                              load_model, read_metadata, save_checkpoint)
+from moca3d_cli.geometry.rotation import (
+    allocentric_to_egocentric,
+    box_corners,
+    box_parameters,
+    egocentric_to_allocentric,
+    matrix_to_rotation_6d,
+    ray_yaw,
+    rotation_6d_to_matrix,
+    yaw_matrix,
+)
+from moca3d_cli.model import (
+    CubeConfig,
+    MoCA3DConfig,
+    MoCA3DCube,
+    build_model,
+    has_cube_head,
+    load_cube_model,
+    load_model,
+    read_metadata,
+    save_checkpoint,
+)
 from moca3d_cli.model.cube import CubeHead, erase_rois, geometric_priors, hand_features, to_image_frame
 
 TINY = MoCA3DConfig(feature_channels=8, d_model=16, nhead=2, encoder_layers=1, decoder_layers=1, dim_feedforward=32,
@@ -81,7 +97,8 @@ def test_priors_recover_centre_and_cube_radius_from_exact_corners():
     assert torch.allclose(priors["size_prior_m"] * math.sqrt(3) / 2, half_diagonal, atol=1e-9)
     cube = box_corners(torch.tensor([[1.0, 0.2, 12.0]], dtype=torch.float64),
                        torch.full((1, 3), 1.7, dtype=torch.float64), torch.eye(3, dtype=torch.float64)[None])
-    assert geometric_priors(project(cube, camera(1)), cube[..., 2], camera(1))["size_prior_m"].item() == pytest.approx(1.7)
+    cube_priors = geometric_priors(project(cube, camera(1)), cube[..., 2], camera(1))
+    assert cube_priors["size_prior_m"].item() == pytest.approx(1.7)
     # The 24 per-corner offsets are centred; the 5 global terms are the rays' mean, z0, X0, Y0.
     feats = hand_features(priors)
     assert feats.shape == (12, 29)

@@ -5,13 +5,20 @@ import json
 import numpy as np
 import pytest
 import torch
-from fixtures_pipeline import small_pipeline  # noqa: F401
 from safetensors.torch import load_file
 
 from moca3d_cli.artifacts import read_manifest
 from moca3d_cli.errors import MocaError
-from moca3d_cli.model import (CubeConfig, MoCA3DConfig, MoCA3DCube, build_model, load_cube_model, load_model,
-                              read_metadata, save_checkpoint)
+from moca3d_cli.model import (
+    CubeConfig,
+    MoCA3DConfig,
+    MoCA3DCube,
+    build_model,
+    load_cube_model,
+    load_model,
+    read_metadata,
+    save_checkpoint,
+)
 from moca3d_cli.stages.evaluate import CUBE, EvalConfig, run_eval
 from moca3d_cli.stages.train import load_recipe, read_results, resume_recipe, run_train
 
@@ -85,7 +92,8 @@ def test_cube_run_resumes_to_the_same_weights(small_pipeline, tmp_path):
     run_train(p.prepared, p.features, straight, load_recipe("moca3d_cube", over), init=init)
     run_train(p.prepared, p.features, split, load_recipe("moca3d_cube", over), init=init, stop_after=1)
     run_train(p.prepared, p.features, split, resume_recipe(split), resume=True)
-    a, b = load_file(straight / "checkpoints" / "last.safetensors"), load_file(split / "checkpoints" / "last.safetensors")
+    a = load_file(straight / "checkpoints" / "last.safetensors")
+    b = load_file(split / "checkpoints" / "last.safetensors")
     assert a.keys() == b.keys()
     for k in a:
         assert torch.equal(a[k], b[k]), k
@@ -148,7 +156,8 @@ def test_cube_box_beats_rectified_corners_on_the_test_split(tmp_path):
             "model.heatmap_size": 64, "train.epochs": 5}
     run_train(p.prepared, p.features, tmp_path / "moca", load_recipe("demo", [f"{k}={v}" for k, v in moca.items()]))
     cube = {**common, "train.epochs": 3, "train.lr": 1e-3, "train.ema_decay": 0.99}
-    run_train(p.prepared, p.features, tmp_path / "cube", load_recipe("moca3d_cube", [f"{k}={v}" for k, v in cube.items()]),
+    run_train(p.prepared, p.features, tmp_path / "cube",
+              load_recipe("moca3d_cube", [f"{k}={v}" for k, v in cube.items()]),
               init=tmp_path / "moca" / "checkpoints" / "best.safetensors")
     m = run_eval(EvalConfig(device="cpu"), p.prepared, tmp_path / "eval",
                  checkpoint=tmp_path / "cube" / "checkpoints" / "best.safetensors", features=p.features)

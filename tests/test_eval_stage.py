@@ -7,7 +7,6 @@ import h5py
 import numpy as np
 import pytest
 import torch
-from fixtures_pipeline import small_pipeline  # noqa: F401  (session fixture)
 
 from moca3d_cli.artifacts import read_manifest
 from moca3d_cli.cli import main
@@ -109,7 +108,7 @@ def test_one_split_of_sources_and_bad_datasets(small_pipeline, tmp_path, capsys)
     pred = tmp_path / "pred.jsonl"
     s = read_samples(p.prepared, split="test")
     keep = sorted(set(s.dataset.tolist()))[0]
-    lines = [ln for ln, d in zip(gt_lines(p.prepared), s.dataset) if d == keep]
+    lines = [ln for ln, d in zip(gt_lines(p.prepared), s.dataset, strict=True) if d == keep]
     pred.write_text("\n".join(lines) + "\n")
     metrics = run_eval(EvalConfig(datasets=[keep]), p.prepared, tmp_path / "one", predictions=pred)
     assert list(metrics["datasets"]) == [keep] and metrics["total"]["n"] == len(lines)
@@ -161,7 +160,8 @@ def test_usage_errors(small_pipeline, tmp_path, capsys):
              (["--predictions", str(pred), "--checkpoint", str(pred), "--features", str(p.features),
                "--prepared", str(p.prepared)], "one of the two"),
              (["--checkpoint", str(pred), "--prepared", str(p.prepared)], "go together"),
-             (["--predictions", str(pred), "--prepared", str(p.prepared), "--split", "nosuch"], "no samples in split 'nosuch'"),
+             (["--predictions", str(pred), "--prepared", str(p.prepared), "--split", "nosuch"],
+              "no samples in split 'nosuch'"),
              (["--predictions", str(pred), "--prepared", str(p.features)], "expected 'prepared'")]
     for args, message in cases:
         rc = main(["eval", *args, "--out", str(tmp_path / "eval")])

@@ -264,5 +264,6 @@ def test_cli_runs_the_stage_and_dry_run_writes_nothing(tiny_ckpt, tmp_path, caps
                  "--device", "cpu", "--dtype", "bf16", "--batch-size", "2", "features.num_workers=1"]) == 0
     reader = FeatureReader(out)
     assert reader.attrs["compute_dtype"] == "bf16" and len(reader) == 3
-    assert main(["cache-features", "--prepared", str(out), "--backbone", str(tiny_ckpt), "--out", str(tmp_path / "y")]) == 1
+    assert main(["cache-features", "--prepared", str(out), "--backbone", str(tiny_ckpt),
+                 "--out", str(tmp_path / "y")]) == 1
     assert "expected 'prepared'" in capsys.readouterr().err

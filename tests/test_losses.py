@@ -63,7 +63,8 @@ def test_direct_loss_uses_corners_and_normalised_depths():
     corners = torch.rand(B, 8, 2)
     depths = torch.rand(B, 8) * 150
     outputs = {"corners_px": corners * 512, "depths_virtual": depths.clamp(max=100)}
-    batch = {"padding_mask": torch.zeros(B, 512, 512, dtype=torch.bool), "corners_norm": corners, "depth_virtual": depths}
+    batch = {"padding_mask": torch.zeros(B, 512, 512, dtype=torch.bool), "corners_norm": corners,
+             "depth_virtual": depths}
     got = MoCA3DLoss()(outputs, batch, 10, 120)
     assert float(got["total"]) == pytest.approx(0.0, abs=1e-6)   # a perfect prediction, above-range depths clamped
     outputs["corners_px"] = outputs["corners_px"] + 5.12       # 0.01 normalised = beta: loss 0.005 per coord

@@ -30,7 +30,8 @@ def test_image_pe_is_unnormalised_and_y_first():
 
 def test_box_keypoints_order():
     kp = box_keypoints(torch.tensor([[0.1, 0.2, 0.5, 0.6]]))[0]
-    expected = [[0.1, 0.2], [0.5, 0.2], [0.1, 0.6], [0.5, 0.6], [0.3, 0.2], [0.3, 0.6], [0.1, 0.4], [0.5, 0.4], [0.3, 0.4]]
+    expected = [[0.1, 0.2], [0.5, 0.2], [0.1, 0.6], [0.5, 0.6], [0.3, 0.2], [0.3, 0.6], [0.1, 0.4], [0.5, 0.4],
+                [0.3, 0.4]]
     assert torch.allclose(kp, torch.tensor(expected))
 
 

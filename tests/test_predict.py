@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 import torch
 
-from fixtures_pipeline import small_pipeline  # noqa: F401  (session fixture)
 from moca3d_cli import draw
 from moca3d_cli.artifacts import chain, read_manifest
 from moca3d_cli.cli import main
@@ -34,7 +33,7 @@ def test_decode_recovers_ground_truth(small_pipeline):
     """Perfect 512-frame outputs decode to the annotation's projected corners, metric depths and 3D box."""
     s = read_samples(small_pipeline.prepared)
     rows = np.arange(0, len(s), max(1, len(s) // 12))
-    for r, (lb, K, corners512, virtual) in zip(rows, _gt(s, rows)):
+    for r, (lb, K, corners512, virtual) in zip(rows, _gt(s, rows), strict=True):
         dec = decode(corners512.astype(np.float64), virtual, lb, K)
         canonical_3d = s.bbox3d_cam[r][s.corner_order[r]].astype(np.float64)
         np.testing.assert_allclose(dec["corners_px"][0], project(canonical_3d, K), atol=2e-2)

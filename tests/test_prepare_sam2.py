@@ -12,7 +12,7 @@ from moca3d_cli.config import load_sections
 from moca3d_cli.data.boxfill import Sam2BoxFiller
 from moca3d_cli.data.omni3d import read_omni3d
 from moca3d_cli.data.synth import SynthConfig, write_synth
-from moca3d_cli.stages.prepare import PrepareConfig, process_file, run_prepare
+from moca3d_cli.stages.prepare import PrepareConfig, process_file
 
 
 @pytest.fixture(scope="module")

@@ -36,7 +36,7 @@ def test_round_trip_and_split(tmp_path):
     write_samples(tmp_path / "samples.h5", s)
     back = read_samples(tmp_path / "samples.h5")
     assert back.images_root == "/data/root" and len(back) == len(s)
-    for name, (dtype, shape) in ROW_FIELDS.items():
+    for name, (dtype, _shape) in ROW_FIELDS.items():
         np.testing.assert_array_equal(getattr(back, name), getattr(s, name))
         if dtype is not str:
             assert getattr(back, name).dtype == dtype

@@ -12,8 +12,14 @@ from safetensors.torch import load_file, save_file
 from moca3d_cli.data.boxfill import Sam2BoxFiller, mask_boxes
 from moca3d_cli.errors import MocaError
 from moca3d_cli.model import sam2 as sam2_module
-from moca3d_cli.model.sam2 import (convert_to_hf, hf_config_from_original, load_sam2, original_config_path,
-                                   preprocess, read_original_config)
+from moca3d_cli.model.sam2 import (
+    convert_to_hf,
+    hf_config_from_original,
+    load_sam2,
+    original_config_path,
+    preprocess,
+    read_original_config,
+)
 
 ATOL = 1e-5
 
@@ -231,7 +237,8 @@ def test_hf_folder_key_errors(tmp_path, hf_dir, change):
 
 
 @pytest.mark.parametrize("name, config", [
-    ("sam2.1_hiera_large.pt", "sam2.1/sam2.1_hiera_l.yaml"), ("sam2.1_hiera_base_plus.pt", "sam2.1/sam2.1_hiera_b+.yaml"),
+    ("sam2.1_hiera_large.pt", "sam2.1/sam2.1_hiera_l.yaml"),
+    ("sam2.1_hiera_base_plus.pt", "sam2.1/sam2.1_hiera_b+.yaml"),
     ("sam2.1_hiera_s.pt", "sam2.1/sam2.1_hiera_s.yaml"), ("sam2_hiera_tiny.pt", "sam2/sam2_hiera_t.yaml")])
 def test_config_from_official_name(tmp_path, name, config):
     path = original_config_path(tmp_path / name)

@@ -47,10 +47,11 @@ def test_layout_and_fields(synth_dir):
             np.testing.assert_allclose(corners, cuboid_corners(a["center_cam"], a["dimensions"], a["R_cam"]))
             R = np.asarray(a["R_cam"])
             np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-9)
-            w, h, l = a["dimensions"]
+            w, h, length = a["dimensions"]
             # Omni3D vertex order: v0 = (-l/2, -h/2, -w/2) and v6 = (+l/2, +h/2, +w/2) in the object frame
-            np.testing.assert_allclose(R.T @ (corners[0] - a["center_cam"]), [-l / 2, -h / 2, -w / 2], atol=1e-9)
-            np.testing.assert_allclose(R.T @ (corners[6] - a["center_cam"]), [l / 2, h / 2, w / 2], atol=1e-9)
+            np.testing.assert_allclose(R.T @ (corners[0] - a["center_cam"]), [-length / 2, -h / 2, -w / 2],
+                                       atol=1e-9)
+            np.testing.assert_allclose(R.T @ (corners[6] - a["center_cam"]), [length / 2, h / 2, w / 2], atol=1e-9)
             assert a["behind_camera"] == (a["center_cam"][2] < 0)
             tight, proj = a["bbox2D_tight"], a["bbox2D_proj"]
             if tight[0] >= 0:
@@ -89,7 +90,8 @@ def test_round_trip_through_prepare(synth_dir, tmp_path):
     assert len(set(s.dataset)) >= 3
     # filters had something to drop, and the missing tight boxes were completed from the corners
     assert total["dropped"].get("corner_z_le_0", 0) + total["dropped"].get("quality_poor", 0) > 0
-    assert total["box_source"]["projected"] > 0 and (s.box_source == "projected").sum() == total["box_source"]["projected"]
+    assert total["box_source"]["projected"] > 0
+    assert (s.box_source == "projected").sum() == total["box_source"]["projected"]
     assert (s.corners_norm >= 0).all() and (s.corners_norm <= 1).all()
     # letterboxed corners go back to the projection of bbox3D_cam in canonical order
     for i in range(0, len(s), 7):

@@ -9,7 +9,6 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from fixtures_pipeline import small_pipeline  # noqa: F401  (session fixture)
 from moca3d_cli.artifacts import read_manifest
 from moca3d_cli.cli import main
 from moca3d_cli.data.augment import AugConfig, FeatureAugment, apply_batch
@@ -27,7 +26,8 @@ def tiny_overrides(channels, **train):
     over = {"model.feature_channels": channels, "model.d_model": 16, "model.nhead": 1, "model.encoder_layers": 1,
             "model.decoder_layers": 1, "model.dim_feedforward": 32, "model.dropout": 0.0, "model.heatmap_size": 64,
             "train.epochs": 4, "train.epoch_length": 16, "train.batch_size": 4, "train.effective_batch_size": 8,
-            "train.warmup_epochs": 1, "train.lr": 1e-3, "train.num_workers": 0, "train.val_samples": 8, "train.val_batch_size": 8,
+            "train.warmup_epochs": 1, "train.lr": 1e-3, "train.num_workers": 0, "train.val_samples": 8,
+            "train.val_batch_size": 8,
             "train.ema_decay": 0.9, "train.seed": 0, "train.device": "cpu", "aug.noise_start_epoch": 2}
     over.update({f"train.{k}": v for k, v in train.items()})
     return [f"{k}={v}" for k, v in over.items()]

@@ -113,7 +113,7 @@ def test_param_groups_match_the_reference_table(reference):
     groups = param_groups(build_model(MoCA3DConfig()), 2e-4, 0.02, {"transformer_decoder": 1.5, "box_embedding": 2.0},
                           ["position_encoding", "box_embedding"])
     assert len(groups) == len(ref) == 5
-    for g, r in zip(groups, ref):
+    for g, r in zip(groups, ref, strict=True):
         assert g["names"] == r["names"]
         assert g["weight_decay"] == r["weight_decay"] and g["lr_scale"] == r["lr_scale"]
         assert math.isclose(g["lr"], r["lr"])

@@ -3,7 +3,6 @@
 import cv2
 import numpy as np
 
-from fixtures_pipeline import small_pipeline  # noqa: F401  (session fixture)
 from moca3d_cli import draw
 from moca3d_cli.cli import main
 from moca3d_cli.data.samples import read_samples
@@ -48,7 +47,8 @@ def test_viz_unknown_ann_id_one_line(small_pipeline, tmp_path, capsys):
 
 def _cube(z0=5.0, x0=2.0, y0=1.5):
     """A unit cube 5 m ahead, down and to the right, in Omni3D vertex order, projected with f = 100 at (100, 100)."""
-    signs = np.array([[-1, -1, -1], [1, -1, -1], [1, 1, -1], [-1, 1, -1], [-1, -1, 1], [1, -1, 1], [1, 1, 1], [-1, 1, 1]])
+    signs = np.array([[-1, -1, -1], [1, -1, -1], [1, 1, -1], [-1, 1, -1],
+                      [-1, -1, 1], [1, -1, 1], [1, 1, 1], [-1, 1, 1]])
     pts = 0.5 * signs + np.array([x0, y0, z0])
     uv = 100 * pts[:, :2] / pts[:, 2:] + 100
     return uv, pts[:, 2]

@@ -88,7 +88,7 @@ def _theta(angles_deg, flips) -> torch.Tensor:
     symmetric in x, so this gives bit for bit the mirror of the turned map.
     """
     thetas = []
-    for angle, flip in zip(angles_deg, flips):
+    for angle, flip in zip(angles_deg, flips, strict=True):
         inv = _rotation(float(angle)).T
         if flip:
             inv = inv * torch.tensor([-1.0, 1.0])
@@ -216,7 +216,7 @@ def letterbox_masks(pad_box: torch.Tensor, theta: torch.Tensor, size: int = LETT
 def _noise(shape, seeds: list[int], sigmas: list[float], device: torch.device) -> torch.Tensor:
     """(B, *shape) N(0, sigmas[i]²), sample i from a generator of `device` seeded with seeds[i]."""
     out = torch.empty((len(seeds),) + tuple(shape), device=device)
-    for i, (seed, sigma) in enumerate(zip(seeds, sigmas)):
+    for i, (seed, sigma) in enumerate(zip(seeds, sigmas, strict=True)):
         out[i].normal_(0.0, sigma, generator=torch.Generator(device=device).manual_seed(seed))
     return out
 
@@ -226,14 +226,14 @@ def _augment(feats: torch.Tensor, pad_box: torch.Tensor, rotate: list[bool], fli
     """Float32 features turned/mirrored/noised and the padding masks of B samples, on feats' device."""
     device = feats.device
     feats = feats.float()
-    theta = _theta([a if r else 0.0 for a, r in zip(angles, rotate)], flip)   # the mirror folded into θ
+    theta = _theta([a if r else 0.0 for a, r in zip(angles, rotate, strict=True)], flip)   # the mirror folded into θ
     mask = letterbox_masks(pad_box, theta)
     r = [i for i, on in enumerate(rotate) if on]
     if r:
         # Features: rotation and mirror in one bilinear grid_sample.
         turned = _rotate_maps(feats[r], theta[r], "bilinear")
         feats = turned if len(r) == len(feats) else feats.index_copy(0, torch.tensor(r, device=device), turned)
-    mirror_only = [i for i, (f, on) in enumerate(zip(flip, rotate)) if f and not on]
+    mirror_only = [i for i, (f, on) in enumerate(zip(flip, rotate, strict=True)) if f and not on]
     if mirror_only:
         idx = torch.tensor(mirror_only, device=device)
         feats = feats.index_copy(0, idx, feats[idx].flip(-1))

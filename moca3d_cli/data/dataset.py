@@ -24,7 +24,7 @@ def source_weights(dataset: np.ndarray, image_index: np.ndarray) -> dict[str, fl
     names = sorted(set(dataset.tolist()))
     counts = np.array([np.unique(image_index[dataset == n]).size for n in names], dtype=np.float64)
     w = np.sqrt(counts)
-    return dict(zip(names, (w / w.sum()).tolist()))
+    return dict(zip(names, (w / w.sum()).tolist(), strict=True))
 
 
 def _seed(*parts: int) -> int:

@@ -73,7 +73,7 @@ def check_compatible(path: Path, stored: dict, wanted: dict) -> None:
 
 def to_float16(features: np.ndarray, names: list[str]) -> np.ndarray:
     """float16 copy; a non-finite value or one beyond the fp16 range is an error naming the image."""
-    for feat, name in zip(features, names):
+    for feat, name in zip(features, names, strict=True):
         if not np.isfinite(feat).all():
             raise MocaError(f"{name}: the backbone produced non-finite features (NaN/inf); check the checkpoint "
                             f"or run with --dtype fp32")
@@ -141,7 +141,7 @@ class StoreWriter:
         progress_path(path).unlink(missing_ok=True)
 
     def write(self, rows: list[int], features: np.ndarray) -> None:
-        for r, feat in zip(rows, features):
+        for r, feat in zip(rows, features, strict=True):
             self._features[r] = feat
             self._valid[r] = True
 

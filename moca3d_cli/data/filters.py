@@ -58,7 +58,8 @@ class FilterConfig:
     def check(self, source: str) -> None:
         bad = [q for q in self.qualities if q not in QUALITIES]
         if bad or not self.qualities:
-            raise MocaError(f"{source}: 'prepare.qualities' must list some of {', '.join(QUALITIES)}, got {self.qualities}")
+            raise MocaError(f"{source}: 'prepare.qualities' must list some of {', '.join(QUALITIES)}, "
+                            f"got {self.qualities}")
         if self.area_image_size <= 0:
             raise MocaError(f"{source}: 'prepare.area_image_size' must be positive, got {self.area_image_size}")
 

@@ -195,7 +195,8 @@ def _check_unique(path, ids: np.ndarray, items: list, kind: str) -> None:
     dup = np.flatnonzero(ids[order][1:] == ids[order][:-1])
     if dup.size:
         first = int(order[dup[0] + 1])
-        raise MocaError(f"{where(path, _record(items, first, kind), 'id')} duplicates an earlier {kind}; ids must be unique")
+        raise MocaError(f"{where(path, _record(items, first, kind), 'id')} duplicates an earlier {kind}; "
+                        "ids must be unique")
 
 
 def _source_split(path: Path, data: dict) -> tuple[str, str]:
@@ -229,7 +230,8 @@ def parse_json(path: Path) -> dict:
             raise MocaError(f"{path}: not valid JSON ({msg}{where_}); "
                             f"the file is truncated or not an Omni3D annotation file") from None
     if not isinstance(data, dict):
-        raise MocaError(f"{path}: not an Omni3D annotation file (top level must be an object with 'images' and 'annotations')")
+        raise MocaError(f"{path}: not an Omni3D annotation file "
+                        "(top level must be an object with 'images' and 'annotations')")
     return data
 
 
@@ -280,7 +282,8 @@ def _annotations(path, anns: list) -> Annotations:
         _fail(path, anns, kind, "category_name", "a string", lambda v: isinstance(v, str), optional=True)
 
     def col(field, default, allowed, expected):
-        return _scalars(path, anns, kind, field, default, allowed, expected).astype(np.float64 if "f" in allowed else bool)
+        return _scalars(path, anns, kind, field, default, allowed, expected).astype(
+            np.float64 if "f" in allowed else bool)
 
     tight, has_tight = _tight_boxes(path, anns)
     return Annotations(

@@ -93,11 +93,11 @@ class Samples:
 
     def validate(self) -> None:
         m, i = len(self), self.num_images
-        for name, (dtype, shape) in ROW_FIELDS.items():
+        for name, (_dtype, shape) in ROW_FIELDS.items():
             arr = getattr(self, name)
             if arr.shape != (m,) + shape:
                 raise ValueError(f"samples field '{name}' has shape {arr.shape}, expected {(m,) + shape}")
-        for name, (dtype, shape) in IMAGE_FIELDS.items():
+        for name in IMAGE_FIELDS:
             if getattr(self, name).shape != (i,):
                 raise ValueError(f"samples image field '{name}' has shape {getattr(self, name).shape}, expected ({i},)")
         if m and (self.image_index.min() < 0 or self.image_index.max() >= i):

@@ -91,8 +91,8 @@ class SynthConfig:
 
 def cuboid_corners(center_cam, dimensions, R_cam) -> np.ndarray:
     """Omni3D `bbox3D_cam` (8, 3): R·[x, y, z] + centre with x = ±l/2, y = ±h/2, z = ±w/2 from dimensions [w, h, l]."""
-    w, h, l = dimensions
-    local = UNIT_BOX * np.array([l, h, w])
+    w, h, length = dimensions
+    local = UNIT_BOX * np.array([length, h, w])
     return local @ np.asarray(R_cam).T + np.asarray(center_cam)
 
 

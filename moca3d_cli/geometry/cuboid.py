@@ -42,8 +42,8 @@ def linear_assignment(cost: np.ndarray) -> np.ndarray:
 
 def pairwise_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(N, n, d), (N, m, d) -> (N, n, m) Euclidean distances."""
-    return np.linalg.norm(np.asarray(a, dtype=np.float64)[:, :, None, :] - np.asarray(b, dtype=np.float64)[:, None, :, :],
-                          axis=-1)
+    return np.linalg.norm(np.asarray(a, dtype=np.float64)[:, :, None, :]
+                          - np.asarray(b, dtype=np.float64)[:, None, :, :], axis=-1)
 
 
 def _normalize(v: np.ndarray, eps: float = 1e-12) -> np.ndarray:

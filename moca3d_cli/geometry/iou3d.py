@@ -155,7 +155,7 @@ def _polygon_areas(poly: np.ndarray, count: np.ndarray, n: np.ndarray) -> np.nda
 
 
 def _overlap_chunk(a: np.ndarray, b: np.ndarray):
-    shift = a.mean(axis=1, keepdims=True)                           # small coordinates: no cancellation far from the origin
+    shift = a.mean(axis=1, keepdims=True)  # small coordinates: no cancellation far from the origin
     a, b = a - shift, b - shift
     eps = 1e-8 * np.maximum(_scale(a), _scale(b))
     na, da, qa = _face_planes(a)
@@ -214,7 +214,8 @@ def _overlap_chunk(a: np.ndarray, b: np.ndarray):
             keep = count > 0
             poly, count, src = poly[keep], count[keep], src[keep]
     width = int(count.max()) + 1 if count.size else 1
-    own_n, own_d = np.stack([na, nb])[side[src], pair[src], face[src]], np.stack([da, db])[side[src], pair[src], face[src]]
+    own_n, own_d = (np.stack([na, nb])[side[src], pair[src], face[src]],
+                    np.stack([da, db])[side[src], pair[src], face[src]])
     areas = _polygon_areas(poly[:, :width], count, own_n)
     inter = np.bincount(pair[src], weights=own_d * areas, minlength=m) / 3.0
     inter = np.clip(inter, 0.0, np.minimum(vol_a, vol_b))

@@ -28,11 +28,13 @@ class Letterbox:
 
     def to_letterbox_px(self, uv_px: np.ndarray) -> np.ndarray:
         """Original-image pixels (…, 2) -> letterbox pixels."""
-        return np.asarray(uv_px, dtype=np.float64) * self.scale + np.array([self.pad_left, self.pad_top], dtype=np.float64)
+        return (np.asarray(uv_px, dtype=np.float64) * self.scale
+                + np.array([self.pad_left, self.pad_top], dtype=np.float64))
 
     def from_letterbox_px(self, uv_lb: np.ndarray) -> np.ndarray:
         """Letterbox pixels (…, 2) -> original-image pixels."""
-        return (np.asarray(uv_lb, dtype=np.float64) - np.array([self.pad_left, self.pad_top], dtype=np.float64)) / self.scale
+        return ((np.asarray(uv_lb, dtype=np.float64) - np.array([self.pad_left, self.pad_top], dtype=np.float64))
+                / self.scale)
 
     def to_norm(self, uv_px: np.ndarray) -> np.ndarray:
         """Original-image pixels -> [0, 1] of the letterbox frame."""

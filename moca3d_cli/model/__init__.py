@@ -3,8 +3,7 @@
 The backbones (DINOv3, SAM2) live in their own modules and are not imported here.
 """
 
-from .checkpoint import (has_cube_head, infer_config, load_cube_model, load_model, read_metadata, save_checkpoint,
-                         unwrap)
+from .checkpoint import has_cube_head, infer_config, load_cube_model, load_model, read_metadata, save_checkpoint, unwrap
 from .config import MoCA3DConfig
 from .cube import CubeConfig, MoCA3DCube
 from .moca3d import MoCA3D, build_model

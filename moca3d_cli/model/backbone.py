@@ -107,7 +107,8 @@ def _block_keys(i: int, ffn: str, qkv_bias: bool, bias_mask: bool, proj_bias: bo
     p = f"blocks.{i}."
     keys = [p + "norm1.weight", p + "norm1.bias", p + "attn.qkv.weight", p + "attn.proj.weight",
             p + "norm2.weight", p + "norm2.bias"]
-    keys += [p + "attn.qkv.bias"] * qkv_bias + [p + "attn.qkv.bias_mask"] * bias_mask + [p + "attn.proj.bias"] * proj_bias
+    keys += ([p + "attn.qkv.bias"] * qkv_bias + [p + "attn.qkv.bias_mask"] * bias_mask
+             + [p + "attn.proj.bias"] * proj_bias)
     keys += [p + "ls1.gamma", p + "ls2.gamma"] * layerscale
     for lin in (("fc1", "fc2") if ffn == "mlp" else ("w1", "w2", "w3")):
         keys += [f"{p}mlp.{lin}.weight"] + [f"{p}mlp.{lin}.bias"] * mlp_bias
@@ -165,7 +166,8 @@ def convert_original(sd: dict, source: str = "checkpoint") -> tuple[dict, dict, 
     kw = original_config(sd, source)
     layerscale, bias_mask = kw.pop("_layerscale"), kw.pop("_bias_mask")
     dim, depth, ffn = kw["hidden_size"], kw["num_hidden_layers"], "swiglu" if kw["use_gated_mlp"] else "mlp"
-    expected = ["cls_token", "mask_token", "patch_embed.proj.weight", "patch_embed.proj.bias", "norm.weight", "norm.bias"]
+    expected = ["cls_token", "mask_token", "patch_embed.proj.weight", "patch_embed.proj.bias", "norm.weight",
+                "norm.bias"]
     expected += ["storage_tokens"] * (kw["num_register_tokens"] > 0)
     for i in range(depth):
         expected += _block_keys(i, ffn, kw["query_bias"], bias_mask, kw["proj_bias"], kw["mlp_bias"], layerscale)
@@ -202,7 +204,7 @@ def convert_original(sd: dict, source: str = "checkpoint") -> tuple[dict, dict, 
             for t in ("weight", "bias"):
                 put(f"{h}{n}.{t}", sd[f"{o}{n}.{t}"], f"{o}{n}.{t}")
         q, k, v = sd[o + "attn.qkv.weight"].chunk(3, dim=0)
-        for name, w in zip("qkv", (q, k, v)):
+        for name, w in zip("qkv", (q, k, v), strict=True):
             put(f"{h}attention.{name}_proj.weight", w, o + "attn.qkv.weight")
         if kw["query_bias"]:
             bias = sd[o + "attn.qkv.bias"]
@@ -277,7 +279,8 @@ def _hf_files(path: Path) -> tuple[Path, Path]:
     config, weights = directory / HF_CONFIG, directory / HF_WEIGHTS
     for p in (config, weights):
         if not p.is_file():
-            raise MocaError(f"{directory}: no {p.name} (a Hugging Face DINOv3 directory has {HF_CONFIG} + {HF_WEIGHTS})")
+            raise MocaError(f"{directory}: no {p.name} "
+                            f"(a Hugging Face DINOv3 directory has {HF_CONFIG} + {HF_WEIGHTS})")
     return config, weights
 
 

@@ -21,8 +21,14 @@ from .heads import DEPTHS, HEATMAPS, DenseHeads
 from .position_encoding import PositionEmbeddingSine
 from .soft_argmax import SoftArgmax2D, sample_depths
 from .token_masking import sample_keep_mask
-from .transformer import (TransformerDecoder, TransformerDecoderLayer, TransformerEncoder,
-                          TransformerEncoderLayer, guard_key_padding, patch_padding_mask)
+from .transformer import (
+    TransformerDecoder,
+    TransformerDecoderLayer,
+    TransformerEncoder,
+    TransformerEncoderLayer,
+    guard_key_padding,
+    patch_padding_mask,
+)
 from .upsample import UpsampleLayer
 
 
@@ -68,7 +74,8 @@ class MoCA3D(nn.Module):
             prior = box_prior_map(box_norm, H, W, cfg.box_prior_clamp, dtype=features.dtype)
             if self.training and cfg.box_prior_dropout > 0.0:
                 # Dropping the map (not the projection) still lets the projection biases through.
-                drop = torch.rand((B, 1, 1, 1) if cfg.augment_per_sample else (), device=x.device) < cfg.box_prior_dropout
+                drop = (torch.rand((B, 1, 1, 1) if cfg.augment_per_sample else (), device=x.device)
+                        < cfg.box_prior_dropout)
                 prior = torch.where(drop, torch.zeros_like(prior), prior)
             x = x + torch.sigmoid(self.box_prior_alpha_logit) * self.box_prior_proj(prior)
         skip = x  # the skip path sees the features before token masking
@@ -116,7 +123,8 @@ class MoCA3D(nn.Module):
         B, _, H, W = features.shape
         if tuple(box_norm.shape) != (B, 4):
             raise MocaError(f"model input: box_norm has shape {tuple(box_norm.shape)}, expected ({B}, 4)")
-        if padding_mask.ndim != 3 or padding_mask.shape[0] != B or padding_mask.shape[1] % H or padding_mask.shape[2] % W:
+        if (padding_mask.ndim != 3 or padding_mask.shape[0] != B or padding_mask.shape[1] % H
+                or padding_mask.shape[2] % W):
             raise MocaError(f"model input: padding_mask has shape {tuple(padding_mask.shape)}, expected "
                             f"({B}, S, S) with S a multiple of the feature grid {H}")
 

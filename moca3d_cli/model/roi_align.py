@@ -21,7 +21,8 @@ def _as_rois(boxes, device, dtype) -> torch.Tensor:
                 for i, b in enumerate(boxes)]
         return torch.cat(rois) if rois else torch.zeros((0, 5), dtype=dtype, device=device)
     if boxes.ndim != 2 or boxes.shape[1] != 5:
-        raise ValueError(f"boxes must be (K, 5) [batch_index, x1, y1, x2, y2] or a list of (K_i, 4), got {tuple(boxes.shape)}")
+        raise ValueError(f"boxes must be (K, 5) [batch_index, x1, y1, x2, y2] or a list of (K_i, 4), "
+                         f"got {tuple(boxes.shape)}")
     return boxes.to(device, dtype)
 
 

@@ -136,7 +136,7 @@ class OriginalSam2(Sam2Predictor):
         _, vision_feats, _, feat_sizes = self.model._prepare_backbone_features(backbone_out)
         if self.model.directly_add_no_mem_embed:
             vision_feats[-1] = vision_feats[-1] + self.model.no_mem_embed
-        feats = [f.permute(1, 2, 0).reshape(1, -1, *hw) for f, hw in zip(vision_feats, feat_sizes)]
+        feats = [f.permute(1, 2, 0).reshape(1, -1, *hw) for f, hw in zip(vision_feats, feat_sizes, strict=True)]
         return feats[-1], feats[:-1]
 
     def _decode(self, image, coords):
@@ -245,7 +245,8 @@ def read_original_config(config_path):
         cfg = OmegaConf.load(config_path)
         OmegaConf.resolve(cfg)
     except (OSError, YAMLError, OmegaConfBaseException) as e:
-        raise MocaError(f"{config_path}: not a readable SAM2 config ({type(e).__name__}: {e})".replace("\n", " ")) from None
+        raise MocaError(
+            f"{config_path}: not a readable SAM2 config ({type(e).__name__}: {e})".replace("\n", " ")) from None
     model = cfg.get("model") if hasattr(cfg, "get") else None
     if model is None or "image_encoder" not in model:
         raise MocaError(f"{config_path}: not a composed SAM2 config (no model.image_encoder)")
@@ -261,7 +262,8 @@ def build_original_model(config_path) -> torch.nn.Module:
     try:
         return instantiate(cfg, _recursive_=True)
     except (HydraException, TypeError, ValueError, ImportError) as e:
-        raise MocaError(f"{config_path}: cannot build SAM2 from it ({type(e).__name__}: {e})".replace("\n", " ")) from None
+        raise MocaError(
+            f"{config_path}: cannot build SAM2 from it ({type(e).__name__}: {e})".replace("\n", " ")) from None
 
 
 def read_original_state_dict(ckpt_path) -> dict[str, torch.Tensor]:
@@ -331,14 +333,16 @@ def _load_hf(directory: Path, device: torch.device) -> HFSam2:
     except (OSError, ValueError, AttributeError) as e:
         raise MocaError(f"{config_file}: not a readable JSON config ({type(e).__name__})") from None
     if model_type != Sam2Config.model_type:
-        raise MocaError(f"{config_file}: model_type is {model_type!r}, expected 'sam2' (a transformers Sam2Model folder)")
+        raise MocaError(f"{config_file}: model_type is {model_type!r}, "
+                        "expected 'sam2' (a transformers Sam2Model folder)")
     try:
         with _transformers_silent():
             # mismatched shapes are reported below by name rather than raised
             model, info = Sam2Model.from_pretrained(directory, output_loading_info=True, dtype=torch.float32,
                                                     ignore_mismatched_sizes=True)
     except Exception as e:  # transformers raises OSError/ValueError/RuntimeError/SafetensorError for bad files
-        raise MocaError(f"{directory}: cannot load the SAM2 model ({type(e).__name__}: {e})".replace("\n", " ")) from None
+        raise MocaError(
+            f"{directory}: cannot load the SAM2 model ({type(e).__name__}: {e})".replace("\n", " ")) from None
     problems = [f"{what} {_names(k if isinstance(k, str) else k[0] for k in info[key])}" for key, what in
                 (("missing_keys", "missing keys"), ("unexpected_keys", "unexpected keys"),
                  ("mismatched_keys", "keys with wrong shapes")) if info.get(key)]
@@ -356,8 +360,13 @@ def hf_config_from_original(model_cfg):
     import inspect
 
     from sam2.modeling.backbones.hieradet import Hiera
-    from transformers import (Sam2Config, Sam2HieraDetConfig, Sam2MaskDecoderConfig, Sam2PromptEncoderConfig,
-                              Sam2VisionConfig)
+    from transformers import (
+        Sam2Config,
+        Sam2HieraDetConfig,
+        Sam2MaskDecoderConfig,
+        Sam2PromptEncoderConfig,
+        Sam2VisionConfig,
+    )
 
     defaults = {k: p.default for k, p in inspect.signature(Hiera.__init__).parameters.items()
                 if p.default is not inspect.Parameter.empty}
@@ -392,7 +401,8 @@ def hf_config_from_original(model_cfg):
 
 
 _BLOCK_RULES = [  # inside backbone blocks
-    (r"\.norm(\d)\.", r".layer_norm\1."), (r"\.mlp\.layers\.0\.", ".mlp.proj_in."), (r"\.mlp\.layers\.1\.", ".mlp.proj_out.")]
+    (r"\.norm(\d)\.", r".layer_norm\1."), (r"\.mlp\.layers\.0\.", ".mlp.proj_in."),
+    (r"\.mlp\.layers\.1\.", ".mlp.proj_out.")]
 _DECODER_RULES = [
     (r"\.out_proj\.", ".o_proj."), (r"(layers\.\d+)\.norm(\d)\.", r"\1.layer_norm\2."),
     (r"(transformer\.layers\.\d+\.mlp)\.layers\.0\.", r"\1.proj_in."),

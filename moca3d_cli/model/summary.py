@@ -63,7 +63,8 @@ def parameter_rows(model: nn.Module) -> list[tuple[str, str, int]]:
         rows.append((name, f"scalar gate logit, sigmoid → {p.detach().sigmoid().item():.4f}" if p.ndim == 0
                      else f"Parameter {list(p.shape)}", p.numel()))
     for name, module in model.named_children():
-        rows.append((name, describe(module) if not any(e.startswith(name) for e in _EXPANDED) else type(module).__name__,
+        rows.append((name,
+                     describe(module) if not any(e.startswith(name) for e in _EXPANDED) else type(module).__name__,
                      _count(module)))
         for expanded in _EXPANDED:
             if expanded.split(".")[0] != name:
@@ -87,7 +88,8 @@ def print_model_info(model: nn.Module, title: str) -> None:
     print_table(table)
 
 
-def model_info(checkpoint: str | None = None, recipe: str | None = None, overrides: list[str] | None = None) -> nn.Module:
+def model_info(checkpoint: str | None = None, recipe: str | None = None,
+               overrides: list[str] | None = None) -> nn.Module:
     """Print the parts of a checkpoint's network, or of the recipe's `model:` section (default: the
     paper's), with `model.KEY=VALUE` overrides applied; returns the network."""
     if checkpoint is not None:
@@ -103,6 +105,7 @@ def model_info(checkpoint: str | None = None, recipe: str | None = None, overrid
         model = build_model(load_sections(recipe, overrides, {"model": MoCA3DConfig})["model"])
         source = f"recipe {recipe}" if recipe else "default config"
     cfg = model.config
-    print_model_info(model, f"MoCA3D ({cfg.head} head, d_model {cfg.d_model}, {cfg.encoder_layers}+{cfg.decoder_layers} "
-                            f"layers, {cfg.feature_channels}-channel features) — {source}")
+    print_model_info(model, f"MoCA3D ({cfg.head} head, d_model {cfg.d_model}, "
+                            f"{cfg.encoder_layers}+{cfg.decoder_layers} layers, {cfg.feature_channels}-channel "
+                            f"features) — {source}")
     return model

@@ -21,9 +21,21 @@ import torch
 
 from ..artifacts import MANIFEST, input_ref, read_manifest, write_manifest
 from ..console import log, progress_bar
-from ..data.features import (FEATURES_FILE, StoreWriter, check_compatible, merge_shards, pending_rows, progress_path,
-                             read_attrs, shard_manifests, shard_rows, shard_stem, store_bytes, to_float16,
-                             write_shard_manifest)
+from ..data.features import (
+    FEATURES_FILE,
+    StoreWriter,
+    check_compatible,
+    merge_shards,
+    pending_rows,
+    progress_path,
+    read_attrs,
+    shard_manifests,
+    shard_rows,
+    shard_stem,
+    store_bytes,
+    to_float16,
+    write_shard_manifest,
+)
 from ..data.images import IMAGENET_MEAN, IMAGENET_STD, LETTERBOX_RULE, LetterboxedImages, collate_images, worker_init
 from ..data.samples import read_samples
 from ..errors import MocaError
@@ -84,7 +96,8 @@ def _attrs(backbone, prepared_manifest: dict, cfg: FeaturesConfig, num_images: i
         "schema": 1, "backbone": backbone.name, "backbone_format": backbone.source_format,
         "checkpoint_sha256": backbone.checkpoint_sha256, "layer": LAYER, "image_size": cfg.image_size,
         "patch_size": backbone.patch_size, "grid": [grid, grid], "mean": list(IMAGENET_MEAN), "std": list(IMAGENET_STD),
-        "letterbox": LETTERBOX_RULE, "prepared_id": prepared_manifest["id"], "compute_dtype": dtype_name(backbone.dtype),
+        "letterbox": LETTERBOX_RULE, "prepared_id": prepared_manifest["id"],
+        "compute_dtype": dtype_name(backbone.dtype),
         "num_images": num_images, "compression": cfg.compression,
     }
 
@@ -183,7 +196,8 @@ def run_cache_features(prepared: Path, backbone: Path, out: Path, cfg: FeaturesC
         raise MocaError(f"{out}: already exists; choose another --out")
     done_shard = out / f"{stem}.json" if count > 1 else None
     if store_path.exists() and not resume:
-        raise MocaError(f"{out}: holds a started store ({store_path.name}); pass --resume to continue it or choose another --out")
+        raise MocaError(f"{out}: holds a started store ({store_path.name}); "
+                        "pass --resume to continue it or choose another --out")
     siblings = [p for p in out.iterdir() if p.name != store_path.name] if out.exists() else []
     # Other shards of the same count (possibly being written right now by another process) may be here.
     ours = rf"(features-\d{{5}}-of-{count:05d}\.(h5|json|progress\.json)|{MERGE_LOCK})(\.tmp-\d+)?"

@@ -256,7 +256,7 @@ def _plots(directory: Path, scored: dict[str, _Scored], summaries: dict) -> None
     shown = [("pag_uv_px512", "PAG_uv (512-letterbox px)"), ("pag_d_pct", "PAG_d (%)"),
              ("nhd", "NHD"), ("iou3d", "IoU3D")]
     fig, axes = plt.subplots(2, 2, figsize=(10, 7))
-    for ax, (key, label) in zip(axes.ravel(), shown):
+    for ax, (key, label) in zip(axes.ravel(), shown, strict=True):
         values = {name: s.values[key][np.isfinite(s.values[key])] for name, s in scored.items()}
         # one range for all predictors (the 99th percentile of the largest), so the bars compare
         hi = 1.0 if key == "iou3d" else max([np.percentile(v, 99) for v in values.values() if v.size] + [1e-9])
@@ -272,7 +272,7 @@ def _plots(directory: Path, scored: dict[str, _Scored], summaries: dict) -> None
     names = list(summaries["model"]["datasets"]) + ["TOTAL"]
     fig, axes = plt.subplots(1, 4, figsize=(16, 4))
     width = 0.8 / len(summaries)
-    for ax, (key, label) in zip(axes, shown):
+    for ax, (key, label) in zip(axes, shown, strict=True):
         for i, (pred, summary) in enumerate(summaries.items()):
             blocks = [summary["datasets"][n] if n != "TOTAL" else summary["total"] for n in names]
             ax.bar(np.arange(len(names)) + i * width, [b[key] for b in blocks], width, label=pred)
@@ -298,7 +298,8 @@ def run_eval(cfg: EvalConfig, prepared: Path, out: Path, checkpoint: Path | None
     if cfg.baseline_height_m <= 0:
         raise MocaError(f"eval.baseline_height_m must be > 0, got {cfg.baseline_height_m}")
     if cfg.batch_size < 1 or cfg.num_workers < 0:
-        raise MocaError(f"eval.batch_size must be ≥ 1 and eval.num_workers ≥ 0, got {cfg.batch_size} and {cfg.num_workers}")
+        raise MocaError(f"eval.batch_size must be ≥ 1 and eval.num_workers ≥ 0, "
+                        f"got {cfg.batch_size} and {cfg.num_workers}")
     if out.exists() and not overwrite and (out.is_file() or any(out.iterdir())):
         raise MocaError(f"{out}: already exists; choose another --out or pass --overwrite")
 
@@ -335,7 +336,8 @@ def run_eval(cfg: EvalConfig, prepared: Path, out: Path, checkpoint: Path | None
         metrics[CUBE] = {"definition": "MoCA3D-Cube's parametric box: NHD on its corners, IoU3D on the box itself "
                                        "(no rectification), PAG on its projection", **summaries[CUBE]}
 
-    tables = [_table(f"moca3d eval — {source['kind']} {Path(source['path']).name}, split {cfg.split}", summaries["model"]),
+    tables = [_table(f"moca3d eval — {source['kind']} {Path(source['path']).name}, split {cfg.split}",
+                     summaries["model"]),
               _table(f"baseline {BASELINE} (box corners, depth from a {cfg.baseline_height_m:g} m object)",
                      summaries[BASELINE])]
     if CUBE in summaries:

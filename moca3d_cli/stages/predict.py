@@ -89,7 +89,8 @@ def read_boxes_file(path: Path) -> tuple[list[list[float]], list]:
     if isinstance(data, dict) and "boxes" in data:
         data = data["boxes"]
     if not isinstance(data, list) or not data:
-        raise MocaError(f"{path}: expected a non-empty JSON list of boxes [x1,y1,x2,y2] or {{\"box\": [...], \"id\": ...}}")
+        raise MocaError(f"{path}: expected a non-empty JSON list of boxes [x1,y1,x2,y2] "
+                        f"or {{\"box\": [...], \"id\": ...}}")
     boxes, ids = [], []
     for i, item in enumerate(data):
         box, label = (item.get("box"), item.get("id", i)) if isinstance(item, dict) else (item, i)
@@ -113,7 +114,8 @@ def check_boxes(boxes: list[list[float]], width: int, height: int, image: Path) 
         if x2 <= x1 or y2 <= y1:
             raise MocaError(f"box {i} ({text}): empty; need x1 < x2 and y1 < y2 (pixels, x1,y1 top-left)")
         if x1 < 0 or y1 < 0 or x2 > width or y2 > height:
-            raise MocaError(f"box {i} ({text}): outside the {width}x{height} image {image}; clip it to 0..{width}, 0..{height}")
+            raise MocaError(f"box {i} ({text}): outside the {width}x{height} image {image}; "
+                            f"clip it to 0..{width}, 0..{height}")
     return out
 
 
@@ -199,7 +201,8 @@ def overlay(image_rgb: np.ndarray, boxes: np.ndarray, dec: dict) -> np.ndarray:
         draw.draw_cuboid(out, dec["corners_px"][i], dec["vertex_to_corner"][i], dec["depths_m"][i], rgb, t)
     for i in range(len(boxes)):
         draw.draw_corner_labels(out, dec["corners_px"][i], draw.color(i), scale=0.8 * s)
-        draw.draw_text(out, f"#{i}", (boxes[i][0] + 2, boxes[i][1] - 4 if boxes[i][1] > 20 * s else boxes[i][3] + 18 * s),
+        draw.draw_text(out, f"#{i}",
+                       (boxes[i][0] + 2, boxes[i][1] - 4 if boxes[i][1] > 20 * s else boxes[i][3] + 18 * s),
                        draw.color(i), s)
     return out
 

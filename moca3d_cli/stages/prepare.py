@@ -18,8 +18,16 @@ import numpy as np
 from ..artifacts import input_ref, publish
 from ..config import to_dict
 from ..console import log, print_table, progress_bar
-from ..data.filters import (KEPT, QUALITIES, REASONS, FilterConfig, apply_post_box_rules, apply_pre_box_rules,
-                            assign, quality_index)
+from ..data.filters import (
+    KEPT,
+    QUALITIES,
+    REASONS,
+    FilterConfig,
+    apply_post_box_rules,
+    apply_pre_box_rules,
+    assign,
+    quality_index,
+)
 from ..data.omni3d import FILE_NAME, SPLITS, Omni3DFile, dumps, find_json_files, no_gc, read_omni3d
 from ..data.samples import SAMPLES_FILE, Samples, write_samples
 from ..errors import MocaError
@@ -58,8 +66,8 @@ class FileResult:
         return {
             "file": str(self.file.path), "source": self.file.source, "split": self.file.split,
             "annotations": int(len(self.reason)), "kept": int(len(self.kept)),
-            "dropped": {name: int(c) for name, c in zip(REASONS, n_reason) if c},
-            "quality": {q: int(c) for q, c in zip(QUALITIES, np.bincount(self.quality, minlength=3))},
+            "dropped": {name: int(c) for name, c in zip(REASONS, n_reason, strict=True) if c},
+            "quality": {q: int(c) for q, c in zip(QUALITIES, np.bincount(self.quality, minlength=3), strict=True)},
             "box_source": {s: int((self.box_source == s).sum()) for s in BOX_SOURCES},
         }
 
@@ -188,7 +196,7 @@ def annotation_records(result: FileResult) -> list[dict]:
     out = []
     for i, uvs, depth, q, order, src, box in zip(result.kept.tolist(), result.uv_px.tolist(),
                                                  result.depth_m.tolist(), q_names, result.order.tolist(),
-                                                 result.box_source.tolist(), result.box_px.tolist()):
+                                                 result.box_source.tolist(), result.box_px.tolist(), strict=True):
         a = dict(anns[i])
         a["projected_corners"] = [{"u": u, "v": v} for u, v in uvs]
         a["depth"] = depth
@@ -203,7 +211,8 @@ def annotation_records(result: FileResult) -> list[dict]:
 
 def build_samples(results: list[FileResult], images_root: Path) -> Samples:
     """Concatenate the kept rows of all files; the image table is the unique file paths, sorted."""
-    paths = np.concatenate([np.asarray(r.file.images.file_path, dtype=object)[r.image_row] for r in results]).astype(str)
+    paths = np.concatenate([np.asarray(r.file.images.file_path, dtype=object)[r.image_row]
+                            for r in results]).astype(str)
     table, image_index = np.unique(paths, return_inverse=True)
     first = np.zeros(len(table), dtype=np.int64)
     first[image_index[::-1]] = np.arange(len(paths))[::-1]     # first row showing each image
@@ -316,7 +325,8 @@ def run_prepare(cfg: PrepareConfig, omni3d: list, images_root: Path, out: Path, 
         raise MocaError(f"{images_root}: --images-root is not a folder (the folder file_path is relative to)")
     images_root = images_root.resolve()
     if cfg.box_fill == "sam2" and not cfg.sam2_checkpoint:
-        raise MocaError("--box-fill sam2 needs --sam2 CKPT (an original sam2.1_hiera_*.pt or a Hugging Face SAM2 folder)")
+        raise MocaError("--box-fill sam2 needs --sam2 CKPT "
+                        "(an original sam2.1_hiera_*.pt or a Hugging Face SAM2 folder)")
     out = Path(out)
     if out.exists() and not overwrite and any(out.iterdir()):
         raise MocaError(f"{out}: already exists; choose another --out or pass --overwrite")

@@ -33,21 +33,40 @@ from torch.utils.data import DataLoader
 from ..artifacts import check_made_from, input_ref, write_manifest
 from ..config import dump_yaml, load_sections, recipe_path, to_dict
 from ..console import log, progress_bar
+from ..cube_loss import CubeLoss, CubeLossConfig
 from ..data.augment import AugConfig, FeatureAugment, apply_batch
 from ..data.dataset import EpochSampler, FeatureSamples, validation_rows
 from ..data.features import FeatureReader
 from ..data.samples import read_samples
 from ..errors import MocaError
 from ..geometry import LETTERBOX_SIZE
-from ..cube_loss import CubeLoss, CubeLossConfig
 from ..losses import LossConfig, MoCA3DLoss
 from ..metrics import instance_metrics, project_letterboxed
-from ..model import (CubeConfig, MoCA3DConfig, MoCA3DCube, build_model, has_cube_head, load_cube_model, load_model,
-                     save_checkpoint, unwrap)
+from ..model import (
+    CubeConfig,
+    MoCA3DConfig,
+    MoCA3DCube,
+    build_model,
+    has_cube_head,
+    load_cube_model,
+    load_model,
+    save_checkpoint,
+    unwrap,
+)
 from ..model.checkpoint import check_state_dict
 from ..model.cube import fine_tune_config
-from ..training import (Dist, ModelEma, build_scheduler, init_distributed, param_groups, resolve_amp,
-                        rng_state, seed_everything, set_rng_state, shutdown_distributed)
+from ..training import (
+    Dist,
+    ModelEma,
+    build_scheduler,
+    init_distributed,
+    param_groups,
+    resolve_amp,
+    rng_state,
+    seed_everything,
+    set_rng_state,
+    shutdown_distributed,
+)
 
 CONFIG_FILE = "config.yaml"
 RESULTS_FILE = "results.csv"
@@ -232,7 +251,7 @@ def _plot(out: Path, rows: list[dict]) -> None:
             continue
         fig, axes = plt.subplots(len(panels), 1, figsize=(6, 2.6 * len(panels) + 0.6), squeeze=False)
         fig.subplots_adjust(left=0.13, right=0.97, bottom=0.08, top=0.97, hspace=0.35)
-        for ax, keys in zip(axes[:, 0], panels):
+        for ax, keys in zip(axes[:, 0], panels, strict=True):
             for k in keys:
                 ax.plot(epochs, series(k), marker="o", markersize=2, label=k)
             positive = all(v > 0 for k in keys for v in series(k))
@@ -414,7 +433,8 @@ class _Trainer:
         net.load_state_dict(state, strict=True)
         if self.cube and has_cube_head(init):   # continue from an adapter too
             cube_state = load_cube_model(init).cube.state_dict()
-            check_state_dict(model.cube, cube_state, f"--init {init} (its cube. keys against this recipe's cube: section)")
+            check_state_dict(model.cube, cube_state,
+                             f"--init {init} (its cube. keys against this recipe's cube: section)")
             model.cube.load_state_dict(cube_state, strict=True)
 
     def _with_targets(self, batch: dict) -> dict:
@@ -446,7 +466,8 @@ class _Trainer:
         if d.is_main:
             log(f"train: {len(self.train_samples)} train samples, {len(self.val_loader.dataset)} val; "
                 f"{plan.samples_per_epoch} samples/epoch = {plan.steps_per_epoch} steps × effective batch "
-                f"{cfg.effective_batch_size} (= batch {cfg.batch_size} × accumulation {plan.accum} × world {d.world_size}); "
+                f"{cfg.effective_batch_size} (= batch {cfg.batch_size} × accumulation {plan.accum} "
+                f"× world {d.world_size}); "
                 f"{self.amp.name} on {self.device}; sources {self.sampler.weights}")
         tb = _tensorboard(self.out) if d.is_main else None
         done = 0
@@ -501,7 +522,8 @@ class _Trainer:
         weights: dict[str, float] = {}
         n_micro = 0
         self.optimizer.zero_grad(set_to_none=True)
-        with progress_bar(plan.samples_per_epoch if d.is_main else None, f"epoch {epoch + 1}/{cfg.epochs}", "samples") as bar:
+        with progress_bar(plan.samples_per_epoch if d.is_main else None, f"epoch {epoch + 1}/{cfg.epochs}",
+                          "samples") as bar:
             for i, batch in enumerate(self.train_loader):
                 # The batched half of the augmentation (turn, mirror, noise, masks) on the device.
                 b = apply_batch(self._with_targets(batch), self.device)
@@ -532,7 +554,8 @@ class _Trainer:
                 if d.is_main:
                     bar.advance(len(batch["row"]) * d.world_size, loss=float(loss.detach()))
         keys = list(sums)
-        totals = d.all_reduce_sum(torch.stack([sums[k].cpu().double() for k in keys] + [torch.tensor(float(n_micro), dtype=torch.float64)]))
+        totals = d.all_reduce_sum(torch.stack([sums[k].cpu().double() for k in keys]
+                                              + [torch.tensor(float(n_micro), dtype=torch.float64)]))
         means = {("loss" if k == "total" else k): float(totals[j] / totals[-1]) for j, k in enumerate(keys)}
         return {**means, **weights}
 
@@ -574,7 +597,8 @@ class _Trainer:
         _atomic_torch_save(state, out / LAST_STATE)
 
     def _finish(self) -> None:
-        inputs = [input_ref("prepared", self.prepared, "prepared"), input_ref("features", self.features_dir, "features")]
+        inputs = [input_ref("prepared", self.prepared, "prepared"),
+                  input_ref("features", self.features_dir, "features")]
         if self.init is not None:
             inputs.append(input_ref("init", self.init))
         last = self.rows[-1]

@@ -77,7 +77,8 @@ def run_viz(prepared: Path, ann_id: int, out: Path) -> Path:
     depth = samples.depth_m[r]
     caption = [f"ann {ann_id} | {samples.dataset[r]} {samples.split[r]} | {samples.file_path[i]} ({W}x{H})",
                f"box {np.round(samples.box_px[r], 1).tolist()} ({samples.box_source[r]}) | depth "
-               f"{depth.min():.2f}-{depth.max():.2f} m | letterbox scale {lb.scale:.4f}, pad left {lb.pad_left} top {lb.pad_top}"]
+               f"{depth.min():.2f}-{depth.max():.2f} m | letterbox scale {lb.scale:.4f}, "
+               f"pad left {lb.pad_left} top {lb.pad_top}"]
     picture = sample_picture(image, samples.corners_norm[r].astype(np.float64), samples.box_norm[r].astype(np.float64),
                              depth, samples.corner_order[r], caption)
     out.parent.mkdir(parents=True, exist_ok=True)

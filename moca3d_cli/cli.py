@@ -135,7 +135,7 @@ def train(prepared: Path = typer.Option(..., "--prepared", help="prepared/ folde
     else:
         cfg = load_recipe(recipe or "omni3d_paper", given)
         out = out or default_out(recipe or "omni3d_paper")
-    run_train(prepared, features, out, cfg, init=init, resume=resume, stop_after=stop_after)
+    run_train(cfg, prepared, features, out, init=init, resume=resume, stop_after=stop_after)
 
 
 @app.command("cache-features")

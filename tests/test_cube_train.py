@@ -48,7 +48,7 @@ def test_cube_recipe_trains_from_a_checkpoint_and_evaluates(small_pipeline, tmp_
     p = small_pipeline
     init = tiny_moca(tmp_path / "moca.safetensors", p.channels)
     out = tmp_path / "cube"
-    run_train(p.prepared, p.features, out, load_recipe("moca3d_cube", cube_overrides()), init=init)
+    run_train(load_recipe("moca3d_cube", cube_overrides()), p.prepared, p.features, out, init=init)
 
     rows = read_results(out / "results.csv")
     assert len(rows) == 2
@@ -62,7 +62,7 @@ def test_cube_recipe_trains_from_a_checkpoint_and_evaluates(small_pipeline, tmp_
     assert {i["role"] for i in manifest["inputs"]} == {"prepared", "features", "init"}
     assert "val_cube_iou3d" in manifest["stats"]["best"]
     # MoCA3D at 2 % of the adapter's learning rate; the adapter's weights beside the reference keys.
-    state = torch.load(out / "checkpoints" / "last.state.pt", weights_only=False)
+    state = torch.load(out / "checkpoints" / "last.state.pt", weights_only=True)
     assert {g["lr_scale"] for g in state["optimizer"]["param_groups"]} == {0.02, 1.0}
     assert sorted({g["initial_lr"] for g in state["optimizer"]["param_groups"]}) == pytest.approx([2e-5, 1e-3])
     best = out / "checkpoints" / "best.safetensors"
@@ -89,9 +89,9 @@ def test_cube_run_resumes_to_the_same_weights(small_pipeline, tmp_path):
     init = tiny_moca(tmp_path / "moca.safetensors", p.channels, seed=1)
     straight, split = tmp_path / "straight", tmp_path / "split"
     over = cube_overrides(**{"train.ema_decay": 0.0})   # EMA resume is the train stage's own test
-    run_train(p.prepared, p.features, straight, load_recipe("moca3d_cube", over), init=init)
-    run_train(p.prepared, p.features, split, load_recipe("moca3d_cube", over), init=init, stop_after=1)
-    run_train(p.prepared, p.features, split, resume_recipe(split), resume=True)
+    run_train(load_recipe("moca3d_cube", over), p.prepared, p.features, straight, init=init)
+    run_train(load_recipe("moca3d_cube", over), p.prepared, p.features, split, init=init, stop_after=1)
+    run_train(resume_recipe(split), p.prepared, p.features, split, resume=True)
     a = load_file(straight / "checkpoints" / "last.safetensors")
     b = load_file(split / "checkpoints" / "last.safetensors")
     assert a.keys() == b.keys()
@@ -99,7 +99,7 @@ def test_cube_run_resumes_to_the_same_weights(small_pipeline, tmp_path):
         assert torch.equal(a[k], b[k]), k
     # A later cube run can start from a cube checkpoint: the adapter comes along.
     again = tmp_path / "again"
-    run_train(p.prepared, p.features, again, load_recipe("moca3d_cube", cube_overrides(**{"train.epochs": 1})),
+    run_train(load_recipe("moca3d_cube", cube_overrides(**{"train.epochs": 1})), p.prepared, p.features, again,
               init=straight / "checkpoints" / "last.safetensors")
     assert (again / "manifest.json").is_file()
 
@@ -107,7 +107,7 @@ def test_cube_run_resumes_to_the_same_weights(small_pipeline, tmp_path):
 def test_cube_recipe_errors(small_pipeline, tmp_path):
     p = small_pipeline
     with pytest.raises(MocaError, match="pass --init"):
-        run_train(p.prepared, p.features, tmp_path / "a", load_recipe("moca3d_cube", cube_overrides()))
+        run_train(load_recipe("moca3d_cube", cube_overrides()), p.prepared, p.features, tmp_path / "a")
     assert not (tmp_path / "a").exists()
     with pytest.raises(MocaError, match="aug.rotation_deg 0 and aug.flip_prob 0"):
         load_recipe("moca3d_cube", cube_overrides(**{"aug.rotation_deg": 10}))
@@ -117,7 +117,7 @@ def test_cube_recipe_errors(small_pipeline, tmp_path):
     init = save_checkpoint(tmp_path / "cube.safetensors", MoCA3DCube(tiny_net(p.channels), CubeConfig(roi_channels=8,
                                                                                                     hidden=24)))
     with pytest.raises(MocaError, match="cube. keys"):
-        run_train(p.prepared, p.features, tmp_path / "c", load_recipe("moca3d_cube", cube_overrides()), init=init)
+        run_train(load_recipe("moca3d_cube", cube_overrides()), p.prepared, p.features, tmp_path / "c", init=init)
 
 
 @pytest.mark.slow
@@ -154,11 +154,10 @@ def test_cube_box_beats_rectified_corners_on_the_test_split(tmp_path):
     moca = {**common, "model.feature_channels": p.channels, "model.d_model": 32, "model.nhead": 2,
             "model.encoder_layers": 1, "model.decoder_layers": 1, "model.dim_feedforward": 64,
             "model.heatmap_size": 64, "train.epochs": 5}
-    run_train(p.prepared, p.features, tmp_path / "moca", load_recipe("demo", [f"{k}={v}" for k, v in moca.items()]))
+    run_train(load_recipe("demo", [f"{k}={v}" for k, v in moca.items()]), p.prepared, p.features, tmp_path / "moca")
     cube = {**common, "train.epochs": 3, "train.lr": 1e-3, "train.ema_decay": 0.99}
-    run_train(p.prepared, p.features, tmp_path / "cube",
-              load_recipe("moca3d_cube", [f"{k}={v}" for k, v in cube.items()]),
-              init=tmp_path / "moca" / "checkpoints" / "best.safetensors")
+    run_train(load_recipe("moca3d_cube", [f"{k}={v}" for k, v in cube.items()]), p.prepared, p.features,
+              tmp_path / "cube", init=tmp_path / "moca" / "checkpoints" / "best.safetensors")
     m = run_eval(EvalConfig(device="cpu"), p.prepared, tmp_path / "eval",
                  checkpoint=tmp_path / "cube" / "checkpoints" / "best.safetensors", features=p.features)
     assert m[CUBE]["total"]["iou3d"] > m["total"]["iou3d"]

@@ -41,7 +41,7 @@ def tiny_recipe(channels, **train):
 def test_run_directory(small_pipeline, tmp_path):
     p = small_pipeline
     out = tmp_path / "run"
-    run_train(p.prepared, p.features, out, tiny_recipe(p.channels, epochs=2))
+    run_train(tiny_recipe(p.channels, epochs=2), p.prepared, p.features, out)
     for name in ("config.yaml", "results.csv", "checkpoints/last.safetensors", "checkpoints/last.state.pt",
                  "checkpoints/best.safetensors", "plots/loss.png", "plots/val.png", "plots/lr.png"):
         assert (out / name).is_file(), name
@@ -66,28 +66,28 @@ def test_run_directory(small_pipeline, tmp_path):
     assert float(rows[0]["lr"]) == pytest.approx(1e-3 * 1.0)
     # A finished run does not resume without more epochs; an existing folder is not overwritten.
     with pytest.raises(MocaError, match="all 2 epochs are done"):
-        run_train(p.prepared, p.features, out, resume_recipe(out), resume=True)
+        run_train(resume_recipe(out), p.prepared, p.features, out, resume=True)
     read_manifest(out, "train")                               # the refused resume left the run as it was
     with pytest.raises(MocaError, match="already exists; pass --resume"):
-        run_train(p.prepared, p.features, out, tiny_recipe(p.channels))
+        run_train(tiny_recipe(p.channels), p.prepared, p.features, out)
 
 
 def test_resume_gives_identical_weights_and_losses(small_pipeline, tmp_path):
     p = small_pipeline
     straight, split = tmp_path / "straight", tmp_path / "split"
-    run_train(p.prepared, p.features, straight, tiny_recipe(p.channels))
-    run_train(p.prepared, p.features, split, tiny_recipe(p.channels), stop_after=2)
+    run_train(tiny_recipe(p.channels), p.prepared, p.features, straight)
+    run_train(tiny_recipe(p.channels), p.prepared, p.features, split, stop_after=2)
     assert not (split / "manifest.json").exists()            # incomplete until the schedule ends
     assert len(read_results(split / "results.csv")) == 2
-    run_train(p.prepared, p.features, split, resume_recipe(split), resume=True)
+    run_train(resume_recipe(split), p.prepared, p.features, split, resume=True)
     a = load_file(straight / "checkpoints" / "last.safetensors")
     b = load_file(split / "checkpoints" / "last.safetensors")
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     ra, rb = read_results(straight / "results.csv"), read_results(split / "results.csv")
     loss_cols = [k for k in ra[0] if k.startswith(("loss", "val_", "lr", "weight"))]
     assert [[r[k] for k in loss_cols] for r in ra] == [[r[k] for k in loss_cols] for r in rb]
-    sa = torch.load(straight / "checkpoints" / "last.state.pt", weights_only=False)
-    sb = torch.load(split / "checkpoints" / "last.state.pt", weights_only=False)
+    sa = torch.load(straight / "checkpoints" / "last.state.pt", weights_only=True)
+    sb = torch.load(split / "checkpoints" / "last.state.pt", weights_only=True)
     assert all(torch.equal(sa["ema"][k], sb["ema"][k]) for k in sa["ema"])
     read_manifest(split, "train")
 
@@ -131,19 +131,19 @@ def test_nan_loss_stops_with_batch_ids_and_last_checkpoint(small_pipeline, tmp_p
     features = tmp_path / "features"
     shutil.copytree(p.features, features)
     out = tmp_path / "run"
-    run_train(p.prepared, features, out, tiny_recipe(p.channels), stop_after=1)
+    run_train(tiny_recipe(p.channels), p.prepared, features, out, stop_after=1)
     with h5py.File(features / "features.h5", "r+") as f:
         f["features"][...] = np.full(f["features"].shape, np.nan, dtype=np.float16)
     # Epoch 2 starts at optimizer step 2 (2 steps of 8 samples per epoch of 16).
     with pytest.raises(MocaError, match=r"non-finite loss .* epoch 2, optimizer step 2, micro-batch 0; "
                                         r"batch ann_id \[\d+.*last good checkpoint: .*last.safetensors \(epoch 1\)"):
-        run_train(p.prepared, features, out, resume_recipe(out), resume=True)
+        run_train(resume_recipe(out), p.prepared, features, out, resume=True)
 
 
 def test_init_from_checkpoint_and_cli(small_pipeline, tmp_path, capsys):
     p = small_pipeline
     first = tmp_path / "first"
-    run_train(p.prepared, p.features, first, tiny_recipe(p.channels, epochs=1))
+    run_train(tiny_recipe(p.channels, epochs=1), p.prepared, p.features, first)
     ckpt = first / "checkpoints" / "last.safetensors"
     out = tmp_path / "tuned"
     args = ["train", "--prepared", str(p.prepared), "--features", str(p.features), "--out", str(out),
@@ -185,7 +185,7 @@ def test_features_of_another_prepared_artifact_refused(small_pipeline, tmp_path)
     manifest["id"] = "0" * 64
     (other / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(MocaError, match="made from another prepared artifact"):
-        run_train(other, p.features, tmp_path / "run", tiny_recipe(p.channels))
+        run_train(tiny_recipe(p.channels), other, p.features, tmp_path / "run")
 
 
 def test_ddp_two_processes_gloo(small_pipeline, tmp_path):
@@ -211,6 +211,6 @@ def test_ddp_two_processes_gloo(small_pipeline, tmp_path):
     assert manifest["stats"]["epochs"] == 2
     assert sorted(q.name for q in (out / "checkpoints").iterdir()) == ["best.safetensors", "last.safetensors",
                                                                         "last.state.pt"]
-    state = torch.load(out / "checkpoints" / "last.state.pt", weights_only=False)
+    state = torch.load(out / "checkpoints" / "last.state.pt", weights_only=True)
     assert state["world_size"] == 2 and len(state["rng"]) == 2
     load_model(out / "checkpoints" / "best.safetensors")

@@ -130,7 +130,7 @@ def run_demo(out: Path = Path("demo_out"), quick: bool = False, seed: int = 0) -
     timings["cache-features"] = time.perf_counter() - t
 
     t = stage("train (recipe demo)", 4)
-    run_train(paths["prepared"], paths["features"], paths["train"], recipe)
+    run_train(recipe, paths["prepared"], paths["features"], paths["train"])
     timings["train"] = time.perf_counter() - t
 
     t = stage("eval (test split)", 5)

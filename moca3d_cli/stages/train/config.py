@@ -1,0 +1,167 @@
+"""The settings `moca3d train` reads: the `train:` section, the recipe of all its sections, and loading
+one (from a recipe, or from a run's own `config.yaml` to resume it) with every value range-checked, so
+a bad value ends at load time in one line naming `section.KEY` and the allowed range.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+from ...config import load_sections, recipe_path
+from ...cube_loss import CubeLossConfig
+from ...data.augment import AugConfig
+from ...errors import MocaError
+from ...losses import LossConfig
+from ...model import CubeConfig, MoCA3DConfig, load_model
+from ...model.cube import fine_tune_config
+
+CONFIG_FILE = "config.yaml"
+
+
+@dataclass
+class TrainConfig:
+    seed: int = 42
+    epochs: int = 120
+    epoch_length: int = 50000           # annotations drawn per epoch (rounded up to whole optimizer steps)
+    warmup_epochs: float = 5.0
+    batch_size: int = 32                # per process and micro-batch
+    effective_batch_size: int = 192     # batch_size × accumulation × world size; accumulation follows
+    lr: float = 2e-4
+    weight_decay: float = 0.02
+    # First key that is a substring of a parameter name sets its LR multiplier.
+    lr_multipliers: dict[str, float] = field(default_factory=lambda: {"transformer_decoder": 1.5, "box_embedding": 2.0})
+    # Besides 1-D tensors and biases, names containing these are not decayed (the reference's list).
+    no_decay: list[str] = field(default_factory=lambda: ["position_encoding", "box_embedding"])
+    clip_grad_norm: float = 20.0
+    ema_decay: float = 0.999            # 0 disables the EMA
+    amp: Literal["auto", "off", "bf16", "fp16"] = "auto"
+    device: str = "auto"
+    num_workers: int = 2
+    datasets: list[str] = field(default_factory=list)   # sources to use; empty = all
+    train_split: str = "train"
+    val_split: str = "val"
+    val_samples: int = 5000
+    val_batch_size: int = 64
+    # moca3d: the network on its own losses; cube: MoCA3D-Cube fine-tuned from --init on the Cube loss.
+    task: Literal["moca3d", "cube"] = "moca3d"
+
+    def validate(self, source: str = "train") -> TrainConfig:
+        """Raise a MocaError naming the first value out of its range."""
+        check_ranges(self, "train", TRAIN_RANGES, source)
+        for name, scale in self.lr_multipliers.items():
+            if not (math.isfinite(scale) and scale > 0):
+                raise MocaError(f"{source}: train.lr_multipliers.{name} must be > 0, got {scale:g}")
+        # The world-size half of this rule is checked when the run starts (plan.py).
+        if self.effective_batch_size % self.batch_size:
+            raise MocaError(f"{source}: train.effective_batch_size {self.effective_batch_size} is not a multiple of "
+                            f"train.batch_size {self.batch_size}; change one of them")
+        return self
+
+
+@dataclass
+class TrainRecipe:
+    """The sections `moca3d train` reads; saved whole as the run's `config.yaml`."""
+
+    model: MoCA3DConfig = field(default_factory=MoCA3DConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    aug: AugConfig = field(default_factory=AugConfig)
+    cube: CubeConfig = field(default_factory=CubeConfig)
+    cube_loss: CubeLossConfig = field(default_factory=CubeLossConfig)
+
+
+SECTIONS = {"model": MoCA3DConfig, "loss": LossConfig, "train": TrainConfig, "aug": AugConfig,
+            "cube": CubeConfig, "cube_loss": CubeLossConfig}
+
+
+@dataclass(frozen=True)
+class Range:
+    """An interval of allowed values; `None` leaves that side open to infinity."""
+
+    low: float | None = None
+    high: float | None = None
+    low_open: bool = False      # low itself not allowed
+    high_open: bool = False     # high itself not allowed
+
+    def __contains__(self, value: float) -> bool:
+        # NaN compares false everywhere, so it is outside every range.
+        if self.low is not None and not (value > self.low if self.low_open else value >= self.low):
+            return False
+        if self.high is not None and not (value < self.high if self.high_open else value <= self.high):
+            return False
+        return not math.isnan(value)
+
+    def __str__(self) -> str:
+        if self.high is None:
+            return f"{'>' if self.low_open else '≥'} {self.low:g}"
+        return f"in {'(' if self.low_open else '['}{self.low:g}, {self.high:g}{')' if self.high_open else ']'}"
+
+
+POSITIVE, AT_LEAST_0, AT_LEAST_1 = Range(0, low_open=True), Range(0), Range(1)
+FRACTION, DECAY = Range(0, 1), Range(0, 1, high_open=True)
+
+TRAIN_RANGES = {"epochs": AT_LEAST_1, "epoch_length": AT_LEAST_1, "warmup_epochs": AT_LEAST_0,
+                "batch_size": AT_LEAST_1, "effective_batch_size": AT_LEAST_1, "lr": POSITIVE,
+                "weight_decay": DECAY, "clip_grad_norm": AT_LEAST_0, "ema_decay": DECAY, "num_workers": AT_LEAST_0,
+                "val_samples": AT_LEAST_1, "val_batch_size": AT_LEAST_1}
+AUG_RANGES = {"flip_prob": FRACTION, "rotation_deg": Range(0, 180), "feature_noise_sigma": AT_LEAST_0,
+              "box_jitter_sigma": AT_LEAST_0, "noise_start_epoch": AT_LEAST_0}
+
+
+def check_ranges(cfg, section: str, ranges: dict[str, Range], source: str) -> None:
+    for key, allowed in ranges.items():
+        value = getattr(cfg, key)
+        if value not in allowed:
+            raise MocaError(f"{source}: {section}.{key} must be {allowed}, got {value:g}")
+
+
+def load_recipe(recipe: str | Path | None, overrides: list[str] | None = None) -> TrainRecipe:
+    sections = load_sections(recipe_path(recipe) if recipe is not None else None, overrides, SECTIONS)
+    out = TrainRecipe(**sections)
+    source = str(recipe or "recipe")
+    out.model.validate(str(recipe or "model"))
+    out.train.validate(source)
+    check_ranges(out.aug, "aug", AUG_RANGES, source)
+    if out.train.task == "cube":
+        out.cube.validate(f"{recipe or 'recipe'} cube")
+        aug = out.aug
+        if aug.enabled and (aug.rotation_deg > 0 or aug.flip_prob > 0):
+            # A turned or mirrored feature map has no matching camera-frame box to supervise the cube with.
+            raise MocaError(f"{recipe or 'recipe'}: train.task cube needs aug.rotation_deg 0 and aug.flip_prob 0 "
+                            f"(got {aug.rotation_deg:g}, {aug.flip_prob:g}); feature noise and box jitter may stay")
+    return out
+
+
+def cube_recipe(recipe: TrainRecipe, init: Path | None) -> TrainRecipe:
+    """A cube recipe with the `model:` section of the checkpoint it fine-tunes (its architecture and
+    inference settings; the recipe's dropout and masking)."""
+    if init is None:
+        raise MocaError("train.task cube fine-tunes a MoCA3D checkpoint: pass --init CKPT (a `moca3d train` "
+                        "checkpoint or the released moca3d.safetensors)")
+    arch = load_model(init).config
+    return dataclasses.replace(recipe, model=fine_tune_config(arch, recipe.model))
+
+
+def resume_recipe(out: Path, overrides: list[str] | None = None) -> TrainRecipe:
+    """The run's saved `config.yaml`, with overrides on top (e.g. more epochs, other workers)."""
+    path = Path(out) / CONFIG_FILE
+    if not path.is_file():
+        raise MocaError(f"{out}: no {CONFIG_FILE}; nothing to resume (start it without --resume)")
+    return load_recipe(path, overrides)
+
+
+def default_out(recipe: str | Path, root: Path = Path("runs/train")) -> Path:
+    """runs/train/<recipe stem>, then <stem>2, <stem>3, ... if taken."""
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        raise MocaError("--out: name the run folder under torchrun (every rank must write to the same one)")
+    stem = Path(str(recipe)).name.removesuffix(".yaml")
+    out, n = root / stem, 1
+    while out.exists():
+        n += 1
+        out = root / f"{stem}{n}"
+    return out

@@ -1,0 +1,336 @@
+"""The training loop: the network, optimizer, schedule, scaler and EMA built from a recipe, the epochs
+(train, validate EMA and online weights, keep the better as best), and resuming them bit-identically.
+
+Under `torchrun` every rank trains on its shard of each epoch; rank 0 writes the run folder (rundir.py).
+"""
+
+from __future__ import annotations
+
+import time
+from contextlib import nullcontext
+from pathlib import Path
+
+import torch
+import torch.distributed as dist
+
+from ...artifacts import check_made_from
+from ...config import dump_yaml
+from ...console import log, progress_bar
+from ...cube_loss import CubeLoss
+from ...data.augment import apply_batch
+from ...errors import MocaError
+from ...geometry import LETTERBOX_SIZE
+from ...losses import MoCA3DLoss
+from ...metrics import instance_metrics, project_letterboxed
+from ...model import MoCA3DCube, build_model, has_cube_head, load_cube_model, load_model, unwrap
+from ...model.checkpoint import check_state_dict
+from ...training import (
+    Dist,
+    ModelEma,
+    build_scheduler,
+    init_distributed,
+    param_groups,
+    resolve_amp,
+    rng_state,
+    seed_everything,
+    set_rng_state,
+    shutdown_distributed,
+)
+from . import rundir
+from .config import TrainRecipe, cube_recipe
+from .plan import loaders, plan, read_data
+
+VAL_METRICS = ("pag_uv_px512", "pag_d_pct", "nhd", "iou3d")
+CUBE_VAL_METRICS = ("cube_nhd", "cube_iou3d")    # of MoCA3D-Cube's parametric box
+
+
+def model_inputs(b: dict, cube: bool) -> tuple:
+    """The network's positional inputs from a batch (MoCA3D-Cube also takes the camera)."""
+    x = (b["features"], b["box_norm"], b["padding_mask"])
+    return x + (b["K"], b["letterbox"], b["virtual_per_m"]) if cube else x
+
+
+def _to_device(batch: dict, device: torch.device) -> dict:
+    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+
+
+@torch.inference_mode()
+def _validate(model, loader, device: torch.device, d: Dist) -> dict:
+    """PAG_uv (Hungarian, 512 px), PAG_d (relative metric depth error, %), NHD and IoU3D, pooled
+    over the instances of every rank; for MoCA3D-Cube also NHD and IoU3D of its box."""
+    was_training = model.training
+    model.eval()
+    cube = isinstance(unwrap(model), MoCA3DCube)
+    keys = VAL_METRICS + (CUBE_VAL_METRICS if cube else ())
+    sums = torch.zeros(len(keys) + 1, dtype=torch.float64)
+    for batch in loader:
+        b = _to_device(batch, device)
+        out = model(*model_inputs(b, cube))
+        depth_m = out["depths_virtual"].float() / b["virtual_per_m"][:, None]
+        gt = (batch["corners_norm"].numpy() * LETTERBOX_SIZE, batch["depth_m"].numpy(), batch["K"].numpy(),
+              batch["letterbox"].numpy(), batch["bbox3d_cam"].numpy())
+        m = instance_metrics(out["corners_px"].float().cpu().numpy(), depth_m.cpu().numpy(), *gt)
+        if cube:
+            box = out["cube_corners_m"].double().cpu().numpy()
+            mc = instance_metrics(*project_letterboxed(box, gt[2], gt[3]), *gt, pred_box_cam=box)
+            m = {**m, **{f"cube_{k}": mc[k] for k in ("nhd", "iou3d")}}
+        sums += torch.tensor([float(m[k].sum()) for k in keys] + [len(batch["row"])], dtype=torch.float64)
+    model.train(was_training)
+    sums = d.all_reduce_sum(sums)
+    n = max(float(sums[-1]), 1.0)
+    return {k: float(sums[i]) / n for i, k in enumerate(keys)}
+
+
+def run_train(recipe: TrainRecipe, prepared: Path, features: Path, out: Path, *, init: Path | None = None,
+              resume: bool = False, stop_after: int | None = None) -> Path:
+    """Train into `out`; returns `out`. `stop_after` ends this invocation after that many epochs,
+    leaving a run that `resume=True` continues (for jobs with a time limit)."""
+    d, device = init_distributed(recipe.train.device)
+    trainer = None
+    try:
+        trainer = _Trainer(Path(prepared), Path(features), Path(out), recipe, d, device, init, resume)
+        trainer.fit(stop_after)
+    finally:
+        # close the store here: a traceback or a figure can keep the trainer alive after we return,
+        # and an open read handle blocks a later writer of the same file
+        if trainer is not None:
+            trainer.reader.close()
+        shutdown_distributed(d)
+    return Path(out)
+
+
+class _Trainer:
+    def __init__(self, prepared: Path, features: Path, out: Path, recipe: TrainRecipe, d: Dist,
+                 device: torch.device, init: Path | None, resume: bool):
+        self.prepared, self.features_dir, self.out, self.d, self.device, self.init = \
+            prepared, features, out, d, device, init
+        self.cube = recipe.train.task == "cube"
+        check_made_from(features, "features", prepared, "prepared")
+        state, replace = rundir.check_out(out, resume, d.world_size, recipe.train.epochs, d.is_main)
+        if self.cube and state is None:
+            recipe = cube_recipe(recipe, init)      # a resumed cube run's config.yaml already has it
+        self.recipe = recipe
+        self.plan = plan(recipe.train, d.world_size)
+        self.data = read_data(prepared, features, recipe, d)
+        self.reader = self.data.reader
+        try:
+            self._build_model(init)
+            self._build_optimization()
+            self.loaders = loaders(self.data, recipe, self.plan, d, device)
+            self.start_epoch, self.rows, self.best = 0, [], None
+            if state is not None:
+                self._load_state(state)
+        except BaseException:
+            self.reader.close()
+            raise
+        if d.is_main:
+            rundir.start_out(out, recipe, replace)
+        d.barrier()
+
+    def _build_model(self, init: Path | None) -> None:
+        """The network (seeded per rank), the `--init` weights, its EMA, and the DDP wrapper."""
+        cfg = self.recipe.train
+        seed_everything(cfg.seed + self.d.rank)
+        model = build_model(self.recipe.model)
+        if self.cube:
+            model = MoCA3DCube(model, self.recipe.cube)
+        if init is not None:
+            self._load_init(model, init)
+        model.to(self.device)
+        self.ema = ModelEma(model, cfg.ema_decay) if cfg.ema_decay > 0 else None
+        self.model = self.ddp_model = model
+        if self.d.enabled:
+            self.ddp_model = torch.nn.parallel.DistributedDataParallel(
+                model, device_ids=[self.device.index] if self.device.type == "cuda" else None)
+
+    def _build_optimization(self) -> None:
+        """AdamW over the reference's parameter groups, the warm-up + cosine schedule, AMP and the loss."""
+        cfg = self.recipe.train
+        groups = param_groups(self.model, cfg.lr, cfg.weight_decay, cfg.lr_multipliers, cfg.no_decay)
+        self.optimizer = torch.optim.AdamW([{k: v for k, v in g.items() if k != "names"} for g in groups],
+                                           lr=cfg.lr, weight_decay=cfg.weight_decay)
+        self.scheduler = build_scheduler(self.optimizer, self.plan.steps_per_epoch, cfg.warmup_epochs, cfg.epochs)
+        self.amp = resolve_amp(cfg.amp, self.device)
+        self.scaler = self.amp.scaler()
+        self.criterion = CubeLoss(self.recipe.cube_loss) if self.cube else MoCA3DLoss(self.recipe.loss)
+
+    def _load_init(self, model, init: Path) -> None:
+        net = model.moca if self.cube else model
+        state = load_model(init).state_dict()
+        check_state_dict(net, state, f"--init {init} (against this recipe's model: section)")
+        net.load_state_dict(state, strict=True)
+        if self.cube and has_cube_head(init):   # continue from an adapter too
+            cube_state = load_cube_model(init).cube.state_dict()
+            check_state_dict(model.cube, cube_state,
+                             f"--init {init} (its cube. keys against this recipe's cube: section)")
+            model.cube.load_state_dict(cube_state, strict=True)
+
+    def _load_state(self, state: dict) -> None:
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.scaler.load_state_dict(state["scaler"])
+        if self.ema is not None:
+            self.ema.load_state_dict(state["ema"])
+        self.loaders.sampler.load_state_dict(state["sampler"])
+        set_rng_state(state["rng"][self.d.rank])
+        self.start_epoch, self.best = state["epoch"] + 1, state["best"]
+        rows = rundir.read_results(self.out / rundir.RESULTS_FILE)
+        self.rows = [r for r in rows if int(r["epoch"]) <= state["epoch"]]
+
+    def _with_targets(self, batch: dict) -> dict:
+        """The Cube loss's ground truth for a training batch: geometric augmentation is off in cube
+        runs (load_recipe), so each sample's camera and 3D box are its row's."""
+        if not self.cube:
+            return batch
+        rows = batch["row"].numpy()
+        s = self.data.train
+        return {**batch, "K": torch.from_numpy(s.K[rows]), "letterbox": torch.from_numpy(s.letterbox[rows]),
+                "bbox3d_cam": torch.from_numpy(s.bbox3d_cam[rows])}
+
+    # -- training -------------------------------------------------------------------------------------
+    def fit(self, stop_after: int | None) -> None:
+        cfg, d, plan = self.recipe.train, self.d, self.plan
+        if d.is_main:
+            log(f"train: {len(self.data.train)} train samples, {len(self.data.val)} val; "
+                f"{plan.samples_per_epoch} samples/epoch = {plan.steps_per_epoch} steps × effective batch "
+                f"{cfg.effective_batch_size} (= batch {cfg.batch_size} × accumulation {plan.accum} "
+                f"× world {d.world_size}); "
+                f"{self.amp.name} on {self.device}; sources {self.loaders.sampler.weights}")
+        tb = rundir.tensorboard(self.out) if d.is_main else None
+        try:
+            for done, epoch in enumerate(range(self.start_epoch, cfg.epochs), start=1):
+                self._epoch(epoch, tb)
+                if stop_after is not None and done >= stop_after and epoch + 1 < cfg.epochs:
+                    if d.is_main:
+                        log(f"train: stopped after epoch {epoch + 1}; continue with --resume")
+                    return
+        finally:
+            if tb is not None:
+                tb.close()
+        if d.is_main:
+            self._finish()
+
+    def _epoch(self, epoch: int, tb) -> None:
+        """Train one epoch, validate both weights, record the row, and save (rank 0)."""
+        d = self.d
+        # The weights to keep: lowest PAG_uv; for MoCA3D-Cube highest IoU3D of its box (as the reference).
+        key, sign = ("cube_iou3d", -1.0) if self.cube else ("pag_uv_px512", 1.0)
+        t0 = time.perf_counter()
+        losses = self._train_epoch(epoch)
+        train_seconds = time.perf_counter() - t0
+        val = {"ema": _validate(self.ema.module, self.loaders.val, self.device, d)} if self.ema else {}
+        val["online"] = _validate(self.model, self.loaders.val, self.device, d)
+        pick = min(val, key=lambda k: sign * val[k][key])
+        row = {"epoch": epoch, "lr": self.optimizer.param_groups[0]["lr"], **losses}
+        for which, m in val.items():
+            row.update({f"val_{k}_{which}": v for k, v in m.items()})
+        row["train_samples_per_s"] = self.plan.samples_per_epoch / train_seconds
+        row["seconds"] = time.perf_counter() - t0
+        self.rows.append(row)
+        improved = self.best is None or sign * val[pick][key] < sign * self.best[f"val_{key}"]
+        if improved:
+            self.best = {"epoch": epoch, "weights": pick, **{f"val_{k}": v for k, v in val[pick].items()}}
+        rng = self._gather_rng()
+        if d.is_main:
+            self._save(epoch, pick if improved else None, rng)
+            if tb is not None:
+                rundir.log_scalars(tb, row)
+            self._log_epoch(row, val, improved)
+        d.barrier()
+
+    def _log_epoch(self, row: dict, val: dict, improved: bool) -> None:
+        cube = self.cube
+        log(f"epoch {row['epoch'] + 1}/{self.recipe.train.epochs}: loss {row['loss']:.4g}, lr {row['lr']:.3g}, "
+            + ", ".join(f"{w} PAG_uv {m['pag_uv_px512']:.2f} px PAG_d {m['pag_d_pct']:.1f}%"
+                        + (f" IoU3D cube {m['cube_iou3d']:.3f} corners {m['iou3d']:.3f}" if cube else "")
+                        for w, m in val.items())
+            + f", {row['seconds']:.1f} s" + (" (best)" if improved else ""))
+
+    def _train_epoch(self, epoch: int) -> dict:
+        cfg, d, plan = self.recipe.train, self.d, self.plan
+        self.loaders.sampler.set_epoch(epoch)
+        self.ddp_model.train()
+        sums: dict[str, torch.Tensor] = {}
+        weights: dict[str, float] = {}
+        n_micro = 0
+        self.optimizer.zero_grad(set_to_none=True)
+        with progress_bar(plan.samples_per_epoch if d.is_main else None, f"epoch {epoch + 1}/{cfg.epochs}",
+                          "samples") as bar:
+            for i, batch in enumerate(self.loaders.train):
+                # The batched half of the augmentation (turn, mirror, noise, masks) on the device.
+                b = apply_batch(self._with_targets(batch), self.device)
+                last_micro = (i + 1) % plan.accum == 0
+                sync = self.ddp_model.no_sync() if d.enabled and not last_micro else nullcontext()
+                with sync:
+                    with self.amp.autocast():
+                        outputs = self.ddp_model(*model_inputs(b, self.cube))
+                        terms = self.criterion(outputs, b, epoch, cfg.epochs)
+                    loss = terms["total"]
+                    self._check_finite(loss, epoch, i, batch)
+                    self.scaler.scale(loss / plan.accum).backward()
+                if last_micro:
+                    self._step()
+                for k, v in terms.items():
+                    if torch.is_tensor(v):
+                        sums[k] = sums.get(k, 0.0) + v.detach().float()
+                    else:
+                        weights[k] = float(v)   # loss weights: constant within an epoch
+                n_micro += 1
+                if d.is_main:
+                    bar.advance(len(batch["row"]) * d.world_size, loss=float(loss.detach()))
+        keys = list(sums)
+        totals = d.all_reduce_sum(torch.stack([sums[k].cpu().double() for k in keys]
+                                              + [torch.tensor(float(n_micro), dtype=torch.float64)]))
+        means = {("loss" if k == "total" else k): float(totals[j] / totals[-1]) for j, k in enumerate(keys)}
+        return {**means, **weights}
+
+    def _step(self) -> None:
+        """One optimizer step on the accumulated gradients: clip, step, EMA, schedule."""
+        self.scaler.unscale_(self.optimizer)
+        torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.recipe.train.clip_grad_norm)
+        self.scaler.step(self.optimizer)
+        self.scaler.update()
+        self.optimizer.zero_grad(set_to_none=True)
+        if self.ema is not None:
+            self.ema.update(self.model)
+        self.scheduler.step()
+
+    def _check_finite(self, loss: torch.Tensor, epoch: int, micro: int, batch: dict) -> None:
+        bad = torch.tensor([0.0 if torch.isfinite(loss.detach()).item() else 1.0])
+        bad_any = self.d.all_reduce_sum(bad)
+        if bad_any.item() == 0:
+            return
+        step = epoch * self.plan.steps_per_epoch + micro // self.plan.accum
+        ids = batch["ann_id"].tolist() if bad.item() else "on another rank"
+        last = self.out / rundir.LAST_WEIGHTS
+        good = f"{last} (epoch {int(self.rows[-1]['epoch']) + 1})" if self.rows and last.is_file() else "none yet"
+        raise MocaError(f"{self.out}: non-finite loss ({float(loss.detach())}) at epoch {epoch + 1}, optimizer step "
+                        f"{step}, micro-batch {micro}; batch ann_id {ids}; last good checkpoint: {good}")
+
+    def _gather_rng(self) -> list:
+        state = rng_state()
+        if not self.d.enabled:
+            return [state]
+        states = [None] * self.d.world_size
+        dist.all_gather_object(states, state)
+        return states
+
+    def _save(self, epoch: int, best: str | None, rng: list) -> None:
+        """The epoch's files; `best` names the weights that became the best ("ema" or "online"), if any."""
+        meta = {"epoch": str(epoch), "recipe": dump_yaml(self.recipe)}
+        best_model = None
+        if best is not None:
+            best_model = (self.ema.module if best == "ema" else self.model, best)
+        state = {"epoch": epoch, "world_size": self.d.world_size, "model": self.model.state_dict(),
+                 "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
+                 "scaler": self.scaler.state_dict(), "ema": self.ema.state_dict() if self.ema else None,
+                 "sampler": self.loaders.sampler.state_dict(), "rng": rng, "best": self.best}
+        rundir.save_epoch(self.out, self.rows, self.recipe, self.model, best_model, meta, state)
+
+    def _finish(self) -> None:
+        rundir.finish(self.out, self.recipe, self.prepared, self.features_dir, self.init, self.rows, self.best)
+        score = (f"val IoU3D of the cube {self.best['val_cube_iou3d']:.3f}" if self.cube
+                 else f"val PAG_uv {self.best['val_pag_uv_px512']:.2f} px")
+        log(f"train: done; best {self.best['weights']} weights of epoch {self.best['epoch'] + 1} "
+            f"({score}) in {self.out / rundir.BEST_WEIGHTS}")

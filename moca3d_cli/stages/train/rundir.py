@@ -1,0 +1,203 @@
+"""The run folder `runs/train/NAME/`: whether a run may start or resume in it, and everything written to it.
+
+Every epoch appends a row to `results.csv`, redraws `plots/`, logs to `tensorboard/` (when the package
+is installed), writes `checkpoints/last.safetensors` and then `checkpoints/last.state.pt` — the state
+file is the commit point, read back with `torch.load(weights_only=True)` so a crafted one cannot run
+code. `manifest.json` comes last, when the schedule is complete.
+
+A folder holding only what a run writes before its first state file (a run killed in its first epoch)
+is replaced by a new run, with or without `--resume`; anything else there is refused.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import shutil
+from pathlib import Path
+
+import torch
+
+from ...artifacts import input_ref, write_manifest
+from ...config import dump_yaml, to_dict
+from ...console import log
+from ...errors import MocaError
+from ...model import save_checkpoint
+from .config import CONFIG_FILE, TrainRecipe
+
+RESULTS_FILE = "results.csv"
+MANIFEST_FILE = "manifest.json"
+LAST_WEIGHTS = "checkpoints/last.safetensors"
+LAST_STATE = "checkpoints/last.state.pt"
+BEST_WEIGHTS = "checkpoints/best.safetensors"
+# What a run writes at the top of its folder (plus `.tmp` siblings of the files).
+RUN_ENTRIES = frozenset({CONFIG_FILE, RESULTS_FILE, "checkpoints", "plots", "tensorboard"})
+STATE_KEYS = ("epoch", "world_size", "model", "optimizer", "scheduler", "scaler", "ema", "sampler", "rng", "best")
+
+
+# -- may a run start here? ------------------------------------------------------------------------------
+def _is_dead_run(out: Path) -> bool:
+    """A folder a run left before its first checkpoint: nothing but what a run writes, no manifest, no state."""
+    names = {p.name for p in out.iterdir()}
+    return not (out / LAST_STATE).exists() and all(n in RUN_ENTRIES or n.endswith(".tmp") for n in names)
+
+
+def check_out(out: Path, resume: bool, world_size: int, epochs: int, is_main: bool) -> tuple[dict | None, bool]:
+    """(the state to resume from or None, whether the folder is to be replaced), refusing a folder that
+    cannot be used before anything in it changes."""
+    state_path = out / LAST_STATE
+    if resume and state_path.is_file():
+        return load_state(state_path, world_size, epochs), False
+    if not out.exists() or not any(out.iterdir()):
+        if resume and is_main:
+            log(f"train: {out} has no {LAST_STATE} (the run never finished an epoch); starting it over")
+        return None, False
+    if not _is_dead_run(out):
+        if resume:
+            raise MocaError(f"{out}: no {LAST_STATE} to resume from, and the folder holds more than a run killed "
+                            f"in its first epoch leaves; choose another --out")
+        raise MocaError(f"{out}: already exists; pass --resume to continue it or choose another --out")
+    if is_main:
+        why = f"{out} has no {LAST_STATE} and no {MANIFEST_FILE} (a run killed in its first epoch)"
+        log(f"train: {why}; starting it over in its place")
+    return None, True
+
+
+def start_out(out: Path, recipe: TrainRecipe, replace: bool) -> None:
+    """The folder (emptied first when it held a dead run), its resolved config.yaml, and no manifest
+    until the schedule is complete."""
+    if replace:
+        for child in out.iterdir():
+            if child.is_dir() and not child.is_symlink():
+                shutil.rmtree(child)
+            else:
+                child.unlink()
+    (out / "checkpoints").mkdir(parents=True, exist_ok=True)
+    (out / MANIFEST_FILE).unlink(missing_ok=True)   # incomplete again until the schedule ends
+    tmp = out / (CONFIG_FILE + ".tmp")
+    tmp.write_text(dump_yaml(recipe))
+    os.replace(tmp, out / CONFIG_FILE)
+
+
+# -- the resume state -----------------------------------------------------------------------------------
+def save_state(state: dict, path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def load_state(path: Path, world_size: int, epochs: int) -> dict:
+    """The state a run saved, read without running any code it might carry, and checked for use."""
+    try:
+        # Tensors, numbers, strings and containers only: a pickled object that would run code is refused.
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many kinds for a bad file; each gets this one line
+        reason = next((ln.strip() for ln in str(exc).splitlines() if "Unsupported" in ln),
+                      str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
+        raise MocaError(f"{path}: not a train state this version can read ({reason}); nothing was run from it. "
+                        f"Start the run again without --resume in another --out") from None
+    if not isinstance(state, dict):
+        raise MocaError(f"{path}: not a train state (a {type(state).__name__}, not a mapping)")
+    missing = [k for k in STATE_KEYS if k not in state]
+    if missing:
+        raise MocaError(f"{path}: not a complete train state (missing '{missing[0]}'); it cannot be resumed")
+    if state["world_size"] != world_size:
+        raise MocaError(f"{path}: saved by {state['world_size']} processes, resumed with "
+                        f"{world_size}; resume with the same --nproc-per-node")
+    if state["epoch"] + 1 >= epochs:
+        raise MocaError(f"{path.parent.parent}: all {epochs} epochs are done; raise train.epochs to train on")
+    return state
+
+
+# -- per epoch ------------------------------------------------------------------------------------------
+def write_results(path: Path, rows: list[dict]) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    columns = list(dict.fromkeys(k for row in rows for k in row))
+    with open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=columns)
+        w.writeheader()
+        for row in rows:
+            w.writerow({k: (f"{v:.8g}" if isinstance(v, float) else v) for k, v in row.items()})
+    os.replace(tmp, path)
+
+
+def read_results(path: Path) -> list[dict]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _figure(path: Path, name: str, epochs: list[int], panels: list[list[str]], series) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(len(panels), 1, figsize=(6, 2.6 * len(panels) + 0.6), squeeze=False)
+    fig.subplots_adjust(left=0.13, right=0.97, bottom=0.08, top=0.97, hspace=0.35)
+    for ax, keys in zip(axes[:, 0], panels, strict=True):
+        for k in keys:
+            ax.plot(epochs, series(k), marker="o", markersize=2, label=k)
+        positive = all(v > 0 for k in keys for v in series(k))
+        ax.set_yscale("log" if name == "loss" and positive else "linear")
+        ax.legend(fontsize=7)
+        ax.grid(alpha=0.3)
+    axes[-1, 0].set_xlabel("epoch")
+    tmp = path.with_name(f".{name}.tmp.png")
+    fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def plot(out: Path, rows: list[dict]) -> None:
+    def series(key):
+        return [float(r[key]) if r.get(key) not in (None, "") else math.nan for r in rows]
+
+    plots = out / "plots"
+    plots.mkdir(exist_ok=True)
+    epochs = [int(r["epoch"]) + 1 for r in rows]
+    columns = list(rows[-1])
+    # One panel per quantity (val: one per metric, EMA and online weights as two lines).
+    metrics = list(dict.fromkeys(k.rsplit("_", 1)[0] for k in columns if k.startswith("val_")))
+    figures = {"loss": [[k for k in columns if k.startswith("loss")]], "lr": [["lr"]],
+               "val": [[k for k in columns if k.rsplit("_", 1)[0] == m] for m in metrics]}
+    for name, panels in figures.items():
+        if panels and panels[0]:
+            _figure(plots / f"{name}.png", name, epochs, panels, series)
+
+
+def tensorboard(out: Path):
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:  # tensorboard is optional; results.csv and plots/ carry the same numbers
+        return None
+    return SummaryWriter(str(out / "tensorboard"))
+
+
+def log_scalars(writer, row: dict) -> None:
+    """One epoch's results row as TensorBoard scalars, stepped by epoch."""
+    for k, v in row.items():
+        if k != "epoch":
+            writer.add_scalar(k, float(v), row["epoch"])
+    writer.flush()
+
+
+def save_epoch(out: Path, rows: list[dict], recipe: TrainRecipe, online, best, meta: dict, state: dict) -> None:
+    """results.csv, plots, the online weights, the best weights when `best` = (model, which) is given,
+    and the resume state last."""
+    write_results(out / RESULTS_FILE, rows)
+    plot(out, rows)
+    save_checkpoint(out / LAST_WEIGHTS, online, recipe.model, {**meta, "weights": "online"})
+    if best is not None:
+        model, which = best
+        save_checkpoint(out / BEST_WEIGHTS, model, recipe.model, {**meta, "weights": which})
+    save_state(state, out / LAST_STATE)
+
+
+def finish(out: Path, recipe: TrainRecipe, prepared: Path, features: Path, init: Path | None, rows: list[dict],
+           best: dict) -> None:
+    """The manifest that marks the run complete."""
+    inputs = [input_ref("prepared", prepared, "prepared"), input_ref("features", features, "features")]
+    if init is not None:
+        inputs.append(input_ref("init", init))
+    write_manifest(out, "train", to_dict(recipe), inputs,
+                   stats={"epochs": len(rows), "best": best, "final": dict(rows[-1])})

@@ -62,6 +62,17 @@ def test_run_directory(small_pipeline, tmp_path):
     assert best.config.d_model == 16
     assert read_metadata(out / "checkpoints" / "best.safetensors")["weights"] == manifest["stats"]["best"]["weights"]
     assert "conv1x1.weight" in load_file(out / "checkpoints" / "last.safetensors")
+    # TensorBoard got the same numbers, one step per epoch (read back by TensorBoard's own reader).
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(out / "tensorboard"))
+    events.Reload()
+    logged = events.Tags()["scalars"]
+    for col in ("lr", "loss", "val_pag_uv_px512_ema", "val_pag_uv_px512_online", "seconds"):
+        assert col in logged, col
+        points = events.Scalars(col)
+        assert [e.step for e in points] == [0, 1], col
+        assert [e.value for e in points] == pytest.approx([float(r[col]) for r in rows], rel=1e-6), col
     # The LR after warm-up epoch 1 (2 optimizer steps per epoch) is at its peak, stepped per optimizer step.
     assert float(rows[0]["lr"]) == pytest.approx(1e-3 * 1.0)
     # A finished run does not resume without more epochs; an existing folder is not overwritten.
@@ -165,6 +176,11 @@ def test_init_from_checkpoint_and_cli(small_pipeline, tmp_path, capsys):
     ("train.datasets=[Nowhere]", "train.datasets names 'Nowhere'"),
     ("train.val_split=nosuch", "no samples in split 'nosuch'"),
     ("model.feature_channels=48", "features have 32 channels"),
+    ("train.lr=-1", "train.lr must be > 0, got -1"),
+    ("train.epochs=0", "train.epochs must be ≥ 1, got 0"),
+    ("train.effective_batch_size=0", "train.effective_batch_size must be ≥ 1, got 0"),
+    ("train.val_samples=0", "train.val_samples must be ≥ 1, got 0"),
+    ("train.ema_decay=5", "train.ema_decay must be in [0, 1), got 5"),
 ])
 def test_bad_settings_are_one_line_errors(small_pipeline, tmp_path, capsys, override, message):
     p = small_pipeline

@@ -54,8 +54,8 @@ class TrainConfig:
         """Raise a MocaError naming the first value out of its range."""
         check_ranges(self, "train", TRAIN_RANGES, source)
         for name, scale in self.lr_multipliers.items():
-            if not (math.isfinite(scale) and scale > 0):
-                raise MocaError(f"{source}: train.lr_multipliers.{name} must be > 0, got {scale:g}")
+            if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not scale > 0:
+                raise MocaError(f"{source}: train.lr_multipliers.{name} must be > 0, got {scale!r}")
         # The world-size half of this rule is checked when the run starts (plan.py).
         if self.effective_batch_size % self.batch_size:
             raise MocaError(f"{source}: train.effective_batch_size {self.effective_batch_size} is not a multiple of "

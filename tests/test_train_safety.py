@@ -2,6 +2,7 @@
 their first epoch, values out of range (issue 14, items 1, 5, 9 and 12)."""
 
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -62,7 +63,7 @@ def test_crafted_state_file_runs_nothing(small_pipeline, tmp_path, capsys):
     assert main(_train_args(p, out, "--resume")) == 1
     err = _one_line_error(capsys)
     assert f"{out / LAST_STATE}: not a train state this version can read" in err
-    assert "nothing was run from it" in err
+    assert re.search(r"\(it asks to run (io|builtins)\.open\); nothing was run from it", err), err
     assert not marker.exists()
 
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 import csv
 import math
 import os
+import re
 import shutil
 from pathlib import Path
 
@@ -93,8 +94,11 @@ def load_state(path: Path, world_size: int, epochs: int) -> dict:
         # Tensors, numbers, strings and containers only: a pickled object that would run code is refused.
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises many kinds for a bad file; each gets this one line
-        reason = next((ln.strip() for ln in str(exc).splitlines() if "Unsupported" in ln),
-                      str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
+        text = str(exc)
+        refused = re.search(r"Unsupported global: GLOBAL (\S+)", text)
+        # torch's own message is a page that suggests loading the file unrestricted; name only what it wanted.
+        reason = (f"it asks to run {refused.group(1)}" if refused
+                  else text.splitlines()[0] if text else type(exc).__name__)
         raise MocaError(f"{path}: not a train state this version can read ({reason}); nothing was run from it. "
                         f"Start the run again without --resume in another --out") from None
     if not isinstance(state, dict):

@@ -173,6 +173,11 @@ def test_folder_that_is_not_a_dead_run_is_kept(small_pipeline, tmp_path):
     ("aug.feature_noise_sigma=-0.01", "aug.feature_noise_sigma must be ≥ 0, got -0.01"),
     ("aug.box_jitter_sigma=-0.01", "aug.box_jitter_sigma must be ≥ 0, got -0.01"),
     ("aug.noise_start_epoch=-1", "aug.noise_start_epoch must be ≥ 0, got -1"),
+    ("loss.warmup_threshold=1", "loss.warmup_threshold must be in [0, 1), got 1"),
+    ("loss.fine_beta=-0.01", "loss.fine_beta must be ≥ 0, got -0.01"),
+    ("loss.start_coarse=-1", "loss.start_coarse must be ≥ 0, got -1"),
+    ("loss.sigma_scale=0", "loss.sigma_scale must be > 0, got 0"),
+    ("cube_loss.center_weight=-1", "cube_loss.center_weight must be ≥ 0, got -1"),
 ])
 def test_out_of_range_values_refused_at_load(override, message):
     with pytest.raises(MocaError) as exc:

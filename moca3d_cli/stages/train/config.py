@@ -103,14 +103,24 @@ class Range:
 
 
 POSITIVE, AT_LEAST_0, AT_LEAST_1 = Range(0, low_open=True), Range(0), Range(1)
-FRACTION, DECAY = Range(0, 1), Range(0, 1, high_open=True)
+FRACTION, FRACTION_BELOW_1 = Range(0, 1), Range(0, 1, high_open=True)
 
 TRAIN_RANGES = {"epochs": AT_LEAST_1, "epoch_length": AT_LEAST_1, "warmup_epochs": AT_LEAST_0,
                 "batch_size": AT_LEAST_1, "effective_batch_size": AT_LEAST_1, "lr": POSITIVE,
-                "weight_decay": DECAY, "clip_grad_norm": AT_LEAST_0, "ema_decay": DECAY, "num_workers": AT_LEAST_0,
-                "val_samples": AT_LEAST_1, "val_batch_size": AT_LEAST_1}
+                "weight_decay": FRACTION_BELOW_1, "clip_grad_norm": AT_LEAST_0, "ema_decay": FRACTION_BELOW_1,
+                "num_workers": AT_LEAST_0, "val_samples": AT_LEAST_1, "val_batch_size": AT_LEAST_1}
 AUG_RANGES = {"flip_prob": FRACTION, "rotation_deg": Range(0, 180), "feature_noise_sigma": AT_LEAST_0,
               "box_jitter_sigma": AT_LEAST_0, "noise_start_epoch": AT_LEAST_0}
+
+_WEIGHT_KEYS = ("start_coarse", "end_coarse", "start_fine", "end_fine", "start_depth", "end_depth",
+                "direct_weight_fine", "direct_weight_depth")
+# SmoothL1 takes β ≥ 0 (0 is L1); the weight ramp divides by 1 − warmup_threshold.
+LOSS_RANGES = {**dict.fromkeys(_WEIGHT_KEYS, AT_LEAST_0), "warmup_threshold": FRACTION_BELOW_1,
+               "peak": AT_LEAST_0, "threshold": FRACTION, "sigma_scale": POSITIVE, "min_denom": POSITIVE,
+               "max_depth": POSITIVE, "input_size": AT_LEAST_1,
+               **dict.fromkeys(("coarse_beta", "fine_beta", "depth_beta", "direct_beta"), AT_LEAST_0)}
+CUBE_LOSS_RANGES = dict.fromkeys(("uncertainty_scale", "center_weight", "size_weight", "rotation_weight",
+                                  "chamfer_weight"), AT_LEAST_0)
 
 
 def check_ranges(cfg, section: str, ranges: dict[str, Range], source: str) -> None:
@@ -126,7 +136,8 @@ def load_recipe(recipe: str | Path | None, overrides: list[str] | None = None) -
     source = str(recipe or "recipe")
     out.model.validate(str(recipe or "model"))
     out.train.validate(source)
-    check_ranges(out.aug, "aug", AUG_RANGES, source)
+    for section, ranges in (("aug", AUG_RANGES), ("loss", LOSS_RANGES), ("cube_loss", CUBE_LOSS_RANGES)):
+        check_ranges(getattr(out, section), section, ranges, source)
     if out.train.task == "cube":
         out.cube.validate(f"{recipe or 'recipe'} cube")
         aug = out.aug

@@ -15,7 +15,7 @@ from ...console import log
 from ...data.augment import FeatureAugment
 from ...data.dataset import EpochSampler, FeatureSamples, validation_rows
 from ...data.features import FeatureReader
-from ...data.samples import read_samples
+from ...data.samples import Samples, read_samples
 from ...errors import MocaError
 from ...training import Dist
 from .config import TrainConfig, TrainRecipe
@@ -41,8 +41,8 @@ def plan(cfg: TrainConfig, world: int) -> Plan:
 @dataclass
 class Data:
     reader: FeatureReader       # open until the run ends (run_train closes it)
-    train: object               # Samples of the train split
-    val: object                 # the fixed validation subset
+    train: Samples              # the train split
+    val: Samples                # the fixed validation subset of the val split
 
 
 def read_data(prepared: Path, features: Path, recipe: TrainRecipe, d: Dist) -> Data:
@@ -103,11 +103,11 @@ class Loaders:
     val: DataLoader
 
 
-def loaders(data: Data, recipe: TrainRecipe, steps: Plan, d: Dist, device: torch.device) -> Loaders:
+def loaders(data: Data, recipe: TrainRecipe, batches: Plan, d: Dist, device: torch.device) -> Loaders:
     """The epoch sampler over the train split (sources balanced, sharded by rank), the augmented train
     loader, and the val loader over this rank's share of the fixed subset."""
     cfg = recipe.train
-    sampler = EpochSampler(data.train.dataset, data.train.image_index, steps.samples_per_epoch, cfg.seed, d.rank,
+    sampler = EpochSampler(data.train.dataset, data.train.image_index, batches.samples_per_epoch, cfg.seed, d.rank,
                            d.world_size)
     train_set = FeatureSamples(data.train, data.reader, FeatureAugment(recipe.aug), cfg.seed)
     train = loader(train_set, cfg.batch_size, sampler, cfg.num_workers, cfg.seed + d.rank, device, drop_last=True)

@@ -101,7 +101,7 @@ def make_step(recipe, device):
     cfg = recipe.train
     opt = torch.optim.AdamW([{k: v for k, v in g.items() if k != "names"} for g in
                              param_groups(model, cfg.lr, cfg.weight_decay, cfg.lr_multipliers, cfg.no_decay)])
-    criterion = MoCA3DLoss(recipe.loss)
+    criterion = MoCA3DLoss(recipe.loss, recipe.model.input_size)
     amp = resolve_amp(cfg.amp, device)
 
     def step(batch):

@@ -4,29 +4,155 @@ Every stage writes one directory. `manifest.json` is written last (itself atomic
 directory without it is incomplete. Short stages build the whole directory in a temporary sibling
 and rename it into place (`publish`); long, resumable stages (features, train) write in place and
 call `write_manifest` when they finish.
+
+While a stage writes `--out` it holds an exclusive lock on `<out>.lock` beside it (`out_lock`;
+`publish` takes it), so a second run on the same `--out` stops at once, naming the first one's pid.
+Files are written through `atomic_write` / `atomic_path` (a temporary sibling, fsync, rename), and
+`write_csv` is the one CSV writer.
 """
 
 from __future__ import annotations
 
+import csv
+import errno
+import fcntl
 import hashlib
 import json
 import os
 import platform
+import re
 import shutil
 import subprocess
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Iterator
+from typing import IO, Any, Iterable, Iterator, Sequence
 
 from . import __version__
 from .config import to_dict
 from .errors import MocaError
 
 MANIFEST = "manifest.json"
-KINDS = ("prepared", "features", "train", "eval", "predict")
+LOCK_SUFFIX = ".lock"
 SCHEMAS = {"prepared": 1, "features": 1, "train": 1, "eval": 1, "predict": 1}
+
+
+def _temp_sibling(path: Path) -> Path:
+    # hidden and named after the pid, so a crashed writer's leftovers are recognisable (and removable)
+    return path.with_name(f".{path.name}.tmp-{os.getpid()}")
+
+
+def _fsync_file(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+@contextmanager
+def atomic_path(path: Path) -> Iterator[Path]:
+    """A temporary sibling path for a writer that takes a file name (h5py, cv2, safetensors, savefig);
+    on success it is fsynced and renamed onto `path`, on failure removed. Readers never see a half file."""
+    path = Path(path)
+    tmp = _temp_sibling(path)
+    try:
+        yield tmp
+        _fsync_file(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+@contextmanager
+def atomic_write(path: Path, mode: str = "wb", **open_kwargs) -> Iterator[IO]:
+    """`open(path, mode)` that replaces `path` only when the block succeeds (temporary sibling, fsync, rename)."""
+    with atomic_path(path) as tmp, open(tmp, mode, **open_kwargs) as f:
+        yield f
+
+
+def write_atomic(path: Path, data: bytes | str) -> Path:
+    """Replace `path` with `data` atomically (text is written as UTF-8)."""
+    with atomic_write(path, "w" if isinstance(data, str) else "wb",
+                      **({"encoding": "utf-8"} if isinstance(data, str) else {})) as f:
+        f.write(data)
+    return Path(path)
+
+
+def write_csv(path: Path, columns: Sequence[str], rows: Iterable[Sequence[Any] | dict]) -> Path:
+    """One CSV table, atomically: a header of `columns`, then each row (a sequence in column order or
+    a dict keyed by column; missing dict keys are empty cells)."""
+    with atomic_write(path, "w", newline="", encoding="utf-8") as f:
+        writer = csv.writer(f)
+        writer.writerow(columns)
+        for row in rows:
+            writer.writerow([row.get(c, "") for c in columns] if isinstance(row, dict) else row)
+    return Path(path)
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # someone else's live process
+    return True
+
+
+def remove_stale_temps(out: Path) -> list[Path]:
+    """Remove `.NAME.tmp-PID` / `.NAME.old-PID` siblings of `out` left by runs whose PID is dead."""
+    out = Path(out)
+    if not out.parent.is_dir():
+        return []
+    pattern = re.compile(rf"\.{re.escape(out.name)}\.(tmp|old)-(\d+)(\..*)?")
+    removed = []
+    for p in out.parent.iterdir():
+        m = pattern.fullmatch(p.name)
+        if m and int(m.group(2)) != os.getpid() and not _pid_alive(int(m.group(2))):
+            shutil.rmtree(p, ignore_errors=True) if p.is_dir() and not p.is_symlink() else p.unlink(missing_ok=True)
+            removed.append(p)
+    return removed
+
+
+_held_locks: dict[Path, int] = {}
+
+
+@contextmanager
+def out_lock(out: Path) -> Iterator[Path]:
+    """Hold an exclusive lock on `<out>.lock` (beside `out`: the folder itself may be renamed into place)
+    for the block; a second holder fails at once with the first one's pid. Re-entrant within a process.
+    Taken, it also removes the temporary folders of dead earlier runs on `out`."""
+    out = Path(out)
+    lock = out.with_name(out.name + LOCK_SUFFIX)
+    key = lock.resolve()
+    if key in _held_locks:
+        yield lock
+        return
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError as exc:
+        holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+        os.close(fd)
+        if exc.errno not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+            raise
+        raise MocaError(f"{out}: another moca3d run (pid {holder}) is writing it (lock {lock}); "
+                        f"wait for it to finish or choose another --out") from None
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    _held_locks[key] = fd
+    try:
+        remove_stale_temps(out)
+        yield lock
+    finally:
+        del _held_locks[key]
+        os.ftruncate(fd, 0)  # the file stays (removing it would race with a waiting run); the pid goes
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        os.close(fd)
 
 
 def canonical_json(obj: Any) -> str:
@@ -55,7 +181,7 @@ def cached_sha256(path: Path) -> str:
         pass
     digest = sha256_file(path)
     try:
-        side.write_text(f"{key} {digest}\n")
+        write_atomic(side, f"{key} {digest}\n")
     except OSError:
         pass  # read-only location: recompute next time
     return digest
@@ -124,6 +250,21 @@ def input_ref(role: str, path: Path, kind: str | None = None) -> dict:
     return {"role": role, "path": str(path.resolve()), "id": "sha256:" + fingerprint(path)}
 
 
+# What a stopped run of a long stage leaves behind, by which the folder can be continued with --resume.
+_RESUMABLE = {"features": ("cache-features", ("*.progress.json", "features*.h5")),
+              "train": ("train", ("checkpoints/last.state.pt",))}
+
+
+def _incomplete(directory: Path, kind: str | None) -> str:
+    """Advice for a folder without a manifest: the command that continues it, or a rerun that replaces it."""
+    for k, (command, patterns) in _RESUMABLE.items():
+        if kind in (None, k) and any(any(directory.glob(p)) for p in patterns):
+            return (f"{directory}: incomplete {k} artifact (no {MANIFEST}: its run stopped part-way); continue it "
+                    f"with `moca3d {command} ... --out {directory} --resume`")
+    return (f"{directory}: incomplete artifact (no {MANIFEST}); rerun the stage that makes it with --out {directory} "
+            f"--overwrite")
+
+
 def read_manifest(directory: Path, kind: str | None = None) -> dict:
     """The manifest of a complete artifact; a missing/incomplete/wrong-kind artifact is a MocaError."""
     directory = Path(directory)
@@ -131,8 +272,7 @@ def read_manifest(directory: Path, kind: str | None = None) -> dict:
     if not directory.exists():
         raise MocaError(f"{directory}: no such artifact directory")
     if not path.is_file():
-        raise MocaError(f"{directory}: incomplete artifact (no {MANIFEST}); rerun the stage that makes it"
-                        + (" or use --resume" if kind in ("features", "train") else ""))
+        raise MocaError(_incomplete(directory, kind))
     try:
         manifest = json.loads(path.read_text())
     except json.JSONDecodeError as exc:
@@ -145,7 +285,24 @@ def read_manifest(directory: Path, kind: str | None = None) -> dict:
     if expected is not None and manifest.get("schema") != expected:
         raise MocaError(f"{path}: field 'schema' is {manifest.get('schema')}, this moca3d reads {expected}; "
                         f"rebuild the artifact with this version")
+    for i, inp in enumerate(manifest.get("inputs", [])):
+        missing = [k for k in ("role", "path", "id") if not isinstance(inp, dict) or k not in inp]
+        if missing:
+            raise MocaError(f"{path}: inputs[{i}] has no '{missing[0]}'; the manifest is damaged, rebuild the artifact")
     return manifest
+
+
+HDF5_SUFFIXES = (".h5", ".hdf5")
+
+
+def _hdf5_shapes(path: Path) -> dict[str, list[int]]:
+    import h5py
+
+    shapes: dict[str, list[int]] = {}
+    with h5py.File(path, "r") as f:
+        f.visititems(lambda name, obj: shapes.__setitem__(name, list(obj.shape))
+                     if isinstance(obj, h5py.Dataset) else None)
+    return shapes
 
 
 def _outputs(directory: Path, hash_limit_bytes: int) -> list[dict]:
@@ -156,6 +313,8 @@ def _outputs(directory: Path, hash_limit_bytes: int) -> list[dict]:
             entry = {"path": str(p.relative_to(directory)), "bytes": size}
             if size <= hash_limit_bytes:
                 entry["sha256"] = sha256_file(p)
+            if p.suffix in HDF5_SUFFIXES:
+                entry["shapes"] = _hdf5_shapes(p)   # so `status` can tell a damaged store cheaply
             out.append(entry)
     return out
 
@@ -179,9 +338,7 @@ def write_manifest(directory: Path, kind: str, params: Any, inputs: list[dict], 
     }
     if extra:
         manifest.update(extra)
-    tmp = directory / (MANIFEST + ".tmp")
-    tmp.write_text(json.dumps(manifest, indent=2, default=str) + "\n")
-    os.replace(tmp, directory / MANIFEST)
+    write_atomic(directory / MANIFEST, json.dumps(manifest, indent=2, default=str) + "\n")
     return manifest
 
 
@@ -199,41 +356,73 @@ class Publication:
 
 
 @contextmanager
-def publish(out: Path, kind: str, params: Any, inputs: list[dict], overwrite: bool = False) -> Iterator[Publication]:
-    """Build an artifact in a temporary sibling and rename it into place only if the block succeeds."""
+def publish_dir(out: Path, overwrite: bool = False) -> Iterator[Path]:
+    """Build a folder in a temporary sibling (yielded) and rename it onto `out` only if the block
+    succeeds, holding `out_lock(out)` throughout. An existing non-empty `out` needs `overwrite`."""
     out = Path(out)
-    if out.exists() and not overwrite:
-        if (out / MANIFEST).exists() or any(out.iterdir()):
+    with out_lock(out):
+        if out.exists() and not overwrite and ((out / MANIFEST).exists() or any(out.iterdir())):
             raise MocaError(f"{out}: already exists; choose another --out or pass --overwrite")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir()
-    pub = Publication(tmp, out, kind, params, inputs)
-    try:
+        tmp = _temp_sibling(out)
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        tmp.mkdir()
+        try:
+            yield tmp
+            if out.exists():
+                trash = out.with_name(f".{out.name}.old-{os.getpid()}")
+                os.replace(out, trash)
+                os.replace(tmp, out)
+                shutil.rmtree(trash, ignore_errors=True)
+            else:
+                os.replace(tmp, out)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+
+
+@contextmanager
+def publish(out: Path, kind: str, params: Any, inputs: list[dict], overwrite: bool = False) -> Iterator[Publication]:
+    """Build an artifact in a temporary sibling and rename it into place, with its manifest, only if
+    the block succeeds (`publish_dir`: locked for the whole run)."""
+    with publish_dir(out, overwrite) as tmp:
+        pub = Publication(tmp, Path(out), kind, params, inputs)
         yield pub
         pub.manifest = write_manifest(tmp, kind, params, inputs, pub.stats)
-        if out.exists():
-            trash = out.parent / f".{out.name}.old-{os.getpid()}"
-            os.replace(out, trash)
-            os.replace(tmp, out)
-            shutil.rmtree(trash, ignore_errors=True)
-        else:
-            os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+
+
+def check_outputs(directory: Path, manifest: dict) -> str | None:
+    """Why an artifact's files are not what its manifest recorded (`<file> <why>`), or None. Cheap:
+    sizes, and HDF5 files opened with their datasets' recorded shapes; contents are not hashed."""
+    for out in manifest.get("outputs", []):
+        p = Path(directory) / out.get("path", "")
+        if not p.is_file():
+            return f"{out.get('path')} missing"
+        size = p.stat().st_size
+        if "bytes" in out and size != out["bytes"]:
+            return f"{out['path']} is {size} bytes, the manifest recorded {out['bytes']}"
+        if p.suffix in HDF5_SUFFIXES:
+            try:
+                shapes = _hdf5_shapes(p)
+            except (OSError, KeyError, RuntimeError) as exc:
+                return f"{out['path']} does not open as HDF5 ({str(exc).splitlines()[0]})"
+            for name, shape in (out.get("shapes") or {}).items():
+                if shapes.get(name) != shape:
+                    return f"{out['path']} dataset '{name}' is {shapes.get(name)}, the manifest recorded {shape}"
+    return None
 
 
 def chain(directory: Path, _seen: set | None = None, depth: int = 0) -> list[dict]:
-    """The artifact and its upstream artifacts, each with its freshness against what was recorded."""
+    """The artifact and its upstream artifacts, each with its freshness against what was recorded and
+    whether its files are whole (`broken: <file> <why>`)."""
     seen = _seen if _seen is not None else set()
     directory = Path(directory)
     rows = []
     manifest = read_manifest(directory)
+    problem = check_outputs(directory, manifest)
     rows.append({"depth": depth, "path": str(directory), "kind": manifest["kind"], "id": manifest["id"],
-                 "role": None, "state": "complete", "created": manifest.get("created")})
+                 "role": None, "state": f"broken: {problem}" if problem else "complete",
+                 "created": manifest.get("created")})
     for inp in manifest.get("inputs", []):
         p = Path(inp["path"])
         row = {"depth": depth + 1, "path": str(p), "role": inp["role"], "kind": inp.get("kind", "file"),
@@ -257,7 +446,9 @@ def chain(directory: Path, _seen: set | None = None, depth: int = 0) -> list[dic
                 seen.add(str(p.resolve()))
                 rows.pop()
                 sub = chain(p, seen, depth + 1)
-                sub[0]["role"], sub[0]["state"] = inp["role"], "fresh"
+                sub[0]["role"] = inp["role"]
+                if not sub[0]["state"].startswith("broken"):
+                    sub[0]["state"] = "fresh"
                 rows.extend(sub)
     return rows
 
@@ -271,11 +462,3 @@ def check_made_from(artifact: Path, kind: str, upstream: Path, upstream_kind: st
             raise MocaError(f"{artifact}: made from another {upstream_kind} artifact than {upstream} "
                             f"(id {inp['id'][:12]} vs {up['id'][:12]}); rebuild it from {upstream}")
     return down, up
-
-
-def check_fresh(directory: Path, recorded: dict) -> None:
-    """Refuse an upstream artifact whose id differs from what a downstream artifact recorded."""
-    current = read_manifest(directory)
-    if current["id"] != recorded["id"]:
-        raise MocaError(f"{directory}: stale — its id changed since '{recorded['role']}' was recorded "
-                        f"({recorded['id'][:12]} -> {current['id'][:12]}); rebuild the downstream artifact")

@@ -1,7 +1,9 @@
 """The `moca3d` command line: thin Typer commands that parse, validate and call a stage.
 
-`--quiet` and `--debug` are accepted anywhere on the command line. A user error (MocaError) ends
-with one line on stderr and exit 1; `--debug` shows the traceback.
+`--quiet` and `--debug` are accepted anywhere on the command line (documented as root options and in
+each command's epilog). A user error (MocaError) ends with one line on stderr and exit 1; `--debug`
+shows the traceback. Every command with settings takes `--recipe` and `section.key=value` overrides
+of the recipe sections it reads (`COMMAND_SECTIONS`); `moca3d config RECIPE` prints a recipe resolved.
 """
 
 from __future__ import annotations
@@ -13,17 +15,38 @@ from typing import List, Optional
 import typer
 
 from . import __version__
-from .console import print_table, set_quiet
+from .console import set_quiet
 from .errors import MocaError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
-                  help="MoCA3D: 3D box corners from one image and a 2D box. "
-                       "Stages: synth, prepare, cache-features, train, eval, predict, demo; "
-                       "status shows an artifact's chain.")
+                  help="MoCA3D: 3D box corners from one image and a 2D box.\n\n"
+                       "Stages: synth, prepare, cache-features, train, eval, predict, demo. Tools: config (a recipe "
+                       "resolved), status (an artifact's chain), model-info (a network's parts), viz (a prepared "
+                       "sample). --quiet and --debug work anywhere on the line.")
 
 _flags = {"debug": False}
 
-OVERRIDES_HELP = "key=value config overrides (e.g. train.lr=3e-4)"
+# The recipe sections each command reads: its overrides must name one of them, its --help lists them.
+COMMAND_SECTIONS = {
+    "prepare": ("prepare",),
+    "cache-features": ("features",),
+    "train": ("model", "loss", "train", "aug", "cube", "cube_loss"),
+    "eval": ("eval",),
+    "predict": ("predict",),
+    "demo": ("prepare", "model", "loss", "train", "aug", "cube", "cube_loss", "eval"),
+    "model-info": ("model",),
+}
+EPILOG = "Global options (anywhere on the line): --quiet / -q silences progress bars, logs and tables; --debug " \
+         "shows the traceback of an error."
+
+
+def _overrides_help(command: str) -> str:
+    sections = COMMAND_SECTIONS[command]
+    return f"section.KEY=VALUE overrides of the recipe sections {', '.join(sections)} (e.g. {sections[0]}.KEY=VALUE)"
+
+
+def _recipe_help(default: str) -> str:
+    return f"Recipe: a name in pipelines/ or a YAML path (default {default}; `moca3d config NAME` prints it)."
 
 
 def _version(value: bool) -> None:
@@ -32,45 +55,57 @@ def _version(value: bool) -> None:
         raise typer.Exit()
 
 
-@app.callback()
+@app.callback(epilog=EPILOG)
 def _root(version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
-                                       help="Print the version and exit.")) -> None:
+                                       help="Print the version and exit."),
+          quiet: bool = typer.Option(False, "--quiet", "-q",
+                                     help="No progress bars, logs or tables (errors still print)."),
+          debug: bool = typer.Option(False, "--debug", help="Show the traceback of an error.")) -> None:
     """MoCA3D command-line suite."""
+    # `main` takes both flags out of the line wherever they are; these options document them and
+    # serve a caller that runs `app` itself.
+    if quiet:
+        set_quiet(True)
+    if debug:
+        _flags["debug"] = True
 
 
-@app.command()
+@app.command("config", epilog=EPILOG)
+def config_(recipe: str = typer.Argument("omni3d_paper", help=_recipe_help("omni3d_paper")),
+            overrides: Optional[List[str]] = typer.Argument(None, help="section.KEY=VALUE overrides of any section.")
+            ) -> None:
+    """Print a recipe fully resolved (its base chain and the overrides applied) as YAML: every section,
+    as a run records it."""
+    from .stages.recipe import run_config
+
+    run_config(recipe, list(overrides or []))
+
+
+@app.command(epilog=EPILOG)
 def status(directory: Path = typer.Argument(...,
                                             help="An artifact directory (prepared, features, train, eval or "
                                                  "predict).")) -> None:
-    """Print the chain of an artifact and whether each link is fresh."""
-    from rich.table import Table
+    """Print the chain of an artifact, whether each link is fresh and whether its files are whole
+    (exit 1 if not)."""
+    from .stages.status import run_status
 
-    from .artifacts import chain
-
-    rows = chain(directory)
-    table = Table(title=f"moca3d status {directory}")
-    for col in ("artifact", "kind", "role", "id", "state"):
-        table.add_column(col)
-    for r in rows:
-        table.add_row("  " * r["depth"] + r["path"], r["kind"], r["role"] or "", r["id"].removeprefix("sha256:")[:12],
-                      r["state"])
-    print_table(table)
-    if any(r["state"].startswith(("stale", "missing", "broken")) for r in rows):
+    if not run_status(directory):
         raise typer.Exit(1)
 
 
-@app.command()
+@app.command(epilog=EPILOG)
 def synth(out: Path = typer.Argument(..., help="Output folder: Omni3D/<Source>_<split>.json and the images."),
           images: int = typer.Option(1000, "--images", min=1, help="Number of images over all sources and splits."),
           seed: int = typer.Option(0, "--seed", help="Random seed; the same seed gives the same dataset."),
           overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing OUT.")) -> None:
     """Write a synthetic dataset in the Omni3D layout (rendered cuboids, every annotation field filled)."""
-    from .data.synth import SynthConfig, write_synth
+    from .data.synth import SynthConfig
+    from .stages.synth import run_synth
 
-    write_synth(SynthConfig(images=images, seed=seed), out, overwrite=overwrite)
+    run_synth(SynthConfig(images=images, seed=seed), out, overwrite=overwrite)
 
 
-@app.command()
+@app.command(epilog=EPILOG)
 def prepare(omni3d: List[Path] = typer.Option(..., "--omni3d",
                                               help="Omni3D JSON files or folders of <Source>_<split>.json "
                                                    "(repeatable)."),
@@ -85,12 +120,11 @@ def prepare(omni3d: List[Path] = typer.Option(..., "--omni3d",
                                                      "folder)."),
             splits: Optional[List[str]] = typer.Option(None, "--splits",
                                                        help="Splits to prepare (repeatable; default: the recipe's)."),
-            recipe: str = typer.Option("omni3d_paper", "--recipe",
-                                       help="Recipe name or YAML path (its prepare: section)."),
+            recipe: str = typer.Option("omni3d_paper", "--recipe", help=_recipe_help("omni3d_paper")),
             device: Optional[str] = typer.Option(None, "--device",
                                                  help="Device for SAM2 (default: CUDA if available)."),
             overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out."),
-            overrides: Optional[List[str]] = typer.Argument(None, help=OVERRIDES_HELP)) -> None:
+            overrides: Optional[List[str]] = typer.Argument(None, help=_overrides_help("prepare"))) -> None:
     """Filter, project and order Omni3D annotations into prepared/ (annotations, samples.h5, report)."""
     from .config import load_sections
     from .stages.prepare import PrepareConfig, run_prepare
@@ -106,15 +140,15 @@ def prepare(omni3d: List[Path] = typer.Option(..., "--omni3d",
     run_prepare(cfg, omni3d, images_root, out, overwrite=overwrite, source=f"recipe {recipe}")
 
 
-@app.command()
+@app.command(epilog=EPILOG)
 def train(prepared: Path = typer.Option(..., "--prepared", help="prepared/ folder (moca3d prepare)."),
           features: Path = typer.Option(..., "--features",
                                         help="features/ folder of that prepared artifact (moca3d cache-features)."),
           out: Optional[Path] = typer.Option(None, "--out",
                                              help="Run folder (default: runs/train/<recipe>, numbered if taken)."),
           recipe: Optional[str] = typer.Option(None, "--recipe",
-                                               help="Recipe name or YAML path (default omni3d_paper; with --resume, "
-                                                    "the run's config.yaml)."),
+                                               help=_recipe_help("omni3d_paper; with --resume, the run's "
+                                                                 "config.yaml")),
           init: Optional[Path] = typer.Option(None, "--init",
                                               help="Start from these weights (any checkpoint load_model accepts)."),
           resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last checkpoint."),
@@ -123,7 +157,7 @@ def train(prepared: Path = typer.Option(..., "--prepared", help="prepared/ folde
           stop_after: Optional[int] = typer.Option(None, "--stop-after", min=1,
                                                    help="Stop after this many epochs of this invocation (continue "
                                                         "later with --resume)."),
-          overrides: Optional[List[str]] = typer.Argument(None, help=OVERRIDES_HELP)) -> None:
+          overrides: Optional[List[str]] = typer.Argument(None, help=_overrides_help("train"))) -> None:
     """Train MoCA3D on cached features; under torchrun --nproc-per-node K it runs DDP."""
     from .stages.train import default_out, load_recipe, resume_recipe, run_train
 
@@ -138,7 +172,7 @@ def train(prepared: Path = typer.Option(..., "--prepared", help="prepared/ folde
     run_train(prepared, features, out, cfg, init=init, resume=resume, stop_after=stop_after)
 
 
-@app.command("cache-features")
+@app.command("cache-features", epilog=EPILOG)
 def cache_features(prepared: Optional[Path] = typer.Option(None, "--prepared",
                                                            help="prepared/ folder (moca3d prepare)."),
                    backbone: Optional[Path] = typer.Option(None, "--backbone",
@@ -167,9 +201,9 @@ def cache_features(prepared: Optional[Path] = typer.Option(None, "--prepared",
                                                      "nothing."),
                    merge: bool = typer.Option(False, "--merge",
                                               help="Join the complete shards in --out into features.h5."),
-                   recipe: str = typer.Option("omni3d_paper", "--recipe",
-                                              help="Recipe name or YAML path (its features: section)."),
-                   overrides: Optional[List[str]] = typer.Argument(None, help=OVERRIDES_HELP)) -> None:
+                   recipe: str = typer.Option("omni3d_paper", "--recipe", help=_recipe_help("omni3d_paper")),
+                   overrides: Optional[List[str]] = typer.Argument(None,
+                                                                   help=_overrides_help("cache-features"))) -> None:
     """Cache frozen DINOv3 features of every image of a prepared artifact (HDF5, one row per image)."""
     from .config import load_sections
     from .stages.cache_features import FeaturesConfig, parse_shard, run_cache_features
@@ -188,24 +222,20 @@ def cache_features(prepared: Optional[Path] = typer.Option(None, "--prepared",
     run_cache_features(prepared, backbone, out, cfg, shard=parse_shard(shard), resume=resume, dry_run=dry_run)
 
 
-@app.command("model-info")
+@app.command("model-info", epilog=EPILOG)
 def model_info(args: Optional[List[str]] = typer.Argument(None, metavar="[CKPT] [model.KEY=VALUE ...]",
                                                           help="A checkpoint (ours or the reference's) and/or "
                                                                "model.KEY=VALUE overrides."),
                recipe: Optional[str] = typer.Option(None, "--recipe",
-                                                    help="Recipe name or YAML path (its model: section).")) -> None:
+                                                    help=_recipe_help("omni3d_paper; not with a checkpoint, which "
+                                                                      "carries its own sizes"))) -> None:
     """Print the network's parts with their parameter counts (default: the paper's model)."""
-    from .model.summary import model_info as run_model_info
+    from .stages.model_info import run_model_info
 
-    given = list(args or [])
-    overrides = [a for a in given if "=" in a and not Path(a).exists()]
-    checkpoints = [a for a in given if a not in overrides]
-    if len(checkpoints) > 1:
-        raise MocaError(f"model-info: one checkpoint at a time, got {', '.join(checkpoints)}")
-    run_model_info(checkpoints[0] if checkpoints else None, recipe, overrides)
+    run_model_info(list(args or []), recipe=recipe)
 
 
-@app.command("eval")
+@app.command("eval", epilog=EPILOG)
 def eval_(prepared: Path = typer.Option(..., "--prepared",
                                         help="prepared/ folder with the ground truth (moca3d prepare)."),
           out: Path = typer.Option(..., "--out", help="Output eval folder (e.g. runs/eval/NAME)."),
@@ -220,9 +250,9 @@ def eval_(prepared: Path = typer.Option(..., "--prepared",
           split: Optional[str] = typer.Option(None, "--split", help="Split to score (default: the recipe's, test)."),
           device: Optional[str] = typer.Option(None, "--device",
                                                help="cpu, cuda or cuda:N (default: CUDA if available)."),
-          recipe: Optional[str] = typer.Option(None, "--recipe", help="Recipe name or YAML path (its eval: section)."),
+          recipe: str = typer.Option("omni3d_paper", "--recipe", help=_recipe_help("omni3d_paper")),
           overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out."),
-          overrides: Optional[List[str]] = typer.Argument(None, help=OVERRIDES_HELP)) -> None:
+          overrides: Optional[List[str]] = typer.Argument(None, help=_overrides_help("eval"))) -> None:
     """Score a checkpoint or a predictions file: PAG_uv, PAG_d, NHD, IoU3D per dataset and pooled."""
     from .config import load_sections
     from .stages.evaluate import EvalConfig, run_eval
@@ -233,7 +263,7 @@ def eval_(prepared: Path = typer.Option(..., "--prepared",
 
 
 
-@app.command()
+@app.command(epilog=EPILOG)
 def predict(image: Path = typer.Argument(..., help="An RGB image (any format OpenCV reads)."),
             box: Optional[List[str]] = typer.Option(None, "--box",
                                                     help="X1,Y1,X2,Y2 tight 2D box in pixels (repeatable)."),
@@ -257,10 +287,16 @@ def predict(image: Path = typer.Argument(..., help="An RGB image (any format Ope
                                               "pipelines."),
             device: Optional[str] = typer.Option(None, "--device",
                                                  help="cpu, cuda or cuda:N (default: CUDA if available)."),
-            dtype: str = typer.Option("auto", "--dtype",
-                                      help="Backbone compute dtype: auto | fp32 | bf16 | fp16 (as cache-features)."),
-            overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out.")) -> None:
+            dtype: Optional[str] = typer.Option(None, "--dtype",
+                                                help="Backbone compute dtype: auto | fp32 | bf16 | fp16 (as "
+                                                     "cache-features; default: the recipe's, auto)."),
+            overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out."),
+            recipe: str = typer.Option("omni3d_paper", "--recipe", help=_recipe_help("omni3d_paper")),
+            overrides: Optional[List[str]] = typer.Argument(None, help=_overrides_help("predict"))) -> None:
     """Corners, depths and a 3D box for each 2D box of one image, with an overlay picture."""
+    import dataclasses
+
+    from .config import load_sections
     from .stages.predict import PredictConfig, parse_K, parse_numbers, read_boxes_file, run_predict
 
     given = [parse_numbers(b, 4, "--box") for b in box or []]
@@ -269,11 +305,14 @@ def predict(image: Path = typer.Argument(..., help="An RGB image (any format Ope
         more, more_ids = read_boxes_file(boxes)
         given += more
         ids += more_ids
-    cfg = PredictConfig(device=device, dtype=dtype, heatmaps=heatmaps, control=control, ids=ids)
+    options = [f"predict.{k}={v}" for k, v in (("device", device), ("dtype", dtype)) if v is not None]
+    options += [f"predict.{k}=true" for k, on in (("heatmaps", heatmaps), ("control", control)) if on]
+    cfg = load_sections(recipe, options + list(overrides or []), {"predict": PredictConfig})["predict"]
+    cfg = dataclasses.replace(cfg, ids=ids)
     run_predict(image, given, checkpoint, backbone, out, parse_K(K), cfg, overwrite=overwrite)
 
 
-@app.command()
+@app.command(epilog=EPILOG)
 def viz(prepared: Path = typer.Argument(..., help="prepared/ folder (moca3d prepare)."),
         ann_id: int = typer.Option(..., "--ann-id", help="Annotation id (the Omni3D annotation 'id')."),
         out: Optional[Path] = typer.Option(None, "--out", help="PNG to write (default: viz_ann<ID>.png).")) -> None:
@@ -283,15 +322,17 @@ def viz(prepared: Path = typer.Argument(..., help="prepared/ folder (moca3d prep
     run_viz(prepared, ann_id, out or Path(f"viz_ann{ann_id}.png"))
 
 
-@app.command()
+@app.command(epilog=EPILOG)
 def demo(out: Path = typer.Option(Path("demo_out"), "--out", help="Folder for every stage's artifact."),
-         quick: bool = typer.Option(False, "--quick", help="A smaller run (under a minute) for CI.")) -> None:
+         quick: bool = typer.Option(False, "--quick", help="A smaller run (under a minute) for CI."),
+         recipe: str = typer.Option("demo", "--recipe", help=_recipe_help("demo")),
+         overrides: Optional[List[str]] = typer.Argument(None, help=_overrides_help("demo"))) -> None:
     """The whole chain on synthetic data on a CPU: synth, prepare, cache-features, train, eval, predict.
 
     An earlier demo's artifacts in --out are replaced; a folder holding anything else is refused."""
     from .stages.demo import run_demo
 
-    run_demo(out, quick=quick)
+    run_demo(out, quick=quick, recipe_name=recipe, overrides=list(overrides or []))
 
 def main(argv: list[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)

@@ -2,13 +2,18 @@
 
 A config is a (possibly nested) dataclass per recipe section. `load_sections(recipe, overrides,
 {"train": TrainConfig, ...})` reads the YAML, applies dotted overrides (`train.lr=3e-4`,
-`model.d_model=128`), and rejects unknown keys and wrong types with a message that lists the valid keys.
+`model.d_model=128`), and rejects unknown keys (naming the closest valid ones) and wrong types.
+A recipe may start from another with `base: NAME` (a packaged recipe name or a YAML path, relative
+to the recipe's folder) and list only what it changes; bases chain. The merge goes section by
+section and key by key: a key's value (a list, a mapping such as `train.lr_multipliers`) replaces
+the base's whole, so a recipe says exactly what it means.
 `to_dict` gives the resolved form saved with every artifact.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import types
 import typing
 from importlib import resources
@@ -47,6 +52,47 @@ def read_yaml(path: Path) -> dict:
     if not isinstance(data, dict):
         raise MocaError(f"{path}: the recipe must be a mapping of keys to values")
     return data
+
+
+BASE_KEY = "base"
+
+
+def read_recipe(name_or_path: str | Path, _chain: tuple[Path, ...] = ()) -> tuple[dict, Path]:
+    """A recipe's sections with its `base:` chain merged in (the recipe's own values win), and its path."""
+    path = recipe_path(name_or_path)
+    if path.resolve() in _chain:
+        cycle = " -> ".join(str(p) for p in (*_chain, path.resolve()))
+        raise MocaError(f"{_chain[0]}: 'base' chain is a cycle ({cycle})")
+    data = read_yaml(path)
+    for name, section in data.items():
+        if name != BASE_KEY and section is not None and not isinstance(section, dict):
+            raise MocaError(f"{path}: section '{name}' must be a mapping of keys to values, got {section!r}")
+    base = data.pop(BASE_KEY, None)
+    if base is None:
+        return data, path
+    if not isinstance(base, str) or not base:
+        raise MocaError(f"{path}: 'base' must be a recipe name or YAML path, got {base!r}")
+    # a relative base path means the recipe's own folder, so a recipe and its base move together
+    beside = path.parent / base
+    try:
+        parent, _ = read_recipe(beside if beside.is_file() else base, (*_chain, path.resolve()))
+    except MocaError as exc:
+        if str(exc).startswith(f"{base}: recipe not found"):
+            raise MocaError(f"{path}: 'base: {base}': {str(exc).removeprefix(f'{base}: ')}") from None
+        raise
+    merged = dict(parent)
+    for name, section in data.items():
+        merged[name] = {**(parent.get(name) or {}), **(section or {})}
+    return merged, path
+
+
+def _unknown(what: str, key: str, valid: list[str], prefix: str = "") -> str:
+    """`unknown key 'train.lrr' — did you mean 'train.lr'?`; the whole list only when nothing is close.
+    Names are compared without their shared `prefix`, which would make every key look alike."""
+    close = difflib.get_close_matches(key, valid, n=3, cutoff=0.6)
+    if close:
+        return f"unknown {what} '{prefix}{key}' — did you mean {' or '.join(repr(prefix + c) for c in close)}?"
+    return f"unknown {what} '{prefix}{key}' (valid: {', '.join(prefix + v for v in valid)})"
 
 
 def parse_overrides(pairs: list[str] | None) -> dict:
@@ -146,14 +192,13 @@ def _build(cls: type[C], data: dict, source: str, prefix: str = "") -> C:
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = [k for k in data if k not in fields]
     if unknown:
-        raise MocaError(f"{source}: unknown key '{prefix}{unknown[0]}' (valid keys: "
-                        f"{', '.join(prefix + k for k in fields)})")
+        raise MocaError(f"{source}: " + _unknown("key", unknown[0], list(fields), prefix))
     kwargs = {}
     for name, f in fields.items():
         if name in data:
             kwargs[name] = _coerce(data[name], hints[name], prefix + name, source)
         elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
-            raise MocaError(f"{source}: missing key '{prefix}{name}'")
+            raise MocaError(f"{source}: missing key '{prefix}{name}' (the recipe must set it)")
     return cls(**kwargs)
 
 
@@ -182,19 +227,18 @@ def load_sections(recipe: str | Path | None, overrides: list[str] | None, sectio
     """Several sections of one recipe, e.g. {"model": ModelConfig, "train": TrainConfig}.
 
     Overrides use full dotted paths (`train.lr=3e-4`); a path into a section this stage does not
-    read is an error that lists the sections it does read.
+    read is an error that names the sections it does read.
     """
     data: dict = {}
     source = "config"
     if recipe is not None:
-        path = recipe_path(recipe)
+        data, path = read_recipe(recipe)
         source = str(path)
-        data = read_yaml(path)
     over = parse_overrides(overrides)
     for key in over:
         if key not in sections:
-            raise MocaError(f"override '{key}': this command reads the sections {', '.join(sections)} "
-                            f"(e.g. {next(iter(sections))}.KEY=VALUE)")
+            raise MocaError(f"override '{key}': " + _unknown("section", key, list(sections))
+                            + f" (this command reads {', '.join(sections)}, e.g. {next(iter(sections))}.KEY=VALUE)")
     if over:
         source = f"{source} + overrides"
     return {name: _build(cls, deep_merge(data.get(name) or {}, over.get(name, {})), source, prefix=name + ".")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 import time
 from contextlib import contextmanager
-from typing import Iterable, Iterator, TypeVar
+from typing import Iterator, TypeVar
 
 from rich.console import Console
 from rich.progress import (
@@ -27,10 +27,6 @@ _state = {"quiet": False}
 
 def set_quiet(quiet: bool) -> None:
     _state["quiet"] = quiet
-
-
-def is_quiet() -> bool:
-    return _state["quiet"]
 
 
 def log(message: str) -> None:
@@ -96,10 +92,3 @@ def progress_bar(total: int | None, description: str, unit: str = "items", log_e
     with Progress(*columns, console=console, transient=False) as progress:
         task = progress.add_task(description, total=total, postfix="")
         yield _Bar(progress, task, total, description, unit, log_every_s)
-
-
-def track(items: Iterable[T], total: int | None, description: str, unit: str = "items") -> Iterator[T]:
-    with progress_bar(total, description, unit) as bar:
-        for item in items:
-            yield item
-            bar.advance(1)

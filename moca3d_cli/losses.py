@@ -1,12 +1,13 @@
 """MoCA3D training losses (the recipe's `loss:` section).
 
 Heatmap head: w_c·L_coarse + w_f·L_fine + w_d·L_depth, with
-- L_coarse: SmoothL1(β 0.1) between predicted and Gaussian target heatmaps, weighted `peak` where
-  the target exceeds `threshold` (else 1) and 0 in padding, normalised by the weight sum;
-- L_fine: SmoothL1(β 0.01) between soft-argmax corners /512 and the normalised targets;
-- L_depth: SmoothL1(β 1) between every depth map and its corner's target depth (broadcast),
+- L_coarse: SmoothL1(β coarse_beta) between predicted and Gaussian target heatmaps, weighted `peak`
+  where the target exceeds `threshold` (else 1) and 0 in padding, normalised by the weight sum;
+- L_fine: SmoothL1(β fine_beta) between soft-argmax corners / the letterbox side and the normalised targets;
+- L_depth: SmoothL1(β depth_beta) between every depth map and its corner's target depth (broadcast),
   weighted by the detached predicted heatmap in the valid area, normalised by the weight sum.
-Direct head (no heatmaps in the outputs): SmoothL1(β 0.01) on corners /512 and on depths /max_depth.
+Direct head (no heatmaps in the outputs): SmoothL1(β direct_beta) on normalised corners and on depths
+/ max_depth. The β values and weights are the recipe's (`pipelines/omni3d_paper.yaml`).
 
 The epoch schedule (progress p = epoch / num_epochs): w_c falls linearly start→end over all
 epochs. While p < warmup_threshold only the heatmap loss is on. After it, with
@@ -27,27 +28,28 @@ from torch import nn
 
 @dataclass
 class LossConfig:
-    schedule: Literal["reference", "paper"] = "reference"
-    start_coarse: float = 50.0
-    end_coarse: float = 1.0
-    start_fine: float = 2.0
-    end_fine: float = 2.0
-    start_depth: float = 1.0
-    end_depth: float = 5.0
-    warmup_threshold: float = 0.05
-    peak: float = 50.0            # weight of target-heatmap cells above `threshold`
-    threshold: float = 0.05
-    sigma_scale: float = 0.2      # Gaussian σ·√2 = sigma_scale × distance to the corners' mean …
-    min_denom: float = 2.0        # … with 2σ² floored at this (σ ≥ 1 heatmap cell)
-    max_depth: float = 100.0      # virtual-depth targets are clamped to [1e-4, max_depth]
-    input_size: int = 512
-    coarse_beta: float = 0.1
-    fine_beta: float = 0.01
-    depth_beta: float = 1.0
+    """The recipe's `loss:` section (values in `pipelines/omni3d_paper.yaml`)."""
+
+    schedule: Literal["reference", "paper"]
+    start_coarse: float
+    end_coarse: float
+    start_fine: float
+    end_fine: float
+    start_depth: float
+    end_depth: float
+    warmup_threshold: float
+    peak: float                   # weight of target-heatmap cells above `threshold`
+    threshold: float
+    sigma_scale: float            # Gaussian σ·√2 = sigma_scale × distance to the corners' mean …
+    min_denom: float              # … with 2σ² floored at this (σ ≥ 1 heatmap cell)
+    max_depth: float              # virtual-depth targets are clamped to [1e-4, max_depth]
+    coarse_beta: float            # SmoothL1 β of each term
+    fine_beta: float
+    depth_beta: float
     # direct-regression head
-    direct_weight_fine: float = 2.0
-    direct_weight_depth: float = 5.0
-    direct_beta: float = 0.01
+    direct_weight_fine: float
+    direct_weight_depth: float
+    direct_beta: float
 
 
 def loss_weights(cfg: LossConfig, epoch: int, num_epochs: int) -> tuple[float, float, float]:
@@ -94,11 +96,13 @@ class MoCA3DLoss(nn.Module):
 
     batch: `padding_mask` (B, S, S) bool, `corners_norm` (B, 8, 2), `depth_virtual` (B, 8).
     `loss_corners` = w_c·L_coarse + w_f·L_fine; `loss_depths` is the unweighted L_depth.
+    `input_size_px` is the letterbox side the network's `corners_px` are in (its `model.input_size`).
     """
 
-    def __init__(self, cfg: LossConfig | None = None):
+    def __init__(self, cfg: LossConfig, input_size_px: int):
         super().__init__()
-        self.cfg = cfg or LossConfig()
+        self.cfg = cfg
+        self.input_size_px = input_size_px
 
     def forward(self, outputs: dict, batch: dict, epoch: int, num_epochs: int) -> dict:
         if "heatmaps" not in outputs:
@@ -111,7 +115,7 @@ class MoCA3DLoss(nn.Module):
         target = target_heatmaps(batch["corners_norm"], H, cfg.sigma_scale, cfg.min_denom) * valid
         weight = torch.where(target > cfg.threshold, cfg.peak, 1.0) * valid
         loss_coarse = _weighted_mean(F.smooth_l1_loss(heatmaps, target, reduction="none", beta=cfg.coarse_beta), weight)
-        loss_fine = F.smooth_l1_loss(outputs["corners_px"].float() / cfg.input_size, batch["corners_norm"].float(),
+        loss_fine = F.smooth_l1_loss(outputs["corners_px"].float() / self.input_size_px, batch["corners_norm"].float(),
                                      beta=cfg.fine_beta)
         depth_target = batch["depth_virtual"].float().clamp(1e-4, cfg.max_depth)[..., None, None].expand(B, K, H, W)
         loss_depths = _weighted_mean(
@@ -124,7 +128,7 @@ class MoCA3DLoss(nn.Module):
 
     def _direct(self, outputs: dict, batch: dict) -> dict:
         cfg = self.cfg
-        loss_fine = F.smooth_l1_loss(outputs["corners_px"].float() / cfg.input_size, batch["corners_norm"].float(),
+        loss_fine = F.smooth_l1_loss(outputs["corners_px"].float() / self.input_size_px, batch["corners_norm"].float(),
                                      beta=cfg.direct_beta)
         loss_depths = F.smooth_l1_loss(outputs["depths_virtual"].float() / cfg.max_depth,
                                        (batch["depth_virtual"].float() / cfg.max_depth).clamp(0.0, 1.0),

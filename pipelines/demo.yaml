@@ -1,21 +1,13 @@
 # The demo recipe: a small model and a short schedule that learns on `moca3d synth` data on a CPU
-# in a few minutes. Same sections as omni3d_paper.yaml.
+# in a few minutes. It starts from the paper's recipe and lists only what it changes
+# (`moca3d config demo` prints it resolved).
+base: omni3d_paper
 
 # moca3d prepare: the paper's thresholds; synth leaves some tight boxes out (as ARKitScenes,
 # nuScenes and Objectron do), which the demo completes from the projected corners.
 prepare:
-  qualities: [Good]
-  ignore_names: [dontcare, ignore, void]
-  max_depth_m: 1.0e+8
-  max_depth_error: 0.5
-  truncation_thres: 0.75
-  visibility_thres: 0.25
-  min_height_frac: 0.05
-  max_height_frac: 1.5
-  min_area_px: 1024
-  area_image_size: 512
   box_fill: projected
-  splits: [train, val, test]
+  sam2_checkpoint: null
 
 # moca3d train: a short schedule for a CPU (`moca3d demo`: ~4600 samples, 9 epochs: the PAG_uv margin over the box-corner baseline is thin at 6). Small batches without
 # accumulation give more optimizer steps for the same CPU time, which is what a short run needs.
@@ -27,26 +19,11 @@ train:
   batch_size: 8
   effective_batch_size: 8
   lr: 2.0e-3
-  weight_decay: 0.02
-  lr_multipliers: {transformer_decoder: 1.5, box_embedding: 2.0}
-  no_decay: [position_encoding, box_embedding]
-  clip_grad_norm: 20.0
   ema_decay: 0.99
-  amp: auto
-  device: auto
   num_workers: 0
-  datasets: []
-  train_split: train
-  val_split: val
   val_samples: 96
-  val_batch_size: 64
 
 aug:
-  enabled: true
-  flip_prob: 0.4
-  rotation_deg: 10.0
-  feature_noise_sigma: 0.01
-  box_jitter_sigma: 0.02
   noise_start_epoch: 2
 
 # A small network for the tiny demo backbone (64-channel 32×32 features); everything else as the paper.
@@ -69,17 +46,10 @@ model:
 # from the first step together with depth (the reference switches both on after 5% of training, a
 # whole epoch here). On the demo data, val PAG_uv after 2 epochs: 22 px with these, 40 px without.
 loss:
-  schedule: reference
   warmup_threshold: 0.0
   start_fine: 20.0
   end_fine: 20.0
 
 # moca3d eval: the demo's test split on a CPU.
 eval:
-  split: test
-  datasets: []
-  batch_size: 64
-  device: auto
   num_workers: 0
-  rectify: reference
-  baseline_height_m: 1.0

@@ -1,5 +1,8 @@
 # The paper's recipe on Omni3D (MoCA3D, feature mode on frozen DINOv3 ViT-L/16 features).
 # Each stage reads its own sections; override any key on the command line with section.key=value.
+# This file is the one home of every value of the recipe: the code has no defaults for what it sets,
+# and the other recipes start from it (`base: omni3d_paper`) and list only what they change.
+# `moca3d config omni3d_paper` prints it resolved.
 
 # moca3d prepare: MoCA3D's filtered_annotations rule set with Cube R-CNN's Base.yaml thresholds
 # (spec/data_eval.md §b). Each dropped annotation is counted under the first rule it fails.
@@ -14,7 +17,12 @@ prepare:
   max_height_frac: 1.5           # drop if tight-box height >= this * image height
   min_area_px: 1024              # keep if the tight box covers >= this many px² ...
   area_image_size: 512           # ... after resizing the longest image side to this
-  box_fill: none                 # missing bbox2D_tight: none (drop) | projected | sam2 (needs sam2_checkpoint)
+  # The paper's data: ARKitScenes, nuScenes and Objectron have no bbox2D_tight; SAM2 completes them
+  # from the projected box (spec/data_eval.md). none (drop them) | projected | sam2.
+  box_fill: sam2
+  # A SAM2 checkpoint you supply (not downloaded): a path relative to where you run, or pass --sam2 PATH.
+  sam2_checkpoint: sam2.1_hiera_large.pt
+  device: null                   # SAM2's device; null: CUDA if available
   splits: [train, val, test]
 
 # moca3d train: the paper's schedule (spec/model.md §6), with the LR schedule stepped per optimizer
@@ -40,6 +48,7 @@ train:
   val_split: val
   val_samples: 5000
   val_batch_size: 64
+  task: moca3d                   # moca3d | cube (MoCA3D-Cube, see moca3d_cube.yaml)
 
 # Feature-space augmentation (train only): rotation and flip, then noise and jitter from epoch 5.
 aug:
@@ -62,10 +71,13 @@ model:
   dim_feedforward: 1024
   dropout: 0.15
   activation: relu
-  input_size: 512
-  patch_size: 16
+  input_size: 512                # the letterbox side, pixels
+  patch_size: 16                 # input_size / patch_size = the 32×32 feature grid
   heatmap_size: 128
-  use_box_prior: true
+  # sine position encodings (reference: image PE un-normalised [y, x]; box PE ×2π [x, y])
+  pe_temperature: 10000.0
+  box_pe_temperature: 10000.0
+  use_box_prior: true            # false: the no-box-prior ablation (ablation_no_box_prior.yaml)
   box_prior_init_logit: -3.0     # gate sigmoid ≈ 0.047 at init
   box_prior_clamp: 4.0
   box_prior_dropout: 0.1
@@ -78,6 +90,11 @@ model:
   heatmap_bias_init: -2.19
   soft_argmax_beta: 100.0
   soft_argmax_mask_padding: false  # reference: padded cells keep softmax weight exp(0)
+  # head: direct (ablation_direct.yaml): RoI-Align + MLP regression on the fused feature
+  direct_roi_size: 7
+  direct_compress_channels: 64
+  direct_hidden: 512
+  direct_max_depth: 100.0        # virtual depth that a normalised output of 1 means
 
 # Losses (spec/model.md §5). schedule: reference (what the released weights used: fine steps to
 # 2 and depth to 1 after the 5% warm-up, depth ramps to 5) | paper (fine 0→2, depth 0→5).
@@ -94,7 +111,14 @@ loss:
   threshold: 0.05
   sigma_scale: 0.2
   min_denom: 2.0
-  max_depth: 100.0
+  max_depth: 100.0               # virtual-depth targets clamped to [1e-4, this]
+  coarse_beta: 0.1               # SmoothL1 β of the heatmap term ...
+  fine_beta: 0.01                # ... of the soft-argmax corners ...
+  depth_beta: 1.0                # ... and of the depth maps
+  # head: direct
+  direct_weight_fine: 2.0
+  direct_weight_depth: 5.0
+  direct_beta: 0.01
 
 # moca3d eval (spec/data_eval.md §e): the reference's protocol on the test split. rectify:
 # reference (its IoU3D rectification, mirrored-yaw order inference included) | corrected.
@@ -117,3 +141,33 @@ features:
   image_size: 512
   skip_bad_images: false         # true: unreadable images are skipped (counted in the manifest), not an error
   device: null                   # null: CUDA if available (torchrun: cuda:LOCAL_RANK)
+
+# moca3d predict: output options (the network's settings come from the checkpoint).
+predict:
+  device: null                   # null: CUDA if available
+  dtype: auto                    # backbone compute dtype, as cache-features: auto | fp32 | bf16 | fp16
+  heatmaps: false                # also write heatmaps.png
+  control: false                 # also write control/ (edge and depth maps for generation pipelines)
+  control_thickness_px: 2
+
+# MoCA3D-Cube (train.task: cube, moca3d_cube.yaml): the reference's MoCA_cube_config adapter and loss.
+cube:
+  roi_size: 7                    # RoI-Align of the decoder feature on the 2D box
+  roi_sampling_ratio: 2
+  roi_channels: 128
+  hidden: 256
+  dropout: 0.1
+  roi_erase_prob: 0.3            # training only: one RoI rectangle zeroed ...
+  roi_erase_min: 0.15            # ... its sides 15-45% of the RoI's
+  roi_erase_max: 0.45
+  max_log_residual: 6.0
+  min_depth_m: 1.0e-6
+  min_size_m: 1.0e-3
+  min_uncertainty: 1.0e-3
+
+cube_loss:
+  uncertainty_scale: 1.414       # total = mean(√2·e^(−μ)·(L_center + L_size + L_rotation + L_chamfer) + μ)
+  center_weight: 1.0
+  size_weight: 1.0
+  rotation_weight: 1.0
+  chamfer_weight: 1.0

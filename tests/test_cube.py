@@ -5,6 +5,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from recipes import model_config
 from safetensors.torch import load_file
 
 from moca3d_cli.cube_loss import CubeLoss, chamfer
@@ -23,7 +24,6 @@ from moca3d_cli.geometry.rotation import (
 )
 from moca3d_cli.model import (
     CubeConfig,
-    MoCA3DConfig,
     MoCA3DCube,
     build_model,
     has_cube_head,
@@ -34,7 +34,7 @@ from moca3d_cli.model import (
 )
 from moca3d_cli.model.cube import CubeHead, erase_rois, geometric_priors, hand_features, to_image_frame
 
-TINY = MoCA3DConfig(feature_channels=8, d_model=16, nhead=2, encoder_layers=1, decoder_layers=1, dim_feedforward=32,
+TINY = model_config(feature_channels=8, d_model=16, nhead=2, encoder_layers=1, decoder_layers=1, dim_feedforward=32,
                     heatmap_size=64)
 TINY_CUBE = CubeConfig(roi_channels=8, hidden=16)
 

@@ -5,13 +5,13 @@ import json
 import numpy as np
 import pytest
 import torch
+from recipes import model_config
 from safetensors.torch import load_file
 
 from moca3d_cli.artifacts import read_manifest
 from moca3d_cli.errors import MocaError
 from moca3d_cli.model import (
     CubeConfig,
-    MoCA3DConfig,
     MoCA3DCube,
     build_model,
     load_cube_model,
@@ -25,7 +25,7 @@ from moca3d_cli.stages.train import load_recipe, read_results, resume_recipe, ru
 
 def tiny_net(channels, seed=0):
     torch.manual_seed(seed)
-    return build_model(MoCA3DConfig(feature_channels=channels, d_model=16, nhead=1, encoder_layers=1, decoder_layers=1,
+    return build_model(model_config(feature_channels=channels, d_model=16, nhead=1, encoder_layers=1, decoder_layers=1,
                                     dim_feedforward=32, heatmap_size=64))
 
 

@@ -7,12 +7,13 @@ import h5py
 import numpy as np
 import pytest
 import torch
+from recipes import model_config
 
 from moca3d_cli.artifacts import read_manifest
 from moca3d_cli.cli import main
 from moca3d_cli.data.samples import read_samples
 from moca3d_cli.metrics import METRICS
-from moca3d_cli.model import MoCA3DConfig, build_model, save_checkpoint
+from moca3d_cli.model import build_model, save_checkpoint
 from moca3d_cli.stages.evaluate import BASELINE, EvalConfig, run_eval
 
 
@@ -78,7 +79,7 @@ def test_artifact_contents_and_baseline(small_pipeline, tmp_path):
 
 def _tiny_checkpoint(path, channels):
     torch.manual_seed(0)
-    cfg = MoCA3DConfig(feature_channels=channels, d_model=32, nhead=2, encoder_layers=1, decoder_layers=1,
+    cfg = model_config(feature_channels=channels, d_model=32, nhead=2, encoder_layers=1, decoder_layers=1,
                        dim_feedforward=64, heatmap_size=64)
     return save_checkpoint(path, build_model(cfg).eval(), cfg)
 

@@ -5,6 +5,7 @@ import json
 
 import pytest
 import torch
+from recipes import model_config
 from safetensors.torch import load_file, save_file
 
 from moca3d_cli.errors import MocaError
@@ -79,7 +80,7 @@ def test_torch_saved_reference_state_dict_loads(tmp_path, weights_seed0):
 
 
 def test_our_checkpoint_roundtrip_keeps_config(tmp_path):
-    cfg = MoCA3DConfig(**SMALL, use_box_prior=False, soft_argmax_mask_padding=True, heatmap_size=64)
+    cfg = model_config(**SMALL, use_box_prior=False, soft_argmax_mask_padding=True, heatmap_size=64)
     model = build_model(cfg)
     path = save_checkpoint(tmp_path / "ckpt" / "last.safetensors", model, cfg)
     loaded = load_model(path)
@@ -94,7 +95,7 @@ def test_our_checkpoint_roundtrip_keeps_config(tmp_path):
 
 
 def test_sizes_inferred_from_shapes_without_metadata(tmp_path):
-    cfg = MoCA3DConfig(**SMALL)
+    cfg = model_config(**SMALL)
     model = build_model(cfg).eval()
     pth = tmp_path / "plain.pth"
     torch.save(model.state_dict(), pth)
@@ -103,7 +104,7 @@ def test_sizes_inferred_from_shapes_without_metadata(tmp_path):
         assert getattr(loaded.config, key) == getattr(cfg, key), key
     with pytest.raises(MocaError, match="pass nhead=N"):
         load_model(pth)  # 64 is not divisible by the paper's 6 heads and the file cannot say
-    direct = MoCA3DConfig(**SMALL, head="direct", direct_roi_size=5, direct_compress_channels=16, direct_hidden=32)
+    direct = model_config(**SMALL, head="direct", direct_roi_size=5, direct_compress_channels=16, direct_hidden=32)
     torch.save(build_model(direct).state_dict(), pth)
     inferred = load_model(pth, nhead=4).config
     assert (inferred.head, inferred.direct_roi_size, inferred.direct_compress_channels, inferred.direct_hidden) == \
@@ -111,7 +112,7 @@ def test_sizes_inferred_from_shapes_without_metadata(tmp_path):
 
 
 def test_strict_keys_and_shapes_are_errors(tmp_path):
-    cfg = MoCA3DConfig(**SMALL)
+    cfg = model_config(**SMALL)
     state = build_model(cfg).state_dict()
     missing = {k: v for k, v in state.items() if k != "box_embedding.id_embed.weight"}
     with pytest.raises(MocaError, match="missing key 'box_embedding.id_embed.weight'"):
@@ -132,7 +133,7 @@ def test_strict_keys_and_shapes_are_errors(tmp_path):
 def test_save_is_atomic(tmp_path, monkeypatch):
     import safetensors.torch
 
-    cfg = MoCA3DConfig(**SMALL)
+    cfg = model_config(**SMALL)
     model = build_model(cfg)
     path = save_checkpoint(tmp_path / "last.safetensors", model, cfg)
     before = path.read_bytes()
@@ -160,7 +161,7 @@ def _inputs(cfg: MoCA3DConfig, batch: int, seed: int = 0):
 
 
 def test_forward_shapes_and_units():
-    cfg = MoCA3DConfig(**SMALL)
+    cfg = model_config(**SMALL)
     model = build_model(cfg).eval()
     x, box, mask = _inputs(cfg, batch=3)
     with torch.no_grad():
@@ -177,13 +178,13 @@ def test_forward_shapes_and_units():
 
 
 def test_init_gate_and_heatmap_bias():
-    model = build_model(MoCA3DConfig(**SMALL))
+    model = build_model(model_config(**SMALL))
     assert model.box_prior_alpha_logit.item() == -3.0 and model.box_prior_alpha_logit.shape == ()
     heads = model.prediction_heads.heads_dict
     assert torch.all(heads["corner heatmaps"][2].bias == -2.19)
     for t in (heads["corner heatmaps"][0].bias, heads["corner depths"][0].bias, heads["corner depths"][2].bias):
         assert torch.all(t == 0)
-    layers = build_model(MoCA3DConfig(**{**SMALL, "encoder_layers": 2})).transformer_encoder.layers
+    layers = build_model(model_config(**{**SMALL, "encoder_layers": 2})).transformer_encoder.layers
     assert torch.equal(layers[0].linear1.weight, layers[1].linear1.weight)  # deep copies of one layer (DETR)
 
 
@@ -193,7 +194,7 @@ def test_model_info_command(tmp_path, capsys):
     assert main(["model-info"]) == 0
     out = capsys.readouterr().out
     assert "19,038,577" in out and "transformer_decoder" in out and "upsample.up2" in out
-    cfg = MoCA3DConfig(**SMALL)
+    cfg = model_config(**SMALL)
     path = save_checkpoint(tmp_path / "small.safetensors", build_model(cfg), cfg)
     assert main(["model-info", str(path)]) == 0
     total = sum(p.numel() for p in build_model(cfg).parameters())

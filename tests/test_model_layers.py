@@ -4,8 +4,9 @@ import math
 
 import pytest
 import torch
+from recipes import model_config
 
-from moca3d_cli.model import MoCA3DConfig, build_model
+from moca3d_cli.model import build_model
 from moca3d_cli.model.box_embedding import box_keypoints
 from moca3d_cli.model.box_prior import box_prior_map
 from moca3d_cli.model.position_encoding import PositionEmbeddingSine
@@ -36,7 +37,7 @@ def test_box_keypoints_order():
 
 
 def test_box_tokens_encode_x_before_y_with_2pi():
-    model = build_model(MoCA3DConfig(**SMALL))
+    model = build_model(model_config(**SMALL))
     emb = model.box_embedding
     captured = {}
     emb.mlp.register_forward_hook(lambda m, inp, out: captured.setdefault("pos", inp[0]))
@@ -96,7 +97,7 @@ def test_patch_padding_rule_and_nan_guard():
 
 @pytest.mark.parametrize("training", [False, True])
 def test_fully_masked_sample_gives_no_nan(training):
-    cfg = MoCA3DConfig(**SMALL, token_mask_prob=1.0)
+    cfg = model_config(**SMALL, token_mask_prob=1.0)
     model = build_model(cfg).train(training)
     torch.manual_seed(0)
     x = torch.randn(2, 32, 32, 32)
@@ -130,7 +131,7 @@ def test_soft_argmax_padding_fix():
 
 
 def test_soft_argmax_fix_is_a_model_option():
-    cfg = MoCA3DConfig(**SMALL, soft_argmax_mask_padding=True)
+    cfg = model_config(**SMALL, soft_argmax_mask_padding=True)
     model = build_model(cfg).eval()
     torch.manual_seed(0)
     x, box = torch.randn(1, 32, 32, 32), torch.tensor([[0.2, 0.4, 0.6, 0.6]])
@@ -151,10 +152,10 @@ def test_depth_sampling_is_bilinear_align_corners():
 
 
 def test_box_prior_dropout_and_ablation():
-    cfg = MoCA3DConfig(**SMALL, use_box_prior=False)
+    cfg = model_config(**SMALL, use_box_prior=False)
     model = build_model(cfg)
     assert not model.box_prior_proj[0].weight.requires_grad and not model.box_prior_alpha_logit.requires_grad
     assert "box_prior_alpha_logit" in model.state_dict()        # same keys as with the prior
     trainable = sum(p.numel() for p in model.parameters() if p.requires_grad)
-    assert trainable == sum(p.numel() for p in build_model(MoCA3DConfig(**SMALL)).parameters()) - \
+    assert trainable == sum(p.numel() for p in build_model(model_config(**SMALL)).parameters()) - \
         sum(p.numel() for p in model.box_prior_proj.parameters()) - 1

@@ -2,9 +2,11 @@
 
 import pytest
 import torch
+from recipes import loss_config, model_config
 
-from moca3d_cli.losses import LossConfig, MoCA3DLoss
-from moca3d_cli.model import MoCA3DConfig, build_model, load_model, save_checkpoint
+from moca3d_cli.geometry import LETTERBOX_SIZE
+from moca3d_cli.losses import MoCA3DLoss
+from moca3d_cli.model import build_model, load_model, save_checkpoint
 
 SMALL = dict(feature_channels=32, d_model=64, nhead=4, encoder_layers=1, decoder_layers=1, dim_feedforward=64,
              heatmap_size=64)  # one upsampling stage keeps the steps fast
@@ -24,10 +26,10 @@ def _batch(B=2, seed=0):
 @pytest.mark.parametrize("variant", [{}, {"head": "direct"}, {"use_box_prior": False}, {"augment_per_sample": True}])
 def test_one_training_step(variant, tmp_path):
     torch.manual_seed(0)
-    cfg = MoCA3DConfig(**SMALL, **variant)
+    cfg = model_config(**SMALL, **variant)
     model = build_model(cfg).train()
     features, box, batch = _batch()
-    criterion = MoCA3DLoss(LossConfig())
+    criterion = MoCA3DLoss(loss_config(), LETTERBOX_SIZE)
     opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-3)
     before = {k: v.clone() for k, v in model.state_dict().items()}
     losses = criterion(model(features, box, batch["padding_mask"]), batch, epoch=10, num_epochs=20)
@@ -52,7 +54,7 @@ def test_one_training_step(variant, tmp_path):
 
 
 def test_training_mode_is_seeded_and_augments():
-    cfg = MoCA3DConfig(**SMALL, dropout=0.0)
+    cfg = model_config(**SMALL, dropout=0.0)
     model = build_model(cfg).train()
     features, box, batch = _batch()
     runs = []
@@ -63,10 +65,10 @@ def test_training_mode_is_seeded_and_augments():
 
 
 def test_bf16_autocast_forward_backward():
-    model = build_model(MoCA3DConfig(**SMALL)).train()
+    model = build_model(model_config(**SMALL)).train()
     features, box, batch = _batch()
     with torch.autocast("cpu", dtype=torch.bfloat16):
         out = model(features, box, batch["padding_mask"])
-        losses = MoCA3DLoss()(out, batch, epoch=10, num_epochs=20)
+        losses = MoCA3DLoss(loss_config(), LETTERBOX_SIZE)(out, batch, epoch=10, num_epochs=20)
     losses["total"].backward()
     assert torch.isfinite(losses["total"]) and out["corners_px"].dtype == torch.float32

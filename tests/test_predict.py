@@ -7,6 +7,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from recipes import model_config
 
 from moca3d_cli import draw
 from moca3d_cli.artifacts import chain, read_manifest
@@ -16,7 +17,7 @@ from moca3d_cli.data.images import load_image_rgb, to_model_input
 from moca3d_cli.data.samples import read_samples
 from moca3d_cli.data.synth import cuboid_corners, rotation
 from moca3d_cli.geometry import box3d_iou, letterbox, project
-from moca3d_cli.model import MoCA3DConfig, build_model, load_model, save_checkpoint
+from moca3d_cli.model import build_model, load_model, save_checkpoint
 from moca3d_cli.model.backbone import load_backbone
 from moca3d_cli.stages.predict import camera, cuboid_pose, decode
 
@@ -65,7 +66,7 @@ def test_assumed_camera_is_the_virtual_one():
 
 @pytest.fixture(scope="module")
 def tiny_model(small_pipeline, tmp_path_factory):
-    cfg = MoCA3DConfig(feature_channels=small_pipeline.channels, d_model=32, nhead=2, encoder_layers=1,
+    cfg = model_config(feature_channels=small_pipeline.channels, d_model=32, nhead=2, encoder_layers=1,
                        decoder_layers=1, dim_feedforward=64)
     torch.manual_seed(0)
     return save_checkpoint(tmp_path_factory.mktemp("predict") / "tiny.safetensors", build_model(cfg).eval(), cfg)

@@ -5,6 +5,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from recipes import model_config
 from torch import nn
 
 from moca3d_cli.data.dataset import EpochSampler, source_weights, validation_rows
@@ -106,11 +107,11 @@ def test_amp_choice():
 def test_param_groups_match_the_reference_table(reference):
     import json
 
-    from moca3d_cli.model import MoCA3DConfig, build_model
+    from moca3d_cli.model import build_model
     from moca3d_cli.training import param_groups
 
     ref = json.loads((reference / "official_state_dict.json").read_text())["optimizer_param_groups_tools_train_py"]
-    groups = param_groups(build_model(MoCA3DConfig()), 2e-4, 0.02, {"transformer_decoder": 1.5, "box_embedding": 2.0},
+    groups = param_groups(build_model(model_config()), 2e-4, 0.02, {"transformer_decoder": 1.5, "box_embedding": 2.0},
                           ["position_encoding", "box_embedding"])
     assert len(groups) == len(ref) == 5
     for g, r in zip(groups, ref, strict=True):

@@ -133,13 +133,6 @@ def rotate(sample: dict, angle_deg: float) -> dict:
     return out
 
 
-def feature_noise(sample: dict, sigma: float, generator: torch.Generator) -> dict:
-    out = dict(sample)
-    f = sample["features"]
-    out["features"] = f + sigma * torch.randn(f.shape, generator=generator, dtype=f.dtype, device=f.device)
-    return out
-
-
 def box_jitter(sample: dict, sigma: float, generator: torch.Generator) -> dict:
     """Independent noise on the 4 coordinates, clamped to the frame; x1 ≤ x2 and y1 ≤ y2 are kept."""
     out = dict(sample)

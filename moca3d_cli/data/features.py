@@ -21,6 +21,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from ..artifacts import atomic_path, write_atomic
 from ..errors import MocaError
 
 FEATURES_FILE = "features.h5"
@@ -59,9 +60,7 @@ def read_attrs(f: h5py.File) -> dict:
 
 
 def atomic_write_json(path: Path, data: dict) -> None:
-    tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(data, indent=1) + "\n")
-    os.replace(tmp, path)
+    write_atomic(path, json.dumps(data, indent=1) + "\n")
 
 
 def check_compatible(path: Path, stored: dict, wanted: dict) -> None:
@@ -118,7 +117,6 @@ class StoreWriter:
         """Create the file complete (metadata final, all chunks allocated) under a temporary name, then rename."""
         path = Path(path)
         n = len(file_paths)
-        tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
         dcpl = h5py.h5p.create(h5py.h5p.DATASET_CREATE)
         dcpl.set_chunk((1, channels) + tuple(grid))
         if compression == "none":
@@ -131,13 +129,12 @@ class StoreWriter:
             dcpl.set_deflate(4)
         else:
             raise MocaError(f"compression '{compression}': use none, lzf or gzip")
-        with h5py.File(tmp, "w") as f:
+        with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
             f.create_dataset("features", shape=(n, channels) + tuple(grid), dtype=np.float16, dcpl=dcpl)
             f.create_dataset("file_path", data=np.asarray(file_paths, dtype=object), dtype=h5py.string_dtype("utf-8"))
             f.create_dataset("valid", data=np.zeros(n, dtype=bool))
             for k, v in attrs.items():
                 f.attrs[k] = v
-        os.replace(tmp, path)
         progress_path(path).unlink(missing_ok=True)
 
     def write(self, rows: list[int], features: np.ndarray) -> None:
@@ -214,14 +211,12 @@ def merge_shards(directory: Path, count: int) -> dict:
     attrs = {k: v for k, v in first["attrs"].items() if k not in ("row_start", "row_stop")}
     attrs["num_shards"] = count
     out = directory / FEATURES_FILE
-    tmp = out.with_name(out.name + f".tmp-{os.getpid()}")
-    with h5py.File(tmp, "w") as f:
+    with atomic_path(out) as tmp, h5py.File(tmp, "w") as f:
         f.create_virtual_dataset("features", layout, fillvalue=np.float16(np.nan))
         f.create_dataset("file_path", data=np.asarray(file_paths, dtype=object), dtype=h5py.string_dtype("utf-8"))
         f.create_dataset("valid", data=np.concatenate(valid))
         for k, v in attrs.items():
             f.attrs[k] = v
-    os.replace(tmp, out)
     return attrs
 
 

@@ -11,14 +11,13 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from ..artifacts import publish_dir
 from ..console import log, progress_bar
 from ..errors import MocaError
 
@@ -268,21 +267,10 @@ def _split_of(r: float) -> str:
 def write_synth(cfg: SynthConfig, out: Path, overwrite: bool = False) -> dict:
     """Write `cfg.images` images and the Omni3D JSONs under `out`; returns per-file counts."""
     out = Path(out)
-    if out.exists() and any(out.iterdir()) and not overwrite:
-        raise MocaError(f"{out}: already exists; choose another folder or pass --overwrite")
     if cfg.images < 1:
         raise MocaError(f"--images must be at least 1, got {cfg.images}")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    try:
+    with publish_dir(out, overwrite) as tmp:
         counts = _write(cfg, tmp)
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     log(f"synth: {cfg.images} images, {sum(c['annotations'] for c in counts.values())} annotations -> {out}")
     return counts
 

@@ -4,6 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from .letterbox import LETTERBOX_SIZE
+
+# MoCA3D's virtual camera (spec/model.md §5): depth is defined for f_v px of focal length at an image
+# H_v px high, both the letterbox side, so virtual depth = Z·H/f_y for any real camera.
+VIRTUAL_FOCAL_PX = float(LETTERBOX_SIZE)
+VIRTUAL_HEIGHT_PX = float(LETTERBOX_SIZE)
+
 
 def project(points_cam_m: np.ndarray, K: np.ndarray) -> np.ndarray:
     """Camera-frame points (…, N, 3) with K (…, 3, 3) -> pixels (…, N, 2). No rounding, no clamping."""
@@ -27,8 +34,9 @@ def unproject(uv_px: np.ndarray, depth_m: np.ndarray, K: np.ndarray, eps: float 
 
 
 def virtual_scale(height_px, fy_px):
-    """H / f_y: metric depth × this = MoCA3D's virtual depth (f_v = H_v = 512 cancel)."""
-    return np.asarray(height_px, dtype=np.float64) / np.asarray(fy_px, dtype=np.float64)
+    """(H / f_y)·(f_v / H_v): metric depth × this = MoCA3D's virtual depth."""
+    return (np.asarray(height_px, dtype=np.float64) / np.asarray(fy_px, dtype=np.float64)
+            * (VIRTUAL_FOCAL_PX / VIRTUAL_HEIGHT_PX))
 
 
 def depth_to_virtual(depth_m, height_px, fy_px, min_depth_m: float = 1e-3):

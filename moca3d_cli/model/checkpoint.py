@@ -12,7 +12,6 @@ part of it, `load_cube_model` the whole.
 from __future__ import annotations
 
 import json
-import os
 import re
 from pathlib import Path
 from typing import Any, Mapping
@@ -20,9 +19,10 @@ from typing import Any, Mapping
 import torch
 from torch import nn
 
+from ..artifacts import atomic_path
 from ..config import from_dict, to_dict
 from ..errors import MocaError
-from .config import MoCA3DConfig
+from .config import MoCA3DConfig, paper_config
 from .cube import CubeConfig, MoCA3DCube
 from .moca3d import MoCA3D, build_model
 
@@ -65,12 +65,8 @@ def save_checkpoint(path, model: nn.Module, config: MoCA3DConfig | None = None,
     state = {k: v.detach().to("cpu").contiguous() for k, v in state.items()}
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
+    with atomic_path(path) as tmp:
         save_file(state, str(tmp), metadata=meta)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
     return path
 
 
@@ -149,9 +145,9 @@ def infer_config(state: Mapping[str, torch.Tensor], source: str = "state dict") 
             cfg["direct_roi_size"] = int(round((hidden.shape[1] / compress.shape[0]) ** 0.5))
     else:
         stages = len({m.group(1) for k in state if (m := re.match(r"upsample\.up(\d+)\.", k))})
-        defaults = MoCA3DConfig()
-        cfg["heatmap_size"] = defaults.feature_grid * 2 ** stages if stages else defaults.heatmap_size
-    return from_dict(MoCA3DConfig, cfg, source)
+        paper = paper_config()
+        cfg["heatmap_size"] = paper.feature_grid * 2 ** stages if stages else paper.heatmap_size
+    return from_dict(MoCA3DConfig, {**to_dict(paper_config()), **cfg}, source)
 
 
 def load_model(path_or_state_dict, **config_overrides) -> MoCA3D:

@@ -1,62 +1,67 @@
-"""`MoCA3DConfig`: the recipe's `model:` section. Defaults are the paper's / released model's."""
+"""`MoCA3DConfig`: the recipe's `model:` section. Its values live in the recipes only (the paper's and
+the released model's in `pipelines/omni3d_paper.yaml`); `paper_config()` reads them."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Literal
 
+from ..config import load_sections
 from ..errors import MocaError
+
+PAPER_RECIPE = "omni3d_paper"
 
 
 @dataclass
 class MoCA3DConfig:
     # `heatmap` is MoCA3D; `direct` is the regression ablation (RoI-Align + MLP on the fused feature).
-    head: Literal["heatmap", "direct"] = "heatmap"
+    head: Literal["heatmap", "direct"]
 
     # sizes
-    feature_channels: int = 1024      # DINOv3 ViT-L/16 hidden size
-    d_model: int = 384
-    nhead: int = 6
-    encoder_layers: int = 4
-    decoder_layers: int = 4
-    dim_feedforward: int = 1024
-    dropout: float = 0.15
-    activation: Literal["relu", "gelu"] = "relu"
-    input_size: int = 512             # letterbox side, pixels
-    patch_size: int = 16              # backbone patch: input_size / patch_size = feature grid (32)
-    heatmap_size: int = 128           # grid × 2^k, one ×2 upsampling stage per factor 2
+    feature_channels: int  # the backbone's hidden size
+    d_model: int
+    nhead: int
+    encoder_layers: int
+    decoder_layers: int
+    dim_feedforward: int
+    dropout: float
+    activation: Literal["relu", "gelu"]
+    input_size: int  # letterbox side, pixels (geometry.LETTERBOX_SIZE in the released model)
+    patch_size: int  # backbone patch: input_size / patch_size = feature grid (32)
+    heatmap_size: int  # grid × 2^k, one ×2 upsampling stage per factor 2
 
     # positional encodings (reference: image PE un-normalised [y, x]; box PE ×2π [x, y])
-    pe_temperature: float = 10000.0
-    box_pe_temperature: float = 10000.0
+    pe_temperature: float
+    box_pe_temperature: float
 
     # box prior map with a learned sigmoid gate
-    use_box_prior: bool = True
-    box_prior_init_logit: float = -3.0
-    box_prior_clamp: float = 4.0
-    box_prior_dropout: float = 0.1
+    use_box_prior: bool
+    box_prior_init_logit: float
+    box_prior_clamp: float
+    box_prior_dropout: float
 
     # token masking (training only)
-    token_mask_prob: float = 0.25
-    mask_block_prob: float = 0.4
-    block_mask_hw: int = 4
-    exclude_masked_token_attn: bool = True
-    mask_scale_by_keep_ratio: bool = False
+    token_mask_prob: float
+    mask_block_prob: float
+    block_mask_hw: int
+    exclude_masked_token_attn: bool
+    mask_scale_by_keep_ratio: bool
     # The reference draws prior dropout and block-vs-random masking once per batch; true draws per sample.
-    augment_per_sample: bool = False
+    augment_per_sample: bool
 
     # heads and soft-argmax
-    heatmap_bias_init: float = -2.19   # sigmoid ≈ 0.10 at init
-    soft_argmax_beta: float = 100.0
+    heatmap_bias_init: float  # the heatmap logits' initial bias
+    soft_argmax_beta: float
     # The reference gives padded heatmap cells softmax weight exp(0); true renormalises over valid cells.
-    soft_argmax_mask_padding: bool = False
+    soft_argmax_mask_padding: bool
 
     # direct-regression head (head: direct)
-    direct_roi_size: int = 7
-    direct_compress_channels: int = 64
-    direct_hidden: int = 512
-    direct_max_depth: float = 100.0    # virtual depth that a normalised output of 1 means
+    direct_roi_size: int
+    direct_compress_channels: int
+    direct_hidden: int
+    direct_max_depth: float  # virtual depth that a normalised output of 1 means
 
     @property
     def feature_grid(self) -> int:
@@ -90,3 +95,9 @@ class MoCA3DConfig:
             if not 0.0 <= getattr(self, key) <= 1.0:
                 raise MocaError(f"{source}: {key} must be in [0, 1], got {getattr(self, key)}")
         return self
+
+def paper_config(**changes) -> MoCA3DConfig:
+    """The paper's network (the recipe's `model:` section), with `changes` on top; what a checkpoint
+    without our metadata (the reference's) is read with beyond what its tensor shapes tell."""
+    cfg = load_sections(PAPER_RECIPE, None, {"model": MoCA3DConfig})["model"]
+    return dataclasses.replace(cfg, **changes)

@@ -15,7 +15,7 @@ from torch import nn
 from ..errors import MocaError
 from .box_embedding import BoxEmbedding
 from .box_prior import PRIOR_CHANNELS, box_prior_map
-from .config import MoCA3DConfig
+from .config import MoCA3DConfig, paper_config
 from .direct import DirectHead
 from .heads import DEPTHS, HEATMAPS, DenseHeads
 from .position_encoding import PositionEmbeddingSine
@@ -131,4 +131,4 @@ class MoCA3D(nn.Module):
 
 def build_model(config: MoCA3DConfig | None = None) -> MoCA3D:
     """A freshly initialised network (training mode) for `config` (default: the paper's)."""
-    return MoCA3D(config or MoCA3DConfig())
+    return MoCA3D(config or paper_config())

@@ -9,7 +9,7 @@ from ..config import load_sections, parse_overrides
 from ..console import print_table
 from ..errors import MocaError
 from .checkpoint import load_model
-from .config import MoCA3DConfig
+from .config import PAPER_RECIPE, MoCA3DConfig
 from .moca3d import build_model
 from .upsample import ResBlock
 
@@ -102,8 +102,9 @@ def model_info(checkpoint: str | None = None, recipe: str | None = None,
         model = load_model(checkpoint, **over.get("model", {}))
         source = str(checkpoint)
     else:
+        recipe = recipe or PAPER_RECIPE
         model = build_model(load_sections(recipe, overrides, {"model": MoCA3DConfig})["model"])
-        source = f"recipe {recipe}" if recipe else "default config"
+        source = f"recipe {recipe}"
     cfg = model.config
     print_model_info(model, f"MoCA3D ({cfg.head} head, d_model {cfg.d_model}, "
                             f"{cfg.encoder_layers}+{cfg.decoder_layers} layers, {cfg.feature_channels}-channel "

@@ -200,7 +200,7 @@ def run_cache_features(prepared: Path, backbone: Path, out: Path, cfg: FeaturesC
                         "pass --resume to continue it or choose another --out")
     siblings = [p for p in out.iterdir() if p.name != store_path.name] if out.exists() else []
     # Other shards of the same count (possibly being written right now by another process) may be here.
-    ours = rf"(features-\d{{5}}-of-{count:05d}\.(h5|json|progress\.json)|{MERGE_LOCK})(\.tmp-\d+)?"
+    ours = rf"\.?(features-\d{{5}}-of-{count:05d}\.(h5|json|progress\.json)|{MERGE_LOCK})(\.tmp-\d+)?"
     foreign = [p.name for p in siblings if count == 1 or not re.fullmatch(ours, p.name)]
     if foreign and not resume:
         raise MocaError(f"{out}: exists and holds {foreign[0]}; choose another --out")

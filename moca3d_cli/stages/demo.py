@@ -91,21 +91,26 @@ def _final_table(metrics: dict, timings: dict):
     return table, times
 
 
-def run_demo(out: Path = Path("demo_out"), quick: bool = False, seed: int = 0) -> dict:
-    """Run the chain into `out`; returns {"metrics": eval's metrics.json, "timings_s", "paths"}."""
+def run_demo(out: Path = Path("demo_out"), quick: bool = False, seed: int = 0, *, recipe_name: str = RECIPE,
+             overrides: list[str] | None = None) -> dict:
+    """Run the chain into `out` with `recipe_name` (its prepare, train and eval sections) and
+    `section.key=value` overrides; returns {"metrics": eval's metrics.json, "timings_s", "paths"}."""
     from ..stages.cache_features import FeaturesConfig, run_cache_features
     from ..stages.evaluate import EvalConfig, run_eval
     from ..stages.predict import PredictConfig, run_predict
     from ..stages.prepare import PrepareConfig, run_prepare
-    from ..stages.train import BEST_WEIGHTS, load_recipe, run_train
+    from ..stages.train import BEST_WEIGHTS, SECTIONS, load_recipe, run_train
 
     out = Path(out)
     size = QUICK if quick else FULL
     _clear(out)
     paths = {name.split(".")[0]: out / name for name in PARTS}
     paths["backbone"] = paths.pop("dinov3_vit_tiny")
-    recipe = load_recipe(RECIPE, list(size.train))
-    sections = load_sections(RECIPE, None, {"prepare": PrepareConfig, "eval": EvalConfig})
+    over = list(overrides or [])
+    own = {"prepare": PrepareConfig, "eval": EvalConfig}
+    load_sections(recipe_name, over, {**own, **SECTIONS})   # every override checked before anything runs
+    recipe = load_recipe(recipe_name, list(size.train) + [o for o in over if o.split(".")[0] in SECTIONS])
+    sections = load_sections(recipe_name, [o for o in over if o.split(".")[0] in own], own)
     timings: dict[str, float] = {}
 
     def stage(name: str, step: int):
@@ -118,7 +123,7 @@ def run_demo(out: Path = Path("demo_out"), quick: bool = False, seed: int = 0) -
 
     t = stage("prepare", 2)
     run_prepare(sections["prepare"], [paths["synth"] / OMNI3D_DIR], paths["synth"], paths["prepared"],
-                source=f"recipe {RECIPE}")
+                source=f"recipe {recipe_name}")
     timings["prepare"] = time.perf_counter() - t
 
     t = stage("cache-features (a small random DINOv3 in the original .pth layout)", 3)
@@ -129,7 +134,7 @@ def run_demo(out: Path = Path("demo_out"), quick: bool = False, seed: int = 0) -
                        FeaturesConfig(batch_size=8, num_workers=0, dtype="fp32", device="cpu"))
     timings["cache-features"] = time.perf_counter() - t
 
-    t = stage("train (recipe demo)", 4)
+    t = stage(f"train (recipe {recipe_name})", 4)
     run_train(paths["prepared"], paths["features"], paths["train"], recipe)
     timings["train"] = time.perf_counter() - t
 

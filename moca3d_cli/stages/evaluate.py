@@ -40,6 +40,7 @@ from ..console import log, print_table, progress_bar
 from ..data.predictions import align_predictions, read_predictions
 from ..data.samples import Samples, read_samples
 from ..errors import MocaError
+from ..geometry.letterbox import LETTERBOX_SIZE
 from ..metrics import METRICS, NHD_THRESHOLDS, instance_metrics, nhd_threshold_key, project_letterboxed, summarize
 
 BASELINE = "box_corners"
@@ -84,7 +85,7 @@ def _select(samples: Samples, cfg: EvalConfig, source: str) -> Samples:
 
 
 def _ground_truth(samples: Samples) -> dict:
-    return {"gt_uv_px512": samples.corners_norm.astype(np.float64) * 512.0,
+    return {"gt_uv_px512": samples.corners_norm.astype(np.float64) * LETTERBOX_SIZE,
             "gt_depth_m": samples.depth_m.astype(np.float64),
             "K": samples.K.astype(np.float64),
             "letterbox": samples.letterbox.astype(np.float64),
@@ -93,7 +94,7 @@ def _ground_truth(samples: Samples) -> dict:
 
 def box_corner_baseline(samples: Samples, height_m: float) -> tuple[np.ndarray, np.ndarray]:
     """The box_corners baseline (module docstring): corners (M, 8, 2) px512 and depths (M, 8) m."""
-    x1, y1, x2, y2 = (samples.box_norm.astype(np.float64) * 512.0).T
+    x1, y1, x2, y2 = (samples.box_norm.astype(np.float64) * LETTERBOX_SIZE).T
     bottom = [(x1, y2), (x1, y2), (x2, y2), (x2, y2)]
     top = [(x1, y1), (x1, y1), (x2, y1), (x2, y1)]
     uv = np.stack([np.stack(p, axis=-1) for p in bottom + top], axis=1)

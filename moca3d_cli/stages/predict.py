@@ -30,6 +30,7 @@ from ..data.images import load_image_rgb, to_model_input
 from ..devices import resolve_device
 from ..errors import MocaError
 from ..geometry import Letterbox, letterbox, letterbox_image, unproject, virtual_to_depth
+from ..geometry.camera import VIRTUAL_FOCAL_PX, VIRTUAL_HEIGHT_PX
 from ..geometry.cuboid import infer_vertex_order, kabsch_cuboid
 from ..model import load_model
 from ..model.backbone import checkpoint_file, load_backbone
@@ -39,9 +40,6 @@ OVERLAY_FILE = "overlay.png"
 HEATMAPS_FILE = "heatmaps.png"
 CONTROL_DIR = "control"
 CONTROL_FILE = "control.json"
-# The virtual camera of MoCA3D's depth: f_v = 512 px for an image H_v = 512 px high (spec/model.md §5).
-VIRTUAL_FOCAL_PX = 512.0
-VIRTUAL_HEIGHT_PX = 512.0
 MIN_BOX_AREA_PX512 = 1024.0   # the training filter's smallest box, in the 512 frame
 
 

@@ -380,7 +380,7 @@ class _Trainer:
         self.scheduler = build_scheduler(self.optimizer, self.plan.steps_per_epoch, cfg.warmup_epochs, cfg.epochs)
         self.amp = resolve_amp(cfg.amp, device)
         self.scaler = self.amp.scaler()
-        self.criterion = CubeLoss(recipe.cube_loss) if self.cube else MoCA3DLoss(recipe.loss)
+        self.criterion = CubeLoss(recipe.cube_loss) if self.cube else MoCA3DLoss(recipe.loss, recipe.model.input_size)
 
         self.sampler = EpochSampler(self.train_samples.dataset, self.train_samples.image_index,
                                     self.plan.samples_per_epoch, cfg.seed, d.rank, d.world_size)

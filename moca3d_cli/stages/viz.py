@@ -8,24 +8,24 @@ if the two panels disagree, the letterbox arithmetic is wrong.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from .. import draw
+from ..artifacts import write_atomic
 from ..console import log
 from ..data.images import load_image_rgb
 from ..data.samples import SAMPLES_FILE, read_samples
 from ..errors import MocaError
-from ..geometry import letterbox, letterbox_image
+from ..geometry import LETTERBOX_SIZE, letterbox, letterbox_image
 
 PANEL_PX = 768   # longer side of the original-image panel
 
 
 def sample_picture(image_rgb: np.ndarray, corners_norm: np.ndarray, box_norm: np.ndarray, depth_m: np.ndarray,
-                   corner_order: np.ndarray, caption: list[str], size: int = 512) -> np.ndarray:
+                   corner_order: np.ndarray, caption: list[str], size: int = LETTERBOX_SIZE) -> np.ndarray:
     """The two-panel picture of one sample (see the module docstring)."""
     H, W = image_rgb.shape[:2]
     lb = letterbox(W, H, size)
@@ -82,10 +82,9 @@ def run_viz(prepared: Path, ann_id: int, out: Path) -> Path:
     picture = sample_picture(image, samples.corners_norm[r].astype(np.float64), samples.box_norm[r].astype(np.float64),
                              depth, samples.corner_order[r], caption)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}.png")
-    if not cv2.imwrite(str(tmp), np.ascontiguousarray(picture[..., ::-1])):
-        tmp.unlink(missing_ok=True)
-        raise MocaError(f"{out}: cannot write PNG")
-    os.replace(tmp, out)
+    ok, png = cv2.imencode(".png", np.ascontiguousarray(picture[..., ::-1]))
+    if not ok:
+        raise MocaError(f"{out}: cannot encode the picture as PNG")
+    write_atomic(out, png.tobytes())
     log(f"viz: ann {ann_id} -> {out}")
     return out

@@ -1,0 +1,35 @@
+"""`moca3d config`: a recipe resolved (its `base:` chain, then overrides), every section a stage reads.
+
+`RECIPE_SECTIONS` is the one table of the recipe sections and the dataclasses that read them.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import yaml
+
+from ..config import load_sections, to_dict
+from ..console import console
+from .cache_features import FeaturesConfig
+from .evaluate import EvalConfig
+from .predict import PredictConfig
+from .prepare import PrepareConfig
+from .train import SECTIONS as TRAIN_SECTIONS
+
+RECIPE_SECTIONS: dict[str, type] = {"prepare": PrepareConfig, "features": FeaturesConfig, **TRAIN_SECTIONS,
+                                    "eval": EvalConfig, "predict": PredictConfig}
+
+
+def resolve_recipe(recipe: str | Path, overrides: list[str] | None = None, *, as_dict: bool = False) -> dict:
+    """Every section of `recipe` with `overrides` applied, as dataclasses (or plain data)."""
+    sections = load_sections(recipe, overrides, RECIPE_SECTIONS)
+    return {name: to_dict(cfg) for name, cfg in sections.items()} if as_dict else sections
+
+
+def run_config(recipe: str | Path, overrides: list[str] | None = None) -> str:
+    """Print the resolved recipe as YAML (what a run records) and return the text."""
+    text = yaml.safe_dump(resolve_recipe(recipe, overrides, as_dict=True), sort_keys=False, allow_unicode=True)
+    # the YAML is the command's output (redirected to a file, passed back as --recipe): printed also with --quiet
+    console.out(text, end="", highlight=False)
+    return text

@@ -1,0 +1,21 @@
+"""Configs for tests, read from the recipes (the code holds no recipe values): `model_config(**SMALL)`
+is the paper's `model:` section with the given keys changed."""
+
+import dataclasses
+
+from moca3d_cli.config import load_sections
+from moca3d_cli.losses import LossConfig
+from moca3d_cli.model.config import MoCA3DConfig
+
+
+def section(name: str, cls: type, recipe: str = "omni3d_paper", **changes):
+    """A recipe section as its dataclass, with `changes` replacing fields."""
+    return dataclasses.replace(load_sections(recipe, None, {name: cls})[name], **changes)
+
+
+def model_config(**changes) -> MoCA3DConfig:
+    return section("model", MoCA3DConfig, **changes)
+
+
+def loss_config(**changes) -> LossConfig:
+    return section("loss", LossConfig, **changes)

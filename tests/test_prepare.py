@@ -17,7 +17,8 @@ from moca3d_cli.stages.prepare import PrepareConfig, process_file, run_prepare
 
 
 def paper_config(**changes) -> PrepareConfig:
-    cfg = load_sections("omni3d_paper", None, {"prepare": PrepareConfig})["prepare"]
+    # the paper's rules without SAM2 completion (omni3d_paper_3src), which these cases do not need
+    cfg = load_sections("omni3d_paper_3src", None, {"prepare": PrepareConfig})["prepare"]
     return dataclasses.replace(cfg, **changes)
 
 

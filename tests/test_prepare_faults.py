@@ -17,7 +17,8 @@ def _run(tmp_path, capsys, content, name="KITTI_train.json"):
     src = tmp_path / name
     src.write_text(content if isinstance(content, str) else json.dumps(content))
     out = tmp_path / "prepared"
-    rc = main(["--quiet", "prepare", "--omni3d", str(src), "--images-root", str(tmp_path), "--out", str(out)])
+    rc = main(["--quiet", "prepare", "--omni3d", str(src), "--images-root", str(tmp_path), "--out", str(out),
+               "--box-fill", "none"])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 1
     assert len(err) == 1, err
@@ -79,7 +80,7 @@ def test_duplicate_ids_across_files(tmp_path, capsys, good):
     a.write_text(json.dumps(good))
     b.write_text(json.dumps(good))
     rc = main(["--quiet", "prepare", "--omni3d", str(tmp_path), "--images-root", str(tmp_path),
-               "--out", str(tmp_path / "out")])
+               "--out", str(tmp_path / "out"), "--box-fill", "none"])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 1 and len(err) == 1 and "unique across files" in err[0] and "B_train.json" in err[0]
     assert not (tmp_path / "out").exists()
@@ -96,7 +97,8 @@ def test_bad_inputs_on_the_command_line(tmp_path, capsys, good):
         (["--omni3d", str(tmp_path), "--images-root", str(tmp_path), "--splits", "dev"], "prepare.splits"),
     ]
     for args, needle in cases:
-        rc = main(["--quiet", "prepare", *args, "--out", str(tmp_path / "out")])
+        # the paper recipe completes boxes with SAM2; a case's own --box-fill comes later and wins
+        rc = main(["--quiet", "prepare", "--box-fill", "none", *args, "--out", str(tmp_path / "out")])
         err = capsys.readouterr().err.strip().splitlines()
         assert rc == 1 and len(err) == 1 and needle in err[0], (args, err)
         assert not (tmp_path / "out").exists()

@@ -324,9 +324,9 @@ def run_prepare(cfg: PrepareConfig, omni3d: list, images_root: Path, out: Path, 
     if not images_root.is_dir():
         raise MocaError(f"{images_root}: --images-root is not a folder (the folder file_path is relative to)")
     images_root = images_root.resolve()
-    if cfg.box_fill == "sam2" and not cfg.sam2_checkpoint:
-        raise MocaError("--box-fill sam2 needs --sam2 CKPT "
-                        "(an original sam2.1_hiera_*.pt or a Hugging Face SAM2 folder)")
+    if cfg.box_fill == "sam2" and not (cfg.sam2_checkpoint and Path(cfg.sam2_checkpoint).exists()):
+        raise MocaError(f"--box-fill sam2 needs --sam2 CKPT (an original sam2.1_hiera_*.pt or a Hugging Face SAM2 "
+                        f"folder; the recipe's {cfg.sam2_checkpoint} is not here), or --box-fill none")
     out = Path(out)
     if out.exists() and not overwrite and any(out.iterdir()):
         raise MocaError(f"{out}: already exists; choose another --out or pass --overwrite")

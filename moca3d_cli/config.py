@@ -235,10 +235,12 @@ def load_sections(recipe: str | Path | None, overrides: list[str] | None, sectio
         data, path = read_recipe(recipe)
         source = str(path)
     over = parse_overrides(overrides)
-    for key in over:
+    for key, value in over.items():
         if key not in sections:
             raise MocaError(f"override '{key}': " + _unknown("section", key, list(sections))
                             + f" (this command reads {', '.join(sections)}, e.g. {next(iter(sections))}.KEY=VALUE)")
+        if not isinstance(value, dict):
+            raise MocaError(f"override '{key}={value}': '{key}' is a section; set its keys as {key}.KEY=VALUE")
     if over:
         source = f"{source} + overrides"
     return {name: _build(cls, deep_merge(data.get(name) or {}, over.get(name, {})), source, prefix=name + ".")

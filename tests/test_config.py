@@ -96,6 +96,8 @@ def test_a_section_that_is_not_a_mapping_is_one_line(tmp_path):
     with pytest.raises(MocaError, match=r"bad.yaml: section 'train' must be a mapping of keys to values, got 5"):
         resolve_recipe(bad)
     assert main(["config", str(bad)]) == 1
+    with pytest.raises(MocaError, match=r"'train' is a section; set its keys as train.KEY=VALUE"):
+        resolve_recipe("omni3d_paper", ["train=5"])
 
 
 def test_demo_and_cube_resolve_as_before_inheritance(reference):

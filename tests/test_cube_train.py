@@ -110,7 +110,7 @@ def test_cube_recipe_errors(small_pipeline, tmp_path):
         run_train(p.prepared, p.features, tmp_path / "a", load_recipe("moca3d_cube", cube_overrides()))
     assert not (tmp_path / "a").exists()
     with pytest.raises(MocaError, match="aug.rotation_deg 0 and aug.flip_prob 0"):
-        load_recipe("moca3d_cube", cube_overrides(**{"aug.rotation_deg": 10}))
+        load_recipe("moca3d_cube", cube_overrides(**{"aug.enabled": "true", "aug.rotation_deg": 10}))
     with pytest.raises(MocaError, match="roi_erase_min"):
         load_recipe("moca3d_cube", cube_overrides(**{"cube.roi_erase_min": 0.6}))
     # An adapter of another size than the recipe's does not load silently.

@@ -136,9 +136,12 @@ def test_every_packaged_recipe_resolves():
         assert set(resolve_recipe(name)) == set(RECIPE_SECTIONS), name
 
 
-def test_config_command_prints_the_resolved_recipe(capsys):
+def test_config_command_prints_the_resolved_recipe(capsys, tmp_path):
     assert main(["config", "omni3d_paper", "train.lr=1e-3"]) == 0
-    printed = yaml.safe_load(capsys.readouterr().out)
+    text = capsys.readouterr().out
+    printed = yaml.safe_load(text)
+    again = write(tmp_path / "resolved.yaml", text)
+    assert resolve_recipe(again, as_dict=True) == printed, "the printed recipe is itself a recipe for the same run"
     assert set(printed) == set(RECIPE_SECTIONS)
     assert printed["train"]["lr"] == 1e-3
     assert printed["prepare"]["box_fill"] == "sam2"

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..artifacts import LOCK_SUFFIX
 from ..config import load_sections
 from ..console import log, print_table
 from ..data.samples import read_samples
@@ -55,8 +56,9 @@ def _clear(out: Path) -> None:
     if not out.exists():
         return
     present = list(out.iterdir())
-    # `<file>.sha256` is the checksum cache of the backbone file (artifacts.cached_sha256).
-    foreign = [p.name for p in present if p.name.removesuffix(".sha256") not in PARTS]
+    # `<file>.sha256` is the checksum cache of the backbone file (artifacts.cached_sha256), `<part>.lock`
+    # the lock a stage held on its --out (artifacts.out_lock).
+    foreign = [p.name for p in present if p.name.removesuffix(".sha256").removesuffix(LOCK_SUFFIX) not in PARTS]
     if foreign:
         raise MocaError(f"{out}: holds {foreign[0]}, which the demo did not write; choose another --out")
     for p in present:

@@ -5,12 +5,12 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import yaml
 
-from ..config import load_sections, to_dict
-from ..console import console
+from ..config import load_sections, recipe_path, to_dict
 from .cache_features import FeaturesConfig
 from .evaluate import EvalConfig
 from .predict import PredictConfig
@@ -29,7 +29,10 @@ def resolve_recipe(recipe: str | Path, overrides: list[str] | None = None, *, as
 
 def run_config(recipe: str | Path, overrides: list[str] | None = None) -> str:
     """Print the resolved recipe as YAML (what a run records) and return the text."""
-    text = yaml.safe_dump(resolve_recipe(recipe, overrides, as_dict=True), sort_keys=False, allow_unicode=True)
+    header = (f"# moca3d config {recipe}{''.join(' ' + o for o in overrides or [])}: {recipe_path(recipe)} resolved\n"
+              "# (train.datasets / eval.datasets []: every source in the data, all six of Omni3D)\n")
+    text = header + yaml.safe_dump(resolve_recipe(recipe, overrides, as_dict=True), sort_keys=False,
+                                   allow_unicode=True)
     # the YAML is the command's output (redirected to a file, passed back as --recipe): printed also with --quiet
-    console.out(text, end="", highlight=False)
+    sys.stdout.write(text)
     return text

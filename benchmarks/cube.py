@@ -29,7 +29,7 @@ from moca3d_cli.console import print_table  # noqa: E402
 from moca3d_cli.cube_loss import CubeLoss  # noqa: E402
 from moca3d_cli.data.synth import cuboid_corners, rotation  # noqa: E402
 from moca3d_cli.devices import resolve_device  # noqa: E402
-from moca3d_cli.losses import LossConfig, MoCA3DLoss  # noqa: E402
+from moca3d_cli.losses import MoCA3DLoss  # noqa: E402
 from moca3d_cli.metrics import instance_metrics, project_letterboxed  # noqa: E402
 from moca3d_cli.model import CubeConfig, MoCA3DConfig, MoCA3DCube, build_model  # noqa: E402
 from moca3d_cli.model.cube import CubeHead  # noqa: E402
@@ -95,7 +95,7 @@ def train_step(config: MoCA3DConfig, cube: bool, n: int, steps: int, device):
     mult = {"moca.": 0.02} if cube else {"transformer_decoder": 1.5, "box_embedding": 2.0}
     groups = param_groups(model, 1e-4, 2e-3, mult, [])
     opt = torch.optim.AdamW([{k: v for k, v in g.items() if k != "names"} for g in groups], lr=1e-4)
-    criterion = CubeLoss() if cube else MoCA3DLoss(LossConfig())
+    criterion = CubeLoss() if cube else MoCA3DLoss(load_recipe("omni3d_paper").loss, config.input_size)
     b = batch(n, config.feature_channels, device)
     args = ("features", "box_norm", "padding_mask") + (("K", "letterbox", "virtual_per_m") if cube else ())
 
@@ -142,7 +142,7 @@ def main() -> None:
         table.add_row(name, f"{wall * 1e3:.1f}", f"{cpu * 1e3:.1f}", f"{n / wall:.1f}")
 
     row("(a) adapter + Cube loss, fwd+bwd (d 384)", *adapter_case(n, a.steps, device))
-    for name, cfg in (("paper", MoCA3DConfig()), ("demo", load_recipe("demo").model)):
+    for name, cfg in (("paper", load_recipe("omni3d_paper").model), ("demo", load_recipe("demo").model)):
         row(f"(b) {name}: MoCA3D step, its own loss", *train_step(cfg, False, n, a.steps, device))
         row(f"(b) {name}: MoCA3D-Cube joint step", *train_step(cfg, True, n, a.steps, device))
     print_table(table)

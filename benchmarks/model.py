@@ -32,12 +32,12 @@ from rich.table import Table
 from moca3d_cli.config import load_sections
 from moca3d_cli.console import log, print_table
 from moca3d_cli.devices import resolve_device
-from moca3d_cli.losses import MoCA3DLoss
+from moca3d_cli.losses import LossConfig, MoCA3DLoss
 from moca3d_cli.model import MoCA3DConfig, build_model, transformer
 
 
 def _config(name: str) -> MoCA3DConfig:
-    return MoCA3DConfig() if name == "paper" else load_sections("demo", None, {"model": MoCA3DConfig})["model"]
+    return load_sections("omni3d_paper" if name == "paper" else "demo", None, {"model": MoCA3DConfig})["model"]
 
 
 def _inputs(cfg: MoCA3DConfig, batch: int, device):
@@ -66,7 +66,7 @@ def run_case(model_name: str, batch: int, dtype: str, attention: str, repeats: i
     device = resolve_device(device_name)
     cfg = _config(model_name)
     model = build_model(cfg).to(device)
-    criterion = MoCA3DLoss()
+    criterion = MoCA3DLoss(load_sections("omni3d_paper", None, {"loss": LossConfig})["loss"], cfg.input_size)
     features, box, mask, targets = _inputs(cfg, batch, device)
     autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=dtype == "bf16")
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)

@@ -39,7 +39,8 @@ def test_paper_schedule_ramps_from_zero():
     assert loss_weights(cfg, 5, 120)[1:] == (0.0, 0.0)
     assert loss_weights(cfg, 6, 120)[1:] == pytest.approx((0.0, 0.0))
     _, w_fine, w_depth = loss_weights(cfg, 63, 120)
-    assert w_fine == pytest.approx(1.0) and w_depth == pytest.approx(2.5)   # halfway after warm-up
+    assert w_fine == pytest.approx(1.0)
+    assert w_depth == pytest.approx(2.5)   # halfway after warm-up
     ref = loss_weights(loss_config(), 6, 120)
     assert ref[1:] == (2.0, 1.0)                                            # reference: step to 2 and 1
 

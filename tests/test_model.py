@@ -65,7 +65,8 @@ def test_default_config_has_reference_state_dict(reference, tmp_path):
     saved = load_file(str(path))  # what the reference's loader sees
     assert sorted(saved) == sorted(e["name"] for e in manifest["state_dict"])
     for e in manifest["state_dict"]:
-        assert list(saved[e["name"]].shape) == e["shape"] and str(saved[e["name"]].dtype) == f"torch.{e['dtype']}"
+        assert list(saved[e["name"]].shape) == e["shape"]
+        assert str(saved[e["name"]].dtype) == f"torch.{e['dtype']}"
     assert [k for k in model.state_dict()] == [e["name"] for e in manifest["state_dict"]]
     assert read_metadata(path)["epoch"] == "3"
 
@@ -84,7 +85,8 @@ def test_our_checkpoint_roundtrip_keeps_config(tmp_path):
     model = build_model(cfg)
     path = save_checkpoint(tmp_path / "ckpt" / "last.safetensors", model, cfg)
     loaded = load_model(path)
-    assert loaded.config == cfg and not loaded.training
+    assert loaded.config == cfg
+    assert not loaded.training
     x, box, mask = _inputs(cfg, batch=2)
     model.eval()
     with torch.no_grad():
@@ -145,7 +147,8 @@ def test_save_is_atomic(tmp_path, monkeypatch):
     monkeypatch.setattr(safetensors.torch, "save_file", broken)
     with pytest.raises(OSError):
         save_checkpoint(path, model, cfg)
-    assert path.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["last.safetensors"]
+    assert path.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["last.safetensors"]
 
 
 def _inputs(cfg: MoCA3DConfig, batch: int, seed: int = 0):
@@ -167,10 +170,12 @@ def test_forward_shapes_and_units():
     with torch.no_grad():
         out = model(x, box, mask, return_decoder_feat=True)
     assert out["heatmaps"].shape == out["depth_maps"].shape == (3, 8, 128, 128)
-    assert out["corners_px"].shape == (3, 8, 2) and out["depths_virtual"].shape == (3, 8)
+    assert out["corners_px"].shape == (3, 8, 2)
+    assert out["depths_virtual"].shape == (3, 8)
     assert out["decoder_feat"].shape == (3, 64, 32, 32)
     assert (out["heatmaps"][0, :, :25] == 0).all()  # padding rows (100 px = 25 heatmap rows)
-    assert (out["corners_px"] >= 0).all() and (out["corners_px"] <= 4 * 127).all()
+    assert (out["corners_px"] >= 0).all()
+    assert (out["corners_px"] <= 4 * 127).all()
     with torch.no_grad():
         assert torch.allclose(model(x.half(), box, mask)["heatmaps"], model(x.half().float(), box, mask)["heatmaps"])
     with pytest.raises(MocaError, match=r"features have shape \(3, 32, 32, 32\)"):
@@ -179,7 +184,8 @@ def test_forward_shapes_and_units():
 
 def test_init_gate_and_heatmap_bias():
     model = build_model(model_config(**SMALL))
-    assert model.box_prior_alpha_logit.item() == -3.0 and model.box_prior_alpha_logit.shape == ()
+    assert model.box_prior_alpha_logit.item() == -3.0
+    assert model.box_prior_alpha_logit.shape == ()
     heads = model.prediction_heads.heads_dict
     assert torch.all(heads["corner heatmaps"][2].bias == -2.19)
     for t in (heads["corner heatmaps"][0].bias, heads["corner depths"][0].bias, heads["corner depths"][2].bias):
@@ -193,7 +199,9 @@ def test_model_info_command(tmp_path, capsys):
 
     assert main(["model-info"]) == 0
     out = capsys.readouterr().out
-    assert "19,038,577" in out and "transformer_decoder" in out and "upsample.up2" in out
+    assert "19,038,577" in out
+    assert "transformer_decoder" in out
+    assert "upsample.up2" in out
     cfg = model_config(**SMALL)
     path = save_checkpoint(tmp_path / "small.safetensors", build_model(cfg), cfg)
     assert main(["model-info", str(path)]) == 0

@@ -90,7 +90,8 @@ def test_patch_padding_rule_and_nan_guard():
     mask = torch.zeros(1, 512, 512, dtype=torch.bool)
     mask[0, :24] = True                       # row of patches 0 fully padded, row 1 half padded
     tokens = patch_padding_mask(mask, (32, 32)).view(32, 32)
-    assert tokens[0].all() and not tokens[1].any()
+    assert tokens[0].all()
+    assert not tokens[1].any()
     kpm = torch.tensor([[True, True, True], [True, False, True]])
     assert guard_key_padding(kpm).tolist() == [[False, False, False], [True, False, True]]
 
@@ -141,7 +142,8 @@ def test_soft_argmax_fix_is_a_model_option():
         fixed = model(x, box, mask)["corners_px"]
         model.soft_argmax.mask_padding = False
         plain = model(x, box, mask)["corners_px"]
-    assert (fixed[..., 1] >= 256 - 4).all() and not torch.allclose(fixed, plain)
+    assert (fixed[..., 1] >= 256 - 4).all()
+    assert not torch.allclose(fixed, plain)
 
 
 def test_depth_sampling_is_bilinear_align_corners():
@@ -154,7 +156,8 @@ def test_depth_sampling_is_bilinear_align_corners():
 def test_box_prior_dropout_and_ablation():
     cfg = model_config(**SMALL, use_box_prior=False)
     model = build_model(cfg)
-    assert not model.box_prior_proj[0].weight.requires_grad and not model.box_prior_alpha_logit.requires_grad
+    assert not model.box_prior_proj[0].weight.requires_grad
+    assert not model.box_prior_alpha_logit.requires_grad
     assert "box_prior_alpha_logit" in model.state_dict()        # same keys as with the prior
     trainable = sum(p.numel() for p in model.parameters() if p.requires_grad)
     assert trainable == sum(p.numel() for p in build_model(model_config(**SMALL)).parameters()) - \

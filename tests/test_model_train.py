@@ -33,7 +33,8 @@ def test_one_training_step(variant, tmp_path):
     opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-3)
     before = {k: v.clone() for k, v in model.state_dict().items()}
     losses = criterion(model(features, box, batch["padding_mask"]), batch, epoch=10, num_epochs=20)
-    assert torch.isfinite(losses["total"]) and losses["total"] > 0
+    assert torch.isfinite(losses["total"])
+    assert losses["total"] > 0
     losses["total"].backward()
     # Every trainable tensor takes part (DDP runs with find_unused_parameters=False).
     unused = [n for n, p in model.named_parameters() if p.requires_grad and p.grad is None]
@@ -61,7 +62,8 @@ def test_training_mode_is_seeded_and_augments():
     for seed in (5, 5, 6):
         torch.manual_seed(seed)
         runs.append(model(features, box, batch["padding_mask"])["heatmaps"])
-    assert torch.equal(runs[0], runs[1]) and not torch.equal(runs[0], runs[2])
+    assert torch.equal(runs[0], runs[1])
+    assert not torch.equal(runs[0], runs[2])
 
 
 def test_bf16_autocast_forward_backward():
@@ -71,4 +73,5 @@ def test_bf16_autocast_forward_backward():
         out = model(features, box, batch["padding_mask"])
         losses = MoCA3DLoss(loss_config(), LETTERBOX_SIZE)(out, batch, epoch=10, num_epochs=20)
     losses["total"].backward()
-    assert torch.isfinite(losses["total"]) and out["corners_px"].dtype == torch.float32
+    assert torch.isfinite(losses["total"])
+    assert out["corners_px"].dtype == torch.float32

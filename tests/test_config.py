@@ -1,5 +1,6 @@
 """Typed configs and recipes: overrides, unknown keys, `base:` inheritance, the resolved recipes."""
 
+import json
 from dataclasses import dataclass, field
 
 import pytest
@@ -175,3 +176,20 @@ def test_recipe_by_name_ignores_a_folder_of_that_name(tmp_path, monkeypatch):
     assert recipe_path("pipelines/omni3d_paper.yaml").is_file()
     with pytest.raises(MocaError, match="recipe not found"):
         recipe_path("nonexistent")
+
+
+def test_eval_reads_its_recipe(small_pipeline, tmp_path):
+    """`eval` used to build EvalConfig from code defaults, so its num_workers 0 beat the recipe's 2."""
+    from moca3d_cli.data.samples import read_samples
+
+    s = read_samples(small_pipeline.prepared, split="test")
+    pred = write(tmp_path / "pred.jsonl", "".join(
+        json.dumps({"ann_id": int(a), "bbox3d_cam": b.astype(float).tolist()}) + "\n"
+        for a, b in zip(s.ann_id, s.bbox3d_cam, strict=True)))
+    for recipe, workers in (("omni3d_paper", 2), ("demo", 0)):
+        out = tmp_path / recipe
+        args = ["--quiet", "eval", "--predictions", str(pred), "--prepared", str(small_pipeline.prepared),
+                "--out", str(out)]
+        assert main(args + (["--recipe", recipe] if recipe != "omni3d_paper" else [])) == 0
+        params = json.loads((out / "manifest.json").read_text())["params"]
+        assert params["num_workers"] == workers, recipe

@@ -193,3 +193,23 @@ def test_eval_reads_its_recipe(small_pipeline, tmp_path):
         assert main(args + (["--recipe", recipe] if recipe != "omni3d_paper" else [])) == 0
         params = json.loads((out / "manifest.json").read_text())["params"]
         assert params["num_workers"] == workers, recipe
+
+
+def test_predict_and_demo_take_recipe_overrides(tmp_path, capsys):
+    demo_out = tmp_path / "demo"
+    demo_out.mkdir()
+    (demo_out / "synth").mkdir()   # an earlier demo's: an override error must not clear it
+    cases = [
+        (["predict", str(tmp_path / "img.png"), "--box", "1,1,5,5", "--checkpoint", "c", "--backbone", "b",
+          "--out", str(tmp_path / "p"), "predict.heatmapz=true"], "did you mean 'predict.heatmaps'?"),
+        (["predict", str(tmp_path / "img.png"), "--box", "1,1,5,5", "--checkpoint", "c", "--backbone", "b",
+          "--out", str(tmp_path / "p"), "train.lr=1"], "this command reads predict"),
+        (["demo", "--out", str(demo_out), "trian.lr=1"], "did you mean 'train'?"),
+        (["demo", "--out", str(demo_out), "--recipe", "omni3d_paper", "eval.splt=val"], "did you mean 'eval.split'?"),
+    ]
+    for args, needle in cases:
+        assert main(["--quiet", *args]) == 1, args
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1, (args, err)
+        assert needle in err[0], (args, err)
+    assert (demo_out / "synth").is_dir()

@@ -105,12 +105,12 @@ def run_demo(out: Path = Path("demo_out"), quick: bool = False, seed: int = 0, *
 
     out = Path(out)
     size = QUICK if quick else FULL
+    over = list(overrides or [])
+    own = {"prepare": PrepareConfig, "eval": EvalConfig}
+    load_sections(recipe_name, over, {**own, **SECTIONS})   # every override checked before anything is removed
     _clear(out)
     paths = {name.split(".")[0]: out / name for name in PARTS}
     paths["backbone"] = paths.pop("dinov3_vit_tiny")
-    over = list(overrides or [])
-    own = {"prepare": PrepareConfig, "eval": EvalConfig}
-    load_sections(recipe_name, over, {**own, **SECTIONS})   # every override checked before anything runs
     recipe = load_recipe(recipe_name, list(size.train) + [o for o in over if o.split(".")[0] in SECTIONS])
     sections = load_sections(recipe_name, [o for o in over if o.split(".")[0] in own], own)
     timings: dict[str, float] = {}

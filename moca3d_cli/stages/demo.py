@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..artifacts import LOCK_SUFFIX
 from ..config import load_sections
 from ..console import log, print_table
 from ..data.samples import read_samples
@@ -55,8 +56,9 @@ def _clear(out: Path) -> None:
     if not out.exists():
         return
     present = list(out.iterdir())
-    # `<file>.sha256` is the checksum cache of the backbone file (artifacts.cached_sha256).
-    foreign = [p.name for p in present if p.name.removesuffix(".sha256") not in PARTS]
+    # `<file>.sha256` is the checksum cache of the backbone file (artifacts.cached_sha256), `<part>.lock`
+    # the lock a stage held on its --out (artifacts.out_lock).
+    foreign = [p.name for p in present if p.name.removesuffix(".sha256").removesuffix(LOCK_SUFFIX) not in PARTS]
     if foreign:
         raise MocaError(f"{out}: holds {foreign[0]}, which the demo did not write; choose another --out")
     for p in present:
@@ -91,21 +93,26 @@ def _final_table(metrics: dict, timings: dict):
     return table, times
 
 
-def run_demo(out: Path = Path("demo_out"), quick: bool = False, seed: int = 0) -> dict:
-    """Run the chain into `out`; returns {"metrics": eval's metrics.json, "timings_s", "paths"}."""
+def run_demo(out: Path = Path("demo_out"), quick: bool = False, seed: int = 0, *, recipe_name: str = RECIPE,
+             overrides: list[str] | None = None) -> dict:
+    """Run the chain into `out` with `recipe_name` (its prepare, train and eval sections) and
+    `section.key=value` overrides; returns {"metrics": eval's metrics.json, "timings_s", "paths"}."""
     from ..stages.cache_features import FeaturesConfig, run_cache_features
     from ..stages.evaluate import EvalConfig, run_eval
     from ..stages.predict import PredictConfig, run_predict
     from ..stages.prepare import PrepareConfig, run_prepare
-    from ..stages.train import BEST_WEIGHTS, load_recipe, run_train
+    from ..stages.train import BEST_WEIGHTS, SECTIONS, load_recipe, run_train
 
     out = Path(out)
     size = QUICK if quick else FULL
+    over = list(overrides or [])
+    own = {"prepare": PrepareConfig, "eval": EvalConfig}
+    load_sections(recipe_name, over, {**own, **SECTIONS})   # every override checked before anything is removed
     _clear(out)
     paths = {name.split(".")[0]: out / name for name in PARTS}
     paths["backbone"] = paths.pop("dinov3_vit_tiny")
-    recipe = load_recipe(RECIPE, list(size.train))
-    sections = load_sections(RECIPE, None, {"prepare": PrepareConfig, "eval": EvalConfig})
+    recipe = load_recipe(recipe_name, list(size.train) + [o for o in over if o.split(".")[0] in SECTIONS])
+    sections = load_sections(recipe_name, [o for o in over if o.split(".")[0] in own], own)
     timings: dict[str, float] = {}
 
     def stage(name: str, step: int):
@@ -118,7 +125,7 @@ def run_demo(out: Path = Path("demo_out"), quick: bool = False, seed: int = 0) -
 
     t = stage("prepare", 2)
     run_prepare(sections["prepare"], [paths["synth"] / OMNI3D_DIR], paths["synth"], paths["prepared"],
-                source=f"recipe {RECIPE}")
+                source=f"recipe {recipe_name}")
     timings["prepare"] = time.perf_counter() - t
 
     t = stage("cache-features (a small random DINOv3 in the original .pth layout)", 3)
@@ -129,7 +136,7 @@ def run_demo(out: Path = Path("demo_out"), quick: bool = False, seed: int = 0) -
                        FeaturesConfig(batch_size=8, num_workers=0, dtype="fp32", device="cpu"))
     timings["cache-features"] = time.perf_counter() - t
 
-    t = stage("train (recipe demo)", 4)
+    t = stage(f"train (recipe {recipe_name})", 4)
     run_train(recipe, paths["prepared"], paths["features"], paths["train"])
     timings["train"] = time.perf_counter() - t
 

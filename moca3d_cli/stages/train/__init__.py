@@ -17,9 +17,10 @@ trained on the Cube loss only; checkpoints hold both (the adapter under `cube.`)
 picked by validation IoU3D of the parametric box.
 """
 
-from .config import TrainConfig, TrainRecipe, default_out, load_recipe, resume_recipe
+from .config import SECTIONS, TrainConfig, TrainRecipe, default_out, load_recipe, resume_recipe
 from .loop import run_train
 from .rundir import BEST_WEIGHTS, LAST_STATE, LAST_WEIGHTS, read_results
 
-__all__ = ["BEST_WEIGHTS", "LAST_STATE", "LAST_WEIGHTS", "TrainConfig", "TrainRecipe", "default_out", "load_recipe",
+__all__ = ["BEST_WEIGHTS", "LAST_STATE", "LAST_WEIGHTS", "SECTIONS",
+           "TrainConfig", "TrainRecipe", "default_out", "load_recipe",
            "read_results", "resume_recipe", "run_train"]

@@ -117,7 +117,7 @@ _WEIGHT_KEYS = ("start_coarse", "end_coarse", "start_fine", "end_fine", "start_d
 # SmoothL1 takes β ≥ 0 (0 is L1); the weight ramp divides by 1 − warmup_threshold.
 LOSS_RANGES = {**dict.fromkeys(_WEIGHT_KEYS, AT_LEAST_0), "warmup_threshold": FRACTION_BELOW_1,
                "peak": AT_LEAST_0, "threshold": FRACTION, "sigma_scale": POSITIVE, "min_denom": POSITIVE,
-               "max_depth": POSITIVE, "input_size": AT_LEAST_1,
+               "max_depth": POSITIVE,
                **dict.fromkeys(("coarse_beta", "fine_beta", "depth_beta", "direct_beta"), AT_LEAST_0)}
 CUBE_LOSS_RANGES = dict.fromkeys(("uncertainty_scale", "center_weight", "size_weight", "rotation_weight",
                                   "chamfer_weight"), AT_LEAST_0)

@@ -13,7 +13,7 @@ from pathlib import Path
 import torch
 import torch.distributed as dist
 
-from ...artifacts import check_made_from
+from ...artifacts import check_made_from, out_lock
 from ...config import dump_yaml
 from ...console import log, progress_bar
 from ...cube_loss import CubeLoss
@@ -88,8 +88,10 @@ def run_train(recipe: TrainRecipe, prepared: Path, features: Path, out: Path, *,
     d, device = init_distributed(recipe.train.device)
     trainer = None
     try:
-        trainer = _Trainer(Path(prepared), Path(features), Path(out), recipe, d, device, init, resume)
-        trainer.fit(stop_after)
+        # rank 0 alone holds the run folder's lock: the other ranks of the same run write through it
+        with out_lock(out) if d.is_main else nullcontext():
+            trainer = _Trainer(Path(prepared), Path(features), Path(out), recipe, d, device, init, resume)
+            trainer.fit(stop_after)
     finally:
         # close the store here: a traceback or a figure can keep the trainer alive after we return,
         # and an open read handle blocks a later writer of the same file
@@ -152,7 +154,8 @@ class _Trainer:
         self.scheduler = build_scheduler(self.optimizer, self.plan.steps_per_epoch, cfg.warmup_epochs, cfg.epochs)
         self.amp = resolve_amp(cfg.amp, self.device)
         self.scaler = self.amp.scaler()
-        self.criterion = CubeLoss(self.recipe.cube_loss) if self.cube else MoCA3DLoss(self.recipe.loss)
+        recipe = self.recipe
+        self.criterion = CubeLoss(recipe.cube_loss) if self.cube else MoCA3DLoss(recipe.loss, recipe.model.input_size)
 
     def _load_init(self, model, init: Path) -> None:
         net = model.moca if self.cube else model

@@ -13,14 +13,13 @@ from __future__ import annotations
 
 import csv
 import math
-import os
 import re
 import shutil
 from pathlib import Path
 
 import torch
 
-from ...artifacts import input_ref, write_manifest
+from ...artifacts import atomic_path, input_ref, write_atomic, write_csv, write_manifest
 from ...config import dump_yaml, to_dict
 from ...console import log
 from ...errors import MocaError
@@ -32,8 +31,9 @@ MANIFEST_FILE = "manifest.json"
 LAST_WEIGHTS = "checkpoints/last.safetensors"
 LAST_STATE = "checkpoints/last.state.pt"
 BEST_WEIGHTS = "checkpoints/best.safetensors"
-# What a run writes at the top of its folder (plus `.tmp` siblings of the files).
+# What a run writes at the top of its folder (plus the writers' `.NAME.tmp-PID` siblings).
 RUN_ENTRIES = frozenset({CONFIG_FILE, RESULTS_FILE, "checkpoints", "plots", "tensorboard"})
+TEMP_NAME = re.compile(r"\..+\.tmp-\d+")
 STATE_KEYS = ("epoch", "world_size", "model", "optimizer", "scheduler", "scaler", "ema", "sampler", "rng", "best")
 
 
@@ -41,7 +41,7 @@ STATE_KEYS = ("epoch", "world_size", "model", "optimizer", "scheduler", "scaler"
 def _is_dead_run(out: Path) -> bool:
     """A folder a run left before its first checkpoint: nothing but what a run writes, no manifest, no state."""
     names = {p.name for p in out.iterdir()}
-    return not (out / LAST_STATE).exists() and all(n in RUN_ENTRIES or n.endswith(".tmp") for n in names)
+    return not (out / LAST_STATE).exists() and all(n in RUN_ENTRIES or TEMP_NAME.fullmatch(n) for n in names)
 
 
 def check_out(out: Path, resume: bool, world_size: int, epochs: int, is_main: bool) -> tuple[dict | None, bool]:
@@ -76,16 +76,13 @@ def start_out(out: Path, recipe: TrainRecipe, replace: bool) -> None:
                 child.unlink()
     (out / "checkpoints").mkdir(parents=True, exist_ok=True)
     (out / MANIFEST_FILE).unlink(missing_ok=True)   # incomplete again until the schedule ends
-    tmp = out / (CONFIG_FILE + ".tmp")
-    tmp.write_text(dump_yaml(recipe))
-    os.replace(tmp, out / CONFIG_FILE)
+    write_atomic(out / CONFIG_FILE, dump_yaml(recipe))
 
 
 # -- the resume state -----------------------------------------------------------------------------------
 def save_state(state: dict, path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        torch.save(state, tmp)
 
 
 def load_state(path: Path, world_size: int, epochs: int) -> dict:
@@ -116,14 +113,8 @@ def load_state(path: Path, world_size: int, epochs: int) -> dict:
 
 # -- per epoch ------------------------------------------------------------------------------------------
 def write_results(path: Path, rows: list[dict]) -> None:
-    tmp = path.with_name(path.name + ".tmp")
     columns = list(dict.fromkeys(k for row in rows for k in row))
-    with open(tmp, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=columns)
-        w.writeheader()
-        for row in rows:
-            w.writerow({k: (f"{v:.8g}" if isinstance(v, float) else v) for k, v in row.items()})
-    os.replace(tmp, path)
+    write_csv(path, columns, ({k: (f"{v:.8g}" if isinstance(v, float) else v) for k, v in row.items()} for row in rows))
 
 
 def read_results(path: Path) -> list[dict]:
@@ -146,10 +137,9 @@ def _figure(path: Path, name: str, epochs: list[int], panels: list[list[str]], s
         ax.legend(fontsize=7)
         ax.grid(alpha=0.3)
     axes[-1, 0].set_xlabel("epoch")
-    tmp = path.with_name(f".{name}.tmp.png")
-    fig.savefig(tmp, dpi=100)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=100, format="png")
     plt.close(fig)
-    os.replace(tmp, path)
 
 
 def plot(out: Path, rows: list[dict]) -> None:

@@ -1,0 +1,38 @@
+"""`moca3d config`: a recipe resolved (its `base:` chain, then overrides), every section a stage reads.
+
+`RECIPE_SECTIONS` is the one table of the recipe sections and the dataclasses that read them.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import yaml
+
+from ..config import load_sections, recipe_path, to_dict
+from .cache_features import FeaturesConfig
+from .evaluate import EvalConfig
+from .predict import PredictConfig
+from .prepare import PrepareConfig
+from .train import SECTIONS as TRAIN_SECTIONS
+
+RECIPE_SECTIONS: dict[str, type] = {"prepare": PrepareConfig, "features": FeaturesConfig, **TRAIN_SECTIONS,
+                                    "eval": EvalConfig, "predict": PredictConfig}
+
+
+def resolve_recipe(recipe: str | Path, overrides: list[str] | None = None, *, as_dict: bool = False) -> dict:
+    """Every section of `recipe` with `overrides` applied, as dataclasses (or plain data)."""
+    sections = load_sections(recipe, overrides, RECIPE_SECTIONS)
+    return {name: to_dict(cfg) for name, cfg in sections.items()} if as_dict else sections
+
+
+def run_config(recipe: str | Path, overrides: list[str] | None = None) -> str:
+    """Print the resolved recipe as YAML (what a run records) and return the text."""
+    header = (f"# moca3d config {recipe}{''.join(' ' + o for o in overrides or [])}: {recipe_path(recipe)} resolved\n"
+              "# (train.datasets / eval.datasets []: every source in the data, all six of Omni3D)\n")
+    text = header + yaml.safe_dump(resolve_recipe(recipe, overrides, as_dict=True), sort_keys=False,
+                                   allow_unicode=True)
+    # the YAML is the command's output (redirected to a file, passed back as --recipe): printed also with --quiet
+    sys.stdout.write(text)
+    return text

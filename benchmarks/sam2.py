@@ -1,9 +1,8 @@
 """SAM2 box completion speed: image encoder once per image, then box prompts decoded as one batch.
 
 Models: the tiny reference checkpoint (original format), and the real Hiera-L architecture with
-random weights built from the packaged sam2.1_hiera_l.yaml, through both implementations
-(sam2 package and transformers Sam2Model). Input 1024x1024 RGB (the model's own resolution, so the
-final upsampling is at 1024² too).
+random weights (transformers Sam2Model, which also runs the original checkpoints). Input 1024x1024
+RGB (the model's own resolution, so the final upsampling is at 1024² too).
 
     python benchmarks/sam2.py [--device cpu|cuda] [--repeats 3] [--skip-large] [--reference DIR]
 """
@@ -13,7 +12,6 @@ from __future__ import annotations
 import argparse
 import resource
 import statistics
-import sys
 import time
 from pathlib import Path
 
@@ -21,20 +19,9 @@ import numpy as np
 import torch
 from rich.table import Table
 
-# this script shares its name with the `sam2` package it measures: keep its folder off the import path
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
-
-from moca3d_cli.console import print_table  # noqa: E402
-from moca3d_cli.devices import resolve_device  # noqa: E402
-from moca3d_cli.model.sam2 import (  # noqa: E402
-    HFSam2,
-    OriginalSam2,
-    build_original_model,
-    hf_config_from_original,
-    load_sam2,
-    original_config_path,
-    read_original_config,
-)
+from moca3d_cli.console import print_table
+from moca3d_cli.devices import resolve_device
+from moca3d_cli.model.sam2 import RELEASED_SIZES, Sam2Predictor, load_sam2
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -62,16 +49,11 @@ def _models(args, device):
     yield "tiny .pt", load_sam2(tiny, device=device), time.perf_counter() - t
     if args.skip_large:
         return
-    config = original_config_path("sam2.1_hiera_large.pt")  # the packaged config the official name points to
-    t = time.perf_counter()
-    model = build_original_model(config)
-    yield "L random, sam2", OriginalSam2(model, device, 1024), time.perf_counter() - t
-    del model
     from transformers import Sam2Model
 
     t = time.perf_counter()
-    hf = Sam2Model(hf_config_from_original(read_original_config(config)))
-    yield "L random, HF", HFSam2(hf, device, 1024), time.perf_counter() - t
+    hf = Sam2Model(RELEASED_SIZES["large"].hf_config())
+    yield "L random", Sam2Predictor(hf, device), time.perf_counter() - t
 
 
 def main():

@@ -1,24 +1,29 @@
 """SAM2 loading (original .pt and Hugging Face folder) against the original predictor's outputs,
-batched box prompts, the mask -> tight box rule, and the errors a user can cause."""
+the architecture read from an original checkpoint's shapes (every released Hiera size), batched box
+prompts, the mask -> tight box rule, and the errors a user can cause."""
 
+import dataclasses
 import shutil
 
 import cv2
 import numpy as np
 import pytest
 import torch
+import yaml
 from safetensors.torch import load_file, save_file
 
 from moca3d_cli.data.boxfill import Sam2BoxFiller, mask_boxes
 from moca3d_cli.errors import MocaError
 from moca3d_cli.model import sam2 as sam2_module
 from moca3d_cli.model.sam2 import (
+    RELEASED_SIZES,
+    Sam2Arch,
+    Sam2Predictor,
     convert_to_hf,
-    hf_config_from_original,
+    infer_architecture,
     load_sam2,
-    original_config_path,
+    original_state_dict_from_hf,
     preprocess,
-    read_original_config,
 )
 
 ATOL = 1e-5
@@ -96,7 +101,7 @@ def test_stability_fallback_off_gives_token0_output(tiny_pt, fixtures, encoded):
 
 def test_hf_folder_reproduces_reference(hf_dir, hf, fixtures):
     assert (hf_dir / "config.json").is_file() and (hf_dir / "model.safetensors").is_file()
-    assert type(hf).__name__ == "HFSam2" and hf.dynamic_multimask  # carried over from the original config
+    assert isinstance(hf, Sam2Predictor) and hf.dynamic_multimask  # carried over from the original config
     _check_reference(hf, fixtures["image"], fixtures["io"])
 
 
@@ -178,14 +183,15 @@ def test_config_cannot_be_inferred(tmp_path, tiny_pt):
     _one_line_naming(e, str(ckpt))
 
 
-def test_wrong_config_names_keys(tmp_path, tiny_pt):
-    # the tiny weights against the packaged full Hiera-T config (found from the official file name)
+def test_official_name_does_not_pick_the_architecture(tmp_path, tiny_pt):
+    # the tiny fixture's weights under a released name, without their config: the shapes decide, and
+    # they are no released size, so the heads and global-attention blocks cannot be known
     ckpt = tmp_path / "sam2.1_hiera_tiny.pt"
     shutil.copy(tiny_pt, ckpt)
     with pytest.raises(MocaError) as e:
         load_sam2(ckpt, device="cpu")
     msg = _one_line_naming(e, str(ckpt))
-    assert "sam2.1_hiera_t.yaml" in msg
+    assert "[1, 1, 2, 1]" in msg and "[16, 32, 64, 128]" in msg and "sam2.1_hiera_tiny.yaml" in msg
 
 
 @pytest.mark.parametrize("change", ["extra", "missing"])
@@ -236,43 +242,171 @@ def test_hf_folder_key_errors(tmp_path, hf_dir, change):
     assert "model.safetensors" in msg and ("missing" if change == "missing" else "wrong shapes") in msg
 
 
-@pytest.mark.parametrize("name, config", [
-    ("sam2.1_hiera_large.pt", "sam2.1/sam2.1_hiera_l.yaml"),
-    ("sam2.1_hiera_base_plus.pt", "sam2.1/sam2.1_hiera_b+.yaml"),
-    ("sam2.1_hiera_s.pt", "sam2.1/sam2.1_hiera_s.yaml"), ("sam2_hiera_tiny.pt", "sam2/sam2_hiera_t.yaml")])
-def test_config_from_official_name(tmp_path, name, config):
-    path = original_config_path(tmp_path / name)
-    assert path.as_posix().endswith("configs/" + config) and path.is_file()
-
-
-def test_packaged_config_keeps_reference_fill_semantics():
-    # the reference's box fill builds with apply_postprocessing=False: no stability fallback
-    cfg = read_original_config(original_config_path("sam2.1_hiera_large.pt"))
-    assert not hf_config_from_original(cfg).mask_decoder_config.dynamic_multimask_via_stability
-
-
 def test_convert_refuses_existing_folder(tiny_pt, hf_dir):
     with pytest.raises(MocaError) as e:
         convert_to_hf(tiny_pt, hf_dir)
     _one_line_naming(e, str(hf_dir))
 
 
-@pytest.mark.slow
-def test_hiera_large_converted_matches_original(tmp_path):
-    """The real Hiera-L architecture (random weights): original and converted HF agree."""
-    from moca3d_cli.model.sam2 import HFSam2, OriginalSam2, build_original_model
+@pytest.mark.parametrize("change", ["missing", "shape"])
+def test_state_dict_shape_and_part_errors(tmp_path, tiny_pt, change):
+    sd = torch.load(tiny_pt, map_location="cpu", weights_only=True)["model"]
+    key = "sam_mask_decoder.iou_token.weight" if change == "shape" else "image_encoder.trunk.pos_embed_window"
+    if change == "shape":
+        sd[key] = torch.zeros(1, 5)
+    else:
+        del sd[key]  # a shape the architecture is read from
+    ckpt = tmp_path / "sam2_tiny_original.pt"
+    torch.save({"model": sd}, ckpt)
+    shutil.copy(tiny_pt.with_suffix(".yaml"), tmp_path / "sam2_tiny_original.yaml")
+    with pytest.raises(MocaError) as e:
+        load_sam2(ckpt, device="cpu")
+    msg = _one_line_naming(e, key)
+    assert str(ckpt) in msg and ("(1, 5)" in msg if change == "shape" else "missing" in msg)
 
-    torch.manual_seed(0)
-    model = build_original_model(original_config_path("sam2.1_hiera_large.pt"))
+
+# ---------------------------------------------------------------------------------------------
+# architecture from the shapes, for every released Hiera size
+
+# The packaged sam2.1_hiera_{t,s,b+,l}.yaml (and sam2's Hiera defaults for what b+ leaves out):
+# blocks per stage, embed dim, heads, global-attention blocks, window sizes, positional-embedding background
+PACKAGED = {"tiny": ([1, 2, 7, 2], 96, 1, [5, 7, 9], [8, 4, 14, 7], [7, 7]),
+            "small": ([1, 2, 11, 2], 96, 1, [7, 10, 13], [8, 4, 14, 7], [7, 7]),
+            "base_plus": ([2, 3, 16, 3], 112, 2, [12, 16, 20], [8, 4, 14, 7], [14, 14]),
+            "large": ([2, 6, 36, 4], 144, 2, [23, 33, 43], [8, 4, 16, 8], [7, 7])}
+
+
+def _original_layout(arch: Sam2Arch, device="cpu", seed=0):
+    """A random transformers Sam2Model of `arch` and its weights in the original SAM2 key layout."""
+    from transformers import Sam2Model
+
+    torch.manual_seed(seed)
+    with torch.device(device):
+        model = Sam2Model(arch.hf_config()).eval()
+    # the HF model holds the prompt encoder's Fourier matrix twice; the original once
+    with torch.no_grad():
+        model.shared_image_embedding.positional_embedding.copy_(
+            model.prompt_encoder.shared_embedding.positional_embedding)
+    return model, original_state_dict_from_hf(model.state_dict())
+
+
+def _config_yaml(arch: Sam2Arch) -> dict:
+    """`arch` written as an original SAM2 config (the fields our loader reads; `_target_`s as sam2 writes them)."""
+    return {"model": {
+        "_target_": "sam2.modeling.sam2_base.SAM2Base", "image_size": arch.image_size,
+        "image_encoder": {"_target_": "sam2.modeling.backbones.image_encoder.ImageEncoder", "scalp": 1,
+                          "trunk": {"_target_": "sam2.modeling.backbones.hieradet.Hiera",
+                                    "embed_dim": arch.stage_dims[0], "num_heads": arch.stage_heads[0],
+                                    "stages": list(arch.blocks_per_stage),
+                                    "global_att_blocks": list(arch.global_att_blocks),
+                                    "window_spec": list(arch.window_spec),
+                                    "window_pos_embed_bkg_spatial_size": list(arch.window_pos_embed_bkg)},
+                          "neck": {"_target_": "sam2.modeling.backbones.image_encoder.FpnNeck",
+                                   "d_model": arch.d_model, "backbone_channel_list": list(arch.backbone_channel_list),
+                                   "fpn_top_down_levels": list(arch.fpn_top_down_levels)}},
+        "use_high_res_features_in_sam": True, "directly_add_no_mem_embed": True,
+        "sam_mask_decoder_extra_args": {"dynamic_multimask_via_stability": arch.dynamic_multimask}}}
+
+
+@pytest.mark.parametrize("size", list(PACKAGED))
+def test_released_sizes_inferred_from_shapes(size, tmp_path):
+    """Full-size layouts (shapes only, on the meta device): the shapes alone give back the architecture."""
+    _, sd = _original_layout(RELEASED_SIZES[size], device="meta")
+    arch = infer_architecture(sd, tmp_path / "any_name.pt")
+    backbone = arch.hf_config().vision_config.backbone_config
+    stages, embed, heads, global_att, windows, bkg = PACKAGED[size]
+    assert backbone.blocks_per_stage == stages and backbone.embed_dim_per_stage == [embed * 2 ** i for i in range(4)]
+    assert backbone.num_attention_heads_per_stage == [heads * 2 ** i for i in range(4)]
+    assert backbone.global_attention_blocks == global_att and backbone.window_size_per_stage == windows
+    assert backbone.window_positional_embedding_background_size == bkg
+    assert arch.hf_config().vision_config.backbone_channel_list == [embed * 2 ** i for i in range(4)][::-1]
+    assert arch.d_model == 256
+    # the reference's box fill builds the packaged configs with apply_postprocessing=False: no stability fallback
+    assert not arch.hf_config().mask_decoder_config.dynamic_multimask_via_stability
+
+
+@pytest.mark.parametrize("size", list(PACKAGED))
+def test_each_hiera_layout_loads_from_original_keys(size, tmp_path, one_thread):
+    """Each released depth/stage layout at a tiny width: written in the original key layout with its config
+    beside it, loaded back strictly, it is the same architecture and gives the same masks."""
+    arch = dataclasses.replace(RELEASED_SIZES[size], stage_dims=(8, 16, 32, 64), backbone_channel_list=(64, 32, 16, 8),
+                               d_model=32, image_size=256, dynamic_multimask=True)
+    model, sd = _original_layout(arch)
+    ckpt = tmp_path / "custom.pt"
+    torch.save({"model": sd}, ckpt)
+    (tmp_path / "custom.yaml").write_text(yaml.safe_dump(_config_yaml(arch)))
+    assert infer_architecture(sd, ckpt) == arch
+    loaded = load_sam2(ckpt, device="cpu")
+    assert loaded.image_size == 256 and loaded.dynamic_multimask
+    image = np.random.default_rng(1).integers(0, 256, (120, 160, 3), dtype=np.uint8)
+    boxes = np.array([[20, 10, 120, 100], [0, 0, 60, 50]], dtype=np.float32)
+    want = Sam2Predictor(model, torch.device("cpu"))(image, boxes)
+    got = loaded(image, boxes)
+    torch.testing.assert_close(got.low_res_masks, want.low_res_masks, atol=0, rtol=0)
+    torch.testing.assert_close(got.iou_predictions, want.iou_predictions, atol=0, rtol=0)
+    assert torch.equal(got.masks, want.masks)
+    # without the config the heads/global blocks are unknowable: one line, not a guess
+    (tmp_path / "custom.yaml").unlink()
+    with pytest.raises(MocaError) as e:
+        load_sam2(ckpt, device="cpu")
+    _one_line_naming(e, "custom.yaml")
+
+
+def test_config_that_contradicts_the_weights(tmp_path, tiny_pt):
+    cfg = yaml.safe_load(tiny_pt.with_suffix(".yaml").read_text())
+    cfg["model"]["image_encoder"]["trunk"]["stages"] = [1, 2, 7, 2]
+    ckpt = tmp_path / "sam2_tiny_original.pt"
+    shutil.copy(tiny_pt, ckpt)
+    (tmp_path / "sam2_tiny_original.yaml").write_text(yaml.safe_dump(cfg))
+    with pytest.raises(MocaError) as e:
+        load_sam2(ckpt, device="cpu")
+    msg = _one_line_naming(e, "trunk.stages")
+    assert "[1, 2, 7, 2]" in msg.replace("(", "[").replace(")", "]") and str(ckpt) in msg
+    cfg["model"]["image_encoder"]["trunk"]["stages"] = "${oops}"  # an unresolved interpolation
+    (tmp_path / "sam2_tiny_original.yaml").write_text(yaml.safe_dump(cfg))
+    with pytest.raises(MocaError) as e:
+        load_sam2(ckpt, device="cpu")
+    _one_line_naming(e, "model.image_encoder.trunk.stages")
+
+
+def test_config_targets_are_never_instantiated(tmp_path, tiny_pt, fixtures):
+    """A YAML beside a checkpoint is read as data: a `_target_` that would write a file never runs."""
+    marker = tmp_path / "marker"
+    ckpt = tmp_path / "sam2_tiny_original.pt"
+    shutil.copy(tiny_pt, ckpt)
+    # a config that is only a call: one line naming the file
+    (tmp_path / "sam2_tiny_original.yaml").write_text(yaml.safe_dump(
+        {"_target_": "shutil.copyfile", "src": str(ckpt), "dst": str(marker)}))
+    with pytest.raises(MocaError) as e:
+        load_sam2(ckpt, device="cpu")
+    _one_line_naming(e, "sam2_tiny_original.yaml")
+    assert not marker.exists()
+    # the real config with every `_target_` turned into that call: loads, the calls ignored
+    cfg = yaml.safe_load(tiny_pt.with_suffix(".yaml").read_text())
+
+    def poison(node):
+        if isinstance(node, dict):
+            if "_target_" in node:
+                node.update({"_target_": "shutil.copyfile", "src": str(ckpt), "dst": str(marker)})
+            for v in node.values():
+                poison(v)
+
+    poison(cfg)
+    (tmp_path / "sam2_tiny_original.yaml").write_text(yaml.safe_dump(cfg))
+    _check_reference(load_sam2(ckpt, device="cpu"), fixtures["image"], fixtures["io"])
+    assert not marker.exists()
+
+
+@pytest.mark.slow
+def test_hiera_large_from_original_keys(tmp_path):
+    """The real Hiera-L architecture (random weights) under its official name and layout, no config beside it."""
+    model, sd = _original_layout(RELEASED_SIZES["large"])
     ckpt = tmp_path / "sam2.1_hiera_large.pt"
-    torch.save({"model": model.state_dict()}, ckpt)
-    original_l = OriginalSam2(model, torch.device("cpu"), 1024)
-    hf_l = load_sam2(convert_to_hf(ckpt, tmp_path / "hf"), device="cpu")
-    assert isinstance(hf_l, HFSam2) and not hf_l.dynamic_multimask
+    torch.save({"model": sd}, ckpt)
+    loaded = load_sam2(ckpt, device="cpu")
+    assert not loaded.dynamic_multimask
     image = np.random.default_rng(0).integers(0, 256, (300, 400, 3), dtype=np.uint8)
     boxes = np.array([[50, 40, 300, 250], [10, 10, 390, 290]], dtype=np.float32)
-    a, b = original_l.set_image(image), hf_l.set_image(image)
-    torch.testing.assert_close(b.image_embed, a.image_embed, atol=1e-4, rtol=0)
-    out_a, out_b = original_l.predict_boxes(a, boxes), hf_l.predict_boxes(b, boxes)
-    torch.testing.assert_close(out_b.low_res_masks, out_a.low_res_masks, atol=1e-4, rtol=0)
-    torch.testing.assert_close(out_b.iou_predictions, out_a.iou_predictions, atol=1e-5, rtol=0)
+    want, got = Sam2Predictor(model, torch.device("cpu"))(image, boxes), loaded(image, boxes)
+    torch.testing.assert_close(got.low_res_masks, want.low_res_masks, atol=0, rtol=0)
+    torch.testing.assert_close(got.iou_predictions, want.iou_predictions, atol=0, rtol=0)

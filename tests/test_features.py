@@ -41,8 +41,9 @@ def _image(w, h, seed):
     return img
 
 
-def make_prepared(tmp_path: Path, sizes=SIZES, name="prepared", recorded=None) -> Path:
-    """A prepared artifact written by hand with the samples.h5 schema, one annotation per image."""
+def make_prepared(tmp_path: Path, sizes=SIZES, name="prepared", recorded=None, file_paths=None) -> Path:
+    """A prepared artifact written by hand with the samples.h5 schema, one annotation per image
+    (`file_paths` replaces the recorded paths of the images written)."""
     root = tmp_path / f"{name}_images"
     files = []
     for i, (w, h) in enumerate(sizes):
@@ -61,7 +62,7 @@ def make_prepared(tmp_path: Path, sizes=SIZES, name="prepared", recorded=None) -
         depth_m=z((n, 8), np.float32), K=np.tile(np.eye(3, dtype=np.float32), (n, 1, 1)),
         bbox3d_cam=z((n, 8, 3), np.float32), corner_order=np.tile(np.arange(8, dtype=np.int8), (n, 1)),
         letterbox=z((n, 4), np.float32), box_px=z((n, 4), np.float32), box_source=np.array(["annotated"] * n),
-        file_path=np.array(files), width=widths, height=heights, image_id=np.arange(n, dtype=np.int64),
+        file_path=np.array(file_paths or files), width=widths, height=heights, image_id=np.arange(n, dtype=np.int64),
         images_root=str(root))
     out = tmp_path / name
     with publish(out, "prepared", {"test": True}, []) as pub:
@@ -267,3 +268,25 @@ def test_cli_runs_the_stage_and_dry_run_writes_nothing(tiny_ckpt, tmp_path, caps
     assert main(["cache-features", "--prepared", str(out), "--backbone", str(tiny_ckpt),
                  "--out", str(tmp_path / "y")]) == 1
     assert "expected 'prepared'" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("how", ["dotdot", "absolute", "symlink", "fifo"])
+def test_file_path_outside_images_root_is_refused(tiny_ckpt, tmp_path, capsys, how):
+    root = tmp_path / "prepared_images"
+    outside = tmp_path / "outside.png"
+    cv2.imwrite(str(outside), _image(64, 48, 0))  # a real image: only the path is wrong
+    escape = {"dotdot": "../outside.png", "absolute": str(outside), "symlink": "src/link.png",
+              "fifo": "src/fifo.png"}[how]
+    prepared = make_prepared(tmp_path, [(64, 48), (64, 48)], file_paths=["src/000.png", escape])
+    if how == "symlink":
+        (root / escape).symlink_to(outside)
+    elif how == "fifo":
+        os.mkfifo(root / escape)  # inside the root, but reading it would block forever
+    out = tmp_path / "features"
+    rc = main(["--quiet", "cache-features", "--prepared", str(prepared), "--backbone", str(tiny_ckpt),
+               "--out", str(out), "--device", "cpu"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 1 and len(err) == 1, err
+    assert "samples.h5: image row 1" in err[0] and repr(escape) in err[0]
+    assert ("not a regular file" if how == "fifo" else "outside the images root") in err[0]
+    assert not out.exists()

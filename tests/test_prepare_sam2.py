@@ -89,3 +89,37 @@ def test_cli_box_fill_sam2(setup, tmp_path):
             if a["bbox2D_tight_source"] == "sam2":
                 x1, y1, x2, y2 = a["bbox2D_tight"]
                 assert 0 <= x1 <= x2 and 0 <= y1 <= y2
+
+
+def _escape(root, tmp_path, how):
+    """A file_path for `how` that leaves `root`, pointing at a real image (so only the path is wrong)."""
+    outside = tmp_path / "outside.jpg"
+    if how == "dotdot":
+        return "../outside.jpg"
+    if how == "absolute":
+        return str(outside)
+    link = root / "escape.jpg"
+    link.symlink_to(outside)
+    return link.name
+
+
+@pytest.mark.parametrize("how", ["dotdot", "absolute", "symlink"])
+def test_file_path_outside_images_root_is_refused(setup, tmp_path, capsys, how):
+    # a copy of the synth data as the root, and a JSON whose image that SAM2 would read leaves it
+    root = tmp_path / "root"
+    shutil.copytree(setup["data"], root)
+    data = json.loads(setup["file"].read_text())
+    f = read_omni3d(setup["file"])
+    needs_fill = int(f.annotations.image_id[~f.annotations.has_tight][0])
+    image = next(im for im in data["images"] if im["id"] == needs_fill)
+    shutil.copy(root / image["file_path"], tmp_path / "outside.jpg")
+    image["file_path"] = _escape(root, tmp_path, how)
+    src = tmp_path / setup["file"].name
+    src.write_text(json.dumps(data))
+    out = tmp_path / "prepared"
+    rc = main(["--quiet", "prepare", "--omni3d", str(src), "--images-root", str(root), "--out", str(out),
+               "--recipe", "demo", "--box-fill", "sam2", "--sam2", str(setup["ckpt"]), "--device", "cpu"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 1 and len(err) == 1, err
+    assert str(src) in err[0] and repr(image["file_path"]) in err[0] and "outside the images root" in err[0]
+    assert not out.exists() and not [p for p in tmp_path.iterdir() if p.name.startswith(".prepared")]

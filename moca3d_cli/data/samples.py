@@ -15,6 +15,7 @@ import numpy as np
 
 from ..artifacts import read_manifest
 from ..errors import MocaError
+from .paths import image_path
 
 SAMPLES_FILE = "samples.h5"
 
@@ -88,8 +89,9 @@ class Samples:
         return dataclasses.replace(self, **{name: getattr(self, name)[rows] for name in ROW_FIELDS})
 
     def image_path(self, row: int) -> Path:
-        """The image file of one row, resolved against `images_root`."""
-        return Path(self.images_root) / str(self.file_path[self.image_index[row]])
+        """The image file of one row, resolved against `images_root` (never outside it)."""
+        image = int(self.image_index[row])
+        return image_path(self.images_root, str(self.file_path[image]), f"{SAMPLES_FILE}: image row {image}")
 
     def validate(self) -> None:
         m, i = len(self), self.num_images

@@ -37,7 +37,8 @@ from ..data.features import (
     write_shard_manifest,
 )
 from ..data.images import IMAGENET_MEAN, IMAGENET_STD, LETTERBOX_RULE, LetterboxedImages, collate_images, worker_init
-from ..data.samples import read_samples
+from ..data.paths import image_paths
+from ..data.samples import SAMPLES_FILE, read_samples
 from ..errors import MocaError
 from ..geometry import LETTERBOX_SIZE
 from ..model.backbone import LAYER, dtype_name, load_backbone
@@ -159,6 +160,9 @@ def run_cache_features(prepared: Path, backbone: Path, out: Path, cfg: FeaturesC
     samples = read_samples(prepared)
     shard = shard or _launcher_shard() or (0, 1)
     index, count = shard
+    start, stop = shard_rows(samples.num_images, index, count)
+    # every image this shard reads, kept inside the images root, checked before the backbone loads
+    paths = image_paths(samples.images_root, samples.file_path[start:stop], str(prepared / SAMPLES_FILE))
     device = cfg.device
     if device is None and "LOCAL_RANK" in os.environ and torch.cuda.is_available():
         device = f"cuda:{os.environ['LOCAL_RANK']}"
@@ -169,15 +173,12 @@ def run_cache_features(prepared: Path, backbone: Path, out: Path, cfg: FeaturesC
     log(f"backbone {net.name} ({net.source_format}, sha256 {net.checkpoint_sha256[:12]}) on {net.device}, "
         f"{dtype_name(net.dtype)}, batch {batch_size}")
     n_all = samples.num_images
-    start, stop = shard_rows(n_all, index, count)
-    root = Path(samples.images_root)
     attrs = _attrs(net, prepared_manifest, cfg, n_all)
     grid = tuple(attrs["grid"])
     stem = shard_stem(index, count)
     store_path = out / f"{stem}.h5"
 
     if dry_run:
-        paths = [root / str(p) for p in samples.file_path[start:stop]]
         missing = sum(not p.is_file() for p in paths)
         per_image = _estimate(net, batch_size, cfg.image_size)
         size = store_bytes(stop - start, net.embed_dim, grid)
@@ -224,7 +225,7 @@ def run_cache_features(prepared: Path, backbone: Path, out: Path, cfg: FeaturesC
     else:
         StoreWriter.create(store_path, file_paths, net.embed_dim, grid,
                            {**attrs, "row_start": start, "row_stop": stop}, cfg.compression)
-    info = _compute(store_path, net, samples, root, start, stop, batch_size, cfg)
+    info = _compute(store_path, net, samples, paths, start, stop, batch_size, cfg)
     info.update(file=store_path.name, rows=[start, stop], num_shards=count, channels=net.embed_dim,
                 attrs=attrs, inputs=inputs, skip_bad_images=cfg.skip_bad_images,
                 bytes=store_path.stat().st_size)
@@ -274,10 +275,9 @@ def _maybe_merge(out: Path, count: int) -> dict:
         lock.unlink(missing_ok=True)
 
 
-def _compute(store_path: Path, net, samples, root: Path, start: int, stop: int, batch_size: int,
+def _compute(store_path: Path, net, samples, paths: list[Path], start: int, stop: int, batch_size: int,
              cfg: FeaturesConfig) -> dict:
     pending = pending_rows(store_path, stop - start)
-    paths = [root / str(p) for p in samples.file_path[start:stop]]
     dataset = LetterboxedImages(paths, samples.width[start:stop], samples.height[start:stop], cfg.image_size)
     loader = torch.utils.data.DataLoader(
         dataset, batch_sampler=_batches(pending, batch_size), collate_fn=collate_images, num_workers=cfg.num_workers,

@@ -117,6 +117,7 @@ def _sam2_boxes(file: Omni3DFile, candidates: np.ndarray, image_row: np.ndarray,
                 filler, images_root: Path) -> tuple[np.ndarray, np.ndarray]:
     """SAM2 boxes for `candidates` (annotation indices), one filler call per image."""
     from ..data.images import load_image_rgb
+    from ..data.paths import image_path
 
     boxes = np.full((len(candidates), 4), -1.0)
     ok = np.zeros(len(candidates), dtype=bool)
@@ -133,7 +134,8 @@ def _sam2_boxes(file: Omni3DFile, candidates: np.ndarray, image_row: np.ndarray,
             group = group[valid[group]]
             if len(group):
                 image_record = file.coco.imgs[int(file.annotations.image_id[candidates[group[0]]])]
-                path = images_root / image_record["file_path"]
+                path = image_path(images_root, image_record["file_path"],
+                                  f"{file.path}: image id {image_record['id']}")
                 image = load_image_rgb(path)
                 if image.shape[:2] != (image_record["height"], image_record["width"]):
                     raise MocaError(f"{path}: image is {image.shape[1]}x{image.shape[0]} but {file.path} says "
@@ -339,6 +341,11 @@ def run_prepare(cfg: PrepareConfig, omni3d: list, images_root: Path, out: Path, 
 
         filler = None
         if cfg.box_fill == "sam2":
+            # SAM2 reads the images: a file_path out of the root stops the run before any work
+            from ..data.paths import image_paths
+
+            for f in files:
+                image_paths(images_root, f.images.file_path, str(f.path))
             inputs.append(input_ref("sam2", Path(cfg.sam2_checkpoint)))
             from ..data.boxfill import Sam2BoxFiller
 

@@ -205,6 +205,73 @@ def test_sigkill_then_resume_is_byte_identical(tiny_ckpt, tmp_path):
     assert a.tobytes() == b.tobytes()
 
 
+_WORKERS_RUN = """
+import sys
+from moca3d_cli.stages.cache_features import FeaturesConfig, run_cache_features
+run_cache_features(sys.argv[1], sys.argv[2], sys.argv[3], FeaturesConfig(dtype="fp32", num_workers=2, device="cpu"))
+"""
+
+
+def _proc_table() -> dict[int, tuple[int, str, str]]:
+    """pid -> (ppid, state, start time) of every process, from /proc."""
+    table = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                fields = Path(f"/proc/{entry}/stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            table[int(entry)] = (int(fields[1]), fields[0], fields[19])
+    return table
+
+
+def _descendants(pid: int) -> dict[int, str]:
+    """pid -> start time of every process below `pid` (the start time tells a reused pid apart)."""
+    table, found, todo = _proc_table(), {}, [pid]
+    while todo:
+        parent = todo.pop()
+        for child, (ppid, _, start) in table.items():
+            if ppid == parent and child not in found:
+                found[child] = start
+                todo.append(child)
+    return found
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads the process table from /proc")
+def test_sigkill_leaves_no_worker_forkserver_or_tracker_behind(tiny_ckpt, tmp_path):
+    prepared = make_prepared(tmp_path, [(640, 480)] * 300)
+    out = tmp_path / "killed"
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen([sys.executable, "-c", _WORKERS_RUN, str(prepared), str(tiny_ckpt), str(out)], env=env,
+                            stderr=subprocess.DEVNULL)  # the tracker's leaked-semaphore warning after the kill
+    progress = out / "features.progress.json"
+    children = {}
+    try:
+        deadline = time.time() + 180  # interpreter and worker start-up on a busy 2-core machine
+        while time.time() < deadline and proc.poll() is None:
+            # images done means the workers are past their start-up and serving batches
+            if progress.exists() and json.loads(progress.read_text() or '{"next": 0}')["next"] >= 4:
+                children = _descendants(proc.pid)
+                break
+            time.sleep(0.01)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        assert not (out / "manifest.json").exists(), "the run finished before it could be killed"
+        assert len(children) >= 3, children  # the forkserver, its 2 workers (and the resource tracker)
+        left = children
+        deadline = time.time() + 10
+        while left and time.time() < deadline:
+            time.sleep(0.2)
+            table = _proc_table()
+            left = {p: s for p, s in children.items() if p in table and table[p][2] == s and table[p][1] not in "ZX"}
+        assert not left, f"still running 10 s after the kill: {sorted(left)}"
+    finally:
+        for pid, start in children.items():  # never leave them to the next test
+            table = _proc_table()
+            if pid in table and table[pid][2] == start:
+                os.kill(pid, signal.SIGKILL)
+
+
 def test_bad_images_are_named_and_only_skipped_on_request(tiny_ckpt, tmp_path):
     prepared = make_prepared(tmp_path, SIZES[:4])
     root = tmp_path / "prepared_images"

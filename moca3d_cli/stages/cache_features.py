@@ -8,6 +8,7 @@ continues a killed run from its progress record and gives the same bytes as an u
 
 from __future__ import annotations
 
+import functools
 import multiprocessing as mp
 import os
 import re
@@ -39,6 +40,7 @@ from ..data.features import (
 from ..data.images import IMAGENET_MEAN, IMAGENET_STD, LETTERBOX_RULE, LetterboxedImages, collate_images, worker_init
 from ..data.paths import image_paths
 from ..data.samples import SAMPLES_FILE, read_samples
+from ..data.workers import exit_with
 from ..errors import MocaError
 from ..geometry import LETTERBOX_SIZE
 from ..model.backbone import LAYER, dtype_name, load_backbone
@@ -85,6 +87,11 @@ def _worker_context() -> str:
     # deadlock in them) and the store's HDF5 handle with its lock (held past a kill, blocking --resume).
     methods = mp.get_all_start_methods()
     return "forkserver" if "forkserver" in methods else "spawn"
+
+
+def _worker_init(run_pid: int, worker_id: int) -> None:
+    worker_init(worker_id)
+    exit_with(run_pid)  # a killed run must not leave its workers (and so the forkserver) behind
 
 
 def _batches(rows: list[int], batch_size: int) -> list[list[int]]:
@@ -281,7 +288,8 @@ def _compute(store_path: Path, net, samples, paths: list[Path], start: int, stop
     dataset = LetterboxedImages(paths, samples.width[start:stop], samples.height[start:stop], cfg.image_size)
     loader = torch.utils.data.DataLoader(
         dataset, batch_sampler=_batches(pending, batch_size), collate_fn=collate_images, num_workers=cfg.num_workers,
-        worker_init_fn=worker_init if cfg.num_workers else None, pin_memory=net.device.type == "cuda",
+        worker_init_fn=functools.partial(_worker_init, os.getpid()) if cfg.num_workers else None,
+        pin_memory=net.device.type == "cuda",
         prefetch_factor=2 if cfg.num_workers else None,
         multiprocessing_context=_worker_context() if cfg.num_workers else None)
     t0 = time.perf_counter()

@@ -42,8 +42,8 @@ class Sam2BoxFiller:
     """Tight boxes from SAM2 masks, one encoder pass per image and one decoder batch for its prompts.
 
     `checkpoint_path`: an original `sam2.1_hiera_*.pt` or a Hugging Face SAM2 folder;
-    `config_path`: the Hydra config of an original checkpoint when it is not `<stem>.yaml` beside it
-    and the file name does not say the size. `checkpoint_sha256` is recorded for provenance.
+    `config_path`: the config YAML of an original checkpoint whose architecture is none of the released
+    sizes, when it is not `<stem>.yaml` beside it. `checkpoint_sha256` is recorded for provenance.
     """
 
     def __init__(self, checkpoint_path, device=None, config_path=None, dynamic_multimask: bool | None = None,

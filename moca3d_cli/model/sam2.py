@@ -487,8 +487,16 @@ def hf_state_dict_from_original(sd: dict[str, torch.Tensor], model: torch.nn.Mod
             raise MocaError(f"{ckpt_path}: key {k} has shape {tuple(sd[k].shape)}, expected {tuple(v.shape)} "
                             f"for the SAM2 its other shapes describe ({arch.describe()})")
     n_points = hf_expected[_POINT_EMBED].shape[0]
-    return {k: (torch.cat([sd[f"sam_prompt_encoder.point_embeddings.{i}.weight"] for i in range(n_points)])
-                if k == _POINT_EMBED else sd[original_key(k)]) for k in hf_expected}
+    out, used = {}, set()
+    for k in hf_expected:
+        if k == _POINT_EMBED:
+            out[k] = torch.cat([sd[f"sam_prompt_encoder.point_embeddings.{i}.weight"] for i in range(n_points)])
+            continue
+        name = original_key(k)
+        # the HF model's two copies of one original tensor must not share storage (save_pretrained refuses)
+        out[k] = sd[name].clone() if name in used else sd[name]
+        used.add(name)
+    return out
 
 
 def read_original_state_dict(ckpt_path) -> dict[str, torch.Tensor]:
@@ -510,8 +518,9 @@ def hf_model_from_original(ckpt_path, config_path=None) -> torch.nn.Module:
 
     sd = read_original_state_dict(ckpt_path)
     arch = infer_architecture(sd, ckpt_path, config_path)
-    model = Sam2Model(arch.hf_config())
-    model.load_state_dict(hf_state_dict_from_original(sd, model, ckpt_path, arch), strict=True)
+    with torch.device("meta"):  # every tensor comes from the checkpoint: skip the random init (seconds for Hiera-L)
+        model = Sam2Model(arch.hf_config())
+    model.load_state_dict(hf_state_dict_from_original(sd, model, ckpt_path, arch), strict=True, assign=True)
     return model.float().eval()
 
 

@@ -250,7 +250,7 @@ def test_sigkill_leaves_no_worker_forkserver_or_tracker_behind(tiny_ckpt, tmp_pa
         deadline = time.time() + 180  # interpreter and worker start-up on a busy 2-core machine
         while time.time() < deadline and proc.poll() is None:
             # images done means the workers are past their start-up and serving batches
-            if progress.exists() and json.loads(progress.read_text() or '{"next": 0}')["next"] >= 4:
+            if progress.exists() and json.loads(progress.read_text())["next"] >= 4:
                 children = _descendants(proc.pid)
                 break
             time.sleep(0.01)

@@ -41,8 +41,9 @@ def _image(w, h, seed):
     return img
 
 
-def make_prepared(tmp_path: Path, sizes=SIZES, name="prepared", recorded=None) -> Path:
-    """A prepared artifact written by hand with the samples.h5 schema, one annotation per image."""
+def make_prepared(tmp_path: Path, sizes=SIZES, name="prepared", recorded=None, file_paths=None) -> Path:
+    """A prepared artifact written by hand with the samples.h5 schema, one annotation per image
+    (`file_paths` replaces the recorded paths of the images written)."""
     root = tmp_path / f"{name}_images"
     files = []
     for i, (w, h) in enumerate(sizes):
@@ -61,7 +62,7 @@ def make_prepared(tmp_path: Path, sizes=SIZES, name="prepared", recorded=None) -
         depth_m=z((n, 8), np.float32), K=np.tile(np.eye(3, dtype=np.float32), (n, 1, 1)),
         bbox3d_cam=z((n, 8, 3), np.float32), corner_order=np.tile(np.arange(8, dtype=np.int8), (n, 1)),
         letterbox=z((n, 4), np.float32), box_px=z((n, 4), np.float32), box_source=np.array(["annotated"] * n),
-        file_path=np.array(files), width=widths, height=heights, image_id=np.arange(n, dtype=np.int64),
+        file_path=np.array(file_paths or files), width=widths, height=heights, image_id=np.arange(n, dtype=np.int64),
         images_root=str(root))
     out = tmp_path / name
     with publish(out, "prepared", {"test": True}, []) as pub:
@@ -204,6 +205,73 @@ def test_sigkill_then_resume_is_byte_identical(tiny_ckpt, tmp_path):
     assert a.tobytes() == b.tobytes()
 
 
+_WORKERS_RUN = """
+import sys
+from moca3d_cli.stages.cache_features import FeaturesConfig, run_cache_features
+run_cache_features(sys.argv[1], sys.argv[2], sys.argv[3], FeaturesConfig(dtype="fp32", num_workers=2, device="cpu"))
+"""
+
+
+def _proc_table() -> dict[int, tuple[int, str, str]]:
+    """pid -> (ppid, state, start time) of every process, from /proc."""
+    table = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                fields = Path(f"/proc/{entry}/stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            table[int(entry)] = (int(fields[1]), fields[0], fields[19])
+    return table
+
+
+def _descendants(pid: int) -> dict[int, str]:
+    """pid -> start time of every process below `pid` (the start time tells a reused pid apart)."""
+    table, found, todo = _proc_table(), {}, [pid]
+    while todo:
+        parent = todo.pop()
+        for child, (ppid, _, start) in table.items():
+            if ppid == parent and child not in found:
+                found[child] = start
+                todo.append(child)
+    return found
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads the process table from /proc")
+def test_sigkill_leaves_no_worker_forkserver_or_tracker_behind(tiny_ckpt, tmp_path):
+    prepared = make_prepared(tmp_path, [(640, 480)] * 300)
+    out = tmp_path / "killed"
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen([sys.executable, "-c", _WORKERS_RUN, str(prepared), str(tiny_ckpt), str(out)], env=env,
+                            stderr=subprocess.DEVNULL)  # the tracker's leaked-semaphore warning after the kill
+    progress = out / "features.progress.json"
+    children = {}
+    try:
+        deadline = time.time() + 180  # interpreter and worker start-up on a busy 2-core machine
+        while time.time() < deadline and proc.poll() is None:
+            # images done means the workers are past their start-up and serving batches
+            if progress.exists() and json.loads(progress.read_text())["next"] >= 4:
+                children = _descendants(proc.pid)
+                break
+            time.sleep(0.01)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        assert not (out / "manifest.json").exists(), "the run finished before it could be killed"
+        assert len(children) >= 3, children  # the forkserver, its 2 workers (and the resource tracker)
+        left = children
+        deadline = time.time() + 10
+        while left and time.time() < deadline:
+            time.sleep(0.2)
+            table = _proc_table()
+            left = {p: s for p, s in children.items() if p in table and table[p][2] == s and table[p][1] not in "ZX"}
+        assert not left, f"still running 10 s after the kill: {sorted(left)}"
+    finally:
+        for pid, start in children.items():  # never leave them to the next test
+            table = _proc_table()
+            if pid in table and table[pid][2] == start:
+                os.kill(pid, signal.SIGKILL)
+
+
 def test_bad_images_are_named_and_only_skipped_on_request(tiny_ckpt, tmp_path):
     prepared = make_prepared(tmp_path, SIZES[:4])
     root = tmp_path / "prepared_images"
@@ -267,3 +335,25 @@ def test_cli_runs_the_stage_and_dry_run_writes_nothing(tiny_ckpt, tmp_path, caps
     assert main(["cache-features", "--prepared", str(out), "--backbone", str(tiny_ckpt),
                  "--out", str(tmp_path / "y")]) == 1
     assert "expected 'prepared'" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("how", ["dotdot", "absolute", "symlink", "fifo"])
+def test_file_path_outside_images_root_is_refused(tiny_ckpt, tmp_path, capsys, how):
+    root = tmp_path / "prepared_images"
+    outside = tmp_path / "outside.png"
+    cv2.imwrite(str(outside), _image(64, 48, 0))  # a real image: only the path is wrong
+    escape = {"dotdot": "../outside.png", "absolute": str(outside), "symlink": "src/link.png",
+              "fifo": "src/fifo.png"}[how]
+    prepared = make_prepared(tmp_path, [(64, 48), (64, 48)], file_paths=["src/000.png", escape])
+    if how == "symlink":
+        (root / escape).symlink_to(outside)
+    elif how == "fifo":
+        os.mkfifo(root / escape)  # inside the root, but reading it would block forever
+    out = tmp_path / "features"
+    rc = main(["--quiet", "cache-features", "--prepared", str(prepared), "--backbone", str(tiny_ckpt),
+               "--out", str(out), "--device", "cpu"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 1 and len(err) == 1, err
+    assert "samples.h5: image row 1" in err[0] and repr(escape) in err[0]
+    assert ("not a regular file" if how == "fifo" else "outside the images root") in err[0]
+    assert not out.exists()

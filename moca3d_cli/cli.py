@@ -125,6 +125,7 @@ def train(prepared: Path = typer.Option(..., "--prepared", help="prepared/ folde
                                                         "later with --resume)."),
           overrides: Optional[List[str]] = typer.Argument(None, help=OVERRIDES_HELP)) -> None:
     """Train MoCA3D on cached features; under torchrun --nproc-per-node K it runs DDP."""
+    from .hub import resolve_checkpoint
     from .stages.train import default_out, load_recipe, resume_recipe, run_train
 
     given = ([f"train.device={device}"] if device is not None else []) + list(overrides or [])
@@ -135,7 +136,8 @@ def train(prepared: Path = typer.Option(..., "--prepared", help="prepared/ folde
     else:
         cfg = load_recipe(recipe or "omni3d_paper", given)
         out = out or default_out(recipe or "omni3d_paper")
-    run_train(prepared, features, out, cfg, init=init, resume=resume, stop_after=stop_after)
+    run_train(prepared, features, out, cfg, init=None if init is None else resolve_checkpoint(init), resume=resume,
+              stop_after=stop_after)
 
 
 @app.command("cache-features")
@@ -172,6 +174,7 @@ def cache_features(prepared: Optional[Path] = typer.Option(None, "--prepared",
                    overrides: Optional[List[str]] = typer.Argument(None, help=OVERRIDES_HELP)) -> None:
     """Cache frozen DINOv3 features of every image of a prepared artifact (HDF5, one row per image)."""
     from .config import load_sections
+    from .hub import resolve_backbone
     from .stages.cache_features import FeaturesConfig, parse_shard, run_cache_features
     from .stages.cache_features import merge as merge_shards
 
@@ -185,7 +188,8 @@ def cache_features(prepared: Optional[Path] = typer.Option(None, "--prepared",
         return
     if prepared is None or backbone is None:
         raise typer.BadParameter("--prepared and --backbone are required (except with --merge)")
-    run_cache_features(prepared, backbone, out, cfg, shard=parse_shard(shard), resume=resume, dry_run=dry_run)
+    run_cache_features(prepared, resolve_backbone(backbone), out, cfg, shard=parse_shard(shard), resume=resume,
+                       dry_run=dry_run)
 
 
 @app.command("model-info")
@@ -225,52 +229,85 @@ def eval_(prepared: Path = typer.Option(..., "--prepared",
           overrides: Optional[List[str]] = typer.Argument(None, help=OVERRIDES_HELP)) -> None:
     """Score a checkpoint or a predictions file: PAG_uv, PAG_d, NHD, IoU3D per dataset and pooled."""
     from .config import load_sections
+    from .hub import resolve_checkpoint
     from .stages.evaluate import EvalConfig, run_eval
 
     given = [f"eval.{k}={v}" for k, v in (("split", split), ("device", device)) if v is not None]
     cfg = load_sections(recipe, given + list(overrides or []), {"eval": EvalConfig})["eval"]
+    if checkpoint is not None:
+        checkpoint = resolve_checkpoint(checkpoint)
     run_eval(cfg, prepared, out, checkpoint=checkpoint, features=features, predictions=predictions, overwrite=overwrite)
 
 
 
 @app.command()
-def predict(image: Path = typer.Argument(..., help="An RGB image (any format OpenCV reads)."),
+def predict(args: List[str] = typer.Argument(..., metavar="IMAGES_OR_DIRS_OR_VIDEOS... [predict.KEY=VALUE ...]",
+                                             help="Images (any format OpenCV reads), folders of images, videos; "
+                                                  "then any predict.KEY=VALUE overrides."),
             box: Optional[List[str]] = typer.Option(None, "--box",
                                                     help="X1,Y1,X2,Y2 tight 2D box in pixels (repeatable)."),
             boxes: Optional[Path] = typer.Option(None, "--boxes",
                                                  help='JSON file: a list of boxes, each 4 numbers x1,y1,x2,y2 or an '
                                                       'object {"box": 4 numbers, "id": label}.'),
+            detections: Optional[Path] = typer.Option(None, "--detections",
+                                                      help="A 2D detector's COCO results JSON: [{image_id | file_name, "
+                                                           "bbox [x,y,w,h], score, category_id}] (+ an images table)."),
+            min_score: Optional[float] = typer.Option(None, "--min-score", help="Keep detections scoring at least."),
+            categories: Optional[str] = typer.Option(None, "--categories",
+                                                     help="Comma-separated category_id values to keep."),
             K: Optional[str] = typer.Option(None, "--K",
                                             help="FX,FY,CX,CY intrinsics in pixels (default: MoCA3D's virtual camera, "
                                                  "flagged as assumed)."),
-            checkpoint: Path = typer.Option(..., "--checkpoint",
-                                            help="MoCA3D weights (ours or the reference's moca3d.safetensors)."),
-            backbone: Path = typer.Option(..., "--backbone",
-                                          help="DINOv3 checkpoint the model was trained with (.pth or Hugging Face "
-                                               "folder)."),
+            checkpoint: str = typer.Option(..., "--checkpoint",
+                                           help="MoCA3D weights (ours or the reference's moca3d.safetensors), or a "
+                                                "Hugging Face Hub id ORG/NAME[:FILE]."),
+            backbone: str = typer.Option(..., "--backbone",
+                                         help="DINOv3 the model was trained with (.pth, Hugging Face folder, or Hub "
+                                              "id such as facebook/dinov3-vitl16-pretrain-lvd1689m)."),
             out: Path = typer.Option(..., "--out",
-                                     help="Output folder: predictions.json, overlay.png (+ heatmaps.png, control/)."),
+                                     help="Output folder: predictions.json + overlay.png for one image with boxes, "
+                                          "else predictions.jsonl (+ overlays/)."),
+            overlays: bool = typer.Option(False, "--overlays",
+                                          help="Many images: write overlays/<image>.png (a video: overlay.mp4)."),
             heatmaps: bool = typer.Option(False, "--heatmaps",
                                           help="Also write heatmaps.png (each corner's heatmap around its box)."),
             control: bool = typer.Option(False, "--control",
                                          help="Also write control/: per-object edge and depth maps for generation "
                                               "pipelines."),
+            resume: bool = typer.Option(False, "--resume",
+                                        help="Continue into --out, skipping images already in predictions.jsonl."),
+            ignore_exif: bool = typer.Option(False, "--ignore-exif",
+                                             help="Read pictures in stored orientation (default: as displayed)."),
             device: Optional[str] = typer.Option(None, "--device",
                                                  help="cpu, cuda or cuda:N (default: CUDA if available)."),
-            dtype: str = typer.Option("auto", "--dtype",
-                                      help="Backbone compute dtype: auto | fp32 | bf16 | fp16 (as cache-features)."),
+            dtype: Optional[str] = typer.Option(None, "--dtype",
+                                                help="Backbone compute dtype: auto | fp32 | bf16 | fp16 (as "
+                                                     "cache-features)."),
+            batch_size: Optional[int] = typer.Option(None, "--batch-size", min=1,
+                                                     help="Images per backbone pass (default 8)."),
+            recipe: str = typer.Option("omni3d_paper", "--recipe",
+                                       help="Recipe name or YAML path (its predict: section)."),
             overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out.")) -> None:
-    """Corners, depths and a 3D box for each 2D box of one image, with an overlay picture."""
+    """Corners, depths and a 3D box for each 2D box: one image, folders, or a video with a detector's boxes."""
+    from .config import load_sections
     from .stages.predict import PredictConfig, parse_K, parse_numbers, read_boxes_file, run_predict
 
+    overrides = [a for a in args if "=" in a and not Path(a).exists()]
+    inputs = [Path(a) for a in args if a not in overrides]
     given = [parse_numbers(b, 4, "--box") for b in box or []]
     ids = list(range(len(given)))
     if boxes is not None:
         more, more_ids = read_boxes_file(boxes)
         given += more
         ids += more_ids
-    cfg = PredictConfig(device=device, dtype=dtype, heatmaps=heatmaps, control=control, ids=ids)
-    run_predict(image, given, checkpoint, backbone, out, parse_K(K), cfg, overwrite=overwrite)
+    flags = {"device": device, "dtype": dtype, "batch_size": batch_size, "min_score": min_score,
+             "categories": None if categories is None else f"[{categories}]"}
+    settings = [f"predict.{k}={v}" for k, v in flags.items() if v is not None]
+    settings += [f"predict.{k}=true" for k, v in (("overlays", overlays), ("heatmaps", heatmaps),
+                                                  ("control", control), ("ignore_exif", ignore_exif)) if v]
+    cfg = load_sections(recipe, settings + overrides, {"predict": PredictConfig})["predict"]
+    run_predict(cfg, inputs, out, checkpoint=checkpoint, backbone=backbone, boxes=given or None, ids=ids,
+                detections=detections, K=parse_K(K), resume=resume, overwrite=overwrite)
 
 
 @app.command()

@@ -1,10 +1,14 @@
-"""Image -> backbone input: decode as stored, letterbox to 512, ImageNet-normalise.
+"""Image -> backbone input: decode, letterbox to 512, ImageNet-normalise.
 
 Shared by `cache-features` and `predict`, so cached features and live predictions see the same pixels.
+Two readers: `load_image_rgb` decodes as stored (Omni3D annotations refer to the stored pixels), and
+`read_photo` decodes as people see the picture (EXIF orientation applied, any colour mode converted,
+very large pictures decoded reduced) for `predict`, whose boxes are drawn on the displayed image.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -31,6 +35,90 @@ def load_image_rgb(path: str | Path) -> np.ndarray:
     if image is None:
         raise MocaError(f"{path}: not a decodable image (corrupt or unsupported format)")
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+@dataclass(frozen=True)
+class Photo:
+    """A picture for `predict`: `rgb` (h, w, 3) uint8 holds the displayed picture at `scale` times its
+    full size `width` x `height` (scale < 1 only for pictures over the size limit): boxes and corners are
+    in full-size pixels, and the letterbox of the full size is made from `rgb` all the same."""
+
+    rgb: np.ndarray
+    width: int
+    height: int
+    scale: float = 1.0
+
+
+def as_rgb8(array: np.ndarray, what: str = "image") -> np.ndarray:
+    """Grayscale (H, W), (H, W, 1), RGB or RGBA, uint8 or uint16 or float in [0, 1] -> (H, W, 3) uint8 RGB."""
+    a = np.asarray(array)
+    if a.ndim == 3 and a.shape[2] == 1:
+        a = a[..., 0]
+    if a.ndim == 2:
+        a = a[..., None]
+    if a.ndim != 3 or a.shape[2] not in (1, 3, 4) or a.shape[0] < 1 or a.shape[1] < 1:
+        raise MocaError(f"{what}: expected an H x W, H x W x 3 (RGB) or H x W x 4 (RGBA) array, got shape {a.shape}")
+    a = a[..., :3] if a.shape[2] == 4 else a     # the colour under the alpha is what the picture shows
+    if a.dtype == np.uint16:
+        a = (a.astype(np.float32) / 257.0 + 0.5).astype(np.uint8)    # 65535 -> 255
+    elif np.issubdtype(a.dtype, np.floating):
+        if not np.isfinite(a).all():
+            raise MocaError(f"{what}: the float image holds NaN or infinite pixels")
+        a = (np.clip(a, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+    elif a.dtype != np.uint8:
+        raise MocaError(f"{what}: pixel type {a.dtype} not supported (use uint8, uint16 or float in [0, 1])")
+    return np.ascontiguousarray(np.broadcast_to(a, a.shape[:2] + (3,)))
+
+
+# OpenCV decodes JPEGs at 1/2, 1/4, 1/8 scale directly (DCT scaling), never holding the full-size pixels.
+_REDUCED = ((2, cv2.IMREAD_REDUCED_COLOR_2), (4, cv2.IMREAD_REDUCED_COLOR_4), (8, cv2.IMREAD_REDUCED_COLOR_8))
+
+
+def _header_size(path: Path) -> tuple[int, int] | None:
+    """(width, height) as stored, from the file header only (Pillow opens lazily), or None if unknown."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            return im.size
+    except Exception:       # any format Pillow does not know: decode at full size
+        return None
+
+
+def read_photo(path: str | Path, apply_exif: bool = True, max_side_px: int | None = None) -> Photo:
+    """A user's picture as displayed: EXIF orientation applied (unless `apply_exif` is False), any mode -> RGB.
+
+    OpenCV's IMREAD_COLOR (the decoder `cache-features` uses, so an upright picture gives the same
+    pixels) applies the EXIF orientation and turns gray, RGBA, 16-bit and CMYK into 8-bit colour. A
+    picture whose longer side exceeds `max_side_px` is decoded reduced (1/2, 1/4 or 1/8), since the
+    network sees 512 pixels anyway; boxes and corners stay in full-size pixels.
+    """
+    path = Path(path)
+    flags = cv2.IMREAD_COLOR if apply_exif else cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION
+    stored = _header_size(path) if max_side_px else None
+    factor = 1
+    if stored is not None and max(stored) > max_side_px:
+        factor, reduced = next(((f, m) for f, m in _REDUCED if max(stored) / f <= max_side_px), _REDUCED[-1])
+        flags = (flags & ~cv2.IMREAD_COLOR) | reduced
+    try:
+        data = np.fromfile(path, dtype=np.uint8)
+    except OSError as exc:
+        raise MocaError(f"{path}: cannot read image ({exc.strerror or exc})") from None
+    image = cv2.imdecode(data, flags) if data.size else None
+    del data
+    if image is None:
+        raise MocaError(f"{path}: not a decodable image (corrupt or unsupported format)")
+    cv2.cvtColor(image, cv2.COLOR_BGR2RGB, dst=image)       # in place: no second full-size copy
+    h, w = image.shape[:2]
+    if factor == 1:
+        return Photo(image, w, h)
+    # The decoded picture is upright; it is turned from the stored one when their aspects disagree.
+    turned = (w > h) != (stored[0] > stored[1])
+    width, height = (stored[1], stored[0]) if turned else stored
+    if max(h, w) > max_side_px:
+        s = max_side_px / max(h, w)
+        image = cv2.resize(image, (max(1, round(w * s)), max(1, round(h * s))), interpolation=cv2.INTER_AREA)
+    return Photo(image, width, height, image.shape[1] / width)
 
 
 def to_model_input(image_rgb: np.ndarray, lb: Letterbox, mean=IMAGENET_MEAN, std=IMAGENET_STD) -> torch.Tensor:

@@ -141,8 +141,8 @@ def run_demo(out: Path = Path("demo_out"), quick: bool = False, seed: int = 0) -
 
     t = stage("predict (a test image, held out from training, with its K)", 6)
     image, boxes, K = _pick_image(paths["prepared"])
-    run_predict(image, boxes.tolist(), checkpoint, paths["backbone"], paths["predict"], K.astype(np.float64),
-                PredictConfig(device="cpu", dtype="fp32", heatmaps=True, control=True))
+    run_predict(PredictConfig(device="cpu", dtype="fp32", heatmaps=True, control=True), [image], paths["predict"],
+                checkpoint=checkpoint, backbone=paths["backbone"], boxes=boxes.tolist(), K=K.astype(np.float64))
     timings["predict"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t0
 

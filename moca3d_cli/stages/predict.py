@@ -1,14 +1,11 @@
-"""`moca3d predict`: one image + 2D boxes (+ K) -> corners, depths and a 3D box per box, with pictures.
+"""`moca3d predict`: images + 2D boxes (+ K) -> corners, depths and a 3D box per box, with pictures.
 
-One backbone pass per image serves all its boxes. The image is letterboxed exactly as
-`cache-features` does (data/images.py), so a model trained on cached features sees the same
-pixels; the network's 512-frame corners are un-letterboxed back to original-image pixels.
-Virtual depth (Z·H/f_y) becomes metric depth with K — the given one, or, without K, the
-virtual camera the depth is defined for (f = 512 px at a 512 px image height, i.e. f = H for this
-image, principal point at the image centre), which is flagged as assumed. Unprojected corners are
-rectified to a cuboid with the evaluation's geometry (PCA vertex order + Kabsch).
-
-The output directory is built in a temporary sibling and renamed into place with its manifest.
+A thin layer over `moca3d_cli.Predictor` (predictor.py holds the network side: letterbox, the
+decoding of corners and depths, the cuboid). One image with boxes typed or in a box file writes
+`predictions.json` + `overlay.png` (+ heatmaps.png, control/), built in a temporary sibling and
+renamed into place with its manifest. Many images, folders or videos with a detector's COCO
+results go through `stages/predict_many.py` (one `predictions.jsonl`, resumable).
+Pictures are read as displayed (EXIF orientation applied, data/images.py `read_photo`).
 """
 
 from __future__ import annotations
@@ -21,38 +18,39 @@ from typing import Optional
 
 import cv2
 import numpy as np
-import torch
 
 from .. import draw
 from ..artifacts import MANIFEST, input_ref, publish, sha256_file
 from ..console import log
-from ..data.images import load_image_rgb, to_model_input
-from ..devices import resolve_device
+from ..data.images import read_photo
 from ..errors import MocaError
-from ..geometry import Letterbox, letterbox, letterbox_image, unproject, virtual_to_depth
-from ..geometry.cuboid import infer_vertex_order, kabsch_cuboid
-from ..model import load_model
-from ..model.backbone import checkpoint_file, load_backbone
+from ..geometry import letterbox_image
+from ..model.backbone import checkpoint_file
+from ..predictor import Predictor, camera, check_boxes, cuboid_pose, decode  # noqa: F401  (this stage's API)
 
 PREDICTIONS_FILE = "predictions.json"
 OVERLAY_FILE = "overlay.png"
 HEATMAPS_FILE = "heatmaps.png"
 CONTROL_DIR = "control"
 CONTROL_FILE = "control.json"
-# The virtual camera of MoCA3D's depth: f_v = 512 px for an image H_v = 512 px high (spec/model.md §5).
-VIRTUAL_FOCAL_PX = 512.0
-VIRTUAL_HEIGHT_PX = 512.0
-MIN_BOX_AREA_PX512 = 1024.0   # the training filter's smallest box, in the 512 frame
+VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v")
 
 
 @dataclass
 class PredictConfig:
+    """The `predict:` recipe section (every key overridable as predict.KEY=VALUE)."""
+
     device: Optional[str] = None      # None: CUDA when available
     dtype: str = "auto"               # backbone compute dtype, as `cache-features` (auto, fp32, bf16, fp16)
-    heatmaps: bool = False            # write heatmaps.png
-    control: bool = False             # write control/ (edge and depth maps for generation pipelines)
+    batch_size: int = 8               # images per backbone pass
+    heatmaps: bool = False            # one image: write heatmaps.png
+    control: bool = False             # one image: write control/ (edge and depth maps for generation pipelines)
     control_thickness_px: int = 2
-    ids: list = field(default_factory=list)   # optional label per box (from --boxes)
+    overlays: bool = False            # many images: overlays/<image>.png (videos: overlay.mp4)
+    min_score: float = 0.0            # detections: keep score >= min_score
+    categories: list = field(default_factory=list)   # detections: keep these category_id (empty: all)
+    ignore_exif: bool = False         # read pictures in stored orientation (boxes refer to the stored pixels)
+    max_side_px: int = 8192           # pictures with a longer side are decoded reduced (1/2, 1/4, 1/8)
 
 
 def parse_numbers(text: str, count: int, what: str) -> list[float]:
@@ -102,79 +100,16 @@ def read_boxes_file(path: Path) -> tuple[list[list[float]], list]:
     return boxes, ids
 
 
-def check_boxes(boxes: list[list[float]], width: int, height: int, image: Path) -> np.ndarray:
-    """(B, 4) boxes inside the image with positive width and height, else a MocaError naming the box."""
-    if not boxes:
-        raise MocaError("no box given: pass --box X1,Y1,X2,Y2 (repeatable) or --boxes FILE.json")
-    out = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
-    for i, (x1, y1, x2, y2) in enumerate(out):
-        text = ",".join(f"{v:g}" for v in (x1, y1, x2, y2))
-        if not np.isfinite(out[i]).all():
-            raise MocaError(f"box {i} ({text}): coordinates must be finite")
-        if x2 <= x1 or y2 <= y1:
-            raise MocaError(f"box {i} ({text}): empty; need x1 < x2 and y1 < y2 (pixels, x1,y1 top-left)")
-        if x1 < 0 or y1 < 0 or x2 > width or y2 > height:
-            raise MocaError(f"box {i} ({text}): outside the {width}x{height} image {image}; "
-                            f"clip it to 0..{width}, 0..{height}")
-    return out
-
-
-def camera(K: np.ndarray | None, width: int, height: int) -> tuple[np.ndarray, bool]:
-    """The given K, or the virtual camera scaled to this image (f = H, centred principal point)."""
-    if K is not None:
-        return K, False
-    f = VIRTUAL_FOCAL_PX * height / VIRTUAL_HEIGHT_PX
-    return np.array([[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]]), True
-
-
-def cuboid_pose(cuboid_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(N, 8, 3) cuboids in Omni3D vertex order -> centre (N, 3), dimensions [w, h, l] (N, 3), R_cam (N, 3, 3).
-
-    The inverse of Omni3D's box construction R·(±l/2, ±h/2, ±w/2) + centre: local x runs v0→v1
-    (length l), y v0→v3 (height h), z v0→v4 (width w). R is the nearest rotation to the edge frame.
-    """
-    c = np.asarray(cuboid_cam, dtype=np.float64)
-    axes = np.stack([c[:, 1] - c[:, 0], c[:, 3] - c[:, 0], c[:, 4] - c[:, 0]], axis=-1)   # columns x, y, z
-    lengths = np.linalg.norm(axes, axis=1)
-    u, _, vh = np.linalg.svd(axes / np.maximum(lengths[:, None, :], 1e-12))
-    rot = u @ vh
-    flip = np.linalg.det(rot) < 0          # a mirrored frame: keep x and y, turn z around
-    rot[flip, :, 2] *= -1
-    return c.mean(axis=1), lengths[:, [2, 1, 0]], rot
-
-
-def decode(corners_px512: np.ndarray, depths_virtual: np.ndarray, lb: Letterbox, K: np.ndarray) -> dict:
-    """Network outputs for B boxes of one image -> image-space and camera-space predictions.
-
-    corners_px512 (B, 8, 2) letterbox pixels, depths_virtual (B, 8) -> `corners_px` (B, 8, 2) original
-    pixels, `depths_m` (B, 8), `corners_cam_m` (B, 8, 3), `vertex_to_corner` (B, 8) (the corner at
-    each Omni3D vertex), `cuboid_cam_m` (B, 8, 3) rectified, Omni3D order, `cuboid_px` its projection,
-    `center_cam_m`, `dimensions_m` ([w, h, l]), `R_cam`.
-    """
-    corners_px = lb.from_letterbox_px(np.asarray(corners_px512, dtype=np.float64))
-    depths_m = virtual_to_depth(depths_virtual, lb.height, K[1, 1])
-    points = unproject(corners_px, depths_m, K)
-    # The principal axes themselves (not the reference's mirrored yaw, which can spoil the fit).
-    order = infer_vertex_order(points, reference_yaw=False)
-    cuboid = kabsch_cuboid(np.take_along_axis(points, order[..., None], axis=1))
-    centre, dims, rot = cuboid_pose(cuboid)
-    proj = cuboid @ K.T
-    with np.errstate(divide="ignore", invalid="ignore"):
-        cuboid_px = proj[..., :2] / proj[..., 2:3]
-    return {"corners_px": corners_px, "depths_virtual": np.asarray(depths_virtual, dtype=np.float64),
-            "depths_m": depths_m, "corners_cam_m": points, "vertex_to_corner": order, "cuboid_cam_m": cuboid,
-            "cuboid_px": cuboid_px, "center_cam_m": centre, "dimensions_m": dims, "R_cam": rot}
-
-
 def _round(x, digits: int = 4):
     return np.round(np.asarray(x, dtype=np.float64), digits).tolist()
 
 
-def _objects_json(boxes: np.ndarray, ids: list, dec: dict) -> list[dict]:
-    objects = []
-    for i in range(len(boxes)):
-        objects.append({
-            "index": i, "id": ids[i] if i < len(ids) else i, "box_px": _round(boxes[i], 3),
+def object_json(box_px: np.ndarray, dec: dict, i: int) -> dict:
+    """Box i of `decode`'s arrays as strict JSON; a box whose outputs were not finite has nulls and valid false."""
+    if not dec["valid"][i]:
+        return {"box_px": _round(box_px, 3), "valid": False,
+                **dict.fromkeys(("corners_px", "depths_virtual", "depths_m", "corners_cam_m", "edges", "cuboid"))}
+    return {"box_px": _round(box_px, 3), "valid": True,
             "corners_px": _round(dec["corners_px"][i], 3),
             "depths_virtual": _round(dec["depths_virtual"][i]),
             "depths_m": _round(dec["depths_m"][i]),
@@ -185,22 +120,33 @@ def _objects_json(boxes: np.ndarray, ids: list, dec: dict) -> list[dict]:
                        "corners_px": _round(dec["cuboid_px"][i], 3),
                        "center_cam_m": _round(dec["center_cam_m"][i]),
                        "dimensions_m": _round(dec["dimensions_m"][i]),
-                       "R_cam": _round(dec["R_cam"][i], 6)},
-        })
-    return objects
+                       "R_cam": _round(dec["R_cam"][i], 6)}}
 
 
-def overlay(image_rgb: np.ndarray, boxes: np.ndarray, dec: dict) -> np.ndarray:
-    """The image with each box (dashed), its cuboid (near face solid) and canonical corner indices."""
+def _objects_json(boxes: np.ndarray, ids: list, dec: dict) -> list[dict]:
+    return [{"index": i, "id": ids[i] if i < len(ids) else i, **object_json(boxes[i], dec, i)}
+            for i in range(len(boxes))]
+
+
+def overlay(image_rgb: np.ndarray, boxes: np.ndarray, dec: dict, scale: float = 1.0) -> np.ndarray:
+    """The image with each box (dashed), its cuboid (near face solid) and canonical corner indices.
+
+    `scale`: the image's size over the pixel frame of boxes and corners (a picture decoded reduced).
+    Boxes whose outputs were not finite get their 2D box only.
+    """
     out = image_rgb.copy()
     t = draw.line_width(out)
     s = draw.text_scale(out)
-    for i in np.argsort(-dec["depths_m"].mean(axis=1)):      # far objects first
+    boxes, corners = np.asarray(boxes) * scale, dec["corners_px"] * scale
+    valid = dec["valid"]
+    for i in np.argsort(-np.where(valid, np.nan_to_num(dec["depths_m"].mean(axis=1)), -np.inf)):   # far first
         rgb = draw.color(int(i))
         draw.draw_box(out, boxes[i], (235, 235, 235), t)
-        draw.draw_cuboid(out, dec["corners_px"][i], dec["vertex_to_corner"][i], dec["depths_m"][i], rgb, t)
+        if valid[i]:
+            draw.draw_cuboid(out, corners[i], dec["vertex_to_corner"][i], dec["depths_m"][i], rgb, t)
     for i in range(len(boxes)):
-        draw.draw_corner_labels(out, dec["corners_px"][i], draw.color(i), scale=0.8 * s)
+        if valid[i]:
+            draw.draw_corner_labels(out, corners[i], draw.color(i), scale=0.8 * s)
         draw.draw_text(out, f"#{i}",
                        (boxes[i][0] + 2, boxes[i][1] - 4 if boxes[i][1] > 20 * s else boxes[i][3] + 18 * s),
                        draw.color(i), s)
@@ -245,7 +191,7 @@ def write_control(directory: Path, shape: tuple[int, int], boxes: np.ndarray, id
         "edges": "12 pairs of corner indices", "near_face": "the 4 corner indices of the face nearest the camera",
         "scene": {"edges_png": "edges.png", "depth_png": "depth.png"}, "objects": objects,
     }
-    (directory / CONTROL_FILE).write_text(json.dumps(meta, indent=1) + "\n")
+    (directory / CONTROL_FILE).write_text(json.dumps(meta, indent=1, allow_nan=False) + "\n")
     return meta
 
 
@@ -261,53 +207,60 @@ def _train_run(checkpoint: Path) -> Path | None:
     return None
 
 
-def run_predict(image: Path, boxes: list[list[float]], checkpoint: Path, backbone: Path, out: Path,
-                K: np.ndarray | None = None, cfg: PredictConfig | None = None, overwrite: bool = False) -> dict:
+
+
+def is_video(path: Path) -> bool:
+    return Path(path).suffix.lower() in VIDEO_SUFFIXES
+
+
+def load_predictor(cfg: PredictConfig, checkpoint, backbone) -> Predictor:
+    """The network for this run (checkpoint and backbone: paths or Hub ids), with the config's checks."""
+    predictor = Predictor.from_files(checkpoint, backbone, device=cfg.device or "auto", dtype=cfg.dtype,
+                                     batch_size=cfg.batch_size)
+    if cfg.heatmaps and predictor.model.config.head != "heatmap":
+        raise MocaError(f"--heatmaps: {predictor.checkpoint} is a '{predictor.model.config.head}' model, "
+                        f"which predicts no heatmaps")
+    return predictor
+
+
+def run_predict(cfg: PredictConfig, inputs: list[Path], out: Path, *, checkpoint, backbone,
+                boxes: list[list[float]] | None = None, ids: list | None = None, detections: Path | None = None,
+                K: np.ndarray | None = None, resume: bool = False, overwrite: bool = False) -> dict:
+    """Predict into `out`. One image with `boxes`: predictions.json (returned); else predictions.jsonl (stats)."""
+    inputs = [Path(p) for p in inputs]
+    if not inputs:
+        raise MocaError("predict: name an image, a folder of images or a video")
+    single = (len(inputs) == 1 and not inputs[0].is_dir() and not is_video(inputs[0]) and detections is None
+              and not resume)
+    if not single:
+        from .predict_many import run_predict_many
+
+        if cfg.heatmaps or cfg.control:
+            raise MocaError("--heatmaps/--control: for one image with --box/--boxes only, not with --detections, "
+                            "folders, videos or several images")
+        return run_predict_many(cfg, inputs, out, checkpoint=checkpoint, backbone=backbone, boxes=boxes,
+                                detections=detections, K=K, resume=resume, overwrite=overwrite)
+    return run_predict_image(cfg, inputs[0], boxes or [], out, checkpoint=checkpoint, backbone=backbone, ids=ids,
+                             K=K, overwrite=overwrite)
+
+
+def run_predict_image(cfg: PredictConfig, image: Path, boxes: list[list[float]], out: Path, *, checkpoint, backbone,
+                      ids: list | None = None, K: np.ndarray | None = None, overwrite: bool = False) -> dict:
     """Predict the cuboid of every box of `image` into `out`; returns the predictions.json content."""
-    cfg = cfg or PredictConfig()
-    image, checkpoint, backbone, out = Path(image), Path(checkpoint), Path(backbone), Path(out)
-    rgb = load_image_rgb(image)
-    H, W = rgb.shape[:2]
-    boxes_px = check_boxes(boxes, W, H, image)
-    if K is not None and (K.shape != (3, 3) or not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0):
-        raise MocaError("K: expected a 3x3 intrinsics matrix with positive focal lengths")
+    image, out = Path(image), Path(out)
+    photo = read_photo(image, apply_exif=not cfg.ignore_exif, max_side_px=cfg.max_side_px)
+    check_boxes(boxes, photo.width, photo.height, image)
     if out.exists() and not overwrite and any(out.iterdir()):
         raise MocaError(f"{out}: already exists; choose another --out or pass --overwrite")
-    if not checkpoint.is_file():
-        raise MocaError(f"{checkpoint}: checkpoint not found (a MoCA3D .safetensors or torch.save'd state dict)")
-    device = resolve_device(cfg.device)
-    model = load_model(checkpoint).to(device)
-    net = load_backbone(backbone, device, cfg.dtype)
-    mc = model.config
-    if net.embed_dim != mc.feature_channels:
-        raise MocaError(f"{checkpoint}: the model takes {mc.feature_channels}-channel features, the backbone "
-                        f"{backbone} gives {net.embed_dim}; use the backbone the model was trained with")
-    if net.patch_size != mc.patch_size:
-        raise MocaError(f"{checkpoint}: the model expects patch size {mc.patch_size}, the backbone {backbone} "
-                        f"has {net.patch_size}")
-    if cfg.heatmaps and mc.head != "heatmap":
-        raise MocaError(f"--heatmaps: {checkpoint} is a '{mc.head}' model, which predicts no heatmaps")
-    K_used, assumed = camera(K, W, H)
-
-    lb = letterbox(W, H, mc.input_size)
-    box_norm = lb.to_norm(boxes_px.reshape(-1, 2, 2)).reshape(-1, 4)
-    small = ((box_norm[:, 2] - box_norm[:, 0]) * (box_norm[:, 3] - box_norm[:, 1]) * mc.input_size ** 2
-             < MIN_BOX_AREA_PX512)
-    for i in np.flatnonzero(small):
-        log(f"predict: box {i} covers less than {MIN_BOX_AREA_PX512:g} px² of the {mc.input_size} frame; "
-            f"training saw no boxes that small, expect a rough answer")
-    with torch.inference_mode():
-        feats = net.features(to_model_input(rgb, lb)[None].to(device))
-        n = len(boxes_px)
-        outputs = model(feats.expand(n, -1, -1, -1).float(),
-                        torch.as_tensor(box_norm, dtype=torch.float32, device=device),
-                        torch.from_numpy(lb.padding_mask()).to(device)[None].expand(n, -1, -1))
-    corners512 = outputs["corners_px"].float().cpu().numpy()
-    dec = decode(corners512, outputs["depths_virtual"].float().cpu().numpy(), lb, K_used)
-    if not np.isfinite(dec["corners_px"]).all() or not np.isfinite(dec["depths_m"]).all():
-        raise MocaError(f"{checkpoint}: the model returned non-finite corners or depths (a broken checkpoint?)")
-
-    ids = list(cfg.ids) or list(range(len(boxes_px)))
+    predictor = load_predictor(cfg, checkpoint, backbone)
+    item = predictor.prepare(photo, boxes, K, name=str(image))
+    [(dec, heatmaps)] = predictor.run([item], heatmaps=cfg.heatmaps)
+    if not dec["valid"].all():
+        raise MocaError(f"{predictor.checkpoint}: the model returned non-finite corners or depths for box(es) "
+                        f"{np.flatnonzero(~dec['valid']).tolist()} (a broken checkpoint?)")
+    W, H, lb, K_used, assumed, boxes_px = photo.width, photo.height, item.lb, item.K, item.K_assumed, item.boxes_px
+    mc, net = predictor.model.config, predictor.backbone
+    ids = list(ids or []) or list(range(len(boxes_px)))
     result = {
         "image": str(image.resolve()), "width": W, "height": H,
         "camera": {"K": _round(K_used, 6), "assumed": assumed,
@@ -317,25 +270,26 @@ def run_predict(image: Path, boxes: list[list[float]], checkpoint: Path, backbon
                             "3D corners hold for that camera only")},
         "letterbox": {"size": lb.size, "scale": lb.scale, "pad_left": lb.pad_left, "pad_top": lb.pad_top,
                       "new_w": lb.new_w, "new_h": lb.new_h},
-        "model": {"checkpoint": str(checkpoint.resolve()), "head": mc.head, "backbone": net.name,
-                  "backbone_sha256": net.checkpoint_sha256, "device": str(device)},
+        "model": {"checkpoint": str(predictor.checkpoint.resolve()), "head": mc.head, "backbone": net.name,
+                  "backbone_sha256": net.checkpoint_sha256, "device": str(predictor.device)},
         "corner_order": "MoCA3D canonical 2D order: the 4 lowest corners in the image by u, then the 4 upper by u",
         "objects": _objects_json(boxes_px, ids, dec),
     }
     params = {"boxes_px": _round(boxes_px, 3), "K": None if assumed else _round(K_used, 6),
-              "heatmaps": cfg.heatmaps, "control": cfg.control, "dtype": cfg.dtype}
+              "heatmaps": cfg.heatmaps, "control": cfg.control, "dtype": cfg.dtype,
+              "exif": not cfg.ignore_exif}
     inputs = [{"role": "image", "path": str(image.resolve()), "id": "sha256:" + sha256_file(image)},
-              input_ref("checkpoint", checkpoint), input_ref("backbone", checkpoint_file(backbone))]
-    run = _train_run(checkpoint)
+              input_ref("checkpoint", predictor.checkpoint), input_ref("backbone", checkpoint_file(net.checkpoint))]
+    run = _train_run(predictor.checkpoint)
     if run is not None:
         inputs.append(input_ref("train", run, "train"))
     with publish(out, "predict", params, inputs, overwrite=overwrite) as pub:
-        (pub.path / PREDICTIONS_FILE).write_text(json.dumps(result, indent=1) + "\n")
-        _write_png(pub.path / OVERLAY_FILE, overlay(rgb, boxes_px, dec))
+        (pub.path / PREDICTIONS_FILE).write_text(json.dumps(result, indent=1, allow_nan=False) + "\n")
+        _write_png(pub.path / OVERLAY_FILE, overlay(photo.rgb, boxes_px, dec, photo.scale))
         if cfg.heatmaps:
-            boxes512 = box_norm * mc.input_size
-            montage = draw.heatmap_montage(letterbox_image(rgb, lb), outputs["heatmaps"].float().cpu().numpy(),
-                                           boxes512, corners512)
+            boxes512 = item.box_norm * mc.input_size
+            corners512 = lb.to_letterbox_px(dec["corners_px"])
+            montage = draw.heatmap_montage(letterbox_image(photo.rgb, lb), heatmaps, boxes512, corners512)
             _write_png(pub.path / HEATMAPS_FILE, montage)
         if cfg.control:
             write_control(pub.path / CONTROL_DIR, (H, W), boxes_px, ids, dec, K_used, assumed,

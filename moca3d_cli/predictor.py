@@ -1,0 +1,291 @@
+"""`Predictor`: MoCA3D in-process — load the model and the backbone once, then images + 2D boxes -> 3D boxes.
+
+    from moca3d_cli import Predictor
+    predictor = Predictor.from_files("moca3d.safetensors", "facebook/dinov3-vitl16-pretrain-lvd1689m")
+    for r in predictor("street.jpg", [[512, 300, 780, 470]]):
+        print(r.corners_px, r.depths_m, r.cuboid.center_m, r.K_assumed)
+
+The image is letterboxed exactly as `cache-features` does (data/images.py), so a model trained on
+cached features sees the same pixels; the network's 512-frame corners are un-letterboxed back to
+original-image pixels. Virtual depth (Z·H/f_y) becomes metric depth with K — the given one, or,
+without K, the virtual camera the depth is defined for (f = 512 px at a 512 px image height, i.e.
+f = H for this image, principal point at the image centre), flagged as assumed. Unprojected corners
+are rectified to a cuboid with the evaluation's geometry (PCA vertex order + Kabsch). A box whose
+network output is not finite comes back with `valid` False and NaN arrays, never an exception.
+Nothing is written to disk.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from .console import log
+from .data.images import Photo, as_rgb8, read_photo, to_model_input
+from .devices import resolve_device
+from .errors import MocaError
+from .geometry import Letterbox, letterbox, unproject, virtual_to_depth
+from .geometry.cuboid import infer_vertex_order, kabsch_cuboid
+
+# The virtual camera of MoCA3D's depth: f_v = 512 px for an image H_v = 512 px high (spec/model.md §5).
+VIRTUAL_FOCAL_PX = 512.0
+VIRTUAL_HEIGHT_PX = 512.0
+MIN_BOX_AREA_PX512 = 1024.0   # the training filter's smallest box, in the 512 frame
+# A focal length outside this multiple of the image height is a typo, not a lens (FOV 180° .. 0.06°):
+# it would push metric depths to overflow and the JSON to `Infinity`.
+FOCAL_PER_HEIGHT_RANGE = (0.01, 1000.0)
+DEFAULT_BATCH_SIZE = 8        # images per backbone pass
+
+
+@dataclass(frozen=True)
+class Cuboid:
+    """The rectified 3D box in the camera frame (metres), in Omni3D vertex order."""
+
+    center_m: np.ndarray          # (3,)
+    dimensions_m: np.ndarray      # (3,) [w, h, l] as Omni3D
+    R_cam: np.ndarray             # (3, 3) object -> camera rotation
+    corners_cam: np.ndarray       # (8, 3) metres, Omni3D vertex order
+    corners_px: np.ndarray        # (8, 2) its projection, original pixels
+    vertex_to_corner: np.ndarray  # (8,) the predicted canonical corner at each Omni3D vertex
+
+
+@dataclass(frozen=True)
+class BoxResult:
+    """One box's prediction; arrays in original-image pixels and metres (camera frame, x right, y down)."""
+
+    box_px: np.ndarray            # (4,) x1, y1, x2, y2 as given
+    corners_px: np.ndarray        # (8, 2) canonical order: the 4 lowest corners in the image by u, then the 4 upper
+    depths_m: np.ndarray          # (8,) metric depth of each corner (for K, or the assumed virtual camera)
+    depths_virtual: np.ndarray    # (8,) the network's virtual depth Z·H/f_y
+    corners_cam: np.ndarray       # (8, 3) metres, the corners unprojected with K
+    cuboid: Cuboid
+    K: np.ndarray                 # (3, 3) the intrinsics used
+    K_assumed: bool               # True: no K given, MoCA3D's virtual camera (f = H, centred) was assumed
+    valid: bool = True            # False: the network returned non-finite values (arrays are NaN)
+
+
+def check_boxes(boxes, width: int, height: int, image) -> np.ndarray:
+    """(B, 4) boxes inside the image with positive width and height, else a MocaError naming the box."""
+    out = np.asarray(boxes, dtype=np.float64)
+    if out.size == 0:
+        raise MocaError("no box given: pass --box X1,Y1,X2,Y2 (repeatable) or --boxes FILE.json")
+    if out.ndim > 2 or out.shape[-1] != 4:
+        raise MocaError(f"boxes for {image}: expected an (N, 4) array of x1,y1,x2,y2, got shape {out.shape}")
+    out = out.reshape(-1, 4)
+    for i, (x1, y1, x2, y2) in enumerate(out):
+        text = ",".join(f"{v:g}" for v in (x1, y1, x2, y2))
+        if not np.isfinite(out[i]).all():
+            raise MocaError(f"box {i} ({text}): coordinates must be finite")
+        if x2 <= x1 or y2 <= y1:
+            raise MocaError(f"box {i} ({text}): empty; need x1 < x2 and y1 < y2 (pixels, x1,y1 top-left)")
+        if x1 < 0 or y1 < 0 or x2 > width or y2 > height:
+            raise MocaError(f"box {i} ({text}): outside the {width}x{height} image {image}; "
+                            f"clip it to 0..{width}, 0..{height}")
+    return out
+
+
+def check_K(K, width: int, height: int, what: str = "K") -> np.ndarray:
+    """A plausible 3x3 intrinsics matrix for a width x height image, else a MocaError saying what is wrong."""
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3) or not np.isfinite(K).all():
+        raise MocaError(f"{what}: expected a finite 3x3 intrinsics matrix [[fx,0,cx],[0,fy,cy],[0,0,1]]")
+    lo, hi = FOCAL_PER_HEIGHT_RANGE
+    for name, f in (("fx", K[0, 0]), ("fy", K[1, 1])):
+        if not lo * height <= f <= hi * height:
+            raise MocaError(f"{what}: {name} = {f:g} px is not a camera's focal length for a {height} px high "
+                            f"image (expected {lo * height:g} .. {hi * height:g} px)")
+    for name, c, size in (("cx", K[0, 2], width), ("cy", K[1, 2], height)):
+        if not -10 * size <= c <= 11 * size:
+            raise MocaError(f"{what}: {name} = {c:g} px is far outside the {width}x{height} image")
+    return K
+
+
+def camera(K: np.ndarray | None, width: int, height: int) -> tuple[np.ndarray, bool]:
+    """The given K, or the virtual camera scaled to this image (f = H, centred principal point)."""
+    if K is not None:
+        return K, False
+    f = VIRTUAL_FOCAL_PX * height / VIRTUAL_HEIGHT_PX
+    return np.array([[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]]), True
+
+
+def cuboid_pose(cuboid_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(N, 8, 3) cuboids in Omni3D vertex order -> centre (N, 3), dimensions [w, h, l] (N, 3), R_cam (N, 3, 3).
+
+    The inverse of Omni3D's box construction R·(±l/2, ±h/2, ±w/2) + centre: local x runs v0→v1
+    (length l), y v0→v3 (height h), z v0→v4 (width w). R is the nearest rotation to the edge frame.
+    """
+    c = np.asarray(cuboid_cam, dtype=np.float64)
+    axes = np.stack([c[:, 1] - c[:, 0], c[:, 3] - c[:, 0], c[:, 4] - c[:, 0]], axis=-1)   # columns x, y, z
+    lengths = np.linalg.norm(axes, axis=1)
+    u, _, vh = np.linalg.svd(axes / np.maximum(lengths[:, None, :], 1e-12))
+    rot = u @ vh
+    flip = np.linalg.det(rot) < 0          # a mirrored frame: keep x and y, turn z around
+    rot[flip, :, 2] *= -1
+    return c.mean(axis=1), lengths[:, [2, 1, 0]], rot
+
+
+def decode(corners_px512: np.ndarray, depths_virtual: np.ndarray, lb: Letterbox, K: np.ndarray) -> dict:
+    """Network outputs for B boxes of one image -> image-space and camera-space predictions.
+
+    corners_px512 (B, 8, 2) letterbox pixels, depths_virtual (B, 8) -> `corners_px` (B, 8, 2) original
+    pixels, `depths_m` (B, 8), `corners_cam_m` (B, 8, 3), `vertex_to_corner` (B, 8) (the corner at
+    each Omni3D vertex), `cuboid_cam_m` (B, 8, 3) rectified, Omni3D order, `cuboid_px` its projection,
+    `center_cam_m`, `dimensions_m` ([w, h, l]), `R_cam`, `valid` (B,). Boxes whose outputs are not
+    finite are not rectified (the SVDs would fail): their entries are NaN (order: identity) and `valid` False.
+    """
+    corners_px = lb.from_letterbox_px(np.asarray(corners_px512, dtype=np.float64))
+    depths_m = virtual_to_depth(np.asarray(depths_virtual, dtype=np.float64), lb.height, K[1, 1])
+    with np.errstate(over="ignore", invalid="ignore"):
+        points = unproject(corners_px, depths_m, K)
+    valid = (np.isfinite(corners_px).all(axis=(1, 2)) & np.isfinite(depths_m).all(axis=1)
+             & np.isfinite(points).all(axis=(1, 2)))
+    n = len(corners_px)
+    order = np.tile(np.arange(8), (n, 1))
+    cuboid = np.full((n, 8, 3), np.nan)
+    centre, dims, rot = np.full((n, 3), np.nan), np.full((n, 3), np.nan), np.full((n, 3, 3), np.nan)
+    if valid.any():
+        # The principal axes themselves (not the reference's mirrored yaw, which can spoil the fit).
+        order[valid] = infer_vertex_order(points[valid], reference_yaw=False)
+        cuboid[valid] = kabsch_cuboid(np.take_along_axis(points[valid], order[valid][..., None], axis=1))
+        centre[valid], dims[valid], rot[valid] = cuboid_pose(cuboid[valid])
+    proj = cuboid @ K.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cuboid_px = proj[..., :2] / proj[..., 2:3]
+    return {"corners_px": corners_px, "depths_virtual": np.asarray(depths_virtual, dtype=np.float64),
+            "depths_m": depths_m, "corners_cam_m": points, "vertex_to_corner": order, "cuboid_cam_m": cuboid,
+            "cuboid_px": cuboid_px, "center_cam_m": centre, "dimensions_m": dims, "R_cam": rot, "valid": valid}
+
+
+def box_results(boxes_px: np.ndarray, dec: dict, K: np.ndarray, assumed: bool) -> list[BoxResult]:
+    """`decode`'s arrays for one image -> one `BoxResult` per box."""
+    out = []
+    for i in range(len(boxes_px)):
+        cub = Cuboid(dec["center_cam_m"][i], dec["dimensions_m"][i], dec["R_cam"][i], dec["cuboid_cam_m"][i],
+                     dec["cuboid_px"][i], dec["vertex_to_corner"][i])
+        out.append(BoxResult(boxes_px[i], dec["corners_px"][i], dec["depths_m"][i], dec["depths_virtual"][i],
+                             dec["corners_cam_m"][i], cub, K, assumed, bool(dec["valid"][i])))
+    return out
+
+
+@dataclass
+class Prepared:
+    """One image ready for the network: its photo, checked boxes, camera and letterbox."""
+
+    photo: Photo
+    boxes_px: np.ndarray
+    K: np.ndarray
+    K_assumed: bool
+    lb: Letterbox
+    box_norm: np.ndarray
+
+
+class Predictor:
+    """The MoCA3D network and its frozen DINOv3, loaded once; call it on images and their 2D boxes."""
+
+    def __init__(self, model, backbone, device: torch.device, batch_size: int = DEFAULT_BATCH_SIZE,
+                 checkpoint: Path | None = None, backbone_path: Path | None = None):
+        mc = model.config
+        what_ckpt, what_bb = checkpoint or "the model", backbone_path or "the backbone"
+        if backbone.embed_dim != mc.feature_channels:
+            raise MocaError(f"{what_ckpt}: the model takes {mc.feature_channels}-channel features, the backbone "
+                            f"{what_bb} gives {backbone.embed_dim}; use the backbone the model was trained with")
+        if backbone.patch_size != mc.patch_size:
+            raise MocaError(f"{what_ckpt}: the model expects patch size {mc.patch_size}, the backbone {what_bb} "
+                            f"has {backbone.patch_size}")
+        if batch_size < 1:
+            raise MocaError(f"batch_size {batch_size}: must be at least 1 image per backbone pass")
+        self.model, self.backbone, self.device = model.eval(), backbone, device
+        self.batch_size = batch_size
+        self.checkpoint, self.backbone_path = checkpoint, backbone_path
+
+    @classmethod
+    def from_files(cls, checkpoint: str | Path, backbone: str | Path, device: str = "auto", dtype: str = "auto",
+                   batch_size: int = DEFAULT_BATCH_SIZE) -> "Predictor":
+        """Load a MoCA3D checkpoint and its DINOv3 (paths, or Hugging Face Hub ids `ORG/NAME[:file]`)."""
+        from .hub import resolve_backbone, resolve_checkpoint
+        from .model import load_model
+        from .model.backbone import load_backbone
+
+        checkpoint, backbone = resolve_checkpoint(checkpoint), resolve_backbone(backbone)
+        if not checkpoint.is_file():
+            raise MocaError(f"{checkpoint}: checkpoint not found (a MoCA3D .safetensors or torch.save'd state dict)")
+        dev = resolve_device(device)
+        model = load_model(checkpoint).to(dev)
+        net = load_backbone(backbone, dev, dtype)
+        return cls(model, net, dev, batch_size, checkpoint, backbone)
+
+    @property
+    def input_size(self) -> int:
+        return self.model.config.input_size
+
+    def prepare(self, image, boxes_xyxy, K=None, name: str | None = None, apply_exif: bool = True,
+                max_side_px: int | None = None) -> Prepared:
+        """Read and check one image's inputs (a MocaError names what is wrong); no network pass."""
+        if isinstance(image, Photo):
+            photo = image
+        elif isinstance(image, (str, Path)):
+            photo = read_photo(image, apply_exif, max_side_px)
+            name = name or str(image)
+        else:
+            rgb = as_rgb8(image, name or "image")
+            photo = Photo(rgb, rgb.shape[1], rgb.shape[0])
+        name = name or "image"
+        W, H = photo.width, photo.height
+        boxes_px = check_boxes(boxes_xyxy, W, H, name)
+        K_used, assumed = camera(None if K is None else check_K(K, W, H, f"K of {name}"), W, H)
+        lb = letterbox(W, H, self.input_size)
+        box_norm = lb.to_norm(boxes_px.reshape(-1, 2, 2)).reshape(-1, 4)
+        small = (box_norm[:, 2] - box_norm[:, 0]) * (box_norm[:, 3] - box_norm[:, 1]) * self.input_size ** 2
+        for i in np.flatnonzero(small < MIN_BOX_AREA_PX512):
+            log(f"predict: {name} box {i} covers less than {MIN_BOX_AREA_PX512:g} px² of the {self.input_size} "
+                f"frame; training saw no boxes that small, expect a rough answer")
+        return Prepared(photo, boxes_px, K_used, assumed, lb, box_norm)
+
+    def run(self, items: Sequence[Prepared], heatmaps: bool = False) -> list[tuple[dict, np.ndarray | None]]:
+        """One backbone pass over all `items` (at most `batch_size` of them), the head over all their boxes.
+
+        -> per item `decode`'s dict and, with `heatmaps`, the (B, 8, h, w) heatmaps (else None).
+        """
+        if not items:
+            return []
+        dev = self.device
+        pixels = torch.stack([to_model_input(it.photo.rgb, it.lb) for it in items]).to(dev)
+        counts = [len(it.boxes_px) for it in items]
+        owner = torch.repeat_interleave(torch.arange(len(items), device=dev), torch.tensor(counts, device=dev))
+        masks = torch.from_numpy(np.stack([it.lb.padding_mask() for it in items])).to(dev)
+        box_norm = torch.as_tensor(np.concatenate([it.box_norm for it in items]), dtype=torch.float32, device=dev)
+        with torch.inference_mode():
+            feats = self.backbone.features(pixels).float()
+            outputs = self.model(feats[owner], box_norm, masks[owner])
+        corners512 = outputs["corners_px"].float().cpu().numpy()
+        depths = outputs["depths_virtual"].float().cpu().numpy()
+        maps = outputs["heatmaps"].float().cpu().numpy() if heatmaps and "heatmaps" in outputs else None
+        out, start = [], 0
+        for it, n in zip(items, counts, strict=True):
+            sl = slice(start, start + n)
+            start += n
+            out.append((decode(corners512[sl], depths[sl], it.lb, it.K), None if maps is None else maps[sl]))
+        return out
+
+    def __call__(self, image, boxes_xyxy, K=None) -> list[BoxResult]:
+        """One image (RGB array, any of uint8/uint16/gray/RGBA, or a path) and its (N, 4) boxes -> N results."""
+        return self.batch([image], [boxes_xyxy], None if K is None else [K])[0]
+
+    def batch(self, images: Sequence, boxes_list: Sequence, Ks: Sequence | None = None) -> list[list[BoxResult]]:
+        """Several images at once, `batch_size` per backbone pass -> per image, one result per box."""
+        if len(boxes_list) != len(images) or (Ks is not None and len(Ks) != len(images)):
+            raise MocaError(f"Predictor.batch: {len(images)} images, {len(boxes_list)} box arrays"
+                            + ("" if Ks is None else f", {len(Ks)} K") + " (one per image needed)")
+        prepared = [self.prepare(img, boxes, None if Ks is None else Ks[i], name=f"image {i}"
+                                 if not isinstance(img, (str, Path)) else None)
+                    for i, (img, boxes) in enumerate(zip(images, boxes_list, strict=True))]
+        results = []
+        for start in range(0, len(prepared), self.batch_size):
+            chunk = prepared[start:start + self.batch_size]
+            for it, (dec, _) in zip(chunk, self.run(chunk), strict=True):
+                results.append(box_results(it.boxes_px, dec, it.K, it.K_assumed))
+        return results

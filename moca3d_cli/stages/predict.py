@@ -104,23 +104,25 @@ def _round(x, digits: int = 4):
     return np.round(np.asarray(x, dtype=np.float64), digits).tolist()
 
 
-def object_json(box_px: np.ndarray, dec: dict, i: int) -> dict:
-    """Box i of `decode`'s arrays as strict JSON; a box whose outputs were not finite has nulls and valid false."""
+def object_json(box_px: np.ndarray, dec: dict, i: int, extra_digits: int = 0) -> dict:
+    """Box i of `decode`'s arrays as strict JSON (pixels to 3 decimals, metres to 4, plus `extra_digits`);
+    a box whose outputs were not finite has nulls and valid false."""
+    px, m, r = 3 + extra_digits, 4 + extra_digits, 6 + extra_digits
     if not dec["valid"][i]:
-        return {"box_px": _round(box_px, 3), "valid": False,
+        return {"box_px": _round(box_px, px), "valid": False,
                 **dict.fromkeys(("corners_px", "depths_virtual", "depths_m", "corners_cam_m", "edges", "cuboid"))}
-    return {"box_px": _round(box_px, 3), "valid": True,
-            "corners_px": _round(dec["corners_px"][i], 3),
-            "depths_virtual": _round(dec["depths_virtual"][i]),
-            "depths_m": _round(dec["depths_m"][i]),
-            "corners_cam_m": _round(dec["corners_cam_m"][i]),
+    return {"box_px": _round(box_px, px), "valid": True,
+            "corners_px": _round(dec["corners_px"][i], px),
+            "depths_virtual": _round(dec["depths_virtual"][i], m),
+            "depths_m": _round(dec["depths_m"][i], m),
+            "corners_cam_m": _round(dec["corners_cam_m"][i], m),
             "edges": draw.cuboid_edges(dec["vertex_to_corner"][i]).tolist(),
             "cuboid": {"vertex_to_corner": dec["vertex_to_corner"][i].tolist(),
-                       "corners_cam_m": _round(dec["cuboid_cam_m"][i]),
-                       "corners_px": _round(dec["cuboid_px"][i], 3),
-                       "center_cam_m": _round(dec["center_cam_m"][i]),
-                       "dimensions_m": _round(dec["dimensions_m"][i]),
-                       "R_cam": _round(dec["R_cam"][i], 6)}}
+                       "corners_cam_m": _round(dec["cuboid_cam_m"][i], m),
+                       "corners_px": _round(dec["cuboid_px"][i], px),
+                       "center_cam_m": _round(dec["center_cam_m"][i], m),
+                       "dimensions_m": _round(dec["dimensions_m"][i], m),
+                       "R_cam": _round(dec["R_cam"][i], r)}}
 
 
 def _objects_json(boxes: np.ndarray, ids: list, dec: dict) -> list[dict]:

@@ -1,0 +1,397 @@
+"""`moca3d predict` over many images, folders or videos, with any 2D detector's boxes -> one predictions.jsonl.
+
+Boxes come from a COCO results file (`--detections`: what YOLO, DETR, Grounding DINO or Detectron2
+export) or from `--box`/`--boxes` applied to every image. Each line of `predictions.jsonl` is one
+box: the image (and video frame), the detection's index in the file, its score and category, and
+the prediction (`predict.object_json`). A picture that cannot be read is reported by name and
+skipped; the run goes on and counts it.
+
+The folder is written in place and is complete when `manifest.json` appears (last). Lines are
+appended one image at a time and flushed, so a killed run leaves whole lines of whole images plus
+at most one torn tail; `--resume` drops that tail (and any image with fewer lines than its boxes)
+and skips the images already there.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator
+
+import cv2
+import numpy as np
+
+from ..artifacts import MANIFEST, input_ref, sha256_file, write_manifest
+from ..console import log, progress_bar
+from ..data.images import Photo, read_photo
+from ..errors import MocaError
+from ..model.backbone import checkpoint_file
+from .predict import PredictConfig, _round, _write_png, is_video, load_predictor, object_json, overlay
+
+JSONL_FILE = "predictions.jsonl"
+OVERLAY_DIR = "overlays"
+VIDEO_OVERLAY_FILE = "overlay.mp4"
+# Two more decimals than predictions.json (1e-5 px, 1e-6 m): a batched run can be checked against single calls.
+JSONL_EXTRA_DIGITS = 2
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".jp2", ".pgm", ".ppm", ".pnm")
+
+
+@dataclass(frozen=True)
+class Detection:
+    index: int                    # position in the detections file (or in --box/--boxes)
+    box_px: tuple                 # x1, y1, x2, y2
+    score: float | None
+    category_id: int | str | None
+
+
+@dataclass
+class Detections:
+    """A COCO results file, filtered: detections by file name and by image id."""
+
+    by_file: dict = field(default_factory=dict)
+    by_id: dict = field(default_factory=dict)
+    dropped: int = 0              # below --min-score or outside --categories
+    used: set = field(default_factory=set)
+
+    def _add(self, table: dict, key, det: Detection) -> None:
+        table.setdefault(key, []).append(det)
+
+    def lookup(self, rel: str, path: Path, frame: int | None) -> list[Detection]:
+        """The detections of an image (its name relative to its input, its path, its stem as id) or a frame."""
+        keys = ([("id", frame)] if frame is not None else
+                [("file", rel), ("file", path.as_posix()), ("file", path.name), ("id", path.stem)]
+                + ([("id", int(path.stem))] if path.stem.isdigit() else []))
+        for kind, key in keys:
+            table = self.by_file if kind == "file" else self.by_id
+            if key in table:
+                self.used.add((kind, key))
+                return table[key]
+        return []
+
+    def unused(self) -> int:
+        return sum(len(v) for k, v in self.by_file.items() if ("file", k) not in self.used) + sum(
+            len(v) for k, v in self.by_id.items() if ("id", k) not in self.used)
+
+
+def _number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and np.isfinite(value)
+
+
+def read_detections(path: Path, min_score: float = 0.0, categories: list | None = None) -> Detections:
+    """COCO results: a list, or {"images": [...], "annotations" | "detections": [...]}; a MocaError names the record."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except OSError as exc:
+        raise MocaError(f"{path}: cannot read --detections file ({exc.strerror or exc})") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise MocaError(f"{path}: not valid JSON ({getattr(exc, 'msg', exc)})") from None
+    images = {}
+    if isinstance(data, dict):
+        for i, im in enumerate(data.get("images") or []):
+            name = im.get("file_name", im.get("file_path")) if isinstance(im, dict) else None
+            if not isinstance(name, str) or "id" not in im:
+                raise MocaError(f"{path}: images[{i}]: needs 'id' and 'file_name'")
+            images[im["id"]] = name.removeprefix("./")
+        data = data.get("annotations", data.get("detections"))
+    if not isinstance(data, list):
+        raise MocaError(f"{path}: expected COCO results, a list of {{image_id | file_name, bbox, score, "
+                        f"category_id}} (or an object with 'images' and 'annotations')")
+    wanted = {str(c) for c in categories or []}
+    out = Detections()
+    for i, d in enumerate(data):
+        where = f"{path}: detection {i}"
+        if not isinstance(d, dict):
+            raise MocaError(f"{where}: expected an object, got {json.dumps(d)[:60]}")
+        bbox = d.get("bbox")
+        if not isinstance(bbox, list) or len(bbox) != 4 or not all(_number(v) for v in bbox):
+            raise MocaError(f"{where} field 'bbox': expected 4 finite numbers x, y, w, h, got {json.dumps(bbox)[:60]}")
+        if bbox[2] <= 0 or bbox[3] <= 0:
+            raise MocaError(f"{where} field 'bbox': width and height must be positive, got {bbox}")
+        score = d.get("score")
+        if score is not None and not _number(score):
+            raise MocaError(f"{where} field 'score': expected a number, got {json.dumps(score)[:40]}")
+        category = d.get("category_id")
+        if (score is not None and score < min_score) or (wanted and str(category) not in wanted):
+            out.dropped += 1
+            continue
+        x, y, w, h = (float(v) for v in bbox)
+        det = Detection(i, (x, y, x + w, y + h), None if score is None else float(score), category)
+        if isinstance(d.get("file_name"), str):
+            out._add(out.by_file, d["file_name"].removeprefix("./"), det)
+        elif "image_id" in d and d["image_id"] in images:
+            out._add(out.by_file, images[d["image_id"]], det)
+        elif isinstance(d.get("image_id"), (int, str)) and not isinstance(d.get("image_id"), bool):
+            out._add(out.by_id, d["image_id"], det)
+        else:
+            raise MocaError(f"{where}: needs 'image_id' (a number or name) or 'file_name'")
+    return out
+
+
+@dataclass
+class Item:
+    """One picture to predict: an image file or a video frame, with its boxes."""
+
+    name: str                     # what the JSONL calls it: the path as given (a frame: the video's)
+    rel: str                      # its name relative to the input folder (overlay name, detection match)
+    frame: int | None
+    detections: list
+    photo: Photo | None = None
+    error: str = ""               # unreadable: the reason, naming the file
+    skipped: str = ""             # "done" (in the output already) or "no boxes"
+
+
+def _list_inputs(inputs: list[Path]) -> list[tuple[Path, str]]:
+    """(path, name relative to its input) of every image and video named or inside a named folder."""
+    found = []
+    for p in inputs:
+        if p.is_dir():
+            files = sorted(q for q in p.rglob("*") if q.is_file() and q.suffix.lower() in IMAGE_SUFFIXES)
+            if not files:
+                raise MocaError(f"{p}: no images in this folder ({', '.join(IMAGE_SUFFIXES[:4])}, ...)")
+            found += [(q, q.relative_to(p).as_posix()) for q in files]
+        else:
+            found.append((p, p.name))   # a missing file is reported by name and skipped, like any bad image
+    return found
+
+
+def _frames(path: Path) -> Iterator[tuple[int, np.ndarray]]:
+    cap = cv2.VideoCapture(str(path))
+    if not cap.isOpened():
+        raise MocaError(f"{path}: cannot open the video (missing, or a codec OpenCV lacks)")
+    try:
+        index = 0
+        while True:
+            ok, bgr = cap.read()
+            if not ok:
+                return
+            cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB, dst=bgr)
+            yield index, bgr
+            index += 1
+    finally:
+        cap.release()
+
+
+def _video_fps(path: Path) -> float:
+    cap = cv2.VideoCapture(str(path))
+    fps = cap.get(cv2.CAP_PROP_FPS) if cap.isOpened() else 0.0
+    cap.release()
+    return fps if fps and np.isfinite(fps) and fps > 0 else 25.0
+
+
+def read_done(path: Path) -> set:
+    """(image, frame) keys complete in a JSONL of an interrupted run; the file is cut back to whole images."""
+    if not path.is_file():
+        return set()
+    raw = path.read_bytes()
+    whole = raw[:raw.rfind(b"\n") + 1]
+    records, counts = [], {}
+    for line in whole.splitlines():
+        try:
+            rec = json.loads(line)
+            key, n = (rec["image"], rec.get("frame")), int(rec["boxes_in_image"])
+        except (ValueError, KeyError, TypeError):
+            raise MocaError(f"{path}: a line is not a predict record; not resumable (use another --out)") from None
+        records.append((key, n, line))
+        counts[key] = counts.get(key, 0) + 1
+    done = {key for key, n, _ in records if counts[key] == n}
+    if len(whole) != len(raw) or len(done) != len(counts):
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_bytes(b"".join(line + b"\n" for key, _, line in records if key in done))
+        os.replace(tmp, path)
+    return done
+
+
+def _items(entries, dets: Detections | None, boxes, cfg: PredictConfig, done: set, video_sink) -> Iterator[Item]:
+    """Every picture in input order, decoded lazily; pictures with no boxes still pass (videos draw every frame)."""
+    fixed = [Detection(i, tuple(b), None, None) for i, b in enumerate(boxes or [])]
+    for path, rel in entries:
+        if is_video(path):
+            if video_sink is not None:
+                video_sink.open(path)
+            try:
+                for frame, rgb in _frames(path):
+                    found = dets.lookup(rel, path, frame) if dets is not None else fixed
+                    if (str(path), frame) in done:
+                        continue
+                    yield Item(str(path), rel, frame, found, Photo(rgb, rgb.shape[1], rgb.shape[0]))
+            except MocaError as exc:
+                yield Item(str(path), rel, None, [], error=str(exc))
+            continue
+        found = dets.lookup(rel, path, None) if dets is not None else fixed
+        if (str(path), None) in done or not found:
+            yield Item(str(path), rel, None, [], skipped="done" if found else "no boxes")
+            continue
+        try:
+            photo = read_photo(path, apply_exif=not cfg.ignore_exif, max_side_px=cfg.max_side_px)
+            yield Item(str(path), rel, None, found, photo)
+        except MocaError as exc:
+            yield Item(str(path), rel, None, found, error=str(exc))
+
+
+class _VideoSink:
+    """overlay.mp4 (one video) or overlays/<name>.mp4: every frame, annotated where it had boxes."""
+
+    def __init__(self, out: Path, single: bool):
+        self.out, self.single, self.writer, self.path = out, single, None, None
+
+    def open(self, video: Path) -> None:
+        self.close()
+        self.path = video
+        self.target = (self.out / VIDEO_OVERLAY_FILE if self.single else
+                       self.out / OVERLAY_DIR / (video.stem + ".mp4"))
+        self.target.parent.mkdir(parents=True, exist_ok=True)
+
+    def write(self, rgb: np.ndarray) -> None:
+        if self.writer is None:
+            h, w = rgb.shape[:2]
+            self.writer = cv2.VideoWriter(str(self.target), cv2.VideoWriter_fourcc(*"mp4v"), _video_fps(self.path),
+                                          (w, h))
+            if not self.writer.isOpened():
+                raise MocaError(f"{self.target}: OpenCV cannot write an mp4v video here")
+        self.writer.write(np.ascontiguousarray(rgb[..., ::-1]))
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.release()
+            self.writer = None
+
+
+def _clip(found: list[Detection], photo: Photo) -> tuple[np.ndarray, list[Detection]]:
+    """Detector boxes clipped to the picture (detectors overshoot the border by a pixel or so); empty ones dropped."""
+    kept, boxes = [], []
+    for d in found:
+        x1, y1, x2, y2 = d.box_px
+        b = (min(max(x1, 0.0), photo.width), min(max(y1, 0.0), photo.height),
+             min(max(x2, 0.0), photo.width), min(max(y2, 0.0), photo.height))
+        if b[2] > b[0] and b[3] > b[1]:
+            kept.append(d)
+            boxes.append(b)
+    return np.asarray(boxes, dtype=np.float64).reshape(-1, 4), kept
+
+
+def _lines(item: Item, prepared, dec: dict, kept: list[Detection]) -> str:
+    base = {"image": item.name, "frame": item.frame, "width": prepared.photo.width, "height": prepared.photo.height,
+            "K": _round(prepared.K, 6), "K_assumed": prepared.K_assumed, "boxes_in_image": len(kept)}
+    rows = [{**base, "detection": d.index, "score": d.score, "category_id": d.category_id,
+             **object_json(prepared.boxes_px[i], dec, i, JSONL_EXTRA_DIGITS)} for i, d in enumerate(kept)]
+    return "".join(json.dumps(r, allow_nan=False, separators=(",", ":")) + "\n" for r in rows)
+
+
+def run_predict_many(cfg: PredictConfig, inputs: list[Path], out: Path, *, checkpoint, backbone,
+                     boxes: list[list[float]] | None = None, detections: Path | None = None,
+                     K: np.ndarray | None = None, resume: bool = False, overwrite: bool = False) -> dict:
+    """Predict every box of every picture into `out`/predictions.jsonl; returns the run's stats."""
+    out = Path(out)
+    if detections is None and not boxes:
+        raise MocaError("predict: give boxes for the pictures: --detections COCO_RESULTS.json, or --box/--boxes "
+                        "(the same boxes for every picture)")
+    if detections is not None and boxes:
+        raise MocaError("predict: --detections and --box/--boxes both given; use one source of boxes")
+    dets = read_detections(detections, cfg.min_score, cfg.categories) if detections is not None else None
+    entries = _list_inputs(inputs)
+    videos = [p for p, _ in entries if is_video(p)]
+    if resume and cfg.overlays and videos:
+        raise MocaError("--resume with --overlays on a video: the overlay video cannot be continued; "
+                        "rerun without --resume (or without --overlays)")
+    if out.exists() and any(out.iterdir()) and not (resume or overwrite):
+        raise MocaError(f"{out}: already exists; pass --resume to continue it, --overwrite to replace it, "
+                        f"or choose another --out")
+    if resume and out.exists() and any(out.iterdir()) and not (out / JSONL_FILE).is_file():
+        raise MocaError(f"{out}: holds no {JSONL_FILE}; not a predict output to resume")
+    predictor = load_predictor(cfg, checkpoint, backbone)
+
+    if overwrite and not resume and out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / MANIFEST).unlink(missing_ok=True)       # incomplete until this run finishes
+    done = read_done(out / JSONL_FILE) if resume else set()
+    sink = _VideoSink(out, len(videos) == 1) if cfg.overlays and videos else None
+    stats = {"images": 0, "frames": 0, "boxes": 0, "invalid_boxes": 0, "skipped_done": len(done),
+             "bad_images": 0, "without_boxes": 0, "clipped_or_empty_dropped": 0}
+    bad: list[str] = []
+    pending: list = []        # (item, prepared or None, kept detections) in input order, flushed in batches
+
+    def flush(f) -> None:
+        nets = [(i, p) for i, (_, p, _) in enumerate(pending) if p is not None]
+        results = dict(zip((i for i, _ in nets), predictor.run([p for _, p in nets]), strict=True))
+        for i, (item, prepared, kept) in enumerate(pending):
+            if prepared is not None:
+                dec = results[i][0]
+                f.write(_lines(item, prepared, dec, kept))
+                stats["boxes"] += len(kept)
+                stats["invalid_boxes"] += int((~dec["valid"]).sum())
+            if cfg.overlays and item.photo is not None:
+                image = (overlay(item.photo.rgb, prepared.boxes_px, dec, item.photo.scale) if prepared is not None
+                         else item.photo.rgb)
+                if item.frame is not None:
+                    sink.write(image)
+                elif prepared is not None:
+                    target = out / OVERLAY_DIR / (item.rel.rsplit(".", 1)[0] + ".png")
+                    target.parent.mkdir(parents=True, exist_ok=True)
+                    _write_png(target, image)
+        f.flush()
+        os.fsync(f.fileno())
+        pending.clear()
+
+    total = None if videos else len(entries)
+    with open(out / JSONL_FILE, "a") as f, progress_bar(total, "predict", "images") as bar:
+        try:
+            for item in _items(entries, dets, boxes, cfg, done, sink):
+                if item.error or item.skipped:
+                    if item.error:
+                        stats["bad_images"] += 1
+                        bad.append(item.name)
+                        log(f"predict: skipped {item.error}")
+                    elif item.skipped == "no boxes":
+                        stats["without_boxes"] += 1
+                    bar.advance(1)
+                    continue
+                prepared, kept = None, []
+                if item.photo is not None and item.detections:
+                    box_arr, kept = _clip(item.detections, item.photo)
+                    stats["clipped_or_empty_dropped"] += len(item.detections) - len(kept)
+                    if kept:
+                        prepared = predictor.prepare(item.photo, box_arr, K, name=item.name)
+                if prepared is None and item.photo is not None:
+                    stats["without_boxes"] += 1
+                stats["frames" if item.frame is not None else "images"] += prepared is not None
+                pending.append((item, prepared, kept))
+                # A batch for the backbone, or frames without boxes piling up (videos keep their order).
+                if (sum(p is not None for _, p, _ in pending) >= predictor.batch_size
+                        or len(pending) >= 4 * predictor.batch_size):
+                    flush(f)
+                bar.advance(1)
+            flush(f)
+        finally:
+            if sink is not None:
+                sink.close()
+    if dets is not None:
+        stats["detections_unmatched"] = dets.unused()
+        stats["detections_filtered"] = dets.dropped
+    if bad:
+        log(f"predict: {len(bad)} picture(s) could not be read and were skipped: {', '.join(bad[:5])}"
+            + (" ..." if len(bad) > 5 else ""))
+    if stats["boxes"] and stats["invalid_boxes"] == stats["boxes"]:
+        raise MocaError(f"{predictor.checkpoint}: the model returned non-finite corners or depths for every box "
+                        f"(a broken checkpoint?); {out} is left incomplete")
+    params = {"inputs": [str(p) for p in inputs], "detections": None if detections is None else str(detections),
+              "boxes_px": None if not boxes else _round(boxes, 3), "K": None if K is None else _round(K, 6),
+              "min_score": cfg.min_score, "categories": list(cfg.categories), "overlays": cfg.overlays,
+              "dtype": cfg.dtype, "exif": not cfg.ignore_exif}
+    refs = [input_ref("checkpoint", predictor.checkpoint),
+            input_ref("backbone", checkpoint_file(predictor.backbone.checkpoint))]
+    if detections is not None:
+        refs.append({"role": "detections", "path": str(Path(detections).resolve()),
+                     "id": "sha256:" + sha256_file(Path(detections))})
+    write_manifest(out, "predict", params, refs, stats)
+    log(f"predict: {stats['boxes']} box(es) in {stats['images']} image(s)"
+        + (f" and {stats['frames']} frame(s)" if videos else "")
+        + f" -> {out / JSONL_FILE}; {stats['bad_images']} unreadable, {stats['without_boxes']} without boxes, "
+          f"{stats['skipped_done']} already done"
+        + (f", {stats['invalid_boxes']} box(es) with non-finite outputs (valid: false)" if stats["invalid_boxes"]
+           else ""))
+    return stats

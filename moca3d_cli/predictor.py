@@ -253,7 +253,8 @@ class Predictor:
         if not items:
             return []
         dev = self.device
-        pixels = torch.stack([to_model_input(it.photo.rgb, it.lb) for it in items]).to(dev)
+        pixels = torch.stack([to_model_input(it.photo.rgb, it.photo.letterbox_of_pixels(it.lb)) for it in items])
+        pixels = pixels.to(dev)
         counts = [len(it.boxes_px) for it in items]
         owner = torch.repeat_interleave(torch.arange(len(items), device=dev), torch.tensor(counts, device=dev))
         masks = torch.from_numpy(np.stack([it.lb.padding_mask() for it in items])).to(dev)

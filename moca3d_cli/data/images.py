@@ -8,7 +8,7 @@ very large pictures decoded reduced) for `predict`, whose boxes are drawn on the
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -47,6 +47,13 @@ class Photo:
     width: int
     height: int
     scale: float = 1.0
+
+    def letterbox_of_pixels(self, lb: Letterbox) -> Letterbox:
+        """The full-size letterbox `lb` with `rgb`'s own size: the same frame in the 512 input, filled from `rgb`."""
+        if self.rgb.shape[:2] == (lb.height, lb.width):
+            return lb
+        h, w = self.rgb.shape[:2]
+        return replace(lb, width=w, height=h, scale=lb.new_w / w)
 
 
 def as_rgb8(array: np.ndarray, what: str = "image") -> np.ndarray:

@@ -291,7 +291,8 @@ def run_predict_image(cfg: PredictConfig, image: Path, boxes: list[list[float]],
         if cfg.heatmaps:
             boxes512 = item.box_norm * mc.input_size
             corners512 = lb.to_letterbox_px(dec["corners_px"])
-            montage = draw.heatmap_montage(letterbox_image(photo.rgb, lb), heatmaps, boxes512, corners512)
+            image512 = letterbox_image(photo.rgb, photo.letterbox_of_pixels(lb))
+            montage = draw.heatmap_montage(image512, heatmaps, boxes512, corners512)
             _write_png(pub.path / HEATMAPS_FILE, montage)
         if cfg.control:
             write_control(pub.path / CONTROL_DIR, (H, W), boxes_px, ids, dec, K_used, assumed,

@@ -251,7 +251,7 @@ def predict(args: List[str] = typer.Argument(..., metavar="IMAGES_OR_DIRS_OR_VID
                                                       'object {"box": 4 numbers, "id": label}.'),
             detections: Optional[Path] = typer.Option(None, "--detections",
                                                       help="A 2D detector's COCO results JSON: [{image_id | file_name, "
-                                                           "bbox [x,y,w,h], score, category_id}] (+ an images table)."),
+                                                           "bbox x,y,w,h, score, category_id}] (+ an images table)."),
             min_score: Optional[float] = typer.Option(None, "--min-score", help="Keep detections scoring at least."),
             categories: Optional[str] = typer.Option(None, "--categories",
                                                      help="Comma-separated category_id values to keep."),

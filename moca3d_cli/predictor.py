@@ -181,6 +181,7 @@ class Prepared:
     K_assumed: bool
     lb: Letterbox
     box_norm: np.ndarray
+    small: np.ndarray             # (B,) boxes under the training filter's smallest area: expect a rough answer
 
 
 class Predictor:
@@ -223,8 +224,10 @@ class Predictor:
         return self.model.config.input_size
 
     def prepare(self, image, boxes_xyxy, K=None, name: str | None = None, apply_exif: bool = True,
-                max_side_px: int | None = None) -> Prepared:
-        """Read and check one image's inputs (a MocaError names what is wrong); no network pass."""
+                max_side_px: int | None = None, warn: bool = True) -> Prepared:
+        """Read and check one image's inputs (a MocaError names what is wrong); no network pass.
+
+        `warn`: log each box smaller than training ever saw (else only flag it in `Prepared.small`)."""
         if isinstance(image, Photo):
             photo = image
         elif isinstance(image, (str, Path)):
@@ -239,11 +242,12 @@ class Predictor:
         K_used, assumed = camera(None if K is None else check_K(K, W, H, f"K of {name}"), W, H)
         lb = letterbox(W, H, self.input_size)
         box_norm = lb.to_norm(boxes_px.reshape(-1, 2, 2)).reshape(-1, 4)
-        small = (box_norm[:, 2] - box_norm[:, 0]) * (box_norm[:, 3] - box_norm[:, 1]) * self.input_size ** 2
-        for i in np.flatnonzero(small < MIN_BOX_AREA_PX512):
+        area = (box_norm[:, 2] - box_norm[:, 0]) * (box_norm[:, 3] - box_norm[:, 1]) * self.input_size ** 2
+        small = area < MIN_BOX_AREA_PX512
+        for i in np.flatnonzero(small) if warn else ():
             log(f"predict: {name} box {i} covers less than {MIN_BOX_AREA_PX512:g} px² of the {self.input_size} "
                 f"frame; training saw no boxes that small, expect a rough answer")
-        return Prepared(photo, boxes_px, K_used, assumed, lb, box_norm)
+        return Prepared(photo, boxes_px, K_used, assumed, lb, box_norm, small)
 
     def run(self, items: Sequence[Prepared], heatmaps: bool = False) -> list[tuple[dict, np.ndarray | None]]:
         """One backbone pass over all `items` (at most `batch_size` of them), the head over all their boxes.
@@ -252,23 +256,37 @@ class Predictor:
         """
         if not items:
             return []
+        outputs = self.heads(items, self.features(self.pixels(items)), heatmaps)
+        return self.decode(items, *outputs)
+
+    def pixels(self, items: Sequence[Prepared]) -> torch.Tensor:
+        """(B, 3, size, size) letterboxed, normalised inputs, as `cache-features` makes them."""
+        return torch.stack([to_model_input(it.photo.rgb, it.photo.letterbox_of_pixels(it.lb)) for it in items])
+
+    def features(self, pixels: torch.Tensor) -> torch.Tensor:
+        """The frozen backbone's patch tokens, one pass for the whole batch."""
+        with torch.inference_mode():
+            return self.backbone.features(pixels.to(self.device)).float()
+
+    def heads(self, items: Sequence[Prepared], feats: torch.Tensor, heatmaps: bool = False):
+        """The MoCA3D network over every box of every item -> (corners_px512, depths_virtual, heatmaps or None)."""
         dev = self.device
-        pixels = torch.stack([to_model_input(it.photo.rgb, it.photo.letterbox_of_pixels(it.lb)) for it in items])
-        pixels = pixels.to(dev)
-        counts = [len(it.boxes_px) for it in items]
-        owner = torch.repeat_interleave(torch.arange(len(items), device=dev), torch.tensor(counts, device=dev))
+        counts = torch.tensor([len(it.boxes_px) for it in items], device=dev)
+        owner = torch.repeat_interleave(torch.arange(len(items), device=dev), counts)
         masks = torch.from_numpy(np.stack([it.lb.padding_mask() for it in items])).to(dev)
         box_norm = torch.as_tensor(np.concatenate([it.box_norm for it in items]), dtype=torch.float32, device=dev)
         with torch.inference_mode():
-            feats = self.backbone.features(pixels).float()
             outputs = self.model(feats[owner], box_norm, masks[owner])
-        corners512 = outputs["corners_px"].float().cpu().numpy()
-        depths = outputs["depths_virtual"].float().cpu().numpy()
         maps = outputs["heatmaps"].float().cpu().numpy() if heatmaps and "heatmaps" in outputs else None
+        return outputs["corners_px"].float().cpu().numpy(), outputs["depths_virtual"].float().cpu().numpy(), maps
+
+    def decode(self, items: Sequence[Prepared], corners512: np.ndarray, depths: np.ndarray,
+               maps: np.ndarray | None = None) -> list[tuple[dict, np.ndarray | None]]:
+        """The heads' outputs, split per item and decoded to pixels, metres and cuboids."""
         out, start = [], 0
-        for it, n in zip(items, counts, strict=True):
-            sl = slice(start, start + n)
-            start += n
+        for it in items:
+            sl = slice(start, start + len(it.boxes_px))
+            start = sl.stop
             out.append((decode(corners512[sl], depths[sl], it.lb, it.K), None if maps is None else maps[sl]))
         return out
 

@@ -29,6 +29,7 @@ from ..console import log, progress_bar
 from ..data.images import Photo, read_photo
 from ..errors import MocaError
 from ..model.backbone import checkpoint_file
+from ..predictor import MIN_BOX_AREA_PX512
 from .predict import PredictConfig, _round, _write_png, is_video, load_predictor, object_json, overlay
 
 JSONL_FILE = "predictions.jsonl"
@@ -311,7 +312,7 @@ def run_predict_many(cfg: PredictConfig, inputs: list[Path], out: Path, *, check
     done = read_done(out / JSONL_FILE) if resume else set()
     sink = _VideoSink(out, len(videos) == 1) if cfg.overlays and videos else None
     stats = {"images": 0, "frames": 0, "boxes": 0, "invalid_boxes": 0, "skipped_done": len(done),
-             "bad_images": 0, "without_boxes": 0, "clipped_or_empty_dropped": 0}
+             "bad_images": 0, "without_boxes": 0, "clipped_or_empty_dropped": 0, "small_boxes": 0}
     bad: list[str] = []
     pending: list = []        # (item, prepared or None, kept detections) in input order, flushed in batches
 
@@ -355,7 +356,8 @@ def run_predict_many(cfg: PredictConfig, inputs: list[Path], out: Path, *, check
                     box_arr, kept = _clip(item.detections, item.photo)
                     stats["clipped_or_empty_dropped"] += len(item.detections) - len(kept)
                     if kept:
-                        prepared = predictor.prepare(item.photo, box_arr, K, name=item.name)
+                        prepared = predictor.prepare(item.photo, box_arr, K, name=item.name, warn=False)
+                        stats["small_boxes"] += int(prepared.small.sum())
                 if prepared is None and item.photo is not None:
                     stats["without_boxes"] += 1
                 stats["frames" if item.frame is not None else "images"] += prepared is not None
@@ -393,5 +395,7 @@ def run_predict_many(cfg: PredictConfig, inputs: list[Path], out: Path, *, check
         + f" -> {out / JSONL_FILE}; {stats['bad_images']} unreadable, {stats['without_boxes']} without boxes, "
           f"{stats['skipped_done']} already done"
         + (f", {stats['invalid_boxes']} box(es) with non-finite outputs (valid: false)" if stats["invalid_boxes"]
-           else ""))
+           else "")
+        + (f", {stats['small_boxes']} box(es) under the {MIN_BOX_AREA_PX512:g} px² (512 frame) training saw"
+           if stats["small_boxes"] else ""))
     return stats

@@ -248,7 +248,8 @@ def predict(args: List[str] = typer.Argument(..., metavar="IMAGES_OR_DIRS_OR_VID
                                                     help="X1,Y1,X2,Y2 tight 2D box in pixels (repeatable)."),
             boxes: Optional[Path] = typer.Option(None, "--boxes",
                                                  help='JSON file: a list of boxes, each 4 numbers x1,y1,x2,y2 or an '
-                                                      'object {"box": 4 numbers, "id": label}.'),
+                                                      'object {"box": 4 numbers, "id": label}; or a folder of '
+                                                      'such files, one per picture (<name>.json).'),
             detections: Optional[Path] = typer.Option(None, "--detections",
                                                       help="A 2D detector's COCO results JSON: [{image_id | file_name, "
                                                            "bbox x,y,w,h, score, category_id}] (+ an images table)."),
@@ -296,7 +297,8 @@ def predict(args: List[str] = typer.Argument(..., metavar="IMAGES_OR_DIRS_OR_VID
     inputs = [Path(a) for a in args if a not in overrides]
     given = [parse_numbers(b, 4, "--box") for b in box or []]
     ids = list(range(len(given)))
-    if boxes is not None:
+    boxes_dir = boxes if boxes is not None and boxes.is_dir() else None
+    if boxes is not None and boxes_dir is None:
         more, more_ids = read_boxes_file(boxes)
         given += more
         ids += more_ids
@@ -307,7 +309,7 @@ def predict(args: List[str] = typer.Argument(..., metavar="IMAGES_OR_DIRS_OR_VID
                                                   ("control", control), ("ignore_exif", ignore_exif)) if v]
     cfg = load_sections(recipe, settings + overrides, {"predict": PredictConfig})["predict"]
     run_predict(cfg, inputs, out, checkpoint=checkpoint, backbone=backbone, boxes=given or None, ids=ids,
-                detections=detections, K=parse_K(K), resume=resume, overwrite=overwrite)
+                boxes_dir=boxes_dir, detections=detections, K=parse_K(K), resume=resume, overwrite=overwrite)
 
 
 @app.command()

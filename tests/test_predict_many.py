@@ -331,3 +331,33 @@ def test_bad_detections_files_are_one_line(folder, tmp_path, capsys):
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and needle in err[0], (name, err)
         assert not out.exists(), name
+
+
+def test_box_files_per_picture_and_fixed_boxes(folder, tmp_path, capsys):
+    per_image = _by_image(folder["dets"], folder["images"])
+    a, b, c = sorted(per_image)[:3]
+    images, box_dir = tmp_path / "imgs", tmp_path / "boxes"
+    (images / "sub").mkdir(parents=True)
+    box_dir.mkdir()
+    (box_dir / "sub").mkdir()
+    for p, rel in ((a, "a.jpg"), (b, "sub/b.jpg"), (c, "c.jpg")):
+        (images / rel).write_bytes(p.read_bytes())
+    h, w = cv2.imread(str(a)).shape[:2]
+    (box_dir / "a.json").write_text(json.dumps([{"box": _clipped(d, w, h), "id": i} for i, d in per_image[a]]))
+    (box_dir / "sub" / "b.json").write_text("[[1, 2, 3]]")          # a broken box file: that picture is skipped
+    out = tmp_path / "pred"
+    common = ["--checkpoint", str(folder["checkpoint"]), "--backbone", str(folder["backbone"]), "--device", "cpu"]
+    capsys.readouterr()
+    assert main(["predict", str(images), "--boxes", str(box_dir), "--out", str(out)] + common) == 0
+    assert "b.json" in capsys.readouterr().out
+    lines = _lines(out / "predictions.jsonl")
+    assert {line["image"] for line in lines} == {str(images / "a.jpg")} and len(lines) == len(per_image[a])
+    stats = read_manifest(out, "predict")["stats"]
+    assert (stats["bad_images"], stats["without_boxes"]) == (1, 1)
+    # --box with several pictures: the same box on each.
+    out2 = tmp_path / "fixed"
+    assert main(["predict", str(images / "a.jpg"), str(images / "c.jpg"), "--box", "10,10,60,50", "--out", str(out2),
+                 "--quiet"] + common) == 0
+    lines = _lines(out2 / "predictions.jsonl")
+    assert [(Path(line["image"]).name, line["box_px"]) for line in lines] == [("a.jpg", [10, 10, 60, 50]),
+                                                                               ("c.jpg", [10, 10, 60, 50])]

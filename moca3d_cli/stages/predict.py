@@ -226,14 +226,15 @@ def load_predictor(cfg: PredictConfig, checkpoint, backbone) -> Predictor:
 
 
 def run_predict(cfg: PredictConfig, inputs: list[Path], out: Path, *, checkpoint, backbone,
-                boxes: list[list[float]] | None = None, ids: list | None = None, detections: Path | None = None,
-                K: np.ndarray | None = None, resume: bool = False, overwrite: bool = False) -> dict:
+                boxes: list[list[float]] | None = None, ids: list | None = None, boxes_dir: Path | None = None,
+                detections: Path | None = None, K: np.ndarray | None = None, resume: bool = False,
+                overwrite: bool = False) -> dict:
     """Predict into `out`. One image with `boxes`: predictions.json (returned); else predictions.jsonl (stats)."""
     inputs = [Path(p) for p in inputs]
     if not inputs:
         raise MocaError("predict: name an image, a folder of images or a video")
     single = (len(inputs) == 1 and not inputs[0].is_dir() and not is_video(inputs[0]) and detections is None
-              and not resume)
+              and boxes_dir is None and not resume)
     if not single:
         from .predict_many import run_predict_many
 
@@ -241,7 +242,7 @@ def run_predict(cfg: PredictConfig, inputs: list[Path], out: Path, *, checkpoint
             raise MocaError("--heatmaps/--control: for one image with --box/--boxes only, not with --detections, "
                             "folders, videos or several images")
         return run_predict_many(cfg, inputs, out, checkpoint=checkpoint, backbone=backbone, boxes=boxes,
-                                detections=detections, K=K, resume=resume, overwrite=overwrite)
+                                boxes_dir=boxes_dir, detections=detections, K=K, resume=resume, overwrite=overwrite)
     return run_predict_image(cfg, inputs[0], boxes or [], out, checkpoint=checkpoint, backbone=backbone, ids=ids,
                              K=K, overwrite=overwrite)
 

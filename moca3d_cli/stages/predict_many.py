@@ -1,7 +1,8 @@
 """`moca3d predict` over many images, folders or videos, with any 2D detector's boxes -> one predictions.jsonl.
 
 Boxes come from a COCO results file (`--detections`: what YOLO, DETR, Grounding DINO or Detectron2
-export) or from `--box`/`--boxes` applied to every image. Each line of `predictions.jsonl` is one
+export), from a box file per picture (`--boxes DIR`), or from `--box`/`--boxes FILE` applied to every
+picture. Each line of `predictions.jsonl` is one
 box: the image (and video frame), the detection's index in the file, its score and category, and
 the prediction (`predict.object_json`). A picture that cannot be read is reported by name and
 skipped; the run goes on and counts it.
@@ -206,27 +207,53 @@ def read_done(path: Path) -> set:
     return done
 
 
-def _items(entries, dets: Detections | None, boxes, cfg: PredictConfig, done: set, video_sink) -> Iterator[Item]:
+class BoxFiles:
+    """--boxes DIR: a box file per picture, `DIR/<name relative to its input, suffix .json>` (a video's for all
+    its frames), in the --boxes format; a picture without one has no boxes."""
+
+    def __init__(self, directory: Path):
+        self.directory, self._cache = Path(directory), {}
+
+    def lookup(self, rel: str, path: Path, frame: int | None) -> list[Detection]:
+        if rel not in self._cache:
+            from .predict import read_boxes_file
+
+            file = self.directory / Path(rel).with_suffix(".json")
+            boxes = read_boxes_file(file)[0] if file.is_file() else []
+            self._cache = {rel: [Detection(i, tuple(b), None, None) for i, b in enumerate(boxes)]}
+        return self._cache[rel]
+
+
+class FixedBoxes:
+    """--box/--boxes FILE: the same boxes for every picture."""
+
+    def __init__(self, boxes):
+        self.boxes = [Detection(i, tuple(b), None, None) for i, b in enumerate(boxes)]
+
+    def lookup(self, rel: str, path: Path, frame: int | None) -> list[Detection]:
+        return self.boxes
+
+
+def _items(entries, source, cfg: PredictConfig, done: set, video_sink) -> Iterator[Item]:
     """Every picture in input order, decoded lazily; pictures with no boxes still pass (videos draw every frame)."""
-    fixed = [Detection(i, tuple(b), None, None) for i, b in enumerate(boxes or [])]
     for path, rel in entries:
         if is_video(path):
             if video_sink is not None:
                 video_sink.open(path)
             try:
                 for frame, rgb in _frames(path):
-                    found = dets.lookup(rel, path, frame) if dets is not None else fixed
+                    found = source.lookup(rel, path, frame)
                     if (str(path), frame) in done:
                         continue
                     yield Item(str(path), rel, frame, found, Photo(rgb, rgb.shape[1], rgb.shape[0]))
             except MocaError as exc:
                 yield Item(str(path), rel, None, [], error=str(exc))
             continue
-        found = dets.lookup(rel, path, None) if dets is not None else fixed
-        if (str(path), None) in done or not found:
-            yield Item(str(path), rel, None, [], skipped="done" if found else "no boxes")
-            continue
         try:
+            found = source.lookup(rel, path, None)
+            if (str(path), None) in done or not found:
+                yield Item(str(path), rel, None, [], skipped="done" if found else "no boxes")
+                continue
             photo = read_photo(path, apply_exif=not cfg.ignore_exif, max_side_px=cfg.max_side_px)
             yield Item(str(path), rel, None, found, photo)
         except MocaError as exc:
@@ -283,16 +310,19 @@ def _lines(item: Item, prepared, dec: dict, kept: list[Detection]) -> str:
 
 
 def run_predict_many(cfg: PredictConfig, inputs: list[Path], out: Path, *, checkpoint, backbone,
-                     boxes: list[list[float]] | None = None, detections: Path | None = None,
-                     K: np.ndarray | None = None, resume: bool = False, overwrite: bool = False) -> dict:
+                     boxes: list[list[float]] | None = None, boxes_dir: Path | None = None,
+                     detections: Path | None = None, K: np.ndarray | None = None, resume: bool = False,
+                     overwrite: bool = False) -> dict:
     """Predict every box of every picture into `out`/predictions.jsonl; returns the run's stats."""
     out = Path(out)
-    if detections is None and not boxes:
-        raise MocaError("predict: give boxes for the pictures: --detections COCO_RESULTS.json, or --box/--boxes "
-                        "(the same boxes for every picture)")
-    if detections is not None and boxes:
-        raise MocaError("predict: --detections and --box/--boxes both given; use one source of boxes")
+    given = [name for name, v in (("--detections", detections), ("--box/--boxes FILE", boxes),
+                                  ("--boxes DIR", boxes_dir)) if v]
+    if len(given) != 1:
+        raise MocaError("predict: give one source of boxes for the pictures: --detections COCO_RESULTS.json, "
+                        "--boxes DIR (a box file per picture), or --box/--boxes FILE (the same boxes for every "
+                        "picture)" + (f"; got {' and '.join(given)}" if given else ""))
     dets = read_detections(detections, cfg.min_score, cfg.categories) if detections is not None else None
+    source = dets if dets is not None else BoxFiles(boxes_dir) if boxes_dir is not None else FixedBoxes(boxes)
     entries = _list_inputs(inputs)
     videos = [p for p, _ in entries if is_video(p)]
     if resume and cfg.overlays and videos:
@@ -341,7 +371,7 @@ def run_predict_many(cfg: PredictConfig, inputs: list[Path], out: Path, *, check
     total = None if videos else len(entries)
     with open(out / JSONL_FILE, "a") as f, progress_bar(total, "predict", "images") as bar:
         try:
-            for item in _items(entries, dets, boxes, cfg, done, sink):
+            for item in _items(entries, source, cfg, done, sink):
                 if item.error or item.skipped:
                     if item.error:
                         stats["bad_images"] += 1
@@ -381,6 +411,7 @@ def run_predict_many(cfg: PredictConfig, inputs: list[Path], out: Path, *, check
         raise MocaError(f"{predictor.checkpoint}: the model returned non-finite corners or depths for every box "
                         f"(a broken checkpoint?); {out} is left incomplete")
     params = {"inputs": [str(p) for p in inputs], "detections": None if detections is None else str(detections),
+              "boxes_dir": None if boxes_dir is None else str(boxes_dir),
               "boxes_px": None if not boxes else _round(boxes, 3), "K": None if K is None else _round(K, 6),
               "min_score": cfg.min_score, "categories": list(cfg.categories), "overlays": cfg.overlays,
               "dtype": cfg.dtype, "exif": not cfg.ignore_exif}

@@ -116,7 +116,8 @@ def train(prepared: Path = typer.Option(..., "--prepared", help="prepared/ folde
                                                help="Recipe name or YAML path (default omni3d_paper; with --resume, "
                                                     "the run's config.yaml)."),
           init: Optional[Path] = typer.Option(None, "--init",
-                                              help="Start from these weights (any checkpoint load_model accepts)."),
+                                              help="Start from these weights (any checkpoint load_model accepts, or a "
+                                                   "Hub id ORG/NAME[:FILE])."),
           resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last checkpoint."),
           device: Optional[str] = typer.Option(None, "--device",
                                                help="cpu, cuda or cuda:N (default: CUDA if available)."),
@@ -144,8 +145,8 @@ def train(prepared: Path = typer.Option(..., "--prepared", help="prepared/ folde
 def cache_features(prepared: Optional[Path] = typer.Option(None, "--prepared",
                                                            help="prepared/ folder (moca3d prepare)."),
                    backbone: Optional[Path] = typer.Option(None, "--backbone",
-                                                           help="DINOv3 checkpoint: the original .pth or a Hugging "
-                                                                "Face folder."),
+                                                           help="DINOv3 checkpoint: the original .pth, a Hugging "
+                                                                "Face folder, or a Hub id ORG/NAME."),
                    out: Path = typer.Option(..., "--out",
                                             help="Output features/ folder (with --merge: the folder of shards)."),
                    device: Optional[str] = typer.Option(None, "--device",
@@ -214,7 +215,8 @@ def eval_(prepared: Path = typer.Option(..., "--prepared",
                                         help="prepared/ folder with the ground truth (moca3d prepare)."),
           out: Path = typer.Option(..., "--out", help="Output eval folder (e.g. runs/eval/NAME)."),
           checkpoint: Optional[Path] = typer.Option(None, "--checkpoint",
-                                                    help="MoCA3D weights to run (ours or the reference's)."),
+                                                    help="MoCA3D weights to run (ours or the reference's; a "
+                                                         "path or a Hub id ORG/NAME[:FILE])."),
           features: Optional[Path] = typer.Option(None, "--features",
                                                   help="features/ folder of the prepared artifact (with "
                                                        "--checkpoint)."),

@@ -130,3 +130,28 @@ def test_cli_predict_with_hub_ids(cache, tmp_path):
     roles = {i["role"]: i["path"] for i in manifest["inputs"]}
     assert Path(roles["checkpoint"]).resolve().is_relative_to(cache["cache"].resolve())
     assert Path(roles["backbone"]).resolve().is_relative_to(cache["cache"].resolve())
+
+
+def test_cache_features_eval_and_train_take_hub_ids(small_pipeline, cache, tmp_path, capsys):
+    """The same resolver serves cache-features --backbone, eval --checkpoint and train --init."""
+    p = small_pipeline
+    cfg = MoCA3DConfig(feature_channels=p.channels, d_model=32, nhead=2, encoder_layers=1, decoder_layers=1,
+                       dim_feedforward=64)
+    torch.manual_seed(0)
+    ckpt = save_checkpoint(tmp_path / "tiny32.safetensors", build_model(cfg).eval(), cfg)
+    hub_repo(cache["cache"], "moca3d-org/tiny32", {"weights.safetensors": ckpt})
+    hub_repo(cache["cache"], "org/dinov3-tiny-original", {"dinov3_tiny.pth": p.backbone})
+    capsys.readouterr()
+    assert main(["eval", "--checkpoint", "moca3d-org/tiny32", "--features", str(p.features), "--prepared",
+                 str(p.prepared), "--out", str(tmp_path / "eval"), "--device", "cpu", "--quiet"]) == 0
+    manifest = json.loads((tmp_path / "eval" / "manifest.json").read_text())
+    ckpt_input = next(i for i in manifest["inputs"] if i["role"] == "checkpoint")
+    assert Path(ckpt_input["path"]).resolve().is_relative_to(cache["cache"].resolve())
+    assert main(["cache-features", "--prepared", str(p.prepared), "--backbone",
+                 "org/dinov3-tiny-original:dinov3_tiny.pth", "--out", str(tmp_path / "feat"), "--dry-run",
+                 "--device", "cpu"]) == 0
+    assert "dinov3" in capsys.readouterr().out.lower()
+    assert main(["train", "--prepared", str(p.prepared), "--features", str(p.features), "--out",
+                 str(tmp_path / "train"), "--init", "moca3d-org/tiny32:missing.safetensors"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "checkpoint 'moca3d-org/tiny32:missing.safetensors'" in err[0], err

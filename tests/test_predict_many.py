@@ -16,7 +16,7 @@ import pytest
 import torch
 
 from moca3d_cli import Predictor
-from moca3d_cli.artifacts import read_manifest
+from moca3d_cli.artifacts import chain, read_manifest
 from moca3d_cli.cli import main
 from moca3d_cli.console import set_quiet
 from moca3d_cli.data.synth import SynthConfig, write_synth
@@ -184,16 +184,23 @@ def test_coco_images_table_min_score_and_categories(folder, tmp_path):
     expected = [i for i, d in enumerate(dets) if d["score"] >= 0.8 and d["category_id"] == cat]
     assert expected and sorted(line["detection"] for line in lines) == expected
     assert {line["category_id"] for line in lines} == {cat}
+    assert all(r["state"] in ("complete", "fresh") for r in chain(out)), chain(out)
+
+
+def _small_folder(folder, directory: Path, n: int = 3):
+    """The first n pictures of the folder, copied flat into `directory`, and their detections by file name."""
+    directory.mkdir()
+    good = sorted(_by_image(folder["dets"], folder["images"]))[:n]
+    dets = []
+    for p in good:
+        (directory / p.name).write_bytes(p.read_bytes())
+        dets += [{**d, "file_name": p.name} for d in folder["dets"] if folder["images"] / d["file_name"] == p]
+    return good, dets
 
 
 def test_bad_picture_is_skipped_by_name(folder, tmp_path, capsys):
     images = tmp_path / "imgs"
-    images.mkdir()
-    good = sorted(_by_image(folder["dets"], folder["images"]))[:3]
-    dets = []
-    for p in good:
-        (images / p.name).write_bytes(p.read_bytes())
-        dets += [{**d, "file_name": p.name} for d in folder["dets"] if folder["images"] / d["file_name"] == p]
+    good, dets = _small_folder(folder, images)
     (images / "broken.jpg").write_bytes(b"\xff\xd8 not really a jpeg")
     dets.append({"file_name": "broken.jpg", "bbox": [1, 1, 10, 10], "score": 0.9, "category_id": 1})
     (tmp_path / "d.json").write_text(json.dumps(dets))
@@ -284,16 +291,20 @@ def test_video_frames_and_overlay_mp4(folder, tmp_path):
 
 def test_nan_checkpoint_and_absurd_K(folder, tmp_path, capsys):
     nan_ckpt = tiny_checkpoint(tmp_path / "nan.safetensors", nan=True)
-    p = sorted(_by_image(folder["dets"], folder["images"]))[0]
+    good, dets = _small_folder(folder, tmp_path / "imgs")
+    (tmp_path / "dets.json").write_text(json.dumps(dets))
+    p = good[0]
     h, w = cv2.imread(str(p)).shape[:2]
     box = f"{w * 0.2:.1f},{h * 0.2:.1f},{w * 0.6:.1f},{h * 0.6:.1f}"
     base = ["--backbone", str(folder["backbone"]), "--device", "cpu"]
     cases = {
         "nan single": (["predict", str(p), "--box", box, "--checkpoint", str(nan_ckpt)], "non-finite"),
-        "nan folder": (["predict", str(folder["images"]), "--detections", str(folder["dets_file"]),
+        "nan folder": (["predict", str(tmp_path / "imgs"), "--detections", str(tmp_path / "dets.json"),
                         "--checkpoint", str(nan_ckpt)], "non-finite corners or depths for every box"),
         "K 1e300": (["predict", str(p), "--box", box, "--checkpoint", str(folder["checkpoint"]),
                      "--K", f"1e300,1e300,{w / 2},{h / 2}"], "fx = 1e+300 px is not a camera's focal length"),
+        "K folder": (["predict", str(tmp_path / "imgs"), "--detections", str(tmp_path / "dets.json"), "--checkpoint",
+                      str(folder["checkpoint"]), "--K", "1e300,1e300,300,200"], "not one picture could be predicted"),
         "K far centre": (["predict", str(p), "--box", box, "--checkpoint", str(folder["checkpoint"]),
                           "--K", f"{h},{h},1e9,{h / 2}"], "cx = 1e+09 px is far outside"),
     }

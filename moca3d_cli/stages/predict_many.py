@@ -386,7 +386,15 @@ def run_predict_many(cfg: PredictConfig, inputs: list[Path], out: Path, *, check
                     box_arr, kept = _clip(item.detections, item.photo)
                     stats["clipped_or_empty_dropped"] += len(item.detections) - len(kept)
                     if kept:
-                        prepared = predictor.prepare(item.photo, box_arr, K, name=item.name, warn=False)
+                        try:
+                            prepared = predictor.prepare(item.photo, box_arr, K, name=item.name, warn=False)
+                        except MocaError as exc:      # e.g. a --K that is no camera for this picture's size
+                            item.error = str(exc)
+                            stats["bad_images"] += 1
+                            bad.append(item.name)
+                            log(f"predict: skipped {item.name}: {exc}")
+                            bar.advance(1)
+                            continue
                         stats["small_boxes"] += int(prepared.small.sum())
                 if prepared is None and item.photo is not None:
                     stats["without_boxes"] += 1
@@ -404,9 +412,14 @@ def run_predict_many(cfg: PredictConfig, inputs: list[Path], out: Path, *, check
     if dets is not None:
         stats["detections_unmatched"] = dets.unused()
         stats["detections_filtered"] = dets.dropped
+        if stats["detections_unmatched"]:
+            log(f"predict: {stats['detections_unmatched']} detection(s) name pictures that are not among the inputs")
     if bad:
         log(f"predict: {len(bad)} picture(s) could not be read and were skipped: {', '.join(bad[:5])}"
             + (" ..." if len(bad) > 5 else ""))
+    if bad and not stats["images"] + stats["frames"]:
+        raise MocaError(f"predict: not one picture could be predicted ({len(bad)} skipped; the first: {bad[0]}); "
+                        f"{out} is left incomplete")
     if stats["boxes"] and stats["invalid_boxes"] == stats["boxes"]:
         raise MocaError(f"{predictor.checkpoint}: the model returned non-finite corners or depths for every box "
                         f"(a broken checkpoint?); {out} is left incomplete")

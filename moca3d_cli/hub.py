@@ -57,12 +57,19 @@ def _fetch(repo: str, file: str | None, patterns: list[str] | None, what: str) -
         LocalEntryNotFoundError,
         RepositoryNotFoundError,
     )
+    from huggingface_hub.utils import logging as hf_logging
 
     def get(local_only: bool) -> Path:
-        if file is not None:
-            return Path(hf_hub_download(repo, file, cache_dir=_cache_dir(), local_files_only=local_only))
-        return Path(snapshot_download(repo, cache_dir=_cache_dir(), allow_patterns=patterns,
-                                      local_files_only=local_only))
+        # The library logs each retry of an unreachable Hub; the one line below says what matters.
+        before = hf_logging.get_verbosity()
+        hf_logging.set_verbosity_error()
+        try:
+            if file is not None:
+                return Path(hf_hub_download(repo, file, cache_dir=_cache_dir(), local_files_only=local_only))
+            return Path(snapshot_download(repo, cache_dir=_cache_dir(), allow_patterns=patterns,
+                                          local_files_only=local_only))
+        finally:
+            hf_logging.set_verbosity(before)
 
     spec = repo + (f":{file}" if file else "")
     command = f"hf download {repo}" + (f" {file}" if file else "")

@@ -299,12 +299,12 @@ class Predictor:
         if len(boxes_list) != len(images) or (Ks is not None and len(Ks) != len(images)):
             raise MocaError(f"Predictor.batch: {len(images)} images, {len(boxes_list)} box arrays"
                             + ("" if Ks is None else f", {len(Ks)} K") + " (one per image needed)")
-        prepared = [self.prepare(img, boxes, None if Ks is None else Ks[i], name=f"image {i}"
-                                 if not isinstance(img, (str, Path)) else None)
-                    for i, (img, boxes) in enumerate(zip(images, boxes_list, strict=True))]
         results = []
-        for start in range(0, len(prepared), self.batch_size):
-            chunk = prepared[start:start + self.batch_size]
+        for start in range(0, len(images), self.batch_size):
+            # Read a batch at a time: only `batch_size` full-size pictures are held at once.
+            chunk = [self.prepare(images[i], boxes_list[i], None if Ks is None else Ks[i],
+                                  name=None if isinstance(images[i], (str, Path)) else f"image {i}")
+                     for i in range(start, min(start + self.batch_size, len(images)))]
             for it, (dec, _) in zip(chunk, self.run(chunk), strict=True):
                 results.append(box_results(it.boxes_px, dec, it.K, it.K_assumed))
         return results

@@ -43,6 +43,7 @@ class PredictConfig:
     device: Optional[str] = None      # None: CUDA when available
     dtype: str = "auto"               # backbone compute dtype, as `cache-features` (auto, fp32, bf16, fp16)
     batch_size: int = 8               # images per backbone pass
+    decode_workers: int = 2           # many images: threads decoding the next pictures while the network runs
     heatmaps: bool = False            # one image: write heatmaps.png
     control: bool = False             # one image: write control/ (edge and depth maps for generation pipelines)
     control_thickness_px: int = 2

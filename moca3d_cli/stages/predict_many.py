@@ -18,6 +18,8 @@ from __future__ import annotations
 import json
 import os
 import shutil
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
@@ -234,30 +236,57 @@ class FixedBoxes:
         return self.boxes
 
 
+def _video_items(path: Path, rel: str, source, done: set, video_sink) -> Iterator[Item]:
+    if video_sink is not None:
+        video_sink.open(path)
+    try:
+        for frame, rgb in _frames(path):
+            found = source.lookup(rel, path, frame)
+            if (str(path), frame) not in done:
+                yield Item(str(path), rel, frame, found, Photo(rgb, rgb.shape[1], rgb.shape[0]))
+    except MocaError as exc:
+        yield Item(str(path), rel, None, [], error=str(exc))
+
+
+def _start(path: Path, rel: str, source, cfg: PredictConfig, done: set, pool):
+    """A finished Item (skipped, or its boxes unreadable), or (its boxes, the future of its decoded picture)."""
+    try:
+        found = source.lookup(rel, path, None)
+    except MocaError as exc:
+        return Item(str(path), rel, None, [], error=str(exc))
+    if (str(path), None) in done or not found:
+        return Item(str(path), rel, None, [], skipped="done" if found else "no boxes")
+    return found, pool.submit(read_photo, path, not cfg.ignore_exif, cfg.max_side_px)
+
+
 def _items(entries, source, cfg: PredictConfig, done: set, video_sink) -> Iterator[Item]:
-    """Every picture in input order, decoded lazily; pictures with no boxes still pass (videos draw every frame)."""
-    for path, rel in entries:
-        if is_video(path):
-            if video_sink is not None:
-                video_sink.open(path)
-            try:
-                for frame, rgb in _frames(path):
-                    found = source.lookup(rel, path, frame)
-                    if (str(path), frame) in done:
-                        continue
-                    yield Item(str(path), rel, frame, found, Photo(rgb, rgb.shape[1], rgb.shape[0]))
-            except MocaError as exc:
-                yield Item(str(path), rel, None, [], error=str(exc))
-            continue
-        try:
-            found = source.lookup(rel, path, None)
-            if (str(path), None) in done or not found:
-                yield Item(str(path), rel, None, [], skipped="done" if found else "no boxes")
-                continue
-            photo = read_photo(path, apply_exif=not cfg.ignore_exif, max_side_px=cfg.max_side_px)
-            yield Item(str(path), rel, None, found, photo)
-        except MocaError as exc:
-            yield Item(str(path), rel, None, found, error=str(exc))
+    """Every picture in input order; pictures with no boxes still pass (videos draw every frame).
+
+    Pictures are decoded ahead, at most a batch ahead, on `decode_workers` threads (OpenCV's decoder
+    releases the GIL), so on a GPU the decoding of the next batch overlaps the network's pass.
+    """
+    ahead = cfg.batch_size + cfg.decode_workers
+    with ThreadPoolExecutor(max(1, cfg.decode_workers)) as pool:
+        window: deque = deque()
+        pos = 0
+        while window or pos < len(entries):
+            # Queue the pictures that follow, up to the next video (its frames are read in turn).
+            while pos < len(entries) and len(window) < ahead and not (window and window[-1][2] is None):
+                path, rel = entries[pos]
+                pos += 1
+                window.append((path, rel, None if is_video(path) else _start(path, rel, source, cfg, done, pool)))
+            path, rel, started = window.popleft()
+            if started is None:
+                yield from _video_items(path, rel, source, done, video_sink)
+            elif isinstance(started, Item):
+                yield started
+            else:
+                found, future = started
+                try:
+                    photo, error = future.result(), ""
+                except MocaError as exc:
+                    photo, error = None, str(exc)
+                yield Item(str(path), rel, None, found, photo, error)
 
 
 class _VideoSink:
@@ -321,6 +350,8 @@ def run_predict_many(cfg: PredictConfig, inputs: list[Path], out: Path, *, check
         raise MocaError("predict: give one source of boxes for the pictures: --detections COCO_RESULTS.json, "
                         "--boxes DIR (a box file per picture), or --box/--boxes FILE (the same boxes for every "
                         "picture)" + (f"; got {' and '.join(given)}" if given else ""))
+    if cfg.decode_workers < 0:
+        raise MocaError(f"predict.decode_workers={cfg.decode_workers}: must be 0 or more (threads decoding ahead)")
     dets = read_detections(detections, cfg.min_score, cfg.categories) if detections is not None else None
     source = dets if dets is not None else BoxFiles(boxes_dir) if boxes_dir is not None else FixedBoxes(boxes)
     entries = _list_inputs(inputs)

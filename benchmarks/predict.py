@@ -73,9 +73,9 @@ def build(root: Path, n_images: int) -> dict:
             "backbone": backbone}
 
 
-def breakdown(data: dict, batch_size: int, device: str) -> tuple[dict, int, int]:
+def breakdown(data: dict, predictor: Predictor) -> tuple[dict, int, int]:
     """Seconds per stage over all images, run as the folder run does (batches of `batch_size` images)."""
-    predictor = Predictor.from_files(data["checkpoint"], data["backbone"], device=device, batch_size=batch_size)
+    batch_size = predictor.batch_size
     per_file: dict = {}
     for d in data["dets"]:
         x, y, w, h = d["bbox"]
@@ -126,12 +126,17 @@ def main() -> None:
         argv = ["predict", str(data["images"]), "--detections", str(data["dets_file"]), "--checkpoint",
                 str(data["checkpoint"]), "--backbone", str(data["backbone"]), "--out", str(root / "pred"),
                 "--device", args.device, "--batch-size", str(args.batch_size), "--quiet"]
+        # Loading first, in this fresh process: the imports (transformers' DINOv3) are most of it.
+        t0 = time.perf_counter()
+        predictor = Predictor.from_files(data["checkpoint"], data["backbone"], device=args.device,
+                                         batch_size=args.batch_size)
+        load_s = time.perf_counter() - t0
         t0 = time.perf_counter()
         if cli(argv + (["--overlays"] if args.overlays else [])) != 0:
             raise SystemExit("the predict run failed")
         wall = time.perf_counter() - t0
         set_quiet(False)            # the CLI's --quiet stays set for the process
-        stages, n_images, n_boxes = breakdown(data, args.batch_size, args.device)
+        stages, n_images, n_boxes = breakdown(data, predictor)
 
     table = Table(title=f"predict: {n_images} images, {n_boxes} boxes, batch {args.batch_size}, "
                         f"{args.threads} torch thread(s), {args.device}")
@@ -143,9 +148,10 @@ def main() -> None:
         table.add_row(name, f"{1000 * sec / n_images:.1f}", f"{100 * sec / total:.0f} %")
     table.add_row("sum of stages", f"{1000 * total / n_images:.1f}", "100 %")
     print_table(table)
-    print(f"CLI run (models loaded once, {n_files} images with boxes{', overlays' if args.overlays else ''}): "
-          f"{wall:.2f} s wall = {n_files / wall:.1f} images/s, {n_boxes / wall:.1f} boxes/s "
-          f"(model loading and the manifest included)")
+    print(f"model loading in a fresh process (imports included): {load_s:.2f} s")
+    print(f"CLI folder run ({n_files} images with boxes{', overlays' if args.overlays else ''}; it loads the "
+          f"models once more, imports warm, and writes the manifest): {wall:.2f} s wall = {n_files / wall:.2f} "
+          f"images/s, {n_boxes / wall:.1f} boxes/s")
 
 
 if __name__ == "__main__":

@@ -18,7 +18,7 @@ from moca3d_cli.data.synth import cuboid_corners, rotation
 from moca3d_cli.geometry import box3d_iou, letterbox, project
 from moca3d_cli.model import MoCA3DConfig, build_model, load_model, save_checkpoint
 from moca3d_cli.model.backbone import load_backbone
-from moca3d_cli.stages.predict import camera, cuboid_pose, decode
+from moca3d_cli.predictor import camera, cuboid_pose, decode
 
 
 def _gt(samples, rows):

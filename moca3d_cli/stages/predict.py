@@ -26,7 +26,7 @@ from ..data.images import read_photo
 from ..errors import MocaError
 from ..geometry import letterbox_image
 from ..model.backbone import checkpoint_file
-from ..predictor import Predictor, camera, check_boxes, cuboid_pose, decode  # noqa: F401  (this stage's API)
+from ..predictor import Predictor, check_boxes
 
 PREDICTIONS_FILE = "predictions.json"
 OVERLAY_FILE = "overlay.png"

@@ -90,9 +90,9 @@ def _fetch(repo: str, file: str | None, patterns: list[str] | None, what: str) -
         where = "HF_HUB_OFFLINE is set" if _offline() else "the Hub cannot be reached"
         if isinstance(exc, EntryNotFoundError) and not isinstance(exc, LocalEntryNotFoundError):
             where = f"the repository has no file '{file}'"
-        raise MocaError(f"{what} '{spec}': not in the Hugging Face cache ({_cache_dir() or 'default HF_HUB_CACHE'})"
-                        f" and {where}; download it where there is network with `{command}` "
-                        f"(then copy the cache, or set HF_HUB_CACHE)") from None
+        raise MocaError(f"{what} '{spec}': no local path of that name, not in the Hugging Face cache "
+                        f"({_cache_dir() or 'default HF_HUB_CACHE'}) and {where}; download it where there is "
+                        f"network with `{command}` (then copy the cache, or set HF_HUB_CACHE)") from None
 
 
 def resolve_backbone(spec: str | Path) -> Path:

@@ -51,7 +51,7 @@ class PredictConfig:
     min_score: float = 0.0            # detections: keep score >= min_score
     categories: list = field(default_factory=list)   # detections: keep these category_id (empty: all)
     ignore_exif: bool = False         # read pictures in stored orientation (boxes refer to the stored pixels)
-    max_side_px: int = 8192           # pictures with a longer side are decoded reduced (1/2, 1/4, 1/8)
+    max_side_px: int = 4096           # longer pictures are decoded reduced (1/2, 1/4, 1/8): a batch of them fits
 
 
 def parse_numbers(text: str, count: int, what: str) -> list[float]:

@@ -149,6 +149,14 @@ predict:
   heatmaps: false                # also write heatmaps.png
   control: false                 # also write control/ (edge and depth maps for generation pipelines)
   control_thickness_px: 2
+  batch_size: 8                  # images per backbone pass
+  decode_workers: 2              # many images: threads decoding the next pictures while the network runs
+  overlays: false                # many images: overlays/<image>.png (a video: overlay.mp4)
+  min_score: 0.0                 # detections: keep score >= min_score
+  categories: []                 # detections: keep these category_id (empty: all)
+  ignore_exif: false             # read pictures in stored orientation (boxes then refer to stored pixels)
+  max_side_px: 4096              # longer pictures are decoded at 1/2, 1/4 or 1/8 (boxes stay in full pixels)
+  min_box_area_px: null          # warn below this 512-frame box area; null: prepare.min_area_px (training's smallest)
 
 # MoCA3D-Cube (train.task: cube, moca3d_cube.yaml): the reference's MoCA_cube_config adapter and loss.
 cube:

@@ -26,7 +26,7 @@ from .errors import MocaError
 
 MANIFEST = "manifest.json"
 KINDS = ("prepared", "features", "train", "eval", "predict")
-SCHEMAS = {"prepared": 1, "features": 1, "train": 1, "eval": 1, "predict": 1}
+SCHEMAS = {"prepared": 1, "features": 1, "train": 1, "eval": 1, "predict": 1, "boxes": 1}
 
 
 def canonical_json(obj: Any) -> str:

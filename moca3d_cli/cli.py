@@ -18,7 +18,7 @@ from .errors import MocaError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="MoCA3D: 3D box corners from one image and a 2D box. "
-                       "Stages: synth, prepare, cache-features, train, eval, predict, demo; "
+                       "Stages: synth, boxfill, prepare, cache-features, train, eval, predict, demo; "
                        "status shows an artifact's chain.")
 
 _flags = {"debug": False}
@@ -89,12 +89,17 @@ def prepare(omni3d: List[Path] = typer.Option(..., "--omni3d",
                                        help="Recipe name or YAML path (its prepare: section)."),
             device: Optional[str] = typer.Option(None, "--device",
                                                  help="Device for SAM2 (default: CUDA if available)."),
+            boxes: Optional[Path] = typer.Option(None, "--boxes",
+                                                 help="boxes/ folder from moca3d boxfill for the same annotation "
+                                                      "files (implies --box-fill sam2)."),
             overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out."),
             overrides: Optional[List[str]] = typer.Argument(None, help=OVERRIDES_HELP)) -> None:
     """Filter, project and order Omni3D annotations into prepared/ (annotations, samples.h5, report)."""
     from .config import load_sections
     from .stages.prepare import PrepareConfig, run_prepare
 
+    if boxes is not None and box_fill is None:
+        box_fill = "sam2"
     given = [f"prepare.box_fill={box_fill}"] if box_fill is not None else []
     if sam2 is not None:
         given.append(f"prepare.sam2_checkpoint={sam2}")
@@ -103,7 +108,47 @@ def prepare(omni3d: List[Path] = typer.Option(..., "--omni3d",
     if splits:
         given.append(f"prepare.splits=[{','.join(splits)}]")
     cfg = load_sections(recipe, given + list(overrides or []), {"prepare": PrepareConfig})["prepare"]
-    run_prepare(cfg, omni3d, images_root, out, overwrite=overwrite, source=f"recipe {recipe}")
+    run_prepare(cfg, omni3d, images_root, out, boxes=boxes, overwrite=overwrite, source=f"recipe {recipe}")
+
+
+@app.command()
+def boxfill(omni3d: Optional[List[Path]] = typer.Option(None, "--omni3d",
+                                                        help="Omni3D JSON files or folders of "
+                                                             "<Source>_<split>.json (repeatable)."),
+            images_root: Optional[Path] = typer.Option(None, "--images-root",
+                                                       help="Folder that the images' file_path is relative to."),
+            sam2: Optional[Path] = typer.Option(None, "--sam2", help="SAM2 checkpoint (.pt or Hugging Face folder)."),
+            out: Path = typer.Option(..., "--out", help="Output boxes/ folder (with --merge: the folder of shards)."),
+            sam2_config: Optional[Path] = typer.Option(None, "--sam2-config",
+                                                       help="Hydra YAML of an original checkpoint (default: "
+                                                            "<stem>.yaml beside it, or by its file name)."),
+            device: Optional[str] = typer.Option(None, "--device",
+                                                 help="cpu, cuda or cuda:N (default: CUDA if available; under "
+                                                      "torchrun the local rank's GPU)."),
+            splits: Optional[List[str]] = typer.Option(None, "--splits", help="Splits to complete (default: all)."),
+            shard: Optional[str] = typer.Option(None, "--shard",
+                                                help="I/N: complete slice I of N of the images (default under "
+                                                     "torchrun: RANK/WORLD_SIZE)."),
+            resume: bool = typer.Option(False, "--resume", help="Continue a killed run after its last finished "
+                                                                "image."),
+            dry_run: bool = typer.Option(False, "--dry-run",
+                                         help="Time SAM2 on a few images and print the estimate; write nothing."),
+            merge: bool = typer.Option(False, "--merge", help="Join the complete shards in --out into boxes.h5.")
+            ) -> None:
+    """Complete missing bbox2D_tight boxes with SAM2 into a versioned boxes/ artifact (for prepare --boxes)."""
+    from .stages.boxfill import BoxfillConfig, run_boxfill
+    from .stages.boxfill import merge as merge_shards
+    from .stages.cache_features import parse_shard
+
+    if merge:
+        merge_shards(out)
+        return
+    if not omni3d or images_root is None or sam2 is None:
+        raise typer.BadParameter("--omni3d, --images-root and --sam2 are required (except with --merge)")
+    cfg = BoxfillConfig(device=device, sam2_config=str(sam2_config) if sam2_config else None)
+    if splits:
+        cfg.splits = list(splits)
+    run_boxfill(cfg, omni3d, images_root, sam2, out, shard=parse_shard(shard), resume=resume, dry_run=dry_run)
 
 
 @app.command()

@@ -40,9 +40,9 @@ class RecordingFiller(Sam2BoxFiller):
         super().__init__(*args, **kwargs)
         self.calls = []
 
-    def boxes(self, image_rgb, prompts_px):
+    def boxes_and_scores(self, image_rgb, prompts_px):
         self.calls.append((image_rgb.shape, np.array(prompts_px)))
-        return super().boxes(image_rgb, prompts_px)
+        return super().boxes_and_scores(image_rgb, prompts_px)
 
 
 def _cfg(**changes):

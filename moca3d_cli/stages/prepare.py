@@ -17,7 +17,8 @@ import numpy as np
 
 from ..artifacts import input_ref, publish
 from ..config import to_dict
-from ..console import log, print_table, progress_bar
+from ..console import log, print_table
+from ..data.boxfill import BoxTable, fill_file, image_rows, projected_boxes, read_boxes_artifact
 from ..data.filters import (
     KEPT,
     QUALITIES,
@@ -29,6 +30,7 @@ from ..data.filters import (
     quality_index,
 )
 from ..data.omni3d import FILE_NAME, SPLITS, Omni3DFile, dumps, find_json_files, no_gc, read_omni3d
+from ..data.reference_counts import reference_kept
 from ..data.samples import SAMPLES_FILE, Samples, write_samples
 from ..errors import MocaError
 from ..geometry import LETTERBOX_SIZE, canonical_order, depth_to_virtual, letterbox_arrays, project
@@ -69,6 +71,7 @@ class FileResult:
             "dropped": {name: int(c) for name, c in zip(REASONS, n_reason, strict=True) if c},
             "quality": {q: int(c) for q, c in zip(QUALITIES, np.bincount(self.quality, minlength=3), strict=True)},
             "box_source": {s: int((self.box_source == s).sum()) for s in BOX_SOURCES},
+            "reference_kept": reference_kept(self.file.source, self.file.split),
         }
 
 
@@ -92,62 +95,30 @@ class _Clock:
         self._t, self._c = t, c
 
 
-def _image_rows(file: Omni3DFile) -> tuple[np.ndarray, np.ndarray]:
-    """Each annotation's row in the image table (meaningless where missing), and whether its image exists."""
-    ids = file.images.image_id
-    wanted = file.annotations.image_id
-    if not len(ids):
-        return np.zeros(len(wanted), dtype=np.int64), np.zeros(len(wanted), dtype=bool)
-    order = np.argsort(ids, kind="stable")
-    rows = order[np.minimum(np.searchsorted(ids[order], wanted), len(ids) - 1)]
-    return rows, ids[rows] == wanted
-
-
-def projected_boxes(uv_px: np.ndarray, width: np.ndarray, height: np.ndarray, lo: float, hi_offset: float):
-    """Box of the 8 projected corners clamped to [lo, W - hi_offset] x [lo, H - hi_offset]; ok where non-degenerate."""
-    x1 = np.clip(uv_px[..., 0].min(axis=-1), lo, width - hi_offset)
-    x2 = np.clip(uv_px[..., 0].max(axis=-1), lo, width - hi_offset)
-    y1 = np.clip(uv_px[..., 1].min(axis=-1), lo, height - hi_offset)
-    y2 = np.clip(uv_px[..., 1].max(axis=-1), lo, height - hi_offset)
-    box = np.stack([x1, y1, x2, y2], axis=-1)
-    return box, (x2 > x1) & (y2 > y1)
-
-
-def _sam2_boxes(file: Omni3DFile, candidates: np.ndarray, image_row: np.ndarray, uv_px: np.ndarray,
-                filler, images_root: Path) -> tuple[np.ndarray, np.ndarray]:
-    """SAM2 boxes for `candidates` (annotation indices), one filler call per image."""
-    from ..data.images import load_image_rgb
-
-    boxes = np.full((len(candidates), 4), -1.0)
-    ok = np.zeros(len(candidates), dtype=bool)
-    rows = image_row[candidates]
-    W = file.images.width[rows].astype(np.float64)
-    H = file.images.height[rows].astype(np.float64)
-    # Prompt as the reference: projected-corner box clamped to [0, W-1] x [0, H-1], degenerate = failed.
-    prompts, valid = projected_boxes(uv_px[candidates], W, H, 0.0, 1.0)
-    by_image = np.argsort(rows, kind="stable")
-    starts = np.flatnonzero(np.r_[True, rows[by_image][1:] != rows[by_image][:-1]]) if len(rows) else []
-    groups = np.split(by_image, starts[1:]) if len(rows) else []
-    with progress_bar(len(groups), f"SAM2 boxes {file.name}", unit="images") as bar:
-        for group in groups:
-            group = group[valid[group]]
-            if len(group):
-                image_record = file.coco.imgs[int(file.annotations.image_id[candidates[group[0]]])]
-                path = images_root / image_record["file_path"]
-                image = load_image_rgb(path)
-                if image.shape[:2] != (image_record["height"], image_record["width"]):
-                    raise MocaError(f"{path}: image is {image.shape[1]}x{image.shape[0]} but {file.path} says "
-                                    f"{image_record['width']}x{image_record['height']}; boxes would not line up")
-                boxes[group], ok[group] = filler.boxes(image, prompts[group])
-            bar.advance(1)
+def _sam2_boxes(file: Omni3DFile, candidates: np.ndarray, filler, table: BoxTable | None,
+                images_root: Path | None) -> tuple[np.ndarray, np.ndarray]:
+    """SAM2 boxes for `candidates` (annotation indices): from a boxes artifact, or computed here for them only."""
+    if table is None:
+        wanted = np.zeros(len(file.annotations), dtype=bool)
+        wanted[candidates] = True
+        table = fill_file(file, images_root, filler, wanted)
+    ann_id = file.annotations.ann_id[candidates]
+    boxes, ok, found = table.lookup(ann_id)
+    if not found.all():
+        raise MocaError(f"{file.path}: annotation {ann_id[~found][0]} has no bbox2D_tight and no row in the boxes "
+                        f"artifact; rerun moca3d boxfill on these annotation files")
     return boxes, ok
 
 
-def process_file(file: Omni3DFile, cfg: PrepareConfig, filler=None, images_root: Path | None = None) -> FileResult:
-    """Project, order, complete boxes and filter one file's annotations (all vectorised but SAM2)."""
+def process_file(file: Omni3DFile, cfg: PrepareConfig, filler=None, images_root: Path | None = None, *,
+                 boxes: BoxTable | None = None) -> FileResult:
+    """Project, order, complete boxes and filter one file's annotations (all vectorised but SAM2).
+
+    With `box_fill: sam2` the boxes come from `boxes` (a `moca3d boxfill` table) or else from `filler`.
+    """
     ann = file.annotations
     n = len(ann)
-    image_row, found = _image_rows(file)
+    image_row, found = image_rows(file)
     # Rows without an image read an extra identity camera of 1x1 px; the first rule drops them.
     lookup = np.where(found, image_row, len(file.images.image_id))
     K = np.concatenate([file.images.K, np.eye(3)[None]])[lookup]
@@ -173,7 +144,7 @@ def process_file(file: Omni3DFile, cfg: PrepareConfig, filler=None, images_root:
             filled, ok = projected_boxes(uv[candidates], W[candidates].astype(np.float64),
                                          H[candidates].astype(np.float64), 0.0, 0.0)
         else:
-            filled, ok = _sam2_boxes(file, candidates, image_row, uv, filler, images_root)
+            filled, ok = _sam2_boxes(file, candidates, filler, boxes, images_root)
         box_px[candidates[ok]] = filled[ok]
         source[candidates[ok]] = cfg.box_fill
         assign(reason, "box_fill_failed", source == "")
@@ -287,16 +258,23 @@ def read_inputs(paths, splits) -> list[Omni3DFile]:
     return files
 
 
+def _vs_reference(row: dict) -> str:
+    ref = row.get("reference_kept")
+    return "-" if ref is None else f"{ref:,} ({100.0 * row['kept'] / ref:.0f} %)"
+
+
 def _report_table(report: dict):
     from rich.table import Table
 
-    table = Table(title="moca3d prepare: annotations kept, and dropped by the first rule they fail")
+    table = Table(title="moca3d prepare: annotations kept (next to the reference's), and dropped by the first rule "
+                        "they fail")
     for col, justify in (("source", "left"), ("split", "left"), ("in", "right"), ("kept", "right"),
-                         ("dropped by reason", "left")):
+                         ("reference (ours/ref)", "right"), ("dropped by reason", "left")):
         table.add_column(col, justify=justify, overflow="fold")
     for row in report["files"] + [report["total"]]:
         reasons = ", ".join(f"{r} {n}" for r, n in row["dropped"].items()) or "-"
-        table.add_row(row["source"], row["split"], str(row["annotations"]), str(row["kept"]), reasons)
+        table.add_row(row["source"], row["split"], str(row["annotations"]), str(row["kept"]), _vs_reference(row),
+                      reasons)
     return table
 
 
@@ -310,12 +288,15 @@ def _total(counts: list[dict]) -> dict:
             for k, v in c[key].items():
                 total[key][k] = total[key].get(k, 0) + v
     total["dropped"] = {r: total["dropped"][r] for r in REASONS if total["dropped"].get(r)}
+    # A total to compare only when every file has a reference count (else it would compare unlike sets).
+    refs = [c["reference_kept"] for c in counts]
+    total["reference_kept"] = sum(refs) if refs and None not in refs else None
     return total
 
 
-def run_prepare(cfg: PrepareConfig, omni3d: list, images_root: Path, out: Path, overwrite: bool = False,
-                source: str = "config") -> PrepareResult:
-    """Build the prepared artifact at `out` from Omni3D annotation files/folders `omni3d`."""
+def _check_options(cfg: PrepareConfig, images_root: Path, out: Path, boxes: Path | None, overwrite: bool,
+                   source: str) -> Path:
+    """One line for each setting that cannot work, before anything is read; returns the resolved images root."""
     cfg.check(source)
     unknown = [s for s in cfg.splits if s not in SPLITS]
     if unknown or not cfg.splits:
@@ -323,27 +304,59 @@ def run_prepare(cfg: PrepareConfig, omni3d: list, images_root: Path, out: Path, 
     images_root = Path(images_root)
     if not images_root.is_dir():
         raise MocaError(f"{images_root}: --images-root is not a folder (the folder file_path is relative to)")
-    images_root = images_root.resolve()
-    if cfg.box_fill == "sam2" and not cfg.sam2_checkpoint:
-        raise MocaError("--box-fill sam2 needs --sam2 CKPT "
+    if boxes is not None and cfg.box_fill != "sam2":
+        raise MocaError(f"--boxes {boxes}: SAM2 boxes, but prepare.box_fill is '{cfg.box_fill}'; "
+                        "drop one of them or set --box-fill sam2")
+    if cfg.box_fill == "sam2" and boxes is None and not cfg.sam2_checkpoint:
+        raise MocaError("--box-fill sam2 needs --boxes DIR (from moca3d boxfill) or --sam2 CKPT "
                         "(an original sam2.1_hiera_*.pt or a Hugging Face SAM2 folder)")
-    out = Path(out)
     if out.exists() and not overwrite and any(out.iterdir()):
         raise MocaError(f"{out}: already exists; choose another --out or pass --overwrite")
+    return images_root.resolve()
 
+
+def _box_source(cfg: PrepareConfig, files: list[Omni3DFile], boxes: Path | None) -> tuple[object, object, list]:
+    """(SAM2 filler, boxes table, extra input refs) for `box_fill: sam2`; nothing otherwise."""
+    if cfg.box_fill != "sam2":
+        return None, None, []
+    if boxes is not None:
+        table, ref = read_boxes_artifact(boxes, files)
+        return None, table, [ref]
+    from ..data.boxfill import Sam2BoxFiller
+
+    ref = input_ref("sam2", Path(cfg.sam2_checkpoint))
+    return Sam2BoxFiller(cfg.sam2_checkpoint, device=cfg.device), None, [ref]
+
+
+def _write(pub, results: list[FileResult], samples: Samples, report: dict) -> None:
+    (pub.path / "annotations").mkdir()
+    for r in results:
+        data = dict(r.file.data)
+        data["annotations"] = annotation_records(r)
+        (pub.path / "annotations" / f"{r.file.name}.json").write_bytes(dumps(data))
+    write_samples(pub.path / SAMPLES_FILE, samples)
+    (pub.path / "report.json").write_text(json.dumps(report, indent=2) + "\n")
+    pub.stats = {"samples": len(samples), "images": samples.num_images,
+                 "annotations": report["total"]["annotations"], "dropped": report["total"]["dropped"]}
+
+
+def run_prepare(cfg: PrepareConfig, omni3d: list, images_root: Path, out: Path, *, boxes: Path | None = None,
+                overwrite: bool = False, source: str = "config") -> PrepareResult:
+    """Build the prepared artifact at `out` from Omni3D annotation files/folders `omni3d`.
+
+    `boxes`: a `moca3d boxfill` artifact made for the same annotation files, used for `box_fill: sam2`
+    instead of running SAM2 here.
+    """
+    out = Path(out)
+    images_root = _check_options(cfg, images_root, out, boxes, overwrite, source)
     clock = _Clock()
     with no_gc():  # the parsed JSON is millions of objects; each collection would rescan them all
         files = read_inputs(omni3d, cfg.splits)
         inputs = [input_ref(f.name, f.path) for f in files]
         clock.lap("parse")
 
-        filler = None
-        if cfg.box_fill == "sam2":
-            inputs.append(input_ref("sam2", Path(cfg.sam2_checkpoint)))
-            from ..data.boxfill import Sam2BoxFiller
-
-            filler = Sam2BoxFiller(cfg.sam2_checkpoint, device=cfg.device)
-        results = [process_file(f, cfg, filler, images_root) for f in files]
+        filler, table, box_inputs = _box_source(cfg, files, boxes)
+        results = [process_file(f, cfg, filler, images_root, boxes=table) for f in files]
         samples = build_samples(results, images_root)
         counts = [r.counts() for r in results]
         report = {"reasons": list(REASONS), "files": counts, "total": _total(counts),
@@ -351,16 +364,8 @@ def run_prepare(cfg: PrepareConfig, omni3d: list, images_root: Path, out: Path, 
         clock.lap("process")
 
         params = {**to_dict(cfg), "images_root": str(images_root)}
-        with publish(out, "prepared", params, inputs, overwrite=overwrite) as pub:
-            (pub.path / "annotations").mkdir()
-            for r in results:
-                data = dict(r.file.data)
-                data["annotations"] = annotation_records(r)
-                (pub.path / "annotations" / f"{r.file.name}.json").write_bytes(dumps(data))
-            write_samples(pub.path / SAMPLES_FILE, samples)
-            (pub.path / "report.json").write_text(json.dumps(report, indent=2) + "\n")
-            pub.stats = {"samples": len(samples), "images": samples.num_images,
-                         "annotations": report["total"]["annotations"], "dropped": report["total"]["dropped"]}
+        with publish(out, "prepared", params, inputs + box_inputs, overwrite=overwrite) as pub:
+            _write(pub, results, samples, report)
         clock.lap("write")
 
     print_table(_report_table(report))

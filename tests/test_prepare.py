@@ -186,3 +186,27 @@ def test_cli_prepare_and_existing_out(case, tmp_path, capsys):
 def test_recipe_thresholds_are_required():
     with pytest.raises(TypeError):
         PrepareConfig(qualities=["Good"])
+
+
+def test_kept_counts_next_to_the_reference(case, tmp_path, capsys):
+    """A file named as one of the reference's training sources is shown against its count; others have none."""
+    from moca3d_cli.data.reference_counts import REFERENCE_KEPT
+
+    assert sum(REFERENCE_KEPT["train"].values()) == 363_943
+    folder = tmp_path / "in"
+    folder.mkdir()
+    shutil.copy(case["input"], folder / "KITTI_train.json")
+    shutil.copy(case["input"], folder / "Synthetic_val.json")
+    data = json.loads((folder / "Synthetic_val.json").read_text())
+    for a in data["annotations"]:
+        a["id"] += 10**6        # ids must be unique across files
+    (folder / "Synthetic_val.json").write_text(json.dumps(data))
+    result = run_prepare(paper_config(), [folder], folder, tmp_path / "out")
+    rows = {(r["source"], r["split"]): r for r in result.report["files"]}
+    assert rows[("KITTI", "train")]["reference_kept"] == 4435
+    assert rows[("Synthetic", "val")]["reference_kept"] is None
+    assert result.report["total"]["reference_kept"] is None       # not every file has a reference count
+    saved = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert saved["files"] == result.report["files"]
+    kept = rows[("KITTI", "train")]["kept"]
+    assert f"4,435 ({100 * kept / 4435:.0f} %)" in capsys.readouterr().out

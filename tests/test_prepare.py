@@ -17,8 +17,10 @@ from moca3d_cli.stages.prepare import PrepareConfig, process_file, run_prepare
 
 
 def paper_config(**changes) -> PrepareConfig:
+    """The paper's thresholds; tight boxes as annotated (the reference case's expected output drops the missing
+    ones), whatever completion the recipe asks for, so these tests need no SAM2 checkpoint."""
     cfg = load_sections("omni3d_paper", None, {"prepare": PrepareConfig})["prepare"]
-    return dataclasses.replace(cfg, **changes)
+    return dataclasses.replace(cfg, **{"box_fill": "none", **changes})
 
 
 @pytest.fixture(scope="module")
@@ -190,8 +192,10 @@ def test_recipe_thresholds_are_required():
 
 def test_kept_counts_next_to_the_reference(case, tmp_path, capsys):
     """A file named as one of the reference's training sources is shown against its count; others have none."""
+    from moca3d_cli.console import set_quiet
     from moca3d_cli.data.reference_counts import REFERENCE_KEPT
 
+    set_quiet(False)    # an earlier `main(["--quiet", ...])` leaves it on
     assert sum(REFERENCE_KEPT["train"].values()) == 363_943
     folder = tmp_path / "in"
     folder.mkdir()

@@ -7,7 +7,9 @@ Data: `moca3d synth` -> prepare (demo recipe) -> cache-features with the demo's 
 change one key each, as the recipes `ablation_no_box_prior` (`model.use_box_prior=false`) and
 `ablation_direct` (`model.head=direct`) do on the paper's recipe. Any `section.key=value` given on
 the command line applies to all three. The budget is the number of training samples drawn
-(`train.epochs` x `train.epoch_length`); the default fits about 30 minutes on a 2-core CPU.
+(`train.epochs` x `train.epoch_length`). The default is sized from the demo's rate (9 x 512
+samples within its 4 min 19 s on an idle 2-core CPU) to about 30 minutes there; it was not run in
+full. On a shared machine it is far slower: `--budget-samples 2048` took 37 min at load ~10.
 
 The paper's numbers (Omni3D, DINOv3 ViT-L/16, 120 x 50,000 samples) are printed beside ours for
 the layout only: a random backbone on synthetic boxes says which way a change goes here, not there.

@@ -35,7 +35,7 @@ from .errors import MocaError
 
 MANIFEST = "manifest.json"
 LOCK_SUFFIX = ".lock"
-SCHEMAS = {"prepared": 1, "features": 1, "train": 1, "eval": 1, "predict": 1}
+SCHEMAS = {"prepared": 1, "features": 1, "train": 1, "eval": 1, "predict": 1, "boxes": 1}
 
 
 def _temp_sibling(path: Path) -> Path:

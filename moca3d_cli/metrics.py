@@ -15,11 +15,17 @@ Per instance (one annotation), with the reference's definitions (spec/data_eval.
   inference + Kabsch with per-axis scale) against GT `bbox3D_cam`; 0 where either box is invalid,
   as the reference.
 
-A predictor that outputs a box (MoCA3D-Cube) passes it as `pred_box_cam`: NHD then matches its
-corners and IoU3D takes the box itself, with no rectification; PAG uses its projection.
+A predictor that outputs a box (MoCA3D-Cube, a `bbox3d_cam` line, an Omni3D `bbox3D`) passes it
+as `pred_box_cam`: NHD then matches its corners and IoU3D takes the box itself, with no
+rectification (rectifying a true cuboid of arbitrary pitch/roll would change it: exact GT boxes
+scored 0.915 at ±30°), once it is checked to be a cuboid (planar faces, corner angles within
+`cuboid_tol_deg` of 90°; else IoU3D 0 and the reason). PAG uses its projection.
 
 Pooling is over instances (a dataset's instances; all instances for the total), as the reference:
-the total is instance-weighted, not a mean of dataset means.
+the total is instance-weighted, not a mean of dataset means. A per-instance value that is not
+finite or above ABSURD (a prediction at 1e300, a NaN model) is left out of that metric's mean and
+counted in the block's `n_invalid[metric]`, never silently. IoU3D keeps the reference's rule: an
+invalid box scores 0 and stays in the mean; `n_invalid["iou3d"]` counts those boxes.
 """
 
 from __future__ import annotations
@@ -28,11 +34,15 @@ import numpy as np
 
 from .geometry.camera import project, unproject
 from .geometry.cuboid import linear_assignment, pairwise_distances, rectify_cuboid
-from .geometry.iou3d import box3d_overlap, box3d_validity
+from .geometry.iou3d import box3d_overlap, box3d_validity, box3d_vertex_order
 
 METRICS = ("pag_uv_px512", "pag_uv_px", "pag_uv_naive_px512", "pag_d_pct", "depth_abs_m", "nhd", "nhd_sum", "iou3d")
 NHD_THRESHOLDS = (0.05, 0.1, 0.2, 0.5, 1.0, 2.0)
 MIN_DEPTH_M = 1e-3
+# Larger per-instance errors (px, %, m, diagonals) are no measurement: no image-scale predictor is
+# that far off unless it is broken, and a few such values would overflow or swamp a mean.
+ABSURD = 1e15
+CUBOID_TOL_DEG = 1.0
 
 
 def nhd_threshold_key(t: float) -> str:
@@ -63,7 +73,8 @@ def _gather(x: np.ndarray, index: np.ndarray) -> np.ndarray:
 
 def instance_metrics(pred_uv_px512: np.ndarray, pred_depth_m: np.ndarray, gt_uv_px512: np.ndarray,
                      gt_depth_m: np.ndarray, K: np.ndarray, letterbox: np.ndarray, gt_bbox3d_cam: np.ndarray,
-                     reference_yaw: bool = True, pred_box_cam: np.ndarray | None = None) -> dict:
+                     reference_yaw: bool = True, pred_box_cam: np.ndarray | None = None,
+                     is_box: np.ndarray | None = None, cuboid_tol_deg: float = CUBOID_TOL_DEG) -> dict:
     """Per-instance metrics for N instances.
 
     pred_uv_px512 / gt_uv_px512 (N, 8, 2) in the 512 letterbox frame (GT in canonical order, the
@@ -74,8 +85,9 @@ def instance_metrics(pred_uv_px512: np.ndarray, pred_depth_m: np.ndarray, gt_uv_
     corner match_uv[i]), `match_3d` (N, 8) (GT vertex i ↔ predicted corner match_3d[i]),
     `pred_points_cam` (N, 8, 3) the unprojected corners, `pred_cuboid_cam` (N, 8, 3) the rectified
     box (Omni3D order), and `iou3d_valid` (N,) / `iou3d_invalid_reason` (N,) for that box vs GT.
-    With `pred_box_cam` (N, 8, 3), a predicted box in Omni3D vertex order, the points and the
-    cuboid are that box.
+    With `pred_box_cam` (N, 8, 3), a predicted box (corners in any order), the points and the
+    cuboid are that box (put in Omni3D vertex order) on the rows `is_box` (N,) (default: all);
+    the other rows' corners are rectified.
     """
     pred_uv = np.asarray(pred_uv_px512, dtype=np.float64)
     gt_uv = np.asarray(gt_uv_px512, dtype=np.float64)
@@ -90,8 +102,13 @@ def instance_metrics(pred_uv_px512: np.ndarray, pred_depth_m: np.ndarray, gt_uv_
     naive_uv = np.linalg.norm(pred_uv - gt_uv, axis=-1)
     dz = np.abs(_gather(pred_z, match_uv) - gt_z)
 
-    points = (unproject_letterboxed(pred_uv, pred_z, K, letterbox) if pred_box_cam is None
-              else np.asarray(pred_box_cam, dtype=np.float64))
+    points = unproject_letterboxed(pred_uv, pred_z, K, letterbox)
+    box_rows = np.zeros(len(points), dtype=bool) if pred_box_cam is None else (
+        np.ones(len(points), dtype=bool) if is_box is None else np.asarray(is_box, dtype=bool))
+    if box_rows.any():
+        box = np.asarray(pred_box_cam, dtype=np.float64)[box_rows]
+        order = box3d_vertex_order(box)[0]
+        points[box_rows] = np.take_along_axis(box, order[..., None], axis=1)
     cost_3d = pairwise_distances(gt_box, points)
     match_3d = linear_assignment(cost_3d)
     dist_3d = np.take_along_axis(cost_3d, match_3d[..., None], axis=2)[..., 0]
@@ -99,20 +116,23 @@ def instance_metrics(pred_uv_px512: np.ndarray, pred_depth_m: np.ndarray, gt_uv_
     diagonal = np.where(diagonal < 1e-6, 1.0, diagonal)
     nhd = dist_3d.mean(axis=1) / diagonal
 
-    if pred_box_cam is None:
-        finite = np.isfinite(points).all(axis=(1, 2))
-        cuboid = np.full_like(points, np.nan)
-        cuboid[finite] = rectify_cuboid(points[finite], reference_yaw)
-    else:
-        cuboid = points
+    cuboid = points.copy()
+    rectify = ~box_rows & np.isfinite(points).all(axis=(1, 2))
+    cuboid[~box_rows & ~rectify] = np.nan
+    cuboid[rectify] = rectify_cuboid(points[rectify], reference_yaw)
     iou = box3d_overlap(cuboid, gt_box)[1]
+    # A predicted box must be a cuboid as it is given; a rectified one is one by construction.
+    why_pred = np.full(len(iou), "", dtype=object)
+    why_pred[box_rows] = box3d_validity(cuboid[box_rows], right_angle_tol_deg=cuboid_tol_deg)[1]
+    iou[why_pred != ""] = np.nan
     valid = ~np.isnan(iou)
     reason = np.full(len(iou), "", dtype=object)
     bad = np.flatnonzero(~valid)
     if bad.size:                                   # why, for the few that are invalid
-        ok_pred, why_pred = box3d_validity(cuboid[bad])
+        why_pred[bad] = np.where(box_rows[bad], why_pred[bad], box3d_validity(cuboid[bad])[1])
         why_gt = box3d_validity(gt_box[bad])[1]
-        reason[bad] = np.where(ok_pred, np.char.add("GT: ", why_gt), np.char.add("prediction: ", why_pred))
+        reason[bad] = np.where(why_pred[bad] == "", np.char.add("GT: ", why_gt.astype(str)),
+                               np.char.add("prediction: ", why_pred[bad].astype(str)))
 
     return {
         "pag_uv_px512": dist_uv.mean(axis=1),
@@ -132,30 +152,45 @@ def instance_metrics(pred_uv_px512: np.ndarray, pred_depth_m: np.ndarray, gt_uv_
     }
 
 
+def invalid_values(values: np.ndarray) -> np.ndarray:
+    """Per-instance values that are no measurement: not finite, or above ABSURD in magnitude."""
+    v = np.asarray(values, dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        return ~np.isfinite(v) | (np.abs(v) > ABSURD)
+
+
 def pooled(values: dict, rows: np.ndarray | None = None) -> dict:
     """Means over instances of each metric (those in `rows`, default all) with medians and rates.
 
     Keys: `n`; each metric's mean and `<metric>_median`; `nhd_max`, `iou3d_max`;
-    `nhd_le_<t>` for t in NHD_THRESHOLDS (fraction of instances); `iou3d_zero_frac`;
-    `iou3d_invalid` (instances whose rectified or GT box is not a valid hexahedron).
-    Non-finite values (a model that output NaN) are left out of the means and medians.
+    `nhd_le_<t>` for t in NHD_THRESHOLDS (fraction of all n instances); `iou3d_zero_frac`;
+    `iou3d_invalid` (instances whose rectified or GT box is not a valid hexahedron, or whose
+    predicted box is not a cuboid); `n_invalid` {metric: instances left out of its mean (module
+    docstring)}. A mean over no valid instance is NaN (null in metrics.json).
     """
     sel = slice(None) if rows is None else rows
     out: dict = {"n": int(np.asarray(values["nhd"])[sel].shape[0])}
+    n_invalid = {}
     for key in METRICS:
         v = np.asarray(values[key], dtype=np.float64)[sel]
-        v = v[np.isfinite(v)]
+        bad = invalid_values(v)
+        v = v[~bad]
+        n_invalid[key] = int(bad.sum())
         out[key] = float(v.mean()) if v.size else float("nan")
         out[f"{key}_median"] = float(np.median(v)) if v.size else float("nan")
     nhd = np.asarray(values["nhd"], dtype=np.float64)[sel]
     iou = np.asarray(values["iou3d"], dtype=np.float64)[sel]
     n = max(out["n"], 1)
-    out["nhd_max"] = float(np.nanmax(nhd)) if out["n"] else float("nan")
-    out["iou3d_max"] = float(np.nanmax(iou)) if out["n"] else float("nan")
+    nhd_ok = nhd[~invalid_values(nhd)]
+    out["nhd_max"] = float(nhd_ok.max()) if nhd_ok.size else float("nan")
+    iou_ok = iou[~invalid_values(iou)]
+    out["iou3d_max"] = float(iou_ok.max()) if iou_ok.size else float("nan")
     for t in NHD_THRESHOLDS:
         out[nhd_threshold_key(t)] = float((nhd <= t).sum() / n)
     out["iou3d_zero_frac"] = float((iou == 0).sum() / n)
     out["iou3d_invalid"] = int((~np.asarray(values["iou3d_valid"], dtype=bool)[sel]).sum())
+    n_invalid["iou3d"] = out["iou3d_invalid"]
+    out["n_invalid"] = n_invalid
     return out
 
 

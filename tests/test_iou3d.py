@@ -8,7 +8,15 @@ from scipy.optimize import linprog
 from scipy.spatial import ConvexHull, HalfspaceIntersection
 from scipy.spatial.transform import Rotation
 
-from moca3d_cli.geometry import box3d_iou, box3d_overlap, box3d_validity, box3d_volume
+from moca3d_cli.geometry import (
+    box2d_iou,
+    box3d_iou,
+    box3d_overlap,
+    box3d_validity,
+    box3d_vertex_order,
+    box3d_volume,
+    corner_angle_error_deg,
+)
 from moca3d_cli.geometry.cuboid import TEMPLATE_SIGNS
 
 OBJECTRON_TO_OMNI3D = [0, 4, 6, 2, 1, 5, 7, 3]
@@ -164,3 +172,35 @@ def test_partly_shared_faces_match_the_exact_solver():
 def test_shape_is_checked():
     with pytest.raises(ValueError, match=r"\(N, 8, 3\)"):
         box3d_iou(np.zeros((2, 8, 3)), np.zeros((3, 8, 3)))
+
+
+def test_cuboid_vertex_order_is_recovered_from_any_labelling():
+    rng = np.random.default_rng(11)
+    a = random_boxes(rng, 200)
+    shuffled = np.stack([box[rng.permutation(8)] for box in a])
+    order, found = box3d_vertex_order(shuffled)
+    assert found.all()
+    ordered = np.take_along_axis(shuffled, order[..., None], axis=1)
+    assert box3d_validity(ordered, right_angle_tol_deg=1e-6)[0].all()
+    np.testing.assert_allclose(box3d_iou(ordered, a), 1.0, atol=1e-9)
+
+
+def test_right_angles_are_checked_only_when_asked():
+    unit = 0.5 * TEMPLATE_SIGNS + 1.0
+    sheared = unit.copy()
+    sheared[4:, 0] += 0.1                      # planar faces, a parallelepiped: corners at about 84°
+    boxes = np.stack([unit, sheared])
+    assert box3d_validity(boxes)[0].tolist() == [True, True]
+    valid, reason = box3d_validity(boxes, right_angle_tol_deg=1.0)
+    assert valid.tolist() == [True, False] and reason[1] == "not a cuboid"
+    np.testing.assert_allclose(corner_angle_error_deg(boxes), [0.0, np.degrees(np.arctan(0.1))], atol=1e-9)
+    assert box3d_validity(boxes, right_angle_tol_deg=6.0)[0].tolist() == [True, True]
+
+
+def test_box2d_iou():
+    a = np.array([[0, 0, 10, 10], [0, 0, 10, 10], [5, 5, 5, 9], [0, 0, np.nan, 1]], dtype=float)
+    b = np.array([[0, 0, 10, 10], [5, 0, 15, 10], [20, 20, 30, 30]], dtype=float)
+    iou = box2d_iou(a, b)
+    assert iou.shape == (4, 3)
+    np.testing.assert_allclose(iou[0], [1.0, 50 / 150, 0.0])
+    np.testing.assert_allclose(iou[2:], 0.0)              # no area or NaN: never matched

@@ -166,3 +166,59 @@ def test_non_finite_prediction_is_scored_not_raised():
     np.testing.assert_allclose(np.delete(m["pag_uv_px512"], 2), 0.0, atol=1e-6)
     out = pooled(m)
     assert out["n"] == 4 and out["pag_uv_px512"] == pytest.approx(0.0, abs=1e-6)
+
+
+def random_rotated_cuboids(rng, n):
+    """Any rotation (pitch and roll too), in front of the camera."""
+    rot = Rotation.random(n, random_state=rng).as_matrix()
+    dims = rng.uniform(0.3, 3.0, (n, 3))
+    centre = np.stack([rng.uniform(-3, 3, n), rng.uniform(-1, 1, n), rng.uniform(8, 30, n)], axis=1)
+    return np.einsum("nij,nkj->nki", rot, 0.5 * TEMPLATE_SIGNS[None] * dims[:, None]) + centre[:, None]
+
+
+def test_exact_cuboids_at_any_rotation_score_iou_one_as_boxes():
+    rng = np.random.default_rng(6)
+    box = random_rotated_cuboids(rng, 100)
+    K = np.repeat(np.array([[[721.5, 0, 609.6], [0, 721.5, 172.9], [0, 0, 1]]]), 100, axis=0)
+    lb = np.repeat(np.array([[512 / 1242, 0.0, 178.0, 0.0]]), 100, axis=0)
+    uv = project(box, K) * lb[0, 0] + lb[0, 1:3]
+    shuffled = np.stack([b[rng.permutation(8)] for b in box])
+    m = instance_metrics(uv, box[..., 2], uv, box[..., 2], K, lb, box, pred_box_cam=shuffled)
+    np.testing.assert_allclose(m["iou3d"], 1.0, atol=1e-6)
+    assert m["iou3d_valid"].all()
+    np.testing.assert_allclose(m["nhd"], 0.0, atol=1e-9)
+    # the same corners as free points are rectified, and rectification is not exact off yaw-only boxes
+    free = instance_metrics(uv, box[..., 2], uv, box[..., 2], K, lb, box)
+    assert free["iou3d"].min() < 0.99
+
+
+def test_a_box_that_is_not_a_cuboid_is_invalid_with_its_reason():
+    rng = np.random.default_rng(7)
+    box, K, uv, z, lb = synthetic_instances(rng, 3)
+    pred = box.copy()
+    pred[1, 4:, 0] += 0.3 * (box[1, 1, 0] - box[1, 0, 0])       # sheared: planar faces, oblique corners
+    is_box = np.array([True, True, False])
+    m = instance_metrics(uv, z, uv, z, K, lb, box, pred_box_cam=pred, is_box=is_box)
+    assert m["iou3d_valid"].tolist() == [True, False, True]
+    assert m["iou3d"][0] == pytest.approx(1.0, abs=1e-6) and m["iou3d"][1] == 0.0
+    assert m["iou3d_invalid_reason"][1] == "prediction: not a cuboid"
+    assert m["iou3d"][2] == pytest.approx(1.0, abs=1e-4)        # corner row: rectified
+
+
+def test_absurd_and_non_finite_values_are_counted_not_hidden():
+    rng = np.random.default_rng(8)
+    box, K, uv, z, lb = synthetic_instances(rng, 20)
+    bad_uv = uv.copy()
+    bad_uv[3, 0] = 1e300                                      # the issue's case: PAG_uv overflows to inf
+    bad_z = z.copy()
+    bad_z[5, 2] = 1e200                                       # finite, absurd depth
+    m = instance_metrics(bad_uv, bad_z, uv, z, K, lb, box)
+    out = pooled(m)
+    assert out["n"] == 20
+    assert out["n_invalid"]["pag_uv_px512"] == 1 and out["n_invalid"]["pag_uv_px"] == 1
+    assert out["n_invalid"]["pag_d_pct"] == 1 and out["n_invalid"]["depth_abs_m"] == 1
+    assert out["pag_uv_px512"] == pytest.approx(0.0, abs=1e-6)
+    assert np.isfinite(out["pag_d_pct"]) and np.isfinite(out["nhd_max"])
+    json.dumps(out, allow_nan=False)
+    none_left = pooled({k: np.full(2, np.nan) if k != "iou3d_valid" else np.zeros(2, bool) for k in m})
+    assert none_left["n_invalid"]["nhd"] == 2 and np.isnan(none_left["nhd"])

@@ -22,6 +22,8 @@ NaN, never an exception.
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 
 # The six faces as vertex cycles (pytorch3d's `_box_planes`).
@@ -53,7 +55,8 @@ def _quad_areas(q: np.ndarray, n: np.ndarray) -> np.ndarray:
     return 0.5 * np.abs(np.einsum("nfc,nfc->nf", np.cross(q[:, :, 2] - q[:, :, 0], q[:, :, 3] - q[:, :, 1]), n))
 
 
-def box3d_validity(corners: np.ndarray, planar_rtol: float = 1e-4, min_area: float = 1e-8):
+def box3d_validity(corners: np.ndarray, planar_rtol: float = 1e-4, min_area: float = 1e-8,
+                   right_angle_tol_deg: float | None = None):
     """(N, 8, 3) -> (valid (N,) bool, reason (N,) str, '' when valid).
 
     Reasons, first that applies: non-finite; zero volume (volume ≤ 1e-9·size³); degenerate face (a
@@ -63,6 +66,10 @@ def box3d_validity(corners: np.ndarray, planar_rtol: float = 1e-4, min_area: flo
     order (a face is not a convex quad, or the other vertices are not all strictly on the inner
     side of each face plane — e.g. another dataset's corner order, whose "faces" are diagonals).
     size ≈ the space diagonal. Mirrored (left-handed) orders of a valid box are accepted.
+
+    With `right_angle_tol_deg`, a box must also be a cuboid: at every vertex its three edges meet
+    at 90° within that tolerance, else "not a cuboid" — planar faces with right angles at all
+    corners make a cuboid, so a box another model predicts can be scored as it is.
     """
     x = np.asarray(corners, dtype=np.float64)
     n_boxes = x.shape[0]
@@ -95,9 +102,58 @@ def box3d_validity(corners: np.ndarray, planar_rtol: float = 1e-4, min_area: flo
               ("degenerate face", tri_area <= np.maximum(1e-9 * size ** 2, min_area)),
               ("non-planar face", off_plane > planar_rtol * size),
               ("wrong vertex order", ~(convex_quads & supporting))]
+    if right_angle_tol_deg is not None:
+        checks.append(("not a cuboid", corner_angle_error_deg(x) > right_angle_tol_deg))
     for name, bad in checks:
         reason[(reason == "") & bad] = name
     return reason == "", reason.astype(str)
+
+
+# The 3 edge neighbours of each vertex in Omni3D vertex order.
+_NEIGHBOURS = np.array([[1, 3, 4], [0, 2, 5], [1, 3, 6], [0, 2, 7], [5, 7, 0], [4, 6, 1], [5, 7, 2], [4, 6, 3]])
+
+
+def corner_angle_error_deg(corners: np.ndarray) -> np.ndarray:
+    """(N, 8, 3) in Omni3D vertex order -> (N,) the largest |angle − 90°| between two edges at a vertex."""
+    x = np.asarray(corners, dtype=np.float64)
+    edges = x[:, _NEIGHBOURS] - x[:, :, None]                                  # (N, 8, 3 edges, 3)
+    edges = edges / np.maximum(np.linalg.norm(edges, axis=-1, keepdims=True), 1e-300)
+    cos = np.stack([np.einsum("nvc,nvc->nv", edges[:, :, i], edges[:, :, j]) for i, j in ((0, 1), (0, 2), (1, 2))],
+                   axis=-1)
+    with np.errstate(invalid="ignore"):
+        err = np.degrees(np.abs(np.arcsin(np.clip(cos, -1.0, 1.0))))           # |90° − arccos(cos)|
+    return np.where(np.isfinite(err), err, 90.0).max(axis=(1, 2))
+
+
+# Template signs as 0/1 per local axis: v1 = v0 + e_x, v2 = v0 + e_x + e_y, ... (cuboid.TEMPLATE_SIGNS).
+_STEPS = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]], float)
+_TRIPLES = np.array([t for t in itertools.combinations(range(1, 8), 3)])
+
+
+def box3d_vertex_order(corners: np.ndarray, chunk: int = 2048) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 8, 3) corners of cuboids in any order -> (order (N, 8), found (N,) bool) with
+    `corners[n, order[n]]` in Omni3D vertex order (possibly its mirror, which describes the same solid).
+
+    Of the 7 vectors from the first point to the others, the cuboid's three edges are the only
+    triple whose 0/1 sums land on all 8 points (nearest-neighbour tests fail on thin boxes, whose
+    short face diagonals are shorter than the long edges), so all 35 triples are tried and the one
+    whose sums miss the points least is kept; each vertex is then the point nearest its sum.
+    `found` is False where those nearest points are not 8 different ones or are not finite; `order`
+    is then the identity. Whether the result is a valid cuboid is for `box3d_validity` to say.
+    """
+    x = np.asarray(corners, dtype=np.float64)
+    order = np.tile(np.arange(8), (x.shape[0], 1))
+    for start in range(0, x.shape[0], chunk):
+        c = x[start:start + chunk]
+        vec = c[:, 1:] - c[:, :1]                                               # (n, 7, 3)
+        edges = vec[:, _TRIPLES - 1]                                             # (n, 35, 3, 3)
+        target = c[:, None, :1] + np.einsum("va,ntac->ntvc", _STEPS, edges)      # (n, 35, 8, 3)
+        miss = np.linalg.norm(target[:, :, :, None] - c[:, None, None], axis=-1)  # (n, 35, 8 targets, 8 points)
+        miss = np.where(np.isfinite(miss), miss, np.inf)
+        best = np.argmin(miss.min(axis=3).sum(axis=2), axis=1)
+        order[start:start + chunk] = np.argmin(miss[np.arange(c.shape[0]), best], axis=2)
+    found = (np.sort(order, axis=1) == np.arange(8)).all(axis=1) & np.isfinite(x).all(axis=(1, 2))
+    return np.where(found[:, None], order, np.arange(8)), found
 
 
 def box3d_volume(corners: np.ndarray) -> np.ndarray:

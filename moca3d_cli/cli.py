@@ -216,7 +216,12 @@ def eval_(prepared: Path = typer.Option(..., "--prepared",
                                                        "--checkpoint)."),
           predictions: Optional[Path] = typer.Option(None, "--predictions",
                                                      help="JSON lines from any model: ann_id + corners_px + depths_m, "
-                                                          "or ann_id + bbox3d_cam."),
+                                                          "or ann_id + bbox3d_cam; or the Omni3D evaluator's "
+                                                          "per-image list (.json or .pth)."),
+          predictions_format: str = typer.Option("auto", "--format",
+                                                 help="Predictions format: auto, jsonl or omni3d."),
+          export: Optional[str] = typer.Option(None, "--export",
+                                               help="Also write the predictions as omni3d (predictions_omni3d.json)."),
           split: Optional[str] = typer.Option(None, "--split", help="Split to score (default: the recipe's, test)."),
           device: Optional[str] = typer.Option(None, "--device",
                                                help="cpu, cuda or cuda:N (default: CUDA if available)."),
@@ -229,7 +234,8 @@ def eval_(prepared: Path = typer.Option(..., "--prepared",
 
     given = [f"eval.{k}={v}" for k, v in (("split", split), ("device", device)) if v is not None]
     cfg = load_sections(recipe, given + list(overrides or []), {"eval": EvalConfig})["eval"]
-    run_eval(cfg, prepared, out, checkpoint=checkpoint, features=features, predictions=predictions, overwrite=overwrite)
+    run_eval(cfg, prepared, out, checkpoint=checkpoint, features=features, predictions=predictions,
+             format=predictions_format, export=export, overwrite=overwrite)
 
 
 

@@ -100,6 +100,15 @@ def draw_cuboid(image: np.ndarray, corners_px, vertex_to_corner, depths, rgb, th
     return image
 
 
+def draw_wireframe(image: np.ndarray, corners_px, rgb, dashed: bool, thickness: int | None = None) -> np.ndarray:
+    """A cuboid's 12 edges in one style, for corners (8, 2) in Omni3D vertex order (GT vs prediction)."""
+    corners = np.asarray(corners_px, dtype=np.float64)
+    t = thickness or line_width(image)
+    for a, b in EDGES:
+        (dashed_line if dashed else _line)(image, corners[a], corners[b], rgb, t)
+    return image
+
+
 def draw_box(image: np.ndarray, box_px, rgb, thickness: int | None = None, dashed: bool = True) -> np.ndarray:
     """An axis-aligned box x1, y1, x2, y2 (pixels, continuous) in place."""
     x1, y1, x2, y2 = (float(v) for v in box_px)

@@ -2,7 +2,8 @@
 
 Each line is an object with `ann_id` and either
   `corners_px` [[u, v] × 8] (original image pixels) + `depths_m` [d × 8] (metric depth per corner), or
-  `bbox3d_cam` [[x, y, z] × 8] (metres, camera frame), projected with the annotation's K.
+  `bbox3d_cam` [[x, y, z] × 8] (metres, camera frame), projected with the annotation's K for PAG and
+  NHD and scored as the box it is for IoU3D (it must be a cuboid; its corners may come in any order).
 Corner order is free (the metrics match corners). Other keys (scores, categories) are ignored.
 Every problem is a MocaError naming the file and line.
 """
@@ -117,8 +118,10 @@ def read_predictions(path: str | Path) -> Predictions:
 def align_predictions(preds: Predictions, ann_id: np.ndarray, K: np.ndarray, split: str):
     """Predictions in the row order of `ann_id` (the evaluated annotations, with their K (M, 3, 3)).
 
-    Returns (corners_px (M, 8, 2) original pixels, depths_m (M, 8)). A prediction for an annotation
-    that is not evaluated, or an evaluated annotation without one, is an error.
+    Returns (corners_px (M, 8, 2) original pixels, depths_m (M, 8), bbox3d_cam (M, 8, 3), is_box (M,)):
+    a box line's corners are its box projected with the annotation's K (the box itself is scored as a
+    box, bbox3d_cam is NaN on corner lines). A prediction for an annotation that is not evaluated, or
+    an evaluated annotation without one, is an error.
     """
     ann_id = np.asarray(ann_id, dtype=np.int64)
     order = np.argsort(ann_id, kind="stable")
@@ -139,9 +142,10 @@ def align_predictions(preds: Predictions, ann_id: np.ndarray, K: np.ndarray, spl
     corners = np.empty((len(ann_id), 8, 2))
     depths = np.empty((len(ann_id), 8))
     corners[rows], depths[rows] = preds.corners_px, preds.depths_m
-    box_rows = rows[preds.is_box]
-    if box_rows.size:
-        boxes = preds.bbox3d_cam[preds.is_box]
-        corners[box_rows] = project(boxes, np.asarray(K, dtype=np.float64)[box_rows])
-        depths[box_rows] = boxes[..., 2]
-    return corners, depths
+    boxes = np.full((len(ann_id), 8, 3), np.nan)
+    is_box = np.zeros(len(ann_id), dtype=bool)
+    boxes[rows], is_box[rows] = preds.bbox3d_cam, preds.is_box
+    if is_box.any():
+        corners[is_box] = project(boxes[is_box], np.asarray(K, dtype=np.float64)[is_box])
+        depths[is_box] = boxes[is_box][..., 2]
+    return corners, depths, boxes, is_box

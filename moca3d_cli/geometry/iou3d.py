@@ -219,20 +219,24 @@ def _overlap_chunk(a: np.ndarray, b: np.ndarray):
     vol_a = (da * _quad_areas(qa, na)).sum(axis=1) / 3.0
     vol_b = (db * _quad_areas(qb, nb)).sum(axis=1) / 3.0
 
+    # Each face projected onto its own plane (see the module docstring).
+    flat_a = qa - (np.einsum("nfkc,nfc->nfk", qa, na) - da[..., None])[..., None] * na[:, :, None]
+    flat_b = qb - (np.einsum("nfkc,nfc->nfk", qb, nb) - db[..., None])[..., None] * nb[:, :, None]
+
     # B's face j duplicates A's face i: same orientation and each face's vertices on the other's
-    # plane (checked only for the few nearly parallel pairs).
+    # plane (checked only for the few nearly parallel pairs). The flattened faces are compared, so
+    # that a box against itself dedups even when float32 storage left its faces 1e-8 off planar.
     same = np.zeros((a.shape[0], 6, 6), dtype=bool)
     n_i, i_i, j_i = np.nonzero(np.einsum("nic,njc->nij", na, nb) > 1.0 - 1e-6)
     if n_i.size:
-        on_a = np.abs(np.einsum("pkc,pc->pk", qb[n_i, j_i], na[n_i, i_i]) - da[n_i, i_i, None]).max(axis=1)
-        on_b = np.abs(np.einsum("pkc,pc->pk", qa[n_i, i_i], nb[n_i, j_i]) - db[n_i, j_i, None]).max(axis=1)
+        on_a = np.abs(np.einsum("pkc,pc->pk", flat_b[n_i, j_i], na[n_i, i_i]) - da[n_i, i_i, None]).max(axis=1)
+        on_b = np.abs(np.einsum("pkc,pc->pk", flat_a[n_i, i_i], nb[n_i, j_i]) - db[n_i, j_i, None]).max(axis=1)
         same[n_i, i_i, j_i] = (on_a <= eps[n_i]) & (on_b <= eps[n_i])
     keep_b = ~same.any(axis=1).ravel()                              # (N·6,)
 
     # Working set: one row per face polygon (A's 6 faces, then B's non-duplicate ones), each on its plane.
     m = a.shape[0]
-    flat_a = (qa - (np.einsum("nfkc,nfc->nfk", qa, na) - da[..., None])[..., None] * na[:, :, None]).reshape(-1, 4, 3)
-    flat_b = (qb - (np.einsum("nfkc,nfc->nfk", qb, nb) - db[..., None])[..., None] * nb[:, :, None]).reshape(-1, 4, 3)
+    flat_a, flat_b = flat_a.reshape(-1, 4, 3), flat_b.reshape(-1, 4, 3)
     pair = np.concatenate([np.repeat(np.arange(m), 6), np.repeat(np.arange(m), 6)[keep_b]])
     face = np.concatenate([np.tile(np.arange(6), m), np.tile(np.arange(6), m)[keep_b]])
     side = np.concatenate([np.zeros(6 * m, dtype=np.int64), np.ones(int(keep_b.sum()), dtype=np.int64)])

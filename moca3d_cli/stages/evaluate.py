@@ -1,8 +1,9 @@
 """`moca3d eval`: score a checkpoint (on cached features) or another model's predictions file.
 
-Either source is turned into the same thing — 8 corners in the 512 letterbox frame and a metric
-depth per corner for every evaluated annotation — and scored with `metrics.instance_metrics`
-against the prepared artifact's ground truth, next to a trivial baseline for context:
+Every source is turned into the same thing — 8 corners in the 512 letterbox frame and a metric
+depth per corner for every scored annotation, plus a box where the source predicts one — and
+scored with `metrics.instance_metrics` against the prepared artifact's ground truth, next to a
+trivial baseline for context:
 
   box_corners: the 8 corners on the 4 corners of the tight 2D box (the 4 lowest of the canonical
   order at the box's bottom-left/right corners, the 4 highest at its top ones, two each), all at
@@ -10,44 +11,52 @@ against the prepared artifact's ground truth, next to a trivial baseline for con
   fills the box). It uses only the box and K, nothing of the GT 3D box or depths; its corners are
   coplanar, so its IoU3D is 0 by construction.
 
+Sources: a checkpoint on cached features; a JSON-lines file (data/predictions.py, one line per
+annotation); an Omni3D evaluator file (data/omni3d_predictions.py), whose instances are matched to
+the ground truth by 2D IoU — GT left unmatched is counted per source as `n_missed` and the metrics
+are over the matched instances (the paper's oracle-2D protocol). Boxes (`bbox3d_cam`, Omni3D
+`bbox3D`, the Cube head) are scored as the boxes they are; free corners are rectified for IoU3D.
 A MoCA3D-Cube checkpoint (one with `cube.` adapter weights) is scored twice: `model` is its
-corners, rectified as any model's, and `cube` its parametric box (NHD on the box's corners, IoU3D
-on the box itself, PAG on its projection).
+corners, rectified as any model's, and `cube` its parametric box.
 
-Output (an artifact of kind "eval"): metrics.json (per dataset and pooled, model and baseline),
-metrics.csv, predictions.h5 (per instance), plots/, table.txt (what was printed).
+Output (an artifact of kind "eval"): metrics.json, metrics.csv, predictions.h5, plots/, table.txt
+and report.html (stages/eval_report.py), and with `export="omni3d"` predictions_omni3d.json.
 Under torchrun every rank runs the model on its own rows (rank::world, no padding) and rank 0
 gathers, so each instance is counted once.
 """
 
 from __future__ import annotations
 
-import csv
-import io
 import json
-import math
 from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
-import h5py
 import numpy as np
 
 from ..artifacts import check_made_from, input_ref, publish
 from ..config import to_dict
 from ..console import log, print_table, progress_bar
+from ..data.omni3d_predictions import (
+    is_omni3d_file,
+    match_to_ground_truth,
+    omni3d_records,
+    read_omni3d_predictions,
+    split_index,
+)
 from ..data.predictions import align_predictions, read_predictions
 from ..data.samples import Samples, read_samples
 from ..errors import MocaError
-from ..metrics import METRICS, NHD_THRESHOLDS, instance_metrics, nhd_threshold_key, project_letterboxed, summarize
+from ..metrics import METRICS, NHD_THRESHOLDS, instance_metrics, pooled, project_letterboxed
+from . import eval_report as report
 
 BASELINE = "box_corners"
 CUBE = "cube"
+MODEL = "model"
 BASELINE_DEFINITION = ("the 8 corners on the tight 2D box's corners (bottom 4 at its bottom-left/right, top 4 at "
                        "its top-left/right, two each), all at depth f_y * {h:g} m / box height in pixels")
-# Per-instance arrays written to predictions.h5 besides the metrics themselves.
-_INSTANCE_ARRAYS = ("match_uv", "match_3d", "pred_points_cam", "pred_cuboid_cam", "iou3d_valid")
+EXPORT_FILE = "predictions_omni3d.json"
 
 
 @dataclass
@@ -63,10 +72,31 @@ class EvalConfig:
     # yaw, see geometry/cuboid.py); corrected: it uses the principal axes themselves.
     rectify: Literal["reference", "corrected"] = "reference"
     baseline_height_m: float = 1.0
+    # Omni3D-format predictions: a detection matches a GT box at 2D IoU ≥ match_iou (Hungarian per
+    # image), of any category unless match_category.
+    match_iou: float = 0.5
+    match_category: bool = False
+    # how an Omni3D-format `bbox` is written: x1, y1, x2, y2 (DESIGN §6) or COCO's x, y, w, h
+    omni3d_bbox: Literal["xyxy", "xywh"] = "xyxy"
+    # a predicted box whose corner angles are further than this from 90° is no cuboid (IoU3D 0)
+    cuboid_tol_deg: float = 1.0
 
 
 @dataclass
-class _Scored:
+class Predicted:
+    """A source's predictions for the rows of the evaluated samples it covers."""
+
+    rows: np.ndarray                      # (M,) indices into the evaluated samples
+    uv_px512: np.ndarray                  # (M, 8, 2)
+    depth_m: np.ndarray                   # (M, 8)
+    box_cam: np.ndarray | None = None     # (M, 8, 3) on the is_box rows (NaN elsewhere)
+    is_box: np.ndarray | None = None      # (M,)
+    cube_box_cam: np.ndarray | None = None  # MoCA3D-Cube's own box, scored as predictor `cube`
+    matching: dict | None = None          # Omni3D format: how the detections matched
+
+
+@dataclass
+class Scored:
     pred_uv_px512: np.ndarray
     pred_depth_m: np.ndarray
     values: dict
@@ -84,7 +114,7 @@ def _select(samples: Samples, cfg: EvalConfig, source: str) -> Samples:
 
 
 def _ground_truth(samples: Samples) -> dict:
-    return {"gt_uv_px512": samples.corners_norm.astype(np.float64) * 512.0,
+    return {"gt_uv_px512": report.gt_corners_px512(samples),
             "gt_depth_m": samples.depth_m.astype(np.float64),
             "K": samples.K.astype(np.float64),
             "letterbox": samples.letterbox.astype(np.float64),
@@ -102,10 +132,57 @@ def box_corner_baseline(samples: Samples, height_m: float) -> tuple[np.ndarray, 
     return uv, np.repeat(depth[:, None], 8, axis=1)
 
 
-def _from_predictions(samples: Samples, path: Path, split: str) -> tuple[np.ndarray, np.ndarray]:
-    corners_px, depth_m = align_predictions(read_predictions(path), samples.ann_id, samples.K, split)
+def _to_px512(samples: Samples, corners_px: np.ndarray) -> np.ndarray:
     lb = samples.letterbox.astype(np.float64)
-    return corners_px * lb[:, None, 0:1] + lb[:, None, 1:3], depth_m
+    return corners_px * lb[:, None, 0:1] + lb[:, None, 1:3]
+
+
+def _from_jsonl(samples: Samples, path: Path, cfg: EvalConfig) -> Predicted:
+    preds = read_predictions(path)
+    corners_px, depth_m, box_cam, is_box = align_predictions(preds, samples.ann_id, samples.K, cfg.split)
+    return Predicted(np.arange(len(samples)), _to_px512(samples, corners_px), depth_m, box_cam, is_box)
+
+
+def _from_omni3d(samples: Samples, path: Path, cfg: EvalConfig, prepared: Path) -> Predicted:
+    """Match the file's detections to the evaluated GT (module docstring); corners from `corners_px`
+    where the file has them (our export), else the projection of `bbox3D`."""
+    preds = read_omni3d_predictions(path, bbox_xywh=cfg.omni3d_bbox == "xywh")
+    split_images, category = split_index(prepared, cfg.split)
+    foreign = np.flatnonzero(~np.isin(preds.entry_image_ids, np.array(sorted(split_images), dtype=np.int64)))
+    if foreign.size:
+        e = int(foreign[0])
+        raise MocaError(f"{path}: entry {e} field 'image_id': {preds.entry_image_ids[e]} is not an image of split "
+                        f"'{cfg.split}' of {prepared} ({foreign.size} of the file's {preds.entry_image_ids.size} "
+                        f"image ids are not); score it against the artifact and split it was predicted on")
+    gt_image_id = samples.image_id[samples.image_index]
+    gt_category = np.array([category.get(int(a), -1) for a in samples.ann_id], dtype=np.int64)
+    match = match_to_ground_truth(preds, gt_image_id, samples.box_px.astype(np.float64), gt_category,
+                                  cfg.match_iou, cfg.match_category)
+    rows = np.flatnonzero(match >= 0)
+    if not rows.size:
+        raise MocaError(f"{path}: none of its {preds.image_id.size} detections matches a ground-truth box of split "
+                        f"'{cfg.split}' at 2D IoU ≥ {cfg.match_iou:g}; check the bbox format (eval.omni3d_bbox) "
+                        f"and the split")
+    sub = samples.select(rows)
+    p = match[rows]
+    box = preds.bbox3d_cam[p]
+    uv_px512, depth_m = project_letterboxed(box, sub.K.astype(np.float64), sub.letterbox.astype(np.float64))
+    own = np.isfinite(preds.corners_px[p]).all(axis=(1, 2))
+    uv_px512[own] = _to_px512(sub, preds.corners_px[p])[own]
+    depth_m[own] = preds.depths_m[p][own]
+    in_scope = np.isin(preds.image_id, gt_image_id)
+    matching = {"match_iou": cfg.match_iou, "match_category": cfg.match_category,
+                "n_detections": int(preds.image_id.size), "n_matched": int(rows.size),
+                "n_extra": int(in_scope.sum() - rows.size), "n_missed": int(len(samples) - rows.size),
+                "images_without_entry": int(np.setdiff1d(gt_image_id, preds.entry_image_ids).size)}
+    return Predicted(rows, uv_px512, depth_m, box, np.ones(rows.size, dtype=bool), matching=matching)
+
+
+def _from_checkpoint(samples: Samples, checkpoint: Path, features: Path, cfg: EvalConfig) -> Predicted | None:
+    uv, depth, boxes, rows = _run_model(samples, checkpoint, features, cfg)
+    if uv is None:
+        return None
+    return Predicted(rows, uv, depth, cube_box_cam=boxes)
 
 
 def _run_model(samples: Samples, checkpoint: Path, features: Path, cfg: EvalConfig):
@@ -172,191 +249,166 @@ def _run_model(samples: Samples, checkpoint: Path, features: Path, cfg: EvalConf
     return uv[order], depth[order], boxes[order] if cube else None, rows
 
 
-def _score(samples: Samples, uv_px512: np.ndarray, depth_m: np.ndarray, cfg: EvalConfig) -> _Scored:
-    values = instance_metrics(uv_px512, depth_m, **_ground_truth(samples), reference_yaw=cfg.rectify == "reference")
-    return _Scored(uv_px512, depth_m, values)
-
-
-def _score_box(samples: Samples, box_cam: np.ndarray, cfg: EvalConfig) -> _Scored:
+def score(samples: Samples, pred: Predicted, cfg: EvalConfig) -> dict[str, Scored]:
+    """The predictors of one run on the covered rows: model (+ cube) and the baseline."""
     gt = _ground_truth(samples)
-    uv, depth = project_letterboxed(box_cam, gt["K"], gt["letterbox"])
-    values = instance_metrics(uv, depth, **gt, reference_yaw=cfg.rectify == "reference", pred_box_cam=box_cam)
-    return _Scored(uv, depth, values)
+    common = {"reference_yaw": cfg.rectify == "reference", "cuboid_tol_deg": cfg.cuboid_tol_deg}
+    scored = {MODEL: Scored(pred.uv_px512, pred.depth_m,
+                            instance_metrics(pred.uv_px512, pred.depth_m, **gt, pred_box_cam=pred.box_cam,
+                                             is_box=pred.is_box, **common))}
+    if pred.cube_box_cam is not None:
+        uv, depth = project_letterboxed(pred.cube_box_cam, gt["K"], gt["letterbox"])
+        scored[CUBE] = Scored(uv, depth, instance_metrics(uv, depth, **gt, pred_box_cam=pred.cube_box_cam, **common))
+    uv, depth = box_corner_baseline(samples, cfg.baseline_height_m)
+    scored[BASELINE] = Scored(uv, depth, instance_metrics(uv, depth, **gt, **common))
+    return scored
 
 
-def _table(title: str, summary: dict):
-    from rich.table import Table
-
-    table = Table(title=title)
-    heads = [("n", "n"), ("pag_uv_px512", "PAG_uv\npx512"), ("pag_uv_px", "PAG_uv\npx"), ("pag_d_pct", "PAG_d\n%"),
-             ("depth_abs_m", "|Δz|\nm"), ("nhd", "NHD"), (nhd_threshold_key(0.1), "NHD\n≤0.1"), ("iou3d", "IoU3D")]
-    table.add_column("dataset", no_wrap=True)
-    for _, label in heads:
-        table.add_column(label, justify="right")
-    blocks = list(summary["datasets"].items()) + [("TOTAL", summary["total"])]
-    for name, block in blocks:
-        table.add_row(name, *[str(block[k]) if k == "n" else f"{block[k]:.4g}" for k, _ in heads],
-                      style="bold" if name == "TOTAL" else None)
-    return table
+def summarize_run(values: dict, scored_sources: np.ndarray, all_sources: np.ndarray) -> dict:
+    """metrics.json's layout {"datasets": {name: block}, "total": block}, one block per evaluated
+    source (also one whose every GT box was missed), each with `n_missed`."""
+    names = sorted(set(all_sources.tolist()))
+    out = {"datasets": {name: pooled(values, scored_sources == name) for name in names}, "total": pooled(values)}
+    for name in names:
+        out["datasets"][name]["n_missed"] = int((all_sources == name).sum() - (scored_sources == name).sum())
+    out["total"]["n_missed"] = int(all_sources.size - scored_sources.size)
+    return out
 
 
-def _render(tables) -> str:
-    from rich.console import Console
-
-    buf = io.StringIO()
-    con = Console(file=buf, width=150, color_system=None, highlight=False)
-    for t in tables:
-        con.print(t)
-    return buf.getvalue()
-
-
-def _json_safe(obj):
-    """NaN (a source whose every value was non-finite) as null: metrics.json stays strict JSON."""
-    if isinstance(obj, dict):
-        return {k: _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, list):
-        return [_json_safe(v) for v in obj]
-    return None if isinstance(obj, float) and not math.isfinite(obj) else obj
-
-
-def _csv_rows(summaries: dict) -> tuple[list[str], list[dict]]:
-    rows = []
+def _check_scorable(summaries: dict, what: str) -> None:
+    """A source whose every instance is invalid has no number to report: that is a failed run, not nulls."""
     for predictor, summary in summaries.items():
-        for name, block in list(summary["datasets"].items()) + [("TOTAL", summary["total"])]:
-            rows.append({"predictor": predictor, "dataset": name, **block})
-    keys = list(rows[0].keys())
-    return keys, rows
+        for name, block in summary["datasets"].items():
+            dead = [k for k in METRICS if k != "iou3d" and block["n"] and block["n_invalid"][k] == block["n"]]
+            if dead:
+                raise MocaError(f"{what}: every one of the {block['n']} {name} instances of '{predictor}' has a "
+                                f"non-finite or absurd {dead[0]} (a NaN model or broken predictions); nothing to "
+                                f"score")
 
 
-def _write_h5(path: Path, samples: Samples, scored: dict[str, _Scored]) -> None:
-    gt = _ground_truth(samples)
-    with h5py.File(path, "w") as f:
-        f.create_dataset("ann_id", data=samples.ann_id)
-        f.create_dataset("dataset", data=samples.dataset.astype(object), dtype=h5py.string_dtype("utf-8"))
-        f.create_dataset("gt_corners_px512", data=gt["gt_uv_px512"])
-        f.create_dataset("gt_depth_m", data=gt["gt_depth_m"])
-        f.create_dataset("gt_bbox3d_cam", data=gt["gt_bbox3d_cam"])
-        for name, s in scored.items():
-            g = f.create_group(name)
-            g.create_dataset("pred_corners_px512", data=s.pred_uv_px512)
-            g.create_dataset("pred_depth_m", data=s.pred_depth_m)
-            for key in METRICS + _INSTANCE_ARRAYS:
-                g.create_dataset(key, data=s.values[key])
-            g.create_dataset("iou3d_invalid_reason", data=s.values["iou3d_invalid_reason"].astype(object),
-                             dtype=h5py.string_dtype("utf-8"))
+def export_omni3d(samples: Samples, scored: dict, prepared: Path, split: str) -> list[dict]:
+    """The run's box predictions in the Omni3D evaluator's format: the Cube head's box where there is
+    one, else the model's (rectified or given) cuboid, with score 1, the GT category and tight box,
+    and the free corners they came from (corners_px, depths_m) so that PAG and NHD read back equal."""
+    s = scored[CUBE if CUBE in scored else MODEL]
+    category = split_index(prepared, split)[1]
+    lb = samples.letterbox.astype(np.float64)
+    corners_px = (s.pred_uv_px512 - lb[:, None, 1:3]) / lb[:, None, 0:1]
+    box = s.values["pred_cuboid_cam"]
+    # A NaN prediction has no box to write (the evaluator's JSON has no NaN); it reads back as a miss.
+    ok = np.flatnonzero(np.isfinite(box).all(axis=(1, 2)) & np.isfinite(corners_px).all(axis=(1, 2))
+                        & np.isfinite(s.pred_depth_m).all(axis=1) & (box[..., 2] > 0).all(axis=1))
+    if ok.size < len(samples):
+        log(f"eval: {len(samples) - ok.size} instances have no finite box in front of the camera; not exported")
+    image = samples.image_index[ok]
+    return omni3d_records(samples.image_id[image], samples.K[ok], samples.width[image], samples.height[image],
+                          np.array([category.get(int(a), -1) for a in samples.ann_id[ok]], dtype=np.int64),
+                          samples.box_px[ok], box[ok], corners_px[ok], s.pred_depth_m[ok])
 
 
-def _plots(directory: Path, scored: dict[str, _Scored], summaries: dict) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    directory.mkdir()
-    shown = [("pag_uv_px512", "PAG_uv (512-letterbox px)"), ("pag_d_pct", "PAG_d (%)"),
-             ("nhd", "NHD"), ("iou3d", "IoU3D")]
-    fig, axes = plt.subplots(2, 2, figsize=(10, 7))
-    for ax, (key, label) in zip(axes.ravel(), shown, strict=True):
-        values = {name: s.values[key][np.isfinite(s.values[key])] for name, s in scored.items()}
-        # one range for all predictors (the 99th percentile of the largest), so the bars compare
-        hi = 1.0 if key == "iou3d" else max([np.percentile(v, 99) for v in values.values() if v.size] + [1e-9])
-        for name, v in values.items():
-            ax.hist(np.clip(v, 0, hi), bins=50, range=(0, hi), alpha=0.6, label=name)
-        ax.set_xlabel(label)
-        ax.set_ylabel("instances")
-        ax.legend()
-    fig.tight_layout()
-    fig.savefig(directory / "error_histograms.png", dpi=100)
-    plt.close(fig)
-
-    names = list(summaries["model"]["datasets"]) + ["TOTAL"]
-    fig, axes = plt.subplots(1, 4, figsize=(16, 4))
-    width = 0.8 / len(summaries)
-    for ax, (key, label) in zip(axes, shown, strict=True):
-        for i, (pred, summary) in enumerate(summaries.items()):
-            blocks = [summary["datasets"][n] if n != "TOTAL" else summary["total"] for n in names]
-            ax.bar(np.arange(len(names)) + i * width, [b[key] for b in blocks], width, label=pred)
-        ax.set_xticks(np.arange(len(names)) + width * (len(summaries) - 1) / 2, names, rotation=30, ha="right")
-        ax.set_title(label)
-        ax.legend()
-    fig.tight_layout()
-    fig.savefig(directory / "per_dataset.png", dpi=100)
-    plt.close(fig)
+def _gather(cfg: EvalConfig, prepared: Path, samples: Samples, checkpoint, features, predictions, fmt: str):
+    """Run or read the source: (Predicted or None off rank 0, the manifest inputs, the source record)."""
+    inputs = [input_ref("prepared", prepared, "prepared")]
+    if predictions is not None:
+        predictions = Path(predictions)
+        if not predictions.is_file():
+            raise MocaError(f"{predictions}: predictions file not found")
+        fmt = ("omni3d" if is_omni3d_file(predictions) else "jsonl") if fmt == "auto" else fmt
+        pred = (_from_omni3d(samples, predictions, cfg, prepared) if fmt == "omni3d"
+                else _from_jsonl(samples, predictions, cfg))
+        inputs.append(input_ref("predictions", predictions))   # after the checks: no sidecar for a bad file
+        return pred, inputs, {"kind": "predictions", "format": fmt, "path": str(predictions.resolve())}
+    check_made_from(Path(features), "features", prepared, "prepared")
+    inputs += [input_ref("checkpoint", Path(checkpoint)), input_ref("features", Path(features), "features")]
+    return (_from_checkpoint(samples, Path(checkpoint), Path(features), cfg), inputs,
+            {"kind": "checkpoint", "path": str(Path(checkpoint).resolve())})
 
 
-def run_eval(cfg: EvalConfig, prepared: Path, out: Path, checkpoint: Path | None = None,
-             features: Path | None = None, predictions: Path | None = None, overwrite: bool = False) -> dict | None:
-    """Evaluate into the artifact `out`; returns metrics.json's content (None on ranks other than 0).
-
-    Give `checkpoint` and `features`, or `predictions` (a JSON-lines file, data/predictions.py).
-    """
-    prepared, out = Path(prepared), Path(out)
+def _check_args(cfg: EvalConfig, out: Path, checkpoint, features, predictions, fmt, export, overwrite) -> None:
     if (predictions is None) == (checkpoint is None and features is None):
         raise MocaError("eval: give --checkpoint CKPT --features DIR, or --predictions FILE (one of the two)")
     if predictions is None and (checkpoint is None or features is None):
         raise MocaError("eval: --checkpoint and --features go together (the model runs on cached features)")
+    if fmt not in ("auto", "jsonl", "omni3d") or (fmt != "auto" and predictions is None):
+        raise MocaError(f"eval: --format is auto, jsonl or omni3d and goes with --predictions, got {fmt}")
+    if export not in (None, "omni3d"):
+        raise MocaError(f"eval: --export takes omni3d, got {export}")
     if cfg.baseline_height_m <= 0:
         raise MocaError(f"eval.baseline_height_m must be > 0, got {cfg.baseline_height_m}")
     if cfg.batch_size < 1 or cfg.num_workers < 0:
         raise MocaError(f"eval.batch_size must be ≥ 1 and eval.num_workers ≥ 0, "
                         f"got {cfg.batch_size} and {cfg.num_workers}")
+    if not 0 < cfg.match_iou <= 1 or not 0 <= cfg.cuboid_tol_deg < 45:
+        raise MocaError(f"eval.match_iou must be in (0, 1] and eval.cuboid_tol_deg in [0, 45), "
+                        f"got {cfg.match_iou} and {cfg.cuboid_tol_deg}")
     if out.exists() and not overwrite and (out.is_file() or any(out.iterdir())):
         raise MocaError(f"{out}: already exists; choose another --out or pass --overwrite")
 
-    inputs = [input_ref("prepared", prepared, "prepared")]
-    samples = _select(read_samples(prepared, split=cfg.split), cfg, str(prepared))
-    boxes = None
-    if predictions is not None:
-        uv, depth = _from_predictions(samples, Path(predictions), cfg.split)
-        inputs.append(input_ref("predictions", Path(predictions)))   # after the checks: no sidecar for a bad file
-        source = {"kind": "predictions", "path": str(Path(predictions).resolve())}
-    else:
-        check_made_from(Path(features), "features", prepared, "prepared")
-        inputs += [input_ref("checkpoint", Path(checkpoint)), input_ref("features", Path(features), "features")]
-        uv, depth, boxes, rows = _run_model(samples, Path(checkpoint), Path(features), cfg)
-        if uv is None:
-            return None
-        samples = samples.select(rows)
-        source = {"kind": "checkpoint", "path": str(Path(checkpoint).resolve())}
-    if not np.isfinite(uv).all() or not np.isfinite(depth).all():
-        bad = int((~(np.isfinite(uv).all(axis=(1, 2)) & np.isfinite(depth).all(axis=1))).sum())
-        log(f"eval: {bad} instances have non-finite predicted corners or depths; they are left out of the means")
 
-    scored = {"model": _score(samples, uv, depth, cfg)}
-    if boxes is not None:
-        scored[CUBE] = _score_box(samples, boxes, cfg)
-    scored[BASELINE] = _score(samples, *box_corner_baseline(samples, cfg.baseline_height_m), cfg)
-    summaries = {name: summarize(s.values, samples.dataset) for name, s in scored.items()}
-    metrics = {"split": cfg.split, "source": source, "rectify": cfg.rectify,
-               **summaries["model"],
+def _metrics_record(cfg: EvalConfig, source: dict, pred: Predicted, summaries: dict) -> dict:
+    metrics = {"split": cfg.split, "source": source, "model_name": Path(source["path"]).name, "rectify": cfg.rectify,
+               **summaries[MODEL],
                "baseline": {"name": BASELINE, "definition": BASELINE_DEFINITION.format(h=cfg.baseline_height_m),
                             **summaries[BASELINE]},
                "nhd_thresholds": list(NHD_THRESHOLDS)}
+    if pred.matching is not None:
+        metrics["matching"] = pred.matching
     if CUBE in summaries:
         metrics[CUBE] = {"definition": "MoCA3D-Cube's parametric box: NHD on its corners, IoU3D on the box itself "
                                        "(no rectification), PAG on its projection", **summaries[CUBE]}
+    return metrics
 
-    tables = [_table(f"moca3d eval — {source['kind']} {Path(source['path']).name}, split {cfg.split}",
-                     summaries["model"]),
-              _table(f"baseline {BASELINE} (box corners, depth from a {cfg.baseline_height_m:g} m object)",
-                     summaries[BASELINE])]
+
+def _tables(cfg: EvalConfig, source: dict, summaries: dict) -> list:
+    tables = [report.table(f"moca3d eval — {source['kind']} {Path(source['path']).name}, split {cfg.split}",
+                           summaries[MODEL]),
+              report.table(f"baseline {BASELINE} (box corners, depth from a {cfg.baseline_height_m:g} m object)",
+                           summaries[BASELINE])]
     if CUBE in summaries:
-        tables.insert(1, _table("MoCA3D-Cube parametric box (the model's corners, rectified, are the table above)",
-                                summaries[CUBE]))
+        tables.insert(1, report.table("MoCA3D-Cube parametric box (the model's corners, rectified, are the table "
+                                      "above)", summaries[CUBE]))
+    return tables
+
+
+def run_eval(cfg: EvalConfig, prepared: Path, out: Path, *, checkpoint: Path | None = None,
+             features: Path | None = None, predictions: Path | None = None, format: str = "auto",
+             export: str | None = None, overwrite: bool = False) -> dict | None:
+    """Evaluate into the artifact `out`; returns metrics.json's content (None on ranks other than 0).
+
+    Give `checkpoint` and `features`, or `predictions` (JSON lines, data/predictions.py, or the
+    Omni3D evaluator's format, data/omni3d_predictions.py; `format` auto-detects). `export="omni3d"`
+    also writes the predictions in the Omni3D evaluator's format.
+    """
+    prepared, out = Path(prepared), Path(out)
+    _check_args(cfg, out, checkpoint, features, predictions, format, export, overwrite)
+    everything = _select(read_samples(prepared, split=cfg.split), cfg, str(prepared))
+    pred, inputs, source = _gather(cfg, prepared, everything, checkpoint, features, predictions, format)
+    if pred is None:
+        return None
+    samples = everything.select(pred.rows)
+    bad = int((~(np.isfinite(pred.uv_px512).all(axis=(1, 2)) & np.isfinite(pred.depth_m).all(axis=1))).sum())
+    if bad:
+        log(f"eval: {bad} instances have non-finite predicted corners or depths; they are counted in n_invalid")
+    scored = score(samples, pred, cfg)
+    summaries = {name: summarize_run(s.values, samples.dataset, everything.dataset) for name, s in scored.items()}
+    _check_scorable(summaries, source["path"])
+    metrics = _metrics_record(cfg, source, pred, summaries)
+    tables = _tables(cfg, source, summaries)
+    title = f"moca3d eval — {metrics['model_name']}, split {cfg.split}"
     with publish(out, "eval", to_dict(cfg), inputs, overwrite=overwrite) as pub:
-        (pub.path / "metrics.json").write_text(json.dumps(_json_safe(metrics), indent=2) + "\n")
-        keys, rows = _csv_rows(summaries)
-        with open(pub.path / "metrics.csv", "w", newline="") as fh:
-            writer = csv.DictWriter(fh, fieldnames=keys)
-            writer.writeheader()
-            writer.writerows(rows)
-        _write_h5(pub.path / "predictions.h5", samples, scored)
-        _plots(pub.path / "plots", scored, summaries)
-        (pub.path / "table.txt").write_text(_render(tables))
-        total = summaries["model"]["total"]
-        pub.stats = {"n": total["n"], **{k: total[k] for k in METRICS},
-                     "datasets": {k: v["n"] for k, v in summaries["model"]["datasets"].items()}}
+        report.write_json(pub.path / "metrics.json", metrics)
+        report.write_csv(pub.path / "metrics.csv", summaries)
+        report.write_h5(pub.path / "predictions.h5", samples, scored)
+        report.plots(pub.path / "plots", scored, summaries)
+        (pub.path / "table.txt").write_text(report.render(tables))
+        report.write_report(pub.path / "report.html", title, samples, scored, summaries, pub.path / "plots", MODEL)
+        if export == "omni3d":
+            (pub.path / EXPORT_FILE).write_text(json.dumps(export_omni3d(samples, scored, prepared, cfg.split),
+                                                           allow_nan=False) + "\n")
+        total = summaries[MODEL]["total"]
+        pub.stats = report.json_safe({"n": total["n"], "n_missed": total["n_missed"], **{k: total[k] for k in METRICS},
+                                      "datasets": {k: v["n"] for k, v in summaries[MODEL]["datasets"].items()}})
     for t in tables:
         print_table(t)
     log(f"eval: wrote {out}")
-    return _json_safe(metrics)
+    return report.json_safe(metrics)

@@ -85,9 +85,11 @@ def instance_metrics(pred_uv_px512: np.ndarray, pred_depth_m: np.ndarray, gt_uv_
     corner match_uv[i]), `match_3d` (N, 8) (GT vertex i ↔ predicted corner match_3d[i]),
     `pred_points_cam` (N, 8, 3) the unprojected corners, `pred_cuboid_cam` (N, 8, 3) the rectified
     box (Omni3D order), and `iou3d_valid` (N,) / `iou3d_invalid_reason` (N,) for that box vs GT.
-    With `pred_box_cam` (N, 8, 3), a predicted box (corners in any order), the points and the
-    cuboid are that box (put in Omni3D vertex order) on the rows `is_box` (N,) (default: all);
-    the other rows' corners are rectified.
+    With `pred_box_cam` (N, 8, 3), a predicted box (corners in any order), the cuboid is that box
+    (put in Omni3D vertex order) on the rows `is_box` (N,) (default: all), and the other rows'
+    corners are rectified. The points (NHD) are always the unprojected corners: for a box the
+    caller passes its projection, which unprojects to the box itself; for our own export, the free
+    corners the box was fitted to.
     """
     pred_uv = np.asarray(pred_uv_px512, dtype=np.float64)
     gt_uv = np.asarray(gt_uv_px512, dtype=np.float64)
@@ -105,10 +107,6 @@ def instance_metrics(pred_uv_px512: np.ndarray, pred_depth_m: np.ndarray, gt_uv_
     points = unproject_letterboxed(pred_uv, pred_z, K, letterbox)
     box_rows = np.zeros(len(points), dtype=bool) if pred_box_cam is None else (
         np.ones(len(points), dtype=bool) if is_box is None else np.asarray(is_box, dtype=bool))
-    if box_rows.any():
-        box = np.asarray(pred_box_cam, dtype=np.float64)[box_rows]
-        order = box3d_vertex_order(box)[0]
-        points[box_rows] = np.take_along_axis(box, order[..., None], axis=1)
     cost_3d = pairwise_distances(gt_box, points)
     match_3d = linear_assignment(cost_3d)
     dist_3d = np.take_along_axis(cost_3d, match_3d[..., None], axis=2)[..., 0]
@@ -116,10 +114,12 @@ def instance_metrics(pred_uv_px512: np.ndarray, pred_depth_m: np.ndarray, gt_uv_
     diagonal = np.where(diagonal < 1e-6, 1.0, diagonal)
     nhd = dist_3d.mean(axis=1) / diagonal
 
-    cuboid = points.copy()
+    cuboid = np.full_like(points, np.nan)
     rectify = ~box_rows & np.isfinite(points).all(axis=(1, 2))
-    cuboid[~box_rows & ~rectify] = np.nan
     cuboid[rectify] = rectify_cuboid(points[rectify], reference_yaw)
+    if box_rows.any():
+        box = np.asarray(pred_box_cam, dtype=np.float64)[box_rows]
+        cuboid[box_rows] = np.take_along_axis(box, box3d_vertex_order(box)[0][..., None], axis=1)
     iou = box3d_overlap(cuboid, gt_box)[1]
     # A predicted box must be a cuboid as it is given; a rectified one is one by construction.
     why_pred = np.full(len(iou), "", dtype=object)

@@ -186,7 +186,7 @@ def test_exact_cuboids_at_any_rotation_score_iou_one_as_boxes():
     m = instance_metrics(uv, box[..., 2], uv, box[..., 2], K, lb, box, pred_box_cam=shuffled)
     np.testing.assert_allclose(m["iou3d"], 1.0, atol=1e-6)
     assert m["iou3d_valid"].all()
-    np.testing.assert_allclose(m["nhd"], 0.0, atol=1e-9)
+    np.testing.assert_allclose(m["nhd"], 0.0, atol=1e-8)        # unproject(project(box)): round-off
     # the same corners as free points are rectified, and rectification is not exact off yaw-only boxes
     free = instance_metrics(uv, box[..., 2], uv, box[..., 2], K, lb, box)
     assert free["iou3d"].min() < 0.99

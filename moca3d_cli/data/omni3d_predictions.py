@@ -93,8 +93,18 @@ def _torch_load(path: Path):
             allowed.append(getattr(__import__(module, fromlist=[attr]), attr))
         except (ImportError, AttributeError):
             raise MocaError(f"{path}: needs {name}, which this numpy does not have") from None
-    with ser.safe_globals(allowed):
-        return torch.load(path, map_location="cpu", weights_only=True)
+    if allowed:
+        # an array's dtype is rebuilt through its numpy.dtypes class, which the scan above does not list
+        allowed += [t for t in vars(np.dtypes).values() if isinstance(t, type) and issubclass(t, np.dtype)]
+    import pickle
+
+    try:
+        with ser.safe_globals(allowed):
+            return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        first = str(exc).split("WeightsUnpickler error:")[-1].strip().splitlines()[0]
+        raise MocaError(f"{path}: cannot be loaded with weights_only=True ({first}); save plain lists, tensors "
+                        f"or numpy arrays") from None
 
 
 def load_omni3d_file(path: str | Path) -> list:

@@ -240,6 +240,17 @@ def eval_(prepared: Path = typer.Option(..., "--prepared",
 
 
 @app.command()
+def compare(runs: List[Path] = typer.Argument(..., help="Eval run directories (moca3d eval --out)."),
+            out: Optional[Path] = typer.Option(None, "--out", help="Write compare.md, .csv, .tex, report.html here."),
+            baseline: bool = typer.Option(True, "--baseline/--no-baseline", help="Add the box-corner baseline row."),
+            overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out.")) -> None:
+    """Several eval runs in the paper's Table 1 / Table 2 layout, best and second best marked."""
+    from .stages.compare import run_compare
+
+    run_compare(runs, out, baseline=baseline, overwrite=overwrite)
+
+
+@app.command()
 def predict(image: Path = typer.Argument(..., help="An RGB image (any format OpenCV reads)."),
             box: Optional[List[str]] = typer.Option(None, "--box",
                                                     help="X1,Y1,X2,Y2 tight 2D box in pixels (repeatable)."),

@@ -1,0 +1,96 @@
+"""`moca3d compare` on three real eval runs (exact GT corners, noisy corners, an Omni3D-format peer),
+its refusals, and the self-contained report.html of eval and compare."""
+
+import json
+import re
+import shutil
+
+import numpy as np
+import pytest
+from test_eval_omni3d import perturbed_omni3d
+from test_eval_stage import gt_lines
+
+from moca3d_cli.cli import main
+from moca3d_cli.stages.compare import TABLES, collect_rows, run_compare, table_values
+from moca3d_cli.stages.evaluate import EvalConfig, run_eval
+
+
+@pytest.fixture(scope="module")
+def three_runs(small_pipeline, tmp_path_factory):
+    p = small_pipeline
+    root = tmp_path_factory.mktemp("runs")
+    exact = root / "exact.jsonl"
+    exact.write_text("\n".join(gt_lines(p.prepared)) + "\n")
+    rng = np.random.default_rng(0)
+    noisy_lines = []
+    for line in gt_lines(p.prepared):
+        rec = json.loads(line)
+        rec["corners_px"] = (np.array(rec["corners_px"]) + rng.normal(0, 4, (8, 2))).tolist()
+        rec["depths_m"] = (np.array(rec["depths_m"]) * 1.1).tolist()
+        noisy_lines.append(json.dumps(rec))
+    noisy = root / "noisy.jsonl"
+    noisy.write_text("\n".join(noisy_lines) + "\n")
+    peer = root / "peer.json"
+    peer.write_text(json.dumps(perturbed_omni3d(p.prepared)[0]))
+    runs = []
+    for pred in (exact, noisy, peer):
+        run_eval(EvalConfig(), p.prepared, root / pred.stem, predictions=pred)
+        runs.append(root / pred.stem)
+    return runs
+
+
+def test_compare_marks_best_and_second_and_writes_every_format(three_runs, tmp_path, capsys):
+    out = tmp_path / "cmp"
+    assert main(["compare", *map(str, three_runs), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "Table 1" in printed and "Table 2" in printed and "exact.jsonl" in printed and "peer.json" in printed
+    rows = collect_rows(three_runs)
+    assert [r.name for r in rows] == ["exact.jsonl", "noisy.jsonl", "peer.json", "box_corners baseline"]
+    header, values, ranks = table_values(rows, TABLES[next(iter(TABLES))])
+    total_pag = header.index(("Total", "PAG_uv"))
+    assert ranks[0][total_pag] == 1 and values[0][total_pag] == pytest.approx(0.0, abs=2e-3)
+    assert ranks[1][total_pag] == 2                          # noisy corners beat the peer's shifted boxes
+    md = (out / "compare.md").read_text()
+    assert md.count("| exact.jsonl |") == 2 and "**0" in md and re.search(r"\| _[0-9.]+_ \|", md)
+    tex = (out / "compare.tex").read_text()
+    assert "\\toprule" in tex and "\\textbf{" in tex and "\\underline{" in tex and "\\bottomrule" in tex
+    lines = (out / "compare.csv").read_text().splitlines()
+    assert lines[0].startswith("model,run,source,n,n_missed") and len(lines) > 4 * 2
+    page = (out / "report.html").read_text()
+    assert page.count("<table>") >= 2 + 4 and 'class="best"' in page and "data:image/png;base64," in page
+    assert not re.search(r"(src|href)=\"(?!data:)", page)
+
+
+def test_compare_refuses_other_splits_and_artifacts(three_runs, small_pipeline, tmp_path, capsys):
+    p = small_pipeline
+    val = tmp_path / "val.jsonl"
+    from moca3d_cli.data.samples import read_samples
+
+    s = read_samples(p.prepared, split="val")
+    lb = s.letterbox.astype(np.float64)
+    corners = (s.corners_norm * 512.0 - lb[:, None, 1:3]) / lb[:, None, 0:1]
+    val.write_text("\n".join(json.dumps({"ann_id": int(a), "corners_px": c.tolist(), "depths_m": d.astype(float)
+                                         .tolist()}) for a, c, d in zip(s.ann_id, corners, s.depth_m, strict=True)))
+    run_eval(EvalConfig(split="val"), p.prepared, tmp_path / "val", predictions=val)
+    rc = main(["compare", str(three_runs[0]), str(tmp_path / "val")])
+    err = capsys.readouterr().err
+    assert rc == 1 and "split 'val'" in err and "'test'" in err
+    other = tmp_path / "other"
+    shutil.copytree(three_runs[1], other)
+    manifest = json.loads((other / "manifest.json").read_text())
+    for i in manifest["inputs"]:
+        if i["role"] == "prepared":
+            i["id"] = "f" * 64
+    (other / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(Exception, match="ffffffff") as info:
+        run_compare([three_runs[0], other])
+    assert "prepared artifact" in str(info.value)
+
+
+def test_eval_report_is_self_contained(three_runs):
+    page = (three_runs[2] / "report.html").read_text()
+    assert page.startswith("<!DOCTYPE html>") and "<table>" in page and "TOTAL" in page
+    images = re.findall(r'<img src="([^"]+)"', page)
+    assert len(images) >= 2 + 2 and all(src.startswith("data:image/png;base64,") for src in images)
+    assert "worst by PAG_uv" in page and "worst by IoU3D" in page
+    assert not re.search(r"(src|href)=\"(?!data:)", page) and "http://" not in page and "https://" not in page

@@ -71,6 +71,32 @@ def _gather(x: np.ndarray, index: np.ndarray) -> np.ndarray:
     return np.take_along_axis(x, index if x.ndim == 2 else index[..., None], axis=1)
 
 
+def _cuboid_iou(points: np.ndarray, gt_box: np.ndarray, pred_box_cam, box_rows: np.ndarray, reference_yaw: bool,
+                cuboid_tol_deg: float):
+    """IoU3D's box per instance (the given box on `box_rows`, else the rectified points) and its IoU
+    with GT: (cuboid (N, 8, 3), iou (N,) NaN where invalid, valid (N,), reason (N,) object)."""
+    cuboid = np.full_like(points, np.nan)
+    rectify = ~box_rows & np.isfinite(points).all(axis=(1, 2))
+    cuboid[rectify] = rectify_cuboid(points[rectify], reference_yaw)
+    if box_rows.any():
+        box = np.asarray(pred_box_cam, dtype=np.float64)[box_rows]
+        cuboid[box_rows] = np.take_along_axis(box, box3d_vertex_order(box)[0][..., None], axis=1)
+    iou = box3d_overlap(cuboid, gt_box)[1]
+    # A predicted box must be a cuboid as it is given; a rectified one is one by construction.
+    why_pred = np.full(len(iou), "", dtype=object)
+    why_pred[box_rows] = box3d_validity(cuboid[box_rows], right_angle_tol_deg=cuboid_tol_deg)[1]
+    iou[why_pred != ""] = np.nan
+    valid = ~np.isnan(iou)
+    reason = np.full(len(iou), "", dtype=object)
+    bad = np.flatnonzero(~valid)
+    if bad.size:                                   # why, for the few that are invalid
+        why_pred[bad] = np.where(box_rows[bad], why_pred[bad], box3d_validity(cuboid[bad])[1])
+        why_gt = box3d_validity(gt_box[bad])[1]
+        reason[bad] = np.where(why_pred[bad] == "", np.char.add("GT: ", why_gt.astype(str)),
+                               np.char.add("prediction: ", why_pred[bad].astype(str)))
+    return cuboid, iou, valid, reason
+
+
 def instance_metrics(pred_uv_px512: np.ndarray, pred_depth_m: np.ndarray, gt_uv_px512: np.ndarray,
                      gt_depth_m: np.ndarray, K: np.ndarray, letterbox: np.ndarray, gt_bbox3d_cam: np.ndarray,
                      reference_yaw: bool = True, pred_box_cam: np.ndarray | None = None,
@@ -114,25 +140,7 @@ def instance_metrics(pred_uv_px512: np.ndarray, pred_depth_m: np.ndarray, gt_uv_
     diagonal = np.where(diagonal < 1e-6, 1.0, diagonal)
     nhd = dist_3d.mean(axis=1) / diagonal
 
-    cuboid = np.full_like(points, np.nan)
-    rectify = ~box_rows & np.isfinite(points).all(axis=(1, 2))
-    cuboid[rectify] = rectify_cuboid(points[rectify], reference_yaw)
-    if box_rows.any():
-        box = np.asarray(pred_box_cam, dtype=np.float64)[box_rows]
-        cuboid[box_rows] = np.take_along_axis(box, box3d_vertex_order(box)[0][..., None], axis=1)
-    iou = box3d_overlap(cuboid, gt_box)[1]
-    # A predicted box must be a cuboid as it is given; a rectified one is one by construction.
-    why_pred = np.full(len(iou), "", dtype=object)
-    why_pred[box_rows] = box3d_validity(cuboid[box_rows], right_angle_tol_deg=cuboid_tol_deg)[1]
-    iou[why_pred != ""] = np.nan
-    valid = ~np.isnan(iou)
-    reason = np.full(len(iou), "", dtype=object)
-    bad = np.flatnonzero(~valid)
-    if bad.size:                                   # why, for the few that are invalid
-        why_pred[bad] = np.where(box_rows[bad], why_pred[bad], box3d_validity(cuboid[bad])[1])
-        why_gt = box3d_validity(gt_box[bad])[1]
-        reason[bad] = np.where(why_pred[bad] == "", np.char.add("GT: ", why_gt.astype(str)),
-                               np.char.add("prediction: ", why_pred[bad].astype(str)))
+    cuboid, iou, valid, reason = _cuboid_iou(points, gt_box, pred_box_cam, box_rows, reference_yaw, cuboid_tol_deg)
 
     return {
         "pag_uv_px512": dist_uv.mean(axis=1),

@@ -345,8 +345,15 @@ def _check_args(cfg: EvalConfig, out: Path, checkpoint, features, predictions, f
         raise MocaError(f"{out}: already exists; choose another --out or pass --overwrite")
 
 
+def model_name(path: str) -> str:
+    """A run's row label in `compare`: the file name, with the training run's name for a checkpoint
+    in runs/train/NAME/checkpoints/ (every run's best is best.safetensors)."""
+    p = Path(path)
+    return f"{p.parent.parent.name}/{p.name}" if p.parent.name == "checkpoints" and p.parent.parent.name else p.name
+
+
 def _metrics_record(cfg: EvalConfig, source: dict, pred: Predicted, summaries: dict) -> dict:
-    metrics = {"split": cfg.split, "source": source, "model_name": Path(source["path"]).name, "rectify": cfg.rectify,
+    metrics = {"split": cfg.split, "source": source, "model_name": model_name(source["path"]), "rectify": cfg.rectify,
                **summaries[MODEL],
                "baseline": {"name": BASELINE, "definition": BASELINE_DEFINITION.format(h=cfg.baseline_height_m),
                             **summaries[BASELINE]},

@@ -188,7 +188,7 @@ def pooled(values: dict, rows: np.ndarray | None = None) -> dict:
         out[f"{key}_median"] = float(np.median(v)) if v.size else float("nan")
     nhd = np.asarray(values["nhd"], dtype=np.float64)[sel]
     iou = np.asarray(values["iou3d"], dtype=np.float64)[sel]
-    n = max(out["n"], 1)
+    n = out["n"] if out["n"] else float("nan")       # no instance (all missed): no rate either
     nhd_ok = nhd[~invalid_values(nhd)]
     out["nhd_max"] = float(nhd_ok.max()) if nhd_ok.size else float("nan")
     iou_ok = iou[~invalid_values(iou)]

@@ -64,7 +64,8 @@ def project_letterboxed(points_cam: np.ndarray, K: np.ndarray, letterbox: np.nda
     """Camera points (N, 8, 3) -> corners (N, 8, 2) in 512-letterbox pixels and their depths (N, 8) m."""
     lb = np.asarray(letterbox, dtype=np.float64)
     uv_px = project(points_cam, K)
-    return uv_px * lb[:, 0, None, None] + lb[:, None, 1:3], np.asarray(points_cam, dtype=np.float64)[..., 2]
+    # a copy: callers overwrite some depths, which must not write through into their boxes
+    return uv_px * lb[:, 0, None, None] + lb[:, None, 1:3], np.array(points_cam, dtype=np.float64)[..., 2]
 
 
 def _gather(x: np.ndarray, index: np.ndarray) -> np.ndarray:

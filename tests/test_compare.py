@@ -47,6 +47,8 @@ def test_compare_marks_best_and_second_and_writes_every_format(three_runs, tmp_p
     rows = collect_rows(three_runs)
     assert [r.name for r in rows] == ["exact.jsonl", "noisy.jsonl", "peer.json", "box_corners baseline"]
     header, values, ranks = table_values(rows, TABLES[next(iter(TABLES))])
+    # the synthetic sources under the paper's names, in the paper's order
+    assert [s for s, m in header if m == "PAG_uv"] == ["KITTI", "nuScenes", "Objectron", "SUN RGB-D", "Total"]
     total_pag = header.index(("Total", "PAG_uv"))
     assert ranks[0][total_pag] == 1 and values[0][total_pag] == pytest.approx(0.0, abs=2e-3)
     assert ranks[1][total_pag] == 2                          # noisy corners beat the peer's shifted boxes

@@ -103,11 +103,29 @@ def test_match_threshold_and_category(small_pipeline, tmp_path):
     assert json.loads((tmp_path / "low" / "metrics.json").read_text())["total"]["n"] == n_detected
 
 
-def test_export_round_trips_to_the_same_metrics(small_pipeline, tmp_path, one_thread):
+def noisy_corner_lines(prepared, sigma_px=3.0, seed=0):
+    rng = np.random.default_rng(seed)
+    lines = []
+    for line in gt_lines(prepared):
+        rec = json.loads(line)
+        rec["corners_px"] = (np.array(rec["corners_px"]) + rng.normal(0, sigma_px, (8, 2))).tolist()
+        rec["depths_m"] = (np.array(rec["depths_m"]) * rng.uniform(0.9, 1.1, 8)).tolist()
+        lines.append(json.dumps(rec))
+    return lines
+
+
+@pytest.mark.parametrize("source", ["checkpoint", "noisy corners"])
+def test_export_round_trips_to_the_same_metrics(small_pipeline, tmp_path, one_thread, source):
     p = small_pipeline
-    ckpt = _tiny_checkpoint(tmp_path / "tiny.safetensors", p.channels)
-    first = run_eval(EvalConfig(device="cpu"), p.prepared, tmp_path / "a", checkpoint=ckpt, features=p.features,
-                     export="omni3d")
+    if source == "checkpoint":
+        ckpt = _tiny_checkpoint(tmp_path / "tiny.safetensors", p.channels)
+        first = run_eval(EvalConfig(device="cpu"), p.prepared, tmp_path / "a", checkpoint=ckpt, features=p.features,
+                         export="omni3d")
+    else:       # rectified cuboids that overlap the GT: the IoU3D read back is not 0 = 0
+        pred = tmp_path / "noisy.jsonl"
+        pred.write_text("\n".join(noisy_corner_lines(p.prepared)) + "\n")
+        first = run_eval(EvalConfig(), p.prepared, tmp_path / "a", predictions=pred, export="omni3d")
+        assert first["total"]["iou3d"] > 0.2 and first["total"]["iou3d_invalid"] == 0
     exported = tmp_path / "a" / EXPORT_FILE
     records = json.loads(exported.read_text())
     assert all(inst["score"] == 1.0 and "bbox3D" in inst for e in records for inst in e["instances"])

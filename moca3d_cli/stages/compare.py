@@ -41,10 +41,14 @@ class Row:
     summary: dict          # {"datasets": {...}, "total": {...}}
 
 
+_BY_LOWER = {k.lower(): v for k, v in PAPER_SOURCES.items()}
+
+
 def _paper_name(source: str) -> str:
-    """KITTI, SynKITTI (the synthetic stand-in) -> KITTI; SUNRGBD -> SUN RGB-D; others as they are."""
-    bare = source[3:] if source.startswith("Syn") and source[3:] in PAPER_SOURCES else source
-    return PAPER_SOURCES.get(bare, bare)
+    """KITTI, SynKITTI (the synthetic stand-in) -> KITTI; SynNuScenes -> nuScenes; SUNRGBD -> SUN RGB-D;
+    others as they are."""
+    bare = source[3:] if source.startswith("Syn") and source[3:].lower() in _BY_LOWER else source
+    return _BY_LOWER.get(bare.lower(), bare)
 
 
 def _read_run(run: Path) -> tuple[dict, dict]:

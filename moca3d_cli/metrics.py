@@ -203,8 +203,19 @@ def pooled(values: dict, rows: np.ndarray | None = None) -> dict:
     return out
 
 
-def summarize(values: dict, datasets: np.ndarray) -> dict:
-    """metrics.json's layout: {"datasets": {name: pooled block, ...}, "total": pooled block}."""
+def summarize(values: dict, datasets: np.ndarray, all_datasets: np.ndarray | None = None) -> dict:
+    """metrics.json's layout: {"datasets": {name: pooled block, ...}, "total": pooled block}.
+
+    `datasets` (N,) names the scored instances' sources. With `all_datasets`, the sources of every
+    instance that should have been scored (N of them matched or predicted), each block also gets
+    `n_missed`, and a source whose every instance was missed still has its block (n 0).
+    """
     datasets = np.asarray(datasets).astype(str)
-    return {"datasets": {name: pooled(values, datasets == name) for name in sorted(set(datasets.tolist()))},
-            "total": pooled(values)}
+    every = datasets if all_datasets is None else np.asarray(all_datasets).astype(str)
+    out = {"datasets": {name: pooled(values, datasets == name) for name in sorted(set(every.tolist()))},
+           "total": pooled(values)}
+    if all_datasets is not None:
+        for name, block in out["datasets"].items():
+            block["n_missed"] = int((every == name).sum() - (datasets == name).sum())
+        out["total"]["n_missed"] = int(every.size - datasets.size)
+    return out

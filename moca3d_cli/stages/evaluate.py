@@ -48,7 +48,7 @@ from ..data.omni3d_predictions import (
 from ..data.predictions import align_predictions, read_predictions
 from ..data.samples import Samples, read_samples
 from ..errors import MocaError
-from ..metrics import METRICS, NHD_THRESHOLDS, instance_metrics, pooled, project_letterboxed
+from ..metrics import METRICS, NHD_THRESHOLDS, instance_metrics, project_letterboxed, summarize
 from . import eval_report as report
 
 BASELINE = "box_corners"
@@ -264,17 +264,6 @@ def score(samples: Samples, pred: Predicted, cfg: EvalConfig) -> dict[str, Score
     return scored
 
 
-def summarize_run(values: dict, scored_sources: np.ndarray, all_sources: np.ndarray) -> dict:
-    """metrics.json's layout {"datasets": {name: block}, "total": block}, one block per evaluated
-    source (also one whose every GT box was missed), each with `n_missed`."""
-    names = sorted(set(all_sources.tolist()))
-    out = {"datasets": {name: pooled(values, scored_sources == name) for name in names}, "total": pooled(values)}
-    for name in names:
-        out["datasets"][name]["n_missed"] = int((all_sources == name).sum() - (scored_sources == name).sum())
-    out["total"]["n_missed"] = int(all_sources.size - scored_sources.size)
-    return out
-
-
 def _check_scorable(summaries: dict, what: str) -> None:
     """A source whose every instance is invalid has no number to report: that is a failed run, not nulls."""
     for predictor, summary in summaries.items():
@@ -397,7 +386,7 @@ def run_eval(cfg: EvalConfig, prepared: Path, out: Path, *, checkpoint: Path | N
     if bad:
         log(f"eval: {bad} instances have non-finite predicted corners or depths; they are counted in n_invalid")
     scored = score(samples, pred, cfg)
-    summaries = {name: summarize_run(s.values, samples.dataset, everything.dataset) for name, s in scored.items()}
+    summaries = {name: summarize(s.values, samples.dataset, everything.dataset) for name, s in scored.items()}
     _check_scorable(summaries, source["path"])
     metrics = _metrics_record(cfg, source, pred, summaries)
     tables = _tables(cfg, source, summaries)

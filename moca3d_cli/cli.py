@@ -297,7 +297,12 @@ def eval_(prepared: Path = typer.Option(..., "--prepared",
                                                        "--checkpoint)."),
           predictions: Optional[Path] = typer.Option(None, "--predictions",
                                                      help="JSON lines from any model: ann_id + corners_px + depths_m, "
-                                                          "or ann_id + bbox3d_cam."),
+                                                          "or ann_id + bbox3d_cam; or the Omni3D evaluator's "
+                                                          "per-image list (.json or .pth)."),
+          predictions_format: str = typer.Option("auto", "--format",
+                                                 help="Predictions format: auto, jsonl or omni3d."),
+          export: Optional[str] = typer.Option(None, "--export",
+                                               help="Also write the predictions as omni3d (predictions_omni3d.json)."),
           split: Optional[str] = typer.Option(None, "--split", help="Split to score (default: the recipe's, test)."),
           device: Optional[str] = typer.Option(None, "--device",
                                                help="cpu, cuda or cuda:N (default: CUDA if available)."),
@@ -313,8 +318,20 @@ def eval_(prepared: Path = typer.Option(..., "--prepared",
     cfg = load_sections(recipe, given + list(overrides or []), {"eval": EvalConfig})["eval"]
     if checkpoint is not None:
         checkpoint = resolve_checkpoint(checkpoint)
-    run_eval(cfg, prepared, out, checkpoint=checkpoint, features=features, predictions=predictions, overwrite=overwrite)
+    run_eval(cfg, prepared, out, checkpoint=checkpoint, features=features, predictions=predictions,
+             format=predictions_format, export=export, overwrite=overwrite)
 
+
+
+@app.command(epilog=EPILOG)
+def compare(runs: List[Path] = typer.Argument(..., help="Eval run directories (moca3d eval --out)."),
+            out: Optional[Path] = typer.Option(None, "--out", help="Write compare.md, .csv, .tex, report.html here."),
+            baseline: bool = typer.Option(True, "--baseline/--no-baseline", help="Add the box-corner baseline row."),
+            overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out.")) -> None:
+    """Several eval runs in the paper's Table 1 / Table 2 layout, best and second best marked."""
+    from .stages.compare import run_compare
+
+    run_compare(runs, out, baseline=baseline, overwrite=overwrite)
 
 
 @app.command(epilog=EPILOG)

@@ -130,6 +130,10 @@ eval:
   num_workers: 2
   rectify: reference
   baseline_height_m: 1.0         # box_corners baseline: depth of an object this tall filling its 2D box
+  match_iou: 0.5                 # Omni3D-format predictions: a detection matches GT at 2D IoU >= this (Hungarian)
+  match_category: false          # true: the matched detection must have the GT's category
+  omni3d_bbox: xyxy              # how the file writes `bbox`: xyxy (DESIGN §6) or xywh (COCO, detectron2's json dumps)
+  cuboid_tol_deg: 1.0            # a predicted box whose corner angles stray further from 90° is no cuboid (IoU3D 0)
 
 # moca3d cache-features: frozen DINOv3 ViT-L/16, last block after the final LayerNorm, patch tokens,
 # 512 letterbox -> (1024, 32, 32) float16 per image (2 MiB); the reference computes fp32 and stores bf16.

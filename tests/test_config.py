@@ -112,7 +112,8 @@ def test_demo_and_cube_resolve_as_before_inheritance(reference):
         assert now["model"]["input_size"] == before["loss"].pop("input_size"), name
         for section, values in before.items():
             expected = {**values, **intended.get(section, {})}
-            assert now[section] == expected, f"{name}: section {section}"
+            # keys added since (new options) may join a section; every key that was there keeps its value
+            assert {k: now[section].get(k) for k in expected} == expected, f"{name}: section {section}"
 
 
 def test_paper_recipe_is_the_papers_data():

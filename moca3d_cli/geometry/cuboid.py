@@ -15,7 +15,6 @@ All functions are batched over a leading axis N and work in float64.
 from __future__ import annotations
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 # Signs of the unit-cube template in Omni3D / pytorch3d vertex order: v0..v3 the z = -1/2 face
 # (-x-y, +x-y, +x+y, -x+y), v4..v7 the same at z = +1/2.
@@ -31,6 +30,9 @@ def linear_assignment(cost: np.ndarray) -> np.ndarray:
     batched alternative), which also keeps the reference's choice among tied optima. Non-finite
     costs (a NaN prediction) count as huge, so such an instance still gets a permutation.
     """
+    # Imported here: scipy.optimize costs ~0.3-1 s of start-up, and prepare imports geometry without matching.
+    from scipy.optimize import linear_sum_assignment
+
     cost = np.asarray(cost, dtype=np.float64)
     if not np.isfinite(cost).all():
         cost = np.where(np.isfinite(cost), cost, 1e300)

@@ -1,7 +1,12 @@
-"""Structural faults in an Omni3D JSON: one stderr line naming the file/record/field, exit 1, no artifact."""
+"""Structural faults in an Omni3D JSON: one stderr line naming the file/record/field, exit 1, no artifact.
+
+A value of one annotation (or image) that cannot be judged is not structural: it drops the annotations
+it concerns under a named, counted reason, and the run goes on (the moved cases at the end).
+"""
 
 import copy
 import json
+import math
 
 import pytest
 
@@ -51,18 +56,12 @@ def test_missing_section(tmp_path, capsys, good, section):
     (lambda d: d["annotations"][3].update(bbox3D_cam="corners"), "annotation 100004", "bbox3D_cam"),
     (lambda d: d["annotations"][5].update(bbox3D_cam=[[0, 0, "1"]] * 8), "annotation 100006", "bbox3D_cam"),
     (lambda d: d["images"][2].update(K=[[1, 0, 0], [0, 1, 0]]), "image 1002", "K"),
-    (lambda d: d["images"][2].update(K=[[float("nan"), 0, 0], [0, 1, 0], [0, 0, 1]]), "image 1002", "K"),
-    (lambda d: d["images"][2].update(width="640"), "image 1002", "width"),
+    (lambda d: d["images"][2].update(K=[[1, 0, 0], [0, 1, "0"], [0, 0, 1]]), "image 1002", "K"),
     (lambda d: d["annotations"][1].update(id=100001), "annotation 100001", "id"),
     (lambda d: d["images"][4].update(id=1000), "image 1000", "id"),
     (lambda d: d["annotations"][2].update(image_id="1000"), "annotation 100003", "image_id"),
-    (lambda d: d["annotations"][2].update(truncation="high"), "annotation 100003", "truncation"),
-    # an optional field left out earlier is fine; the message names the record that is wrong
-    (lambda d: (d["annotations"][0].pop("truncation"), d["annotations"][2].update(truncation=None)),
-     "annotation 100003", "truncation"),
-    (lambda d: d["annotations"][4].update(bbox2D_tight=[1, 2, "3", 4]), "annotation 100005", "bbox2D_tight"),
-    (lambda d: d["annotations"][2].update(valid3D="yes"), "annotation 100003", "valid3D"),
-    (lambda d: d["annotations"][2].pop("dimensions"), "annotation 100003", "dimensions"),
+    (lambda d: d["annotations"][2].update(id=100003.5), "annotation #2", "id"),
+    (lambda d: d["annotations"][2].pop("bbox3D_cam"), "annotation 100003", "bbox3D_cam"),
     (lambda d: d.update(annotations={"a": 1}), None, "annotations"),
 ])
 def test_wrong_types(tmp_path, capsys, good, mutate, record, field):
@@ -100,3 +99,38 @@ def test_bad_inputs_on_the_command_line(tmp_path, capsys, good):
         err = capsys.readouterr().err.strip().splitlines()
         assert rc == 1 and len(err) == 1 and needle in err[0], (args, err)
         assert not (tmp_path / "out").exists()
+
+
+def _image_anns(data, image_id):
+    return sum(a["image_id"] == image_id for a in data["annotations"])
+
+
+# Cases that stopped the run before: now the annotations they concern are counted drops.
+@pytest.mark.parametrize("mutate, reason, ann_id", [
+    (lambda d: d["images"][2].update(K=[[math.nan, 0, 0], [0, 1, 0], [0, 0, 1]]), "bad_intrinsics", None),
+    (lambda d: d["images"][2].update(width="640"), "bad_image_size", None),
+    (lambda d: d["annotations"][2].update(truncation="high"), "bad_truncation", 100003),
+    # null is Omni3D's 'not available' (like an absent field): the annotation is kept
+    (lambda d: (d["annotations"][0].pop("truncation"), d["annotations"][2].update(truncation=None)), None, 100003),
+    (lambda d: d["annotations"][4].update(bbox2D_tight=[1, 2, "3", 4]), "bad_tight_box", 100005),
+    (lambda d: d["annotations"][2].update(valid3D="yes"), "bad_valid3D", 100003),
+    (lambda d: d["annotations"][2].pop("dimensions"), "bad_dimensions", 100003),
+])
+def test_value_faults_are_counted_drops(tmp_path, capsys, good, mutate, reason, ann_id):
+    data = json.loads(json.dumps(good).replace("NaN", "0"))
+    mutate(data)
+    src = tmp_path / "KITTI_train.json"
+    src.write_text(json.dumps(data, allow_nan=True))
+    out = tmp_path / "prepared"
+    rc = main(["--quiet", "prepare", "--omni3d", str(src), "--images-root", str(tmp_path), "--out", str(out)])
+    assert rc == 0, capsys.readouterr().err
+    report = json.loads((out / "report.json").read_text())
+    kept = set(json.loads((out / "annotations" / "KITTI_train.json").read_text())["annotations"][i]["id"]
+               for i in range(report["total"]["kept"]))
+    if reason is None:
+        assert ann_id in kept
+        assert not [r for r in report["total"]["dropped"] if r.startswith("bad_")]
+    elif ann_id is None:      # an image's value: every annotation on that image
+        assert report["total"]["dropped"][reason] == _image_anns(data, 1002)
+    else:
+        assert report["total"]["dropped"][reason] == 1 and ann_id not in kept

@@ -17,6 +17,22 @@ QUALITIES = ("Good", "Moderate", "Poor")
 
 REASONS = (
     "missing_image",       # image_id not in the file's images
+    # A value that cannot be judged (wrong type, not finite) drops its annotation, not the file:
+    "bad_image_size",      # the image's width/height not a positive integer
+    "bad_file_path",       # the image's file_path not a non-empty string
+    "bad_intrinsics",      # the image's K not finite, or fx/fy <= 0 (no projection, no virtual depth)
+    "bad_bbox3D_cam",      # a corner coordinate null or not finite
+    "bad_center_cam",      # not 3 finite numbers
+    "bad_dimensions",
+    "bad_category_name",   # not a string
+    "bad_valid3D",         # not true/false/0/1 (-1 and null = not available)
+    "bad_behind_camera",
+    "bad_lidar_pts",       # not a finite number (null = -1 = not available)
+    "bad_segmentation_pts",
+    "bad_depth_error",
+    "bad_truncation",
+    "bad_visibility",
+    "bad_tight_box",       # bbox2D_tight not 4 finite numbers (absent, null, [] or negative = no box)
     "corner_z_le_0",       # a bbox3D_cam corner at or behind the camera plane cannot be projected
     "ignore_name",
     "quality_good",        # a quality group the recipe does not keep: 8 corners inside,
@@ -24,6 +40,7 @@ REASONS = (
     "quality_poor",        # 0-3 inside
     "no_tight_box",        # bbox2D_tight missing and --box-fill none
     "box_fill_failed",     # missing, and the projected/SAM2 completion gave no box
+    "box_outside_image",   # the tight box reaches beyond the image by more than BOX_TOLERANCE_FRAC of its side
     "behind_camera",
     "invalid_3d",          # valid3D false
     "dimensions",          # a dimension <= 0
@@ -38,6 +55,9 @@ REASONS = (
 )
 REASON_INDEX = {name: i for i, name in enumerate(REASONS)}
 KEPT = -1
+# Annotated boxes a little past the border (rounding, inclusive pixel ends) are clipped to the image;
+# beyond this fraction of the image side the box does not describe this image.
+BOX_TOLERANCE_FRAC = 0.02
 
 
 @dataclass
@@ -80,14 +100,36 @@ def assign(reason: np.ndarray, name: str, mask: np.ndarray) -> None:
     reason[(reason == KEPT) & mask] = REASON_INDEX[name]
 
 
-def apply_pre_box_rules(cfg: FilterConfig, reason, found_image, corner_z_bad, category_name, quality) -> None:
-    """The rules that come before the tight box is needed (box completion runs only on survivors)."""
-    assign(reason, "missing_image", ~found_image)
-    assign(reason, "corner_z_le_0", corner_z_bad)
+def bad_intrinsics(K: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) -> (N,) rows whose K cannot project: not finite, or a focal length <= 0."""
+    finite = np.isfinite(K).all(axis=(1, 2))
+    with np.errstate(invalid="ignore"):
+        return ~finite | ~(K[:, 0, 0] > 0) | ~(K[:, 1, 1] > 0)
+
+
+def apply_pre_box_rules(cfg: FilterConfig, reason, masks: dict, category_name, quality) -> None:
+    """The rules that come before the tight box is needed (box completion runs only on survivors).
+
+    `masks`: reason -> (N,) bool for the data-driven rules (missing_image, the bad_* value faults,
+    corner_z_le_0), applied in REASONS order.
+    """
+    for name in REASONS[:REASON_INDEX["ignore_name"]]:
+        if name in masks:
+            assign(reason, name, masks[name])
     assign(reason, "ignore_name", np.isin(category_name, np.asarray(cfg.ignore_names, dtype=str)))
     for i, name in enumerate(QUALITIES):
         if name not in cfg.qualities:
             assign(reason, f"quality_{name.lower()}", quality == i)
+
+
+def clip_to_image(reason, box_px: np.ndarray, width: np.ndarray, height: np.ndarray) -> np.ndarray:
+    """Drop (box_outside_image) boxes reaching past the image by more than BOX_TOLERANCE_FRAC of its side;
+    return the boxes clipped to [0, W] x [0, H]."""
+    W, H = width.astype(np.float64), height.astype(np.float64)
+    lo = -BOX_TOLERANCE_FRAC * np.stack([W, H, W, H], axis=1)
+    hi = (1 + BOX_TOLERANCE_FRAC) * np.stack([W, H, W, H], axis=1)
+    assign(reason, "box_outside_image", ((box_px < lo) | (box_px > hi)).any(axis=1))
+    return np.clip(box_px, 0.0, np.stack([W, H, W, H], axis=1))
 
 
 def apply_post_box_rules(cfg: FilterConfig, reason, ann, box_px, width, height) -> None:

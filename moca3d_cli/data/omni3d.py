@@ -9,10 +9,12 @@ duplicate ids) is a MocaError naming the file, record and field; nothing downstr
 from __future__ import annotations
 
 import contextlib
+import functools
 import gc
 import io
 import itertools
 import json
+import math
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -65,23 +67,28 @@ def find_json_files(paths) -> list[Path]:
 
 @dataclass
 class Annotations:
-    """One column per annotation field (N rows), in file order. -1 marks 'not available' as Omni3D does."""
+    """One column per annotation field (N rows), in file order. -1 marks 'not available' as Omni3D does.
+
+    `faults` maps a drop reason (`bad_<field>`, filters.REASONS) to the (N,) rows whose value of that
+    field cannot be judged (wrong type, not finite); those rows hold a placeholder in the column.
+    """
 
     ann_id: np.ndarray          # (N,) int64
     image_id: np.ndarray        # (N,) int64
     category_name: np.ndarray   # (N,) str
-    valid3D: np.ndarray         # (N,) bool (missing = True)
-    behind_camera: np.ndarray   # (N,) bool (missing = False)
+    valid3D: np.ndarray         # (N,) bool (missing or -1/null = True)
+    behind_camera: np.ndarray   # (N,) bool (missing or -1/null = False)
     bbox3d_cam: np.ndarray      # (N, 8, 3) float64, metres, Omni3D vertex order
     center_cam: np.ndarray      # (N, 3)
     dimensions: np.ndarray      # (N, 3) w, h, l
     tight_px: np.ndarray        # (N, 4) x1, y1, x2, y2; -1 where missing
-    has_tight: np.ndarray       # (N,) bool: present, 4 values, none < 0
+    has_tight: np.ndarray       # (N,) bool: 4 numbers, none < 0
     lidar_pts: np.ndarray       # (N,) float64
     segmentation_pts: np.ndarray
     depth_error: np.ndarray
     truncation: np.ndarray
     visibility: np.ndarray
+    faults: dict                # reason -> (N,) bool
 
     def __len__(self) -> int:
         return int(self.ann_id.shape[0])
@@ -89,13 +96,14 @@ class Annotations:
 
 @dataclass
 class Images:
-    """The file's image table (I rows)."""
+    """The file's image table (I rows); `faults` as in Annotations, per image (width 1 etc. as placeholders)."""
 
     image_id: np.ndarray        # (I,) int64
     width: np.ndarray           # (I,) int64
     height: np.ndarray
-    K: np.ndarray               # (I, 3, 3) float64
+    K: np.ndarray               # (I, 3, 3) float64, non-finite entries kept (the filters judge them)
     file_path: list
+    faults: dict                # reason -> (I,) bool
 
 
 @dataclass
@@ -106,11 +114,15 @@ class Omni3DFile:
     data: dict                  # the parsed JSON, untouched
     images: Images
     annotations: Annotations
-    coco: COCO                  # pycocotools index over images and annotations
 
     @property
     def name(self) -> str:
         return f"{self.source}_{self.split}"
+
+    @functools.cached_property
+    def coco(self) -> COCO:
+        """pycocotools index over images and annotations (built on first use: only SAM2 completion needs it)."""
+        return _index(self.data["images"], self.data["annotations"])
 
 
 def _short(value, limit: int = 60) -> str:
@@ -121,73 +133,139 @@ def _short(value, limit: int = 60) -> str:
 def _record(items: list, i: int, kind: str) -> str:
     item = items[i]
     rid = item.get("id") if isinstance(item, dict) else None
-    return f"{kind} {rid}" if isinstance(rid, int) and not isinstance(rid, bool) else f"{kind} #{i}"
+    if type(rid) is float and rid.is_integer():
+        rid = int(rid)
+    return f"{kind} {rid}" if type(rid) is int else f"{kind} #{i}"
 
 
-def _is_number(x) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool)
+# Fast paths check a whole column's Python types at once (one set per pass); only a column holding an
+# odd value takes the record-by-record path, which also finds the rows to drop or the record to name.
+_NUMBER = {int, float}
 
 
-def _is_matrix(x, rows: int, cols: int | None) -> bool:
-    if not isinstance(x, list) or len(x) != rows:
-        return False
-    if cols is None:
-        return all(_is_number(v) for v in x)
-    return all(isinstance(r, list) and len(r) == cols and all(_is_number(v) for v in r) for r in x)
+def _column(items: list, field: str, default) -> list:
+    return [item.get(field, default) for item in items]
 
 
-def _fail(path, items, kind, field, expected, check, optional=False) -> None:
-    """Name the first record whose `field` fails `check` (only runs once a column is known bad)."""
-    for i, item in enumerate(items):
-        if field not in item:
-            if optional:
-                continue
-            raise MocaError(f"{where(path, _record(items, i, kind), field)} is missing (must be {expected})")
-        value = item.get(field)
-        if not check(value):
-            raise MocaError(f"{where(path, _record(items, i, kind), field)} must be {expected}, got {_short(value)}")
-    raise MocaError(f"{where(path, None, field)} must be {expected} in every {kind}")
+def _as_float(v) -> float:
+    """One JSON value of a numeric field -> float; NaN where it is not a number (bool, str, list, huge int)."""
+    if type(v) in _NUMBER:
+        try:
+            return float(v)
+        except OverflowError:
+            return math.nan
+    return math.nan
 
 
-def _vectors(path, items, kind, field, rows, cols, finite=True) -> np.ndarray:
-    """A required numeric (rows,) or (rows, cols) field of every record -> (N, rows[, cols]) float64."""
-    col = [item.get(field) for item in items]
-    shape = (len(col), rows) if cols is None else (len(col), rows, cols)
-    desc = f"a list of {rows} numbers" if cols is None else f"a list of {rows} lists of {cols} numbers ({rows}x{cols})"
-    check = lambda v: _is_matrix(v, rows, cols)  # noqa: E731
-    try:
-        if set(map(type, col)) - {list} or set(map(len, col)) - {rows}:
-            raise ValueError
+def _numbers(col: list, unavailable: float) -> tuple[np.ndarray, np.ndarray]:
+    """An optional numeric scalar column -> (N,) float64 and its fault mask (not a number, not finite).
+
+    null means 'not available' and reads as `unavailable` (-1), like an absent field.
+    """
+    arr = None
+    if set(map(type, col)) <= _NUMBER:
+        with contextlib.suppress(OverflowError):
+            arr = np.array(col, dtype=np.float64)
+    if arr is None:
+        arr = np.array([unavailable if v is None else _as_float(v) for v in col], dtype=np.float64)
+    bad = ~np.isfinite(arr)
+    arr[bad] = unavailable
+    return arr, bad
+
+
+def _flags(col: list, unavailable: bool) -> tuple[np.ndarray, np.ndarray]:
+    """A boolean column -> (N,) bool and its fault mask. Omni3D writes -1 where a flag is not available:
+    -1 and null read as `unavailable` (the absent field's value); 0/1 as false/true; anything else is a fault."""
+    if set(map(type, col)) <= {bool}:
+        return np.array(col, dtype=bool), np.zeros(len(col), dtype=bool)
+    value = np.full(len(col), unavailable)
+    bad = np.zeros(len(col), dtype=bool)
+    for i, v in enumerate(col):
+        if type(v) is bool:
+            value[i] = v
+        elif v is None or (type(v) in _NUMBER and v == -1):
+            continue
+        elif type(v) in _NUMBER and v in (0, 1):
+            value[i] = bool(v)
+        else:
+            bad[i] = True
+    return value, bad
+
+
+def _integers(col: list) -> tuple[np.ndarray, np.ndarray]:
+    """An integer column -> (N,) int64 and the rows that are not integers (an integral float, 1242.0, is one)."""
+    if set(map(type, col)) <= {int}:
+        with contextlib.suppress(OverflowError):
+            return np.array(col, dtype=np.int64), np.zeros(len(col), dtype=bool)
+    value = np.zeros(len(col), dtype=np.int64)
+    bad = np.zeros(len(col), dtype=bool)
+    for i, v in enumerate(col):
+        f = _as_float(v) if type(v) is float else None
+        if type(v) is int and -2 ** 63 <= v < 2 ** 63:
+            value[i] = v
+        elif f is not None and f.is_integer() and abs(f) < 2 ** 63:
+            value[i] = int(f)
+        else:
+            bad[i] = True
+    return value, bad
+
+
+def _ids(path, items: list, kind: str, field: str) -> np.ndarray:
+    """A required integer identifier: the file's structure (links between tables), so a bad one stops the run."""
+    col = _column(items, field, None)
+    value, bad = _integers(col)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        if field not in items[i]:
+            raise MocaError(f"{where(path, _record(items, i, kind), field)} is missing")
+        raise MocaError(f"{where(path, _record(items, i, kind), field)} must be an integer, got {_short(col[i])}")
+    return value
+
+
+def _vector(v, rows: int, cols: int | None):
+    """One record's (rows,) or (rows, cols) numeric list -> float64 array (null entries NaN); None if misshapen."""
+    if type(v) is not list or len(v) != rows:
+        return None
+    if cols is not None:
+        if not all(type(r) is list and len(r) == cols for r in v):
+            return None
+        v = list(_chain(v))
+    if not all(type(x) in _NUMBER or x is None for x in v):
+        return None
+    return np.array([math.nan if x is None else _as_float(x) for x in v], dtype=np.float64)
+
+
+def _vectors(path, items, kind, field, rows, cols, structural) -> tuple[np.ndarray, np.ndarray]:
+    """A numeric (rows,) or (rows, cols) field of every record -> (N, rows[, cols]) float64 and the rows
+    whose values are not all finite (null entries included).
+
+    A misshapen or non-numeric value is a structural fault (MocaError naming the record) when
+    `structural`, else a fault row (all NaN) as well.
+    """
+    col = _column(items, field, None)
+    n = len(col)
+    shape = (n, rows) if cols is None else (n, rows, cols)
+    arr = None
+    if set(map(type, col)) <= {list} and set(map(len, col)) <= {rows}:
         flat = col if cols is None else list(_chain(col))
-        if cols is not None and (set(map(type, flat)) - {list} or set(map(len, flat)) - {cols}):
-            raise ValueError
-        values = list(_chain(flat))
-        if set(map(type, values)) - {float, int}:
-            raise ValueError
-        arr = np.fromiter(values, dtype=np.float64, count=len(values)).reshape(shape)
-    except (ValueError, TypeError):
-        _fail(path, items, kind, field, desc, check)
-    if finite and not np.isfinite(arr).all():
-        bad = int(np.flatnonzero(~np.isfinite(arr.reshape(len(col), -1)).all(axis=1))[0])
-        raise MocaError(f"{where(path, _record(items, bad, kind), field)} must be finite, got {_short(col[bad])}")
-    return arr
-
-
-def _scalars(path, items, kind, field, default, allowed: str, expected: str, required=False) -> np.ndarray:
-    """A scalar field -> (N,) array; `allowed`: 'b' booleans, 'iu' integers, 'iuf' numbers; missing -> default."""
-    if required:
-        missing = [i for i, item in enumerate(items) if field not in item][:1]
-        if missing:
-            raise MocaError(f"{where(path, _record(items, missing[0], kind), field)} is missing")
-    col = [item.get(field, default) for item in items]
-    if not col:
-        return np.zeros(0, dtype=np.float64 if "f" in allowed else np.int64)
-    types = set(map(type, col))
-    ok_types = {"b": {bool}, "iu": {int}, "iuf": {int, float}}[allowed]
-    if not types <= ok_types:
-        check = lambda v: type(v) in ok_types  # noqa: E731
-        _fail(path, items, kind, field, expected, check, optional=not required)
-    return np.array(col)
+        # Inner lists are told from other sized values by their items' types (a string's are strings).
+        if cols is None or set(map(len, flat)) <= {cols}:
+            values = list(_chain(flat)) if cols is not None else flat
+            if set(map(type, values)) <= _NUMBER:
+                with contextlib.suppress(OverflowError):
+                    arr = np.array(values, dtype=np.float64).reshape(shape)
+    if arr is None:
+        arr = np.full(shape, math.nan)
+        for i, v in enumerate(col):
+            got = _vector(v, rows, cols)
+            if got is not None:
+                arr[i] = got.reshape(shape[1:])
+            elif structural:
+                desc = (f"a list of {rows} numbers" if cols is None
+                        else f"a list of {rows} lists of {cols} numbers ({rows}x{cols})")
+                state = "is missing" if field not in items[i] else f"must be {desc}, got {_short(v)}"
+                raise MocaError(f"{where(path, _record(items, i, kind), field)} {state}")
+    return arr, ~np.isfinite(arr.reshape(n, -1)).all(axis=1)
 
 
 def _check_unique(path, ids: np.ndarray, items: list, kind: str) -> None:
@@ -235,71 +313,75 @@ def parse_json(path: Path) -> dict:
     return data
 
 
+def _records(path, items: list, kind: str) -> None:
+    if not all(type(it) is dict for it in items):
+        i = next(i for i, it in enumerate(items) if type(it) is not dict)
+        raise MocaError(f"{where(path, f'{kind} #{i}')} must be an object, got {_short(items[i])}")
+
+
 def _images(path, images: list) -> Images:
-    if not all(type(im) is dict for im in images):
-        i = next(i for i, im in enumerate(images) if type(im) is not dict)
-        raise MocaError(f"{where(path, f'image #{i}')} must be an object, got {_short(images[i])}")
     kind = "image"
-    image_id = _scalars(path, images, kind, "id", None, "iu", "an integer", required=True).astype(np.int64)
+    _records(path, images, kind)
+    image_id = _ids(path, images, kind, "id")
     _check_unique(path, image_id, images, kind)
-    width = _scalars(path, images, kind, "width", None, "iu", "a positive integer", required=True).astype(np.int64)
-    height = _scalars(path, images, kind, "height", None, "iu", "a positive integer", required=True).astype(np.int64)
-    for field, arr in (("width", width), ("height", height)):
-        if arr.size and arr.min() <= 0:
-            i = int(np.argmin(arr))
-            raise MocaError(f"{where(path, _record(images, i, kind), field)} must be a positive integer, got {arr[i]}")
-    K = _vectors(path, images, kind, "K", 3, 3)
-    file_path = [im.get("file_path") for im in images]
+    size_bad = np.zeros(len(images), dtype=bool)
+    sizes = []
+    for field in ("width", "height"):
+        value, bad = _integers(_column(images, field, None))
+        bad |= value <= 0
+        value[bad] = 1
+        size_bad |= bad
+        sizes.append(value)
+    K, _ = _vectors(path, images, kind, "K", 3, 3, structural=True)
+    file_path = _column(images, "file_path", None)
+    path_bad = np.zeros(len(images), dtype=bool)
     if not all(type(p) is str and p for p in file_path):
-        _fail(path, images, kind, "file_path", "a non-empty string", lambda v: isinstance(v, str) and bool(v))
-    return Images(image_id, width, height, K, file_path)
+        path_bad = np.array([not (type(p) is str and p) for p in file_path], dtype=bool)
+        file_path = [p if ok else "" for p, ok in zip(file_path, ~path_bad, strict=True)]
+    return Images(image_id, sizes[0], sizes[1], K, file_path,
+                  faults={"bad_image_size": size_bad, "bad_file_path": path_bad})
 
 
-def _tight_boxes(path, anns: list) -> tuple[np.ndarray, np.ndarray]:
-    """bbox2D_tight -> (N, 4) with -1 rows where absent or not 4 long, and the has-box mask."""
-    missing = [-1.0, -1.0, -1.0, -1.0]
-    col = [a.get("bbox2D_tight") for a in anns]
-    col = [b if type(b) is list and len(b) == 4 else missing for b in col]
-    values = list(_chain(col))
-    if set(map(type, values)) - {int, float}:
-        _fail(path, anns, "annotation", "bbox2D_tight", "4 numbers x1, y1, x2, y2 (or [-1, -1, -1, -1])",
-              lambda b: not (isinstance(b, list) and len(b) == 4) or all(_is_number(v) for v in b), optional=True)
-    arr = np.fromiter(values, dtype=np.float64, count=len(values)).reshape(len(col), 4)
-    has = (arr >= 0).all(axis=1) & np.isfinite(arr).all(axis=1)
-    return arr, has
+def _tight_boxes(anns: list) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """bbox2D_tight -> (N, 4), the has-box mask and the fault mask.
+
+    Absent, null, [] or holding a negative number ([-1, -1, -1, -1]) is 'no box'; a value of another
+    type or length, or with an item that is not a finite number, is a fault of that annotation.
+    """
+    col = _column(anns, "bbox2D_tight", None)
+    arr, bad = _vectors(None, anns, "annotation", "bbox2D_tight", 4, None, structural=False)
+    if bad.any():
+        absent = np.array([v is None or (type(v) is list and not v) for v in col], dtype=bool)
+        bad &= ~absent
+        arr[absent] = -1.0
+    has = ~bad & ~(arr < 0).any(axis=1)
+    arr[bad] = -1.0
+    return arr, has, bad
 
 
 def _annotations(path, anns: list) -> Annotations:
-    if not all(type(a) is dict for a in anns):
-        i = next(i for i, a in enumerate(anns) if type(a) is not dict)
-        raise MocaError(f"{where(path, f'annotation #{i}')} must be an object, got {_short(anns[i])}")
     kind = "annotation"
-    ann_id = _scalars(path, anns, kind, "id", None, "iu", "an integer", required=True).astype(np.int64)
+    _records(path, anns, kind)
+    ann_id = _ids(path, anns, kind, "id")
     _check_unique(path, ann_id, anns, kind)
-    image_id = _scalars(path, anns, kind, "image_id", None, "iu", "an integer", required=True).astype(np.int64)
-    names = [a.get("category_name", "") for a in anns]
+    image_id = _ids(path, anns, kind, "image_id")
+    faults = {}
+    names = _column(anns, "category_name", "")
     if not all(type(n) is str for n in names):
-        _fail(path, anns, kind, "category_name", "a string", lambda v: isinstance(v, str), optional=True)
-
-    def col(field, default, allowed, expected):
-        return _scalars(path, anns, kind, field, default, allowed, expected).astype(
-            np.float64 if "f" in allowed else bool)
-
-    tight, has_tight = _tight_boxes(path, anns)
-    return Annotations(
-        ann_id=ann_id, image_id=image_id, category_name=np.array(names, dtype=str),
-        valid3D=col("valid3D", True, "b", "true or false"),
-        behind_camera=col("behind_camera", False, "b", "true or false"),
-        bbox3d_cam=_vectors(path, anns, kind, "bbox3D_cam", 8, 3),
-        center_cam=_vectors(path, anns, kind, "center_cam", 3, None),
-        dimensions=_vectors(path, anns, kind, "dimensions", 3, None),
-        tight_px=tight, has_tight=has_tight,
-        lidar_pts=col("lidar_pts", -1, "iuf", "a number"),
-        segmentation_pts=col("segmentation_pts", -1, "iuf", "a number"),
-        depth_error=col("depth_error", -1, "iuf", "a number"),
-        truncation=col("truncation", -1, "iuf", "a number"),
-        visibility=col("visibility", -1, "iuf", "a number"),
-    )
+        faults["bad_category_name"] = np.array([not (type(n) is str or n is None) for n in names], dtype=bool)
+        names = [n if type(n) is str else "" for n in names]
+    cols = {}
+    for field, unavailable in (("valid3D", True), ("behind_camera", False)):
+        cols[field], faults[f"bad_{field}"] = _flags(_column(anns, field, unavailable), unavailable)
+    for field in ("lidar_pts", "segmentation_pts", "depth_error", "truncation", "visibility"):
+        cols[field], faults[f"bad_{field}"] = _numbers(_column(anns, field, -1), -1.0)
+    bbox3d, faults["bad_bbox3D_cam"] = _vectors(path, anns, kind, "bbox3D_cam", 8, 3, structural=True)
+    for field in ("center_cam", "dimensions"):
+        cols[field], faults[f"bad_{field}"] = _vectors(path, anns, kind, field, 3, None, structural=False)
+        cols[field][faults[f"bad_{field}"]] = 1.0
+    tight, has_tight, faults["bad_tight_box"] = _tight_boxes(anns)
+    return Annotations(ann_id=ann_id, image_id=image_id, category_name=np.array(names, dtype=str),
+                       bbox3d_cam=bbox3d, tight_px=tight, has_tight=has_tight, faults=faults, **cols)
 
 
 def _index(images: list, anns: list) -> COCO:
@@ -325,8 +407,7 @@ def read_omni3d(path: Path) -> Omni3DFile:
     with no_gc():
         images = _images(path, data["images"])
         anns = _annotations(path, data["annotations"])
-        coco = _index(data["images"], data["annotations"])
-    return Omni3DFile(path, source, split, data, images, anns, coco)
+    return Omni3DFile(path, source, split, data, images, anns)
 
 
 def dumps(data: dict) -> bytes:

@@ -113,9 +113,22 @@ def _write(group: h5py.Group, name: str, values: np.ndarray, dtype) -> None:
         group.create_dataset(name, data=arr, chunks=chunks)
 
 
+def check_finite(samples: Samples) -> None:
+    """Every float row field finite: a NaN/inf target trains on silently, so it is a bug of the producer."""
+    for name, (dtype, _) in ROW_FIELDS.items():
+        if dtype is np.float32:
+            arr = getattr(samples, name)
+            bad = ~np.isfinite(arr.reshape(len(arr), -1)).all(axis=1)
+            if bad.any():
+                i = int(np.flatnonzero(bad)[0])
+                raise ValueError(f"samples field '{name}' is not finite in {int(bad.sum())} rows "
+                                 f"(first: annotation {int(samples.ann_id[i])}); refusing to write it")
+
+
 def write_samples(path: Path, samples: Samples) -> None:
     """Write the table to `path` (HDF5); `images_root` becomes a root attribute."""
     samples.validate()
+    check_finite(samples)
     with h5py.File(path, "w") as f:
         f.attrs["images_root"] = str(samples.images_root)
         for name, (dtype, _) in ROW_FIELDS.items():

@@ -26,6 +26,8 @@ from ..data.filters import (
     apply_post_box_rules,
     apply_pre_box_rules,
     assign,
+    bad_intrinsics,
+    clip_to_image,
     quality_index,
 )
 from ..data.omni3d import FILE_NAME, SPLITS, Omni3DFile, dumps, find_json_files, no_gc, read_omni3d
@@ -161,7 +163,9 @@ def process_file(file: Omni3DFile, cfg: PrepareConfig, filler=None, images_root:
     order = canonical_order(uv)
 
     reason = np.full(n, KEPT, dtype=np.int16)
-    apply_pre_box_rules(cfg, reason, found, corner_z_bad, ann.category_name, quality)
+    masks = {"missing_image": ~found, "bad_intrinsics": bad_intrinsics(K), "corner_z_le_0": corner_z_bad,
+             **{name: np.append(bad, False)[lookup] for name, bad in file.images.faults.items()}, **ann.faults}
+    apply_pre_box_rules(cfg, reason, masks, ann.category_name, quality)
 
     box_px = ann.tight_px.copy()
     source = np.where(ann.has_tight, "annotated", "").astype("<U9")
@@ -177,6 +181,7 @@ def process_file(file: Omni3DFile, cfg: PrepareConfig, filler=None, images_root:
         box_px[candidates[ok]] = filled[ok]
         source[candidates[ok]] = cfg.box_fill
         assign(reason, "box_fill_failed", source == "")
+    box_px = clip_to_image(reason, box_px, W, H)
     apply_post_box_rules(cfg, reason, ann, box_px, W, H)
 
     kept = np.flatnonzero(reason == KEPT)

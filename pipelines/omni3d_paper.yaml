@@ -49,6 +49,7 @@ aug:
   feature_noise_sigma: 0.01
   box_jitter_sigma: 0.02
   noise_start_epoch: 5
+  clamp_corners: true            # reference: rotated corner labels clamped to [0, 1]; false keeps them unclamped
 
 # The network (spec/model.md §2–§3): the released model's sizes and in-model augmentation.
 # Keys with "reference" comments keep the reference's behaviour so its checkpoint reproduces.

@@ -45,6 +45,7 @@ class AugConfig:
     feature_noise_sigma: float = 0.01   # N(0, σ²) on the raw features
     box_jitter_sigma: float = 0.02      # N(0, σ²) on each normalised box coordinate
     noise_start_epoch: int = 5          # noise and jitter from this (0-indexed) epoch on
+    clamp_corners: bool = True          # rotated corner labels clamped to [0, 1] as the reference (L_fine target)
 
 
 def hflip_labels(sample: dict) -> dict:
@@ -102,16 +103,18 @@ def _rotate_maps(x: torch.Tensor, theta: torch.Tensor, mode: str) -> torch.Tenso
     return F.grid_sample(x, grid.to(x.dtype), mode=mode, padding_mode="zeros", align_corners=False)
 
 
-def rotate_labels(sample: dict, angle_deg: float) -> dict:
+def rotate_labels(sample: dict, angle_deg: float, clamp_corners: bool = True) -> dict:
     """The labels turned like `rotate` turns the map.
 
     Corners are re-sorted to the canonical order of the rotated image (a turn can swap which corners
-    are lowest), depths follow; the box becomes the axis-aligned hull of its turned corners, clamped.
+    are lowest), depths follow; with `clamp_corners` they are then clamped to the frame as the
+    reference does (after the sort, so corners pushed onto one border keep their true order); the box
+    becomes the axis-aligned hull of its turned corners, clamped.
     """
     out = dict(sample)
     corners = rotate_points(sample["corners_norm"], angle_deg)
     order = torch.as_tensor(canonical_order(corners.numpy()))
-    out["corners_norm"] = corners[order]
+    out["corners_norm"] = corners[order].clamp(0.0, 1.0) if clamp_corners else corners[order]
     out["depth_virtual"] = sample["depth_virtual"][order]
     x1, y1, x2, y2 = sample["box_norm"].unbind(-1)
     box_pts = rotate_points(torch.stack([torch.stack([x1, y1]), torch.stack([x2, y1]),
@@ -172,7 +175,7 @@ class FeatureAugment:
         u = torch.rand(2, generator=generator)
         angle = float((2 * u[0] - 1) * cfg.rotation_deg)
         if cfg.rotation_deg > 0:
-            sample = rotate_labels(sample, angle)
+            sample = rotate_labels(sample, angle, cfg.clamp_corners)
             sample["aug_rotate"], sample["aug_angle"] = torch.tensor(True), torch.tensor(angle)
         if u[1] < cfg.flip_prob:
             sample = hflip_labels(sample)

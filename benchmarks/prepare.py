@@ -1,13 +1,15 @@
 """Throughput of `moca3d prepare` on a large synthetic Omni3D file.
 
-    taskset -c 0 python benchmarks/prepare.py [--annotations 500000] [--per-image 10]
+    taskset -c 1 python benchmarks/prepare.py [--annotations 62000] [--per-image 10] [--repeat 3]
 
 Builds one Omni3D-format JSON with every field Omni3D has (random cuboids in front of varied
 cameras, a share failing the filters), then runs the prepare stage on it in a child process and
-prints annotations/s end to end and per phase (parse + validate, filter + project + order +
-targets, write), in wall-clock and in CPU time (the latter is what one core costs when the machine
-is shared), with the child's peak resident memory. Targets: >= 30,000 annotations/s end to
-end and >= 300,000/s for the vectorised phase on one core.
+prints annotations/s per phase (parse + validate, filter + project + order + targets, write), in
+wall-clock and in CPU time (the latter is what one core costs when the machine is shared), with the
+child's peak resident memory; then runs `moca3d prepare` as a user does, `--repeat` times, and
+prints the best process start to exit (interpreter start, imports, input checksum, freeing, exit).
+Targets: >= 30,000 annotations/s process start to exit and >= 300,000/s for the vectorised phase
+on one core.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import argparse
 import json
 import os
 import resource
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -92,10 +95,27 @@ def child(json_path: str, out: str) -> None:
                       "annotations": result.report["total"]["annotations"]}))
 
 
+def end_to_end(src: Path, out: Path, env: dict) -> tuple[float, float]:
+    """Wall and CPU seconds (user + sys) of one `moca3d prepare` process, start to exit."""
+    src.with_name(src.name + ".sha256").unlink(missing_ok=True)     # the input checksum is part of a first run
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-m", "moca3d_cli.cli", "--quiet", "prepare", "--omni3d", str(src),
+                           "--images-root", str(src.parent), "--out", str(out)], capture_output=True, text=True,
+                          env=env)
+    wall = time.perf_counter() - t
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if proc.returncode:
+        sys.exit(proc.stderr)
+    shutil.rmtree(out)
+    return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--annotations", type=int, default=500_000)
+    ap.add_argument("--annotations", type=int, default=62_000)
     ap.add_argument("--per-image", type=int, default=10)
+    ap.add_argument("--repeat", type=int, default=3, help="process start-to-exit runs; the best is printed")
     ap.add_argument("--child", nargs=2, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
@@ -114,7 +134,8 @@ def main() -> None:
             sys.exit(proc.stderr)
         res = json.loads(proc.stdout.strip().splitlines()[-1])
         out_bytes = sum(p.stat().st_size for p in (Path(tmp) / "prepared").rglob("*") if p.is_file())
-    peak_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+        peak_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+        runs = [end_to_end(src, Path(tmp) / f"cli{i}", env) for i in range(args.repeat)]
     n = res["annotations"]
     from rich.console import Console
     from rich.table import Table
@@ -130,8 +151,14 @@ def main() -> None:
     cpu_total = res["total_cpu"]
     table.add_row("end to end (incl. freeing the parsed JSON)", f"{res['total']:.2f}", f"{n / res['total']:,.0f}",
                   f"{cpu_total:.2f}", f"{n / cpu_total:,.0f}")
+    wall_best, cpu_best = min(w for w, _ in runs), min(c for _, c in runs)
+    table.add_row(f"moca3d prepare, process start to exit (best of {len(runs)})", f"{wall_best:.2f}",
+                  f"{n / wall_best:,.0f}", f"{cpu_best:.2f}", f"{n / cpu_best:,.0f}")
     table.add_row("peak memory (RSS)", f"{peak_mb:,.0f} MB", "", "", "")
     Console().print(table)
+    print(f"process start to exit: {n / wall_best:,.0f} annotations/s wall ({wall_best:.2f} s), "
+          f"{n / cpu_best:,.0f}/s CPU ({cpu_best:.2f} s); all runs wall "
+          + ", ".join(f"{w:.2f}" for w, _ in runs) + f" s; load average {os.getloadavg()[0]:.2f}")
 
 
 if __name__ == "__main__":

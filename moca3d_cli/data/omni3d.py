@@ -15,15 +15,19 @@ import io
 import itertools
 import json
 import math
+import operator
 import re
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import orjson
-from pycocotools.coco import COCO
 
 from ..errors import MocaError, where
+
+if TYPE_CHECKING:
+    from pycocotools.coco import COCO
 
 SPLITS = ("train", "val", "test")
 FILE_NAME = re.compile(r"^(?P<source>.+)_(?P<split>train|val|test)\.json$")
@@ -144,7 +148,10 @@ _NUMBER = {int, float}
 
 
 def _column(items: list, field: str, default) -> list:
-    return [item.get(field, default) for item in items]
+    try:    # itemgetter in C is ~2x a .get() per record; a field absent somewhere takes the .get path
+        return list(map(operator.itemgetter(field), items))
+    except KeyError:
+        return [item.get(field, default) for item in items]
 
 
 def _as_float(v) -> float:
@@ -247,10 +254,10 @@ def _vectors(path, items, kind, field, rows, cols, structural) -> tuple[np.ndarr
     shape = (n, rows) if cols is None else (n, rows, cols)
     arr = None
     if set(map(type, col)) <= {list} and set(map(len, col)) <= {rows}:
-        flat = col if cols is None else list(_chain(col))
+        flat = list(_chain(col))
         # Inner lists are told from other sized values by their items' types (a string's are strings).
         if cols is None or set(map(len, flat)) <= {cols}:
-            values = list(_chain(flat)) if cols is not None else flat
+            values = flat if cols is None else list(_chain(flat))
             if set(map(type, values)) <= _NUMBER:
                 with contextlib.suppress(OverflowError):
                     arr = np.array(values, dtype=np.float64).reshape(shape)
@@ -385,6 +392,8 @@ def _annotations(path, anns: list) -> Annotations:
 
 
 def _index(images: list, anns: list) -> COCO:
+    from pycocotools.coco import COCO
+
     coco = COCO()
     coco.dataset = {"images": images, "annotations": anns}
     with contextlib.redirect_stdout(io.StringIO()):  # pycocotools prints progress lines

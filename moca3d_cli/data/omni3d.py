@@ -321,7 +321,7 @@ def parse_json(path: Path) -> dict:
 
 
 def _records(path, items: list, kind: str) -> None:
-    if not all(type(it) is dict for it in items):
+    if not set(map(type, items)) <= {dict}:
         i = next(i for i, it in enumerate(items) if type(it) is not dict)
         raise MocaError(f"{where(path, f'{kind} #{i}')} must be an object, got {_short(items[i])}")
 

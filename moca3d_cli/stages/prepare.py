@@ -366,6 +366,9 @@ def run_prepare(cfg: PrepareConfig, omni3d: list, images_root: Path, out: Path, 
             (pub.path / "report.json").write_text(json.dumps(report, indent=2) + "\n")
             pub.stats = {"samples": len(samples), "images": samples.num_images,
                          "annotations": report["total"]["annotations"], "dropped": report["total"]["dropped"]}
+        # Free the parsed JSON while collection is still off: re-enabled with millions of objects
+        # alive, the first collection would walk them all (0.2-0.6 s) just before they are freed.
+        files = results = r = data = None
         clock.lap("write")
 
     print_table(_report_table(report))

@@ -2,8 +2,11 @@
 
 Accepts raw Omni3D files and the reference pipeline's MoCA3D-format files (the same JSON with
 `projected_corners` / `depth` / `quality` added; those are recomputed from `bbox3D_cam`).
-A structural fault (unreadable JSON, missing sections, wrong types, bad K or `bbox3D_cam`,
-duplicate ids) is a MocaError naming the file, record and field; nothing downstream runs.
+A structural fault (not JSON, missing tables, records that are not objects, ids that are not
+integers or not unique, K not 3x3 numbers, `bbox3D_cam` not 8x3 numbers) is a MocaError naming the
+file, record and field; nothing downstream runs. Any other value is read as Omni3D means it (-1 or
+null = not available, 1242.0 = 1242), and one that cannot be judged (wrong type, not finite) marks
+its annotation, or every annotation of its image, in `faults` for a counted drop.
 """
 
 from __future__ import annotations
@@ -255,7 +258,7 @@ def _vectors(path, items, kind, field, rows, cols, structural) -> tuple[np.ndarr
     arr = None
     if set(map(type, col)) <= {list} and set(map(len, col)) <= {rows}:
         flat = list(_chain(col))
-        # Inner lists are told from other sized values by their items' types (a string's are strings).
+        # The inner lists' own types go unchecked: a string or object of the right length yields strings below.
         if cols is None or set(map(len, flat)) <= {cols}:
             values = flat if cols is None else list(_chain(flat))
             if set(map(type, values)) <= _NUMBER:

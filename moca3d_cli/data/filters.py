@@ -126,10 +126,10 @@ def clip_to_image(reason, box_px: np.ndarray, width: np.ndarray, height: np.ndar
     """Drop (box_outside_image) boxes reaching past the image by more than BOX_TOLERANCE_FRAC of its side;
     return the boxes clipped to [0, W] x [0, H]."""
     W, H = width.astype(np.float64), height.astype(np.float64)
-    lo = -BOX_TOLERANCE_FRAC * np.stack([W, H, W, H], axis=1)
-    hi = (1 + BOX_TOLERANCE_FRAC) * np.stack([W, H, W, H], axis=1)
-    assign(reason, "box_outside_image", ((box_px < lo) | (box_px > hi)).any(axis=1))
-    return np.clip(box_px, 0.0, np.stack([W, H, W, H], axis=1))
+    side = np.stack([W, H, W, H], axis=1)
+    outside = (box_px < -BOX_TOLERANCE_FRAC * side) | (box_px > (1 + BOX_TOLERANCE_FRAC) * side)
+    assign(reason, "box_outside_image", outside.any(axis=1))
+    return np.clip(box_px, 0.0, side)
 
 
 def apply_post_box_rules(cfg: FilterConfig, reason, ann, box_px, width, height) -> None:

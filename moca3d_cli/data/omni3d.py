@@ -358,9 +358,9 @@ def _tight_boxes(anns: list) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     Absent, null, [] or holding a negative number ([-1, -1, -1, -1]) is 'no box'; a value of another
     type or length, or with an item that is not a finite number, is a fault of that annotation.
     """
-    col = _column(anns, "bbox2D_tight", None)
     arr, bad = _vectors(None, anns, "annotation", "bbox2D_tight", 4, None, structural=False)
     if bad.any():
+        col = _column(anns, "bbox2D_tight", None)
         absent = np.array([v is None or (type(v) is list and not v) for v in col], dtype=bool)
         bad &= ~absent
         arr[absent] = -1.0

@@ -27,6 +27,8 @@ from ..data.filters import (
     apply_post_box_rules,
     apply_pre_box_rules,
     assign,
+    bad_intrinsics,
+    clip_to_image,
     quality_index,
 )
 from ..data.omni3d import FILE_NAME, SPLITS, Omni3DFile, dumps, find_json_files, no_gc, read_omni3d
@@ -132,7 +134,9 @@ def process_file(file: Omni3DFile, cfg: PrepareConfig, filler=None, images_root:
     order = canonical_order(uv)
 
     reason = np.full(n, KEPT, dtype=np.int16)
-    apply_pre_box_rules(cfg, reason, found, corner_z_bad, ann.category_name, quality)
+    masks = {"missing_image": ~found, "bad_intrinsics": bad_intrinsics(K), "corner_z_le_0": corner_z_bad,
+             **{name: np.append(bad, False)[lookup] for name, bad in file.images.faults.items()}, **ann.faults}
+    apply_pre_box_rules(cfg, reason, masks, ann.category_name, quality)
 
     box_px = ann.tight_px.copy()
     source = np.where(ann.has_tight, "annotated", "").astype("<U9")
@@ -148,6 +152,7 @@ def process_file(file: Omni3DFile, cfg: PrepareConfig, filler=None, images_root:
         box_px[candidates[ok]] = filled[ok]
         source[candidates[ok]] = cfg.box_fill
         assign(reason, "box_fill_failed", source == "")
+    box_px = clip_to_image(reason, box_px, W, H)
     apply_post_box_rules(cfg, reason, ann, box_px, W, H)
 
     kept = np.flatnonzero(reason == KEPT)
@@ -373,6 +378,9 @@ def run_prepare(cfg: PrepareConfig, omni3d: list, images_root: Path, out: Path, 
         params = {**to_dict(cfg), "images_root": str(images_root)}
         with publish(out, "prepared", params, inputs + box_inputs, overwrite=overwrite) as pub:
             _write(pub, results, samples, report)
+        # Free the parsed JSON while collection is still off: re-enabled with millions of objects
+        # alive, the first collection would walk them all (0.2-0.6 s) just before they are freed.
+        files = results = None
         clock.lap("write")
 
     print_table(_report_table(report))

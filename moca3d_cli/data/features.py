@@ -163,12 +163,13 @@ def write_shard_manifest(directory: Path, stem: str, info: dict) -> None:
     atomic_write_json(Path(directory) / f"{stem}.json", info)
 
 
-def shard_manifests(directory: Path) -> dict[int, dict]:
-    """{index: shard manifest} for the complete shards in `directory` (all of one shard count)."""
+def shard_manifests(directory: Path, pattern: re.Pattern = _SHARD_RE) -> dict[int, dict]:
+    """{index: shard manifest} for the complete shards in `directory` (all of one shard count); `pattern`
+    matches a shard's marker file name with its index and count as groups 1 and 2."""
     found: dict[int, dict] = {}
     counts = set()
     for p in Path(directory).iterdir():
-        m = _SHARD_RE.match(p.name)
+        m = pattern.match(p.name)
         if m:
             found[int(m.group(1))] = json.loads(p.read_text())
             counts.add(int(m.group(2)))

@@ -32,7 +32,7 @@ from ..data.boxfill import (
     missing_box_work,
     write_box_table,
 )
-from ..data.features import atomic_write_json, shard_rows
+from ..data.features import atomic_write_json, shard_manifests, shard_rows
 from ..data.omni3d import SPLITS, no_gc
 from ..data.paths import image_path
 from ..errors import MocaError
@@ -247,24 +247,12 @@ def _dry_run(cfg: BoxfillConfig, filler, work: list[ImageWork], images_root: Pat
             "estimated_seconds": per_image * len(work)}
 
 
-def _done_markers(out: Path) -> dict[int, dict]:
-    found, counts = {}, set()
-    for p in out.iterdir():
-        m = _DONE_RE.match(p.name)
-        if m:
-            found[int(m.group(1))] = json.loads(p.read_text())
-            counts.add(int(m.group(2)))
-    if len(counts) > 1:
-        raise MocaError(f"{out}: shards of different counts ({sorted(counts)}) in one directory")
-    return found
-
-
 def merge(out: Path) -> dict:
     """Join the complete shards in `out` into boxes.h5 and write the artifact manifest. Returns the stats."""
     out = Path(out)
     if not out.is_dir():
         raise MocaError(f"{out}: no such boxes directory")
-    shards = _done_markers(out)
+    shards = shard_manifests(out, _DONE_RE)
     if not shards:
         raise MocaError(f"{out}: no complete shards (boxes-0000i-of-0000N.json) to merge")
     count = next(iter(shards.values()))["shard"][1]
@@ -292,7 +280,7 @@ def merge(out: Path) -> dict:
 
 def _maybe_merge(out: Path, count: int) -> dict:
     """The last shard to finish merges; a lock keeps two that finish together from both merging."""
-    done = _done_markers(out)
+    done = shard_manifests(out, _DONE_RE)
     if len(done) < count:
         log(f"{len(done)}/{count} shards complete; the last one to finish merges (or run --merge)")
         return {"shards_complete": len(done), "shards": count}

@@ -25,6 +25,17 @@ _flags = {"debug": False}
 
 OVERRIDES_HELP = "key=value config overrides (e.g. train.lr=3e-4)"
 
+# One definition for every stage; `_threads(threads)` is each stage's first line.
+THREADS_OPTION = typer.Option(None, "--threads", min=1,
+                              help="CPU threads for torch (default: this process's cores not busy with other "
+                                   "processes; one per process under torchrun when cores are few).")
+
+
+def _threads(requested: Optional[int]) -> None:
+    from .devices import configure_threads
+
+    configure_threads(requested)
+
 
 def _version(value: bool) -> None:
     if value:
@@ -63,8 +74,10 @@ def status(directory: Path = typer.Argument(...,
 def synth(out: Path = typer.Argument(..., help="Output folder: Omni3D/<Source>_<split>.json and the images."),
           images: int = typer.Option(1000, "--images", min=1, help="Number of images over all sources and splits."),
           seed: int = typer.Option(0, "--seed", help="Random seed; the same seed gives the same dataset."),
-          overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing OUT.")) -> None:
+          overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing OUT."),
+          threads: Optional[int] = THREADS_OPTION) -> None:
     """Write a synthetic dataset in the Omni3D layout (rendered cuboids, every annotation field filled)."""
+    _threads(threads)
     from .data.synth import SynthConfig, write_synth
 
     write_synth(SynthConfig(images=images, seed=seed), out, overwrite=overwrite)
@@ -90,8 +103,10 @@ def prepare(omni3d: List[Path] = typer.Option(..., "--omni3d",
             device: Optional[str] = typer.Option(None, "--device",
                                                  help="Device for SAM2 (default: CUDA if available)."),
             overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out."),
-            overrides: Optional[List[str]] = typer.Argument(None, help=OVERRIDES_HELP)) -> None:
+            overrides: Optional[List[str]] = typer.Argument(None, help=OVERRIDES_HELP),
+            threads: Optional[int] = THREADS_OPTION) -> None:
     """Filter, project and order Omni3D annotations into prepared/ (annotations, samples.h5, report)."""
+    _threads(threads)
     from .config import load_sections
     from .stages.prepare import PrepareConfig, run_prepare
 
@@ -123,8 +138,10 @@ def train(prepared: Path = typer.Option(..., "--prepared", help="prepared/ folde
           stop_after: Optional[int] = typer.Option(None, "--stop-after", min=1,
                                                    help="Stop after this many epochs of this invocation (continue "
                                                         "later with --resume)."),
-          overrides: Optional[List[str]] = typer.Argument(None, help=OVERRIDES_HELP)) -> None:
+          overrides: Optional[List[str]] = typer.Argument(None, help=OVERRIDES_HELP),
+          threads: Optional[int] = THREADS_OPTION) -> None:
     """Train MoCA3D on cached features; under torchrun --nproc-per-node K it runs DDP."""
+    _threads(threads)
     from .stages.train import default_out, load_recipe, resume_recipe, run_train
 
     given = ([f"train.device={device}"] if device is not None else []) + list(overrides or [])
@@ -169,8 +186,10 @@ def cache_features(prepared: Optional[Path] = typer.Option(None, "--prepared",
                                               help="Join the complete shards in --out into features.h5."),
                    recipe: str = typer.Option("omni3d_paper", "--recipe",
                                               help="Recipe name or YAML path (its features: section)."),
-                   overrides: Optional[List[str]] = typer.Argument(None, help=OVERRIDES_HELP)) -> None:
+                   overrides: Optional[List[str]] = typer.Argument(None, help=OVERRIDES_HELP),
+                   threads: Optional[int] = THREADS_OPTION) -> None:
     """Cache frozen DINOv3 features of every image of a prepared artifact (HDF5, one row per image)."""
+    _threads(threads)
     from .config import load_sections
     from .stages.cache_features import FeaturesConfig, parse_shard, run_cache_features
     from .stages.cache_features import merge as merge_shards
@@ -222,8 +241,10 @@ def eval_(prepared: Path = typer.Option(..., "--prepared",
                                                help="cpu, cuda or cuda:N (default: CUDA if available)."),
           recipe: Optional[str] = typer.Option(None, "--recipe", help="Recipe name or YAML path (its eval: section)."),
           overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out."),
-          overrides: Optional[List[str]] = typer.Argument(None, help=OVERRIDES_HELP)) -> None:
+          overrides: Optional[List[str]] = typer.Argument(None, help=OVERRIDES_HELP),
+          threads: Optional[int] = THREADS_OPTION) -> None:
     """Score a checkpoint or a predictions file: PAG_uv, PAG_d, NHD, IoU3D per dataset and pooled."""
+    _threads(threads)
     from .config import load_sections
     from .stages.evaluate import EvalConfig, run_eval
 
@@ -259,8 +280,10 @@ def predict(image: Path = typer.Argument(..., help="An RGB image (any format Ope
                                                  help="cpu, cuda or cuda:N (default: CUDA if available)."),
             dtype: str = typer.Option("auto", "--dtype",
                                       help="Backbone compute dtype: auto | fp32 | bf16 | fp16 (as cache-features)."),
-            overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out.")) -> None:
+            overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out."),
+            threads: Optional[int] = THREADS_OPTION) -> None:
     """Corners, depths and a 3D box for each 2D box of one image, with an overlay picture."""
+    _threads(threads)
     from .stages.predict import PredictConfig, parse_K, parse_numbers, read_boxes_file, run_predict
 
     given = [parse_numbers(b, 4, "--box") for b in box or []]
@@ -285,10 +308,12 @@ def viz(prepared: Path = typer.Argument(..., help="prepared/ folder (moca3d prep
 
 @app.command()
 def demo(out: Path = typer.Option(Path("demo_out"), "--out", help="Folder for every stage's artifact."),
-         quick: bool = typer.Option(False, "--quick", help="A smaller run (under a minute) for CI.")) -> None:
+         quick: bool = typer.Option(False, "--quick", help="A smaller run (under a minute) for CI."),
+         threads: Optional[int] = THREADS_OPTION) -> None:
     """The whole chain on synthetic data on a CPU: synth, prepare, cache-features, train, eval, predict.
 
     An earlier demo's artifacts in --out are replaced; a folder holding anything else is refused."""
+    _threads(threads)
     from .stages.demo import run_demo
 
     run_demo(out, quick=quick)

@@ -1,13 +1,21 @@
-"""Device choice: CUDA when available, else CPU; `--device` overrides."""
+"""Device choice: CUDA when available, else CPU; `--device` overrides. CPU threads: `configure_threads`."""
 
 from __future__ import annotations
 
-import torch
+import os
+import sys
+import time
+from typing import TYPE_CHECKING
 
 from .errors import MocaError
 
+if TYPE_CHECKING:
+    import torch
+
 
 def resolve_device(name: str | None = None) -> torch.device:
+    import torch
+
     if name in (None, "", "auto"):
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     try:
@@ -17,3 +25,55 @@ def resolve_device(name: str | None = None) -> torch.device:
     if device.type == "cuda" and not torch.cuda.is_available():
         raise MocaError(f"--device '{name}': CUDA is not available on this machine (use --device cpu)")
     return device
+
+
+def _runnable_others() -> int:
+    """Processes other than this one that are runnable right now (system-wide, from /proc/stat).
+
+    Instantaneous, unlike the load average, which takes a minute to see a competitor that
+    started with us; the median of a few samples ignores a momentary spike."""
+    counts = []
+    for i in range(5):
+        try:
+            with open("/proc/stat") as f:
+                line = next((ln for ln in f if ln.startswith("procs_running")), "procs_running 1")
+        except OSError:
+            return 0
+        counts.append(int(line.split()[1]) - 1)  # minus this process, which is running while it reads
+        if i < 4:
+            time.sleep(0.01)
+    return max(0, sorted(counts)[len(counts) // 2])
+
+
+def free_cores() -> int:
+    """Cores this process may use (its affinity mask) less those other runnable processes occupy, ≥ 1."""
+    allowed = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, allowed - _runnable_others())
+
+
+def auto_threads() -> int:
+    """Intra-op threads for this process: one in a DataLoader worker (the main process owns the
+    cores), the free cores shared among torchrun's local processes, else all free cores. An
+    OpenMP thread that has to share its core with another busy process stalls every parallel
+    region, which is why a busy core is not counted."""
+    torch = sys.modules.get("torch")  # a DataLoader worker has torch loaded; prepare need not load it
+    if torch is not None and torch.utils.data.get_worker_info() is not None:
+        return 1
+    local_procs = max(1, int(os.environ.get("LOCAL_WORLD_SIZE", "1") or 1))
+    return max(1, free_cores() // local_procs)
+
+
+def configure_threads(requested: int | None = None) -> int:
+    """Set torch's intra-op thread count once per command: `requested` (`--threads N`) or
+    `auto_threads()`. Returns the count set.
+
+    Through OMP_NUM_THREADS too, so that a command that has not imported torch (prepare without
+    SAM2) does not import it for this, and torch picks the count up when it is loaded."""
+    if requested is not None and requested < 1:
+        raise MocaError(f"--threads {requested}: must be ≥ 1")
+    threads = requested or auto_threads()
+    os.environ["OMP_NUM_THREADS"] = str(threads)
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        torch.set_num_threads(threads)
+    return threads

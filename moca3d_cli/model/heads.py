@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import torch
+import torch.nn.functional as F
 from torch import nn
 
 HEATMAPS = "corner heatmaps"   # the reference's ModuleDict keys, spaces included (state-dict names)
@@ -16,7 +18,10 @@ def _head(channels: int, final: nn.Module) -> nn.Sequential:
 
 class DenseHeads(nn.Module):
     """Conv3×3 → ReLU → Conv1×1 → activation. Conv biases start at 0, the heatmap's last at
-    `heatmap_bias` so that initial heatmaps are ≈ sigmoid(−2.19) = 0.1, not 0.5."""
+    `heatmap_bias` so that initial heatmaps are ≈ sigmoid(−2.19) = 0.1, not 0.5.
+
+    Both heads run as one: a 3×3 convolution with both heads' filters stacked (one pass over the
+    128×128 input instead of two) and a grouped 1×1 convolution (each head reads its own half)."""
 
     def __init__(self, channels: int, heatmap_bias: float = -2.19):
         super().__init__()
@@ -29,4 +34,11 @@ class DenseHeads(nn.Module):
         self.heads_dict[HEATMAPS][2].bias.data.fill_(heatmap_bias)
 
     def forward(self, x):
-        return {role: head(x) for role, head in self.heads_dict.items()}
+        """(B, C, H, W) -> {HEATMAPS, DEPTHS: (B, 8, H, W), contiguous}."""
+        heads = list(self.heads_dict.values())
+        hidden = F.relu_(F.conv2d(x, torch.cat([h[0].weight for h in heads]), torch.cat([h[0].bias for h in heads]),
+                                  padding=1))
+        out = F.conv2d(hidden, torch.cat([h[2].weight for h in heads]), torch.cat([h[2].bias for h in heads]),
+                       groups=len(heads)).contiguous()
+        return {role: head[3](part) for (role, head), part in zip(self.heads_dict.items(), out.split(NUM_CORNERS, 1),
+                                                                  strict=True)}

@@ -27,9 +27,10 @@ from .transformer import (
     TransformerEncoder,
     TransformerEncoderLayer,
     guard_key_padding,
+    key_bias,
     patch_padding_mask,
 )
-from .upsample import UpsampleLayer
+from .upsample import UpsampleLayer, map_format
 
 
 class MoCA3D(nn.Module):
@@ -66,7 +67,9 @@ class MoCA3D(nn.Module):
         [+ `decoder_feat` (B,d,32,32)]. The direct head returns corners_px and depths_virtual only."""
         self._check_inputs(features, box_norm, padding_mask)
         cfg = self.config
-        features = features.to(self.conv1x1.weight.dtype)  # e.g. float16 straight from the feature store
+        # e.g. float16 straight from the feature store. Channels-last (without autograd, `map_format`)
+        # from the first convolution on: (B, C, H, W) maps and (B, H·W, C) tokens are views of one another.
+        features = features.to(self.conv1x1.weight.dtype).contiguous(memory_format=map_format())
         x = self.conv1x1(features)
         B, C, H, W = x.shape
         if cfg.use_box_prior:
@@ -77,6 +80,7 @@ class MoCA3D(nn.Module):
                 drop = (torch.rand((B, 1, 1, 1) if cfg.augment_per_sample else (), device=x.device)
                         < cfg.box_prior_dropout)
                 prior = torch.where(drop, torch.zeros_like(prior), prior)
+            prior = prior.contiguous(memory_format=map_format())
             x = x + torch.sigmoid(self.box_prior_alpha_logit) * self.box_prior_proj(prior)
         skip = x  # the skip path sees the features before token masking
 
@@ -88,16 +92,16 @@ class MoCA3D(nn.Module):
             if cfg.mask_scale_by_keep_ratio:
                 x = x / keep.to(x.dtype).mean(dim=(1, 2, 3), keepdim=True).clamp(min=1e-6)
 
-        pos = self.position_encoding(x).flatten(2).permute(2, 0, 1)          # (HW, B, C)
+        pos = self.position_encoding.tokens(H, W, x.device)                  # (1, HW, C)
         key_padding = patch_padding_mask(padding_mask, (H, W))
         if keep is not None and cfg.exclude_masked_token_attn:
             key_padding = key_padding | ~keep.flatten(1)
-        key_padding = guard_key_padding(key_padding)
-        box_tokens = self.box_embedding(box_norm).permute(1, 0, 2)           # (9, B, C)
+        bias = key_bias(guard_key_padding(key_padding), x.dtype)
+        box_tokens = self.box_embedding(box_norm)                             # (B, 9, C)
 
-        tokens = self.transformer_encoder(x.flatten(2).permute(2, 0, 1), key_padding, pos)
-        tokens = self.transformer_decoder(tokens, box_tokens, key_padding, pos)
-        decoder_feat = tokens.permute(1, 2, 0).reshape(B, C, H, W)
+        tokens = self.transformer_encoder(x.permute(0, 2, 3, 1).reshape(B, H * W, C), bias, pos)
+        tokens = self.transformer_decoder(tokens, box_tokens, bias, pos)
+        decoder_feat = tokens.view(B, H, W, C).permute(0, 3, 1, 2)           # channels-last (B, C, H, W)
 
         fused = self.upsample(decoder_feat, skip)
         if cfg.head == "direct":

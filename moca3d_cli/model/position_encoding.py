@@ -26,12 +26,25 @@ class PositionEmbeddingSine(nn.Module):
         super().__init__()
         self.num_pos_feats = num_pos_feats
         self.temperature = temperature
+        # It depends on the grid shape alone, so it is computed once per (H, W, device).
+        self._tokens: dict[tuple, torch.Tensor] = {}
+
+    def tokens(self, H: int, W: int, device) -> torch.Tensor:
+        """(1, H·W, 2·num_pos_feats) float32, row-major tokens (the batch-first transformer's layout)."""
+        key = (H, W, str(device))
+        if key not in self._tokens:
+            with torch.inference_mode(False), torch.no_grad():  # a plain tensor, reusable by autograd later
+                self._tokens[key] = self._encode(H, W, device)
+        return self._tokens[key]
+
+    def _encode(self, H: int, W: int, device) -> torch.Tensor:
+        dim_t = sine_frequencies(self.num_pos_feats, self.temperature, device)
+        y_embed = torch.arange(1, H + 1, dtype=torch.float32, device=device)[:, None].expand(H, W)
+        x_embed = torch.arange(1, W + 1, dtype=torch.float32, device=device)[None, :].expand(H, W)
+        pos = torch.cat((sine_encode(y_embed, dim_t), sine_encode(x_embed, dim_t)), dim=-1)
+        return pos.reshape(1, H * W, -1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x (B, C, H, W) -> (B, 2·num_pos_feats, H, W) in float32."""
         B, _, H, W = x.shape
-        dim_t = sine_frequencies(self.num_pos_feats, self.temperature, x.device)
-        y_embed = torch.arange(1, H + 1, dtype=torch.float32, device=x.device)[:, None].expand(H, W)
-        x_embed = torch.arange(1, W + 1, dtype=torch.float32, device=x.device)[None, :].expand(H, W)
-        pos = torch.cat((sine_encode(y_embed, dim_t), sine_encode(x_embed, dim_t)), dim=-1)
-        return pos.permute(2, 0, 1)[None].expand(B, -1, -1, -1)
+        return self.tokens(H, W, x.device).view(1, H, W, -1).permute(0, 3, 1, 2).expand(B, -1, -1, -1)

@@ -1,15 +1,25 @@
 """Pre-norm transformer: an encoder over the image tokens and a decoder whose image tokens
-attend to the 9 box tokens. Sequence-first (N, B, C), as DETR and the reference."""
+attend to the 9 box tokens. Batch-first (B, N, C) inside, so tokens are a free view of the
+channels-last feature map and no layer transposes its input.
+
+Attention runs on the nn.MultiheadAttention parameters (the reference's state-dict names) through
+`scaled_dot_product_attention` when no attention dropout is drawn. Training with attention dropout
+takes an explicit softmax (PyTorch's CPU flash kernel has no dropout and its fallback adds
+all-masked-row checks on every score): the mask is folded into the score GEMM and the dropout keep
+mask is drawn from 16-bit random integers, two per 32-bit draw.
+"""
 
 from __future__ import annotations
 
 import copy
+import math
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 _ACTIVATIONS = {"relu": F.relu, "gelu": F.gelu}
+_RANDOM_LEVELS = 1 << 16  # the keep mask compares 16-bit uniform integers against a threshold
 
 
 def patch_padding_mask(padding_mask: torch.Tensor, grid_hw: tuple[int, int]) -> torch.Tensor:
@@ -26,10 +36,76 @@ def guard_key_padding(key_padding_mask: torch.Tensor) -> torch.Tensor:
     return key_padding_mask & ~key_padding_mask.all(dim=1, keepdim=True)
 
 
-def _attend(attn: nn.MultiheadAttention, q, k, v, key_padding_mask=None):
-    # need_weights=False takes PyTorch's scaled_dot_product_attention path: same math as the
-    # reference's explicit softmax, without materialising averaged weights.
-    return attn(q, k, v, key_padding_mask=key_padding_mask, need_weights=False)[0]
+def keep_mask(shape, p: float, device) -> torch.Tensor:
+    """Bool tensor, each element True with probability 1 − p (to 1/65536: p is rounded to a
+    multiple of 2⁻¹⁶, e.g. 0.15 → 0.149994). Two 16-bit draws per 32-bit random number: about half
+    the time of `bernoulli_` on a CPU."""
+    n = math.prod(shape)
+    bits = torch.empty((n + 1) // 2, dtype=torch.int32, device=device).random_(-(1 << 31), (1 << 31) - 1)
+    threshold = round(p * _RANDOM_LEVELS) - _RANDOM_LEVELS // 2
+    return (bits.view(torch.int16)[:n] >= threshold).view(shape)
+
+
+def dropout(x: torch.Tensor, p: float, training: bool) -> torch.Tensor:
+    """Inverted dropout as F.dropout, with the cheaper keep mask."""
+    if not training or p == 0.0:
+        return x
+    if p == 1.0:
+        return x * 0.0
+    return x * (keep_mask(x.shape, p, x.device).to(x.dtype) * (1.0 / (1.0 - p)))
+
+
+class Dropout(nn.Dropout):
+    """nn.Dropout (same repr, no parameters) drawing its mask with `keep_mask`."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return dropout(x, self.p, self.training)
+
+
+def key_bias(key_padding_mask: torch.Tensor | None, dtype) -> torch.Tensor | None:
+    """(B, N) bool (True = padding) -> (B, 1, 1, N) additive score bias (0 or −inf), or None."""
+    if key_padding_mask is None:
+        return None
+    zero = torch.zeros(key_padding_mask.shape, dtype=dtype, device=key_padding_mask.device)
+    return zero.masked_fill_(key_padding_mask, float("-inf"))[:, None, None, :]
+
+
+def _heads(x: torch.Tensor, nhead: int) -> torch.Tensor:
+    B, N, C = x.shape
+    return x.view(B, N, nhead, C // nhead).transpose(1, 2)          # (B, h, N, d), a view
+
+
+def attention(attn: nn.MultiheadAttention, q_in: torch.Tensor, k_in: torch.Tensor, v_in: torch.Tensor,
+              bias: torch.Tensor | None = None) -> torch.Tensor:
+    """nn.MultiheadAttention's computation, batch-first (B, N, C) and with an additive (B, 1, 1, Nk)
+    score bias from `key_bias`. Dropout on the attention weights with p = attn.dropout in training."""
+    C, h = attn.embed_dim, attn.num_heads
+    w, b = attn.in_proj_weight, attn.in_proj_bias
+    if q_in is k_in:  # self-attention: q and k share their input, one GEMM for both
+        q, k = F.linear(q_in, w[:2 * C], b[:2 * C]).split(C, dim=-1)
+    else:
+        q, k = F.linear(q_in, w[:C], b[:C]), F.linear(k_in, w[C:2 * C], b[C:2 * C])
+    v = F.linear(v_in, w[2 * C:], b[2 * C:])
+    q, k, v = _heads(q, h), _heads(k, h), _heads(v, h)
+    if bias is not None and bias.dtype != q.dtype:
+        bias = bias.to(q.dtype)  # autocast: SDPA takes a float mask only in the query's dtype
+    p = attn.dropout if attn.training else 0.0
+    if p == 0.0:
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=bias)
+    else:
+        # Scale folded into q (N·d, not N·N, multiplies); bias (if any) into the score GEMM.
+        q = q * (1.0 / math.sqrt(q.shape[-1]))
+        kt = k.transpose(-2, -1)
+        B, _, N, d = q.shape
+        if bias is None:
+            scores = q @ kt
+        else:
+            # The bias broadcasts over the query rows inside the GEMM: no (B·h, N, Nk) bias tensor.
+            scores = torch.baddbmm(bias.expand(B, h, 1, -1).reshape(B * h, 1, -1), q.reshape(B * h, N, d),
+                                   kt.reshape(B * h, d, -1)).view(B, h, N, -1)
+        out = dropout(scores.softmax(dim=-1), p, True) @ v
+    B, _, N, _ = out.shape
+    return attn.out_proj(out.transpose(1, 2).reshape(B, N, C))
 
 
 class TransformerEncoderLayer(nn.Module):
@@ -37,18 +113,19 @@ class TransformerEncoderLayer(nn.Module):
         super().__init__()
         self.self_attn = nn.MultiheadAttention(d_model, nhead, dropout=dropout)
         self.linear1 = nn.Linear(d_model, dim_feedforward)
-        self.dropout = nn.Dropout(dropout)
+        self.dropout = Dropout(dropout)
         self.linear2 = nn.Linear(dim_feedforward, d_model)
         self.norm1 = nn.LayerNorm(d_model)
         self.norm2 = nn.LayerNorm(d_model)
-        self.dropout1 = nn.Dropout(dropout)
-        self.dropout2 = nn.Dropout(dropout)
+        self.dropout1 = Dropout(dropout)
+        self.dropout2 = Dropout(dropout)
         self.activation = _ACTIVATIONS[activation]
 
-    def forward(self, x, key_padding_mask=None, pos=None):
+    def forward(self, x, bias=None, pos=None):
+        """x (B, N, C), bias from `key_bias`, pos (1 or B, N, C)."""
         h = self.norm1(x)
         qk = h + pos
-        x = x + self.dropout1(_attend(self.self_attn, qk, qk, h, key_padding_mask))
+        x = x + self.dropout1(attention(self.self_attn, qk, qk, h, bias))
         h = self.linear2(self.dropout(self.activation(self.linear1(self.norm2(x)))))
         return x + self.dropout2(h)
 
@@ -62,21 +139,22 @@ class TransformerDecoderLayer(nn.Module):
         self.self_attn = nn.MultiheadAttention(d_model, nhead, dropout=dropout)
         self.cross_attn = nn.MultiheadAttention(d_model, nhead, dropout=dropout)
         self.linear1 = nn.Linear(d_model, dim_feedforward)
-        self.dropout = nn.Dropout(dropout)
+        self.dropout = Dropout(dropout)
         self.linear2 = nn.Linear(dim_feedforward, d_model)
         self.norm1 = nn.LayerNorm(d_model)
         self.norm2 = nn.LayerNorm(d_model)
         self.norm3 = nn.LayerNorm(d_model)
-        self.dropout1 = nn.Dropout(dropout)
-        self.dropout2 = nn.Dropout(dropout)
-        self.dropout3 = nn.Dropout(dropout)
+        self.dropout1 = Dropout(dropout)
+        self.dropout2 = Dropout(dropout)
+        self.dropout3 = Dropout(dropout)
         self.activation = _ACTIVATIONS[activation]
 
-    def forward(self, x, box_tokens, key_padding_mask=None, pos=None):
+    def forward(self, x, box_tokens, bias=None, pos=None):
+        """x (B, N, C), box_tokens (B, 9, C)."""
         h = self.norm1(x)
         qk = h + pos
-        x = x + self.dropout1(_attend(self.self_attn, qk, qk, h, key_padding_mask))
-        x = x + self.dropout2(_attend(self.cross_attn, self.norm2(x) + pos, box_tokens, box_tokens))
+        x = x + self.dropout1(attention(self.self_attn, qk, qk, h, bias))
+        x = x + self.dropout2(attention(self.cross_attn, self.norm2(x) + pos, box_tokens, box_tokens))
         h = self.linear2(self.dropout(self.activation(self.linear1(self.norm3(x)))))
         return x + self.dropout3(h)
 
@@ -88,9 +166,9 @@ class TransformerEncoder(nn.Module):
         super().__init__()
         self.layers = nn.ModuleList(copy.deepcopy(layer) for _ in range(num_layers))
 
-    def forward(self, x, key_padding_mask=None, pos=None):
+    def forward(self, x, bias=None, pos=None):
         for layer in self.layers:
-            x = layer(x, key_padding_mask=key_padding_mask, pos=pos)
+            x = layer(x, bias=bias, pos=pos)
         return x
 
 
@@ -99,7 +177,7 @@ class TransformerDecoder(nn.Module):
         super().__init__()
         self.layers = nn.ModuleList(copy.deepcopy(layer) for _ in range(num_layers))
 
-    def forward(self, x, box_tokens, key_padding_mask=None, pos=None):
+    def forward(self, x, box_tokens, bias=None, pos=None):
         for layer in self.layers:
-            x = layer(x, box_tokens, key_padding_mask=key_padding_mask, pos=pos)
+            x = layer(x, box_tokens, bias=bias, pos=pos)
         return x

@@ -137,7 +137,7 @@ def kernels(device_name: str = "cpu") -> str:
 
 
 def run_step(which: str, batch: int, repeats: int, weights: str) -> float:
-    """Seconds (median of `repeats`, after one warm-up) of one paper-model eval forward or training
+    """Seconds (median of `repeats`, after a warm-up) of one paper-model eval forward or training
     step (forward + loss + backward + AdamW) at `batch`, fp32, on the weights in `weights`."""
     cfg = MoCA3DConfig()
     model = build_model(cfg)
@@ -147,18 +147,19 @@ def run_step(which: str, batch: int, repeats: int, weights: str) -> float:
     optimizer = torch.optim.AdamW(model.parameters(), lr=1e-4)
     torch.manual_seed(0)
 
-    def step():
+    def step(n=batch):
         if which == "eval":
             model.eval()
             with torch.no_grad():
-                model(features, box, mask)
+                model(features[:n], box[:n], mask[:n])
             return
         model.train()
-        criterion(model(features, box, mask), targets, epoch=10, num_epochs=120)["total"].backward()
+        criterion(model(features[:n], box[:n], mask[:n]), {k: v[:n] for k, v in targets.items()}, epoch=10,
+                  num_epochs=120)["total"].backward()
         optimizer.step()
         optimizer.zero_grad(set_to_none=True)
 
-    step()
+    step(1)  # warm-up (kernels chosen, optimizer state allocated) at batch 1: a batch-8 step is minutes on a busy CPU
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()

@@ -46,13 +46,16 @@ def keep_mask(shape, p: float, device) -> torch.Tensor:
     return (bits.view(torch.int16)[:n] >= threshold).view(shape)
 
 
-def dropout(x: torch.Tensor, p: float, training: bool) -> torch.Tensor:
-    """Inverted dropout as F.dropout, with the cheaper keep mask."""
+def dropout(x: torch.Tensor, p: float, training: bool, rescale: bool = True) -> torch.Tensor:
+    """Inverted dropout as F.dropout, with the cheaper keep mask, multiplied in as bool (no float
+    mask tensor; autograd keeps one byte per element). `rescale=False` leaves the 1/(1 − p) to the
+    caller, for attention weights where it is cheaper on the (N, d) output than on the (N, N) weights."""
     if not training or p == 0.0:
         return x
     if p == 1.0:
         return x * 0.0
-    return x * (keep_mask(x.shape, p, x.device).to(x.dtype) * (1.0 / (1.0 - p)))
+    kept = x * keep_mask(x.shape, p, x.device)
+    return kept * (1.0 / (1.0 - p)) if rescale else kept
 
 
 class Dropout(nn.Dropout):
@@ -103,7 +106,7 @@ def attention(attn: nn.MultiheadAttention, q_in: torch.Tensor, k_in: torch.Tenso
             # The bias broadcasts over the query rows inside the GEMM: no (B·h, N, Nk) bias tensor.
             scores = torch.baddbmm(bias.expand(B, h, 1, -1).reshape(B * h, 1, -1), q.reshape(B * h, N, d),
                                    kt.reshape(B * h, d, -1)).view(B, h, N, -1)
-        out = dropout(scores.softmax(dim=-1), p, True) @ v
+        out = (dropout(scores.softmax(dim=-1), p, True, rescale=False) @ v) * (1.0 / (1.0 - p))
     B, _, N, _ = out.shape
     return attn.out_proj(out.transpose(1, 2).reshape(B, N, C))
 

@@ -158,3 +158,39 @@ def test_box_prior_dropout_and_ablation():
     trainable = sum(p.numel() for p in model.parameters() if p.requires_grad)
     assert trainable == sum(p.numel() for p in build_model(MoCA3DConfig(**SMALL)).parameters()) - \
         sum(p.numel() for p in model.box_prior_proj.parameters()) - 1
+
+
+def test_attention_on_mha_weights_equals_multihead_attention():
+    from moca3d_cli.model.transformer import attention, key_bias
+
+    torch.manual_seed(0)
+    mha = torch.nn.MultiheadAttention(64, 4, dropout=0.15).eval()
+    x, pos, ctx = torch.randn(2, 50, 64), torch.randn(1, 50, 64), torch.randn(2, 9, 64)
+    pad = torch.zeros(2, 50, dtype=torch.bool)
+    pad[1, 30:] = True
+    qk = x + pos
+    seq = lambda t: t.transpose(0, 1)  # noqa: E731  (nn.MultiheadAttention is sequence-first)
+    with torch.no_grad():
+        ours = attention(mha, qk, qk, x, key_bias(pad, x.dtype))
+        theirs = mha(seq(qk), seq(qk), seq(x), key_padding_mask=pad, need_weights=False)[0]
+        assert torch.allclose(ours, seq(theirs), atol=1e-5)
+        assert torch.allclose(attention(mha, x, ctx, ctx), seq(mha(seq(x), seq(ctx), seq(ctx))[0]), atol=1e-5)
+    # Training: the explicit-softmax path, p = 0 gives the same numbers; p > 0 drops weights.
+    mha.train()
+    mha.dropout = 0.0
+    assert torch.allclose(attention(mha, qk, qk, x, key_bias(pad, x.dtype)), ours, atol=1e-5)
+    mha.dropout = 0.15
+    assert not torch.allclose(attention(mha, qk, qk, x, key_bias(pad, x.dtype)), ours, atol=1e-3)
+
+
+def test_dropout_keep_rate_and_scale():
+    from moca3d_cli.model.transformer import dropout, keep_mask
+
+    torch.manual_seed(0)
+    keep = keep_mask((1000, 1001), 0.15, "cpu")
+    assert keep.shape == (1000, 1001) and abs(keep.float().mean().item() - 0.85) < 2e-3
+    x = torch.ones(1000, 1000)
+    out = dropout(x, 0.15, True)
+    assert out.unique().tolist() == pytest.approx([0.0, 1 / 0.85])
+    assert abs(out.mean().item() - 1.0) < 3e-3
+    assert dropout(x, 0.15, False) is x

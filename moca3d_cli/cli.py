@@ -309,14 +309,16 @@ def viz(prepared: Path = typer.Argument(..., help="prepared/ folder (moca3d prep
 @app.command()
 def demo(out: Path = typer.Option(Path("demo_out"), "--out", help="Folder for every stage's artifact."),
          quick: bool = typer.Option(False, "--quick", help="A smaller run (under a minute) for CI."),
-         threads: Optional[int] = THREADS_OPTION) -> None:
+         threads: Optional[int] = THREADS_OPTION,
+         overrides: Optional[List[str]] = typer.Argument(None, help=OVERRIDES_HELP + "; demo.images=N, "
+                                                         "demo.backbone_depth=N")) -> None:
     """The whole chain on synthetic data on a CPU: synth, prepare, cache-features, train, eval, predict.
 
     An earlier demo's artifacts in --out are replaced; a folder holding anything else is refused."""
     _threads(threads)
     from .stages.demo import run_demo
 
-    run_demo(out, quick=quick)
+    run_demo(out, quick=quick, overrides=list(overrides or []))
 
 def main(argv: list[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)

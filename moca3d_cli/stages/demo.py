@@ -35,19 +35,41 @@ from ..model.backbone import make_random_original_checkpoint
 
 RECIPE = "demo"
 PARTS = ("synth", "prepared", "dinov3_vit_tiny.pth", "features", "train", "eval", "predict")
-BACKBONE_DEPTH = 2
-BACKBONE_HEADS = 2
+
+
+@dataclass
+class DemoConfig:
+    """`demo.KEY=VALUE` overrides: the parts of the demo that are not a stage's recipe section."""
+
+    images: int = 500           # synthetic images over all sources and splits
+    backbone_depth: int = 2     # the random DINOv3 ViT's blocks and heads (its width is model.feature_channels)
+    backbone_heads: int = 2
 
 
 @dataclass(frozen=True)
 class DemoSize:
-    images: int                 # synthetic images over all sources and splits
+    demo: tuple[str, ...]       # demo.* overrides
     train: tuple[str, ...]      # overrides on top of the demo recipe
 
 
-FULL = DemoSize(images=500, train=())
+FULL = DemoSize(demo=(), train=())
 # CI: the same chain, smaller; it runs end to end but is not expected to learn much.
-QUICK = DemoSize(images=60, train=("train.epochs=2", "train.epoch_length=96", "train.val_samples=32"))
+QUICK = DemoSize(demo=("demo.images=60",), train=("train.epochs=2", "train.epoch_length=96", "train.val_samples=32"))
+
+
+def _split_overrides(overrides: list[str], train_sections) -> dict[str, list[str]]:
+    """key=value overrides by who reads them: `demo`, `prepare`, `eval`, or the train recipe."""
+    groups: dict[str, list[str]] = {"demo": [], "prepare": [], "eval": [], "train": []}
+    for pair in overrides:
+        section = pair.split("=", 1)[0].split(".", 1)[0]
+        if section in ("demo", "prepare", "eval"):
+            groups[section].append(pair)
+        elif section in train_sections:
+            groups["train"].append(pair)
+        else:
+            raise MocaError(f"override '{pair}': the demo reads the sections demo, prepare, eval, "
+                            f"{', '.join(train_sections)} (e.g. train.epochs=12, demo.images=800)")
+    return groups
 
 
 def _clear(out: Path) -> None:
@@ -91,29 +113,36 @@ def _final_table(metrics: dict, timings: dict):
     return table, times
 
 
-def run_demo(out: Path = Path("demo_out"), quick: bool = False, seed: int = 0) -> dict:
-    """Run the chain into `out`; returns {"metrics": eval's metrics.json, "timings_s", "paths"}."""
+def run_demo(out: Path = Path("demo_out"), quick: bool = False, seed: int = 0,
+             overrides: list[str] | None = None) -> dict:
+    """Run the chain into `out`; returns {"metrics": eval's metrics.json, "timings_s", "paths"}.
+
+    `overrides`: key=value on top of the demo recipe (and of --quick's sizes), e.g. `train.epochs=12`,
+    `model.d_model=96`, `demo.images=800`, `demo.backbone_depth=1`."""
     from ..stages.cache_features import FeaturesConfig, run_cache_features
     from ..stages.evaluate import EvalConfig, run_eval
     from ..stages.predict import PredictConfig, run_predict
     from ..stages.prepare import PrepareConfig, run_prepare
-    from ..stages.train import BEST_WEIGHTS, load_recipe, run_train
+    from ..stages.train import BEST_WEIGHTS, SECTIONS, load_recipe, run_train
 
     out = Path(out)
     size = QUICK if quick else FULL
+    given = _split_overrides(list(overrides or []), SECTIONS)
+    # Every override is checked before anything is removed or written.
+    recipe = load_recipe(RECIPE, list(size.train) + given["train"])
+    sections = load_sections(RECIPE, given["prepare"] + given["eval"], {"prepare": PrepareConfig, "eval": EvalConfig})
+    demo = load_sections(None, list(size.demo) + given["demo"], {"demo": DemoConfig})["demo"]
     _clear(out)
     paths = {name.split(".")[0]: out / name for name in PARTS}
     paths["backbone"] = paths.pop("dinov3_vit_tiny")
-    recipe = load_recipe(RECIPE, list(size.train))
-    sections = load_sections(RECIPE, None, {"prepare": PrepareConfig, "eval": EvalConfig})
     timings: dict[str, float] = {}
 
     def stage(name: str, step: int):
         log(f"\n[{step}/6] {name}")
         return time.perf_counter()
 
-    t0 = t = stage(f"synth: {size.images} images", 1)
-    write_synth(SynthConfig(images=size.images, seed=seed), paths["synth"])
+    t0 = t = stage(f"synth: {demo.images} images", 1)
+    write_synth(SynthConfig(images=demo.images, seed=seed), paths["synth"])
     timings["synth"] = time.perf_counter() - t
 
     t = stage("prepare", 2)
@@ -122,8 +151,8 @@ def run_demo(out: Path = Path("demo_out"), quick: bool = False, seed: int = 0) -
     timings["prepare"] = time.perf_counter() - t
 
     t = stage("cache-features (a small random DINOv3 in the original .pth layout)", 3)
-    make_random_original_checkpoint(paths["backbone"], embed_dim=recipe.model.feature_channels, depth=BACKBONE_DEPTH,
-                                    num_heads=BACKBONE_HEADS, seed=seed)
+    make_random_original_checkpoint(paths["backbone"], embed_dim=recipe.model.feature_channels,
+                                    depth=demo.backbone_depth, num_heads=demo.backbone_heads, seed=seed)
     # fp32 and no workers: on a 2-core CPU the tiny backbone is faster without either.
     run_cache_features(paths["prepared"], paths["backbone"], paths["features"],
                        FeaturesConfig(batch_size=8, num_workers=0, dtype="fp32", device="cpu"))

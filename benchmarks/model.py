@@ -12,9 +12,10 @@ allocations, and torch.cuda memory stats do not exist on CPU.
 eval forward and training step (forward + loss + backward + AdamW), batch 8, fp32, one thread, each
 measurement in a fresh process, A (this tree) and B (REV, checked out with `git worktree add
 /tmp/ref-SHA SHA`, imported through PYTHONPATH) interleaved round by round, so that a machine shared
-with other work slows both alike; it prints each round's B/A-normalised ratio (time A / time B) and
-their median. Every run prints the kernels it ran: the CPU capability, whether bf16 is native (the
-`auto` dtypes choose fp32 where it is not), the attention kernels seen in eval and in training.
+with other work slows both alike; it prints each round's time ratio A / B, of the wall clock and of
+the process CPU time (on a busy machine the CPU time is the steadier one), and their medians.
+Every run prints the kernels it ran: the CPU capability, whether bf16 is native (the `auto` dtypes
+choose fp32 where it is not), the attention kernels seen in eval and in training.
 
     python benchmarks/model.py [--repeats 3] [--threads N] [--device cpu|cuda] [--quick] [--models paper,demo]
     python benchmarks/model.py --against $(git merge-base HEAD main) [--rounds 3] [--batch 8]
@@ -136,8 +137,8 @@ def kernels(device_name: str = "cpu") -> str:
             f"attention eval: {seen['eval']}, train: {seen['train']}")
 
 
-def run_step(which: str, batch: int, repeats: int, weights: str) -> float:
-    """Seconds (median of `repeats`, after a warm-up) of one paper-model eval forward or training
+def run_step(which: str, batch: int, repeats: int, weights: str) -> tuple[float, float]:
+    """(wall, CPU) seconds (median of `repeats`, after a warm-up) of one paper-model eval forward or training
     step (forward + loss + backward + AdamW) at `batch`, fp32, on the weights in `weights`."""
     cfg = MoCA3DConfig()
     model = build_model(cfg)
@@ -160,12 +161,13 @@ def run_step(which: str, batch: int, repeats: int, weights: str) -> float:
         optimizer.zero_grad(set_to_none=True)
 
     step(1)  # warm-up (kernels chosen, optimizer state allocated) at batch 1: a batch-8 step is minutes on a busy CPU
-    times = []
+    wall, cpu = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         step()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return statistics.median(wall), statistics.median(cpu)
 
 
 def _checkout(rev: str) -> Path:
@@ -191,7 +193,9 @@ def against(rev: str, rounds: int, batch: int, repeats: int) -> None:
         line = subprocess.run([sys.executable, __file__, "--kernels"], check=True, capture_output=True, text=True,
                               env={**os.environ, "PYTHONPATH": str(root), "OMP_NUM_THREADS": "1"}).stdout
         log(f"{name} ({root}): {line.strip()}")
-    ratios: dict[str, list[float]] = {"eval": [], "train": []}
+    # One thread: the process's CPU time is its compute, whatever else the machine runs; the wall
+    # time on a busy machine also counts the time it waited for a core.
+    ratios: dict[str, list[tuple[float, float]]] = {"eval": [], "train": []}
     rows = []
     for r in range(1, rounds + 1):
         for which in ("eval", "train"):
@@ -201,20 +205,22 @@ def against(rev: str, rounds: int, batch: int, repeats: int) -> None:
                        "--weights", str(weights)]
                 out = subprocess.run(cmd, check=True, capture_output=True, text=True,
                                      env={**os.environ, "PYTHONPATH": str(root), "OMP_NUM_THREADS": "1"})
-                seconds[name] = float(out.stdout.strip().splitlines()[-1])
-            ratios[which].append(seconds["A"] / seconds["B"])
-            rows.append((r, which, seconds["A"], seconds["B"], ratios[which][-1]))
-            log(f"round {r} {which}: A {seconds['A']:.2f} s, B {seconds['B']:.2f} s, A/B {ratios[which][-1]:.3f}")
-    table = Table(title=f"paper model, batch {batch}, fp32, 1 thread: A = {ROOT.name} vs B = {rev} ({tree}), "
-                        f"load average {os.getloadavg()[0]:.1f}")
-    for col in ("round", "case", "A s", "B s", "A/B"):
+                seconds[name] = tuple(map(float, out.stdout.strip().splitlines()[-1].split()))
+            (wall_a, cpu_a), (wall_b, cpu_b) = seconds["A"], seconds["B"]
+            ratios[which].append((wall_a / wall_b, cpu_a / cpu_b))
+            rows.append((str(r), which, f"{wall_a:.2f}", f"{wall_b:.2f}", f"{wall_a / wall_b:.3f}", f"{cpu_a:.2f}",
+                         f"{cpu_b:.2f}", f"{cpu_a / cpu_b:.3f}"))
+            log(f"round {r} {which}: " + ", ".join(rows[-1][2:]))
+    table = Table(title=f"paper model, batch {batch}, fp32, 1 thread: A = {ROOT.name} vs B = {rev} ({tree}); "
+                        f"load average {os.getloadavg()[0]:.1f} at the end")
+    for col in ("round", "case", "A wall s", "B wall s", "A/B wall", "A CPU s", "B CPU s", "A/B CPU"):
         table.add_column(col, justify="right")
-    for r, which, a, b, ratio in rows:
-        table.add_row(str(r), "eval forward" if which == "eval" else "training step", f"{a:.2f}", f"{b:.2f}",
-                      f"{ratio:.3f}")
+    names = {"eval": "eval forward", "train": "training step"}
+    for row in rows:
+        table.add_row(row[0], names[row[1]], *row[2:])
     for which in ("eval", "train"):
-        table.add_row("median", "eval forward" if which == "eval" else "training step", "", "",
-                      f"{statistics.median(ratios[which]):.3f}")
+        table.add_row("median", names[which], "", "", f"{statistics.median(r[0] for r in ratios[which]):.3f}", "", "",
+                      f"{statistics.median(r[1] for r in ratios[which]):.3f}")
     print_table(table)
 
 
@@ -239,7 +245,7 @@ def main() -> None:
         print(kernels(args.device))
         return
     if args.step:
-        print(run_step(args.step, args.batch, args.repeats, args.weights))
+        print(*run_step(args.step, args.batch, args.repeats, args.weights))
         return
     if args.against:
         against(args.against, args.rounds, args.batch, 1 if args.repeats == 3 else args.repeats)

@@ -78,11 +78,34 @@ def _heads(x: torch.Tensor, nhead: int) -> torch.Tensor:
     return x.view(B, N, nhead, C // nhead).transpose(1, 2)          # (B, h, N, d), a view
 
 
+def _few_keys_attention(attn: nn.MultiheadAttention, x: torch.Tensor, ctx: torch.Tensor) -> torch.Tensor:
+    """Attention from many queries x (B, N, C) to a few unmasked keys ctx (B, M, C), h·M < C (the 9
+    box tokens): the query projection is folded into the keys and the output projection into the
+    values, so each query costs two (C × h·M) products instead of two (C × C) ones."""
+    B, N, C = x.shape
+    M, h = ctx.shape[1], attn.num_heads
+    d = C // h
+    w, b = attn.in_proj_weight, attn.in_proj_bias
+    k = F.linear(ctx, w[C:2 * C], b[C:2 * C]).view(B, M, h, d) * (1.0 / math.sqrt(d))
+    v = F.linear(ctx, w[2 * C:], b[2 * C:]).view(B, M, h, d)
+    # score[n, (h, m)] = (x W_q,hᵀ + b_q,h) · k_hm = x · (W_q,hᵀ k_hm) + b_q,h · k_hm
+    k_in = torch.einsum("bmhd,hdc->bhmc", k, w[:C].view(h, d, C)).reshape(B, h * M, C)
+    k_bias = torch.einsum("bmhd,hd->bhm", k, b[:C].view(h, d)).reshape(B, 1, h * M)
+    weights = torch.baddbmm(k_bias, x, k_in.transpose(1, 2)).view(B, N, h, M).softmax(dim=-1)
+    p = attn.dropout if attn.training else 0.0
+    weights = dropout(weights, p, p > 0.0).view(B, N, h * M)
+    # out[n] = Σ_h (weights_h v_h) W_o,hᵀ + b_o = weights · (v W_o,hᵀ) + b_o
+    v_out = torch.einsum("bmhd,chd->bhmc", v, attn.out_proj.weight.view(C, h, d)).reshape(B, h * M, C)
+    return torch.baddbmm(attn.out_proj.bias, weights, v_out)
+
+
 def attention(attn: nn.MultiheadAttention, q_in: torch.Tensor, k_in: torch.Tensor, v_in: torch.Tensor,
               bias: torch.Tensor | None = None) -> torch.Tensor:
     """nn.MultiheadAttention's computation, batch-first (B, N, C) and with an additive (B, 1, 1, Nk)
     score bias from `key_bias`. Dropout on the attention weights with p = attn.dropout in training."""
     C, h = attn.embed_dim, attn.num_heads
+    if bias is None and k_in is v_in and h * k_in.shape[1] < C and q_in.shape[1] > k_in.shape[1]:
+        return _few_keys_attention(attn, q_in, k_in)
     w, b = attn.in_proj_weight, attn.in_proj_bias
     if q_in is k_in:  # self-attention: q and k share their input, one GEMM for both
         q, k = F.linear(q_in, w[:2 * C], b[:2 * C]).split(C, dim=-1)

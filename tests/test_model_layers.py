@@ -161,7 +161,7 @@ def test_box_prior_dropout_and_ablation():
 
 
 def test_attention_on_mha_weights_equals_multihead_attention():
-    from moca3d_cli.model.transformer import attention, key_bias
+    from moca3d_cli.model.transformer import Keys, attention, compact_keys, key_bias
 
     torch.manual_seed(0)
     mha = torch.nn.MultiheadAttention(64, 4, dropout=0.15).eval()
@@ -171,16 +171,25 @@ def test_attention_on_mha_weights_equals_multihead_attention():
     qk = x + pos
     seq = lambda t: t.transpose(0, 1)  # noqa: E731  (nn.MultiheadAttention is sequence-first)
     with torch.no_grad():
-        ours = attention(mha, qk, qk, x, key_bias(pad, x.dtype))
+        ours = attention(mha, qk, qk, x, Keys(None, key_bias(pad, x.dtype)))
         theirs = mha(seq(qk), seq(qk), seq(x), key_padding_mask=pad, need_weights=False)[0]
         assert torch.allclose(ours, seq(theirs), atol=1e-5)
+        # Only the kept keys, gathered: the same outputs.
+        keys = compact_keys(pad, x.dtype)
+        assert keys.index is None and compact_keys(pad[1:], x.dtype).index.shape == (1, 30)  # sample 0 keeps all
+        pad[0, :25] = True  # now sample 0 keeps 25, sample 1 30 keys: 30 gathered per sample
+        keys = compact_keys(pad, x.dtype)
+        assert keys.index.shape == (2, 30) and torch.isinf(keys.bias[0, 0, 0, 25:]).all()
+        assert torch.allclose(attention(mha, qk, qk, x, keys), seq(mha(seq(qk), seq(qk), seq(x), key_padding_mask=pad,
+                                                                       need_weights=False)[0]), atol=1e-5)
         assert torch.allclose(attention(mha, x, ctx, ctx), seq(mha(seq(x), seq(ctx), seq(ctx))[0]), atol=1e-5)
     # Training: the explicit-softmax path, p = 0 gives the same numbers; p > 0 drops weights.
     mha.train()
     mha.dropout = 0.0
-    assert torch.allclose(attention(mha, qk, qk, x, key_bias(pad, x.dtype)), ours, atol=1e-5)
+    pad[0, :25] = False
+    assert torch.allclose(attention(mha, qk, qk, x, compact_keys(pad, x.dtype)), ours, atol=1e-5)
     mha.dropout = 0.15
-    assert not torch.allclose(attention(mha, qk, qk, x, key_bias(pad, x.dtype)), ours, atol=1e-3)
+    assert not torch.allclose(attention(mha, qk, qk, x, compact_keys(pad, x.dtype)), ours, atol=1e-3)
 
 
 def test_dropout_keep_rate_and_scale():

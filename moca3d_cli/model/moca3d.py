@@ -26,8 +26,8 @@ from .transformer import (
     TransformerDecoderLayer,
     TransformerEncoder,
     TransformerEncoderLayer,
+    compact_keys,
     guard_key_padding,
-    key_bias,
     patch_padding_mask,
 )
 from .upsample import UpsampleLayer, map_format
@@ -96,11 +96,11 @@ class MoCA3D(nn.Module):
         key_padding = patch_padding_mask(padding_mask, (H, W))
         if keep is not None and cfg.exclude_masked_token_attn:
             key_padding = key_padding | ~keep.flatten(1)
-        bias = key_bias(guard_key_padding(key_padding), x.dtype)
+        keys = compact_keys(guard_key_padding(key_padding), x.dtype)
         box_tokens = self.box_embedding(box_norm)                             # (B, 9, C)
 
-        tokens = self.transformer_encoder(x.permute(0, 2, 3, 1).reshape(B, H * W, C), bias, pos)
-        tokens = self.transformer_decoder(tokens, box_tokens, bias, pos)
+        tokens = self.transformer_encoder(x.permute(0, 2, 3, 1).reshape(B, H * W, C), keys, pos)
+        tokens = self.transformer_decoder(tokens, box_tokens, keys, pos)
         decoder_feat = tokens.view(B, H, W, C).permute(0, 3, 1, 2)           # channels-last (B, C, H, W)
 
         fused = self.upsample(decoder_feat, skip)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import copy
 import math
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -73,6 +74,27 @@ def key_bias(key_padding_mask: torch.Tensor | None, dtype) -> torch.Tensor | Non
     return zero.masked_fill_(key_padding_mask, float("-inf"))[:, None, None, :]
 
 
+class Keys(NamedTuple):
+    """The keys of the image self-attention: `index` (B, K) of the tokens each sample attends to
+    (None: all N), `bias` (B, 1, 1, K) additive score bias (0 or −inf; None: no mask)."""
+
+    index: torch.Tensor | None
+    bias: torch.Tensor | None
+
+
+def compact_keys(key_padding_mask: torch.Tensor, dtype) -> Keys:
+    """(B, N) bool (True = padding or masked) -> the kept keys gathered to the front, K = the batch's
+    largest kept count. Dropped keys only ever get weight exp(−inf) = 0, so leaving them out of
+    the projections and the N×K score matrices changes no output; with letterbox padding and token
+    masking that is 10–35% of the keys."""
+    N = key_padding_mask.shape[1]
+    K = int((~key_padding_mask).sum(dim=1).max())
+    if K == N:
+        return Keys(None, key_bias(key_padding_mask, dtype))
+    index = torch.argsort(key_padding_mask.to(torch.uint8), dim=1, stable=True)[:, :K]  # kept first, in order
+    return Keys(index, key_bias(key_padding_mask.gather(1, index), dtype))
+
+
 def _heads(x: torch.Tensor, nhead: int) -> torch.Tensor:
     B, N, C = x.shape
     return x.view(B, N, nhead, C // nhead).transpose(1, 2)          # (B, h, N, d), a view
@@ -100,10 +122,14 @@ def _few_keys_attention(attn: nn.MultiheadAttention, x: torch.Tensor, ctx: torch
 
 
 def attention(attn: nn.MultiheadAttention, q_in: torch.Tensor, k_in: torch.Tensor, v_in: torch.Tensor,
-              bias: torch.Tensor | None = None) -> torch.Tensor:
-    """nn.MultiheadAttention's computation, batch-first (B, N, C) and with an additive (B, 1, 1, Nk)
-    score bias from `key_bias`. Dropout on the attention weights with p = attn.dropout in training."""
+              keys: Keys | None = None) -> torch.Tensor:
+    """nn.MultiheadAttention's computation, batch-first (B, N, C), on the keys `keys` selects (from
+    `compact_keys`; None: all, unmasked). Dropout on the attention weights with p = attn.dropout in training."""
     C, h = attn.embed_dim, attn.num_heads
+    bias = None if keys is None else keys.bias
+    if keys is not None and keys.index is not None:
+        index = keys.index[..., None].expand(-1, -1, C)
+        k_in, v_in = k_in.gather(1, index), v_in.gather(1, index)
     if bias is None and k_in is v_in and h * k_in.shape[1] < C and q_in.shape[1] > k_in.shape[1]:
         return _few_keys_attention(attn, q_in, k_in)
     w, b = attn.in_proj_weight, attn.in_proj_bias
@@ -147,11 +173,11 @@ class TransformerEncoderLayer(nn.Module):
         self.dropout2 = Dropout(dropout)
         self.activation = _ACTIVATIONS[activation]
 
-    def forward(self, x, bias=None, pos=None):
-        """x (B, N, C), bias from `key_bias`, pos (1 or B, N, C)."""
+    def forward(self, x, keys=None, pos=None):
+        """x (B, N, C), keys from `compact_keys`, pos (1 or B, N, C)."""
         h = self.norm1(x)
         qk = h + pos
-        x = x + self.dropout1(attention(self.self_attn, qk, qk, h, bias))
+        x = x + self.dropout1(attention(self.self_attn, qk, qk, h, keys))
         h = self.linear2(self.dropout(self.activation(self.linear1(self.norm2(x)))))
         return x + self.dropout2(h)
 
@@ -175,11 +201,11 @@ class TransformerDecoderLayer(nn.Module):
         self.dropout3 = Dropout(dropout)
         self.activation = _ACTIVATIONS[activation]
 
-    def forward(self, x, box_tokens, bias=None, pos=None):
+    def forward(self, x, box_tokens, keys=None, pos=None):
         """x (B, N, C), box_tokens (B, 9, C)."""
         h = self.norm1(x)
         qk = h + pos
-        x = x + self.dropout1(attention(self.self_attn, qk, qk, h, bias))
+        x = x + self.dropout1(attention(self.self_attn, qk, qk, h, keys))
         x = x + self.dropout2(attention(self.cross_attn, self.norm2(x) + pos, box_tokens, box_tokens))
         h = self.linear2(self.dropout(self.activation(self.linear1(self.norm3(x)))))
         return x + self.dropout3(h)
@@ -192,9 +218,9 @@ class TransformerEncoder(nn.Module):
         super().__init__()
         self.layers = nn.ModuleList(copy.deepcopy(layer) for _ in range(num_layers))
 
-    def forward(self, x, bias=None, pos=None):
+    def forward(self, x, keys=None, pos=None):
         for layer in self.layers:
-            x = layer(x, bias=bias, pos=pos)
+            x = layer(x, keys=keys, pos=pos)
         return x
 
 
@@ -203,7 +229,7 @@ class TransformerDecoder(nn.Module):
         super().__init__()
         self.layers = nn.ModuleList(copy.deepcopy(layer) for _ in range(num_layers))
 
-    def forward(self, x, box_tokens, bias=None, pos=None):
+    def forward(self, x, box_tokens, keys=None, pos=None):
         for layer in self.layers:
-            x = layer(x, box_tokens, bias=bias, pos=pos)
+            x = layer(x, box_tokens, keys=keys, pos=pos)
         return x

@@ -27,8 +27,8 @@ OVERRIDES_HELP = "key=value config overrides (e.g. train.lr=3e-4)"
 
 # One definition for every stage; `_threads(threads)` is each stage's first line.
 THREADS_OPTION = typer.Option(None, "--threads", min=1,
-                              help="CPU threads for torch (default: this process's cores not busy with other "
-                                   "processes; one per process under torchrun when cores are few).")
+                              help="CPU threads for torch (default: OMP_NUM_THREADS if set, else this process's "
+                                   "cores not busy with other processes, shared among torchrun's local processes).")
 
 
 def _threads(requested: Optional[int]) -> None:

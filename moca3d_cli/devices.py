@@ -64,14 +64,15 @@ def auto_threads() -> int:
 
 
 def configure_threads(requested: int | None = None) -> int:
-    """Set torch's intra-op thread count once per command: `requested` (`--threads N`) or
-    `auto_threads()`. Returns the count set.
+    """Set torch's intra-op thread count once per command: `requested` (`--threads N`), else the
+    user's OMP_NUM_THREADS, else `auto_threads()`. Returns the count set.
 
     Through OMP_NUM_THREADS too, so that a command that has not imported torch (prepare without
     SAM2) does not import it for this, and torch picks the count up when it is loaded."""
     if requested is not None and requested < 1:
         raise MocaError(f"--threads {requested}: must be ≥ 1")
-    threads = requested or auto_threads()
+    env = os.environ.get("OMP_NUM_THREADS", "")
+    threads = requested or (int(env) if env.isdigit() and int(env) > 0 else auto_threads())
     os.environ["OMP_NUM_THREADS"] = str(threads)
     torch = sys.modules.get("torch")
     if torch is not None:

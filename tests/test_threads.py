@@ -47,6 +47,14 @@ def test_threads_option_sets_torch_threads_in_a_stage(small_pipeline, tmp_path, 
     assert os.environ["OMP_NUM_THREADS"] == "1"  # and what the stage's subprocesses inherit
 
 
+def test_an_explicit_omp_num_threads_is_kept(restore_threads):
+    os.environ["OMP_NUM_THREADS"] = "3"
+    assert configure_threads(None) == 3 and torch.get_num_threads() == 3
+    os.environ.pop("OMP_NUM_THREADS")
+    n = configure_threads(None)  # automatic again: within the affinity mask
+    assert 1 <= n <= len(os.sched_getaffinity(0)) and torch.get_num_threads() == n
+
+
 def test_threads_option_rejects_zero(capsys):
     assert main(["synth", "unused_out", "--threads", "0"]) == 2
     assert "--threads" in capsys.readouterr().err

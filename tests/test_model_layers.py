@@ -203,3 +203,14 @@ def test_dropout_keep_rate_and_scale():
     assert out.unique().tolist() == pytest.approx([0.0, 1 / 0.85])
     assert abs(out.mean().item() - 1.0) < 3e-3
     assert dropout(x, 0.15, False) is x
+    # The folded forms: the same distribution as dropout then the operation.
+    from moca3d_cli.model.transformer import Dropout
+
+    drop, lin = Dropout(0.15), torch.nn.Linear(1000, 3)
+    res = drop.residual(x, x)
+    assert res.unique().tolist() == pytest.approx([1.0, 1 + 1 / 0.85]) and abs(res.mean().item() - 2.0) < 3e-3
+    with torch.no_grad():
+        lin.weight.fill_(1e-3)
+        assert abs(drop.linear(lin, x).mean().item() - lin(x).mean().item()) < 3e-3
+    drop.eval()
+    assert torch.equal(drop.residual(x, x), 2 * x) and torch.equal(drop.linear(lin, x), lin(x))

@@ -60,10 +60,23 @@ def dropout(x: torch.Tensor, p: float, training: bool, rescale: bool = True) -> 
 
 
 class Dropout(nn.Dropout):
-    """nn.Dropout (same repr, no parameters) drawing its mask with `keep_mask`."""
+    """nn.Dropout (same repr, no parameters) drawing its mask with `keep_mask`. `residual` and
+    `linear` fold the 1/(1 − p) into the operation that follows, one pass over the tensor fewer."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return dropout(x, self.p, self.training)
+
+    def residual(self, x: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+        """x + dropout(h)."""
+        if not self.training or self.p == 0.0:
+            return x + h
+        return x.add(dropout(h, self.p, True, rescale=False), alpha=1.0 / (1.0 - self.p))
+
+    def linear(self, layer: nn.Linear, h: torch.Tensor) -> torch.Tensor:
+        """layer(dropout(h)), the scale on the (out × in) weight instead of on h."""
+        if not self.training or self.p == 0.0:
+            return layer(h)
+        return F.linear(dropout(h, self.p, True, rescale=False), layer.weight * (1.0 / (1.0 - self.p)), layer.bias)
 
 
 def key_bias(key_padding_mask: torch.Tensor | None, dtype) -> torch.Tensor | None:
@@ -177,9 +190,9 @@ class TransformerEncoderLayer(nn.Module):
         """x (B, N, C), keys from `compact_keys`, pos (1 or B, N, C)."""
         h = self.norm1(x)
         qk = h + pos
-        x = x + self.dropout1(attention(self.self_attn, qk, qk, h, keys))
-        h = self.linear2(self.dropout(self.activation(self.linear1(self.norm2(x)))))
-        return x + self.dropout2(h)
+        x = self.dropout1.residual(x, attention(self.self_attn, qk, qk, h, keys))
+        h = self.dropout.linear(self.linear2, self.activation(self.linear1(self.norm2(x))))
+        return self.dropout2.residual(x, h)
 
 
 class TransformerDecoderLayer(nn.Module):
@@ -205,10 +218,10 @@ class TransformerDecoderLayer(nn.Module):
         """x (B, N, C), box_tokens (B, 9, C)."""
         h = self.norm1(x)
         qk = h + pos
-        x = x + self.dropout1(attention(self.self_attn, qk, qk, h, keys))
-        x = x + self.dropout2(attention(self.cross_attn, self.norm2(x) + pos, box_tokens, box_tokens))
-        h = self.linear2(self.dropout(self.activation(self.linear1(self.norm3(x)))))
-        return x + self.dropout3(h)
+        x = self.dropout1.residual(x, attention(self.self_attn, qk, qk, h, keys))
+        x = self.dropout2.residual(x, attention(self.cross_attn, self.norm2(x) + pos, box_tokens, box_tokens))
+        h = self.dropout.linear(self.linear2, self.activation(self.linear1(self.norm3(x))))
+        return self.dropout3.residual(x, h)
 
 
 class TransformerEncoder(nn.Module):

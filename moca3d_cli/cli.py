@@ -48,6 +48,17 @@ def _overrides_help(command: str) -> str:
 def _recipe_help(default: str) -> str:
     return f"Recipe: a name in pipelines/ or a YAML path (default {default}; `moca3d config NAME` prints it)."
 
+# One definition for every stage; `_threads(threads)` is each stage's first line.
+THREADS_OPTION = typer.Option(None, "--threads", min=1,
+                              help="CPU threads for torch (default: OMP_NUM_THREADS if set, else this process's "
+                                   "cores not busy with other processes, shared among torchrun's local processes).")
+
+
+def _threads(requested: Optional[int]) -> None:
+    from .devices import configure_threads
+
+    configure_threads(requested)
+
 
 def _version(value: bool) -> None:
     if value:
@@ -97,8 +108,10 @@ def status(directory: Path = typer.Argument(...,
 def synth(out: Path = typer.Argument(..., help="Output folder: Omni3D/<Source>_<split>.json and the images."),
           images: int = typer.Option(1000, "--images", min=1, help="Number of images over all sources and splits."),
           seed: int = typer.Option(0, "--seed", help="Random seed; the same seed gives the same dataset."),
-          overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing OUT.")) -> None:
+          overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing OUT."),
+          threads: Optional[int] = THREADS_OPTION) -> None:
     """Write a synthetic dataset in the Omni3D layout (rendered cuboids, every annotation field filled)."""
+    _threads(threads)
     from .data.synth import SynthConfig
     from .stages.synth import run_synth
 
@@ -127,8 +140,10 @@ def prepare(omni3d: List[Path] = typer.Option(..., "--omni3d",
                                                  help="boxes/ folder from moca3d boxfill for the same annotation "
                                                       "files (implies --box-fill sam2)."),
             overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out."),
-            overrides: Optional[List[str]] = typer.Argument(None, help=_overrides_help("prepare"))) -> None:
+            overrides: Optional[List[str]] = typer.Argument(None, help=_overrides_help("prepare")),
+            threads: Optional[int] = THREADS_OPTION) -> None:
     """Filter, project and order Omni3D annotations into prepared/ (annotations, samples.h5, report)."""
+    _threads(threads)
     from .config import load_sections
     from .stages.prepare import PrepareConfig, run_prepare
 
@@ -203,8 +218,10 @@ def train(prepared: Path = typer.Option(..., "--prepared", help="prepared/ folde
           stop_after: Optional[int] = typer.Option(None, "--stop-after", min=1,
                                                    help="Stop after this many epochs of this invocation (continue "
                                                         "later with --resume)."),
-          overrides: Optional[List[str]] = typer.Argument(None, help=_overrides_help("train"))) -> None:
+          overrides: Optional[List[str]] = typer.Argument(None, help=_overrides_help("train")),
+          threads: Optional[int] = THREADS_OPTION) -> None:
     """Train MoCA3D on cached features; under torchrun --nproc-per-node K it runs DDP."""
+    _threads(threads)
     from .hub import resolve_checkpoint
     from .stages.train import default_out, load_recipe, resume_recipe, run_train
 
@@ -251,8 +268,10 @@ def cache_features(prepared: Optional[Path] = typer.Option(None, "--prepared",
                                               help="Join the complete shards in --out into features.h5."),
                    recipe: str = typer.Option("omni3d_paper", "--recipe", help=_recipe_help("omni3d_paper")),
                    overrides: Optional[List[str]] = typer.Argument(None,
-                                                                   help=_overrides_help("cache-features"))) -> None:
+                                                                   help=_overrides_help("cache-features")),
+                   threads: Optional[int] = THREADS_OPTION) -> None:
     """Cache frozen DINOv3 features of every image of a prepared artifact (HDF5, one row per image)."""
+    _threads(threads)
     from .config import load_sections
     from .hub import resolve_backbone
     from .stages.cache_features import FeaturesConfig, parse_shard, run_cache_features
@@ -308,8 +327,10 @@ def eval_(prepared: Path = typer.Option(..., "--prepared",
                                                help="cpu, cuda or cuda:N (default: CUDA if available)."),
           recipe: str = typer.Option("omni3d_paper", "--recipe", help=_recipe_help("omni3d_paper")),
           overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out."),
-          overrides: Optional[List[str]] = typer.Argument(None, help=_overrides_help("eval"))) -> None:
+          overrides: Optional[List[str]] = typer.Argument(None, help=_overrides_help("eval")),
+          threads: Optional[int] = THREADS_OPTION) -> None:
     """Score a checkpoint or a predictions file: PAG_uv, PAG_d, NHD, IoU3D per dataset and pooled."""
+    _threads(threads)
     from .config import load_sections
     from .hub import resolve_checkpoint
     from .stages.evaluate import EvalConfig, run_eval
@@ -381,9 +402,12 @@ def predict(args: List[str] = typer.Argument(..., metavar="IMAGES_OR_DIRS_OR_VID
             batch_size: Optional[int] = typer.Option(None, "--batch-size", min=1,
                                                      help="Images per backbone pass (default: the recipe's)."),
             recipe: str = typer.Option("omni3d_paper", "--recipe", help=_recipe_help("omni3d_paper")),
-            overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out.")) -> None:
+            overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out."),
+            threads: Optional[int] = THREADS_OPTION) -> None:
     """Corners, depths and a 3D box for each 2D box: one image, folders, or a video with a detector's boxes."""
     import dataclasses
+
+    _threads(threads)
 
     from .config import load_sections
     from .stages.predict import PredictConfig, parse_K, parse_numbers, read_boxes_file, run_predict
@@ -425,10 +449,13 @@ def viz(prepared: Path = typer.Argument(..., help="prepared/ folder (moca3d prep
 def demo(out: Path = typer.Option(Path("demo_out"), "--out", help="Folder for every stage's artifact."),
          quick: bool = typer.Option(False, "--quick", help="A smaller run (under a minute) for CI."),
          recipe: str = typer.Option("demo", "--recipe", help=_recipe_help("demo")),
-         overrides: Optional[List[str]] = typer.Argument(None, help=_overrides_help("demo"))) -> None:
+         threads: Optional[int] = THREADS_OPTION,
+         overrides: Optional[List[str]] = typer.Argument(None, help=_overrides_help("demo") + "; demo.images=N, "
+                                                         "demo.backbone_depth=N, demo.backbone_heads=N")) -> None:
     """The whole chain on synthetic data on a CPU: synth, prepare, cache-features, train, eval, predict.
 
     An earlier demo's artifacts in --out are replaced; a folder holding anything else is refused."""
+    _threads(threads)
     from .stages.demo import run_demo
 
     run_demo(out, quick=quick, recipe_name=recipe, overrides=list(overrides or []))

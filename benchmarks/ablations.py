@@ -34,7 +34,7 @@ from moca3d_cli.data.synth import OMNI3D_DIR, SynthConfig, write_synth
 from moca3d_cli.model import load_model
 from moca3d_cli.model.backbone import make_random_original_checkpoint
 from moca3d_cli.stages.cache_features import FeaturesConfig, run_cache_features
-from moca3d_cli.stages.demo import BACKBONE_DEPTH, BACKBONE_HEADS
+from moca3d_cli.stages.demo import DemoConfig
 from moca3d_cli.stages.evaluate import EvalConfig, run_eval
 from moca3d_cli.stages.prepare import PrepareConfig, run_prepare
 from moca3d_cli.stages.train import BEST_WEIGHTS, load_recipe, run_train
@@ -63,8 +63,9 @@ def build_data(out: Path, images: int, seed: int, channels: int) -> tuple[Path, 
     write_synth(SynthConfig(images=images, seed=seed), synth)
     cfg = load_sections(RECIPE, None, {"prepare": PrepareConfig})["prepare"]
     run_prepare(cfg, [synth / OMNI3D_DIR], synth, prepared, source=f"recipe {RECIPE}")
+    size = DemoConfig()
     backbone = make_random_original_checkpoint(out / "dinov3_vit_tiny.pth", embed_dim=channels,
-                                               depth=BACKBONE_DEPTH, num_heads=BACKBONE_HEADS, seed=seed)
+                                               depth=size.backbone_depth, num_heads=size.backbone_heads, seed=seed)
     run_cache_features(prepared, backbone, features,
                        FeaturesConfig(batch_size=8, num_workers=0, dtype="fp32", device="cpu"))
     return prepared, features

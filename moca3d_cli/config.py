@@ -86,7 +86,7 @@ def read_recipe(name_or_path: str | Path, _chain: tuple[Path, ...] = ()) -> tupl
     return merged, path
 
 
-def _unknown(what: str, key: str, valid: list[str], prefix: str = "") -> str:
+def unknown_name(what: str, key: str, valid: list[str], prefix: str = "") -> str:
     """`unknown key 'train.lrr' — did you mean 'train.lr'?`; the whole list only when nothing is close.
     Names are compared without their shared `prefix`, which would make every key look alike."""
     close = difflib.get_close_matches(key, valid, n=3, cutoff=0.6)
@@ -192,7 +192,7 @@ def _build(cls: type[C], data: dict, source: str, prefix: str = "") -> C:
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = [k for k in data if k not in fields]
     if unknown:
-        raise MocaError(f"{source}: " + _unknown("key", unknown[0], list(fields), prefix))
+        raise MocaError(f"{source}: " + unknown_name("key", unknown[0], list(fields), prefix))
     kwargs = {}
     for name, f in fields.items():
         if name in data:
@@ -237,7 +237,7 @@ def load_sections(recipe: str | Path | None, overrides: list[str] | None, sectio
     over = parse_overrides(overrides)
     for key, value in over.items():
         if key not in sections:
-            raise MocaError(f"override '{key}': " + _unknown("section", key, list(sections))
+            raise MocaError(f"override '{key}': " + unknown_name("section", key, list(sections))
                             + f" (this command reads {', '.join(sections)}, e.g. {next(iter(sections))}.KEY=VALUE)")
         if not isinstance(value, dict):
             raise MocaError(f"override '{key}={value}': '{key}' is a section; set its keys as {key}.KEY=VALUE")

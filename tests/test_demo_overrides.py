@@ -10,7 +10,7 @@ import torch
 from moca3d_cli.cli import main
 
 
-@pytest.mark.parametrize("override, named", [("fit.epochs=3", "the demo reads the sections demo, prepare, eval"),
+@pytest.mark.parametrize("override, named", [("fit.epochs=3", "unknown section 'fit' (valid: demo, prepare, eval"),
                                              ("demo.imagez=30", "demo.imagez"),
                                              ("train.epochs=many", "train.epochs")])
 def test_a_bad_override_is_one_line_and_writes_nothing(tmp_path, capsys, override, named):

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from ..artifacts import LOCK_SUFFIX
-from ..config import load_sections
+from ..config import load_sections, unknown_name
 from ..console import log, print_table
 from ..data.samples import read_samples
 from ..data.synth import OMNI3D_DIR, SynthConfig, write_synth
@@ -68,8 +68,8 @@ def _split_overrides(overrides: list[str], train_sections) -> dict[str, list[str
         elif section in train_sections:
             groups["train"].append(pair)
         else:
-            raise MocaError(f"override '{pair}': the demo reads the sections demo, prepare, eval, "
-                            f"{', '.join(train_sections)} (e.g. train.epochs=12, demo.images=800)")
+            known = ["demo", "prepare", "eval", *train_sections]
+            raise MocaError(f"override '{pair}': {unknown_name('section', section, known)}")
     return groups
 
 

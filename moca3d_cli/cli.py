@@ -45,6 +45,22 @@ def _overrides_help(command: str) -> str:
     return f"section.KEY=VALUE overrides of the recipe sections {', '.join(sections)} (e.g. {sections[0]}.KEY=VALUE)"
 
 
+def _architecture_overrides(overrides: list[str], section: str) -> list[str]:
+    """eval and predict run a checkpoint's own network; `model.nhead=N` alone is read, as `SECTION.nhead`,
+    for a checkpoint that records no config (its tensor shapes do not tell the head count)."""
+    out = []
+    for pair in overrides:
+        key = pair.split("=", 1)[0]
+        if key == "model.nhead":
+            out.append(f"{section}.nhead={pair.split('=', 1)[1]}")
+        elif key.startswith("model."):
+            raise MocaError(f"override '{pair}': {section} runs the checkpoint's own network; only model.nhead "
+                            f"(for a checkpoint that records no config) may be given")
+        else:
+            out.append(pair)
+    return out
+
+
 def _recipe_help(default: str) -> str:
     return f"Recipe: a name in pipelines/ or a YAML path (default {default}; `moca3d config NAME` prints it)."
 
@@ -336,7 +352,8 @@ def eval_(prepared: Path = typer.Option(..., "--prepared",
     from .stages.evaluate import EvalConfig, run_eval
 
     given = [f"eval.{k}={v}" for k, v in (("split", split), ("device", device)) if v is not None]
-    cfg = load_sections(recipe, given + list(overrides or []), {"eval": EvalConfig})["eval"]
+    cfg = load_sections(recipe, given + _architecture_overrides(list(overrides or []), "eval"),
+                        {"eval": EvalConfig})["eval"]
     if checkpoint is not None:
         checkpoint = resolve_checkpoint(checkpoint)
     run_eval(cfg, prepared, out, checkpoint=checkpoint, features=features, predictions=predictions,
@@ -427,7 +444,8 @@ def predict(args: List[str] = typer.Argument(..., metavar="IMAGES_OR_DIRS_OR_VID
     settings = [f"predict.{k}={v}" for k, v in flags.items() if v is not None]
     settings += [f"predict.{k}=true" for k, v in (("overlays", overlays), ("heatmaps", heatmaps),
                                                   ("control", control), ("ignore_exif", ignore_exif)) if v]
-    sections = load_sections(recipe, settings + overrides, {"predict": PredictConfig, "prepare": PrepareConfig})
+    sections = load_sections(recipe, settings + _architecture_overrides(overrides, "predict"),
+                             {"predict": PredictConfig, "prepare": PrepareConfig})
     cfg = sections["predict"]
     if cfg.min_box_area_px is None:  # the training filter's smallest box is the one definition of "too small"
         cfg = dataclasses.replace(cfg, min_box_area_px=sections["prepare"].min_area_px)

@@ -205,8 +205,11 @@ class Predictor:
 
     @classmethod
     def from_files(cls, checkpoint: str | Path, backbone: str | Path, device: str = "auto", dtype: str = "auto",
-                   batch_size: int = DEFAULT_BATCH_SIZE, min_box_area_px: float | None = None) -> "Predictor":
-        """Load a MoCA3D checkpoint and its DINOv3 (paths, or Hugging Face Hub ids `ORG/NAME[:file]`)."""
+                   batch_size: int = DEFAULT_BATCH_SIZE, min_box_area_px: float | None = None,
+                   model_overrides: dict | None = None) -> "Predictor":
+        """Load a MoCA3D checkpoint and its DINOv3 (paths, or Hugging Face Hub ids `ORG/NAME[:file]`).
+
+        `model_overrides`: architecture a checkpoint without a recorded config cannot tell, e.g. {"nhead": 2}."""
         from .hub import resolve_backbone, resolve_checkpoint
         from .model import load_model
         from .model.backbone import load_backbone
@@ -215,7 +218,7 @@ class Predictor:
         if not checkpoint.is_file():
             raise MocaError(f"{checkpoint}: checkpoint not found (a MoCA3D .safetensors or torch.save'd state dict)")
         dev = resolve_device(device)
-        model = load_model(checkpoint).to(dev)
+        model = load_model(checkpoint, **(model_overrides or {})).to(dev)
         net = load_backbone(backbone, dev, dtype)
         return cls(model, net, dev, batch_size, checkpoint, backbone, min_box_area_px)
 

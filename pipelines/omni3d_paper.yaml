@@ -135,6 +135,7 @@ eval:
   match_category: false          # true: the matched detection must have the GT's category
   omni3d_bbox: xyxy              # how the file writes `bbox`: xyxy (DESIGN §6) or xywh (COCO, detectron2's json dumps)
   cuboid_tol_deg: 1.0            # a predicted box whose corner angles stray further from 90° is no cuboid (IoU3D 0)
+  nhead: null                    # head count of a checkpoint that records no config (model.nhead=N); null: its own
 
 # moca3d cache-features: frozen DINOv3 ViT-L/16, last block after the final LayerNorm, patch tokens,
 # 512 letterbox -> (1024, 32, 32) float16 per image (2 MiB); the reference computes fp32 and stores bf16.
@@ -162,6 +163,7 @@ predict:
   ignore_exif: false             # read pictures in stored orientation (boxes then refer to stored pixels)
   max_side_px: 4096              # longer pictures are decoded at 1/2, 1/4 or 1/8 (boxes stay in full pixels)
   min_box_area_px: null          # warn below this 512-frame box area; null: prepare.min_area_px (training's smallest)
+  nhead: null                    # head count of a checkpoint that records no config (model.nhead=N); null: its own
 
 # MoCA3D-Cube (train.task: cube, moca3d_cube.yaml): the reference's MoCA_cube_config adapter and loss.
 cube:

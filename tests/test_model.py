@@ -104,8 +104,8 @@ def test_sizes_inferred_from_shapes_without_metadata(tmp_path):
     loaded = load_model(pth, nhead=4)
     for key in ("feature_channels", "d_model", "encoder_layers", "decoder_layers", "dim_feedforward", "heatmap_size"):
         assert getattr(loaded.config, key) == getattr(cfg, key), key
-    with pytest.raises(MocaError, match="pass nhead=N"):
-        load_model(pth)  # 64 is not divisible by the paper's 6 heads and the file cannot say
+    with pytest.raises(MocaError, match="pass model.nhead=N"):
+        load_model(pth)  # the file cannot say its head count, and it is not the released network
     direct = model_config(**SMALL, head="direct", direct_roi_size=5, direct_compress_channels=16, direct_hidden=32)
     torch.save(build_model(direct).state_dict(), pth)
     inferred = load_model(pth, nhead=4).config

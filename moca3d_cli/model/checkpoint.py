@@ -150,6 +150,13 @@ def infer_config(state: Mapping[str, torch.Tensor], source: str = "state dict") 
     return from_dict(MoCA3DConfig, {**to_dict(paper_config()), **cfg}, source)
 
 
+def _is_released_size(config: MoCA3DConfig) -> bool:
+    """The shapes of the paper's network (the released moca3d.safetensors), whose head count is the paper's."""
+    paper = paper_config()
+    fields = ("head", "feature_channels", "d_model", "encoder_layers", "decoder_layers", "dim_feedforward")
+    return all(getattr(config, f) == getattr(paper, f) for f in fields)
+
+
 def load_model(path_or_state_dict, **config_overrides) -> MoCA3D:
     """A MoCA3D network in eval mode from a checkpoint path or a state dict.
 
@@ -178,9 +185,12 @@ def _load_moca(state, meta: dict, source: str, config_overrides: dict) -> MoCA3D
         config = infer_config(state, source)
     if config_overrides:
         config = from_dict(MoCA3DConfig, {**to_dict(config), **config_overrides}, f"{source} + overrides")
-    if CONFIG_KEY not in meta and config.d_model % config.nhead:
-        raise MocaError(f"{source}: d_model {config.d_model} is not divisible by {config.nhead} heads and the "
-                        f"file does not record its head count; pass nhead=N")
+    if CONFIG_KEY not in meta and "nhead" not in config_overrides and not _is_released_size(config):
+        # Tensor shapes do not tell the head count: guessing the paper's 6 for another network runs it with
+        # the wrong attention and gives corners pixels off without a word.
+        raise MocaError(f"{source}: records no config and is not the released model's size (d_model "
+                        f"{config.d_model}, {config.encoder_layers}+{config.decoder_layers} layers), so its "
+                        f"attention head count is unknown; pass model.nhead=N")
     config.validate(source)
     model = build_model(config)
     check_state_dict(model, state, source)

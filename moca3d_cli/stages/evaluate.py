@@ -81,6 +81,9 @@ class EvalConfig:
     omni3d_bbox: Literal["xyxy", "xywh"] = "xyxy"
     # a predicted box whose corner angles are further than this from 90° is no cuboid (IoU3D 0)
     cuboid_tol_deg: float = 1.0
+    # the attention head count of a checkpoint that records no config (a plain state dict of another size
+    # than the released model; `model.nhead=N` on the command line); None: the checkpoint's
+    nhead: int | None = None
 
 
 @dataclass
@@ -204,7 +207,8 @@ def _run_model(samples: Samples, checkpoint: Path, features: Path, cfg: EvalConf
         raise MocaError(f"{features}: has {len(reader)} feature maps, the prepared artifact has "
                         f"{samples.num_images} images; rerun `moca3d cache-features`")
     cube = has_cube_head(checkpoint)
-    model = load_cube_model(checkpoint) if cube else load_model(checkpoint)
+    arch = {} if cfg.nhead is None else {"nhead": cfg.nhead}
+    model = load_cube_model(checkpoint, **arch) if cube else load_model(checkpoint, **arch)
     if reader.shape[1] != model.config.feature_channels:
         raise MocaError(f"{checkpoint}: the model takes {model.config.feature_channels}-channel features, "
                         f"{features} has {reader.shape[1]}; use the features it was trained on")

@@ -53,6 +53,7 @@ class PredictConfig:
     ignore_exif: bool = False         # read pictures in stored orientation (boxes refer to the stored pixels)
     max_side_px: int = 4096           # longer pictures are decoded reduced (1/2, 1/4, 1/8): a batch of them fits
     min_box_area_px: Optional[float] = None   # warn below this 512-frame area; None: the recipe's prepare.min_area_px
+    nhead: Optional[int] = None       # head count of a checkpoint that records no config (model.nhead=N); None: its own
 
 
 def parse_numbers(text: str, count: int, what: str) -> list[float]:
@@ -220,7 +221,8 @@ def is_video(path: Path) -> bool:
 def load_predictor(cfg: PredictConfig, checkpoint, backbone) -> Predictor:
     """The network for this run (checkpoint and backbone: paths or Hub ids), with the config's checks."""
     predictor = Predictor.from_files(checkpoint, backbone, device=cfg.device or "auto", dtype=cfg.dtype,
-                                     batch_size=cfg.batch_size, min_box_area_px=cfg.min_box_area_px)
+                                     batch_size=cfg.batch_size, min_box_area_px=cfg.min_box_area_px,
+                                     model_overrides={} if cfg.nhead is None else {"nhead": cfg.nhead})
     if cfg.heatmaps and predictor.model.config.head != "heatmap":
         raise MocaError(f"--heatmaps: {predictor.checkpoint} is a '{predictor.model.config.head}' model, "
                         f"which predicts no heatmaps")

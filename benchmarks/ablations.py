@@ -21,6 +21,7 @@ the layout only: a random backbone on synthetic boxes says which way a change go
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import shutil
 import tempfile
 import time
@@ -61,13 +62,14 @@ def build_data(out: Path, images: int, seed: int, channels: int) -> tuple[Path, 
     """synth -> prepared -> features, shared by every variant."""
     synth, prepared, features = out / "synth", out / "prepared", out / "features"
     write_synth(SynthConfig(images=images, seed=seed), synth)
-    cfg = load_sections(RECIPE, None, {"prepare": PrepareConfig})["prepare"]
-    run_prepare(cfg, [synth / OMNI3D_DIR], synth, prepared, source=f"recipe {RECIPE}")
+    sections = load_sections(RECIPE, None, {"prepare": PrepareConfig, "features": FeaturesConfig})
+    run_prepare(sections["prepare"], [synth / OMNI3D_DIR], synth, prepared, source=f"recipe {RECIPE}")
     size = DemoConfig()
     backbone = make_random_original_checkpoint(out / "dinov3_vit_tiny.pth", embed_dim=channels,
                                                depth=size.backbone_depth, num_heads=size.backbone_heads, seed=seed)
     run_cache_features(prepared, backbone, features,
-                       FeaturesConfig(batch_size=8, num_workers=0, dtype="fp32", device="cpu"))
+                       dataclasses.replace(sections["features"], batch_size=8, num_workers=0, dtype="fp32",
+                                           device="cpu"))
     return prepared, features
 
 

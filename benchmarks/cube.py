@@ -31,10 +31,12 @@ from moca3d_cli.data.synth import cuboid_corners, rotation  # noqa: E402
 from moca3d_cli.devices import resolve_device  # noqa: E402
 from moca3d_cli.losses import MoCA3DLoss  # noqa: E402
 from moca3d_cli.metrics import instance_metrics, project_letterboxed  # noqa: E402
-from moca3d_cli.model import CubeConfig, MoCA3DConfig, MoCA3DCube, build_model  # noqa: E402
+from moca3d_cli.model import MoCA3DConfig, MoCA3DCube, build_model  # noqa: E402
 from moca3d_cli.model.cube import CubeHead  # noqa: E402
 from moca3d_cli.stages.train import load_recipe  # noqa: E402
 from moca3d_cli.training import param_groups  # noqa: E402
+
+PAPER = load_recipe("omni3d_paper")  # the adapter's and the losses' settings
 
 
 def boxes(n: int, seed: int = 0) -> np.ndarray:
@@ -75,12 +77,12 @@ def timed(fn, steps: int, device) -> tuple[float, float]:
 
 
 def adapter_case(n: int, steps: int, device):
-    head = CubeHead(CubeConfig(), 384, 512, 16).to(device).train()
+    head = CubeHead(PAPER.cube, 384, 512, 16).to(device).train()
     b = batch(n, 8, device)
     corners = torch.rand(n, 8, 2, device=device) * 400 + 400
     depths = torch.rand(n, 8, device=device) * 20 + 5
     feat = torch.randn(n, 384, 32, 32, device=device, requires_grad=True)
-    loss = CubeLoss()
+    loss = CubeLoss(PAPER.cube_loss)
 
     def step():
         out = head(corners, depths, b["K"], feat, b["box_norm"])
@@ -91,11 +93,11 @@ def adapter_case(n: int, steps: int, device):
 def train_step(config: MoCA3DConfig, cube: bool, n: int, steps: int, device):
     torch.manual_seed(0)
     net = build_model(config)
-    model = (MoCA3DCube(net, CubeConfig()) if cube else net).to(device).train()
+    model = (MoCA3DCube(net, PAPER.cube) if cube else net).to(device).train()
     mult = {"moca.": 0.02} if cube else {"transformer_decoder": 1.5, "box_embedding": 2.0}
     groups = param_groups(model, 1e-4, 2e-3, mult, [])
     opt = torch.optim.AdamW([{k: v for k, v in g.items() if k != "names"} for g in groups], lr=1e-4)
-    criterion = CubeLoss() if cube else MoCA3DLoss(load_recipe("omni3d_paper").loss, config.input_size)
+    criterion = CubeLoss(PAPER.cube_loss) if cube else MoCA3DLoss(PAPER.loss, config.input_size)
     b = batch(n, config.feature_channels, device)
     args = ("features", "box_norm", "padding_mask") + (("K", "letterbox", "virtual_per_m") if cube else ())
 

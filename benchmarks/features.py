@@ -13,6 +13,7 @@ cold (page cache dropped with posix_fadvise) and hot.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import tempfile
@@ -25,6 +26,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from moca3d_cli.artifacts import publish  # noqa: E402
+from moca3d_cli.config import load_sections  # noqa: E402
 from moca3d_cli.console import set_quiet  # noqa: E402
 from moca3d_cli.data.features import FeatureReader, StoreWriter  # noqa: E402
 from moca3d_cli.data.samples import SAMPLES_FILE, Samples, write_samples  # noqa: E402
@@ -70,7 +72,8 @@ def forward_seconds(ckpt: Path, dtype: str, n: int) -> float:
 
 
 def stage_seconds(prepared: Path, ckpt: Path, out: Path, dtype: str, n: int) -> float:
-    stats = run_cache_features(prepared, ckpt, out, FeaturesConfig(dtype=dtype, batch_size=1, device="cpu"))
+    cfg = load_sections("omni3d_paper", None, {"features": FeaturesConfig})["features"]
+    stats = run_cache_features(prepared, ckpt, out, dataclasses.replace(cfg, dtype=dtype, batch_size=1, device="cpu"))
     # The stage's own loop (decode + forward + fp16 check + write + progress), without loading the model;
     # steady state also leaves out the one-off start of the decoding workers (until the first batch).
     return stats["seconds"] / n, (stats["seconds"] - stats["startup_seconds"]) / n

@@ -65,6 +65,7 @@ moca3d prepare --omni3d "$WORK/synth/Omni3D" --images-root "$WORK/synth" --out "
 
 echo "[stages] cache-features, train, eval on $DEVICE"
 "$PYTHON" - "$WORK" "$DEVICE" "$TINY" "$INSTALL_S" "$REPO" <<'PY'
+import dataclasses
 import os
 import sys
 import time
@@ -76,6 +77,7 @@ import torch
 work, device_name, tiny, install_s, repo = Path(sys.argv[1]), sys.argv[2], sys.argv[3] == "1", sys.argv[4], sys.argv[5]
 sys.path.insert(0, str(Path(repo) / "benchmarks"))
 
+from moca3d_cli.config import load_sections  # noqa: E402
 from moca3d_cli.console import set_quiet  # noqa: E402
 from moca3d_cli.data.features import FeatureReader  # noqa: E402
 from moca3d_cli.data.samples import read_samples  # noqa: E402
@@ -130,9 +132,9 @@ dtype = "bf16" if cuda else "fp32"  # bf16 on a CPU without native bf16 is ~100x
 
 def cache():
     backbone = make_random_original_checkpoint(work / "vit.pth", seed=0, **vit)
-    stats = run_cache_features(prepared, backbone, work / "features",
-                               FeaturesConfig(batch_size=32 if cuda else 4, num_workers=workers, dtype=dtype,
-                                              device=device_name))
+    cfg = load_sections(recipe_name, None, {"features": FeaturesConfig})["features"]
+    cfg = dataclasses.replace(cfg, batch_size=32 if cuda else 4, num_workers=workers, dtype=dtype, device=device_name)
+    stats = run_cache_features(prepared, backbone, work / "features", cfg)
     return f"{stats['img_per_s']:.1f} img/s", f"ViT {vit['embed_dim']}x{vit['depth']}, {dtype}, {stats['computed']} images"
 
 

@@ -27,11 +27,11 @@ from .geometry.rotation import allocentric_to_egocentric, box_corners, box_param
 
 @dataclass
 class CubeLossConfig:
-    uncertainty_scale: float = 1.414   # the reference's √2 on e^(−μ)·L
-    center_weight: float = 1.0
-    size_weight: float = 1.0
-    rotation_weight: float = 1.0
-    chamfer_weight: float = 1.0
+    uncertainty_scale: float  # the reference's √2 on e^(−μ)·L
+    center_weight: float
+    size_weight: float
+    rotation_weight: float
+    chamfer_weight: float
 
 
 def chamfer(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -46,9 +46,9 @@ def corner_l1(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 
 class CubeLoss(nn.Module):
-    def __init__(self, cfg: CubeLossConfig | None = None):
+    def __init__(self, cfg: CubeLossConfig):
         super().__init__()
-        self.cfg = cfg or CubeLossConfig()
+        self.cfg = cfg
 
     def forward(self, outputs: dict, batch: dict, epoch: int | None = None, num_epochs: int | None = None) -> dict:
         """`outputs` of MoCA3DCube, `batch` with `bbox3d_cam` (B, 8, 3) -> `total` and the per-term

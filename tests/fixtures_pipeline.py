@@ -9,6 +9,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from recipes import section
+
 TINY_CHANNELS = 32
 
 
@@ -38,7 +40,8 @@ def build_pipeline(root: Path, images: int = 48, seed: int = 0) -> Pipeline:
         run_prepare(cfg, [synth / "Omni3D"], synth, prepared)
         backbone = make_random_original_checkpoint(root / "dinov3_tiny.pth", embed_dim=TINY_CHANNELS, depth=1,
                                                    num_heads=2, seed=seed)
-        run_cache_features(prepared, backbone, features, FeaturesConfig(num_workers=0, device="cpu"))
+        features_cfg = section("features", FeaturesConfig, num_workers=0, device="cpu")
+        run_cache_features(prepared, backbone, features, features_cfg)
     finally:
         set_quiet(False)
     return Pipeline(root, synth, prepared, features, Path(backbone), TINY_CHANNELS)

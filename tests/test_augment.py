@@ -2,6 +2,7 @@
 
 import numpy as np
 import torch
+from recipes import section
 
 from moca3d_cli.data.augment import (
     AugConfig,
@@ -135,7 +136,7 @@ def _worker_item(sample):
 
 
 def test_noise_and_jitter_only_from_start_epoch_and_reproducible():
-    aug = FeatureAugment(AugConfig(flip_prob=0.0, rotation_deg=0.0))
+    aug = FeatureAugment(section("aug", AugConfig, flip_prob=0.0, rotation_deg=0.0))
     base = _sample()
     item = _worker_item(base)
     clean = item["features"].float()
@@ -155,7 +156,7 @@ def test_noise_and_jitter_only_from_start_epoch_and_reproducible():
 
 
 def test_flip_probability():
-    aug = FeatureAugment(AugConfig(flip_prob=0.4, rotation_deg=0.0))
+    aug = FeatureAugment(section("aug", AugConfig, flip_prob=0.4, rotation_deg=0.0))
     base = _sample()
     flips = sum(not torch.equal(aug(base, 0, torch.Generator().manual_seed(s))["box_norm"], base["box_norm"])
                 for s in range(400))
@@ -164,7 +165,7 @@ def test_flip_probability():
 
 def test_split_augmentation_moves_labels_with_features():
     """Labels augmented in the worker, features and mask in the batched step: the blob stays on its corner."""
-    aug = FeatureAugment(AugConfig(flip_prob=0.5, rotation_deg=10.0, noise_start_epoch=99))
+    aug = FeatureAugment(section("aug", AugConfig, flip_prob=0.5, rotation_deg=10.0, noise_start_epoch=99))
     base = _sample()
     i0, _ = _blob_corner(base)
     seen = set()
@@ -182,7 +183,7 @@ def test_split_augmentation_moves_labels_with_features():
 def test_batched_step_equals_per_sample_rotate_and_flip():
     """One grid_sample over a batch (flip folded into θ) = rotate then hflip of each sample; the
     512² masks are exactly the per-sample nearest rotation of the letterbox mask."""
-    aug = FeatureAugment(AugConfig(flip_prob=0.5, rotation_deg=10.0, noise_start_epoch=99))
+    aug = FeatureAugment(section("aug", AugConfig, flip_prob=0.5, rotation_deg=10.0, noise_start_epoch=99))
     rng = torch.Generator().manual_seed(0)
     items, refs = [], []
     for k, (w, h) in enumerate([(640, 480), (480, 640), (500, 500), (1000, 300), (640, 480), (333, 777)]):
@@ -210,7 +211,7 @@ def test_batched_step_equals_per_sample_rotate_and_flip():
 
 
 def test_batched_step_without_rotation_builds_the_letterbox_mask():
-    aug = FeatureAugment(AugConfig(enabled=False))
+    aug = FeatureAugment(section("aug", AugConfig, enabled=False))
     base = _sample()
     out = augment_sample(aug, _worker_item(base), 7, torch.Generator().manual_seed(0))
     assert torch.equal(out["padding_mask"], base["padding_mask"])
@@ -220,8 +221,8 @@ def test_batched_step_without_rotation_builds_the_letterbox_mask():
 
 def test_batched_step_on_a_mixed_batch():
     """Items with and without rotation/noise in one batch each get exactly their own treatment."""
-    on = FeatureAugment(AugConfig(flip_prob=1.0, rotation_deg=10.0, noise_start_epoch=0))
-    off = FeatureAugment(AugConfig(enabled=False))
+    on = FeatureAugment(section("aug", AugConfig, flip_prob=1.0, rotation_deg=10.0, noise_start_epoch=0))
+    off = FeatureAugment(section("aug", AugConfig, enabled=False))
     base = _worker_item(_sample())
     items = [on(base, 0, torch.Generator().manual_seed(3)), off(base, 0, torch.Generator().manual_seed(3))]
     batch = apply_batch(torch.utils.data.default_collate(items))
@@ -235,7 +236,7 @@ def test_batched_step_on_a_mixed_batch():
 
 def test_cpu_thread_split_equals_one_batched_call():
     """On a CPU apply_batch works sample by sample over threads; that must not change any value."""
-    aug = FeatureAugment(AugConfig(flip_prob=0.5, rotation_deg=10.0, noise_start_epoch=0))
+    aug = FeatureAugment(section("aug", AugConfig, flip_prob=0.5, rotation_deg=10.0, noise_start_epoch=0))
     base = _worker_item(_sample())
     batch = torch.utils.data.default_collate([aug(base, 0, torch.Generator().manual_seed(s)) for s in range(4)])
     before = torch.get_num_threads()

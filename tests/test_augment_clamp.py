@@ -1,6 +1,7 @@
 """Corner labels after rotation are clamped to [0, 1] as the reference does (aug.clamp_corners, issue 13.4)."""
 
 import torch
+from recipes import section
 
 from moca3d_cli.config import load_sections
 from moca3d_cli.data.augment import AugConfig, FeatureAugment, rotate_labels, rotate_points
@@ -37,7 +38,8 @@ def test_recipe_key_and_training_augment_follow_it():
     assert off.clamp_corners is False
     outside = {True: 0, False: 0}
     for clamp in (True, False):
-        aug = FeatureAugment(AugConfig(flip_prob=0.0, rotation_deg=10.0, noise_start_epoch=99, clamp_corners=clamp))
+        aug = FeatureAugment(section("aug", AugConfig, flip_prob=0.0, rotation_deg=10.0, noise_start_epoch=99,
+                                     clamp_corners=clamp))
         for seed in range(5):       # seed 0 draws -0.07°: a corner exactly on the frame's corner still leaves it
             out = aug(_labels((1.0, 0.0)), 0, torch.Generator().manual_seed(seed))
             assert out["aug_rotate"] and out["aug_angle"] != 0

@@ -5,10 +5,10 @@ import math
 import numpy as np
 import pytest
 import torch
-from recipes import model_config
+from recipes import model_config, section
 from safetensors.torch import load_file
 
-from moca3d_cli.cube_loss import CubeLoss, chamfer
+from moca3d_cli.cube_loss import CubeLoss, CubeLossConfig, chamfer
 from moca3d_cli.data.synth import cuboid_corners, rotation
 from moca3d_cli.errors import MocaError
 from moca3d_cli.geometry import box3d_iou
@@ -169,7 +169,7 @@ def test_loss_terms_are_disentangled_with_the_ground_truth_ray():
     gt = random_boxes(8, seed=4)
     c, s, R = box_parameters(gt)
     R_allo = egocentric_to_allocentric(R, c)
-    loss = CubeLoss()
+    loss = CubeLoss(section("cube_loss", CubeLossConfig))
     exact = loss(_outputs_for(c, s, R_allo), {"bbox3d_cam": gt})
     for k in ("loss_center", "loss_size", "loss_rotation", "loss_chamfer"):
         assert exact[k].item() == pytest.approx(0.0, abs=1e-5), k
@@ -228,7 +228,7 @@ def test_joint_model_trains_end_to_end():
         assert k in out and torch.isfinite(out[k]).all(), k
     assert out["cube_corners_m"].shape == (3, 8, 3)
     gt = random_boxes(3, seed=6).float()
-    CubeLoss()(out, {"bbox3d_cam": gt})["total"].backward()
+    CubeLoss(section("cube_loss", CubeLossConfig))(out, {"bbox3d_cam": gt})["total"].backward()
     # The Cube loss reaches MoCA3D (joint fine-tuning) through corners, depths and the decoder feature.
     for name in ("moca.conv1x1.weight", "moca.prediction_heads.heads_dict.corner depths.2.weight",
                  "moca.transformer_decoder.layers.0.linear1.weight", "cube.roi_reduce.0.weight", "cube.mlp.1.weight"):

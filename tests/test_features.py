@@ -1,5 +1,6 @@
 """`cache-features`: image pipeline, HDF5 store, shards + merge, resume after SIGKILL, bad images."""
 
+import dataclasses
 import json
 import os
 import pickle
@@ -15,6 +16,7 @@ import h5py
 import numpy as np
 import pytest
 import torch
+from recipes import section
 
 from moca3d_cli.artifacts import publish, read_manifest
 from moca3d_cli.cli import main
@@ -28,7 +30,7 @@ from moca3d_cli.stages.cache_features import FeaturesConfig, merge, run_cache_fe
 
 ROOT = Path(__file__).resolve().parents[1]
 SIZES = [(640, 480), (300, 500), (512, 512), (100, 40), (800, 600), (1242, 375), (37, 61)]
-FP32 = FeaturesConfig(dtype="fp32", num_workers=0, device="cpu")
+FP32 = section("features", FeaturesConfig, dtype="fp32", num_workers=0, device="cpu")
 
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -165,18 +167,23 @@ def test_merge_refuses_incomplete_shards(single, tiny_ckpt, tmp_path, capsys):
 
 def test_compressed_store_holds_the_same_features(single, tiny_ckpt, tmp_path):
     prepared, one = single
-    lzf = FeaturesConfig(dtype="fp32", num_workers=0, device="cpu", compression="lzf")
+    lzf = section("features", FeaturesConfig, dtype="fp32", num_workers=0, device="cpu", compression="lzf")
     run_cache_features(prepared, tiny_ckpt, tmp_path / "lzf", lzf)
     with h5py.File(tmp_path / "lzf" / "features.h5") as f:
         assert f["features"].compression == "lzf"
     np.testing.assert_array_equal(_all(FeatureReader(tmp_path / "lzf")), _all(FeatureReader(one)))
 
 
-_KILLED_RUN = """
-import sys
+# a cache-features run in its own process: argv = prepared, backbone, out; the recipe's features with fp32 on CPU
+_RUN = """
+import dataclasses, sys
+from moca3d_cli.config import load_sections
 from moca3d_cli.stages.cache_features import FeaturesConfig, run_cache_features
-run_cache_features(sys.argv[1], sys.argv[2], sys.argv[3], FeaturesConfig(dtype="fp32", num_workers=0, device="cpu"))
+cfg = load_sections("omni3d_paper", None, {{"features": FeaturesConfig}})["features"]
+cfg = dataclasses.replace(cfg, dtype="fp32", num_workers={workers}, device="cpu")
+run_cache_features(sys.argv[1], sys.argv[2], sys.argv[3], cfg)
 """
+_KILLED_RUN = _RUN.format(workers=0)
 
 
 def test_sigkill_then_resume_is_byte_identical(tiny_ckpt, tmp_path):
@@ -205,11 +212,7 @@ def test_sigkill_then_resume_is_byte_identical(tiny_ckpt, tmp_path):
     assert a.tobytes() == b.tobytes()
 
 
-_WORKERS_RUN = """
-import sys
-from moca3d_cli.stages.cache_features import FeaturesConfig, run_cache_features
-run_cache_features(sys.argv[1], sys.argv[2], sys.argv[3], FeaturesConfig(dtype="fp32", num_workers=2, device="cpu"))
-"""
+_WORKERS_RUN = _RUN.format(workers=2)
 
 
 def _proc_table() -> dict[int, tuple[int, str, str]]:
@@ -281,7 +284,7 @@ def test_bad_images_are_named_and_only_skipped_on_request(tiny_ckpt, tmp_path):
                                          r"src/002.png: cannot read image"):
         run_cache_features(prepared, tiny_ckpt, tmp_path / "f", FP32)
     assert not (tmp_path / "f" / "manifest.json").exists()
-    skip = FeaturesConfig(dtype="fp32", num_workers=0, device="cpu", skip_bad_images=True)
+    skip = section("features", FeaturesConfig, dtype="fp32", num_workers=0, device="cpu", skip_bad_images=True)
     run_cache_features(prepared, tiny_ckpt, tmp_path / "f", skip, resume=True)
     stats = read_manifest(tmp_path / "f", "features")["stats"]
     assert stats["bad_images"] == 2 and [b["file_path"] for b in stats["bad"]] == ["src/001.jpg", "src/002.png"]
@@ -315,8 +318,7 @@ def test_refuses_wrong_artifact_and_other_backbone(single, tiny_ckpt, tmp_path):
     with pytest.raises(MocaError, match="attribute 'checkpoint_sha256'"):
         run_cache_features(prepared, other, out, FP32, shard=(1, 2))
     with pytest.raises(MocaError, match="attribute 'image_size'"):
-        run_cache_features(prepared, tiny_ckpt, out, FeaturesConfig(dtype="fp32", num_workers=0, image_size=256),
-                           shard=(1, 2))
+        run_cache_features(prepared, tiny_ckpt, out, dataclasses.replace(FP32, image_size=256), shard=(1, 2))
     with pytest.raises(MocaError, match="already exists"):
         run_cache_features(prepared, tiny_ckpt, one, FP32)
 

@@ -7,6 +7,7 @@ import h5py
 import numpy as np
 import pytest
 import torch
+from recipes import section
 from safetensors.torch import load_file
 
 from moca3d_cli.artifacts import read_manifest
@@ -108,7 +109,7 @@ def test_noise_and_jitter_reach_persistent_workers(small_pipeline):
     p = small_pipeline
     samples = read_samples(p.prepared, "train")
     reader = FeatureReader(p.features)
-    aug = FeatureAugment(AugConfig(flip_prob=0.0, rotation_deg=0.0, noise_start_epoch=1))
+    aug = FeatureAugment(section("aug", AugConfig, flip_prob=0.0, rotation_deg=0.0, noise_start_epoch=1))
     sampler = EpochSampler(samples.dataset, samples.image_index, 8, seed=0)
     loader = torch.utils.data.DataLoader(FeatureSamples(samples, reader, aug), batch_size=8, sampler=sampler,
                                          num_workers=2, persistent_workers=True)

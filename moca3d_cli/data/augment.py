@@ -39,13 +39,13 @@ AUG_KEYS = ("aug_rotate", "aug_angle", "aug_flip", "aug_noise_seed", "aug_noise_
 
 @dataclass
 class AugConfig:
-    enabled: bool = True
-    flip_prob: float = 0.4
-    rotation_deg: float = 10.0          # angle uniform in ±rotation_deg, positive = counter-clockwise on screen
-    feature_noise_sigma: float = 0.01   # N(0, σ²) on the raw features
-    box_jitter_sigma: float = 0.02      # N(0, σ²) on each normalised box coordinate
-    noise_start_epoch: int = 5          # noise and jitter from this (0-indexed) epoch on
-    clamp_corners: bool = True          # rotated corner labels clamped to [0, 1] as the reference (L_fine target)
+    enabled: bool
+    flip_prob: float
+    rotation_deg: float  # angle uniform in ±rotation_deg, positive = counter-clockwise on screen
+    feature_noise_sigma: float  # N(0, σ²) on the raw features
+    box_jitter_sigma: float  # N(0, σ²) on each normalised box coordinate
+    noise_start_epoch: int  # noise and jitter from this (0-indexed) epoch on
+    clamp_corners: bool  # rotated corner labels clamped to [0, 1] as the reference (L_fine target)
 
 
 def hflip_labels(sample: dict) -> dict:

@@ -42,7 +42,6 @@ from ..data.paths import image_paths
 from ..data.samples import SAMPLES_FILE, read_samples
 from ..data.workers import exit_with
 from ..errors import MocaError
-from ..geometry import LETTERBOX_SIZE
 from ..model.backbone import LAYER, dtype_name, load_backbone
 
 CUDA_BATCH = 16
@@ -54,13 +53,13 @@ class FeaturesConfig:
     """The recipe's `features:` section."""
 
     # None: 1 on CPU (batching gives nothing on a few cores), 16 on CUDA.
-    batch_size: Optional[int] = None
-    num_workers: int = 2
-    dtype: Literal["auto", "bf16", "fp16", "fp32"] = "auto"
-    compression: Literal["none", "lzf", "gzip"] = "none"
-    image_size: int = LETTERBOX_SIZE
-    skip_bad_images: bool = False
-    device: Optional[str] = None
+    batch_size: Optional[int]
+    num_workers: int
+    dtype: Literal["auto", "bf16", "fp16", "fp32"]
+    compression: Literal["none", "lzf", "gzip"]
+    image_size: int
+    skip_bad_images: bool
+    device: Optional[str]
 
 
 def parse_shard(text: str | None) -> tuple[int, int] | None:
@@ -158,10 +157,9 @@ def _estimate(backbone, batch: int, size: int) -> float:
     return (time.perf_counter() - t0) / batch
 
 
-def run_cache_features(prepared: Path, backbone: Path, out: Path, cfg: FeaturesConfig | None = None,
+def run_cache_features(prepared: Path, backbone: Path, out: Path, cfg: FeaturesConfig,
                        shard: tuple[int, int] | None = None, resume: bool = False, dry_run: bool = False) -> dict:
     """Compute the features of every unique image of `prepared` (or of one shard). Returns the stats."""
-    cfg = cfg or FeaturesConfig()
     prepared, backbone_path, out = Path(prepared), Path(backbone), Path(out)
     prepared_manifest = read_manifest(prepared, "prepared")
     samples = read_samples(prepared)
@@ -170,6 +168,43 @@ def run_cache_features(prepared: Path, backbone: Path, out: Path, cfg: FeaturesC
     start, stop = shard_rows(samples.num_images, index, count)
     # every image this shard reads, kept inside the images root, checked before the backbone loads
     paths = image_paths(samples.images_root, samples.file_path[start:stop], str(prepared / SAMPLES_FILE))
+    net, batch_size = _load_net(backbone_path, cfg)
+    attrs = _attrs(net, prepared_manifest, cfg, samples.num_images)
+    stem = shard_stem(index, count)
+    store_path = out / f"{stem}.h5"
+
+    if dry_run:
+        return _dry_run(net, cfg, batch_size, attrs, paths, shard, (start, stop), samples.num_images)
+    if (out / MANIFEST).exists():
+        if resume:
+            manifest = read_manifest(out, "features")
+            log(f"{out}: already complete ({manifest['stats'].get('images')} images)")
+            return manifest["stats"]
+        raise MocaError(f"{out}: already exists; choose another --out")
+    _check_out(out, store_path, count, resume, attrs)
+    inputs = _inputs(prepared, net)
+
+    out.mkdir(parents=True, exist_ok=True)
+    done_shard = out / f"{stem}.json" if count > 1 else None
+    if done_shard is not None and done_shard.exists():
+        log(f"{store_path.name}: shard already complete")
+        return _maybe_merge(out, count)
+    _open_store(store_path, prepared, [str(p) for p in samples.file_path[start:stop]], net, attrs, (start, stop), cfg)
+    info = _compute(store_path, net, samples, paths, start, stop, batch_size, cfg)
+    info.update(file=store_path.name, rows=[start, stop], num_shards=count, channels=net.embed_dim,
+                attrs=attrs, inputs=inputs, skip_bad_images=cfg.skip_bad_images,
+                bytes=store_path.stat().st_size)
+    progress_path(store_path).unlink()
+    if count == 1:
+        _finish(out, attrs, inputs, [info])
+    else:
+        write_shard_manifest(out, stem, info)
+    _summary(info, out)
+    return _maybe_merge(out, count) if count > 1 else info
+
+
+def _load_net(backbone_path: Path, cfg: FeaturesConfig):
+    """The backbone on its device (torchrun: cuda:LOCAL_RANK) and the batch size it runs at."""
     device = cfg.device
     if device is None and "LOCAL_RANK" in os.environ and torch.cuda.is_available():
         device = f"cuda:{os.environ['LOCAL_RANK']}"
@@ -179,30 +214,27 @@ def run_cache_features(prepared: Path, backbone: Path, out: Path, cfg: FeaturesC
     batch_size = cfg.batch_size or (CUDA_BATCH if net.device.type == "cuda" else 1)
     log(f"backbone {net.name} ({net.source_format}, sha256 {net.checkpoint_sha256[:12]}) on {net.device}, "
         f"{dtype_name(net.dtype)}, batch {batch_size}")
-    n_all = samples.num_images
-    attrs = _attrs(net, prepared_manifest, cfg, n_all)
+    return net, batch_size
+
+
+def _dry_run(net, cfg: FeaturesConfig, batch_size: int, attrs: dict, paths: list[Path], shard: tuple[int, int],
+             rows: tuple[int, int], n_all: int) -> dict:
+    """What the shard would read, write and take, without computing anything."""
+    (index, count), (start, stop) = shard, rows
     grid = tuple(attrs["grid"])
-    stem = shard_stem(index, count)
-    store_path = out / f"{stem}.h5"
+    missing = sum(not p.is_file() for p in paths)
+    per_image = _estimate(net, batch_size, cfg.image_size)
+    size = store_bytes(stop - start, net.embed_dim, grid)
+    log(f"cache-features dry run: {stop - start} images (shard {index}/{count} of {n_all}), {missing} missing; "
+        f"{size / 2**30:.2f} GiB on disk ({net.embed_dim}x{grid[0]}x{grid[1]} float16 each); "
+        f"~{per_image:.3g} s/img on {net.device} ({attrs['compute_dtype']}, batch {batch_size}) "
+        f"= ~{per_image * (stop - start) / 3600:.2f} h")
+    return {"images": stop - start, "missing": missing, "bytes": size, "seconds_per_image": per_image,
+            "estimated_seconds": per_image * (stop - start)}
 
-    if dry_run:
-        missing = sum(not p.is_file() for p in paths)
-        per_image = _estimate(net, batch_size, cfg.image_size)
-        size = store_bytes(stop - start, net.embed_dim, grid)
-        log(f"cache-features dry run: {stop - start} images (shard {index}/{count} of {n_all}), {missing} missing; "
-            f"{size / 2**30:.2f} GiB on disk ({net.embed_dim}x{grid[0]}x{grid[1]} float16 each); "
-            f"~{per_image:.3g} s/img on {net.device} ({attrs['compute_dtype']}, batch {batch_size}) "
-            f"= ~{per_image * (stop - start) / 3600:.2f} h")
-        return {"images": stop - start, "missing": missing, "bytes": size, "seconds_per_image": per_image,
-                "estimated_seconds": per_image * (stop - start)}
 
-    if (out / MANIFEST).exists():
-        if resume:
-            manifest = read_manifest(out, "features")
-            log(f"{out}: already complete ({manifest['stats'].get('images')} images)")
-            return manifest["stats"]
-        raise MocaError(f"{out}: already exists; choose another --out")
-    done_shard = out / f"{stem}.json" if count > 1 else None
+def _check_out(out: Path, store_path: Path, count: int, resume: bool, attrs: dict) -> None:
+    """`out` holds nothing but this store's own files (with --resume) and compatible shards of the same count."""
     if store_path.exists() and not resume:
         raise MocaError(f"{out}: holds a started store ({store_path.name}); "
                         "pass --resume to continue it or choose another --out")
@@ -218,31 +250,18 @@ def run_cache_features(prepared: Path, backbone: Path, out: Path, cfg: FeaturesC
             stored = _sibling_attrs(other)
             if stored is not None:
                 check_compatible(other, stored, attrs)
-    inputs = _inputs(prepared, net)
 
-    out.mkdir(parents=True, exist_ok=True)
-    if done_shard is not None and done_shard.exists():
-        log(f"{store_path.name}: shard already complete")
-        return _maybe_merge(out, count)
-    file_paths = [str(p) for p in samples.file_path[start:stop]]
+
+def _open_store(store_path: Path, prepared: Path, file_paths: list[str], net, attrs: dict, rows: tuple[int, int],
+                cfg: FeaturesConfig) -> None:
+    """A started store is checked to be this run's (settings and image list); otherwise an empty one is created."""
     if store_path.exists():
         check_compatible(store_path, _store_attrs(store_path), attrs)
         if _file_paths(store_path) != file_paths:
             raise MocaError(f"{store_path}: its image list differs from {prepared}; use another --out")
     else:
-        StoreWriter.create(store_path, file_paths, net.embed_dim, grid,
-                           {**attrs, "row_start": start, "row_stop": stop}, cfg.compression)
-    info = _compute(store_path, net, samples, paths, start, stop, batch_size, cfg)
-    info.update(file=store_path.name, rows=[start, stop], num_shards=count, channels=net.embed_dim,
-                attrs=attrs, inputs=inputs, skip_bad_images=cfg.skip_bad_images,
-                bytes=store_path.stat().st_size)
-    progress_path(store_path).unlink()
-    if count == 1:
-        _finish(out, attrs, inputs, [info])
-    else:
-        write_shard_manifest(out, stem, info)
-    _summary(info, out)
-    return _maybe_merge(out, count) if count > 1 else info
+        StoreWriter.create(store_path, file_paths, net.embed_dim, tuple(attrs["grid"]),
+                           {**attrs, "row_start": rows[0], "row_stop": rows[1]}, cfg.compression)
 
 
 def _file_paths(store_path: Path) -> list[str]:

@@ -19,6 +19,7 @@ geometry of the synthetic boxes from them; the numbers say nothing about DINOv3 
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 import time
 from dataclasses import dataclass
@@ -134,7 +135,7 @@ def run_demo(out: Path = Path("demo_out"), quick: bool = False, seed: int = 0, *
     # Every override is checked before anything is removed or written.
     recipe = load_recipe(recipe_name, list(size.train) + given["train"])
     sections = load_sections(recipe_name, given["prepare"] + given["eval"],
-                             {"prepare": PrepareConfig, "eval": EvalConfig})
+                             {"prepare": PrepareConfig, "eval": EvalConfig, "features": FeaturesConfig})
     demo = load_sections(None, list(size.demo) + given["demo"], {"demo": DemoConfig})["demo"]
     _clear(out)
     paths = {name.split(".")[0]: out / name for name in PARTS}
@@ -159,7 +160,8 @@ def run_demo(out: Path = Path("demo_out"), quick: bool = False, seed: int = 0, *
                                     depth=demo.backbone_depth, num_heads=demo.backbone_heads, seed=seed)
     # fp32 and no workers: on a 2-core CPU the tiny backbone is faster without either.
     run_cache_features(paths["prepared"], paths["backbone"], paths["features"],
-                       FeaturesConfig(batch_size=8, num_workers=0, dtype="fp32", device="cpu"))
+                       dataclasses.replace(sections["features"], batch_size=8, num_workers=0, dtype="fp32",
+                                           device="cpu"))
     timings["cache-features"] = time.perf_counter() - t
 
     t = stage(f"train (recipe {recipe_name})", 4)

@@ -343,6 +343,48 @@ def run_predict_many(cfg: PredictConfig, inputs: list[Path], out: Path, *, check
                      overwrite: bool = False) -> dict:
     """Predict every box of every picture into `out`/predictions.jsonl; returns the run's stats."""
     out = Path(out)
+    dets, source = _box_source(cfg, boxes, boxes_dir, detections)
+    entries = _list_inputs(inputs)
+    videos = [p for p, _ in entries if is_video(p)]
+    _check_out(out, cfg, bool(videos), resume, overwrite)
+    predictor = load_predictor(cfg, checkpoint, backbone)
+
+    if overwrite and not resume and out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / MANIFEST).unlink(missing_ok=True)       # incomplete until this run finishes
+    done = read_done(out / JSONL_FILE) if resume else set()
+    sink = _VideoSink(out, len(videos) == 1) if cfg.overlays and videos else None
+    run = _Batches(cfg, predictor, out, sink, K, len(done))
+    total = None if videos else len(entries)
+    with open(out / JSONL_FILE, "a") as f, progress_bar(total, "predict", "images") as bar:
+        try:
+            for item in _items(entries, source, cfg, done, sink):
+                run.add(item, f)
+                bar.advance(1)
+            run.flush(f)
+        finally:
+            if sink is not None:
+                sink.close()
+    stats = run.stats
+    _check_results(stats, run.bad, dets, predictor, out)
+    params = {"inputs": [str(p) for p in inputs], "detections": None if detections is None else str(detections),
+              "boxes_dir": None if boxes_dir is None else str(boxes_dir),
+              "boxes_px": None if not boxes else _round(boxes, 3), "K": None if K is None else _round(K, 6),
+              "min_score": cfg.min_score, "categories": list(cfg.categories), "overlays": cfg.overlays,
+              "dtype": cfg.dtype, "exif": not cfg.ignore_exif}
+    refs = [input_ref("checkpoint", predictor.checkpoint),
+            input_ref("backbone", checkpoint_file(predictor.backbone.checkpoint))]
+    if detections is not None:
+        refs.append({"role": "detections", "path": str(Path(detections).resolve()),
+                     "id": "sha256:" + sha256_file(Path(detections))})
+    write_manifest(out, "predict", params, refs, stats)
+    _report(stats, cfg, out, bool(videos))
+    return stats
+
+
+def _box_source(cfg: PredictConfig, boxes, boxes_dir: Path | None, detections: Path | None):
+    """Exactly one source of boxes: (the detections or None, the source the pictures' boxes come from)."""
     given = [name for name, v in (("--detections", detections), ("--box/--boxes FILE", boxes),
                                   ("--boxes DIR", boxes_dir)) if v]
     if len(given) != 1:
@@ -352,9 +394,11 @@ def run_predict_many(cfg: PredictConfig, inputs: list[Path], out: Path, *, check
     if cfg.decode_workers < 0:
         raise MocaError(f"predict.decode_workers={cfg.decode_workers}: must be 0 or more (threads decoding ahead)")
     dets = read_detections(detections, cfg.min_score, cfg.categories) if detections is not None else None
-    source = dets if dets is not None else BoxFiles(boxes_dir) if boxes_dir is not None else FixedBoxes(boxes)
-    entries = _list_inputs(inputs)
-    videos = [p for p, _ in entries if is_video(p)]
+    return dets, dets if dets is not None else BoxFiles(boxes_dir) if boxes_dir is not None else FixedBoxes(boxes)
+
+
+def _check_out(out: Path, cfg: PredictConfig, videos: bool, resume: bool, overwrite: bool) -> None:
+    """`out` is new, or --overwrite replaces it, or --resume continues a predict output."""
     if resume and cfg.overlays and videos:
         raise MocaError("--resume with --overlays on a video: the overlay video cannot be continued; "
                         "rerun without --resume (or without --overlays)")
@@ -363,82 +407,83 @@ def run_predict_many(cfg: PredictConfig, inputs: list[Path], out: Path, *, check
                         f"or choose another --out")
     if resume and out.exists() and any(out.iterdir()) and not (out / JSONL_FILE).is_file():
         raise MocaError(f"{out}: holds no {JSONL_FILE}; not a predict output to resume")
-    predictor = load_predictor(cfg, checkpoint, backbone)
 
-    if overwrite and not resume and out.exists():
-        shutil.rmtree(out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / MANIFEST).unlink(missing_ok=True)       # incomplete until this run finishes
-    done = read_done(out / JSONL_FILE) if resume else set()
-    sink = _VideoSink(out, len(videos) == 1) if cfg.overlays and videos else None
-    stats = {"images": 0, "frames": 0, "boxes": 0, "invalid_boxes": 0, "skipped_done": len(done),
-             "bad_images": 0, "without_boxes": 0, "clipped_or_empty_dropped": 0, "small_boxes": 0}
-    bad: list[str] = []
-    pending: list = []        # (item, prepared or None, kept detections) in input order, flushed in batches
 
-    def flush(f) -> None:
-        nets = [(i, p) for i, (_, p, _) in enumerate(pending) if p is not None]
-        results = dict(zip((i for i, _ in nets), predictor.run([p for _, p in nets]), strict=True))
-        for i, (item, prepared, kept) in enumerate(pending):
+class _Batches:
+    """Pictures in input order, gathered into backbone batches and written (lines, overlays) batch by batch."""
+
+    def __init__(self, cfg: PredictConfig, predictor, out: Path, sink, K: np.ndarray | None, skipped_done: int):
+        self.cfg, self.predictor, self.out, self.sink, self.K = cfg, predictor, out, sink, K
+        self.stats = {"images": 0, "frames": 0, "boxes": 0, "invalid_boxes": 0, "skipped_done": skipped_done,
+                      "bad_images": 0, "without_boxes": 0, "clipped_or_empty_dropped": 0, "small_boxes": 0}
+        self.bad: list[str] = []
+        self.pending: list = []   # (item, prepared or None, kept detections) in input order, flushed in batches
+
+    def _skip(self, name: str, error: str) -> None:
+        self.stats["bad_images"] += 1
+        self.bad.append(name)
+        log(f"predict: skipped {error}")
+
+    def add(self, item: Item, f) -> None:
+        """One picture (or frame): counted, prepared for the network and queued; a full batch is flushed."""
+        stats = self.stats
+        if item.error or item.skipped:
+            if item.error:
+                self._skip(item.name, item.error)
+            elif item.skipped == "no boxes":
+                stats["without_boxes"] += 1
+            return
+        prepared, kept = None, []
+        if item.photo is not None and item.detections:
+            box_arr, kept = _clip(item.detections, item.photo)
+            stats["clipped_or_empty_dropped"] += len(item.detections) - len(kept)
+            if kept:
+                try:
+                    prepared = self.predictor.prepare(item.photo, box_arr, self.K, name=item.name, warn=False)
+                except MocaError as exc:      # e.g. a --K that is no camera for this picture's size
+                    item.error = str(exc)
+                    self._skip(item.name, f"{item.name}: {exc}")
+                    return
+                stats["small_boxes"] += int(prepared.small.sum())
+        if prepared is None and item.photo is not None:
+            stats["without_boxes"] += 1
+        stats["frames" if item.frame is not None else "images"] += prepared is not None
+        self.pending.append((item, prepared, kept))
+        # A batch for the backbone, or frames without boxes piling up (videos keep their order).
+        batch = self.predictor.batch_size
+        if sum(p is not None for _, p, _ in self.pending) >= batch or len(self.pending) >= 4 * batch:
+            self.flush(f)
+
+    def flush(self, f) -> None:
+        """Run the network on the queued pictures and write their lines and overlays, durably."""
+        nets = [(i, p) for i, (_, p, _) in enumerate(self.pending) if p is not None]
+        results = dict(zip((i for i, _ in nets), self.predictor.run([p for _, p in nets]), strict=True))
+        for i, (item, prepared, kept) in enumerate(self.pending):
+            dec = None
             if prepared is not None:
                 dec = results[i][0]
                 f.write(_lines(item, prepared, dec, kept))
-                stats["boxes"] += len(kept)
-                stats["invalid_boxes"] += int((~dec["valid"]).sum())
-            if cfg.overlays and item.photo is not None:
-                image = (overlay(item.photo.rgb, prepared.boxes_px, dec, item.photo.scale) if prepared is not None
-                         else item.photo.rgb)
-                if item.frame is not None:
-                    sink.write(image)
-                elif prepared is not None:
-                    target = out / OVERLAY_DIR / (item.rel.rsplit(".", 1)[0] + ".png")
-                    target.parent.mkdir(parents=True, exist_ok=True)
-                    _write_png(target, image)
+                self.stats["boxes"] += len(kept)
+                self.stats["invalid_boxes"] += int((~dec["valid"]).sum())
+            if self.cfg.overlays and item.photo is not None:
+                self._overlay(item, prepared, dec)
         f.flush()
         os.fsync(f.fileno())
-        pending.clear()
+        self.pending.clear()
 
-    total = None if videos else len(entries)
-    with open(out / JSONL_FILE, "a") as f, progress_bar(total, "predict", "images") as bar:
-        try:
-            for item in _items(entries, source, cfg, done, sink):
-                if item.error or item.skipped:
-                    if item.error:
-                        stats["bad_images"] += 1
-                        bad.append(item.name)
-                        log(f"predict: skipped {item.error}")
-                    elif item.skipped == "no boxes":
-                        stats["without_boxes"] += 1
-                    bar.advance(1)
-                    continue
-                prepared, kept = None, []
-                if item.photo is not None and item.detections:
-                    box_arr, kept = _clip(item.detections, item.photo)
-                    stats["clipped_or_empty_dropped"] += len(item.detections) - len(kept)
-                    if kept:
-                        try:
-                            prepared = predictor.prepare(item.photo, box_arr, K, name=item.name, warn=False)
-                        except MocaError as exc:      # e.g. a --K that is no camera for this picture's size
-                            item.error = str(exc)
-                            stats["bad_images"] += 1
-                            bad.append(item.name)
-                            log(f"predict: skipped {item.name}: {exc}")
-                            bar.advance(1)
-                            continue
-                        stats["small_boxes"] += int(prepared.small.sum())
-                if prepared is None and item.photo is not None:
-                    stats["without_boxes"] += 1
-                stats["frames" if item.frame is not None else "images"] += prepared is not None
-                pending.append((item, prepared, kept))
-                # A batch for the backbone, or frames without boxes piling up (videos keep their order).
-                if (sum(p is not None for _, p, _ in pending) >= predictor.batch_size
-                        or len(pending) >= 4 * predictor.batch_size):
-                    flush(f)
-                bar.advance(1)
-            flush(f)
-        finally:
-            if sink is not None:
-                sink.close()
+    def _overlay(self, item: Item, prepared, dec: dict | None) -> None:
+        image = (overlay(item.photo.rgb, prepared.boxes_px, dec, item.photo.scale) if prepared is not None
+                 else item.photo.rgb)
+        if item.frame is not None:
+            self.sink.write(image)
+        elif prepared is not None:
+            target = self.out / OVERLAY_DIR / (item.rel.rsplit(".", 1)[0] + ".png")
+            target.parent.mkdir(parents=True, exist_ok=True)
+            _write_png(target, image)
+
+
+def _check_results(stats: dict, bad: list[str], dets, predictor, out: Path) -> None:
+    """Detections that matched no picture counted; a run that predicted nothing usable is an error."""
     if dets is not None:
         stats["detections_unmatched"] = dets.unused()
         stats["detections_filtered"] = dets.dropped
@@ -453,17 +498,9 @@ def run_predict_many(cfg: PredictConfig, inputs: list[Path], out: Path, *, check
     if stats["boxes"] and stats["invalid_boxes"] == stats["boxes"]:
         raise MocaError(f"{predictor.checkpoint}: the model returned non-finite corners or depths for every box "
                         f"(a broken checkpoint?); {out} is left incomplete")
-    params = {"inputs": [str(p) for p in inputs], "detections": None if detections is None else str(detections),
-              "boxes_dir": None if boxes_dir is None else str(boxes_dir),
-              "boxes_px": None if not boxes else _round(boxes, 3), "K": None if K is None else _round(K, 6),
-              "min_score": cfg.min_score, "categories": list(cfg.categories), "overlays": cfg.overlays,
-              "dtype": cfg.dtype, "exif": not cfg.ignore_exif}
-    refs = [input_ref("checkpoint", predictor.checkpoint),
-            input_ref("backbone", checkpoint_file(predictor.backbone.checkpoint))]
-    if detections is not None:
-        refs.append({"role": "detections", "path": str(Path(detections).resolve()),
-                     "id": "sha256:" + sha256_file(Path(detections))})
-    write_manifest(out, "predict", params, refs, stats)
+
+
+def _report(stats: dict, cfg: PredictConfig, out: Path, videos: bool) -> None:
     log(f"predict: {stats['boxes']} box(es) in {stats['images']} image(s)"
         + (f" and {stats['frames']} frame(s)" if videos else "")
         + f" -> {out / JSONL_FILE}; {stats['bad_images']} unreadable, {stats['without_boxes']} without boxes, "
@@ -472,4 +509,3 @@ def run_predict_many(cfg: PredictConfig, inputs: list[Path], out: Path, *, check
            else "")
         + (f", {stats['small_boxes']} box(es) under the {cfg.min_box_area_px:g} px² (512 frame) training saw"
            if stats["small_boxes"] else ""))
-    return stats

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, Optional
 
@@ -44,10 +44,10 @@ BOX_SOURCES = ("annotated", "projected", "sam2")
 class PrepareConfig(FilterConfig):
     """The recipe's `prepare:` section: the filter thresholds (required) and how to complete boxes."""
 
-    box_fill: Literal["none", "projected", "sam2"] = "none"
-    sam2_checkpoint: Optional[str] = None
-    device: Optional[str] = None
-    splits: list[str] = field(default_factory=lambda: ["train", "val", "test"])
+    box_fill: Literal["none", "projected", "sam2"]
+    sam2_checkpoint: Optional[str]
+    device: Optional[str]
+    splits: list[str]
 
 
 @dataclass

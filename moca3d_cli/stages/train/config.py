@@ -8,7 +8,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
@@ -25,30 +25,30 @@ CONFIG_FILE = "config.yaml"
 
 @dataclass
 class TrainConfig:
-    seed: int = 42
-    epochs: int = 120
-    epoch_length: int = 50000           # annotations drawn per epoch (rounded up to whole optimizer steps)
-    warmup_epochs: float = 5.0
-    batch_size: int = 32                # per process and micro-batch
-    effective_batch_size: int = 192     # batch_size × accumulation × world size; accumulation follows
-    lr: float = 2e-4
-    weight_decay: float = 0.02
+    seed: int
+    epochs: int
+    epoch_length: int  # annotations drawn per epoch (rounded up to whole optimizer steps)
+    warmup_epochs: float
+    batch_size: int  # per process and micro-batch
+    effective_batch_size: int  # batch_size × accumulation × world size; accumulation follows
+    lr: float
+    weight_decay: float
     # First key that is a substring of a parameter name sets its LR multiplier.
-    lr_multipliers: dict[str, float] = field(default_factory=lambda: {"transformer_decoder": 1.5, "box_embedding": 2.0})
+    lr_multipliers: dict[str, float]
     # Besides 1-D tensors and biases, names containing these are not decayed (the reference's list).
-    no_decay: list[str] = field(default_factory=lambda: ["position_encoding", "box_embedding"])
-    clip_grad_norm: float = 20.0
-    ema_decay: float = 0.999            # 0 disables the EMA
-    amp: Literal["auto", "off", "bf16", "fp16"] = "auto"
-    device: str = "auto"
-    num_workers: int = 2
-    datasets: list[str] = field(default_factory=list)   # sources to use; empty = all
-    train_split: str = "train"
-    val_split: str = "val"
-    val_samples: int = 5000
-    val_batch_size: int = 64
+    no_decay: list[str]
+    clip_grad_norm: float
+    ema_decay: float  # 0 disables the EMA
+    amp: Literal["auto", "off", "bf16", "fp16"]
+    device: str
+    num_workers: int
+    datasets: list[str]  # sources to use; empty = all
+    train_split: str
+    val_split: str
+    val_samples: int
+    val_batch_size: int
     # moca3d: the network on its own losses; cube: MoCA3D-Cube fine-tuned from --init on the Cube loss.
-    task: Literal["moca3d", "cube"] = "moca3d"
+    task: Literal["moca3d", "cube"]
 
     def validate(self, source: str = "train") -> TrainConfig:
         """Raise a MocaError naming the first value out of its range."""
@@ -67,12 +67,12 @@ class TrainConfig:
 class TrainRecipe:
     """The sections `moca3d train` reads; saved whole as the run's `config.yaml`."""
 
-    model: MoCA3DConfig = field(default_factory=MoCA3DConfig)
-    loss: LossConfig = field(default_factory=LossConfig)
-    train: TrainConfig = field(default_factory=TrainConfig)
-    aug: AugConfig = field(default_factory=AugConfig)
-    cube: CubeConfig = field(default_factory=CubeConfig)
-    cube_loss: CubeLossConfig = field(default_factory=CubeLossConfig)
+    model: MoCA3DConfig
+    loss: LossConfig
+    train: TrainConfig
+    aug: AugConfig
+    cube: CubeConfig
+    cube_loss: CubeLossConfig
 
 
 SECTIONS = {"model": MoCA3DConfig, "loss": LossConfig, "train": TrainConfig, "aug": AugConfig,

@@ -36,7 +36,7 @@ from moca3d_cli.model.cube import CubeHead, erase_rois, geometric_priors, hand_f
 
 TINY = model_config(feature_channels=8, d_model=16, nhead=2, encoder_layers=1, decoder_layers=1, dim_feedforward=32,
                     heatmap_size=64)
-TINY_CUBE = CubeConfig(roi_channels=8, hidden=16)
+TINY_CUBE = section("cube", CubeConfig, roi_channels=8, hidden=16)
 
 
 def random_boxes(n, seed=0):

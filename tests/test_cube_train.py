@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from recipes import model_config
+from recipes import model_config, section
 from safetensors.torch import load_file
 
 from moca3d_cli.artifacts import read_manifest
@@ -114,8 +114,8 @@ def test_cube_recipe_errors(small_pipeline, tmp_path):
     with pytest.raises(MocaError, match="roi_erase_min"):
         load_recipe("moca3d_cube", cube_overrides(**{"cube.roi_erase_min": 0.6}))
     # An adapter of another size than the recipe's does not load silently.
-    init = save_checkpoint(tmp_path / "cube.safetensors", MoCA3DCube(tiny_net(p.channels), CubeConfig(roi_channels=8,
-                                                                                                    hidden=24)))
+    other_size = section("cube", CubeConfig, roi_channels=8, hidden=24)
+    init = save_checkpoint(tmp_path / "cube.safetensors", MoCA3DCube(tiny_net(p.channels), other_size))
     with pytest.raises(MocaError, match="cube. keys"):
         run_train(load_recipe("moca3d_cube", cube_overrides()), p.prepared, p.features, tmp_path / "c", init=init)
 

@@ -11,6 +11,7 @@ part of it, `load_cube_model` the whole.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
 from pathlib import Path
@@ -20,9 +21,9 @@ import torch
 from torch import nn
 
 from ..artifacts import atomic_path
-from ..config import from_dict, to_dict
+from ..config import from_dict, load_sections, to_dict
 from ..errors import MocaError
-from .config import MoCA3DConfig, paper_config
+from .config import PAPER_RECIPE, MoCA3DConfig, paper_config
 from .cube import CubeConfig, MoCA3DCube
 from .moca3d import MoCA3D, build_model
 
@@ -224,8 +225,10 @@ def load_cube_model(path_or_state_dict, **config_overrides) -> MoCA3DCube:
         for key in ("roi_reduce.0.weight", "mlp.1.weight"):
             if key not in cube_state:
                 raise MocaError(f"{source}: missing key '{CUBE_PREFIX}{key}' — not a MoCA3D-Cube adapter")
-        cube_config = CubeConfig(roi_channels=int(cube_state["roi_reduce.0.weight"].shape[0]),
-                                 hidden=int(cube_state["mlp.1.weight"].shape[0]))
+        # the recipe's adapter, its widths read from the tensor shapes
+        cube_config = dataclasses.replace(load_sections(PAPER_RECIPE, None, {"cube": CubeConfig})["cube"],
+                                          roi_channels=int(cube_state["roi_reduce.0.weight"].shape[0]),
+                                          hidden=int(cube_state["mlp.1.weight"].shape[0]))
     model = MoCA3DCube(moca, cube_config.validate(source))
     check_state_dict(model.cube, cube_state, f"{source} ({CUBE_PREFIX} keys)")
     model.cube.load_state_dict(cube_state, strict=True)

@@ -44,18 +44,18 @@ _IDENTITY_6D = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0)
 class CubeConfig:
     """The recipe's `cube:` section (the reference's MoCA_cube_config values)."""
 
-    roi_size: int = 7
-    roi_sampling_ratio: int = 2
-    roi_channels: int = 128
-    hidden: int = 256
-    dropout: float = 0.1
-    roi_erase_prob: float = 0.3        # training only: one rectangle of the RoI zeroed, the rest rescaled
-    roi_erase_min: float = 0.15        # its sides, as fractions of the RoI's
-    roi_erase_max: float = 0.45
-    max_log_residual: float = 6.0      # clamp on dlog z and the log-size residuals
-    min_depth_m: float = 1e-6
-    min_size_m: float = 1e-3
-    min_uncertainty: float = 1e-3      # μ = softplus(·) + this
+    roi_size: int
+    roi_sampling_ratio: int
+    roi_channels: int
+    hidden: int
+    dropout: float
+    roi_erase_prob: float   # training only: one rectangle of the RoI zeroed, the rest rescaled
+    roi_erase_min: float   # its sides, as fractions of the RoI's
+    roi_erase_max: float
+    max_log_residual: float   # clamp on dlog z and the log-size residuals
+    min_depth_m: float
+    min_size_m: float
+    min_uncertainty: float   # μ = softplus(·) + this
 
     def validate(self, source: str = "cube") -> "CubeConfig":
         for key in ("roi_size", "roi_channels", "hidden"):

@@ -158,7 +158,9 @@ def train():
 
 def evaluate():
     t0 = time.perf_counter()
-    metrics = run_eval(EvalConfig(split="test", device=device_name, batch_size=64), prepared, work / "eval",
+    cfg = dataclasses.replace(load_sections("omni3d_paper", None, {"eval": EvalConfig})["eval"], split="test",
+                              device=device_name, batch_size=64)
+    metrics = run_eval(cfg, prepared, work / "eval",
                        checkpoint=work / "train" / BEST_WEIGHTS, features=work / "features")
     n = metrics["total"]["n"]
     return f"{n / (time.perf_counter() - t0):.1f} inst/s", f"{n} test instances, PAG_uv {metrics['total']['pag_uv_px512']:.1f} px"

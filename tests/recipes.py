@@ -19,3 +19,10 @@ def model_config(**changes) -> MoCA3DConfig:
 
 def loss_config(**changes) -> LossConfig:
     return section("loss", LossConfig, **changes)
+
+
+def eval_config(**changes):
+    """The recipe's `eval:` section without loader processes (test splits are a few dozen boxes)."""
+    from moca3d_cli.stages.evaluate import EvalConfig
+
+    return section("eval", EvalConfig, **{"num_workers": 0, **changes})

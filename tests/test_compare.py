@@ -7,12 +7,13 @@ import shutil
 
 import numpy as np
 import pytest
+from recipes import eval_config
 from test_eval_omni3d import perturbed_omni3d
 from test_eval_stage import gt_lines
 
 from moca3d_cli.cli import main
 from moca3d_cli.stages.compare import TABLES, collect_rows, run_compare, table_values
-from moca3d_cli.stages.evaluate import EvalConfig, run_eval
+from moca3d_cli.stages.evaluate import run_eval
 
 
 @pytest.fixture(scope="module")
@@ -34,7 +35,7 @@ def three_runs(small_pipeline, tmp_path_factory):
     peer.write_text(json.dumps(perturbed_omni3d(p.prepared)[0]))
     runs = []
     for pred in (exact, noisy, peer):
-        run_eval(EvalConfig(), p.prepared, root / pred.stem, predictions=pred)
+        run_eval(eval_config(), p.prepared, root / pred.stem, predictions=pred)
         runs.append(root / pred.stem)
     return runs
 
@@ -73,7 +74,7 @@ def test_compare_refuses_other_splits_and_artifacts(three_runs, small_pipeline, 
     corners = (s.corners_norm * 512.0 - lb[:, None, 1:3]) / lb[:, None, 0:1]
     val.write_text("\n".join(json.dumps({"ann_id": int(a), "corners_px": c.tolist(), "depths_m": d.astype(float)
                                          .tolist()}) for a, c, d in zip(s.ann_id, corners, s.depth_m, strict=True)))
-    run_eval(EvalConfig(split="val"), p.prepared, tmp_path / "val", predictions=val)
+    run_eval(eval_config(split="val"), p.prepared, tmp_path / "val", predictions=val)
     rc = main(["compare", str(three_runs[0]), str(tmp_path / "val")])
     err = capsys.readouterr().err
     assert rc == 1 and "split 'val'" in err and "'test'" in err

@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from recipes import model_config, section
+from recipes import eval_config, model_config, section
 from safetensors.torch import load_file
 
 from moca3d_cli.artifacts import read_manifest
@@ -19,7 +19,7 @@ from moca3d_cli.model import (
     read_metadata,
     save_checkpoint,
 )
-from moca3d_cli.stages.evaluate import CUBE, EvalConfig, run_eval
+from moca3d_cli.stages.evaluate import CUBE, run_eval
 from moca3d_cli.stages.train import load_recipe, read_results, resume_recipe, run_train
 
 
@@ -73,7 +73,7 @@ def test_cube_recipe_trains_from_a_checkpoint_and_evaluates(small_pipeline, tmp_
                            load_model(init).state_dict()["conv1x1.weight"])      # fine-tuned jointly
     load_cube_model(best)
 
-    metrics = run_eval(EvalConfig(device="cpu", batch_size=16), p.prepared, tmp_path / "eval", checkpoint=best,
+    metrics = run_eval(eval_config(device="cpu", batch_size=16), p.prepared, tmp_path / "eval", checkpoint=best,
                        features=p.features)
     saved = json.loads((tmp_path / "eval" / "metrics.json").read_text())
     assert saved[CUBE]["total"]["n"] == saved["total"]["n"] == metrics["total"]["n"] > 0
@@ -158,6 +158,6 @@ def test_cube_box_beats_rectified_corners_on_the_test_split(tmp_path):
     cube = {**common, "train.epochs": 3, "train.lr": 1e-3, "train.ema_decay": 0.99}
     run_train(load_recipe("moca3d_cube", [f"{k}={v}" for k, v in cube.items()]), p.prepared, p.features,
               tmp_path / "cube", init=tmp_path / "moca" / "checkpoints" / "best.safetensors")
-    m = run_eval(EvalConfig(device="cpu"), p.prepared, tmp_path / "eval",
+    m = run_eval(eval_config(device="cpu"), p.prepared, tmp_path / "eval",
                  checkpoint=tmp_path / "cube" / "checkpoints" / "best.safetensors", features=p.features)
     assert m[CUBE]["total"]["iou3d"] > m["total"]["iou3d"]

@@ -7,14 +7,14 @@ import h5py
 import numpy as np
 import pytest
 import torch
-from recipes import model_config
+from recipes import eval_config, model_config
 from test_eval_stage import _tiny_checkpoint, gt_lines
 
 from moca3d_cli.cli import main
 from moca3d_cli.data.samples import read_samples
 from moca3d_cli.metrics import METRICS
 from moca3d_cli.model import build_model, save_checkpoint
-from moca3d_cli.stages.evaluate import EXPORT_FILE, EvalConfig, run_eval
+from moca3d_cli.stages.evaluate import EXPORT_FILE, run_eval
 
 
 def _per_instance(out, key="iou3d", group="model"):
@@ -67,7 +67,7 @@ def test_perturbed_gt_cuboids_give_the_expected_iou_and_misses(small_pipeline, t
     pred = tmp_path / "peer.json"
     pred.write_text(json.dumps(entries))
     out = tmp_path / "eval"
-    metrics = run_eval(EvalConfig(), p.prepared, out, predictions=pred)     # format detected
+    metrics = run_eval(eval_config(), p.prepared, out, predictions=pred)     # format detected
     assert metrics["source"]["format"] == "omni3d"
     got = _per_instance(out)
     missed = {a for a, v in expected.items() if v is None}
@@ -90,7 +90,7 @@ def test_match_threshold_and_category(small_pipeline, tmp_path):
     pred = tmp_path / "peer.json"
     pred.write_text(json.dumps(entries))
     # the synthetic GT has varied categories; every detection says 0, so requiring the category misses the rest
-    m = run_eval(EvalConfig(match_category=True), p.prepared, tmp_path / "cat", predictions=pred)
+    m = run_eval(eval_config(match_category=True), p.prepared, tmp_path / "cat", predictions=pred)
     n_detected = sum(v is not None for v in expected.values())
     assert m["total"]["n"] < n_detected and m["total"]["n"] + m["total"]["n_missed"] == len(expected)
     # a shrunk 2D box (IoU 0.25 with GT) matches at 0.2 and not at the default 0.5
@@ -120,17 +120,17 @@ def test_export_round_trips_to_the_same_metrics(small_pipeline, tmp_path, one_th
     p = small_pipeline
     if source == "checkpoint":
         ckpt = _tiny_checkpoint(tmp_path / "tiny.safetensors", p.channels)
-        first = run_eval(EvalConfig(device="cpu"), p.prepared, tmp_path / "a", checkpoint=ckpt, features=p.features,
+        first = run_eval(eval_config(device="cpu"), p.prepared, tmp_path / "a", checkpoint=ckpt, features=p.features,
                          export="omni3d")
     else:       # rectified cuboids that overlap the GT: the IoU3D read back is not 0 = 0
         pred = tmp_path / "noisy.jsonl"
         pred.write_text("\n".join(noisy_corner_lines(p.prepared)) + "\n")
-        first = run_eval(EvalConfig(), p.prepared, tmp_path / "a", predictions=pred, export="omni3d")
+        first = run_eval(eval_config(), p.prepared, tmp_path / "a", predictions=pred, export="omni3d")
         assert first["total"]["iou3d"] > 0.2 and first["total"]["iou3d_invalid"] == 0
     exported = tmp_path / "a" / EXPORT_FILE
     records = json.loads(exported.read_text())
     assert all(inst["score"] == 1.0 and "bbox3D" in inst for e in records for inst in e["instances"])
-    again = run_eval(EvalConfig(), p.prepared, tmp_path / "b", predictions=exported, format="omni3d")
+    again = run_eval(eval_config(), p.prepared, tmp_path / "b", predictions=exported, format="omni3d")
     assert again["total"]["n"] == first["total"]["n"] and again["total"]["n_missed"] == 0
     for name in [*first["datasets"], None]:
         a = first["total"] if name is None else first["datasets"][name]
@@ -153,7 +153,7 @@ def test_pth_files_with_numpy_arrays_load_and_other_objects_do_not(small_pipelin
             inst["bbox3D"] = torch.tensor(inst["bbox3D"])
             inst["bbox"] = np.asarray(inst["bbox"], dtype=np.float32)
     torch.save(entries, tmp_path / "peer.pth")
-    m = run_eval(EvalConfig(), p.prepared, tmp_path / "pth", predictions=tmp_path / "peer.pth")
+    m = run_eval(eval_config(), p.prepared, tmp_path / "pth", predictions=tmp_path / "peer.pth")
     assert m["total"]["n"] == sum(v is not None for v in expected.values())
     entries[0]["when"] = datetime.date(2026, 1, 1)
     torch.save(entries, tmp_path / "bad.pth")
@@ -192,7 +192,7 @@ def test_absurd_corner_is_counted_and_json_stays_strict(small_pipeline, tmp_path
     pred = tmp_path / "pred.jsonl"
     pred.write_text("\n".join([json.dumps(rec)] + lines[1:]) + "\n")
     out = tmp_path / "eval"
-    m = run_eval(EvalConfig(), p.prepared, out, predictions=pred)
+    m = run_eval(eval_config(), p.prepared, out, predictions=pred)
     assert m["total"]["n"] == len(lines) and m["total"]["n_invalid"]["pag_uv_px512"] == 1
     assert m["total"]["pag_uv_px512"] == pytest.approx(0.0, abs=2e-3)
     text = (out / "metrics.json").read_text()

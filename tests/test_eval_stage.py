@@ -7,14 +7,14 @@ import h5py
 import numpy as np
 import pytest
 import torch
-from recipes import model_config
+from recipes import eval_config, model_config
 
 from moca3d_cli.artifacts import read_manifest
 from moca3d_cli.cli import main
 from moca3d_cli.data.samples import read_samples
 from moca3d_cli.metrics import METRICS
 from moca3d_cli.model import build_model, save_checkpoint
-from moca3d_cli.stages.evaluate import BASELINE, EvalConfig, run_eval
+from moca3d_cli.stages.evaluate import BASELINE, run_eval
 
 
 def gt_lines(prepared, form="corners"):
@@ -38,7 +38,7 @@ def test_gt_predictions_score_zero_error(small_pipeline, tmp_path, form):
     pred = tmp_path / "pred.jsonl"
     pred.write_text("\n".join(gt_lines(p.prepared, form)) + "\n\n")
     out = tmp_path / "eval"
-    metrics = run_eval(EvalConfig(), p.prepared, out, predictions=pred)
+    metrics = run_eval(eval_config(), p.prepared, out, predictions=pred)
 
     total = metrics["total"]
     n_test = int((read_samples(p.prepared).split == "test").sum())
@@ -111,7 +111,7 @@ def test_one_split_of_sources_and_bad_datasets(small_pipeline, tmp_path, capsys)
     keep = sorted(set(s.dataset.tolist()))[0]
     lines = [ln for ln, d in zip(gt_lines(p.prepared), s.dataset, strict=True) if d == keep]
     pred.write_text("\n".join(lines) + "\n")
-    metrics = run_eval(EvalConfig(datasets=[keep]), p.prepared, tmp_path / "one", predictions=pred)
+    metrics = run_eval(eval_config(datasets=[keep]), p.prepared, tmp_path / "one", predictions=pred)
     assert list(metrics["datasets"]) == [keep] and metrics["total"]["n"] == len(lines)
     rc = main(["eval", "--predictions", str(pred), "--prepared", str(p.prepared), "--out", str(tmp_path / "x"),
                "eval.datasets=[Nope]"])

@@ -7,9 +7,10 @@ import subprocess
 import cv2
 import numpy as np
 import pytest
+from recipes import eval_config
 from test_eval_omni3d import perturbed_omni3d
 
-from moca3d_cli.stages.evaluate import EvalConfig, run_eval
+from moca3d_cli.stages.evaluate import run_eval
 
 
 @pytest.mark.slow
@@ -19,7 +20,7 @@ def test_report_renders_in_headless_chromium(small_pipeline, tmp_path):
         pytest.skip("no chromium on PATH (apt-get install -y chromium)")
     pred = tmp_path / "peer.json"
     pred.write_text(json.dumps(perturbed_omni3d(small_pipeline.prepared)[0]))
-    run_eval(EvalConfig(), small_pipeline.prepared, tmp_path / "eval", predictions=pred)
+    run_eval(eval_config(), small_pipeline.prepared, tmp_path / "eval", predictions=pred)
     shot = tmp_path / "shot.png"
     run = subprocess.run([browser, "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
                           f"--screenshot={shot}", "--window-size=1200,1600",

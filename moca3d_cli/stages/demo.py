@@ -176,8 +176,10 @@ def run_demo(out: Path = Path("demo_out"), quick: bool = False, seed: int = 0, *
 
     t = stage("predict (a test image, held out from training, with its K)", 6)
     image, boxes, K = _pick_image(paths["prepared"])
-    run_predict(PredictConfig(device="cpu", dtype="fp32", heatmaps=True, control=True,
-                              min_box_area_px=sections["prepare"].min_area_px), [image], paths["predict"],
+    predict_cfg = dataclasses.replace(load_sections(recipe_name, None, {"predict": PredictConfig})["predict"],
+                                      device="cpu", dtype="fp32", heatmaps=True, control=True,
+                                      min_box_area_px=sections["prepare"].min_area_px)
+    run_predict(predict_cfg, [image], paths["predict"],
                 checkpoint=checkpoint, backbone=paths["backbone"], boxes=boxes.tolist(), K=K.astype(np.float64))
     timings["predict"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t0

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import json
 from contextlib import nullcontext
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
@@ -62,28 +62,28 @@ EXPORT_FILE = "predictions_omni3d.json"
 
 @dataclass
 class EvalConfig:
-    """The `eval:` recipe section."""
+    """The `eval:` recipe section (values in `pipelines/omni3d_paper.yaml`)."""
 
-    split: str = "test"
-    datasets: list[str] = field(default_factory=list)   # sources to score; empty = all in the split
-    batch_size: int = 64
-    device: str = "auto"
-    num_workers: int = 0
+    split: str
+    datasets: list[str]            # sources to score; empty = all in the split
+    batch_size: int
+    device: str
+    num_workers: int
     # reference: the published rectification, bug included (the PCA order inference mirrors the
     # yaw, see geometry/cuboid.py); corrected: it uses the principal axes themselves.
-    rectify: Literal["reference", "corrected"] = "reference"
-    baseline_height_m: float = 1.0
+    rectify: Literal["reference", "corrected"]
+    baseline_height_m: float
     # Omni3D-format predictions: a detection matches a GT box at 2D IoU ≥ match_iou (Hungarian per
     # image), of any category unless match_category.
-    match_iou: float = 0.5
-    match_category: bool = False
+    match_iou: float
+    match_category: bool
     # how an Omni3D-format `bbox` is written: x1, y1, x2, y2 (DESIGN §6) or COCO's x, y, w, h
-    omni3d_bbox: Literal["xyxy", "xywh"] = "xyxy"
+    omni3d_bbox: Literal["xyxy", "xywh"]
     # a predicted box whose corner angles are further than this from 90° is no cuboid (IoU3D 0)
-    cuboid_tol_deg: float = 1.0
+    cuboid_tol_deg: float
     # the attention head count of a checkpoint that records no config (a plain state dict of another size
     # than the released model; `model.nhead=N` on the command line); None: the checkpoint's
-    nhead: int | None = None
+    nhead: int | None
 
 
 @dataclass

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
@@ -40,20 +40,20 @@ VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v")
 class PredictConfig:
     """The `predict:` recipe section (every key overridable as predict.KEY=VALUE)."""
 
-    device: Optional[str] = None      # None: CUDA when available
-    dtype: str = "auto"               # backbone compute dtype, as `cache-features` (auto, fp32, bf16, fp16)
-    batch_size: int = 8               # images per backbone pass
-    decode_workers: int = 2           # many images: threads decoding the next pictures while the network runs
-    heatmaps: bool = False            # one image: write heatmaps.png
-    control: bool = False             # one image: write control/ (edge and depth maps for generation pipelines)
-    control_thickness_px: int = 2
-    overlays: bool = False            # many images: overlays/<image>.png (videos: overlay.mp4)
-    min_score: float = 0.0            # detections: keep score >= min_score
-    categories: list = field(default_factory=list)   # detections: keep these category_id (empty: all)
-    ignore_exif: bool = False         # read pictures in stored orientation (boxes refer to the stored pixels)
-    max_side_px: int = 4096           # longer pictures are decoded reduced (1/2, 1/4, 1/8): a batch of them fits
-    min_box_area_px: Optional[float] = None   # warn below this 512-frame area; None: the recipe's prepare.min_area_px
-    nhead: Optional[int] = None       # head count of a checkpoint that records no config (model.nhead=N); None: its own
+    device: Optional[str]   # None: CUDA when available
+    dtype: str   # backbone compute dtype, as `cache-features` (auto, fp32, bf16, fp16)
+    batch_size: int   # images per backbone pass
+    decode_workers: int   # many images: threads decoding the next pictures while the network runs
+    heatmaps: bool   # one image: write heatmaps.png
+    control: bool   # one image: write control/ (edge and depth maps for generation pipelines)
+    control_thickness_px: int
+    overlays: bool   # many images: overlays/<image>.png (videos: overlay.mp4)
+    min_score: float   # detections: keep score >= min_score
+    categories: list   # detections: keep these category_id (empty: all)
+    ignore_exif: bool   # read pictures in stored orientation (boxes refer to the stored pixels)
+    max_side_px: int   # longer pictures are decoded reduced (1/2, 1/4, 1/8): a batch of them fits
+    min_box_area_px: Optional[float]   # warn below this 512-frame area; None: the recipe's prepare.min_area_px
+    nhead: Optional[int]   # head count of a checkpoint that records no config (model.nhead=N); None: its own
 
 
 def parse_numbers(text: str, count: int, what: str) -> list[float]:

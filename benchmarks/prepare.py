@@ -86,7 +86,8 @@ def child(json_path: str, out: str) -> None:
     from moca3d_cli.stages.prepare import PrepareConfig, run_prepare
 
     set_quiet(True)
-    cfg = load_sections("omni3d_paper", None, {"prepare": PrepareConfig})["prepare"]
+    # the paper's filters without SAM2 completion: this measures prepare itself
+    cfg = load_sections("omni3d_paper", ["prepare.box_fill=none"], {"prepare": PrepareConfig})["prepare"]
     t0, c0 = time.perf_counter(), time.process_time()
     result = run_prepare(cfg, [json_path], Path(json_path).parent, out)   # includes freeing the parsed JSON
     total, total_cpu = time.perf_counter() - t0, time.process_time() - c0
@@ -101,7 +102,8 @@ def end_to_end(src: Path, out: Path, env: dict) -> tuple[float, float]:
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t = time.perf_counter()
     proc = subprocess.run([sys.executable, "-m", "moca3d_cli.cli", "--quiet", "prepare", "--omni3d", str(src),
-                           "--images-root", str(src.parent), "--out", str(out)], capture_output=True, text=True,
+                           "--images-root", str(src.parent), "--out", str(out), "--box-fill", "none"],
+                          capture_output=True, text=True,
                           env=env)
     wall = time.perf_counter() - t
     after = resource.getrusage(resource.RUSAGE_CHILDREN)

@@ -17,11 +17,13 @@ import json
 import os
 import re
 from pathlib import Path
+from typing import Callable
 
 import h5py
 import numpy as np
 
 from ..artifacts import atomic_path, write_atomic
+from ..console import log
 from ..errors import MocaError
 
 FEATURES_FILE = "features.h5"
@@ -273,3 +275,20 @@ class FeatureReader:
         if self._file is not None and self._pid == os.getpid():
             self._file.close()
         self._file = self._dataset = self._pid = None
+
+
+def last_shard_merges(out: Path, count: int, done: dict, lock: Path, merge: Callable[[], dict]) -> dict:
+    """Called by each shard as it finishes (`done`: the complete shards): the last one runs `merge`; an
+    O_EXCL `lock` file keeps two that finish together from both merging."""
+    if len(done) < count:
+        log(f"{len(done)}/{count} shards complete; the last one to finish merges (or run --merge)")
+        return {"shards_complete": len(done), "shards": count}
+    try:
+        os.close(os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+    except FileExistsError:
+        log(f"{out}: another process is merging the shards (if none is, run --merge)")
+        return {"shards_complete": len(done), "shards": count}
+    try:
+        return merge()
+    finally:
+        lock.unlink(missing_ok=True)

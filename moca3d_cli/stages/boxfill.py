@@ -32,7 +32,7 @@ from ..data.boxfill import (
     missing_box_work,
     write_box_table,
 )
-from ..data.features import atomic_write_json, shard_manifests, shard_rows
+from ..data.features import atomic_write_json, last_shard_merges, shard_manifests, shard_rows
 from ..data.omni3d import SPLITS, no_gc
 from ..data.paths import image_path
 from ..errors import MocaError
@@ -279,21 +279,12 @@ def merge(out: Path) -> dict:
 
 
 def _maybe_merge(out: Path, count: int) -> dict:
-    """The last shard to finish merges; a lock keeps two that finish together from both merging."""
-    done = shard_manifests(out, _DONE_RE)
-    if len(done) < count:
-        log(f"{len(done)}/{count} shards complete; the last one to finish merges (or run --merge)")
-        return {"shards_complete": len(done), "shards": count}
-    lock = out.parent / f".{out.name}.merge.lock"  # beside, not in, the artifact: its manifest lists what is in it
-    try:
-        os.close(os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
-    except FileExistsError:
-        log(f"{out}: another process is merging the shards (if none is, run --merge)")
-        return {"shards_complete": len(done), "shards": count}
-    try:
+    def merged() -> dict:
         if (out / MANIFEST).exists():  # another shard merged between our count and the lock
             return read_manifest(out, "boxes")["stats"]
         return merge(out)
-    finally:
-        lock.unlink(missing_ok=True)
+
+    # the lock sits beside, not in, the artifact: its manifest lists what is in it
+    return last_shard_merges(out, count, shard_manifests(out, _DONE_RE), out.parent / f".{out.name}.merge.lock",
+                             merged)
 

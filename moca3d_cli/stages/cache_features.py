@@ -26,6 +26,7 @@ from ..data.features import (
     FEATURES_FILE,
     StoreWriter,
     check_compatible,
+    last_shard_merges,
     merge_shards,
     pending_rows,
     progress_path,
@@ -284,21 +285,7 @@ def _sibling_attrs(store_path: Path) -> dict | None:
 
 
 def _maybe_merge(out: Path, count: int) -> dict:
-    """The last shard to finish joins them all; a lock keeps two that finish together from both merging."""
-    done = shard_manifests(out)
-    if len(done) < count:
-        log(f"{len(done)}/{count} shards complete; the last one to finish merges (or run --merge)")
-        return {"shards_complete": len(done), "shards": count}
-    lock = out / MERGE_LOCK
-    try:
-        os.close(os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
-    except FileExistsError:
-        log(f"{out}: another process is merging the shards (if none is, run --merge)")
-        return {"shards_complete": len(done), "shards": count}
-    try:
-        return merge(out)["stats"]
-    finally:
-        lock.unlink(missing_ok=True)
+    return last_shard_merges(out, count, shard_manifests(out), out / MERGE_LOCK, lambda: merge(out)["stats"])
 
 
 def _compute(store_path: Path, net, samples, paths: list[Path], start: int, stop: int, batch_size: int,

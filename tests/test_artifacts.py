@@ -223,3 +223,23 @@ def test_write_manifest_in_place_records_outputs(tmp_path):
     manifest = write_manifest(run, "train", {}, [])
     assert [o["path"] for o in manifest["outputs"]] == ["results.csv"]
     assert sorted(p.name for p in run.iterdir()) == ["manifest.json", "results.csv"]
+
+
+def test_a_second_prepare_stops_before_reading_anything(tmp_path, capsys):
+    """prepare holds its --out lock from the start: the second run does not parse the input first."""
+    out = tmp_path / "prepared"
+    src = tmp_path / "KITTI_train.json"
+    src.write_text("not json: a run that read it would say so")
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    holder = subprocess.Popen([sys.executable, "-c", HOLD, str(out)], stdout=subprocess.PIPE, text=True, env=env)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        rc = main(["--quiet", "prepare", "--omni3d", str(src), "--images-root", str(tmp_path), "--out", str(out),
+                   "--box-fill", "none"])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert rc == 1
+        assert len(err) == 1, err
+        assert f"pid {holder.pid}" in err[0]
+    finally:
+        holder.kill()
+        holder.wait()

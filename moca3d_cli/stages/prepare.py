@@ -15,7 +15,7 @@ from typing import Literal, Optional
 
 import numpy as np
 
-from ..artifacts import input_ref, publish
+from ..artifacts import input_ref, out_lock, publish
 from ..config import to_dict
 from ..console import log, print_table
 from ..data.boxfill import BoxTable, fill_file, image_rows, projected_boxes, read_boxes_artifact
@@ -354,6 +354,12 @@ def run_prepare(cfg: PrepareConfig, omni3d: list, images_root: Path, out: Path, 
     instead of running SAM2 here.
     """
     out = Path(out)
+    with out_lock(out):  # from the start: a second prepare on this --out stops before reading anything
+        return _prepare(cfg, omni3d, images_root, out, boxes, overwrite, source)
+
+
+def _prepare(cfg: PrepareConfig, omni3d: list, images_root: Path, out: Path, boxes: Path | None, overwrite: bool,
+             source: str) -> PrepareResult:
     images_root = _check_options(cfg, images_root, out, boxes, overwrite, source)
     clock = _Clock()
     with no_gc():  # the parsed JSON is millions of objects; each collection would rescan them all

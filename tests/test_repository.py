@@ -5,7 +5,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 # Spelled in two halves so that this file does not find itself.
-FORBIDDEN = ("../" + "shared", "MOCA3D_" + "REFERENCE", '"' + 'shared"' + " / " + '"reference"')
+SHARED = "sha" + "red"
+FORBIDDEN = ("../" + SHARED, "MOCA3D_" + "REFERENCE", f'"{SHARED}" / "reference"')
 
 
 def _tracked_text_files() -> list[Path]:

@@ -15,8 +15,8 @@ from .roi_align import roi_align
 
 
 class DirectHead(nn.Module):
-    def __init__(self, in_channels: int, roi_size: int = 7, compress_channels: int = 64, hidden: int = 512,
-                 input_size: int = 512, max_depth: float = 100.0):
+    def __init__(self, in_channels: int, roi_size: int, compress_channels: int, hidden: int, input_size: int,
+                 max_depth: float):
         super().__init__()
         self.roi_size = roi_size
         self.input_size = input_size

@@ -31,17 +31,18 @@ def _runnable_others() -> int:
     """Processes other than this one that are runnable right now (system-wide, from /proc/stat).
 
     Instantaneous, unlike the load average, which takes a minute to see a competitor that
-    started with us; the median of a few samples ignores a momentary spike."""
+    started with us; the median of three samples 2 ms apart ignores a momentary spike (every command
+    pays this at start-up, so it stays a few milliseconds)."""
     counts = []
-    for i in range(5):
+    for i in range(3):
         try:
             with open("/proc/stat") as f:
                 line = next((ln for ln in f if ln.startswith("procs_running")), "procs_running 1")
         except OSError:
             return 0
         counts.append(int(line.split()[1]) - 1)  # minus this process, which is running while it reads
-        if i < 4:
-            time.sleep(0.01)
+        if i < 2:
+            time.sleep(0.002)
     return max(0, sorted(counts)[len(counts) // 2])
 
 

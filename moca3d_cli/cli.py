@@ -64,6 +64,7 @@ def _architecture_overrides(overrides: list[str], section: str) -> list[str]:
 def _recipe_help(default: str) -> str:
     return f"Recipe: a name in pipelines/ or a YAML path (default {default}; `moca3d config NAME` prints it)."
 
+DEVICE_OPTION = typer.Option(None, "--device", help="cpu, cuda or cuda:N (default: CUDA if available).")
 # One definition for every stage; `_threads(threads)` is each stage's first line.
 THREADS_OPTION = typer.Option(None, "--threads", min=1,
                               help="CPU threads for torch (default: OMP_NUM_THREADS if set, else this process's "
@@ -229,8 +230,7 @@ def train(prepared: Path = typer.Option(..., "--prepared", help="prepared/ folde
                                               help="Start from these weights (any checkpoint load_model accepts, or a "
                                                    "Hub id ORG/NAME[:FILE])."),
           resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last checkpoint."),
-          device: Optional[str] = typer.Option(None, "--device",
-                                               help="cpu, cuda or cuda:N (default: CUDA if available)."),
+          device: Optional[str] = DEVICE_OPTION,
           stop_after: Optional[int] = typer.Option(None, "--stop-after", min=1,
                                                    help="Stop after this many epochs of this invocation (continue "
                                                         "later with --resume)."),
@@ -261,8 +261,7 @@ def cache_features(prepared: Optional[Path] = typer.Option(None, "--prepared",
                                                                 "Face folder, or a Hub id ORG/NAME."),
                    out: Path = typer.Option(..., "--out",
                                             help="Output features/ folder (with --merge: the folder of shards)."),
-                   device: Optional[str] = typer.Option(None, "--device",
-                                                        help="cpu, cuda or cuda:N (default: CUDA if available)."),
+                   device: Optional[str] = DEVICE_OPTION,
                    batch_size: Optional[int] = typer.Option(None, "--batch-size", min=1,
                                                             help="Images per forward (default: 1 on CPU, 16 on CUDA)."),
                    dtype: Optional[str] = typer.Option(None, "--dtype",
@@ -339,8 +338,7 @@ def eval_(prepared: Path = typer.Option(..., "--prepared",
           export: Optional[str] = typer.Option(None, "--export",
                                                help="Also write the predictions as omni3d (predictions_omni3d.json)."),
           split: Optional[str] = typer.Option(None, "--split", help="Split to score (default: the recipe's, test)."),
-          device: Optional[str] = typer.Option(None, "--device",
-                                               help="cpu, cuda or cuda:N (default: CUDA if available)."),
+          device: Optional[str] = DEVICE_OPTION,
           recipe: str = typer.Option("omni3d_paper", "--recipe", help=_recipe_help("omni3d_paper")),
           overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out."),
           overrides: Optional[List[str]] = typer.Argument(None, help=_overrides_help("eval")),
@@ -411,8 +409,7 @@ def predict(args: List[str] = typer.Argument(..., metavar="IMAGES_OR_DIRS_OR_VID
                                         help="Continue into --out, skipping images already in predictions.jsonl."),
             ignore_exif: bool = typer.Option(False, "--ignore-exif",
                                              help="Read pictures in stored orientation (default: as displayed)."),
-            device: Optional[str] = typer.Option(None, "--device",
-                                                 help="cpu, cuda or cuda:N (default: CUDA if available)."),
+            device: Optional[str] = DEVICE_OPTION,
             dtype: Optional[str] = typer.Option(None, "--dtype",
                                                 help="Backbone compute dtype: auto | fp32 | bf16 | fp16 (as "
                                                      "cache-features; default: the recipe's, auto)."),

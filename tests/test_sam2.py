@@ -194,6 +194,17 @@ def test_official_name_does_not_pick_the_architecture(tmp_path, tiny_pt):
     assert "[1, 1, 2, 1]" in msg and "[16, 32, 64, 128]" in msg and "sam2.1_hiera_tiny.yaml" in msg
 
 
+def _load_edited(tmp_path, tiny_pt, sd: dict, key: str):
+    """Save an edited original state dict beside the fixture's config; loading it must fail in one line
+    naming `key`. -> (the checkpoint, the message)."""
+    ckpt = tmp_path / "sam2_tiny_original.pt"
+    torch.save({"model": sd}, ckpt)
+    shutil.copy(tiny_pt.with_suffix(".yaml"), tmp_path / "sam2_tiny_original.yaml")
+    with pytest.raises(MocaError) as e:
+        load_sam2(ckpt, device="cpu")
+    return ckpt, _one_line_naming(e, key)
+
+
 @pytest.mark.parametrize("change", ["extra", "missing"])
 def test_state_dict_key_errors(tmp_path, tiny_pt, change):
     sd = torch.load(tiny_pt, map_location="cpu", weights_only=True)["model"]
@@ -203,12 +214,7 @@ def test_state_dict_key_errors(tmp_path, tiny_pt, change):
     else:
         key = "sam_mask_decoder.iou_token.weight"
         del sd[key]
-    ckpt = tmp_path / "sam2_tiny_original.pt"
-    torch.save({"model": sd}, ckpt)
-    shutil.copy(tiny_pt.with_suffix(".yaml"), tmp_path / "sam2_tiny_original.yaml")
-    with pytest.raises(MocaError) as e:
-        load_sam2(ckpt, device="cpu")
-    msg = _one_line_naming(e, key)
+    ckpt, msg = _load_edited(tmp_path, tiny_pt, sd, key)
     assert str(ckpt) in msg and ("unexpected" if change == "extra" else "missing") in msg
 
 
@@ -256,12 +262,7 @@ def test_state_dict_shape_and_part_errors(tmp_path, tiny_pt, change):
         sd[key] = torch.zeros(1, 5)
     else:
         del sd[key]  # a shape the architecture is read from
-    ckpt = tmp_path / "sam2_tiny_original.pt"
-    torch.save({"model": sd}, ckpt)
-    shutil.copy(tiny_pt.with_suffix(".yaml"), tmp_path / "sam2_tiny_original.yaml")
-    with pytest.raises(MocaError) as e:
-        load_sam2(ckpt, device="cpu")
-    msg = _one_line_naming(e, key)
+    ckpt, msg = _load_edited(tmp_path, tiny_pt, sd, key)
     assert str(ckpt) in msg and ("(1, 5)" in msg if change == "shape" else "missing" in msg)
 
 

@@ -56,13 +56,14 @@ class Boxes:
 
 @dataclass
 class Matches:
-    """Per detection, for every (range, threshold): matched (A, T, D) and ignored (A, T, D);
+    """Per detection, for every (range, threshold): matched (A, T, D), ignored (A, T, D) and its GT;
     per GT: ignored (A, G). Detections beyond the 100 of their image and category are `kept` False."""
 
     det_matched: np.ndarray
     det_ignored: np.ndarray
     gt_ignored: np.ndarray
     kept: np.ndarray
+    det_gt: np.ndarray         # (A, T, D) the matched GT's index, -1 where none
 
 
 def _groups(image: np.ndarray, category: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -71,13 +72,13 @@ def _groups(image: np.ndarray, category: np.ndarray) -> tuple[np.ndarray, np.nda
     return uniq, inverse.reshape(-1)
 
 
-def _det_order(det: Boxes, det_group: np.ndarray) -> np.ndarray:
-    """Detections by group, then descending score (stable in file order), each group cut at MAX_DETS."""
+def _det_order(det: Boxes, det_group: np.ndarray, max_dets: int) -> np.ndarray:
+    """Detections by group, then descending score (stable in file order), each group cut at max_dets."""
     order = np.lexsort((np.arange(det_group.size), -np.asarray(det.score, np.float64), det_group))
     g = det_group[order]
     first = np.searchsorted(g, g, side="left")
     rank = np.arange(g.size) - first
-    return order[rank < MAX_DETS]
+    return order[rank < max_dets]
 
 
 def _pair_iou(gt: Boxes, det: Boxes, gi: np.ndarray, di: np.ndarray, mode: str) -> np.ndarray:
@@ -140,17 +141,20 @@ def _pairs(g_count: np.ndarray, g_start: np.ndarray, det_group: np.ndarray):
 
 
 def match(gt: Boxes, det: Boxes, mode: str, proximity_images: np.ndarray | None = None,
-          cells_per_batch: int = 1 << 21) -> Matches:
-    """COCO's per-image assignment for every range and threshold of `mode` (module docstring).
+          cells_per_batch: int = 1 << 21, thresholds: np.ndarray | None = None, ranges: list | None = None,
+          max_dets: int = MAX_DETS) -> Matches:
+    """COCO's per-image assignment for every range and threshold of `mode` (module docstring); IoU
+    is 2D or 3D as `mode` says, `thresholds` / `ranges` / `max_dets` replace the mode's.
 
     `proximity_images`: image ids evaluated with proximity (Omni3D's non-exhaustive sources)."""
     spec = MODES[mode]
-    thresholds, ranges = spec["thresholds"], spec["ranges"]
+    thresholds = spec["thresholds"] if thresholds is None else np.asarray(thresholds, np.float64)
+    ranges = spec["ranges"] if ranges is None else ranges
     keys, inverse = _groups(np.concatenate([gt.image, det.image]), np.concatenate([gt.category, det.category]))
     gt_group, det_group_all = inverse[:gt.image.size], inverse[gt.image.size:]
     n_groups = len(keys)
     gt_order = np.argsort(gt_group, kind="stable")
-    det_order = _det_order(det, det_group_all)
+    det_order = _det_order(det, det_group_all, max_dets)
     gg, dg = gt_group[gt_order], det_group_all[det_order]
     g_count = np.bincount(gg, minlength=n_groups)
     d_count = np.bincount(dg, minlength=n_groups)
@@ -168,22 +172,8 @@ def match(gt: Boxes, det: Boxes, mode: str, proximity_images: np.ndarray | None 
     det_far = prox[dg] & ~np.bincount(det_pos, weights=near, minlength=dg.size).astype(bool)
 
     a_n, t_n = len(ranges), thresholds.size
-    matched_sorted = np.zeros((a_n, t_n, dg.size), dtype=bool)
-    ignored_sorted = np.zeros((a_n, t_n, dg.size), dtype=bool)
-    busy = np.flatnonzero((g_count > 0) & (d_count > 0))
-    busy = busy[np.lexsort((d_count[busy], g_count[busy]))]
-    det_start = np.concatenate([[0], np.cumsum(d_count)[:-1]])
-    pair_start = np.concatenate([[0], np.cumsum(d_count * g_count)[:-1]])
-    i = 0
-    while i < busy.size:
-        g_max = int(g_count[busy[i]])
-        size = max(1, cells_per_batch // max(1, g_max * MAX_DETS))
-        chunk = busy[i:i + size]
-        g_max = int(g_count[chunk].max())
-        d_max = int(d_count[chunk].max())
-        _match_batch(chunk, g_max, d_max, g_count, d_count, g_start, det_start, pair_start, pair_gslot, iou, near,
-                     gt_out, thresholds, matched_sorted, ignored_sorted)
-        i += size
+    matched_sorted, ignored_sorted, gt_sorted = _assign(g_count, d_count, g_start, pair_gslot, iou, near, gt_out,
+                                                        thresholds, cells_per_batch)
     ignored_sorted |= det_far[None, None]
     # a detection whose group has no GT is unmatched; out of range it is ignored
     ignored_sorted |= ~matched_sorted & det_out[:, None, :]
@@ -195,11 +185,37 @@ def match(gt: Boxes, det: Boxes, mode: str, proximity_images: np.ndarray | None 
     gt_ignored[:, gt_order] = gt_out
     kept = np.zeros(det.image.size, dtype=bool)
     kept[det_order] = True
-    return Matches(det_matched, det_ignored, gt_ignored, kept)
+    det_gt = np.full((a_n, t_n, det.image.size), -1, dtype=np.int64)
+    det_gt[..., det_order] = np.where(gt_sorted >= 0, gt_order[np.maximum(gt_sorted, 0)], -1)
+    return Matches(det_matched, det_ignored, gt_ignored, kept, det_gt)
+
+
+def _assign(g_count, d_count, g_start, pair_gslot, iou, near, gt_out, thresholds, cells_per_batch):
+    """Every group with GT and detections, in batches of similar size: (matched, ignored, GT slot) per
+    (range, threshold, detection in sorted order)."""
+    shape = (gt_out.shape[0], thresholds.size, int(d_count.sum()))
+    matched_sorted, ignored_sorted = np.zeros(shape, dtype=bool), np.zeros(shape, dtype=bool)
+    gt_sorted = np.full(shape, -1, dtype=np.int64)
+    busy = np.flatnonzero((g_count > 0) & (d_count > 0))
+    busy = busy[np.lexsort((d_count[busy], g_count[busy]))]
+    det_start = np.concatenate([[0], np.cumsum(d_count)[:-1]])
+    pair_start = np.concatenate([[0], np.cumsum(d_count * g_count)[:-1]])
+    d_bound = int(d_count.max()) if d_count.size else 1
+    i = 0
+    while i < busy.size:
+        g_min = int(g_count[busy[i]])
+        chunk = busy[i:i + max(1, cells_per_batch // (g_min * d_bound))]
+        chunk = chunk[g_count[chunk] <= 2 * g_min]         # padding to twice the smallest at most
+        size = chunk.size
+        _match_batch(chunk, int(g_count[chunk].max()), int(d_count[chunk].max()), g_count, d_count, g_start,
+                     det_start, pair_start, pair_gslot, iou, near, gt_out, thresholds, matched_sorted,
+                     ignored_sorted, gt_sorted)
+        i += size
+    return matched_sorted, ignored_sorted, gt_sorted
 
 
 def _match_batch(chunk, g_max, d_max, g_count, d_count, g_start, det_start, pair_start, pair_gslot, iou, near,
-                 gt_out, thresholds, matched_sorted, ignored_sorted) -> None:
+                 gt_out, thresholds, matched_sorted, ignored_sorted, gt_sorted) -> None:
     """Pad the groups of `chunk` to (n, d_max, g_max), assign, and write their detections' results."""
     n = chunk.size
     p, j, k = _ranges(pair_start[chunk], d_count[chunk] * g_count[chunk])
@@ -218,6 +234,7 @@ def _match_batch(chunk, g_max, d_max, g_count, d_count, g_start, det_start, pair
     a_i = np.arange(gt_out.shape[0])[:, None, None]
     ig = gt_out[a_i, g_start[chunk][dj][None, None] + np.maximum(got, 0)]
     ignored_sorted[:, :, dpos] = hit & ig
+    gt_sorted[:, :, dpos] = np.where(hit, g_start[chunk][dj][None, None] + got, -1)
 
 
 def _precision_curve(matched: np.ndarray, ignored: np.ndarray, n_gt: int) -> np.ndarray:

@@ -336,7 +336,10 @@ def eval_(prepared: Path = typer.Option(..., "--prepared",
           predictions_format: str = typer.Option("auto", "--format",
                                                  help="Predictions format: auto, jsonl or omni3d."),
           export: Optional[str] = typer.Option(None, "--export",
-                                               help="Also write the predictions as omni3d (predictions_omni3d.json)."),
+                                               help="Also write the predictions as omni3d (predictions_omni3d.json "
+                                                    "+ category_meta.json, as Cube R-CNN writes them)."),
+          ap: bool = typer.Option(False, "--ap", help="Omni3D-format predictions: also Omni3D's AP2D/AP3D "
+                                                      "(ap.json, in percent)."),
           split: Optional[str] = typer.Option(None, "--split", help="Split to score (default: the recipe's, test)."),
           device: Optional[str] = DEVICE_OPTION,
           recipe: str = typer.Option("omni3d_paper", "--recipe", help=_recipe_help("omni3d_paper")),
@@ -355,7 +358,7 @@ def eval_(prepared: Path = typer.Option(..., "--prepared",
     if checkpoint is not None:
         checkpoint = resolve_checkpoint(checkpoint)
     run_eval(cfg, prepared, out, checkpoint=checkpoint, features=features, predictions=predictions,
-             format=predictions_format, export=export, overwrite=overwrite)
+             format=predictions_format, export=export, overwrite=overwrite, ap=ap)
 
 
 

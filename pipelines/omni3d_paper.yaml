@@ -131,9 +131,18 @@ eval:
   num_workers: 2
   rectify: reference
   baseline_height_m: 1.0         # box_corners baseline: depth of an object this tall filling its 2D box
-  match_iou: 0.5                 # Omni3D-format predictions: a detection matches GT at 2D IoU >= this (Hungarian)
+  match_iou: 0.5                 # Omni3D-format predictions: by descending score, each detection takes the unmatched GT of highest 2D IoU >= this
   match_category: false          # true: the matched detection must have the GT's category
-  omni3d_bbox: xyxy              # how the file writes `bbox`: xyxy (DESIGN §6) or xywh (COCO, detectron2's json dumps)
+  min_score: 0.0                 # Omni3D-format detections scoring below this are left out (matching and --ap)
+  omni3d_bbox: xywh              # how the file writes `bbox`: xywh (Cube R-CNN's instances_to_coco_json) or xyxy
+  omni3d_categories: null        # Cube R-CNN's category_meta.json for contiguous category ids; null: the one beside the file
+  # --ap: Omni3D's test-time ignore rules (Base.yaml's TEST thresholds, is_ignore's fixed 1.5) and its proximity sources
+  ap_truncation_max: 0.33333333  # GT with truncation >= this is ignored
+  ap_visibility_min: 0.33333333  # GT with 0 <= visibility <= this is ignored
+  ap_min_height_frac: 0.05       # GT whose 2D box height <= this x image height is ignored
+  ap_max_height_frac: 1.5        # ... or >= this x image height
+  ap_max_depth_m: 1.0e+8         # GT centre farther than this is ignored
+  ap_proximity_sources: [Objectron, SUNRGBD]   # not exhaustively annotated: only detections near a GT count
   cuboid_tol_deg: 1.0            # a predicted box whose corner angles stray further from 90° is no cuboid (IoU3D 0)
   nhead: null                    # head count of a checkpoint that records no config (model.nhead=N); null: its own
 

@@ -22,6 +22,11 @@ def _per_instance(out, key="iou3d", group="model"):
         return dict(zip(f["ann_id"][()].tolist(), f[f"{group}/{key}"][()].tolist(), strict=True))
 
 
+def xywh(box_xyxy):
+    x1, y1, x2, y2 = np.asarray(box_xyxy, dtype=float).tolist()
+    return [x1, y1, x2 - x1, y2 - y1]
+
+
 def perturbed_omni3d(prepared):
     """An Omni3D-evaluator list from the test split's GT cuboids: per instance (by position) exact,
     shifted along its own first edge by 20% (IoU 0.8/1.2), relabelled as a 180° turn (IoU 1), or
@@ -48,7 +53,7 @@ def perturbed_omni3d(prepared):
                 iou = 1 / 8
             else:
                 iou = 1.0
-            instances.append({"image_id": img, "category_id": 0, "bbox": s.box_px[i].astype(float).tolist(),
+            instances.append({"image_id": img, "category_id": 0, "bbox": xywh(s.box_px[i]),
                               "score": 0.9, "depth": float(box[:, 2].mean()), "bbox3D": box.tolist()})
             expected[int(s.ann_id[i])] = iou if k else None      # None: the left-out image's GT is missed
         if k == 0:
@@ -96,8 +101,8 @@ def test_match_threshold_and_category(small_pipeline, tmp_path):
     # a shrunk 2D box (IoU 0.25 with GT) matches at 0.2 and not at the default 0.5
     for e in entries:
         for inst in e["instances"]:
-            x1, y1, x2, y2 = inst["bbox"]
-            inst["bbox"] = [x1, y1, x1 + (x2 - x1) / 2, y1 + (y2 - y1) / 2]
+            x, y, w, h = inst["bbox"]
+            inst["bbox"] = [x, y, w / 2, h / 2]
     pred.write_text(json.dumps(entries))
     assert main(["-q", "eval", "--predictions", str(pred), "--format", "omni3d", "--prepared", str(p.prepared),
                  "--out", str(tmp_path / "low"), "eval.match_iou=0.2"]) == 0

@@ -1,29 +1,37 @@
 """Omni3D evaluator predictions (what Cube R-CNN, OVMono3D and DetAny3D write): read, match, write.
 
 A list with one entry per image, `{"image_id", "K", "width", "height", "instances": [{"image_id",
-"category_id", "bbox": [x1, y1, x2, y2] (pixels), "score", "depth", "bbox3D": [[x, y, z] × 8]
-(metres, camera frame, Omni3D vertex order)}]}`, as JSON or as a torch-saved `.pth` (loaded with
-`weights_only=True`; numpy arrays inside are allowed, nothing else). Our own export adds
-`corners_px` [[u, v] × 8] and `depths_m` [d × 8] to each instance — MoCA3D's free corners, which
-its PAG and NHD are computed on — and the reader uses them when present; other keys are ignored.
+"category_id", "bbox", "score", "depth", "bbox3D": [[x, y, z] × 8] (metres, camera frame, Omni3D
+vertex order), "center_cam", "center_2D", "dimensions", "pose"}]}`, as JSON or as a torch-saved
+`.pth` (loaded with `weights_only=True`; numpy arrays inside are allowed, nothing else). As Cube
+R-CNN's `instances_to_coco_json` writes it, `bbox` is x, y, w, h in pixels (XYWH_ABS; x1, y1, x2,
+y2 for other writers with `bbox_xywh=False`) and `category_id` the model's contiguous index
+0..N-1, named by the `thing_classes` of the `category_meta.json` Cube R-CNN keeps in its output
+folder. Our own export adds `corners_px` [[u, v] × 8] and `depths_m` [d × 8] to each instance —
+MoCA3D's free corners, which its PAG and NHD are computed on — and the reader uses them when
+present; other keys are ignored.
 
-Each image's instances are matched to that image's ground truth by 2D IoU between `bbox` and the
-GT tight box (Hungarian on IoU, pairs below the threshold dropped), optionally only within a
-category. Every problem is a MocaError naming the file, the entry and the field.
+A detection that cannot be scored (a non-finite number, a corner at z ≤ 0, an empty 2D box, a
+box that is no cuboid) is dropped and counted by reason; a fault of the file's structure (not a
+list, a missing key, a wrong shape, a repeated image) stops with a MocaError naming the file, the
+entry and the field.
+
+Detections are matched to the ground truth of their image as Omni3D's evaluator assigns them:
+in descending score, each takes the unmatched GT box of highest 2D IoU ≥ the threshold
+(metrics_ap.match), optionally only within a category.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import orjson
-from scipy.optimize import linear_sum_assignment
 
 from ..errors import MocaError, where
-from ..geometry import box2d_iou
+from ..geometry import box3d_validity
+from ..metrics_ap import Boxes, match
 from .omni3d import parse_json
 
 TORCH_SUFFIXES = (".pth", ".pt")
@@ -32,21 +40,28 @@ _NUMPY_GLOBALS = ("numpy.core.multiarray._reconstruct", "numpy._core.multiarray.
                   "numpy.dtype", "numpy.core.multiarray.scalar", "numpy._core.multiarray.scalar")
 
 
+# Why a detection is dropped, in the order the checks run: the keys of `n_invalid_detections`.
+INVALID_REASONS = ("non_finite", "empty_bbox", "behind_camera", "not_cuboid")
+CATEGORY_META = "category_meta.json"
+
+
 @dataclass
 class Omni3DPredictions:
-    """P predicted instances, flattened over the images; `entry`/`instance` say where each came from."""
+    """P valid predicted instances, flattened over the images; `entry`/`instance` say where each came from."""
 
     path: Path
     image_id: np.ndarray          # (P,) int64
     bbox_px: np.ndarray           # (P, 4) x1, y1, x2, y2
-    category_id: np.ndarray       # (P,) int64, -1 where not given
+    category_id: np.ndarray       # (P,) int64 as the file writes it, -1 where not given
     score: np.ndarray             # (P,)
     bbox3d_cam: np.ndarray        # (P, 8, 3)
+    depth_m: np.ndarray           # (P,) the file's `depth` (Cube R-CNN: mean corner z), else the mean z
     corners_px: np.ndarray        # (P, 8, 2), NaN where not given
     depths_m: np.ndarray          # (P, 8), NaN where not given
     entry: np.ndarray             # (P,) index of the image entry in the file
     instance: np.ndarray          # (P,) index in that entry's instances
     entry_image_ids: np.ndarray   # (E,) every entry's image_id, images without instances included
+    n_invalid: dict               # dropped detections per reason (INVALID_REASONS)
 
 
 def is_omni3d_file(path: Path) -> bool:
@@ -125,15 +140,15 @@ def load_omni3d_file(path: str | Path) -> list:
 
 
 def _numbers(value, shape: tuple, at: str) -> np.ndarray:
+    """A numeric array of `shape` (non-finite values kept: the caller drops that detection)."""
     try:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
         arr = None
-    if arr is None or arr.shape != shape or isinstance(value, (str, bytes)):
+    if arr is None or isinstance(value, (str, bytes)) or arr.size != int(np.prod(shape)) or (
+            arr.shape != shape and arr.ndim > 1):
         raise MocaError(f"{at}: expected {' × '.join(map(str, shape))} numbers")
-    if not np.isfinite(arr).all():
-        raise MocaError(f"{at}: contains NaN or infinity")
-    return arr
+    return arr.reshape(shape)
 
 
 def _integer(value, at: str) -> int:
@@ -143,6 +158,7 @@ def _integer(value, at: str) -> int:
 
 
 def _instance(inst, path: Path, e: int, j: int, image_id: int, bbox_xywh: bool) -> tuple:
+    """(box, category, score, depth, box3d, corners, depths, reason) of one instance; reason '' when valid."""
     rec = f"entry {e} (image_id {image_id}) instance {j}"
     if not isinstance(inst, dict):
         raise MocaError(f"{where(path, rec)}: expected an object with bbox and bbox3D")
@@ -154,50 +170,62 @@ def _instance(inst, path: Path, e: int, j: int, image_id: int, bbox_xywh: bool) 
     box = _numbers(inst["bbox"], (4,), where(path, rec, "bbox"))
     if bbox_xywh:
         box = np.array([box[0], box[1], box[0] + box[2], box[1] + box[3]])
-    if box[2] <= box[0] or box[3] <= box[1]:
-        raise MocaError(f"{where(path, rec, 'bbox')}: x2 ≤ x1 or y2 ≤ y1 (expected "
-                        + ("x, y, w, h" if bbox_xywh else "x1, y1, x2, y2") + " in pixels)")
     box3d = _numbers(inst["bbox3D"], (8, 3), where(path, rec, "bbox3D"))
-    if (box3d[:, 2] <= 0).any():
-        raise MocaError(f"{where(path, rec, 'bbox3D')}: a corner has z ≤ 0 (behind the camera); it cannot be projected")
-    corners = np.full((8, 2), np.nan)
-    depths = np.full(8, np.nan)
+    corners, depths = np.full((8, 2), np.nan), np.full(8, np.nan)
     if ("corners_px" in inst) != ("depths_m" in inst):
         raise MocaError(f"{where(path, rec)}: corners_px and depths_m go together")
     if "corners_px" in inst:
         corners = _numbers(inst["corners_px"], (8, 2), where(path, rec, "corners_px"))
         depths = _numbers(inst["depths_m"], (8,), where(path, rec, "depths_m"))
-        if (depths <= 0).any():
-            raise MocaError(f"{where(path, rec, 'depths_m')}: depths must be > 0 metres")
     category = _integer(inst["category_id"], where(path, rec, "category_id")) if "category_id" in inst else -1
     score = inst.get("score", 1.0)
-    if isinstance(score, bool) or not isinstance(score, (int, float)) or not math.isfinite(score):
-        raise MocaError(f"{where(path, rec, 'score')}: expected a finite number, got {score!r}")
-    return box, category, float(score), box3d, corners, depths
+    if isinstance(score, bool) or not isinstance(score, (int, float)):
+        raise MocaError(f"{where(path, rec, 'score')}: expected a number, got {score!r}")
+    depth = inst.get("depth", None)
+    depth = float(np.mean(box3d[:, 2])) if depth is None else float(_numbers(depth, (1,), where(path, rec, "depth"))[0])
+    finite = all(np.isfinite(v).all() for v in (box, box3d, corners if "corners_px" in inst else 0.0,
+                                                 depths if "corners_px" in inst else 0.0, score, depth))
+    reason = ("non_finite" if not finite else "empty_bbox" if box[2] <= box[0] or box[3] <= box[1]
+              else "behind_camera" if (box3d[:, 2] <= 0).any() or ("corners_px" in inst and (depths <= 0).any())
+              else "")
+    return box, category, float(score), depth, box3d, corners, depths, reason
 
 
-def read_omni3d_predictions(path: str | Path, bbox_xywh: bool = False) -> Omni3DPredictions:
-    """Parse and check every entry; an image_id given by two entries is an error."""
+def _entry_instances(entry, path: Path, e: int) -> tuple[int, list]:
+    if not isinstance(entry, dict) or "image_id" not in entry:
+        raise MocaError(f"{where(path, f'entry {e}')}: expected an object with image_id and instances")
+    image_id = _integer(entry["image_id"], where(path, f"entry {e}", "image_id"))
+    if "K" in entry:                  # a list or an array, 3 × 3 or the 9 numbers in a row
+        _numbers(entry["K"], (3, 3), where(path, f"entry {e}", "K"))
+    instances = entry.get("instances", [])
+    if not isinstance(instances, list):
+        raise MocaError(f"{where(path, f'entry {e}', 'instances')}: expected a list")
+    return image_id, instances
+
+
+def read_omni3d_predictions(path: str | Path, bbox_xywh: bool = True, cuboid_tol_deg: float = 1.0
+                            ) -> Omni3DPredictions:
+    """Parse and check every entry; an image_id given by two entries is an error; detections that
+    cannot be scored are dropped and counted (module docstring)."""
     path = Path(path)
     data = load_omni3d_file(path)
-    cols: dict[str, list] = {k: [] for k in ("image_id", "box", "category", "score", "box3d", "corners", "depths",
-                                            "entry", "instance")}
+    keys = ("image_id", "box", "category", "score", "depth", "box3d", "corners", "depths", "entry", "instance")
+    cols: dict[str, list] = {k: [] for k in keys}
+    n_invalid = dict.fromkeys(INVALID_REASONS, 0)
     entry_ids, first = [], {}
     for e, entry in enumerate(data):
-        if not isinstance(entry, dict) or "image_id" not in entry:
-            raise MocaError(f"{where(path, f'entry {e}')}: expected an object with image_id and instances")
-        image_id = _integer(entry["image_id"], where(path, f"entry {e}", "image_id"))
+        image_id, instances = _entry_instances(entry, path, e)
         if image_id in first:
             raise MocaError(f"{where(path, f'entry {e}', 'image_id')}: {image_id} already given by entry "
                             f"{first[image_id]}; give one entry per image")
         first[image_id] = e
         entry_ids.append(image_id)
-        instances = entry.get("instances", [])
-        if not isinstance(instances, list):
-            raise MocaError(f"{where(path, f'entry {e}', 'instances')}: expected a list")
         for j, inst in enumerate(instances):
-            values = (image_id, *_instance(inst, path, e, j, image_id, bbox_xywh), e, j)
-            for key, v in zip(cols, values, strict=True):
+            *values, reason = _instance(inst, path, e, j, image_id, bbox_xywh)
+            if reason:
+                n_invalid[reason] += 1
+                continue
+            for key, v in zip(keys, (image_id, *values, e, j), strict=True):
                 cols[key].append(v)
     if not entry_ids:
         raise MocaError(f"{path}: no image entries (empty list)")
@@ -205,52 +233,134 @@ def read_omni3d_predictions(path: str | Path, bbox_xywh: bool = False) -> Omni3D
     def arr(key, shape, dtype=np.float64):
         return np.array(cols[key], dtype=dtype).reshape((-1, *shape))
 
-    return Omni3DPredictions(path, arr("image_id", (), np.int64), arr("box", (4,)), arr("category", (), np.int64),
-                             arr("score", ()), arr("box3d", (8, 3)), arr("corners", (8, 2)), arr("depths", (8,)),
-                             arr("entry", (), np.int64), arr("instance", (), np.int64),
-                             np.array(entry_ids, dtype=np.int64))
+    box3d = arr("box3d", (8, 3))
+    cuboid = box3d_validity(box3d, right_angle_tol_deg=cuboid_tol_deg)[0] if len(box3d) else np.zeros(0, bool)
+    n_invalid["not_cuboid"] = int((~cuboid).sum())
+    out = Omni3DPredictions(path, arr("image_id", (), np.int64), arr("box", (4,)), arr("category", (), np.int64),
+                            arr("score", ()), box3d, arr("depth", ()), arr("corners", (8, 2)), arr("depths", (8,)),
+                            arr("entry", (), np.int64), arr("instance", (), np.int64),
+                            np.array(entry_ids, dtype=np.int64), n_invalid)
+    return select(out, np.flatnonzero(cuboid))
+
+
+def select(preds: Omni3DPredictions, rows: np.ndarray) -> Omni3DPredictions:
+    """The predictions of `rows` (the per-file fields unchanged)."""
+    fields = {k: (v[rows] if isinstance(v, np.ndarray) and k != "entry_image_ids" else v)
+              for k, v in vars(preds).items()}
+    return Omni3DPredictions(**fields)
 
 
 def match_to_ground_truth(preds: Omni3DPredictions, gt_image_id: np.ndarray, gt_box_px: np.ndarray,
-                          gt_category: np.ndarray, match_iou: float, match_category: bool) -> np.ndarray:
+                          gt_category: np.ndarray, match_iou: float, match_category: bool,
+                          min_score: float) -> np.ndarray:
     """For each of the M ground-truth rows, the index of its predicted instance, or -1 (a miss).
 
-    Per image, Hungarian matching maximising the summed 2D IoU between predicted `bbox` and GT
-    tight boxes (both in original pixels); a pair below `match_iou` is no match. With
-    `match_category`, pairs of different categories have IoU 0.
+    Per image, detections scoring ≥ `min_score` in descending score each take the unmatched GT
+    tight box of highest 2D IoU ≥ `match_iou` (both boxes in original pixels), as Omni3D's
+    evaluator assigns; with `match_category` only a GT of the detection's (mapped) category.
     """
-    match = np.full(len(gt_image_id), -1, dtype=np.int64)
-    by_image: dict[int, list[int]] = {}
-    for p, image_id in enumerate(preds.image_id.tolist()):
-        by_image.setdefault(image_id, []).append(p)
-    for image_id in np.unique(gt_image_id):
-        gt_rows = np.flatnonzero(gt_image_id == image_id)
-        pred_rows = np.array(by_image.get(int(image_id), []), dtype=np.int64)
-        if not pred_rows.size:
-            continue
-        iou = box2d_iou(gt_box_px[gt_rows], preds.bbox_px[pred_rows])
-        if match_category:
-            iou = np.where(gt_category[gt_rows, None] == preds.category_id[None, pred_rows], iou, 0.0)
-        g, p = linear_sum_assignment(-iou)
-        ok = iou[g, p] >= match_iou
-        match[gt_rows[g[ok]]] = pred_rows[p[ok]]
-    return match
+    keep = np.flatnonzero(preds.score >= min_score)
+    n_gt = len(gt_image_id)
+    gt_cat = np.asarray(gt_category, np.int64) if match_category else np.zeros(n_gt, np.int64)
+    det_cat = preds.category_id[keep] if match_category else np.zeros(keep.size, np.int64)
+    gt = Boxes(np.asarray(gt_image_id, np.int64), gt_cat, np.asarray(gt_box_px, np.float64), None, np.zeros(n_gt),
+               ignore=np.zeros(n_gt, bool))
+    det = Boxes(preds.image_id[keep], det_cat, preds.bbox_px[keep], None, np.zeros(keep.size), score=preds.score[keep])
+    m = match(gt, det, "2D", thresholds=np.array([match_iou]), ranges=[(-np.inf, np.inf)],
+              max_dets=max(1, keep.size))
+    det_gt = m.det_gt[0, 0]
+    out = np.full(n_gt, -1, dtype=np.int64)
+    hit = det_gt >= 0
+    out[det_gt[hit]] = keep[hit]
+    return out
+
+
+def find_category_meta(path: Path, given: str | None) -> Path | None:
+    """`given`, else a category_meta.json beside the predictions or up to two folders above (Cube
+    R-CNN keeps it in OUTPUT_DIR and writes OUTPUT_DIR/inference/<dataset>/instances_predictions.pth)."""
+    if given:
+        if not Path(given).is_file():
+            raise MocaError(f"eval.omni3d_categories: {given} not found (Cube R-CNN's category_meta.json)")
+        return Path(given)
+    for folder in list(Path(path).resolve().parents)[:3]:
+        if (folder / CATEGORY_META).is_file():
+            return folder / CATEGORY_META
+    return None
+
+
+def read_category_meta(path: Path) -> list[str]:
+    """The contiguous ids' names (`thing_classes`) of a Cube R-CNN category_meta.json."""
+    data = parse_json(path)
+    names = data.get("thing_classes") if isinstance(data, dict) else None
+    if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+        raise MocaError(f"{where(path, None, 'thing_classes')}: expected a list of category names "
+                        f"(Cube R-CNN's category_meta.json)")
+    return names
+
+
+def map_categories(preds: Omni3DPredictions, names: list[str] | None, gt_ids_by_name: dict[str, int],
+                   meta: Path | None) -> np.ndarray:
+    """Each detection's category as a GT category id: through the names of a category_meta.json
+    (contiguous ids; a name the GT does not have gives -1), else the ids as written."""
+    if names is None:
+        return preds.category_id.copy()
+    bad = np.flatnonzero(preds.category_id >= len(names))
+    if bad.size:
+        p = int(bad[0])
+        raise MocaError(f"{where(preds.path, f'entry {preds.entry[p]} instance {preds.instance[p]}', 'category_id')}: "
+                        f"{preds.category_id[p]} is not a contiguous id of the {len(names)} thing_classes of {meta}; "
+                        f"pass the category_meta.json of the model that wrote the file (eval.omni3d_categories=FILE)")
+    lookup = np.array([gt_ids_by_name.get(n, -1) for n in names] + [-1], dtype=np.int64)
+    return lookup[preds.category_id]             # -1 (not given) reads the appended -1
+
+
+def check_categories(preds: Omni3DPredictions, category: np.ndarray, gt_ids: set[int], meta: Path | None) -> None:
+    """When categories matter (match_category, AP): ids as written must be GT category ids."""
+    if meta is not None:
+        return
+    bad = np.flatnonzero(~np.isin(category, np.array(sorted(gt_ids), dtype=np.int64)))
+    if bad.size:
+        p = int(bad[0])
+        raise MocaError(f"{where(preds.path, f'entry {preds.entry[p]} instance {preds.instance[p]}', 'category_id')}: "
+                        f"{category[p]} is no category id of the ground truth and no {CATEGORY_META} was found "
+                        f"beside the file; Cube R-CNN writes contiguous ids: pass its category_meta.json with "
+                        f"eval.omni3d_categories=FILE")
+
+
+def category_meta(names_by_id: dict[int, str]) -> dict:
+    """Cube R-CNN's category_meta.json for these categories: contiguous ids in ascending dataset id."""
+    ids = sorted(names_by_id)
+    return {"thing_classes": [names_by_id[i] for i in ids],
+            "thing_dataset_id_to_contiguous_id": {str(i): c for c, i in enumerate(ids)}}
 
 
 def omni3d_records(image_id: np.ndarray, K: np.ndarray, width: np.ndarray, height: np.ndarray,
                    category_id: np.ndarray, bbox_px: np.ndarray, bbox3d_cam: np.ndarray,
                    corners_px: np.ndarray | None = None, depths_m: np.ndarray | None = None) -> list[dict]:
-    """M instances -> the evaluator's list, one entry per image (first-seen order), score 1.
+    """M instances -> the evaluator's list as Cube R-CNN writes it, one entry per image (first-seen
+    order), score 1: `bbox` x, y, w, h from x1, y1, x2, y2 `bbox_px`, `category_id` as given (the
+    caller's contiguous ids), `depth` the mean corner z, and the box's `center_cam`, `center_2D`,
+    `dimensions` (edge lengths v0→v1, v0→v3, v0→v4) and `pose` (object-to-camera rotation).
 
     `corners_px` / `depths_m` (the free corners a box was fitted to) are added when given.
     """
+    import torch
+
+    from ..geometry.camera import project
+    from ..geometry.rotation import box_parameters
+
+    box3d = np.asarray(bbox3d_cam, dtype=np.float64)
+    centre, size, R = (t.numpy() for t in box_parameters(torch.from_numpy(box3d)))
+    centre_2d = project(centre[:, None], np.asarray(K, dtype=np.float64))[:, 0]
+    xyxy = np.asarray(bbox_px, dtype=np.float64)
+    xywh = np.concatenate([xyxy[:, :2], xyxy[:, 2:] - xyxy[:, :2]], axis=1)
     entries: dict[int, dict] = {}
     for i, img in enumerate(np.asarray(image_id).tolist()):
         entry = entries.setdefault(img, {"image_id": img, "K": np.asarray(K[i], dtype=float).tolist(),
                                          "width": int(width[i]), "height": int(height[i]), "instances": []})
-        inst = {"image_id": img, "category_id": int(category_id[i]),
-                "bbox": np.asarray(bbox_px[i], dtype=float).tolist(), "score": 1.0,
-                "depth": float(np.mean(bbox3d_cam[i][:, 2])), "bbox3D": np.asarray(bbox3d_cam[i], dtype=float).tolist()}
+        inst = {"image_id": img, "category_id": int(category_id[i]), "bbox": xywh[i].tolist(), "score": 1.0,
+                "depth": float(box3d[i][:, 2].mean()), "bbox3D": box3d[i].tolist(), "center_cam": centre[i].tolist(),
+                "center_2D": centre_2d[i].tolist(), "dimensions": size[i].tolist(), "pose": R[i].tolist()}
         if corners_px is not None:
             inst["corners_px"] = np.asarray(corners_px[i], dtype=float).tolist()
             inst["depths_m"] = np.asarray(depths_m[i], dtype=float).tolist()
@@ -258,14 +368,75 @@ def omni3d_records(image_id: np.ndarray, K: np.ndarray, width: np.ndarray, heigh
     return list(entries.values())
 
 
-def split_index(prepared: Path, split: str) -> tuple[set[int], dict[int, int]]:
+def split_index(prepared: Path, split: str) -> tuple[set[int], dict[int, int], dict[int, str]]:
     """The image ids of `split` in the prepared artifact's annotation files (images whose annotations
-    were all dropped included) and each kept annotation's category_id."""
+    were all dropped included), each kept annotation's category_id, and the categories' names by id."""
     files = sorted((Path(prepared) / "annotations").glob(f"*_{split}.json"))
     images: set[int] = set()
     category: dict[int, int] = {}
+    names: dict[int, str] = {}
     for f in files:
         data = parse_json(f)
         images.update(int(im["id"]) for im in data.get("images", []))
         category.update((int(a["id"]), int(a["category_id"])) for a in data.get("annotations", []))
-    return images, category
+        names.update((int(c["id"]), str(c.get("name", c["id"]))) for c in data.get("categories", []))
+    return images, category, names
+
+
+def _omni3d_box_xyxy(ann: dict) -> list | None:
+    """The GT 2D box Omni3D's evaluator scores with (TRUNC_2D_BOXES on): the truncated projected box,
+    else the projected one, else the tight one; None when none is given."""
+    for key in ("bbox2D_trunc", "bbox2D_proj", "bbox2D_tight"):
+        box = ann.get(key)
+        if isinstance(box, list) and len(box) == 4 and not all(v == -1 for v in box):
+            return [float(v) for v in box]
+    return None
+
+
+def _ignored(ann: dict, box: list, image_height: float, rules: dict) -> bool:
+    """Cube R-CNN's `is_ignore` with the given thresholds (missing fields pass, as -1 does there)."""
+    if ann.get("behind_camera", False) or not ann.get("valid3D", True):
+        return True
+    dims = ann.get("dimensions", [1, 1, 1])
+    height = box[3] - box[1]
+    return bool(min(dims) <= 0 or ann.get("center_cam", [0, 0, 0])[2] > rules["max_depth_m"]
+                or ann.get("lidar_pts", -1) == 0 or ann.get("segmentation_pts", -1) == 0
+                or ann.get("depth_error", -1) > 0.5
+                or height <= rules["min_height_frac"] * image_height
+                or height >= rules["max_height_frac"] * image_height
+                or 0 <= rules["truncation_max"] <= ann.get("truncation", -1)
+                or 0 <= ann.get("visibility", -1) <= rules["visibility_min"])
+
+
+def ap_ground_truth(prepared: Path, split: str, ann_id: np.ndarray, rules: dict,
+                    tight_box_px: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per annotation of `ann_id`: Omni3D's ignore flag under `rules` (truncation_max, visibility_min,
+    min_height_frac, max_height_frac, max_depth_m), its centre depth (m) and the 2D box its evaluator
+    uses (x1, y1, x2, y2 px; the tight box where the file has no other)."""
+    wanted = {int(a): i for i, a in enumerate(np.asarray(ann_id).tolist())}
+    ignore = np.zeros(len(wanted), dtype=bool)
+    depth = np.full(len(wanted), np.nan)
+    box = np.asarray(tight_box_px, dtype=np.float64).copy()
+    for f in sorted((Path(prepared) / "annotations").glob(f"*_{split}.json")):
+        data = parse_json(f)
+        heights = {int(im["id"]): float(im["height"]) for im in data.get("images", [])}
+        for ann in data.get("annotations", []):
+            i = wanted.get(int(ann["id"]))
+            if i is None:
+                continue
+            own = _omni3d_box_xyxy(ann)
+            if own is not None:
+                box[i] = own
+            ignore[i] = _ignored(ann, list(box[i]), heights.get(int(ann["image_id"]), np.inf), rules)
+            if isinstance(ann.get("center_cam"), list):
+                depth[i] = float(ann["center_cam"][2])
+    return ignore, depth, box
+
+
+def split_image_sources(prepared: Path, split: str) -> dict[int, str]:
+    """Every image id of `split` with its source (the annotation file's <Source>_<split>.json)."""
+    out: dict[int, str] = {}
+    for f in sorted((Path(prepared) / "annotations").glob(f"*_{split}.json")):
+        source = f.name[: -len(f"_{split}.json")]
+        out.update((int(im["id"]), source) for im in parse_json(f).get("images", []))
+    return out

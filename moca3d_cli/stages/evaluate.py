@@ -39,9 +39,15 @@ from ..artifacts import check_made_from, input_ref, publish
 from ..config import to_dict
 from ..console import log, print_table, progress_bar
 from ..data.omni3d_predictions import (
+    CATEGORY_META,
+    category_meta,
+    check_categories,
+    find_category_meta,
     is_omni3d_file,
+    map_categories,
     match_to_ground_truth,
     omni3d_records,
+    read_category_meta,
     read_omni3d_predictions,
     split_index,
 )
@@ -51,6 +57,7 @@ from ..errors import MocaError
 from ..geometry.letterbox import LETTERBOX_SIZE
 from ..metrics import METRICS, NHD_THRESHOLDS, instance_metrics, project_letterboxed, summarize
 from . import eval_report as report
+from .eval_ap import AP_FILE, ap_metrics, ap_table
 
 BASELINE = "box_corners"
 CUBE = "cube"
@@ -73,12 +80,23 @@ class EvalConfig:
     # yaw, see geometry/cuboid.py); corrected: it uses the principal axes themselves.
     rectify: Literal["reference", "corrected"]
     baseline_height_m: float
-    # Omni3D-format predictions: a detection matches a GT box at 2D IoU ≥ match_iou (Hungarian per
-    # image), of any category unless match_category.
+    # Omni3D-format predictions: detections in descending score each take the unmatched GT of highest
+    # 2D IoU ≥ match_iou (as Omni3D's evaluator), of any category unless match_category; below
+    # min_score they are left out (of the matching and of AP).
     match_iou: float
     match_category: bool
-    # how an Omni3D-format `bbox` is written: x1, y1, x2, y2 (DESIGN §6) or COCO's x, y, w, h
+    min_score: float
+    # how an Omni3D-format `bbox` is written: Cube R-CNN's x, y, w, h, or x1, y1, x2, y2 (other writers)
     omni3d_bbox: Literal["xyxy", "xywh"]
+    # Cube R-CNN's category_meta.json naming the contiguous category ids; None: one found beside the file
+    omni3d_categories: str | None
+    # `--ap`: Omni3D's GT ignore rules (its test filter settings) and the sources it scores by proximity
+    ap_truncation_max: float
+    ap_visibility_min: float
+    ap_min_height_frac: float
+    ap_max_height_frac: float
+    ap_max_depth_m: float
+    ap_proximity_sources: list[str]
     # a predicted box whose corner angles are further than this from 90° is no cuboid (IoU3D 0)
     cuboid_tol_deg: float
     # the attention head count of a checkpoint that records no config (a plain state dict of another size
@@ -97,6 +115,9 @@ class Predicted:
     is_box: np.ndarray | None = None      # (M,)
     cube_box_cam: np.ndarray | None = None  # MoCA3D-Cube's own box, scored as predictor `cube`
     matching: dict | None = None          # Omni3D format: how the detections matched
+    detections: object | None = None      # Omni3D format: the valid detections (for --ap)
+    gt_category: np.ndarray | None = None  # Omni3D format: every evaluated sample's GT category id
+    category_names: dict | None = None    # Omni3D format: GT category names by id
 
 
 @dataclass
@@ -147,26 +168,40 @@ def _from_jsonl(samples: Samples, path: Path, cfg: EvalConfig) -> Predicted:
     return Predicted(np.arange(len(samples)), _to_px512(samples, corners_px), depth_m, box_cam, is_box)
 
 
-def _from_omni3d(samples: Samples, path: Path, cfg: EvalConfig, prepared: Path) -> Predicted:
+def _omni3d_categories(preds, cfg: EvalConfig, names_by_id: dict[int, str], needed: bool) -> np.ndarray:
+    """The detections' categories as GT category ids (contiguous ids through category_meta.json)."""
+    meta = find_category_meta(preds.path, cfg.omni3d_categories)
+    names = read_category_meta(meta) if meta is not None else None
+    category = map_categories(preds, names, {n: i for i, n in names_by_id.items()}, meta)
+    if needed:
+        check_categories(preds, category, set(names_by_id), meta)
+    return category
+
+
+def _from_omni3d(samples: Samples, path: Path, cfg: EvalConfig, prepared: Path, ap: bool) -> Predicted:
     """Match the file's detections to the evaluated GT (module docstring); corners from `corners_px`
     where the file has them (our export), else the projection of `bbox3D`."""
-    preds = read_omni3d_predictions(path, bbox_xywh=cfg.omni3d_bbox == "xywh")
-    split_images, category = split_index(prepared, cfg.split)
+    preds = read_omni3d_predictions(path, bbox_xywh=cfg.omni3d_bbox == "xywh", cuboid_tol_deg=cfg.cuboid_tol_deg)
+    split_images, category, names_by_id = split_index(prepared, cfg.split)
     foreign = np.flatnonzero(~np.isin(preds.entry_image_ids, np.array(sorted(split_images), dtype=np.int64)))
     if foreign.size:
         e = int(foreign[0])
         raise MocaError(f"{path}: entry {e} field 'image_id': {preds.entry_image_ids[e]} is not an image of split "
                         f"'{cfg.split}' of {prepared} ({foreign.size} of the file's {preds.entry_image_ids.size} "
                         f"image ids are not); score it against the artifact and split it was predicted on")
+    if sum(preds.n_invalid.values()):
+        log(f"eval: {path}: dropped detections that cannot be scored: "
+            + ", ".join(f"{n} {k.replace('_', ' ')}" for k, n in preds.n_invalid.items() if n))
+    preds.category_id = _omni3d_categories(preds, cfg, names_by_id, cfg.match_category or ap)
     gt_image_id = samples.image_id[samples.image_index]
     gt_category = np.array([category.get(int(a), -1) for a in samples.ann_id], dtype=np.int64)
     match = match_to_ground_truth(preds, gt_image_id, samples.box_px.astype(np.float64), gt_category,
-                                  cfg.match_iou, cfg.match_category)
+                                  cfg.match_iou, cfg.match_category, cfg.min_score)
     rows = np.flatnonzero(match >= 0)
     if not rows.size:
         raise MocaError(f"{path}: none of its {preds.image_id.size} detections matches a ground-truth box of split "
-                        f"'{cfg.split}' at 2D IoU ≥ {cfg.match_iou:g}; check the bbox format (eval.omni3d_bbox) "
-                        f"and the split")
+                        f"'{cfg.split}' at 2D IoU ≥ {cfg.match_iou:g}; check the bbox format (eval.omni3d_bbox), "
+                        f"the split and eval.min_score")
     sub = samples.select(rows)
     p = match[rows]
     box = preds.bbox3d_cam[p]
@@ -174,12 +209,15 @@ def _from_omni3d(samples: Samples, path: Path, cfg: EvalConfig, prepared: Path) 
     own = np.isfinite(preds.corners_px[p]).all(axis=(1, 2))
     uv_px512[own] = _to_px512(sub, preds.corners_px[p])[own]
     depth_m[own] = preds.depths_m[p][own]
-    in_scope = np.isin(preds.image_id, gt_image_id)
-    matching = {"match_iou": cfg.match_iou, "match_category": cfg.match_category,
-                "n_detections": int(preds.image_id.size), "n_matched": int(rows.size),
+    in_scope = np.isin(preds.image_id, gt_image_id) & (preds.score >= cfg.min_score)
+    matching = {"match_iou": cfg.match_iou, "match_category": cfg.match_category, "min_score": cfg.min_score,
+                "n_detections": int(preds.image_id.size + sum(preds.n_invalid.values())),
+                "n_invalid_detections": dict(preds.n_invalid),
+                "n_below_min_score": int((preds.score < cfg.min_score).sum()), "n_matched": int(rows.size),
                 "n_extra": int(in_scope.sum() - rows.size), "n_missed": int(len(samples) - rows.size),
                 "images_without_entry": int(np.setdiff1d(gt_image_id, preds.entry_image_ids).size)}
-    return Predicted(rows, uv_px512, depth_m, box, np.ones(rows.size, dtype=bool), matching=matching)
+    return Predicted(rows, uv_px512, depth_m, box, np.ones(rows.size, dtype=bool), matching=matching,
+                     detections=preds, gt_category=gt_category, category_names=names_by_id)
 
 
 def _from_checkpoint(samples: Samples, checkpoint: Path, features: Path, cfg: EvalConfig) -> Predicted | None:
@@ -280,12 +318,15 @@ def _check_scorable(summaries: dict, what: str) -> None:
                                 f"score")
 
 
-def export_omni3d(samples: Samples, scored: dict, prepared: Path, split: str) -> list[dict]:
-    """The run's box predictions in the Omni3D evaluator's format: the Cube head's box where there is
-    one, else the model's (rectified or given) cuboid, with score 1, the GT category and tight box,
-    and the free corners they came from (corners_px, depths_m) so that PAG and NHD read back equal."""
+def export_omni3d(samples: Samples, scored: dict, prepared: Path, split: str) -> tuple[list[dict], dict]:
+    """The run's box predictions as Cube R-CNN writes them (data/omni3d_predictions.py) and the
+    category_meta.json that names their contiguous ids: the Cube head's box where there is one, else
+    the model's (rectified or given) cuboid, with score 1, the GT category and tight box, and the free
+    corners they came from (corners_px, depths_m) so that PAG and NHD read back equal."""
     s = scored[CUBE if CUBE in scored else MODEL]
-    category = split_index(prepared, split)[1]
+    _, category, names_by_id = split_index(prepared, split)
+    meta = category_meta(names_by_id)
+    contiguous = {int(k): v for k, v in meta["thing_dataset_id_to_contiguous_id"].items()}
     lb = samples.letterbox.astype(np.float64)
     corners_px = (s.pred_uv_px512 - lb[:, None, 1:3]) / lb[:, None, 0:1]
     box = s.values["pred_cuboid_cam"]
@@ -295,12 +336,13 @@ def export_omni3d(samples: Samples, scored: dict, prepared: Path, split: str) ->
     if ok.size < len(samples):
         log(f"eval: {len(samples) - ok.size} instances have no finite box in front of the camera; not exported")
     image = samples.image_index[ok]
-    return omni3d_records(samples.image_id[image], samples.K[ok], samples.width[image], samples.height[image],
-                          np.array([category.get(int(a), -1) for a in samples.ann_id[ok]], dtype=np.int64),
-                          samples.box_px[ok], box[ok], corners_px[ok], s.pred_depth_m[ok])
+    ids = np.array([contiguous.get(category.get(int(a), -1), -1) for a in samples.ann_id[ok]], dtype=np.int64)
+    return omni3d_records(samples.image_id[image], samples.K[ok], samples.width[image], samples.height[image], ids,
+                          samples.box_px[ok], box[ok], corners_px[ok], s.pred_depth_m[ok]), meta
 
 
-def _gather(cfg: EvalConfig, prepared: Path, samples: Samples, checkpoint, features, predictions, fmt: str):
+def _gather(cfg: EvalConfig, prepared: Path, samples: Samples, checkpoint, features, predictions, fmt: str,
+            ap: bool = False):
     """Run or read the source: (Predicted or None off rank 0, the manifest inputs, the source record)."""
     inputs = [input_ref("prepared", prepared, "prepared")]
     if predictions is not None:
@@ -308,7 +350,10 @@ def _gather(cfg: EvalConfig, prepared: Path, samples: Samples, checkpoint, featu
         if not predictions.is_file():
             raise MocaError(f"{predictions}: predictions file not found")
         fmt = ("omni3d" if is_omni3d_file(predictions) else "jsonl") if fmt == "auto" else fmt
-        pred = (_from_omni3d(samples, predictions, cfg, prepared) if fmt == "omni3d"
+        if ap and fmt != "omni3d":
+            raise MocaError(f"{predictions}: --ap scores detections; give a predictions file in the Omni3D "
+                            f"evaluator's format (--format omni3d), not JSON lines")
+        pred = (_from_omni3d(samples, predictions, cfg, prepared, ap) if fmt == "omni3d"
                 else _from_jsonl(samples, predictions, cfg))
         inputs.append(input_ref("predictions", predictions))   # after the checks: no sidecar for a bad file
         return pred, inputs, {"kind": "predictions", "format": fmt, "path": str(predictions.resolve())}
@@ -318,7 +363,8 @@ def _gather(cfg: EvalConfig, prepared: Path, samples: Samples, checkpoint, featu
             {"kind": "checkpoint", "path": str(Path(checkpoint).resolve())})
 
 
-def _check_args(cfg: EvalConfig, out: Path, checkpoint, features, predictions, fmt, export, overwrite) -> None:
+def _check_args(cfg: EvalConfig, out: Path, checkpoint, features, predictions, fmt, export, overwrite,
+                ap: bool = False) -> None:
     if (predictions is None) == (checkpoint is None and features is None):
         raise MocaError("eval: give --checkpoint CKPT --features DIR, or --predictions FILE (one of the two)")
     if predictions is None and (checkpoint is None or features is None):
@@ -332,6 +378,15 @@ def _check_args(cfg: EvalConfig, out: Path, checkpoint, features, predictions, f
     if cfg.batch_size < 1 or cfg.num_workers < 0:
         raise MocaError(f"eval.batch_size must be ≥ 1 and eval.num_workers ≥ 0, "
                         f"got {cfg.batch_size} and {cfg.num_workers}")
+    if ap and predictions is None:
+        raise MocaError("eval: --ap scores detections: give --predictions FILE in the Omni3D evaluator's format")
+    if not 0 <= cfg.min_score <= 1 or not 0 <= cfg.ap_min_height_frac < cfg.ap_max_height_frac:
+        raise MocaError(f"eval.min_score must be in [0, 1] and 0 <= eval.ap_min_height_frac < eval.ap_max_height_frac,"
+                        f" got {cfg.min_score}, {cfg.ap_min_height_frac} and {cfg.ap_max_height_frac}")
+    if not 0 < cfg.ap_truncation_max <= 1 or not 0 <= cfg.ap_visibility_min < 1 or cfg.ap_max_depth_m <= 0:
+        raise MocaError(f"eval.ap_truncation_max must be in (0, 1], eval.ap_visibility_min in [0, 1) and "
+                        f"eval.ap_max_depth_m > 0, got {cfg.ap_truncation_max}, {cfg.ap_visibility_min} and "
+                        f"{cfg.ap_max_depth_m}")
     if not 0 < cfg.match_iou <= 1 or not 0 <= cfg.cuboid_tol_deg < 45:
         raise MocaError(f"eval.match_iou must be in (0, 1] and eval.cuboid_tol_deg in [0, 45), "
                         f"got {cfg.match_iou} and {cfg.cuboid_tol_deg}")
@@ -373,17 +428,18 @@ def _tables(cfg: EvalConfig, source: dict, summaries: dict) -> list:
 
 def run_eval(cfg: EvalConfig, prepared: Path, out: Path, *, checkpoint: Path | None = None,
              features: Path | None = None, predictions: Path | None = None, format: str = "auto",
-             export: str | None = None, overwrite: bool = False) -> dict | None:
+             export: str | None = None, overwrite: bool = False, ap: bool = False) -> dict | None:
     """Evaluate into the artifact `out`; returns metrics.json's content (None on ranks other than 0).
 
     Give `checkpoint` and `features`, or `predictions` (JSON lines, data/predictions.py, or the
     Omni3D evaluator's format, data/omni3d_predictions.py; `format` auto-detects). `export="omni3d"`
-    also writes the predictions in the Omni3D evaluator's format.
+    also writes the predictions in the Omni3D evaluator's format; `ap` (Omni3D-format predictions)
+    adds Omni3D's AP2D/AP3D (stages/eval_ap.py) as ap.json.
     """
     prepared, out = Path(prepared), Path(out)
-    _check_args(cfg, out, checkpoint, features, predictions, format, export, overwrite)
+    _check_args(cfg, out, checkpoint, features, predictions, format, export, overwrite, ap)
     everything = _select(read_samples(prepared, split=cfg.split), cfg, str(prepared))
-    pred, inputs, source = _gather(cfg, prepared, everything, checkpoint, features, predictions, format)
+    pred, inputs, source = _gather(cfg, prepared, everything, checkpoint, features, predictions, format, ap)
     if pred is None:
         return None
     samples = everything.select(pred.rows)
@@ -395,17 +451,23 @@ def run_eval(cfg: EvalConfig, prepared: Path, out: Path, *, checkpoint: Path | N
     _check_scorable(summaries, source["path"])
     metrics = _metrics_record(cfg, source, pred, summaries)
     tables = _tables(cfg, source, summaries)
+    ap_record = ap_metrics(everything, pred, cfg, prepared) if ap else None
+    if ap_record is not None:
+        tables.append(ap_table(ap_record))
     title = f"moca3d eval — {metrics['model_name']}, split {cfg.split}"
     with publish(out, "eval", to_dict(cfg), inputs, overwrite=overwrite) as pub:
         report.write_json(pub.path / "metrics.json", metrics)
+        if ap_record is not None:
+            report.write_json(pub.path / AP_FILE, ap_record)
         report.write_csv(pub.path / "metrics.csv", summaries)
         report.write_h5(pub.path / "predictions.h5", samples, scored)
         report.plots(pub.path / "plots", scored, summaries)
         (pub.path / "table.txt").write_text(report.render(tables))
         report.write_report(pub.path / "report.html", title, samples, scored, summaries, pub.path / "plots", MODEL)
         if export == "omni3d":
-            (pub.path / EXPORT_FILE).write_text(json.dumps(export_omni3d(samples, scored, prepared, cfg.split),
-                                                           allow_nan=False) + "\n")
+            records, meta = export_omni3d(samples, scored, prepared, cfg.split)
+            (pub.path / EXPORT_FILE).write_text(json.dumps(records, allow_nan=False) + "\n")
+            (pub.path / CATEGORY_META).write_text(json.dumps(meta, indent=2) + "\n")
         total = summaries[MODEL]["total"]
         pub.stats = report.json_safe({"n": total["n"], "n_missed": total["n_missed"], **{k: total[k] for k in METRICS},
                                       "datasets": {k: v["n"] for k, v in summaries[MODEL]["datasets"].items()}})

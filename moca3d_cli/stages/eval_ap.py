@@ -1,0 +1,94 @@
+"""`moca3d eval --ap`: Omni3D's detection metrics (metrics_ap) on an Omni3D-format predictions file.
+
+Ground truth is the evaluated split's annotations with Omni3D's ignore flags (its `is_ignore` under
+the recipe's `eval.ap_*` thresholds), its 2D box (truncated projected, else projected, else tight)
+and its centre depth; images of the split without a kept annotation are still scored, so their
+detections count as false positives, as in Omni3D. Detections are the file's valid ones scoring
+≥ eval.min_score whose category the GT has. Categories are averaged; per source only that source's
+images count; sources named in `eval.ap_proximity_sources` (a substring of the source name, as
+Omni3D tests it) are scored by proximity. Every number is in percent, as Omni3D prints it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .. import metrics_ap
+from ..data.omni3d_predictions import ap_ground_truth, split_image_sources
+from ..data.samples import Samples
+
+AP_FILE = "ap.json"
+# key in ap.json, (mode, summary key)
+COLUMNS = {"AP2D": ("2D", "AP"), "AP3D": ("3D", "AP"), "AP3D@15": ("3D", "AP15"), "AP3D@25": ("3D", "AP25"),
+           "AP3D@50": ("3D", "AP50"), "AP3D-N": ("3D", "AP_near"), "AP3D-M": ("3D", "AP_medium"),
+           "AP3D-F": ("3D", "AP_far")}
+
+
+def _boxes(samples: Samples, pred, cfg, prepared):
+    """(GT, detections) per mode, and the image sources."""
+    rules = {"truncation_max": cfg.ap_truncation_max, "visibility_min": cfg.ap_visibility_min,
+             "min_height_frac": cfg.ap_min_height_frac, "max_height_frac": cfg.ap_max_height_frac,
+             "max_depth_m": cfg.ap_max_depth_m}
+    ignore, depth, box = ap_ground_truth(prepared, cfg.split, samples.ann_id, rules, samples.box_px)
+    box3d = samples.bbox3d_cam.astype(np.float64)
+    depth = np.where(np.isfinite(depth), depth, box3d[..., 2].mean(axis=1))
+    sources = split_image_sources(prepared, cfg.split)
+    wanted = set(samples.dataset.tolist())
+    images = np.array(sorted(i for i, s in sources.items() if s in wanted), dtype=np.int64)
+    d = pred.detections
+    keep = np.flatnonzero((d.score >= cfg.min_score) & np.isin(d.image_id, images) & (d.category_id >= 0))
+    gt_image = samples.image_id[samples.image_index].astype(np.int64)
+    area = (box[:, 2] - box[:, 0]) * (box[:, 3] - box[:, 1])
+    det_box = d.bbox_px[keep]
+    det_area = (det_box[:, 2] - det_box[:, 0]) * (det_box[:, 3] - det_box[:, 1])
+    out = {}
+    for mode, gt_range, det_range in (("2D", area, det_area), ("3D", depth, d.depth_m[keep])):
+        out[mode] = (metrics_ap.Boxes(gt_image, pred.gt_category, box, box3d, gt_range, ignore=ignore),
+                     metrics_ap.Boxes(d.image_id[keep], d.category_id[keep], det_box, d.bbox3d_cam[keep], det_range,
+                                      score=d.score[keep]))
+    return out, sources, images
+
+
+def _percent(v: float):
+    return None if not np.isfinite(v) else round(100.0 * v, 4)
+
+
+def ap_metrics(samples: Samples, pred, cfg, prepared) -> dict:
+    """ap.json's content: {"total": {AP2D, AP3D, ...}, "datasets": {source: ...}, "categories": {name:
+    {AP2D, AP3D}}, settings}."""
+    sides, sources, images = _boxes(samples, pred, cfg, prepared)
+    categories = np.array(sorted(c for c in set(pred.gt_category.tolist()) if c >= 0), dtype=np.int64)
+    prox = np.array([i for i in images.tolist() if any(p in sources[i] for p in cfg.ap_proximity_sources)],
+                    dtype=np.int64)
+    matches = {mode: metrics_ap.match(gt, det, mode, proximity_images=prox) for mode, (gt, det) in sides.items()}
+
+    def block(subset):
+        summary = {mode: metrics_ap.summarize(metrics_ap.accumulate(*sides[mode], matches[mode], categories,
+                                                                    subset), mode) for mode in sides}
+        return summary, {k: _percent(summary[m][key]) for k, (m, key) in COLUMNS.items()}
+
+    total_summary, total = block(None)
+    datasets = {name: block(np.array([i for i in images.tolist() if sources[i] == name], dtype=np.int64))[1]
+                for name in sorted(set(samples.dataset.tolist()))}
+    names = pred.category_names or {}
+    per_category = {names.get(int(c), str(c)): {"AP2D": _percent(total_summary["2D"]["per_category"][k]),
+                                                 "AP3D": _percent(total_summary["3D"]["per_category"][k])}
+                    for k, c in enumerate(categories.tolist())}
+    return {"total": total, "datasets": datasets, "categories": per_category,
+            "n_gt": int(sides["3D"][0].image.size), "n_gt_ignored": int(sides["3D"][0].ignore.sum()),
+            "n_detections": int(sides["3D"][1].image.size), "n_images": int(images.size),
+            "proximity_sources": list(cfg.ap_proximity_sources), "min_score": cfg.min_score}
+
+
+def ap_table(ap: dict):
+    from rich.table import Table
+
+    t = Table(title=f"Omni3D AP (%), {ap['n_images']} images, {ap['n_gt']} GT ({ap['n_gt_ignored']} ignored), "
+                    f"{ap['n_detections']} detections")
+    t.add_column("dataset", no_wrap=True)
+    for key in COLUMNS:
+        t.add_column(key, justify="right")
+    for name, row in [*ap["datasets"].items(), ("TOTAL", ap["total"])]:
+        t.add_row(name, *["–" if row[k] is None else f"{row[k]:.2f}" for k in COLUMNS],
+                  style="bold" if name == "TOTAL" else None)
+    return t

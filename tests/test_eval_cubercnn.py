@@ -1,0 +1,133 @@
+"""A Cube R-CNN-style `instances_predictions.pth` built from the synthetic GT, written as Cube R-CNN
+writes it (bbox XYWH, contiguous category ids + category_meta.json beside, K as an array, up to
+100 detections per image down to low scores): low-score duplicates with a worse 3D box, clutter,
+a corner behind the camera, a NaN box, a sheared box, images without predictions. It scores as
+the GT it came from; the bad detections are dropped and counted; `--ap` reads 100 % AP3D."""
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+import torch
+from recipes import eval_config
+
+from moca3d_cli.cli import main
+from moca3d_cli.data.omni3d_predictions import category_meta, split_index
+from moca3d_cli.data.samples import read_samples
+from moca3d_cli.stages.eval_ap import AP_FILE
+from moca3d_cli.stages.evaluate import run_eval
+
+
+def _xywh(b):
+    return [float(b[0]), float(b[1]), float(b[2] - b[0]), float(b[3] - b[1])]
+
+
+def model_meta(names_by_id):
+    """A model's category_meta.json with three classes the GT does not have first: its contiguous ids
+    are then no GT ids, and only the names map them."""
+    gt = category_meta(names_by_id)
+    classes = ["unseen a", "unseen b", "unseen c"] + gt["thing_classes"]
+    return {"thing_classes": classes, "thing_dataset_id_to_contiguous_id": {str(1000 + i): i
+                                                                            for i in range(len(classes))}}
+
+
+def cubercnn_file(prepared, folder, with_meta=True):
+    """(path of instances_predictions.pth, number of GT instances with a prediction)."""
+    s = read_samples(prepared, split="test")
+    _, category, names = split_index(prepared, "test")
+    meta = model_meta(names)
+    contiguous = {i: meta["thing_classes"].index(n) for i, n in names.items()}
+    image_ids = s.image_id[s.image_index]
+    order = list(dict.fromkeys(image_ids.tolist()))
+    rng = np.random.default_rng(0)
+    entries, covered = [], 0
+    for k, img in enumerate(order):
+        rows = np.flatnonzero(image_ids == img)
+        instances = []
+        for i in rows if k % 5 else []:                # every fifth image: no predictions at all
+            covered += 1
+            box = s.bbox3d_cam[i].astype(np.float64)
+            cat = contiguous[category[int(s.ann_id[i])]]
+            instances.append({"image_id": img, "category_id": cat, "bbox": _xywh(s.box_px[i]), "score": 0.9,
+                              "depth": float(box[:, 2].mean()), "bbox3D": box.tolist()})
+            # a low-score duplicate with the same 2D box and a worse 3D box: it must not take the GT
+            instances.append({"image_id": img, "category_id": cat, "bbox": _xywh(s.box_px[i]), "score": 0.06,
+                              "depth": float(box[:, 2].mean()) + 1, "bbox3D": (box + [0.3, 0, 1.0]).tolist()})
+        for _ in range(3):                             # clutter
+            x, y = rng.uniform(0, 50, 2)
+            far = s.bbox3d_cam[rows[0]].astype(np.float64) + [20, 0, 30]
+            instances.append({"image_id": img, "category_id": 0, "bbox": [x, y, 8.0, 8.0], "score": 0.02,
+                              "depth": float(far[:, 2].mean()), "bbox3D": far.tolist()})
+        entries.append({"image_id": img, "K": s.K[rows[0]].astype(np.float64), "width": 640, "height": 480,
+                        "instances": instances})
+    bad = entries[1]["instances"]
+    behind = np.array(bad[0]["bbox3D"]) - [0, 0, 100]
+    sheared = np.array(bad[0]["bbox3D"]) + np.outer(np.arange(8) % 2, [0.3, 0, 0])
+    nan = np.array(bad[0]["bbox3D"])
+    nan[3, 1] = np.nan
+    for box3d in (behind, sheared, nan):
+        bad.append({**bad[0], "score": 0.5, "bbox3D": torch.tensor(box3d)})
+    folder.mkdir(parents=True)
+    torch.save(entries, folder / "instances_predictions.pth")
+    if with_meta:
+        (folder.parent.parent / "category_meta.json").write_text(json.dumps(meta))   # in OUTPUT_DIR, as Cube R-CNN
+    return folder / "instances_predictions.pth", covered
+
+
+def test_cubercnn_file_scores_as_its_gt(small_pipeline, tmp_path):
+    p = small_pipeline
+    path, covered = cubercnn_file(p.prepared, tmp_path / "output" / "inference" / "omni3d_test")
+    out = tmp_path / "eval"
+    m = run_eval(eval_config(match_category=True), p.prepared, out, predictions=path, ap=True)
+    total = m["total"]
+    assert total["n"] == covered and total["n_missed"] > 0
+    assert total["iou3d"] == pytest.approx(1.0, abs=1e-6) and total["pag_uv_px512"] == pytest.approx(0, abs=1e-3)
+    assert total["nhd"] == pytest.approx(0, abs=1e-6)
+    assert m["matching"]["n_invalid_detections"] == {"non_finite": 1, "empty_bbox": 0, "behind_camera": 1,
+                                                     "not_cuboid": 1}
+    with h5py.File(out / "predictions.h5") as f:
+        assert np.allclose(f["model/iou3d"][()], 1.0, atol=1e-6)
+    ap = json.loads((out / AP_FILE).read_text())
+    assert ap["n_gt"] == covered + total["n_missed"]
+    # every missed GT lowers recall: AP3D is the covered share at every threshold (all detections exact)
+    for key in ("AP3D", "AP3D@15", "AP3D@25", "AP3D@50"):
+        assert ap["total"][key] <= 100.0 and ap["total"][key] > 50.0
+    assert set(ap["categories"]) <= set(split_index(p.prepared, "test")[2].values())
+
+
+def test_cubercnn_file_with_every_image_predicted_reads_100_ap3d(small_pipeline, tmp_path):
+    p = small_pipeline
+    path, covered = cubercnn_file(p.prepared, tmp_path / "output" / "inference" / "omni3d_test")
+    entries = torch.load(path, weights_only=False)
+    s = read_samples(p.prepared, split="test")
+    image_ids = s.image_id[s.image_index]
+    _, category, names = split_index(p.prepared, "test")
+    classes = model_meta(names)["thing_classes"]
+    contiguous = {i: classes.index(n) for i, n in names.items()}
+    for e in entries:
+        if not any(inst["score"] == 0.9 for inst in e["instances"]):
+            for i in np.flatnonzero(image_ids == e["image_id"]):
+                box = s.bbox3d_cam[i].astype(np.float64)
+                e["instances"].append({"image_id": e["image_id"], "category_id": contiguous[category[int(s.ann_id[i])]],
+                                       "bbox": _xywh(s.box_px[i]), "score": 0.9, "depth": float(box[:, 2].mean()),
+                                       "bbox3D": box.tolist()})
+    torch.save(entries, path)
+    m = run_eval(eval_config(), p.prepared, tmp_path / "eval", predictions=path, ap=True)
+    assert m["total"]["n_missed"] == 0
+    ap = json.loads((tmp_path / "eval" / AP_FILE).read_text())
+    for key in ("AP3D", "AP3D@15", "AP3D@25", "AP3D@50"):
+        assert ap["total"][key] == pytest.approx(100.0), key
+    for name, row in ap["datasets"].items():
+        assert row["AP3D"] == pytest.approx(100.0), name
+
+
+def test_contiguous_ids_without_category_meta_are_one_line(small_pipeline, tmp_path, capsys):
+    p = small_pipeline
+    path, _ = cubercnn_file(p.prepared, tmp_path / "output" / "inference" / "omni3d_test", with_meta=False)
+    assert max(split_index(p.prepared, "test")[2]) < 3 + len(split_index(p.prepared, "test")[2])
+    rc = main(["eval", "--predictions", str(path), "--prepared", str(p.prepared), "--out", str(tmp_path / "e"),
+               "--ap"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 1 and len(err.splitlines()) == 1 and "eval.omni3d_categories=FILE" in err, err
+    assert not (tmp_path / "e").exists()

@@ -29,11 +29,11 @@ from pathlib import Path
 
 from rich.table import Table
 
-from moca3d_cli.config import load_sections
 from moca3d_cli.console import log, print_table, set_quiet
-from moca3d_cli.data.synth import OMNI3D_DIR, SynthConfig, write_synth
+from moca3d_cli.data.synth_scenes import OMNI3D_DIR, SynthConfig, write_synth
 from moca3d_cli.model import load_model
 from moca3d_cli.model.backbone import make_random_original_checkpoint
+from moca3d_cli.recipe_loader import load_sections
 from moca3d_cli.stages.cache_features import FeaturesConfig, run_cache_features
 from moca3d_cli.stages.demo import DemoConfig
 from moca3d_cli.stages.evaluate import EvalConfig, run_eval

@@ -77,7 +77,7 @@ import torch
 work, device_name, tiny, install_s, repo = Path(sys.argv[1]), sys.argv[2], sys.argv[3] == "1", sys.argv[4], sys.argv[5]
 sys.path.insert(0, str(Path(repo) / "benchmarks"))
 
-from moca3d_cli.config import load_sections  # noqa: E402
+from moca3d_cli.recipe_loader import load_sections  # noqa: E402
 from moca3d_cli.console import set_quiet  # noqa: E402
 from moca3d_cli.data.features import FeatureReader  # noqa: E402
 from moca3d_cli.data.samples import read_samples  # noqa: E402

@@ -29,12 +29,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from moca3d_cli.cli import main as cli  # noqa: E402
 from moca3d_cli.console import print_table, set_quiet  # noqa: E402
 from moca3d_cli.data.images import read_photo  # noqa: E402
-from moca3d_cli.data.synth import SynthConfig, write_synth  # noqa: E402
+from moca3d_cli.data.synth_scenes import SynthConfig, write_synth  # noqa: E402
 from moca3d_cli.model import build_model, save_checkpoint  # noqa: E402
 from moca3d_cli.model.backbone import make_random_original_checkpoint  # noqa: E402
 from moca3d_cli.predictor import Predictor  # noqa: E402
-from moca3d_cli.stages.predict import object_json  # noqa: E402
 from moca3d_cli.stages.predict_many import JSONL_EXTRA_DIGITS  # noqa: E402
+from moca3d_cli.stages.predict_output import object_json  # noqa: E402
 from moca3d_cli.stages.train import load_recipe  # noqa: E402
 
 

@@ -81,8 +81,8 @@ def build(path: Path, n_ann: int, per_image: int, seed: int = 0) -> None:
 
 
 def child(json_path: str, out: str) -> None:
-    from moca3d_cli.config import load_sections
     from moca3d_cli.console import set_quiet
+    from moca3d_cli.recipe_loader import load_sections
     from moca3d_cli.stages.prepare import PrepareConfig, run_prepare
 
     set_quiet(True)

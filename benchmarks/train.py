@@ -43,7 +43,7 @@ from moca3d_cli.devices import resolve_device  # noqa: E402
 from moca3d_cli.losses import MoCA3DLoss  # noqa: E402
 from moca3d_cli.model import build_model  # noqa: E402
 from moca3d_cli.stages.train import load_recipe  # noqa: E402
-from moca3d_cli.training import param_groups, resolve_amp  # noqa: E402
+from moca3d_cli.stages.train.optim import param_groups, resolve_amp  # noqa: E402
 
 
 def random_store(path: Path, channels: int, file_paths: list[str], seed: int = 0) -> FeatureReader:

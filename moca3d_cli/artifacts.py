@@ -30,8 +30,8 @@ from pathlib import Path
 from typing import IO, Any, Iterable, Iterator, Sequence
 
 from . import __version__
-from .config import to_dict
 from .errors import MocaError
+from .recipe_loader import to_dict
 
 MANIFEST = "manifest.json"
 LOCK_SUFFIX = ".lock"

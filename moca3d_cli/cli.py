@@ -129,7 +129,7 @@ def synth(out: Path = typer.Argument(..., help="Output folder: Omni3D/<Source>_<
           threads: Optional[int] = THREADS_OPTION) -> None:
     """Write a synthetic dataset in the Omni3D layout (rendered cuboids, every annotation field filled)."""
     _threads(threads)
-    from .data.synth import SynthConfig
+    from .data.synth_scenes import SynthConfig
     from .stages.synth import run_synth
 
     run_synth(SynthConfig(images=images, seed=seed), out, overwrite=overwrite)
@@ -161,7 +161,7 @@ def prepare(omni3d: List[Path] = typer.Option(..., "--omni3d",
             threads: Optional[int] = THREADS_OPTION) -> None:
     """Filter, project and order Omni3D annotations into prepared/ (annotations, samples.h5, report)."""
     _threads(threads)
-    from .config import load_sections
+    from .recipe_loader import load_sections
     from .stages.prepare import PrepareConfig, run_prepare
 
     if boxes is not None and box_fill is None:
@@ -287,8 +287,8 @@ def cache_features(prepared: Optional[Path] = typer.Option(None, "--prepared",
                    threads: Optional[int] = THREADS_OPTION) -> None:
     """Cache frozen DINOv3 features of every image of a prepared artifact (HDF5, one row per image)."""
     _threads(threads)
-    from .config import load_sections
     from .hub import resolve_backbone
+    from .recipe_loader import load_sections
     from .stages.cache_features import FeaturesConfig, parse_shard, run_cache_features
     from .stages.cache_features import merge as merge_shards
 
@@ -345,8 +345,8 @@ def eval_(prepared: Path = typer.Option(..., "--prepared",
           threads: Optional[int] = THREADS_OPTION) -> None:
     """Score a checkpoint or a predictions file: PAG_uv, PAG_d, NHD, IoU3D per dataset and pooled."""
     _threads(threads)
-    from .config import load_sections
     from .hub import resolve_checkpoint
+    from .recipe_loader import load_sections
     from .stages.evaluate import EvalConfig, run_eval
 
     given = [f"eval.{k}={v}" for k, v in (("split", split), ("device", device)) if v is not None]
@@ -423,8 +423,9 @@ def predict(args: List[str] = typer.Argument(..., metavar="IMAGES_OR_DIRS_OR_VID
 
     _threads(threads)
 
-    from .config import load_sections
-    from .stages.predict import PredictConfig, parse_K, parse_numbers, read_boxes_file, run_predict
+    from .recipe_loader import load_sections
+    from .stages.predict import run_predict
+    from .stages.predict_setup import PredictConfig, parse_K, parse_numbers, read_boxes_file
     from .stages.prepare import PrepareConfig
 
     overrides = [a for a in args if "=" in a and not Path(a).exists()]

@@ -3,9 +3,9 @@ is the paper's `model:` section with the given keys changed."""
 
 import dataclasses
 
-from moca3d_cli.config import load_sections
 from moca3d_cli.losses import LossConfig
-from moca3d_cli.model.config import MoCA3DConfig
+from moca3d_cli.model.model_config import MoCA3DConfig
+from moca3d_cli.recipe_loader import load_sections
 
 
 def section(name: str, cls: type, recipe: str = "omni3d_paper", **changes):

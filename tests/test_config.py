@@ -7,8 +7,8 @@ import pytest
 import yaml
 
 from moca3d_cli.cli import main
-from moca3d_cli.config import load_sections, parse_overrides, recipe_path
 from moca3d_cli.errors import MocaError
+from moca3d_cli.recipe_loader import load_sections, parse_overrides, recipe_path
 from moca3d_cli.stages.recipe import RECIPE_SECTIONS, resolve_recipe
 
 

@@ -9,7 +9,7 @@ from recipes import model_config, section
 from safetensors.torch import load_file
 
 from moca3d_cli.cube_loss import CubeLoss, CubeLossConfig, chamfer
-from moca3d_cli.data.synth import cuboid_corners, rotation
+from moca3d_cli.data.synth_scenes import cuboid_corners, rotation
 from moca3d_cli.errors import MocaError
 from moca3d_cli.geometry import box3d_iou
 from moca3d_cli.geometry.rotation import (

@@ -177,7 +177,7 @@ def test_compressed_store_holds_the_same_features(single, tiny_ckpt, tmp_path):
 # a cache-features run in its own process: argv = prepared, backbone, out; the recipe's features with fp32 on CPU
 _RUN = """
 import dataclasses, sys
-from moca3d_cli.config import load_sections
+from moca3d_cli.recipe_loader import load_sections
 from moca3d_cli.stages.cache_features import FeaturesConfig, run_cache_features
 cfg = load_sections("omni3d_paper", None, {{"features": FeaturesConfig}})["features"]
 cfg = dataclasses.replace(cfg, dtype="fp32", num_workers={workers}, device="cpu")

@@ -15,7 +15,7 @@ from moca3d_cli.cli import main
 from moca3d_cli.data.features import FeatureReader
 from moca3d_cli.data.images import load_image_rgb, to_model_input
 from moca3d_cli.data.samples import read_samples
-from moca3d_cli.data.synth import cuboid_corners, rotation
+from moca3d_cli.data.synth_scenes import cuboid_corners, rotation
 from moca3d_cli.geometry import box3d_iou, letterbox, project
 from moca3d_cli.model import build_model, load_model, save_checkpoint
 from moca3d_cli.model.backbone import load_backbone

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from moca3d_cli.cli import main
-from moca3d_cli.config import load_sections
-from moca3d_cli.data.boxfill import Sam2BoxFiller
 from moca3d_cli.data.omni3d import read_omni3d
-from moca3d_cli.data.synth import SynthConfig, write_synth
+from moca3d_cli.data.sam2_boxes import Sam2BoxFiller
+from moca3d_cli.data.synth_scenes import SynthConfig, write_synth
+from moca3d_cli.recipe_loader import load_sections
 from moca3d_cli.stages.prepare import PrepareConfig, process_file
 
 

@@ -12,7 +12,7 @@ import torch
 import yaml
 from safetensors.torch import load_file, save_file
 
-from moca3d_cli.data.boxfill import Sam2BoxFiller, mask_boxes
+from moca3d_cli.data.sam2_boxes import Sam2BoxFiller, mask_boxes
 from moca3d_cli.errors import MocaError
 from moca3d_cli.model import sam2 as sam2_module
 from moca3d_cli.model.sam2 import (

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from moca3d_cli.cli import main
-from moca3d_cli.config import load_sections
 from moca3d_cli.data.samples import read_samples
-from moca3d_cli.data.synth import SOURCES, SynthConfig, cuboid_corners, write_synth
+from moca3d_cli.data.synth_scenes import SOURCES, SynthConfig, cuboid_corners, write_synth
 from moca3d_cli.geometry import canonical_order, letterbox, project
+from moca3d_cli.recipe_loader import load_sections
 from moca3d_cli.stages.prepare import PrepareConfig, run_prepare
 
 

@@ -9,7 +9,7 @@ from recipes import model_config
 from torch import nn
 
 from moca3d_cli.data.dataset import EpochSampler, source_weights, validation_rows
-from moca3d_cli.training import ModelEma, WarmupCosine, build_scheduler, resolve_amp
+from moca3d_cli.stages.train.optim import ModelEma, WarmupCosine, build_scheduler, resolve_amp
 
 
 def _table():
@@ -108,7 +108,7 @@ def test_param_groups_match_the_reference_table(reference):
     import json
 
     from moca3d_cli.model import build_model
-    from moca3d_cli.training import param_groups
+    from moca3d_cli.stages.train.optim import param_groups
 
     ref = json.loads((reference / "official_state_dict.json").read_text())["optimizer_param_groups_tools_train_py"]
     groups = param_groups(build_model(model_config()), 2e-4, 0.02, {"transformer_decoder": 1.5, "box_embedding": 2.0},

@@ -15,8 +15,8 @@ from test_train import tiny_overrides, tiny_recipe
 
 from moca3d_cli.artifacts import read_manifest
 from moca3d_cli.cli import main
-from moca3d_cli.config import dump_yaml
 from moca3d_cli.errors import MocaError
+from moca3d_cli.recipe_loader import dump_yaml
 from moca3d_cli.stages.train import LAST_STATE, load_recipe, read_results, resume_recipe, run_train
 
 

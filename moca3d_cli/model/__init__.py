@@ -4,9 +4,9 @@ The backbones (DINOv3, SAM2) live in their own modules and are not imported here
 """
 
 from .checkpoint import has_cube_head, infer_config, load_cube_model, load_model, read_metadata, save_checkpoint, unwrap
-from .config import MoCA3DConfig
 from .cube import CubeConfig, MoCA3DCube
 from .moca3d import MoCA3D, build_model
+from .model_config import MoCA3DConfig
 from .roi_align import roi_align
 
 __all__ = ["MoCA3D", "MoCA3DConfig", "build_model", "load_model", "save_checkpoint", "read_metadata",

@@ -21,11 +21,11 @@ import torch
 from torch import nn
 
 from ..artifacts import atomic_path
-from ..config import from_dict, load_sections, to_dict
 from ..errors import MocaError
-from .config import PAPER_RECIPE, MoCA3DConfig, paper_config
+from ..recipe_loader import from_dict, load_sections, to_dict
 from .cube import CubeConfig, MoCA3DCube
 from .moca3d import MoCA3D, build_model
+from .model_config import PAPER_RECIPE, MoCA3DConfig, paper_config
 
 FORMAT_KEY = "moca3d.format"
 CONFIG_KEY = "moca3d.model_config"

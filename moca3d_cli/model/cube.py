@@ -31,8 +31,8 @@ from torch import nn
 
 from ..errors import MocaError
 from ..geometry.rotation import allocentric_to_egocentric, box_corners, rotation_6d_to_matrix
-from .config import MoCA3DConfig
 from .moca3d import MoCA3D
+from .model_config import MoCA3DConfig
 from .roi_align import roi_align
 
 NUM_OUTPUTS = 13

@@ -15,9 +15,9 @@ from torch import nn
 from ..errors import MocaError
 from .box_embedding import BoxEmbedding
 from .box_prior import PRIOR_CHANNELS, box_prior_map
-from .config import MoCA3DConfig, paper_config
 from .direct import DirectHead
 from .heads import DEPTHS, HEATMAPS, DenseHeads
+from .model_config import MoCA3DConfig, paper_config
 from .position_encoding import PositionEmbeddingSine
 from .soft_argmax import SoftArgmax2D, sample_depths
 from .token_masking import sample_keep_mask

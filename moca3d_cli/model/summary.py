@@ -5,12 +5,12 @@ from __future__ import annotations
 from rich.table import Table
 from torch import nn
 
-from ..config import load_sections, parse_overrides
 from ..console import print_table
 from ..errors import MocaError
+from ..recipe_loader import load_sections, parse_overrides
 from .checkpoint import load_model
-from .config import PAPER_RECIPE, MoCA3DConfig
 from .moca3d import build_model
+from .model_config import PAPER_RECIPE, MoCA3DConfig
 from .upsample import ResBlock
 
 # Parts shown with their children, as in the paper's module table.

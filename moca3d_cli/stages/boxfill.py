@@ -22,7 +22,10 @@ import numpy as np
 
 from ..artifacts import MANIFEST, input_ref, read_manifest, write_manifest
 from ..console import log, progress_bar
-from ..data.boxfill import (
+from ..data.features import atomic_write_json, last_shard_merges, shard_manifests, shard_rows
+from ..data.omni3d import SPLITS, no_gc
+from ..data.paths import image_path
+from ..data.sam2_boxes import (
     BOXES_FILE,
     PROMPT_RULE,
     BoxTable,
@@ -32,9 +35,6 @@ from ..data.boxfill import (
     missing_box_work,
     write_box_table,
 )
-from ..data.features import atomic_write_json, last_shard_merges, shard_manifests, shard_rows
-from ..data.omni3d import SPLITS, no_gc
-from ..data.paths import image_path
 from ..errors import MocaError
 from .cache_features import _launcher_shard
 from .prepare import read_inputs

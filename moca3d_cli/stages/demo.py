@@ -28,12 +28,12 @@ from pathlib import Path
 import numpy as np
 
 from ..artifacts import LOCK_SUFFIX
-from ..config import load_sections, unknown_name
 from ..console import log, print_table
 from ..data.samples import read_samples
-from ..data.synth import OMNI3D_DIR, SynthConfig, write_synth
+from ..data.synth_scenes import OMNI3D_DIR, SynthConfig, write_synth
 from ..errors import MocaError
 from ..model.backbone import make_random_original_checkpoint
+from ..recipe_loader import load_sections, unknown_name
 
 RECIPE = "demo"
 PARTS = ("synth", "prepared", "dinov3_vit_tiny.pth", "features", "train", "eval", "predict")
@@ -125,7 +125,8 @@ def run_demo(out: Path = Path("demo_out"), quick: bool = False, seed: int = 0, *
     `model.d_model=96`, `demo.images=800`, `demo.backbone_depth=1`."""
     from ..stages.cache_features import FeaturesConfig, run_cache_features
     from ..stages.evaluate import EvalConfig, run_eval
-    from ..stages.predict import PredictConfig, run_predict
+    from ..stages.predict import run_predict
+    from ..stages.predict_setup import PredictConfig
     from ..stages.prepare import PrepareConfig, run_prepare
     from ..stages.train import BEST_WEIGHTS, SECTIONS, load_recipe, run_train
 

@@ -36,7 +36,6 @@ from typing import Literal
 import numpy as np
 
 from ..artifacts import check_made_from, input_ref, publish
-from ..config import to_dict
 from ..console import log, print_table, progress_bar
 from ..data.omni3d_predictions import (
     is_omni3d_file,
@@ -50,6 +49,7 @@ from ..data.samples import Samples, read_samples
 from ..errors import MocaError
 from ..geometry.letterbox import LETTERBOX_SIZE
 from ..metrics import METRICS, NHD_THRESHOLDS, instance_metrics, project_letterboxed, summarize
+from ..recipe_loader import to_dict
 from . import eval_report as report
 
 BASELINE = "box_corners"
@@ -199,8 +199,8 @@ def _run_model(samples: Samples, checkpoint: Path, features: Path, cfg: EvalConf
 
     from ..data.dataset import FeatureSamples
     from ..data.features import FeatureReader
+    from ..distributed import init_distributed, shutdown_distributed
     from ..model import has_cube_head, load_cube_model, load_model
-    from ..training import init_distributed, shutdown_distributed
 
     reader = FeatureReader(features)
     if len(reader) != samples.num_images:

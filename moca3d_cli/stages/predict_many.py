@@ -32,7 +32,8 @@ from ..console import log, progress_bar
 from ..data.images import Photo, read_photo
 from ..errors import MocaError
 from ..model.backbone import checkpoint_file
-from .predict import PredictConfig, _round, _write_png, is_video, load_predictor, object_json, overlay
+from .predict_output import object_json, overlay, round_floats, write_png
+from .predict_setup import PredictConfig, is_video, load_predictor, read_boxes_file
 
 JSONL_FILE = "predictions.jsonl"
 OVERLAY_DIR = "overlays"
@@ -217,7 +218,6 @@ class BoxFiles:
 
     def lookup(self, rel: str, path: Path, frame: int | None) -> list[Detection]:
         if rel not in self._cache:
-            from .predict import read_boxes_file
 
             file = self.directory / Path(rel).with_suffix(".json")
             boxes = read_boxes_file(file)[0] if file.is_file() else []
@@ -331,7 +331,7 @@ def _clip(found: list[Detection], photo: Photo) -> tuple[np.ndarray, list[Detect
 
 def _lines(item: Item, prepared, dec: dict, kept: list[Detection]) -> str:
     base = {"image": item.name, "frame": item.frame, "width": prepared.photo.width, "height": prepared.photo.height,
-            "K": _round(prepared.K, 6), "K_assumed": prepared.K_assumed, "boxes_in_image": len(kept)}
+            "K": round_floats(prepared.K, 6), "K_assumed": prepared.K_assumed, "boxes_in_image": len(kept)}
     rows = [{**base, "detection": d.index, "score": d.score, "category_id": d.category_id,
              **object_json(prepared.boxes_px[i], dec, i, JSONL_EXTRA_DIGITS)} for i, d in enumerate(kept)]
     return "".join(json.dumps(r, allow_nan=False, separators=(",", ":")) + "\n" for r in rows)
@@ -370,7 +370,7 @@ def run_predict_many(cfg: PredictConfig, inputs: list[Path], out: Path, *, check
     _check_results(stats, run.bad, dets, predictor, out)
     params = {"inputs": [str(p) for p in inputs], "detections": None if detections is None else str(detections),
               "boxes_dir": None if boxes_dir is None else str(boxes_dir),
-              "boxes_px": None if not boxes else _round(boxes, 3), "K": None if K is None else _round(K, 6),
+              "boxes_px": None if not boxes else round_floats(boxes, 3), "K": None if K is None else round_floats(K, 6),
               "min_score": cfg.min_score, "categories": list(cfg.categories), "overlays": cfg.overlays,
               "dtype": cfg.dtype, "exif": not cfg.ignore_exif}
     refs = [input_ref("checkpoint", predictor.checkpoint),
@@ -479,7 +479,7 @@ class _Batches:
         elif prepared is not None:
             target = self.out / OVERLAY_DIR / (item.rel.rsplit(".", 1)[0] + ".png")
             target.parent.mkdir(parents=True, exist_ok=True)
-            _write_png(target, image)
+            write_png(target, image)
 
 
 def _check_results(stats: dict, bad: list[str], dets, predictor, out: Path) -> None:

@@ -16,9 +16,7 @@ from typing import Literal, Optional
 import numpy as np
 
 from ..artifacts import input_ref, out_lock, publish
-from ..config import to_dict
 from ..console import log, print_table
-from ..data.boxfill import BoxTable, fill_file, image_rows, projected_boxes, read_boxes_artifact
 from ..data.filters import (
     KEPT,
     QUALITIES,
@@ -33,9 +31,11 @@ from ..data.filters import (
 )
 from ..data.omni3d import FILE_NAME, SPLITS, Omni3DFile, dumps, find_json_files, no_gc, read_omni3d
 from ..data.reference_counts import reference_kept
+from ..data.sam2_boxes import BoxTable, fill_file, image_rows, projected_boxes, read_boxes_artifact
 from ..data.samples import SAMPLES_FILE, Samples, write_samples
 from ..errors import MocaError
 from ..geometry import LETTERBOX_SIZE, canonical_order, depth_to_virtual, letterbox_arrays, project
+from ..recipe_loader import to_dict
 
 BOX_SOURCES = ("annotated", "projected", "sam2")
 
@@ -328,7 +328,7 @@ def _box_source(cfg: PrepareConfig, files: list[Omni3DFile], boxes: Path | None)
     if boxes is not None:
         table, ref = read_boxes_artifact(boxes, files)
         return None, table, [ref]
-    from ..data.boxfill import Sam2BoxFiller
+    from ..data.sam2_boxes import Sam2BoxFiller
 
     ref = input_ref("sam2", Path(cfg.sam2_checkpoint))
     return Sam2BoxFiller(cfg.sam2_checkpoint, device=cfg.device), None, [ref]

@@ -10,10 +10,10 @@ from pathlib import Path
 
 import yaml
 
-from ..config import load_sections, recipe_path, to_dict
+from ..recipe_loader import load_sections, recipe_path, to_dict
 from .cache_features import FeaturesConfig
 from .evaluate import EvalConfig
-from .predict import PredictConfig
+from .predict_setup import PredictConfig
 from .prepare import PrepareConfig
 from .train import SECTIONS as TRAIN_SECTIONS
 

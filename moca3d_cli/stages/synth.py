@@ -1,10 +1,10 @@
-"""`moca3d synth`: a synthetic dataset in the Omni3D layout (data/synth.py renders it)."""
+"""`moca3d synth`: a synthetic dataset in the Omni3D layout (data/synth_scenes.py renders it)."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from ..data.synth import SynthConfig, write_synth
+from ..data.synth_scenes import SynthConfig, write_synth
 
 
 def run_synth(cfg: SynthConfig, out: Path, *, overwrite: bool = False) -> dict:

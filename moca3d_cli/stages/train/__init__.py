@@ -17,9 +17,9 @@ trained on the Cube loss only; checkpoints hold both (the adapter under `cube.`)
 picked by validation IoU3D of the parametric box.
 """
 
-from .config import SECTIONS, TrainConfig, TrainRecipe, default_out, load_recipe, resume_recipe
 from .loop import run_train
 from .rundir import BEST_WEIGHTS, LAST_STATE, LAST_WEIGHTS, read_results
+from .train_recipe import SECTIONS, TrainConfig, TrainRecipe, default_out, load_recipe, resume_recipe
 
 __all__ = ["BEST_WEIGHTS", "LAST_STATE", "LAST_WEIGHTS", "SECTIONS",
            "TrainConfig", "TrainRecipe", "default_out", "load_recipe",

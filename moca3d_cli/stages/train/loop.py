@@ -14,31 +14,21 @@ import torch
 import torch.distributed as dist
 
 from ...artifacts import check_made_from, out_lock
-from ...config import dump_yaml
 from ...console import log, progress_bar
 from ...cube_loss import CubeLoss
 from ...data.augment import apply_batch
+from ...distributed import Dist, init_distributed, shutdown_distributed
 from ...errors import MocaError
 from ...geometry import LETTERBOX_SIZE
 from ...losses import MoCA3DLoss
 from ...metrics import instance_metrics, project_letterboxed
 from ...model import MoCA3DCube, build_model, has_cube_head, load_cube_model, load_model, unwrap
 from ...model.checkpoint import check_state_dict
-from ...training import (
-    Dist,
-    ModelEma,
-    build_scheduler,
-    init_distributed,
-    param_groups,
-    resolve_amp,
-    rng_state,
-    seed_everything,
-    set_rng_state,
-    shutdown_distributed,
-)
+from ...recipe_loader import dump_yaml
 from . import rundir
-from .config import TrainRecipe, cube_recipe
+from .optim import ModelEma, build_scheduler, param_groups, resolve_amp, rng_state, seed_everything, set_rng_state
 from .plan import loaders, plan, read_data
+from .train_recipe import TrainRecipe, cube_recipe
 
 VAL_METRICS = ("pag_uv_px512", "pag_d_pct", "nhd", "iou3d")
 CUBE_VAL_METRICS = ("cube_nhd", "cube_iou3d")    # of MoCA3D-Cube's parametric box

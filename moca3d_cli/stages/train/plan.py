@@ -16,9 +16,9 @@ from ...data.augment import FeatureAugment
 from ...data.dataset import EpochSampler, FeatureSamples, validation_rows
 from ...data.features import FeatureReader
 from ...data.samples import Samples, read_samples
+from ...distributed import Dist
 from ...errors import MocaError
-from ...training import Dist
-from .config import TrainConfig, TrainRecipe
+from .train_recipe import TrainConfig, TrainRecipe
 
 
 @dataclass

@@ -20,11 +20,11 @@ from pathlib import Path
 import torch
 
 from ...artifacts import atomic_path, input_ref, write_atomic, write_csv, write_manifest
-from ...config import dump_yaml, to_dict
 from ...console import log
 from ...errors import MocaError
 from ...model import save_checkpoint
-from .config import CONFIG_FILE, TrainRecipe
+from ...recipe_loader import dump_yaml, to_dict
+from .train_recipe import CONFIG_FILE, TrainRecipe
 
 RESULTS_FILE = "results.csv"
 MANIFEST_FILE = "manifest.json"

@@ -12,13 +12,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from ...config import load_sections, recipe_path
 from ...cube_loss import CubeLossConfig
 from ...data.augment import AugConfig
 from ...errors import MocaError
 from ...losses import LossConfig
 from ...model import CubeConfig, MoCA3DConfig, load_model
 from ...model.cube import fine_tune_config
+from ...recipe_loader import load_sections, recipe_path
 
 CONFIG_FILE = "config.yaml"
 

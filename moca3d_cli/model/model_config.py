@@ -8,8 +8,8 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
-from ..config import load_sections
 from ..errors import MocaError
+from ..recipe_loader import load_sections
 
 PAPER_RECIPE = "omni3d_paper"
 

@@ -1,4 +1,4 @@
-"""Optimisation pieces of the training loop: parameter groups, LR schedule, EMA, AMP, DDP, RNG state.
+"""Optimisation pieces of the training loop: parameter groups, LR schedule, EMA, AMP, RNG state.
 
 Parameter groups reproduce the reference's table (spec/model.md §6); the schedule is the reference's
 warm-up + cosine, but stepped once per *optimizer* step with the number of optimizer steps per epoch
@@ -9,17 +9,13 @@ from __future__ import annotations
 
 import copy
 import math
-import os
 import random
 from contextlib import nullcontext
 from dataclasses import dataclass
 
 import numpy as np
 import torch
-import torch.distributed as dist
 from torch import nn
-
-from .errors import MocaError
 
 
 def param_groups(model: nn.Module, lr: float, weight_decay: float, lr_multipliers: dict[str, float],
@@ -128,63 +124,6 @@ def resolve_amp(mode: str, device: torch.device) -> Amp:
             mode = "off"
     dtype = {"off": None, "bf16": torch.bfloat16, "fp16": torch.float16}[mode]
     return Amp(dtype, device.type)
-
-
-@dataclass
-class Dist:
-    """This process's place in a torchrun job (rank 0 of 1 when not launched by torchrun)."""
-
-    rank: int = 0
-    world_size: int = 1
-    local_rank: int = 0
-
-    @property
-    def enabled(self) -> bool:
-        return self.world_size > 1
-
-    @property
-    def is_main(self) -> bool:
-        return self.rank == 0
-
-    def barrier(self) -> None:
-        if self.enabled:
-            dist.barrier()
-
-    def all_reduce_sum(self, values: torch.Tensor) -> torch.Tensor:
-        """Sum over ranks (a copy; on the CPU for gloo, on the process's GPU for NCCL)."""
-        if not self.enabled:
-            return values
-        t = values.detach().clone().to(self._device())
-        dist.all_reduce(t)
-        return t.to(values.device)
-
-    def _device(self) -> torch.device:
-        return torch.device("cuda", self.local_rank) if dist.get_backend() == "nccl" else torch.device("cpu")
-
-
-def init_distributed(device_name: str | None) -> tuple[Dist, torch.device]:
-    """Read torchrun's environment; start NCCL on GPU or gloo on CPU; pick this rank's device."""
-    from .devices import resolve_device
-
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    if world <= 1:
-        return Dist(), resolve_device(device_name)
-    rank, local = int(os.environ["RANK"]), int(os.environ.get("LOCAL_RANK", "0"))
-    device = resolve_device(device_name)
-    if device.type == "cuda":
-        if local >= torch.cuda.device_count():
-            raise MocaError(f"LOCAL_RANK {local}: only {torch.cuda.device_count()} CUDA devices here; "
-                            f"use --nproc-per-node ≤ {torch.cuda.device_count()}")
-        device = torch.device("cuda", local)
-        torch.cuda.set_device(device)
-    if not dist.is_initialized():
-        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
-    return Dist(rank, world, local), device
-
-
-def shutdown_distributed(d: Dist) -> None:
-    if d.enabled and dist.is_initialized():
-        dist.destroy_process_group()
 
 
 def seed_everything(seed: int) -> None:

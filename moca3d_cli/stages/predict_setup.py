@@ -1,0 +1,112 @@
+"""What every `moca3d predict` run sets up: the `predict:` recipe section, the flags' parsers and the
+network. The one-image path (predict.py) and the many-images path (predict_many.py) both read it."""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from ..artifacts import MANIFEST
+from ..errors import MocaError
+from ..predictor import Predictor
+
+VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v")
+
+
+@dataclass
+class PredictConfig:
+    """The `predict:` recipe section (every key overridable as predict.KEY=VALUE)."""
+
+    device: Optional[str]   # None: CUDA when available
+    dtype: str   # backbone compute dtype, as `cache-features` (auto, fp32, bf16, fp16)
+    batch_size: int   # images per backbone pass
+    decode_workers: int   # many images: threads decoding the next pictures while the network runs
+    heatmaps: bool   # one image: write heatmaps.png
+    control: bool   # one image: write control/ (edge and depth maps for generation pipelines)
+    control_thickness_px: int
+    overlays: bool   # many images: overlays/<image>.png (videos: overlay.mp4)
+    min_score: float   # detections: keep score >= min_score
+    categories: list   # detections: keep these category_id (empty: all)
+    ignore_exif: bool   # read pictures in stored orientation (boxes refer to the stored pixels)
+    max_side_px: int   # longer pictures are decoded reduced (1/2, 1/4, 1/8): a batch of them fits
+    min_box_area_px: Optional[float]   # warn below this 512-frame area; None: the recipe's prepare.min_area_px
+    nhead: Optional[int]   # head count of a checkpoint that records no config (model.nhead=N); None: its own
+
+
+def parse_numbers(text: str, count: int, what: str) -> list[float]:
+    """`"a,b,c,d"` -> floats; a MocaError naming the option otherwise."""
+    parts = [p.strip() for p in str(text).split(",")]
+    try:
+        values = [float(p) for p in parts]
+    except ValueError:
+        raise MocaError(f"{what} '{text}': expected {count} comma-separated numbers") from None
+    if len(values) != count or not all(math.isfinite(v) for v in values):
+        raise MocaError(f"{what} '{text}': expected {count} finite comma-separated numbers, got {len(values)}")
+    return values
+
+
+def parse_K(text: str | None) -> np.ndarray | None:
+    """`FX,FY,CX,CY` (pixels of the given image, all positive) -> 3×3 K."""
+    if text is None:
+        return None
+    fx, fy, cx, cy = parse_numbers(text, 4, "--K")
+    if min(fx, fy, cx, cy) <= 0:
+        raise MocaError(f"--K '{text}': FX,FY,CX,CY must all be positive (pixels)")
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
+def read_boxes_file(path: Path) -> tuple[list[list[float]], list]:
+    """A JSON list of boxes: `[[x1,y1,x2,y2], ...]` or `[{"box": [x1,y1,x2,y2], "id": ...}, ...]`."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except OSError as exc:
+        raise MocaError(f"{path}: cannot read --boxes file ({exc.strerror or exc})") from None
+    except json.JSONDecodeError as exc:
+        raise MocaError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
+    if isinstance(data, dict) and "boxes" in data:
+        data = data["boxes"]
+    if not isinstance(data, list) or not data:
+        raise MocaError(f"{path}: expected a non-empty JSON list of boxes [x1,y1,x2,y2] "
+                        f"or {{\"box\": [...], \"id\": ...}}")
+    boxes, ids = [], []
+    for i, item in enumerate(data):
+        box, label = (item.get("box"), item.get("id", i)) if isinstance(item, dict) else (item, i)
+        if not isinstance(box, list) or len(box) != 4 or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                                                 for v in box):
+            raise MocaError(f"{path}: box {i} field 'box': expected 4 numbers x1,y1,x2,y2, got {json.dumps(box)[:80]}")
+        boxes.append([float(v) for v in box])
+        ids.append(label)
+    return boxes, ids
+
+
+def train_run(checkpoint: Path) -> Path | None:
+    """The train run a checkpoint belongs to (runs/train/NAME/checkpoints/X), if it is complete."""
+    run = checkpoint.resolve().parent.parent
+    if checkpoint.resolve().parent.name == "checkpoints" and (run / MANIFEST).is_file():
+        try:
+            if json.loads((run / MANIFEST).read_text()).get("kind") == "train":
+                return run
+        except (OSError, json.JSONDecodeError):
+            return None
+    return None
+
+
+def is_video(path: Path) -> bool:
+    return Path(path).suffix.lower() in VIDEO_SUFFIXES
+
+
+def load_predictor(cfg: PredictConfig, checkpoint, backbone) -> Predictor:
+    """The network for this run (checkpoint and backbone: paths or Hub ids), with the config's checks."""
+    predictor = Predictor.from_files(checkpoint, backbone, device=cfg.device or "auto", dtype=cfg.dtype,
+                                     batch_size=cfg.batch_size, min_box_area_px=cfg.min_box_area_px,
+                                     model_overrides={} if cfg.nhead is None else {"nhead": cfg.nhead})
+    if cfg.heatmaps and predictor.model.config.head != "heatmap":
+        raise MocaError(f"--heatmaps: {predictor.checkpoint} is a '{predictor.model.config.head}' model, "
+                        f"which predicts no heatmaps")
+    return predictor

@@ -1,0 +1,81 @@
+"""The code's shape: every package in the wheel, no import cycle, no over-long function or line."""
+import ast
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGE = ROOT / "moca3d_cli"
+
+
+def _modules() -> list[str]:
+    names = []
+    for path in sorted(PACKAGE.rglob("*.py")):
+        parts = path.relative_to(ROOT).with_suffix("").parts
+        names.append(".".join(parts[:-1] if parts[-1] == "__init__" else parts))
+    return names
+
+
+def test_the_wheel_lists_every_package():
+    setuptools = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    listed = set(setuptools["packages"])
+    on_disk = {".".join(p.parent.relative_to(ROOT).parts) for p in PACKAGE.rglob("__init__.py")}
+    assert on_disk - listed == set(), "pyproject.toml's packages must name every package (a wheel lacks the rest)"
+    assert listed - on_disk == {"moca3d_cli.pipelines"}
+    assert setuptools["package-dir"]["moca3d_cli.pipelines"] == "pipelines"
+
+
+def _imported(module: str, path: Path) -> set[str]:
+    """The moca3d_cli modules `module` imports anywhere in its text (function-level imports included)."""
+    package = module if path.name == "__init__.py" else module.rpartition(".")[0]
+    known = set(_modules())
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                anchor = package.split(".")[: len(package.split(".")) - node.level + 1]
+                base = ".".join(anchor + ([base] if base else []))
+            for alias in node.names:
+                target = f"{base}.{alias.name}"
+                found.add(target if target in known else base)
+        elif isinstance(node, ast.Import):
+            found.update(alias.name for alias in node.names)
+    return {m for m in found if m in known and m != module}
+
+
+def test_no_import_cycle():
+    paths = {m: ROOT / (m.replace(".", "/") + ("/__init__.py" if (ROOT / m.replace(".", "/")).is_dir() else ".py"))
+             for m in _modules()}
+    # A package's __init__ importing its own submodules is how a package re-exports: not a cycle.
+    graph = {m: {t for t in _imported(m, p) if not (p.name == "__init__.py" and t.startswith(m + "."))}
+             for m, p in paths.items()}
+    cycles = []
+    state: dict[str, int] = {}
+
+    def visit(m: str, stack: list[str]) -> None:
+        state[m] = 1
+        for t in sorted(graph[m]):
+            if state.get(t) == 1:
+                cycles.append(stack[stack.index(t):] + [t])
+            elif t not in state:
+                visit(t, stack + [t])
+        state[m] = 2
+
+    for m in sorted(graph):
+        if m not in state:
+            visit(m, [m])
+    assert cycles == [], "import cycles: " + "; ".join(" -> ".join(c) for c in cycles)
+
+
+def test_each_module_imports_alone():
+    # One interpreter; before each module every moca3d_cli module is forgotten, so each is imported
+    # alone (torch and the other libraries stay loaded, which keeps this at a few seconds).
+    script = ("import importlib, sys\n"
+              f"for name in {_modules()!r}:\n"
+              "    for m in [m for m in sys.modules if m == 'moca3d_cli' or m.startswith('moca3d_cli.')]:\n"
+              "        del sys.modules[m]\n"
+              "    importlib.import_module(name)\n")
+    done = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]

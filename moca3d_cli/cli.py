@@ -366,11 +366,13 @@ def eval_(prepared: Path = typer.Option(..., "--prepared",
 def compare(runs: List[Path] = typer.Argument(..., help="Eval run directories (moca3d eval --out)."),
             out: Optional[Path] = typer.Option(None, "--out", help="Write compare.md, .csv, .tex, report.html here."),
             baseline: bool = typer.Option(True, "--baseline/--no-baseline", help="Add the box-corner baseline row."),
+            label: Optional[List[str]] = typer.Option(None, "--label",
+                                                      help="Row name of each run, in order (repeat once per run)."),
             overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out.")) -> None:
     """Several eval runs in the paper's Table 1 / Table 2 layout, best and second best marked."""
     from .stages.compare import run_compare
 
-    run_compare(runs, out, baseline=baseline, overwrite=overwrite)
+    run_compare(runs, out, baseline=baseline, overwrite=overwrite, labels=label)
 
 
 @app.command(epilog=EPILOG)

@@ -1,6 +1,7 @@
 """`moca3d compare` on three real eval runs (exact GT corners, noisy corners, an Omni3D-format peer),
 its refusals, and the self-contained report.html of eval and compare."""
 
+import io
 import json
 import re
 import shutil
@@ -47,18 +48,21 @@ def test_compare_marks_best_and_second_and_writes_every_format(three_runs, tmp_p
     assert "Table 1" in printed and "Table 2" in printed and "exact.jsonl" in printed and "peer.json" in printed
     rows = collect_rows(three_runs)
     assert [r.name for r in rows] == ["exact.jsonl", "noisy.jsonl", "peer.json", "box_corners baseline"]
-    header, values, ranks = table_values(rows, TABLES[next(iter(TABLES))])
+    header, values, ranks, partial = table_values(rows, TABLES[next(iter(TABLES))])
     # the synthetic sources under the paper's names, in the paper's order
     assert [s for s, m in header if m == "PAG_uv"] == ["KITTI", "nuScenes", "Objectron", "SUN RGB-D", "Total"]
     total_pag = header.index(("Total", "PAG_uv"))
     assert ranks[0][total_pag] == 1 and values[0][total_pag] == pytest.approx(0.0, abs=2e-3)
     assert ranks[1][total_pag] == 2                          # noisy corners beat the peer's shifted boxes
+    # the peer missed the GT of an image: a different instance set, flagged and never ranked
+    assert partial[2][total_pag] and not any(partial[0])
+    assert all(r == 0 for r, p in zip(ranks[2], partial[2], strict=True) if p)
     md = (out / "compare.md").read_text()
     assert md.count("| exact.jsonl |") == 2 and "**0" in md and re.search(r"\| _[0-9.]+_ \|", md)
     tex = (out / "compare.tex").read_text()
     assert "\\toprule" in tex and "\\textbf{" in tex and "\\underline{" in tex and "\\bottomrule" in tex
     lines = (out / "compare.csv").read_text().splitlines()
-    assert lines[0].startswith("model,run,source,n,n_missed") and len(lines) > 4 * 2
+    assert lines[0].startswith("model,run,source,n,n_missed,n_extra") and "nhd_sum" in lines[0] and len(lines) > 4 * 2
     page = (out / "report.html").read_text()
     assert page.count("<table>") >= 2 + 4 and 'class="best"' in page and "data:image/png;base64," in page
     assert not re.search(r"(src|href)=\"(?!data:)", page)
@@ -97,3 +101,43 @@ def test_eval_report_is_self_contained(three_runs):
     assert len(images) >= 2 + 2 and all(src.startswith("data:image/png;base64,") for src in images)
     assert "worst by PAG_uv" in page and "worst by IoU3D" in page
     assert not re.search(r"(src|href)=\"(?!data:)", page) and "http://" not in page and "https://" not in page
+
+
+def test_compare_reads_at_80_columns_with_coverage_and_labels(three_runs, tmp_path):
+    from rich.console import Console
+
+    from moca3d_cli import console
+
+    buf = io.StringIO()
+    old = console.console
+    console.console = Console(file=buf, width=80, color_system=None)
+    try:
+        texts = run_compare(three_runs, labels=["GT corners", "noisy corners", "perturbed peer"])
+    finally:
+        console.console = old
+    printed = buf.getvalue()
+    assert max(len(line) for line in printed.splitlines()) <= 80
+    assert "…" not in printed and "NHD_mean" in printed and "sum form is 8x" in printed
+    assert "perturbed peer" in printed and "†" in printed and "Coverage" in printed
+    peer = next(line for line in printed.splitlines()
+                if line.strip("│ ").startswith("perturbed peer") and "†" not in line
+                and re.search(r"\d+ +│ +\d+ +│ +\d+", line))
+    n_missed = json.loads((three_runs[2] / "metrics.json").read_text())["total"]["n_missed"]
+    assert f" {n_missed} " in peer
+    assert "| perturbed peer |" in texts["compare.md"] and "| scored | missed | extra |" in texts["compare.md"]
+    with pytest.raises(Exception, match="one per run"):
+        run_compare(three_runs, labels=["only one"])
+
+
+def test_compare_escapes_names_for_every_format(three_runs):
+    evil = "=HYPERLINK(1)|<b>x</b>_50%&$#{~^}\\"
+    texts = run_compare(three_runs[:2], labels=[evil, "+cmd"])
+    csv_lines = texts["compare.csv"].splitlines()
+    assert all(line.startswith("'") for line in csv_lines[1:] if "HYPERLINK" in line or "cmd" in line)
+    assert not any(line.startswith(("=", "+", "-", "@")) for line in csv_lines)
+    md = texts["compare.md"]
+    assert "<b>" not in md and "&lt;b&gt;" in md and "\\|&lt;b" in md
+    tex = texts["compare.tex"]
+    assert ("=HYPERLINK(1)|<b>x</b>\\_50\\%\\&\\$\\#\\{\\textasciitilde{}\\textasciicircum{}\\}"
+            "\\textbackslash{}") in tex
+    assert "<b>" not in texts["report.html"].split("<h2>")[1] and "&lt;b&gt;" in texts["report.html"]

@@ -72,9 +72,9 @@ def table(title: str, summary: dict):
 
     out = Table(title=title)
     heads = TABLE_COLUMNS + _extra_columns(summary)
-    out.add_column("dataset", no_wrap=True)
+    out.add_column("dataset", overflow="fold")
     for _, label in heads:
-        out.add_column(label, justify="right")
+        out.add_column(label, justify="right", overflow="fold")
     for name, block in blocks(summary):
         out.add_row(name, *[_invalid_cell(block) if k == "n_invalid" else _cell(block, k) for k, _ in heads],
                     style="bold" if name == "TOTAL" else None)

@@ -44,6 +44,7 @@ train:
   device: auto
   num_workers: 2
   datasets: []                   # all sources of the prepared artifact
+  max_annotations_per_image: null  # per epoch at most N annotations of an image drawn (reference: 4); null: no cap
   train_split: train
   val_split: val
   val_samples: 5000

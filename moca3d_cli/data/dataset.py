@@ -35,17 +35,33 @@ class EpochSampler(Sampler):
     """`epoch_length` keys `(row, epoch, draw)` per epoch over all ranks; this rank takes draw ≡ rank.
 
     `epoch_length` must be a multiple of `world_size` (the stage rounds it up to whole optimizer steps).
+    With `max_per_image`, each epoch draws only from a random subset of at most that many annotations
+    per image (the reference's `max_cap`: an image with many objects does not dominate its source).
     """
 
     def __init__(self, dataset: np.ndarray, image_index: np.ndarray, epoch_length: int, seed: int,
-                 rank: int = 0, world_size: int = 1):
+                 rank: int = 0, world_size: int = 1, max_per_image: int | None = None):
         if epoch_length % world_size:
             raise ValueError(f"epoch_length {epoch_length} is not a multiple of world_size {world_size}")
         self.weights = source_weights(dataset, image_index)
         self._rows = [np.flatnonzero(dataset == name) for name in self.weights]
+        self._image = np.asarray(image_index, dtype=np.int64)
         self._p = np.array(list(self.weights.values()))
         self.epoch_length, self.seed, self.rank, self.world_size = epoch_length, seed, rank, world_size
+        self.max_per_image = max_per_image
         self.epoch = 0
+
+    def _eligible(self, rng: np.random.Generator) -> list[np.ndarray]:
+        """Each source's rows this epoch: all, or a random `max_per_image` of every image's."""
+        if self.max_per_image is None:
+            return self._rows
+        key = rng.random(self._image.size)
+        order = np.lexsort((key, self._image))
+        img = self._image[order]
+        rank = np.arange(img.size) - np.searchsorted(img, img, side="left")
+        keep = np.zeros(img.size, dtype=bool)
+        keep[order[rank < self.max_per_image]] = True
+        return [rows[keep[rows]] for rows in self._rows]
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
@@ -56,7 +72,8 @@ class EpochSampler(Sampler):
         source = rng.choice(len(self._rows), size=self.epoch_length, p=self._p)
         pick = rng.random(self.epoch_length)
         out = np.empty(self.epoch_length, dtype=np.int64)
-        for s, rows in enumerate(self._rows):
+        eligible = self._eligible(np.random.default_rng(_seed(self.seed, epoch, 0xCA9)))
+        for s, rows in enumerate(eligible):
             sel = source == s
             out[sel] = rows[np.minimum((pick[sel] * rows.size).astype(np.int64), rows.size - 1)]
         return out

@@ -108,7 +108,7 @@ def loaders(data: Data, recipe: TrainRecipe, batches: Plan, d: Dist, device: tor
     loader, and the val loader over this rank's share of the fixed subset."""
     cfg = recipe.train
     sampler = EpochSampler(data.train.dataset, data.train.image_index, batches.samples_per_epoch, cfg.seed, d.rank,
-                           d.world_size)
+                           d.world_size, cfg.max_annotations_per_image)
     train_set = FeatureSamples(data.train, data.reader, FeatureAugment(recipe.aug), cfg.seed)
     train = loader(train_set, cfg.batch_size, sampler, cfg.num_workers, cfg.seed + d.rank, device, drop_last=True)
     val_set = FeatureSamples(data.val, data.reader)

@@ -43,6 +43,9 @@ class TrainConfig:
     device: str
     num_workers: int
     datasets: list[str]  # sources to use; empty = all
+    # per epoch at most this many annotations of one image can be drawn (a random subset, new every
+    # epoch; the reference's feature training caps at 4, `--max-cap`); None: no cap
+    max_annotations_per_image: int | None
     train_split: str
     val_split: str
     val_samples: int
@@ -53,6 +56,9 @@ class TrainConfig:
     def validate(self, source: str = "train") -> TrainConfig:
         """Raise a MocaError naming the first value out of its range."""
         check_ranges(self, "train", TRAIN_RANGES, source)
+        cap = self.max_annotations_per_image
+        if cap is not None and (isinstance(cap, bool) or not isinstance(cap, int) or cap < 1):
+            raise MocaError(f"{source}: train.max_annotations_per_image must be an integer ≥ 1 or null, got {cap!r}")
         for name, scale in self.lr_multipliers.items():
             if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not scale > 0:
                 raise MocaError(f"{source}: train.lr_multipliers.{name} must be > 0, got {scale!r}")

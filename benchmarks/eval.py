@@ -1,12 +1,18 @@
-"""Throughput of the evaluation metrics on synthetic prediction / ground-truth pairs.
+"""Throughput of the evaluation metrics on synthetic prediction / ground-truth pairs, and of AP.
 
-    python benchmarks/eval.py [--instances 50000] [--seed 0]
+    python benchmarks/eval.py [--instances 50000] [--detections-per-gt 10] [--seed 0]
 
 GT: gravity-aligned boxes (yaw only, 0.3-5 m, 4-40 m away) seen by six Omni3D-like cameras, in
 the 512 letterbox frame. Predictions: the GT corners with 3 px noise in the 512 frame and 5 %
 depth noise, in canonical order. Times each stage of `metrics.instance_metrics` on its own and
 the whole call (all metrics, IoU3D included), in wall-clock and process CPU seconds, then
-pooling per dataset. Target: the whole call for 50,000 instances in <= 10 s.
+pooling per dataset. Target: all metrics + pooling for 50,000 instances in <= 3 s.
+
+AP (metrics_ap, Omni3D's AP2D and AP3D): the same GT, 5 per image in 10 categories, and per GT
+`--detections-per-gt` detections as a detector writes them — boxes around the object with centre,
+size and yaw noise of varied size, 80 % of them of its category, random scores — so 50,000 GT give
+500,000 detections. Target: AP3D (assignment at 10 thresholds x 4 depth ranges, accumulation,
+summary) <= 60 s.
 """
 
 from __future__ import annotations
@@ -57,6 +63,57 @@ def synthetic(n: int, seed: int) -> dict:
             "dataset": np.array(SOURCES)[cam]}
 
 
+def detections(d: dict, per_gt: int, seed: int, n_categories: int = 10, per_image: int = 5):
+    """(GT Boxes, detection Boxes) for both AP modes from the synthetic GT (module docstring)."""
+    from moca3d_cli import metrics_ap
+
+    rng = np.random.default_rng(seed + 1)
+    box = d["gt_bbox3d_cam"]
+    n = box.shape[0]
+    image = np.arange(n) // per_image
+    category = rng.integers(n_categories, size=n)
+    gt_uv = project(box, d["K"])
+    gt2d = np.concatenate([gt_uv.min(axis=1), gt_uv.max(axis=1)], axis=1)
+    src = np.repeat(np.arange(n), per_gt)
+    quality = rng.uniform(0, 1, src.size)[:, None, None]
+    centre = box[src].mean(axis=1, keepdims=True)
+    size = np.linalg.norm(box[src] - centre, axis=2).mean(axis=1)[:, None, None]
+    yaw = rng.normal(0, 0.3, src.size) * quality[:, 0, 0]
+    c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+    local = box[src] - centre
+    turned = np.stack([c * local[..., 0] + s * local[..., 2], local[..., 1], -s * local[..., 0] + c * local[..., 2]],
+                      axis=-1)
+    shift = rng.normal(0, 1, (src.size, 1, 3)) * quality * size
+    det3d = centre + turned * rng.uniform(0.7, 1.3, (src.size, 1, 1)) + shift
+    det_uv = project(det3d, d["K"][src])
+    det2d = np.concatenate([det_uv.min(axis=1), det_uv.max(axis=1)], axis=1)
+    det_cat = np.where(rng.random(src.size) < 0.8, category[src], rng.integers(n_categories, size=src.size))
+    score = rng.random(src.size)
+    gt_area = (gt2d[:, 2] - gt2d[:, 0]) * (gt2d[:, 3] - gt2d[:, 1])
+    det_area = (det2d[:, 2] - det2d[:, 0]) * (det2d[:, 3] - det2d[:, 1])
+    ignore = np.zeros(n, dtype=bool)
+    return {mode: (metrics_ap.Boxes(image, category, gt2d, box, gt_range, ignore=ignore),
+                   metrics_ap.Boxes(image[src], det_cat, det2d, det3d, det_range, score=score))
+            for mode, gt_range, det_range in (("2D", gt_area, det_area),
+                                              ("3D", box[..., 2].mean(axis=1), det3d[..., 2].mean(axis=1)))}
+
+
+def ap_rows(d: dict, per_gt: int, seed: int) -> list:
+    from moca3d_cli import metrics_ap
+
+    rows = []
+    for mode, (gt, det) in detections(d, per_gt, seed).items():
+        categories = np.unique(gt.category)
+
+        def run(gt=gt, det=det, mode=mode, categories=categories):
+            m = metrics_ap.match(gt, det, mode)
+            return metrics_ap.summarize(metrics_ap.accumulate(gt, det, m, categories), mode)
+
+        summary, wall, cpu = timed(run)
+        rows.append((f"AP{mode} ({gt.image.size} GT, {det.image.size} det.)", wall, cpu, summary["AP"]))
+    return rows
+
+
 def timed(fn):
     w0, c0 = time.perf_counter(), time.process_time()
     out = fn()
@@ -67,6 +124,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--instances", type=int, default=50000)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--detections-per-gt", type=int, default=10)
+    ap.add_argument("--no-ap", action="store_true", help="time the per-instance metrics only")
     args = ap.parse_args()
     n = args.instances
     d = synthetic(n, args.seed)
@@ -99,12 +158,19 @@ def main() -> None:
     wall, cpu = rows[-2][1] + rows[-1][1], rows[-2][2] + rows[-1][2]
     # On a shared machine wall time includes waiting for a core; CPU time is what the work costs.
     load = os.getloadavg()[0]
-    print(f"target: all metrics + pooling for 50,000 instances <= 10 s: wall {wall * 50000 / n:.2f} s, "
-          f"CPU {cpu * 50000 / n:.2f} s -> {'met' if min(wall, cpu) * 50000 / n <= 10 else 'NOT met'} "
+    print(f"target: all metrics + pooling for 50,000 instances <= 3 s: wall {wall * 50000 / n:.2f} s, "
+          f"CPU {cpu * 50000 / n:.2f} s -> {'met' if min(wall, cpu) * 50000 / n <= 3 else 'NOT met'} "
           f"(load average {load:.1f} on {os.cpu_count()} CPUs)")
     print(f"sanity: mean PAG_uv {values['pag_uv_px512'].mean():.2f} px512, PAG_d {values['pag_d_pct'].mean():.2f} %, "
           f"NHD {values['nhd'].mean():.3f}, IoU3D {values['iou3d'].mean():.3f}, "
           f"invalid {(~values['iou3d_valid']).sum()}")
+    if args.no_ap:
+        return
+    for name, wall, cpu, value in ap_rows(d, args.detections_per_gt, args.seed):
+        print(f"{name:38s} {wall:8.2f} {cpu:8.2f}   AP {100 * value:.2f} %")
+        if name.startswith("AP3D"):
+            print(f"target: AP3D over 50,000 GT and 500,000 detections <= 60 s: wall {wall:.2f} s, CPU {cpu:.2f} s "
+                  f"-> {'met' if min(wall, cpu) <= 60 else 'NOT met'} (at this size)")
 
 
 if __name__ == "__main__":

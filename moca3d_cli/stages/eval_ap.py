@@ -85,9 +85,9 @@ def ap_table(ap: dict):
 
     t = Table(title=f"Omni3D AP (%), {ap['n_images']} images, {ap['n_gt']} GT ({ap['n_gt_ignored']} ignored), "
                     f"{ap['n_detections']} detections")
-    t.add_column("dataset", no_wrap=True)
+    t.add_column("dataset", overflow="fold", min_width=10)
     for key in COLUMNS:
-        t.add_column(key, justify="right")
+        t.add_column(key, justify="right", overflow="fold")
     for name, row in [*ap["datasets"].items(), ("TOTAL", ap["total"])]:
         t.add_row(name, *["–" if row[k] is None else f"{row[k]:.2f}" for k in COLUMNS],
                   style="bold" if name == "TOTAL" else None)

@@ -131,3 +131,36 @@ def test_contiguous_ids_without_category_meta_are_one_line(small_pipeline, tmp_p
     err = capsys.readouterr().err.strip()
     assert rc == 1 and len(err.splitlines()) == 1 and "eval.omni3d_categories=FILE" in err, err
     assert not (tmp_path / "e").exists()
+
+
+def test_bad_settings_and_ap_without_detections_are_one_line(small_pipeline, tmp_path, capsys):
+    from test_eval_stage import gt_lines
+
+    p = small_pipeline
+    path, _ = cubercnn_file(p.prepared, tmp_path / "output" / "inference" / "omni3d_test")
+    lines = tmp_path / "gt.jsonl"
+    lines.write_text("\n".join(gt_lines(p.prepared)) + "\n")
+    cases = [([str(path), "eval.min_score=1.5"], "eval.min_score must be in [0, 1]"),
+             ([str(path), "eval.ap_min_height_frac=2"], "eval.ap_min_height_frac"),
+             ([str(path), "eval.omni3d_categories=/nonexistent/category_meta.json"], "eval.omni3d_categories"),
+             ([str(lines), "--ap"], "--ap scores detections")]
+    for args, message in cases:
+        rc = main(["eval", "--prepared", str(p.prepared), "--out", str(tmp_path / "e"), "--predictions", *args])
+        err = capsys.readouterr().err.strip()
+        assert rc == 1 and len(err.splitlines()) == 1 and message in err, (args, err)
+        assert not (tmp_path / "e").exists()
+
+
+def test_xyxy_writers_and_min_score(small_pipeline, tmp_path):
+    p = small_pipeline
+    path, covered = cubercnn_file(p.prepared, tmp_path / "output" / "inference" / "omni3d_test")
+    entries = torch.load(path, weights_only=False)
+    for e in entries:
+        for inst in e["instances"]:
+            x, y, w, h = inst["bbox"]
+            inst["bbox"] = [x, y, x + w, y + h]
+    torch.save(entries, path)
+    m = run_eval(eval_config(omni3d_bbox="xyxy", min_score=0.5), p.prepared, tmp_path / "eval", predictions=path)
+    assert m["total"]["n"] == covered and m["total"]["iou3d"] == pytest.approx(1.0, abs=1e-6)
+    # only the 0.9 detections and the three bad boxes (0.5, dropped as invalid before the score cut) pass
+    assert m["matching"]["n_below_min_score"] == m["matching"]["n_detections"] - covered - 3

@@ -23,6 +23,7 @@ in descending score, each takes the unmatched GT box of highest 2D IoU ≥ the t
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -152,8 +153,9 @@ def _numbers(value, shape: tuple, at: str) -> np.ndarray:
 
 
 def _integer(value, at: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not float(value).is_integer():
-        raise MocaError(f"{at}: expected an integer, got {value!r}")
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or not float(
+            value).is_integer() or not -2 ** 63 <= int(value) < 2 ** 63:
+        raise MocaError(f"{at}: expected an integer (64-bit), got {value!r}")
     return int(value)
 
 
@@ -169,7 +171,8 @@ def _instance(inst, path: Path, e: int, j: int, image_id: int, bbox_xywh: bool) 
         raise MocaError(f"{where(path, rec, 'image_id')}: {inst['image_id']} differs from its entry's {image_id}")
     box = _numbers(inst["bbox"], (4,), where(path, rec, "bbox"))
     if bbox_xywh:
-        box = np.array([box[0], box[1], box[0] + box[2], box[1] + box[3]])
+        with np.errstate(over="ignore", invalid="ignore"):      # an overflow is a non-finite box, dropped below
+            box = np.array([box[0], box[1], box[0] + box[2], box[1] + box[3]])
     box3d = _numbers(inst["bbox3D"], (8, 3), where(path, rec, "bbox3D"))
     corners, depths = np.full((8, 2), np.nan), np.full(8, np.nan)
     if ("corners_px" in inst) != ("depths_m" in inst):

@@ -186,7 +186,8 @@ def match(gt: Boxes, det: Boxes, mode: str, proximity_images: np.ndarray | None 
     kept = np.zeros(det.image.size, dtype=bool)
     kept[det_order] = True
     det_gt = np.full((a_n, t_n, det.image.size), -1, dtype=np.int64)
-    det_gt[..., det_order] = np.where(gt_sorted >= 0, gt_order[np.maximum(gt_sorted, 0)], -1)
+    if gt_order.size:
+        det_gt[..., det_order] = np.where(gt_sorted >= 0, gt_order[np.maximum(gt_sorted, 0)], -1)
     return Matches(det_matched, det_ignored, gt_ignored, kept, det_gt)
 
 

@@ -52,13 +52,15 @@ def scene(seed=0, n_images=12, n_cats=3):
 
 def boxes(gt, det, mode):
     def side(rows, is_gt):
-        area = np.array([(r[2][2] - r[2][0]) * (r[2][3] - r[2][1]) for r in rows])
-        depth = np.array([r[4] for r in rows])
-        return metrics_ap.Boxes(np.array([r[0] for r in rows]), np.array([r[1] for r in rows]),
-                                np.array([r[2] for r in rows], dtype=float), np.array([r[3] for r in rows]),
+        area = np.array([(r[2][2] - r[2][0]) * (r[2][3] - r[2][1]) for r in rows], dtype=float)
+        depth = np.array([r[4] for r in rows], dtype=float)
+        return metrics_ap.Boxes(np.array([r[0] for r in rows], dtype=np.int64),
+                                np.array([r[1] for r in rows], dtype=np.int64),
+                                np.array([r[2] for r in rows], dtype=float).reshape(-1, 4),
+                                np.array([r[3] for r in rows], dtype=float).reshape(-1, 8, 3),
                                 area if mode == "2D" else depth,
-                                score=None if is_gt else np.array([r[5] for r in rows]),
-                                ignore=np.array([r[5] for r in rows]) if is_gt else None)
+                                score=None if is_gt else np.array([r[5] for r in rows], dtype=float),
+                                ignore=np.array([r[5] for r in rows], dtype=bool) if is_gt else None)
     return side(gt, True), side(det, False)
 
 
@@ -149,3 +151,13 @@ def test_proximity_ignores_detections_far_from_every_gt():
     near = metrics_ap.summarize(metrics_ap.accumulate(g, d, prox, np.arange(1)), "3D")
     assert prox.det_ignored[0, :, 0].all() and not prox.det_ignored[0, :, 1].any()
     assert near["AP"] == pytest.approx(1.0) and plain["AP"] < 0.6
+
+
+def test_no_detections_score_zero_and_no_gt_is_undefined():
+    gt, det = scene(5)
+    g, d = boxes(gt, det[:0], "3D")
+    none = metrics_ap.summarize(metrics_ap.accumulate(g, d, metrics_ap.match(g, d, "3D"), np.arange(3)), "3D")
+    assert none["AP"] == 0.0                    # COCOeval: a category with GT and no detection has precision 0
+    g, d = boxes(gt[:0], det, "2D")
+    empty = metrics_ap.summarize(metrics_ap.accumulate(g, d, metrics_ap.match(g, d, "2D"), np.arange(3)), "2D")
+    assert np.isnan(empty["AP"]) and all(np.isnan(v) for v in empty["per_category"])

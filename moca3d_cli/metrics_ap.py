@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry.iou3d import box3d_overlap
+from .geometry.iou3d import box3d_overlap, box3d_validity
 
 RECALL_POINTS = np.linspace(0.0, 1.0, 101)
 MAX_DETS = 100
@@ -91,7 +91,9 @@ def _pair_iou(gt: Boxes, det: Boxes, gi: np.ndarray, di: np.ndarray, mode: str) 
         union = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1]) + (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1]) - inter
         with np.errstate(invalid="ignore", divide="ignore"):
             return np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
-    return np.nan_to_num(box3d_overlap(gt.box3d[gi], det.box3d[di])[1], nan=0.0)
+    # each box checked once, not once per pair it is in
+    valid = box3d_validity(gt.box3d)[0][gi] & box3d_validity(det.box3d)[0][di]
+    return np.nan_to_num(box3d_overlap(gt.box3d[gi], det.box3d[di], valid=valid)[1], nan=0.0)
 
 
 def _in_range(values: np.ndarray, ranges) -> np.ndarray:

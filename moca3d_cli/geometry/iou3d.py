@@ -282,16 +282,17 @@ def _overlap_chunk(a: np.ndarray, b: np.ndarray):
     return inter, inter / (vol_a + vol_b - inter)
 
 
-def box3d_overlap(a: np.ndarray, b: np.ndarray, chunk: int = 8192):
+def box3d_overlap(a: np.ndarray, b: np.ndarray, chunk: int = 8192, valid: np.ndarray | None = None):
     """Pairwise (row-by-row) overlap of (N, 8, 3) boxes -> (intersection volume (N,), IoU (N,)).
 
-    Both are NaN where either box is invalid (see `box3d_validity`).
+    Both are NaN where either box is invalid (see `box3d_validity`). `valid` (N,), when given, is
+    that check's result for the pairs (a caller pairing few boxes many times checks each box once).
     """
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
     if a.shape != b.shape or a.ndim != 3 or a.shape[1:] != (8, 3):
         raise ValueError(f"box3d_overlap expects two (N, 8, 3) arrays, got {a.shape} and {b.shape}")
-    valid = box3d_validity(a)[0] & box3d_validity(b)[0]
+    valid = box3d_validity(a)[0] & box3d_validity(b)[0] if valid is None else np.asarray(valid, dtype=bool)
     inter = np.where(valid, 0.0, np.nan)
     iou = inter.copy()
     # Boxes whose axis-aligned bounds are apart do not overlap: no clipping needed.

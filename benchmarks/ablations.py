@@ -33,6 +33,7 @@ from moca3d_cli.console import log, print_table, set_quiet
 from moca3d_cli.data.synth_scenes import OMNI3D_DIR, SynthConfig, write_synth
 from moca3d_cli.model import load_model
 from moca3d_cli.model.backbone import make_random_original_checkpoint
+from moca3d_cli.model.model_config import MoCA3DConfig
 from moca3d_cli.recipe_loader import load_sections
 from moca3d_cli.stages.cache_features import FeaturesConfig, run_cache_features
 from moca3d_cli.stages.demo import DemoConfig
@@ -62,8 +63,10 @@ def build_data(out: Path, images: int, seed: int, channels: int) -> tuple[Path, 
     """synth -> prepared -> features, shared by every variant."""
     synth, prepared, features = out / "synth", out / "prepared", out / "features"
     write_synth(SynthConfig(images=images, seed=seed), synth)
-    sections = load_sections(RECIPE, None, {"prepare": PrepareConfig, "features": FeaturesConfig})
-    run_prepare(sections["prepare"], [synth / OMNI3D_DIR], synth, prepared, source=f"recipe {RECIPE}")
+    sections = load_sections(RECIPE, None,
+                             {"prepare": PrepareConfig, "features": FeaturesConfig, "model": MoCA3DConfig})
+    run_prepare(sections["prepare"], [synth / OMNI3D_DIR], synth, prepared, letterbox_px=sections["model"].input_size,
+                source=f"recipe {RECIPE}")
     size = DemoConfig()
     backbone = make_random_original_checkpoint(out / "dinov3_vit_tiny.pth", embed_dim=channels,
                                                depth=size.backbone_depth, num_heads=size.backbone_heads, seed=seed)

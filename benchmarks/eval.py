@@ -27,6 +27,7 @@ from moca3d_cli.geometry import (
 )
 from moca3d_cli.geometry.cuboid import TEMPLATE_SIGNS, pairwise_distances
 from moca3d_cli.metrics import instance_metrics, summarize, unproject_letterboxed
+from moca3d_cli.model.model_config import paper_config
 
 CAMERAS = ((1242, 375, 721.5), (1600, 900, 1266.4), (640, 480, 518.9), (730, 530, 529.5), (480, 640, 590.0),
            (1440, 1920, 1708.0))
@@ -47,7 +48,7 @@ def synthetic(n: int, seed: int) -> dict:
     z = rng.uniform(4.0, 40.0, n)
     centre = np.stack([rng.uniform(-0.3, 0.3, n) * z, rng.uniform(-0.1, 0.2, n) * z, z], axis=1)
     box = np.einsum("nij,nkj->nki", rot, 0.5 * TEMPLATE_SIGNS[None] * dims[:, None]) + centre[:, None]
-    scale, _, _, pad_left, pad_top = letterbox_arrays(w, h)
+    scale, _, _, pad_left, pad_top = letterbox_arrays(w, h, paper_config().input_size)
     letterbox = np.stack([scale, pad_left, pad_top, np.zeros(n)], axis=1)
     gt_uv = project(box, K) * scale[:, None, None] + letterbox[:, None, 1:3]
     gt_depth = box[..., 2]

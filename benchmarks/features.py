@@ -30,6 +30,7 @@ from moca3d_cli.console import set_quiet  # noqa: E402
 from moca3d_cli.data.features import FeatureReader, StoreWriter  # noqa: E402
 from moca3d_cli.data.samples import SAMPLES_FILE, Samples, write_samples  # noqa: E402
 from moca3d_cli.model.backbone import load_backbone, make_random_original_checkpoint  # noqa: E402
+from moca3d_cli.model.model_config import paper_config  # noqa: E402
 from moca3d_cli.recipe_loader import load_sections  # noqa: E402
 from moca3d_cli.stages.cache_features import FeaturesConfig, run_cache_features  # noqa: E402
 
@@ -53,7 +54,8 @@ def write_images_prepared(tmp: Path, n: int) -> Path:
         K=np.tile(np.eye(3, dtype=np.float32), (n, 1, 1)), bbox3d_cam=z((n, 8, 3), np.float32),
         corner_order=np.tile(np.arange(8, dtype=np.int8), (n, 1)), letterbox=z((n, 4), np.float32),
         box_px=z((n, 4), np.float32), box_source=np.array(["annotated"] * n), file_path=np.array(files),
-        width=np.full(n, 640), height=np.full(n, 480), image_id=np.arange(n, dtype=np.int64), images_root=str(root))
+        width=np.full(n, 640), height=np.full(n, 480), image_id=np.arange(n, dtype=np.int64), images_root=str(root),
+        letterbox_px=paper_config().input_size)
     with publish(tmp / "prepared", "prepared", {"benchmark": n}, []) as pub:
         write_samples(pub.path / SAMPLES_FILE, samples)
     return tmp / "prepared"

@@ -82,14 +82,18 @@ def build(path: Path, n_ann: int, per_image: int, seed: int = 0) -> None:
 
 def child(json_path: str, out: str) -> None:
     from moca3d_cli.console import set_quiet
+    from moca3d_cli.model.model_config import MoCA3DConfig
     from moca3d_cli.recipe_loader import load_sections
     from moca3d_cli.stages.prepare import PrepareConfig, run_prepare
 
     set_quiet(True)
     # the paper's filters without SAM2 completion: this measures prepare itself
-    cfg = load_sections("omni3d_paper", ["prepare.box_fill=none"], {"prepare": PrepareConfig})["prepare"]
+    sections = load_sections("omni3d_paper", ["prepare.box_fill=none"],
+                             {"prepare": PrepareConfig, "model": MoCA3DConfig})
+    cfg, letterbox_px = sections["prepare"], sections["model"].input_size
     t0, c0 = time.perf_counter(), time.process_time()
-    result = run_prepare(cfg, [json_path], Path(json_path).parent, out)   # includes freeing the parsed JSON
+    # the time includes freeing the parsed JSON
+    result = run_prepare(cfg, [json_path], Path(json_path).parent, out, letterbox_px=letterbox_px)
     total, total_cpu = time.perf_counter() - t0, time.process_time() - c0
     print(json.dumps({"timings": result.timings_s, "cpu": result.cpu_s, "total": total, "total_cpu": total_cpu,
                       "kept": result.report["total"]["kept"],

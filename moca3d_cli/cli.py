@@ -28,8 +28,8 @@ _flags = {"debug": False}
 
 # The recipe sections each command reads: its overrides must name one of them, its --help lists them.
 COMMAND_SECTIONS = {
-    "prepare": ("prepare",),
-    "cache-features": ("features",),
+    "prepare": ("prepare", "model"),   # model.input_size: the letterbox side
+    "cache-features": ("features",),   # the letterbox side: the prepared artifact's
     "train": ("model", "loss", "train", "aug", "cube", "cube_loss"),
     "eval": ("eval",),
     "predict": ("predict", "prepare"),   # prepare.min_area_px: the smallest box training saw
@@ -173,8 +173,10 @@ def prepare(omni3d: List[Path] = typer.Option(..., "--omni3d",
         given.append(f"prepare.device={device}")
     if splits:
         given.append(f"prepare.splits=[{','.join(splits)}]")
-    cfg = load_sections(recipe, given + list(overrides or []), {"prepare": PrepareConfig})["prepare"]
-    run_prepare(cfg, omni3d, images_root, out, boxes=boxes, overwrite=overwrite, source=f"recipe {recipe}")
+    sections = load_sections(recipe, given + list(overrides or []), {"prepare": PrepareConfig},
+                             keys={"model.input_size": int})
+    run_prepare(sections["prepare"], omni3d, images_root, out, letterbox_px=sections["model.input_size"],
+                boxes=boxes, overwrite=overwrite, source=f"recipe {recipe}")
 
 
 @app.command(epilog=EPILOG)

@@ -223,25 +223,62 @@ def dump_yaml(cfg: Any) -> str:
     return yaml.safe_dump(to_dict(cfg), sort_keys=False)
 
 
-def load_sections(recipe: str | Path | None, overrides: list[str] | None, sections: dict[str, type]) -> dict:
-    """Several sections of one recipe, e.g. {"model": ModelConfig, "train": TrainConfig}.
+def _nested(values: dict[str, Any]) -> dict:
+    """`{"a.b": 1}` -> `{"a": {"b": 1}}` (values already typed, as a command's flags give them)."""
+    out: dict = {}
+    for key, value in values.items():
+        section, _, name = key.partition(".")
+        out.setdefault(section, {})[name] = value
+    return out
+
+
+def _check_override_sections(over: dict, sections: dict[str, type], keys: dict[str, type]) -> None:
+    read = list(sections) + list(keys)
+    for key, value in over.items():
+        if key not in sections and not any(k.startswith(key + ".") for k in keys):
+            raise MocaError(f"override '{key}': " + unknown_name("section", key, list(sections) or read)
+                            + f" (this command reads {', '.join(read)}, e.g. {read[0]}.KEY=VALUE)")
+        if not isinstance(value, dict):
+            raise MocaError(f"override '{key}={value}': '{key}' is a section; set its keys as {key}.KEY=VALUE")
+        if key not in sections:
+            extra = [k for k in value if f"{key}.{k}" not in keys]
+            if extra:
+                raise MocaError(f"override '{key}.{extra[0]}': this command reads only "
+                                f"{', '.join(k for k in keys if k.startswith(key + '.'))} of section '{key}'")
+
+
+def load_sections(recipe: str | Path | None, overrides: list[str] | None, sections: dict[str, type], *,
+                  keys: dict[str, type] | None = None, values: dict[str, Any] | None = None) -> dict:
+    """Several sections of one recipe, e.g. {"model": ModelConfig, "train": TrainConfig}, each checked
+    against its ranges (ranges.py); `keys` adds single keys of other sections ({"model.input_size": int},
+    returned under their dotted name). `values` are typed settings (a command's flags, by dotted key)
+    under the overrides.
 
     Overrides use full dotted paths (`train.lr=3e-4`); a path into a section this stage does not
     read is an error that names the sections it does read.
     """
+    from .ranges import check_ranges, check_value
+
+    keys = keys or {}
     data: dict = {}
     source = "config"
     if recipe is not None:
         data, path = read_recipe(recipe)
         source = str(path)
     over = parse_overrides(overrides)
-    for key, value in over.items():
-        if key not in sections:
-            raise MocaError(f"override '{key}': " + unknown_name("section", key, list(sections))
-                            + f" (this command reads {', '.join(sections)}, e.g. {next(iter(sections))}.KEY=VALUE)")
-        if not isinstance(value, dict):
-            raise MocaError(f"override '{key}={value}': '{key}' is a section; set its keys as {key}.KEY=VALUE")
-    if over:
+    _check_override_sections(over, sections, keys)
+    if over or values:
         source = f"{source} + overrides"
-    return {name: _build(cls, deep_merge(data.get(name) or {}, over.get(name, {})), source, prefix=name + ".")
-            for name, cls in sections.items()}
+    over = deep_merge(_nested(values or {}), over)
+    out = {}
+    for name, cls in sections.items():
+        out[name] = _build(cls, deep_merge(data.get(name) or {}, over.get(name, {})), source, prefix=name + ".")
+        check_ranges(out[name], name, source)
+    for dotted, tp in keys.items():
+        section, _, name = dotted.partition(".")
+        merged = deep_merge(data.get(section) or {}, over.get(section, {}))
+        if name not in merged:
+            raise MocaError(f"{source}: missing key '{dotted}' (the recipe must set it)")
+        out[dotted] = _coerce(merged[name], tp, dotted, source)
+        check_value(section, name, out[dotted], source)
+    return out

@@ -15,8 +15,7 @@ prepare:
   visibility_thres: 0.25         # drop if 0 <= visibility <= this
   min_height_frac: 0.05          # drop if tight-box height <= this * image height
   max_height_frac: 1.5           # drop if tight-box height >= this * image height
-  min_area_px: 1024              # keep if the tight box covers >= this many px² ...
-  area_image_size: 512           # ... after resizing the longest image side to this
+  min_area_px: 1024              # keep if the tight box covers >= this many px² in the letterbox (model.input_size)
   # The paper's data: ARKitScenes, nuScenes and Objectron have no bbox2D_tight; SAM2 completes them
   # from the projected box (spec/data_eval.md). none (drop them) | projected | sam2.
   box_fill: sam2
@@ -72,7 +71,9 @@ model:
   dim_feedforward: 1024
   dropout: 0.15
   activation: relu
-  input_size: 512                # the letterbox side, pixels
+  # The letterbox side, pixels: the network's input, the frame prepare's targets and area rule are in and
+  # the size cache-features letterboxes the images to (each stage checks that the one before agrees).
+  input_size: 512
   patch_size: 16                 # input_size / patch_size = the 32×32 feature grid
   heatmap_size: 128
   # sine position encodings (reference: image PE un-normalised [y, x]; box PE ×2π [x, y])
@@ -138,13 +139,13 @@ eval:
   nhead: null                    # head count of a checkpoint that records no config (model.nhead=N); null: its own
 
 # moca3d cache-features: frozen DINOv3 ViT-L/16, last block after the final LayerNorm, patch tokens,
-# 512 letterbox -> (1024, 32, 32) float16 per image (2 MiB); the reference computes fp32 and stores bf16.
+# letterbox of the prepared artifact (model.input_size) -> (1024, 32, 32) float16 per image (2 MiB); the
+# reference computes fp32 and stores bf16.
 features:
   batch_size: null               # null: 1 on CPU (no batching gain on few cores), 16 on CUDA
   num_workers: 2                 # decoding/letterboxing processes, overlapped with the forward pass
   dtype: auto                    # autocast: bf16 on CUDA (fp16 without bf16) and on CPUs with native bf16, else fp32
   compression: none              # none | lzf | gzip; fp16 features barely compress, and only none is kill-safe
-  image_size: 512
   skip_bad_images: false         # true: unreadable images are skipped (counted in the manifest), not an error
   device: null                   # null: CUDA if available (torchrun: cuda:LOCAL_RANK)
 

@@ -17,6 +17,11 @@ def model_config(**changes) -> MoCA3DConfig:
     return section("model", MoCA3DConfig, **changes)
 
 
+def letterbox_px(recipe: str = "omni3d_paper") -> int:
+    """The recipe's letterbox side (model.input_size): what prepare, cache-features and the network share."""
+    return section("model", MoCA3DConfig, recipe).input_size
+
+
 def loss_config(**changes) -> LossConfig:
     return section("loss", LossConfig, **changes)
 

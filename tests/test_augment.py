@@ -2,7 +2,7 @@
 
 import numpy as np
 import torch
-from recipes import section
+from recipes import letterbox_px, section
 
 from moca3d_cli.data.augment import (
     AugConfig,
@@ -39,7 +39,7 @@ def _sample(corner_at=(0.8, 0.25)):
     corners[7] = torch.tensor(corner_at)            # the top-right corner carries the blob
     order = torch.as_tensor(canonical_order(corners.numpy()))
     corners = corners[order]
-    lb = letterbox(640, 480)
+    lb = letterbox(640, 480, letterbox_px())
     return {
         "features": _blob_map(corner_at),
         "padding_mask": torch.as_tensor(lb.padding_mask()),
@@ -93,7 +93,7 @@ def test_rotation_of_padding_mask_nearest_with_padding_fill():
     # Corners of the frame come from outside it -> padding; the centre stays valid.
     assert mask[0, 0] and mask[-1, -1] and not mask[256, 256]
     # A pixel that is valid after the turn maps back into the valid area before it.
-    lb = letterbox(640, 480)
+    lb = letterbox(640, 480, letterbox_px())
     ys, xs = torch.nonzero(~mask, as_tuple=True)
     pts = (torch.stack([xs, ys], 1).float() + 0.5) / 512
     back = rotate_points(pts, -10.0) * 512
@@ -187,7 +187,7 @@ def test_batched_step_equals_per_sample_rotate_and_flip():
     rng = torch.Generator().manual_seed(0)
     items, refs = [], []
     for k, (w, h) in enumerate([(640, 480), (480, 640), (500, 500), (1000, 300), (640, 480), (333, 777)]):
-        lb = letterbox(w, h)
+        lb = letterbox(w, h, letterbox_px())
         s = {"features": torch.randn(6, GRID, GRID, generator=rng).half(),
              "padding_mask": torch.as_tensor(lb.padding_mask()),
              "pad_box": torch.tensor([lb.pad_left, lb.pad_top, lb.new_w, lb.new_h]),

@@ -105,11 +105,14 @@ def test_demo_and_cube_resolve_as_before_inheritance(reference):
     """demo.yaml and moca3d_cube.yaml became `base: omni3d_paper` + their changes; every section
     resolves as it did when they listed everything. Two changes are on purpose: the cube's
     augmentation is off (as the reference's train_cube.py builds its loader), and `loss.input_size`
-    is gone (the loss reads the letterbox side from `model.input_size`, its one definition)."""
+    is gone (the loss reads the letterbox side from `model.input_size`, its one definition), as are
+    `prepare.area_image_size` and `features.image_size` (prepare and cache-features read it too)."""
     for name, intended in (("demo", {}), ("moca3d_cube", {"aug": {"enabled": False}})):
         before = yaml.safe_load((reference / "recipes" / f"{name}_resolved_before_base.yaml").read_text())
         now = resolve_recipe(name, as_dict=True)
         assert now["model"]["input_size"] == before["loss"].pop("input_size"), name
+        merged = [before.get("prepare", {}).pop("area_image_size", None), before["features"].pop("image_size")]
+        assert {now["model"]["input_size"]} == {v for v in merged if v is not None}, name
         for section, values in before.items():
             expected = {**values, **intended.get(section, {})}
             # keys added since (new options) may join a section; every key that was there keeps its value

@@ -1,6 +1,5 @@
 """`cache-features`: image pipeline, HDF5 store, shards + merge, resume after SIGKILL, bad images."""
 
-import dataclasses
 import json
 import os
 import pickle
@@ -16,7 +15,7 @@ import h5py
 import numpy as np
 import pytest
 import torch
-from recipes import section
+from recipes import letterbox_px, section
 
 from moca3d_cli.artifacts import publish, read_manifest
 from moca3d_cli.cli import main
@@ -43,7 +42,8 @@ def _image(w, h, seed):
     return img
 
 
-def make_prepared(tmp_path: Path, sizes=SIZES, name="prepared", recorded=None, file_paths=None) -> Path:
+def make_prepared(tmp_path: Path, sizes=SIZES, name="prepared", recorded=None, file_paths=None,
+                  side_px: int | None = None) -> Path:
     """A prepared artifact written by hand with the samples.h5 schema, one annotation per image
     (`file_paths` replaces the recorded paths of the images written)."""
     root = tmp_path / f"{name}_images"
@@ -65,7 +65,7 @@ def make_prepared(tmp_path: Path, sizes=SIZES, name="prepared", recorded=None, f
         bbox3d_cam=z((n, 8, 3), np.float32), corner_order=np.tile(np.arange(8, dtype=np.int8), (n, 1)),
         letterbox=z((n, 4), np.float32), box_px=z((n, 4), np.float32), box_source=np.array(["annotated"] * n),
         file_path=np.array(file_paths or files), width=widths, height=heights, image_id=np.arange(n, dtype=np.int64),
-        images_root=str(root))
+        images_root=str(root), letterbox_px=side_px or letterbox_px())
     out = tmp_path / name
     with publish(out, "prepared", {"test": True}, []) as pub:
         write_samples(pub.path / SAMPLES_FILE, samples)
@@ -107,7 +107,7 @@ def test_store_layout_and_features_equal_a_direct_forward(single, tiny_ckpt):
         assert f["features"].chunks == (1, 64, 32, 32) and f["features"].compression is None
     root = Path(h5py.File(prepared / SAMPLES_FILE)["/"].attrs["images_root"])
     for i, (w, h) in enumerate(SIZES):
-        x = to_model_input(load_image_rgb(root / reader.file_paths[i]), letterbox(w, h))
+        x = to_model_input(load_image_rgb(root / reader.file_paths[i]), letterbox(w, h, letterbox_px()))
         direct = backbone.features(x[None])[0].numpy().astype(np.float16)
         np.testing.assert_array_equal(reader[i], direct)
 
@@ -317,8 +317,10 @@ def test_refuses_wrong_artifact_and_other_backbone(single, tiny_ckpt, tmp_path):
     other = make_random_original_checkpoint(tmp_path / "other.pth", seed=9)
     with pytest.raises(MocaError, match="attribute 'checkpoint_sha256'"):
         run_cache_features(prepared, other, out, FP32, shard=(1, 2))
+    # the same images prepared for a 256 letterbox: a shard of other-sized features
+    smaller = make_prepared(tmp_path / "small", side_px=256)
     with pytest.raises(MocaError, match="attribute 'image_size'"):
-        run_cache_features(prepared, tiny_ckpt, out, dataclasses.replace(FP32, image_size=256), shard=(1, 2))
+        run_cache_features(smaller, tiny_ckpt, out, FP32, shard=(1, 2))
     with pytest.raises(MocaError, match="already exists"):
         run_cache_features(prepared, tiny_ckpt, one, FP32)
 

@@ -4,10 +4,9 @@ import json
 
 import pytest
 import torch
-from recipes import loss_config
+from recipes import letterbox_px, loss_config
 from safetensors.torch import load_file
 
-from moca3d_cli.geometry import LETTERBOX_SIZE
 from moca3d_cli.losses import MoCA3DLoss, loss_weights, target_heatmaps
 
 LOSS_KEYS = {"total": "total_loss", "loss_corners": "loss_corners", "loss_depths": "loss_depths",
@@ -29,7 +28,7 @@ def fixture_batch(reference):
 @pytest.mark.parametrize("epoch", [0, 5, 6, 60, 119])
 def test_losses_match_reference(fixture_batch, epoch):
     outputs, batch, expected = fixture_batch
-    got = MoCA3DLoss(loss_config(), LETTERBOX_SIZE)(outputs, batch, epoch, 120)
+    got = MoCA3DLoss(loss_config(), letterbox_px())(outputs, batch, epoch, 120)
     for ours, theirs in LOSS_KEYS.items():
         assert float(got[ours]) == pytest.approx(expected[str(epoch)][theirs], rel=1e-4, abs=1e-12), ours
 
@@ -68,9 +67,9 @@ def test_direct_loss_uses_corners_and_normalised_depths():
     outputs = {"corners_px": corners * 512, "depths_virtual": depths.clamp(max=100)}
     batch = {"padding_mask": torch.zeros(B, 512, 512, dtype=torch.bool), "corners_norm": corners,
              "depth_virtual": depths}
-    got = MoCA3DLoss(loss_config(), LETTERBOX_SIZE)(outputs, batch, 10, 120)
+    got = MoCA3DLoss(loss_config(), letterbox_px())(outputs, batch, 10, 120)
     assert float(got["total"]) == pytest.approx(0.0, abs=1e-6)   # a perfect prediction, above-range depths clamped
     outputs["corners_px"] = outputs["corners_px"] + 5.12       # 0.01 normalised = beta: loss 0.005 per coord
-    got = MoCA3DLoss(loss_config(), LETTERBOX_SIZE)(outputs, batch, 10, 120)
+    got = MoCA3DLoss(loss_config(), letterbox_px())(outputs, batch, 10, 120)
     assert float(got["loss_fine"]) == pytest.approx(0.005, rel=1e-3)
     assert float(got["total"]) == pytest.approx(2.0 * 0.005, rel=1e-3)

@@ -2,9 +2,8 @@
 
 import pytest
 import torch
-from recipes import loss_config, model_config
+from recipes import letterbox_px, loss_config, model_config
 
-from moca3d_cli.geometry import LETTERBOX_SIZE
 from moca3d_cli.losses import MoCA3DLoss
 from moca3d_cli.model import build_model, load_model, save_checkpoint
 
@@ -29,7 +28,7 @@ def test_one_training_step(variant, tmp_path):
     cfg = model_config(**SMALL, **variant)
     model = build_model(cfg).train()
     features, box, batch = _batch()
-    criterion = MoCA3DLoss(loss_config(), LETTERBOX_SIZE)
+    criterion = MoCA3DLoss(loss_config(), letterbox_px())
     opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-3)
     before = {k: v.clone() for k, v in model.state_dict().items()}
     losses = criterion(model(features, box, batch["padding_mask"]), batch, epoch=10, num_epochs=20)
@@ -71,7 +70,7 @@ def test_bf16_autocast_forward_backward():
     features, box, batch = _batch()
     with torch.autocast("cpu", dtype=torch.bfloat16):
         out = model(features, box, batch["padding_mask"])
-        losses = MoCA3DLoss(loss_config(), LETTERBOX_SIZE)(out, batch, epoch=10, num_epochs=20)
+        losses = MoCA3DLoss(loss_config(), letterbox_px())(out, batch, epoch=10, num_epochs=20)
     losses["total"].backward()
     assert torch.isfinite(losses["total"])
     assert out["corners_px"].dtype == torch.float32

@@ -26,7 +26,7 @@ def _gt(samples, rows):
     """Per row: letterbox, K, and the network outputs a perfect model would give."""
     for r in rows:
         i = samples.image_index[r]
-        lb = letterbox(samples.width[i], samples.height[i])
+        lb = letterbox(samples.width[i], samples.height[i], samples.letterbox_px)
         yield lb, samples.K[r].astype(np.float64), samples.corners_norm[r][None] * 512.0, samples.depth_virtual[r][None]
 
 
@@ -110,7 +110,7 @@ def test_predict_end_to_end(small_pipeline, tiny_model, tmp_path, capsys):
 
     # One backbone pass on the letterboxed image, the same pixels cache-features saw; corners come back
     # in original pixels through the same letterbox.
-    lb = letterbox(W, H)
+    lb = letterbox(W, H, read_samples(p.prepared).letterbox_px)
     net = load_backbone(p.backbone, "cpu", "auto")
     feats = net.features(to_model_input(rgb, lb)[None])
     cached = torch.from_numpy(FeatureReader(p.features)[image_index].astype(np.float32))

@@ -1,12 +1,14 @@
 """`moca3d prepare` against the reference preprocessing case, the quality cases, and its own contract."""
 
 import dataclasses
+import functools
 import json
 import shutil
 
 import h5py
 import numpy as np
 import pytest
+from recipes import letterbox_px
 
 from moca3d_cli.cli import main
 from moca3d_cli.data.filters import QUALITIES, quality_index
@@ -14,6 +16,9 @@ from moca3d_cli.data.omni3d import read_omni3d
 from moca3d_cli.data.samples import read_samples
 from moca3d_cli.recipe_loader import load_sections
 from moca3d_cli.stages.prepare import PrepareConfig, process_file, run_prepare
+
+LETTERBOX_PX = letterbox_px("omni3d_paper_3src")
+prepare_case = functools.partial(run_prepare, letterbox_px=LETTERBOX_PX)
 
 
 def paper_config(**changes) -> PrepareConfig:
@@ -40,7 +45,7 @@ def case(reference, tmp_path_factory):
 @pytest.fixture(scope="module")
 def prepared(case, tmp_path_factory):
     out = tmp_path_factory.mktemp("prep") / "prepared"
-    result = run_prepare(paper_config(), [case["input"]], case["input"].parent, out)
+    result = prepare_case(paper_config(), [case["input"]], case["input"].parent, out)
     return out, result
 
 
@@ -82,7 +87,7 @@ def test_reference_case_projection_of_every_annotation(case):
                        min_height_frac=-1.0, max_height_frac=1e9, min_area_px=-1.0, max_depth_error=1e9,
                        box_fill="projected")
     f = read_omni3d(case["input"])
-    r = process_file(f, cfg)
+    r = process_file(f, cfg, letterbox_px=LETTERBOX_PX)
     ids = f.annotations.ann_id
     # quality for every annotation the reference kept after projection
     for i, ann_id in enumerate(ids.tolist()):
@@ -127,15 +132,15 @@ def test_report_counts_every_drop(case, prepared):
 
 def test_same_input_same_manifest_id(case, prepared, tmp_path):
     _, first = prepared
-    again = run_prepare(paper_config(), [case["input"]], case["input"].parent, tmp_path / "again")
+    again = prepare_case(paper_config(), [case["input"]], case["input"].parent, tmp_path / "again")
     assert again.manifest["id"] == first.manifest["id"]
-    other = run_prepare(paper_config(min_area_px=10.0), [case["input"]], case["input"].parent, tmp_path / "other")
+    other = prepare_case(paper_config(min_area_px=10.0), [case["input"]], case["input"].parent, tmp_path / "other")
     assert other.manifest["id"] != first.manifest["id"]
 
 
 def test_box_fill_projected_and_none(case, tmp_path):
-    none = run_prepare(paper_config(box_fill="none"), [case["input"]], case["input"].parent, tmp_path / "none")
-    proj = run_prepare(paper_config(box_fill="projected"), [case["input"]], case["input"].parent, tmp_path / "proj")
+    none = prepare_case(paper_config(box_fill="none"), [case["input"]], case["input"].parent, tmp_path / "none")
+    proj = prepare_case(paper_config(box_fill="projected"), [case["input"]], case["input"].parent, tmp_path / "proj")
     n_missing = none.report["total"]["dropped"]["no_tight_box"]
     assert n_missing == 4 and "no_tight_box" not in proj.report["total"]["dropped"]
     filled = proj.report["total"]["box_source"]["projected"]
@@ -160,7 +165,7 @@ def test_reference_format_input_gives_the_same_samples(case, prepared, tmp_path)
     """The reference pipeline's output (MoCA3D format) is accepted and gives the same kept rows."""
     src = tmp_path / "Synthetic_test.json"
     src.write_text(case["expected_prepared"].read_text())
-    run_prepare(paper_config(), [tmp_path], tmp_path, tmp_path / "out")
+    prepare_case(paper_config(), [tmp_path], tmp_path, tmp_path / "out")
     a, b = read_samples(prepared[0]), read_samples(tmp_path / "out")
     # the two annotations the reference dropped during projection were never going to be kept
     assert a.ann_id.tolist() == b.ann_id.tolist()
@@ -204,7 +209,7 @@ def test_kept_counts_next_to_the_reference(case, tmp_path, capsys):
     for a in data["annotations"]:
         a["id"] += 10**6        # ids must be unique across files
     (folder / "Synthetic_val.json").write_text(json.dumps(data))
-    result = run_prepare(paper_config(), [folder], folder, tmp_path / "out")
+    result = prepare_case(paper_config(), [folder], folder, tmp_path / "out")
     rows = {(r["source"], r["split"]): r for r in result.report["files"]}
     assert rows[("KITTI", "train")]["reference_kept"] == 4435
     assert rows[("Synthetic", "val")]["reference_kept"] is None

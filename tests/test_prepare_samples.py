@@ -27,7 +27,7 @@ def _random_samples(m=7, n_images=3, seed=0):
         file_path=np.array([f"KITTI/img_{i}.jpg" for i in range(n_images)]),
         width=np.full(n_images, 1242), height=np.full(n_images, 375),
         image_id=np.arange(n_images, dtype=np.int64) + 10,
-        images_root="/data/root",
+        images_root="/data/root", letterbox_px=512,
     )
 
 

@@ -6,6 +6,7 @@ import json
 import cv2
 import numpy as np
 import pytest
+from recipes import letterbox_px
 
 from moca3d_cli.cli import main
 from moca3d_cli.data.samples import read_samples
@@ -13,6 +14,8 @@ from moca3d_cli.data.synth_scenes import SOURCES, SynthConfig, cuboid_corners, w
 from moca3d_cli.geometry import canonical_order, letterbox, project
 from moca3d_cli.recipe_loader import load_sections
 from moca3d_cli.stages.prepare import PrepareConfig, run_prepare
+
+LETTERBOX_PX = letterbox_px("demo")
 
 
 @pytest.fixture(scope="module")
@@ -82,7 +85,7 @@ def test_deterministic(tmp_path):
 
 def test_round_trip_through_prepare(synth_dir, tmp_path):
     cfg = load_sections("demo", None, {"prepare": PrepareConfig})["prepare"]
-    result = run_prepare(cfg, [synth_dir / "Omni3D"], synth_dir, tmp_path / "prepared")
+    result = run_prepare(cfg, [synth_dir / "Omni3D"], synth_dir, tmp_path / "prepared", letterbox_px=LETTERBOX_PX)
     s = read_samples(tmp_path / "prepared")
     total = result.report["total"]
     assert len(s) == total["kept"] > 30
@@ -96,7 +99,7 @@ def test_round_trip_through_prepare(synth_dir, tmp_path):
     # letterboxed corners go back to the projection of bbox3D_cam in canonical order
     for i in range(0, len(s), 7):
         w, h = s.width[s.image_index[i]], s.height[s.image_index[i]]
-        uv = letterbox(w, h).from_norm(s.corners_norm[i])
+        uv = letterbox(w, h, s.letterbox_px).from_norm(s.corners_norm[i])
         expected = project(s.bbox3d_cam[i].astype(np.float64), s.K[i].astype(np.float64))
         np.testing.assert_array_equal(canonical_order(expected), s.corner_order[i])
         np.testing.assert_allclose(uv, expected[s.corner_order[i]], atol=2e-2)

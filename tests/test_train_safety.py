@@ -16,7 +16,7 @@ from test_train import tiny_overrides, tiny_recipe
 from moca3d_cli.artifacts import read_manifest
 from moca3d_cli.cli import main
 from moca3d_cli.errors import MocaError
-from moca3d_cli.recipe_loader import dump_yaml
+from moca3d_cli.recipe_loader import dump_yaml, recipe_path
 from moca3d_cli.stages.train import LAST_STATE, load_recipe, read_results, resume_recipe, run_train
 
 
@@ -183,7 +183,9 @@ def test_out_of_range_values_refused_at_load(override, message):
     with pytest.raises(MocaError) as exc:
         load_recipe("omni3d_paper", [override])
     text = str(exc.value)
-    assert text.startswith(f"omni3d_paper: {message}") and "\n" not in text, text
+    # one line: the recipe (its name or file, + overrides), the key and its range
+    assert f": {message}" in text and text.startswith(("omni3d_paper", str(recipe_path("omni3d_paper")))) \
+        and "\n" not in text, text
 
 
 def test_boundary_values_and_shipped_recipes_load():

@@ -25,7 +25,7 @@ def test_viz_draws_the_sample_where_the_targets_say(small_pipeline, tmp_path, ca
     assert picture.shape[1] == left_w + 8 + 512 and picture.shape[0] > body_h
     top = picture.shape[0] - body_h
     red = np.array(draw.color(0))
-    lb = letterbox(W, H)
+    lb = letterbox(W, H, s.letterbox_px)
     # Every corner's dot sits on the stored target: left panel via the letterbox inverse, right panel as stored.
     for k in range(8):
         u, v = lb.from_norm(s.corners_norm[r, k]) * d

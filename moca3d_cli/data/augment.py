@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from ..geometry import FLIP_INDEX, LETTERBOX_SIZE, canonical_order
+from ..geometry import FLIP_INDEX, canonical_order
 
 _FLIP = torch.as_tensor(FLIP_INDEX)
 # Fields `FeatureAugment` adds for `apply_batch`; they never reach the model or the loss.
@@ -184,7 +184,13 @@ class FeatureAugment:
         return sample
 
 
-def letterbox_masks(pad_box: torch.Tensor, theta: torch.Tensor, size: int = LETTERBOX_SIZE) -> torch.Tensor:
+def frame_px(pad_box: torch.Tensor) -> int:
+    """The letterbox side of a batch's rectangles (pad_left, pad_top, new_w, new_h): the longer image side
+    fills the frame, so it is the largest new_w or new_h."""
+    return int(pad_box[:, 2:].max())
+
+
+def letterbox_masks(pad_box: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
     """(B, size, size) bool padding masks: the letterbox rectangles (pad_left, pad_top, new_w, new_h)
     sampled nearest-neighbour through `affine_grid` matrices θ (B, 2, 3), outside the frame padding.
 
@@ -195,6 +201,7 @@ def letterbox_masks(pad_box: torch.Tensor, theta: torch.Tensor, size: int = LETT
     landing exactly on a pixel edge, where grid_sample's round-half-to-even decides.
     """
     theta = theta.to(pad_box.device, torch.float32)
+    size = frame_px(pad_box)
     c = (torch.arange(size, device=pad_box.device, dtype=torch.float32) + 0.5) - size / 2   # pixel centres
     box = pad_box.to(torch.float32)
     half = box[:, 2:] / 2                                            # (B, 2) half width, half height
@@ -260,7 +267,8 @@ def _augment_cpu(feats: torch.Tensor, pad_box: torch.Tensor, *params: list) -> t
         _CPU_POOL = ThreadPoolExecutor(threads, thread_name_prefix="moca3d-augment")
     B = len(feats)
     out = torch.empty(feats.shape, dtype=torch.float32)
-    mask = torch.empty((B, LETTERBOX_SIZE, LETTERBOX_SIZE), dtype=torch.bool)
+    size = frame_px(pad_box)
+    mask = torch.empty((B, size, size), dtype=torch.bool)
 
     def one(i: int) -> None:
         f, m = _augment(feats[i:i + 1], pad_box[i:i + 1], *(p[i:i + 1] for p in params))

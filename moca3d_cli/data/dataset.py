@@ -14,9 +14,28 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
 
+from ..errors import MocaError
 from ..geometry import letterbox_arrays, padding_masks
 from .augment import FeatureAugment, neutral_params
 from .samples import Samples
+
+
+def check_features_fit(samples: Samples, reader, input_size: int, feature_channels: int, *, prepared, features,
+                       network: str, channels_hint: str) -> None:
+    """The feature store belongs to these samples and fits this network: one image count, one letterbox
+    side (prepare's, cache-features' and the network's model.input_size) and the network's channels."""
+    if len(reader) != samples.num_images:
+        raise MocaError(f"{features}: has {len(reader)} feature maps, {prepared} has {samples.num_images} "
+                        f"images; rerun `moca3d cache-features --prepared {prepared}`")
+    sides = {"the prepared artifact's letterbox": samples.letterbox_px,
+             "the features' image_size": int(reader.attrs["image_size"]), f"{network}'s model.input_size": input_size}
+    if len(set(sides.values())) > 1:
+        raise MocaError(f"{features}: the letterbox sides disagree ("
+                        + ", ".join(f"{k} {v} px" for k, v in sides.items())
+                        + "); prepare, cache-features and train must run with one model.input_size")
+    if reader.shape[1] != feature_channels:
+        raise MocaError(f"{features}: features have {reader.shape[1]} channels, {network} takes "
+                        f"{feature_channels}; {channels_hint}")
 
 
 def source_weights(dataset: np.ndarray, image_index: np.ndarray) -> dict[str, float]:
@@ -97,7 +116,7 @@ class FeatureSamples(Dataset):
 
     def __init__(self, samples: Samples, features, augment: FeatureAugment | None = None, seed: int = 0):
         self.samples, self.features, self.augment, self.seed = samples, features, augment, seed
-        scale, new_w, new_h, _, _ = letterbox_arrays(samples.width, samples.height)
+        scale, new_w, new_h, _, _ = letterbox_arrays(samples.width, samples.height, samples.letterbox_px)
         img = samples.image_index
         self._new_wh = np.stack([new_w[img], new_h[img]], 1)
         self._pads = np.rint(samples.letterbox[:, 1:3]).astype(np.int64)
@@ -130,7 +149,7 @@ class FeatureSamples(Dataset):
                 item = neutral_params(item)
         else:  # what validation metrics need; only meaningful for un-augmented items
             item["features"] = torch.from_numpy(np.asarray(features, dtype=np.float32))
-            item["padding_mask"] = torch.from_numpy(padding_masks(pl, pt, nw, nh)[0])
+            item["padding_mask"] = torch.from_numpy(padding_masks(pl, pt, nw, nh, s.letterbox_px)[0])
             item["depth_m"] = torch.from_numpy(s.depth_m[row].copy())
             item["K"] = torch.from_numpy(s.K[row].copy())
             item["letterbox"] = torch.from_numpy(s.letterbox[row].copy())

@@ -51,7 +51,7 @@ REASONS = (
     "truncation",
     "visibility",
     "box_height",          # tight-box height outside (min_height_frac, max_height_frac) of H
-    "min_area",            # tight-box area after resizing the longest side to area_image_size
+    "min_area",            # tight-box area after resizing the longest side to the letterbox side
 )
 REASON_INDEX = {name: i for i, name in enumerate(REASONS)}
 KEPT = -1
@@ -72,16 +72,13 @@ class FilterConfig:
     visibility_thres: float     # drop if 0 <= visibility <= this
     min_height_frac: float      # drop if tight-box height <= this · H
     max_height_frac: float      # drop if tight-box height >= this · H
-    min_area_px: float          # keep if the resized tight box covers at least this many px²
-    area_image_size: int        # the longest image side the area is measured at (the 512 input)
+    min_area_px: float          # keep if the tight box covers at least this many px² in the letterbox frame
 
     def check(self, source: str) -> None:
         bad = [q for q in self.qualities if q not in QUALITIES]
         if bad or not self.qualities:
             raise MocaError(f"{source}: 'prepare.qualities' must list some of {', '.join(QUALITIES)}, "
                             f"got {self.qualities}")
-        if self.area_image_size <= 0:
-            raise MocaError(f"{source}: 'prepare.area_image_size' must be positive, got {self.area_image_size}")
 
 
 def quality_index(uv_px: np.ndarray, width: np.ndarray, height: np.ndarray) -> np.ndarray:
@@ -132,7 +129,7 @@ def clip_to_image(reason, box_px: np.ndarray, width: np.ndarray, height: np.ndar
     return np.clip(box_px, 0.0, side)
 
 
-def apply_post_box_rules(cfg: FilterConfig, reason, ann, box_px, width, height) -> None:
+def apply_post_box_rules(cfg: FilterConfig, reason, ann, box_px, width, height, letterbox_px: int) -> None:
     """The reference's remaining rules, on the (possibly completed) tight box and the image size."""
     assign(reason, "behind_camera", ann.behind_camera)
     assign(reason, "invalid_3d", ~ann.valid3D)
@@ -147,7 +144,7 @@ def apply_post_box_rules(cfg: FilterConfig, reason, ann, box_px, width, height) 
     H = height.astype(np.float64)
     assign(reason, "box_height", (h <= cfg.min_height_frac * H) | (h >= cfg.max_height_frac * H))
     # The reference scales the box corners first, then measures: keep that order for exact ties.
-    scale = cfg.area_image_size / np.maximum(width, height).astype(np.float64)
+    scale = letterbox_px / np.maximum(width, height).astype(np.float64)
     scaled = box_px * scale[:, None]
     area = (scaled[:, 2] - scaled[:, 0]) * (scaled[:, 3] - scaled[:, 1])
     assign(reason, "min_area", ~(area >= cfg.min_area_px))

@@ -48,7 +48,7 @@ IMAGE_FIELDS = {
 class Samples:
     """Kept annotations as arrays (M rows) plus the image table (I rows) they index into.
 
-    corners_norm / box_norm are in [0, 1] of the 512 letterbox frame (canonical corner order);
+    corners_norm / box_norm are in [0, 1] of the letterbox frame, `letterbox_px` px square (canonical corner order);
     depth_virtual = max(Z, 1e-3)·H/f_y and depth_m = Z in the same order; bbox3d_cam stays in
     Omni3D vertex order and `bbox3d_cam[i, corner_order[i]]` is canonical; letterbox = scale,
     pad_left, pad_top, 0; box_px is the tight box in original pixels, box_source where it came from.
@@ -73,6 +73,7 @@ class Samples:
     height: np.ndarray
     image_id: np.ndarray
     images_root: str
+    letterbox_px: int   # the frame's side in pixels: the recipe's model.input_size at prepare time
 
     def __len__(self) -> int:
         return int(self.ann_id.shape[0])
@@ -133,6 +134,7 @@ def write_samples(path: Path, samples: Samples) -> None:
     check_finite(samples)
     with h5py.File(path, "w") as f:
         f.attrs["images_root"] = str(samples.images_root)
+        f.attrs["letterbox_px"] = int(samples.letterbox_px)
         for name, (dtype, _) in ROW_FIELDS.items():
             _write(f, name, getattr(samples, name), dtype)
         images = f.create_group("images")
@@ -172,7 +174,11 @@ def read_samples(prepared_dir_or_h5: str | Path, split: str | None = None) -> Sa
         root = f.attrs.get("images_root")
         if root is None:
             raise MocaError(f"{path}: root attribute 'images_root' missing; rebuild it with `moca3d prepare`")
-    samples = Samples(**rows, **images, images_root=str(root))
+        size = f.attrs.get("letterbox_px")
+        if size is None:
+            raise MocaError(f"{path}: root attribute 'letterbox_px' missing (made before it was recorded); "
+                            f"rebuild it with `moca3d prepare`")
+    samples = Samples(**rows, **images, images_root=str(root), letterbox_px=int(size))
     try:
         samples.validate()
     except ValueError as exc:

@@ -5,7 +5,7 @@ from .camera import depth_to_virtual, project, unproject, virtual_scale, virtual
 from .corners import FLIP_INDEX, canonical_order
 from .cuboid import infer_vertex_order, kabsch_cuboid, linear_assignment, pca_cuboid, rectify_cuboid
 from .iou3d import box3d_iou, box3d_overlap, box3d_validity, box3d_vertex_order, box3d_volume, corner_angle_error_deg
-from .letterbox import LETTERBOX_SIZE, Letterbox, letterbox, letterbox_arrays, letterbox_image, padding_masks
+from .letterbox import Letterbox, letterbox, letterbox_arrays, letterbox_image, padding_masks
 
 __all__ = [
     "depth_to_virtual",
@@ -15,7 +15,6 @@ __all__ = [
     "virtual_to_depth",
     "FLIP_INDEX",
     "canonical_order",
-    "LETTERBOX_SIZE",
     "Letterbox",
     "letterbox",
     "letterbox_arrays",

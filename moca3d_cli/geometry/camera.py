@@ -4,12 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from .letterbox import LETTERBOX_SIZE
-
-# MoCA3D's virtual camera (spec/model.md §5): depth is defined for f_v px of focal length at an image
-# H_v px high, both the letterbox side, so virtual depth = Z·H/f_y for any real camera.
-VIRTUAL_FOCAL_PX = float(LETTERBOX_SIZE)
-VIRTUAL_HEIGHT_PX = float(LETTERBOX_SIZE)
+# MoCA3D's virtual camera (docs/formats.md): depth is defined for f_v px of focal length at an image
+# H_v px high, the paper's 512 both, so virtual depth = Z·H/f_y for any real camera and any letterbox side.
+VIRTUAL_FOCAL_PX = 512.0
+VIRTUAL_HEIGHT_PX = 512.0
 
 
 def project(points_cam_m: np.ndarray, K: np.ndarray) -> np.ndarray:

@@ -1,4 +1,5 @@
-"""The 512 letterbox: longest side resized to `size`, centred zero padding, odd pixel right/bottom.
+"""The letterbox: longest side resized to `size` (the recipe's `model.input_size`, 512 in the paper),
+centred zero padding, odd pixel right/bottom.
 
 scale = size / max(W, H); new_w, new_h = round-half-to-even(W·scale), (H·scale) (at least 1);
 pad_left = (size - new_w) // 2, pad_top = (size - new_h) // 2. Always padded to size×size — also
@@ -12,8 +13,6 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-LETTERBOX_SIZE = 512
-
 
 @dataclass(frozen=True)
 class Letterbox:
@@ -24,7 +23,7 @@ class Letterbox:
     new_h: int
     pad_left: int
     pad_top: int
-    size: int = LETTERBOX_SIZE
+    size: int           # the square frame's side, pixels
 
     def to_letterbox_px(self, uv_px: np.ndarray) -> np.ndarray:
         """Original-image pixels (…, 2) -> letterbox pixels."""
@@ -49,12 +48,8 @@ class Letterbox:
         mask[self.pad_top:self.pad_top + self.new_h, self.pad_left:self.pad_left + self.new_w] = False
         return mask
 
-    def as_row(self) -> np.ndarray:
-        """The `letterbox` row of samples.h5: scale, pad_left, pad_top, unused."""
-        return np.array([self.scale, self.pad_left, self.pad_top, 0.0], dtype=np.float32)
 
-
-def letterbox(width: int, height: int, size: int = LETTERBOX_SIZE) -> Letterbox:
+def letterbox(width: int, height: int, size: int) -> Letterbox:
     width, height = int(width), int(height)
     if width <= 0 or height <= 0:
         raise ValueError(f"image size must be positive, got {width}x{height}")
@@ -64,7 +59,7 @@ def letterbox(width: int, height: int, size: int = LETTERBOX_SIZE) -> Letterbox:
     return Letterbox(width, height, scale, new_w, new_h, (size - new_w) // 2, (size - new_h) // 2, size)
 
 
-def letterbox_arrays(width: np.ndarray, height: np.ndarray, size: int = LETTERBOX_SIZE):
+def letterbox_arrays(width: np.ndarray, height: np.ndarray, size: int):
     """Vectorised `letterbox` for many images: (scale, new_w, new_h, pad_left, pad_top) arrays.
 
     np.rint rounds half to even, like Python's round.
@@ -78,7 +73,7 @@ def letterbox_arrays(width: np.ndarray, height: np.ndarray, size: int = LETTERBO
 
 
 def padding_masks(pad_left: np.ndarray, pad_top: np.ndarray, new_w: np.ndarray, new_h: np.ndarray,
-                  size: int = LETTERBOX_SIZE) -> np.ndarray:
+                  size: int) -> np.ndarray:
     """(B, size, size) bool padding masks from per-sample letterbox numbers (numpy or torch-convertible)."""
     idx = np.arange(size)
     pl, pt = np.asarray(pad_left).reshape(-1, 1), np.asarray(pad_top).reshape(-1, 1)

@@ -31,6 +31,7 @@ from torch import nn
 
 from ..errors import MocaError
 from ..geometry.rotation import allocentric_to_egocentric, box_corners, rotation_6d_to_matrix
+from ..ranges import check_ranges
 from .moca3d import MoCA3D
 from .model_config import MoCA3DConfig
 from .roi_align import roi_align
@@ -58,13 +59,8 @@ class CubeConfig:
     min_uncertainty: float   # μ = softplus(·) + this
 
     def validate(self, source: str = "cube") -> "CubeConfig":
-        for key in ("roi_size", "roi_channels", "hidden"):
-            if getattr(self, key) < 1:
-                raise MocaError(f"{source}: {key} must be ≥ 1, got {getattr(self, key)}")
-        for key in ("dropout", "roi_erase_prob"):
-            if not 0.0 <= getattr(self, key) <= 1.0:
-                raise MocaError(f"{source}: {key} must be in [0, 1], got {getattr(self, key)}")
-        if not 0.0 < self.roi_erase_min <= self.roi_erase_max <= 1.0:
+        check_ranges(self, "cube", source)
+        if not self.roi_erase_min <= self.roi_erase_max:
             raise MocaError(f"{source}: need 0 < roi_erase_min ≤ roi_erase_max ≤ 1, got "
                             f"{self.roi_erase_min}, {self.roi_erase_max}")
         return self

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 from ..errors import MocaError
+from ..ranges import check_ranges
 from ..recipe_loader import load_sections
 
 PAPER_RECIPE = "omni3d_paper"
@@ -28,7 +29,7 @@ class MoCA3DConfig:
     dim_feedforward: int
     dropout: float
     activation: Literal["relu", "gelu"]
-    input_size: int  # letterbox side, pixels (geometry.LETTERBOX_SIZE in the released model)
+    input_size: int  # letterbox side, pixels: also prepare's and cache-features' frame (512 in the paper)
     patch_size: int  # backbone patch: input_size / patch_size = feature grid (32)
     heatmap_size: int  # grid × 2^k, one ×2 upsampling stage per factor 2
 
@@ -72,7 +73,8 @@ class MoCA3DConfig:
         return int(round(math.log2(self.heatmap_size / self.feature_grid)))
 
     def validate(self, source: str = "model") -> "MoCA3DConfig":
-        """Raise a MocaError naming the first inconsistent key."""
+        """Raise a MocaError naming the first key out of its range (ranges.py) or inconsistent with another."""
+        check_ranges(self, "model", source)
         if self.d_model % self.nhead:
             raise MocaError(f"{source}: d_model {self.d_model} is not divisible by nhead {self.nhead}")
         if self.d_model % 2:
@@ -87,13 +89,6 @@ class MoCA3DConfig:
         if self.d_model % (2 ** self.upsample_stages):
             raise MocaError(f"{source}: d_model {self.d_model} must be divisible by {2 ** self.upsample_stages} "
                             f"(each upsampling stage halves the channels)")
-        for key in ("feature_channels", "encoder_layers", "decoder_layers", "dim_feedforward", "direct_roi_size",
-                    "direct_compress_channels", "direct_hidden"):
-            if getattr(self, key) < 1:
-                raise MocaError(f"{source}: {key} must be ≥ 1, got {getattr(self, key)}")
-        for key in ("dropout", "box_prior_dropout", "token_mask_prob", "mask_block_prob"):
-            if not 0.0 <= getattr(self, key) <= 1.0:
-                raise MocaError(f"{source}: {key} must be in [0, 1], got {getattr(self, key)}")
         return self
 
 def paper_config(**changes) -> MoCA3DConfig:

@@ -51,14 +51,14 @@ MERGE_LOCK = ".merge.lock"
 
 @dataclass
 class FeaturesConfig:
-    """The recipe's `features:` section."""
+    """The recipe's `features:` section. The images are letterboxed to the prepared artifact's side (the
+    recipe's model.input_size when it was prepared), so the features and the targets share one frame."""
 
     # None: 1 on CPU (batching gives nothing on a few cores), 16 on CUDA.
     batch_size: Optional[int]
     num_workers: int
     dtype: Literal["auto", "bf16", "fp16", "fp32"]
     compression: Literal["none", "lzf", "gzip"]
-    image_size: int
     skip_bad_images: bool
     device: Optional[str]
 
@@ -98,15 +98,18 @@ def _batches(rows: list[int], batch_size: int) -> list[list[int]]:
     return [rows[i:i + batch_size] for i in range(0, len(rows), batch_size)]
 
 
-def _attrs(backbone, prepared_manifest: dict, cfg: FeaturesConfig, num_images: int) -> dict:
-    grid = cfg.image_size // backbone.patch_size
+def _attrs(backbone, prepared_manifest: dict, cfg: FeaturesConfig, samples) -> dict:
+    if samples.letterbox_px % backbone.patch_size:
+        raise MocaError(f"prepared letterbox of {samples.letterbox_px} px (model.input_size when it was prepared): "
+                        f"not a multiple of the backbone's patch size {backbone.patch_size}")
+    grid = samples.letterbox_px // backbone.patch_size
     return {
         "schema": 1, "backbone": backbone.name, "backbone_format": backbone.source_format,
-        "checkpoint_sha256": backbone.checkpoint_sha256, "layer": LAYER, "image_size": cfg.image_size,
+        "checkpoint_sha256": backbone.checkpoint_sha256, "layer": LAYER, "image_size": samples.letterbox_px,
         "patch_size": backbone.patch_size, "grid": [grid, grid], "mean": list(IMAGENET_MEAN), "std": list(IMAGENET_STD),
         "letterbox": LETTERBOX_RULE, "prepared_id": prepared_manifest["id"],
         "compute_dtype": dtype_name(backbone.dtype),
-        "num_images": num_images, "compression": cfg.compression,
+        "num_images": samples.num_images, "compression": cfg.compression,
     }
 
 
@@ -170,7 +173,7 @@ def run_cache_features(prepared: Path, backbone: Path, out: Path, cfg: FeaturesC
     # every image this shard reads, kept inside the images root, checked before the backbone loads
     paths = image_paths(samples.images_root, samples.file_path[start:stop], str(prepared / SAMPLES_FILE))
     net, batch_size = _load_net(backbone_path, cfg)
-    attrs = _attrs(net, prepared_manifest, cfg, samples.num_images)
+    attrs = _attrs(net, prepared_manifest, cfg, samples)
     stem = shard_stem(index, count)
     store_path = out / f"{stem}.h5"
 
@@ -210,8 +213,6 @@ def _load_net(backbone_path: Path, cfg: FeaturesConfig):
     if device is None and "LOCAL_RANK" in os.environ and torch.cuda.is_available():
         device = f"cuda:{os.environ['LOCAL_RANK']}"
     net = load_backbone(backbone_path, device, cfg.dtype)
-    if cfg.image_size % net.patch_size:
-        raise MocaError(f"features.image_size {cfg.image_size}: not a multiple of the patch size {net.patch_size}")
     batch_size = cfg.batch_size or (CUDA_BATCH if net.device.type == "cuda" else 1)
     log(f"backbone {net.name} ({net.source_format}, sha256 {net.checkpoint_sha256[:12]}) on {net.device}, "
         f"{dtype_name(net.dtype)}, batch {batch_size}")
@@ -224,7 +225,7 @@ def _dry_run(net, cfg: FeaturesConfig, batch_size: int, attrs: dict, paths: list
     (index, count), (start, stop) = shard, rows
     grid = tuple(attrs["grid"])
     missing = sum(not p.is_file() for p in paths)
-    per_image = _estimate(net, batch_size, cfg.image_size)
+    per_image = _estimate(net, batch_size, attrs["image_size"])
     size = store_bytes(stop - start, net.embed_dim, grid)
     log(f"cache-features dry run: {stop - start} images (shard {index}/{count} of {n_all}), {missing} missing; "
         f"{size / 2**30:.2f} GiB on disk ({net.embed_dim}x{grid[0]}x{grid[1]} float16 each); "
@@ -291,7 +292,8 @@ def _maybe_merge(out: Path, count: int) -> dict:
 def _compute(store_path: Path, net, samples, paths: list[Path], start: int, stop: int, batch_size: int,
              cfg: FeaturesConfig) -> dict:
     pending = pending_rows(store_path, stop - start)
-    dataset = LetterboxedImages(paths, samples.width[start:stop], samples.height[start:stop], cfg.image_size)
+    dataset = LetterboxedImages(paths, samples.width[start:stop], samples.height[start:stop],
+                                samples.letterbox_px)
     loader = torch.utils.data.DataLoader(
         dataset, batch_sampler=_batches(pending, batch_size), collate_fn=collate_images, num_workers=cfg.num_workers,
         worker_init_fn=functools.partial(_worker_init, os.getpid()) if cfg.num_workers else None,

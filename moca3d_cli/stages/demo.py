@@ -153,7 +153,7 @@ def run_demo(out: Path = Path("demo_out"), quick: bool = False, seed: int = 0, *
 
     t = stage("prepare", 2)
     run_prepare(sections["prepare"], [paths["synth"] / OMNI3D_DIR], paths["synth"], paths["prepared"],
-                source=f"recipe {recipe_name}")
+                letterbox_px=recipe.model.input_size, source=f"recipe {recipe_name}")
     timings["prepare"] = time.perf_counter() - t
 
     t = stage("cache-features (a small random DINOv3 in the original .pth layout)", 3)

@@ -18,7 +18,6 @@ import numpy as np
 
 from .. import artifacts
 from ..data.samples import Samples
-from ..geometry.letterbox import LETTERBOX_SIZE
 from ..metrics import METRICS, nhd_threshold_key
 
 # Per-instance arrays written to predictions.h5 besides the metrics themselves.
@@ -103,7 +102,7 @@ def write_csv(path: Path, summaries: dict) -> None:
 
 
 def gt_corners_px512(samples: Samples) -> np.ndarray:
-    return samples.corners_norm.astype(np.float64) * LETTERBOX_SIZE
+    return samples.corners_norm.astype(np.float64) * samples.letterbox_px
 
 
 def write_h5(path: Path, samples: Samples, scored: dict) -> None:
@@ -242,7 +241,7 @@ def overlay(samples: Samples, row: int, scored_one, i: int) -> np.ndarray:
     pred_uv = (project(cuboid[None], K[None])[0] if np.isfinite(cuboid).all() and (cuboid[:, 2] > 0).all()
                else np.full((8, 2), np.nan))
     corners_uv = (scored_one.pred_uv_px512[i] - lb[1:3]) / lb[0]
-    gt_canonical = (samples.corners_norm[row].astype(np.float64) * LETTERBOX_SIZE - lb[1:3]) / lb[0]
+    gt_canonical = (samples.corners_norm[row].astype(np.float64) * samples.letterbox_px - lb[1:3]) / lb[0]
     draw_wireframe(image, gt_uv, (80, 230, 100), dashed=True)
     if np.isfinite(pred_uv).all():
         draw_wireframe(image, pred_uv, (255, 70, 70), dashed=False)

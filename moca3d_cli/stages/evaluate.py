@@ -47,7 +47,6 @@ from ..data.omni3d_predictions import (
 from ..data.predictions import align_predictions, read_predictions
 from ..data.samples import Samples, read_samples
 from ..errors import MocaError
-from ..geometry.letterbox import LETTERBOX_SIZE
 from ..metrics import METRICS, NHD_THRESHOLDS, instance_metrics, project_letterboxed, summarize
 from ..recipe_loader import to_dict
 from . import eval_report as report
@@ -127,7 +126,7 @@ def _ground_truth(samples: Samples) -> dict:
 
 def box_corner_baseline(samples: Samples, height_m: float) -> tuple[np.ndarray, np.ndarray]:
     """The box_corners baseline (module docstring): corners (M, 8, 2) px512 and depths (M, 8) m."""
-    x1, y1, x2, y2 = (samples.box_norm.astype(np.float64) * LETTERBOX_SIZE).T
+    x1, y1, x2, y2 = (samples.box_norm.astype(np.float64) * samples.letterbox_px).T
     bottom = [(x1, y2), (x1, y2), (x2, y2), (x2, y2)]
     top = [(x1, y1), (x1, y1), (x2, y1), (x2, y1)]
     uv = np.stack([np.stack(p, axis=-1) for p in bottom + top], axis=1)
@@ -197,21 +196,18 @@ def _run_model(samples: Samples, checkpoint: Path, features: Path, cfg: EvalConf
     import torch.distributed as dist
     from torch.utils.data import DataLoader, Subset
 
-    from ..data.dataset import FeatureSamples
+    from ..data.dataset import FeatureSamples, check_features_fit
     from ..data.features import FeatureReader
     from ..distributed import init_distributed, shutdown_distributed
     from ..model import has_cube_head, load_cube_model, load_model
 
     reader = FeatureReader(features)
-    if len(reader) != samples.num_images:
-        raise MocaError(f"{features}: has {len(reader)} feature maps, the prepared artifact has "
-                        f"{samples.num_images} images; rerun `moca3d cache-features`")
     cube = has_cube_head(checkpoint)
     arch = {} if cfg.nhead is None else {"nhead": cfg.nhead}
     model = load_cube_model(checkpoint, **arch) if cube else load_model(checkpoint, **arch)
-    if reader.shape[1] != model.config.feature_channels:
-        raise MocaError(f"{checkpoint}: the model takes {model.config.feature_channels}-channel features, "
-                        f"{features} has {reader.shape[1]}; use the features it was trained on")
+    check_features_fit(samples, reader, model.config.input_size, model.config.feature_channels,
+                       prepared="the prepared artifact", features=features, network=str(checkpoint),
+                       channels_hint="use the features it was trained on")
     rows = np.flatnonzero(reader.valid[samples.image_index])
     if not rows.size:
         raise MocaError(f"{features}: none of the {len(samples)} annotations to evaluate has features "

@@ -34,7 +34,7 @@ from ..data.reference_counts import reference_kept
 from ..data.sam2_boxes import BoxTable, fill_file, image_rows, projected_boxes, read_boxes_artifact
 from ..data.samples import SAMPLES_FILE, Samples, write_samples
 from ..errors import MocaError
-from ..geometry import LETTERBOX_SIZE, canonical_order, depth_to_virtual, letterbox_arrays, project
+from ..geometry import canonical_order, depth_to_virtual, letterbox_arrays, project
 from ..recipe_loader import to_dict
 
 BOX_SOURCES = ("annotated", "projected", "sam2")
@@ -113,8 +113,9 @@ def _sam2_boxes(file: Omni3DFile, candidates: np.ndarray, filler, table: BoxTabl
 
 
 def process_file(file: Omni3DFile, cfg: PrepareConfig, filler=None, images_root: Path | None = None, *,
-                 boxes: BoxTable | None = None) -> FileResult:
-    """Project, order, complete boxes and filter one file's annotations (all vectorised but SAM2).
+                 letterbox_px: int, boxes: BoxTable | None = None) -> FileResult:
+    """Project, order, complete boxes and filter one file's annotations (all vectorised but SAM2);
+    `letterbox_px` is the letterbox side the area rule measures in (the recipe's model.input_size).
 
     With `box_fill: sam2` the boxes come from `boxes` (a `moca3d boxfill` table) or else from `filler`.
     """
@@ -153,7 +154,7 @@ def process_file(file: Omni3DFile, cfg: PrepareConfig, filler=None, images_root:
         source[candidates[ok]] = cfg.box_fill
         assign(reason, "box_fill_failed", source == "")
     box_px = clip_to_image(reason, box_px, W, H)
-    apply_post_box_rules(cfg, reason, ann, box_px, W, H)
+    apply_post_box_rules(cfg, reason, ann, box_px, W, H, letterbox_px)
 
     kept = np.flatnonzero(reason == KEPT)
     order_k = order[kept]
@@ -185,7 +186,7 @@ def annotation_records(result: FileResult) -> list[dict]:
     return out
 
 
-def build_samples(results: list[FileResult], images_root: Path) -> Samples:
+def build_samples(results: list[FileResult], images_root: Path, letterbox_px: int) -> Samples:
     """Concatenate the kept rows of all files; the image table is the unique file paths, sorted."""
     paths = np.concatenate([np.asarray(r.file.images.file_path, dtype=object)[r.image_row]
                             for r in results]).astype(str)
@@ -209,10 +210,10 @@ def build_samples(results: list[FileResult], images_root: Path) -> Samples:
     uv = cat(lambda r: r.uv_px)
     box = cat(lambda r: r.box_px)
     depth_m = cat(lambda r: r.depth_m)
-    scale, new_w, new_h, pad_left, pad_top = letterbox_arrays(width, height)
+    scale, new_w, new_h, pad_left, pad_top = letterbox_arrays(width, height, letterbox_px)
     offset = np.stack([pad_left, pad_top], axis=-1).astype(np.float64)
-    corners_norm = (uv * scale[:, None, None] + offset[:, None, :]) / LETTERBOX_SIZE
-    box_norm = (box.reshape(-1, 2, 2) * scale[:, None, None] + offset[:, None, :]).reshape(-1, 4) / LETTERBOX_SIZE
+    corners_norm = (uv * scale[:, None, None] + offset[:, None, :]) / letterbox_px
+    box_norm = (box.reshape(-1, 2, 2) * scale[:, None, None] + offset[:, None, :]).reshape(-1, 4) / letterbox_px
     lb = np.stack([scale, pad_left, pad_top, np.zeros_like(scale)], axis=-1)
     return Samples(
         ann_id=cat(lambda r: r.file.annotations.ann_id[r.kept], np.int64),
@@ -231,7 +232,7 @@ def build_samples(results: list[FileResult], images_root: Path) -> Samples:
         box_source=cat(lambda r: r.box_source).astype(str),
         file_path=table,
         width=width[first], height=height[first], image_id=image_id[first],
-        images_root=str(images_root),
+        images_root=str(images_root), letterbox_px=int(letterbox_px),
     )
 
 
@@ -346,20 +347,21 @@ def _write(pub, results: list[FileResult], samples: Samples, report: dict) -> No
                  "annotations": report["total"]["annotations"], "dropped": report["total"]["dropped"]}
 
 
-def run_prepare(cfg: PrepareConfig, omni3d: list, images_root: Path, out: Path, *, boxes: Path | None = None,
-                overwrite: bool = False, source: str = "config") -> PrepareResult:
-    """Build the prepared artifact at `out` from Omni3D annotation files/folders `omni3d`.
+def run_prepare(cfg: PrepareConfig, omni3d: list, images_root: Path, out: Path, *, letterbox_px: int,
+                boxes: Path | None = None, overwrite: bool = False, source: str = "config") -> PrepareResult:
+    """Build the prepared artifact at `out` from Omni3D annotation files/folders `omni3d`, its targets in
+    a letterbox of `letterbox_px` (the recipe's model.input_size, which every later stage checks against).
 
     `boxes`: a `moca3d boxfill` artifact made for the same annotation files, used for `box_fill: sam2`
     instead of running SAM2 here.
     """
     out = Path(out)
     with out_lock(out):  # from the start: a second prepare on this --out stops before reading anything
-        return _prepare(cfg, omni3d, images_root, out, boxes, overwrite, source)
+        return _prepare(cfg, omni3d, images_root, out, letterbox_px, boxes, overwrite, source)
 
 
-def _prepare(cfg: PrepareConfig, omni3d: list, images_root: Path, out: Path, boxes: Path | None, overwrite: bool,
-             source: str) -> PrepareResult:
+def _prepare(cfg: PrepareConfig, omni3d: list, images_root: Path, out: Path, letterbox_px: int, boxes: Path | None,
+             overwrite: bool, source: str) -> PrepareResult:
     images_root = _check_options(cfg, images_root, out, boxes, overwrite, source)
     clock = _Clock()
     with no_gc():  # the parsed JSON is millions of objects; each collection would rescan them all
@@ -374,14 +376,14 @@ def _prepare(cfg: PrepareConfig, omni3d: list, images_root: Path, out: Path, box
             for f in files:
                 image_paths(images_root, f.images.file_path, str(f.path))
         filler, table, box_inputs = _box_source(cfg, files, boxes)
-        results = [process_file(f, cfg, filler, images_root, boxes=table) for f in files]
-        samples = build_samples(results, images_root)
+        results = [process_file(f, cfg, filler, images_root, letterbox_px=letterbox_px, boxes=table) for f in files]
+        samples = build_samples(results, images_root, letterbox_px)
         counts = [r.counts() for r in results]
         report = {"reasons": list(REASONS), "files": counts, "total": _total(counts),
                   "images": samples.num_images, "samples": len(samples)}
         clock.lap("process")
 
-        params = {**to_dict(cfg), "images_root": str(images_root)}
+        params = {**to_dict(cfg), "letterbox_px": letterbox_px, "images_root": str(images_root)}
         with publish(out, "prepared", params, inputs + box_inputs, overwrite=overwrite) as pub:
             _write(pub, results, samples, report)
         # Free the parsed JSON while collection is still off: re-enabled with millions of objects

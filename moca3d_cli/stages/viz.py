@@ -19,13 +19,13 @@ from ..console import log
 from ..data.images import load_image_rgb
 from ..data.samples import SAMPLES_FILE, read_samples
 from ..errors import MocaError
-from ..geometry import LETTERBOX_SIZE, letterbox, letterbox_image
+from ..geometry import letterbox, letterbox_image
 
 PANEL_PX = 768   # longer side of the original-image panel
 
 
 def sample_picture(image_rgb: np.ndarray, corners_norm: np.ndarray, box_norm: np.ndarray, depth_m: np.ndarray,
-                   corner_order: np.ndarray, caption: list[str], size: int = LETTERBOX_SIZE) -> np.ndarray:
+                   corner_order: np.ndarray, caption: list[str], size: int) -> np.ndarray:
     """The two-panel picture of one sample (see the module docstring)."""
     H, W = image_rgb.shape[:2]
     lb = letterbox(W, H, size)
@@ -73,14 +73,14 @@ def run_viz(prepared: Path, ann_id: int, out: Path) -> Path:
     W, H = int(samples.width[i]), int(samples.height[i])
     if image.shape[:2] != (H, W):
         raise MocaError(f"{path}: image is {image.shape[1]}x{image.shape[0]}, {prepared / SAMPLES_FILE} says {W}x{H}")
-    lb = letterbox(W, H)
+    lb = letterbox(W, H, samples.letterbox_px)
     depth = samples.depth_m[r]
     caption = [f"ann {ann_id} | {samples.dataset[r]} {samples.split[r]} | {samples.file_path[i]} ({W}x{H})",
                f"box {np.round(samples.box_px[r], 1).tolist()} ({samples.box_source[r]}) | depth "
                f"{depth.min():.2f}-{depth.max():.2f} m | letterbox scale {lb.scale:.4f}, "
                f"pad left {lb.pad_left} top {lb.pad_top}"]
     picture = sample_picture(image, samples.corners_norm[r].astype(np.float64), samples.box_norm[r].astype(np.float64),
-                             depth, samples.corner_order[r], caption)
+                             depth, samples.corner_order[r], caption, samples.letterbox_px)
     out.parent.mkdir(parents=True, exist_ok=True)
     ok, png = cv2.imencode(".png", np.ascontiguousarray(picture[..., ::-1]))
     if not ok:

@@ -19,7 +19,6 @@ from ...cube_loss import CubeLoss
 from ...data.augment import apply_batch
 from ...distributed import Dist, init_distributed, shutdown_distributed
 from ...errors import MocaError
-from ...geometry import LETTERBOX_SIZE
 from ...losses import MoCA3DLoss
 from ...metrics import instance_metrics, project_letterboxed
 from ...model import MoCA3DCube, build_model, has_cube_head, load_cube_model, load_model, unwrap
@@ -57,8 +56,8 @@ def _validate(model, loader, device: torch.device, d: Dist) -> dict:
         b = _to_device(batch, device)
         out = model(*model_inputs(b, cube))
         depth_m = out["depths_virtual"].float() / b["virtual_per_m"][:, None]
-        gt = (batch["corners_norm"].numpy() * LETTERBOX_SIZE, batch["depth_m"].numpy(), batch["K"].numpy(),
-              batch["letterbox"].numpy(), batch["bbox3d_cam"].numpy())
+        gt = (batch["corners_norm"].numpy() * unwrap(model).config.input_size, batch["depth_m"].numpy(),
+              batch["K"].numpy(), batch["letterbox"].numpy(), batch["bbox3d_cam"].numpy())
         m = instance_metrics(out["corners_px"].float().cpu().numpy(), depth_m.cpu().numpy(), *gt)
         if cube:
             box = out["cube_corners_m"].double().cpu().numpy()

@@ -13,7 +13,7 @@ from torch.utils.data import DataLoader
 
 from ...console import log
 from ...data.augment import FeatureAugment
-from ...data.dataset import EpochSampler, FeatureSamples, validation_rows
+from ...data.dataset import EpochSampler, FeatureSamples, check_features_fit, validation_rows
 from ...data.features import FeatureReader
 from ...data.samples import Samples, read_samples
 from ...distributed import Dist
@@ -51,12 +51,9 @@ def read_data(prepared: Path, features: Path, recipe: TrainRecipe, d: Dist) -> D
     samples = read_samples(prepared)
     reader = FeatureReader(features)
     try:
-        if len(reader) != samples.num_images:
-            raise MocaError(f"{features}: has {len(reader)} feature maps, {prepared} has {samples.num_images} "
-                            f"images; rerun `moca3d cache-features --prepared {prepared}`")
-        if reader.shape[1] != recipe.model.feature_channels:
-            raise MocaError(f"{features}: features have {reader.shape[1]} channels, model.feature_channels is "
-                            f"{recipe.model.feature_channels}; set model.feature_channels={reader.shape[1]}")
+        check_features_fit(samples, reader, recipe.model.input_size, recipe.model.feature_channels,
+                           prepared=prepared, features=features, network="the recipe",
+                           channels_hint=f"set model.feature_channels={reader.shape[1]}")
         if not reader.valid.all():
             # Images the backbone failed on have no features; their annotations cannot be used.
             bad = ~reader.valid[samples.image_index]

@@ -1,12 +1,11 @@
 """The settings `moca3d train` reads: the `train:` section, the recipe of all its sections, and loading
-one (from a recipe, or from a run's own `config.yaml` to resume it) with every value range-checked, so
-a bad value ends at load time in one line naming `section.KEY` and the allowed range.
+one (from a recipe, or from a run's own `config.yaml` to resume it) with every value range-checked
+(ranges.py), so a bad value ends at load time in one line naming `section.KEY` and the allowed range.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -51,8 +50,7 @@ class TrainConfig:
     task: Literal["moca3d", "cube"]
 
     def validate(self, source: str = "train") -> TrainConfig:
-        """Raise a MocaError naming the first value out of its range."""
-        check_ranges(self, "train", TRAIN_RANGES, source)
+        """Raise a MocaError naming the first value the ranges (ranges.py, checked at load) do not cover."""
         for name, scale in self.lr_multipliers.items():
             if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not scale > 0:
                 raise MocaError(f"{source}: train.lr_multipliers.{name} must be > 0, got {scale!r}")
@@ -79,65 +77,12 @@ SECTIONS = {"model": MoCA3DConfig, "loss": LossConfig, "train": TrainConfig, "au
             "cube": CubeConfig, "cube_loss": CubeLossConfig}
 
 
-@dataclass(frozen=True)
-class Range:
-    """An interval of allowed values; `None` leaves that side open to infinity."""
-
-    low: float | None = None
-    high: float | None = None
-    low_open: bool = False      # low itself not allowed
-    high_open: bool = False     # high itself not allowed
-
-    def __contains__(self, value: float) -> bool:
-        # NaN compares false everywhere, so it is outside every range.
-        if self.low is not None and not (value > self.low if self.low_open else value >= self.low):
-            return False
-        if self.high is not None and not (value < self.high if self.high_open else value <= self.high):
-            return False
-        return not math.isnan(value)
-
-    def __str__(self) -> str:
-        if self.high is None:
-            return f"{'>' if self.low_open else '≥'} {self.low:g}"
-        return f"in {'(' if self.low_open else '['}{self.low:g}, {self.high:g}{')' if self.high_open else ']'}"
-
-
-POSITIVE, AT_LEAST_0, AT_LEAST_1 = Range(0, low_open=True), Range(0), Range(1)
-FRACTION, FRACTION_BELOW_1 = Range(0, 1), Range(0, 1, high_open=True)
-
-TRAIN_RANGES = {"epochs": AT_LEAST_1, "epoch_length": AT_LEAST_1, "warmup_epochs": AT_LEAST_0,
-                "batch_size": AT_LEAST_1, "effective_batch_size": AT_LEAST_1, "lr": POSITIVE,
-                "weight_decay": FRACTION_BELOW_1, "clip_grad_norm": AT_LEAST_0, "ema_decay": FRACTION_BELOW_1,
-                "num_workers": AT_LEAST_0, "val_samples": AT_LEAST_1, "val_batch_size": AT_LEAST_1}
-AUG_RANGES = {"flip_prob": FRACTION, "rotation_deg": Range(0, 180), "feature_noise_sigma": AT_LEAST_0,
-              "box_jitter_sigma": AT_LEAST_0, "noise_start_epoch": AT_LEAST_0}
-
-_WEIGHT_KEYS = ("start_coarse", "end_coarse", "start_fine", "end_fine", "start_depth", "end_depth",
-                "direct_weight_fine", "direct_weight_depth")
-# SmoothL1 takes β ≥ 0 (0 is L1); the weight ramp divides by 1 − warmup_threshold.
-LOSS_RANGES = {**dict.fromkeys(_WEIGHT_KEYS, AT_LEAST_0), "warmup_threshold": FRACTION_BELOW_1,
-               "peak": AT_LEAST_0, "threshold": FRACTION, "sigma_scale": POSITIVE, "min_denom": POSITIVE,
-               "max_depth": POSITIVE,
-               **dict.fromkeys(("coarse_beta", "fine_beta", "depth_beta", "direct_beta"), AT_LEAST_0)}
-CUBE_LOSS_RANGES = dict.fromkeys(("uncertainty_scale", "center_weight", "size_weight", "rotation_weight",
-                                  "chamfer_weight"), AT_LEAST_0)
-
-
-def check_ranges(cfg, section: str, ranges: dict[str, Range], source: str) -> None:
-    for key, allowed in ranges.items():
-        value = getattr(cfg, key)
-        if value not in allowed:
-            raise MocaError(f"{source}: {section}.{key} must be {allowed}, got {value:g}")
-
-
 def load_recipe(recipe: str | Path | None, overrides: list[str] | None = None) -> TrainRecipe:
     sections = load_sections(recipe_path(recipe) if recipe is not None else None, overrides, SECTIONS)
     out = TrainRecipe(**sections)
     source = str(recipe or "recipe")
     out.model.validate(str(recipe or "model"))
     out.train.validate(source)
-    for section, ranges in (("aug", AUG_RANGES), ("loss", LOSS_RANGES), ("cube_loss", CUBE_LOSS_RANGES)):
-        check_ranges(getattr(out, section), section, ranges, source)
     if out.train.task == "cube":
         out.cube.validate(f"{recipe or 'recipe'} cube")
         aug = out.aug

@@ -29,6 +29,7 @@ from moca3d_cli.console import print_table  # noqa: E402
 from moca3d_cli.cube_loss import CubeLoss  # noqa: E402
 from moca3d_cli.data.synth_scenes import cuboid_corners, rotation  # noqa: E402
 from moca3d_cli.devices import resolve_device  # noqa: E402
+from moca3d_cli.inference import model_inputs  # noqa: E402
 from moca3d_cli.losses import MoCA3DLoss  # noqa: E402
 from moca3d_cli.metrics import instance_metrics, project_letterboxed  # noqa: E402
 from moca3d_cli.model import MoCA3DConfig, MoCA3DCube, build_model  # noqa: E402
@@ -77,11 +78,12 @@ def timed(fn, steps: int, device) -> tuple[float, float]:
 
 
 def adapter_case(n: int, steps: int, device):
-    head = CubeHead(PAPER.cube, 384, 512, 16).to(device).train()
+    mc = PAPER.model   # the paper's sizes, from the recipe
+    head = CubeHead(PAPER.cube, mc.d_model, mc.input_size, mc.patch_size).to(device).train()
     b = batch(n, 8, device)
     corners = torch.rand(n, 8, 2, device=device) * 400 + 400
     depths = torch.rand(n, 8, device=device) * 20 + 5
-    feat = torch.randn(n, 384, 32, 32, device=device, requires_grad=True)
+    feat = torch.randn(n, mc.d_model, mc.feature_grid, mc.feature_grid, device=device, requires_grad=True)
     loss = CubeLoss(PAPER.cube_loss)
 
     def step():
@@ -99,10 +101,9 @@ def train_step(config: MoCA3DConfig, cube: bool, n: int, steps: int, device):
     opt = torch.optim.AdamW([{k: v for k, v in g.items() if k != "names"} for g in groups], lr=1e-4)
     criterion = CubeLoss(PAPER.cube_loss) if cube else MoCA3DLoss(PAPER.loss, config.input_size)
     b = batch(n, config.feature_channels, device)
-    args = ("features", "box_norm", "padding_mask") + (("K", "letterbox", "virtual_per_m") if cube else ())
 
     def step():
-        out = model(*[b[k] for k in args])
+        out = model(*model_inputs(model, b))
         criterion(out, b, 10, 120)["total"].backward()
         opt.step()
         opt.zero_grad(set_to_none=True)

@@ -135,7 +135,8 @@ def cache():
     cfg = load_sections(recipe_name, None, {"features": FeaturesConfig})["features"]
     cfg = dataclasses.replace(cfg, batch_size=32 if cuda else 4, num_workers=workers, dtype=dtype, device=device_name)
     stats = run_cache_features(prepared, backbone, work / "features", cfg)
-    return f"{stats['img_per_s']:.1f} img/s", f"ViT {vit['embed_dim']}x{vit['depth']}, {dtype}, {stats['computed']} images"
+    return (f"{stats['img_per_s']:.1f} img/s",
+            f"ViT {vit['embed_dim']}x{vit['depth']}, {dtype}, {stats['computed']} images")
 
 
 def train():
@@ -163,7 +164,8 @@ def evaluate():
     metrics = run_eval(cfg, prepared, work / "eval",
                        checkpoint=work / "train" / BEST_WEIGHTS, features=work / "features")
     n = metrics["total"]["n"]
-    return f"{n / (time.perf_counter() - t0):.1f} inst/s", f"{n} test instances, PAG_uv {metrics['total']['pag_uv_px512']:.1f} px"
+    return (f"{n / (time.perf_counter() - t0):.1f} inst/s",
+            f"{n} test instances, PAG_uv {metrics['total']['pag_uv_px512']:.1f} px")
 
 
 stage("cache-features", cache)

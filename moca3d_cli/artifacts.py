@@ -81,6 +81,11 @@ def write_atomic(path: Path, data: bytes | str) -> Path:
     return Path(path)
 
 
+def write_json_atomic(path: Path, data: Any) -> Path:
+    """`data` as indented JSON, atomically."""
+    return write_atomic(path, json.dumps(data, indent=1) + "\n")
+
+
 def write_csv(path: Path, columns: Sequence[str], rows: Iterable[Sequence[Any] | dict]) -> Path:
     """One CSV table, atomically: a header of `columns`, then each row (a sequence in column order or
     a dict keyed by column; missing dict keys are empty cells)."""
@@ -92,8 +97,28 @@ def write_csv(path: Path, columns: Sequence[str], rows: Iterable[Sequence[Any] |
     return Path(path)
 
 
-def _pid_alive(pid: int) -> bool:
+_PROC = Path("/proc/self/stat").exists()
+
+
+def process_start(pid: int) -> str | None:
+    """The kernel's start time of `pid` (Linux /proc): None when it is gone or a zombie.
+
+    The start time tells a reused pid from the process it was.
+    """
     try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
+    return None if fields[0] in ("Z", "X") else fields[19]
+
+
+def pid_alive(pid: int, start: str | None = None) -> bool:
+    """Whether process `pid` runs (with `start`, from `process_start`: and is still that process). The one
+    liveness check: temp-file owners, locks and DataLoader workers' parents are all asked this way."""
+    if _PROC:
+        now = process_start(pid)
+        return now is not None and (start is None or now == start)
+    try:  # no /proc (macOS): signal 0 only tells whether the pid exists
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
@@ -111,7 +136,7 @@ def remove_stale_temps(out: Path) -> list[Path]:
     removed = []
     for p in out.parent.iterdir():
         m = pattern.fullmatch(p.name)
-        if m and int(m.group(2)) != os.getpid() and not _pid_alive(int(m.group(2))):
+        if m and int(m.group(2)) != os.getpid() and not pid_alive(int(m.group(2))):
             shutil.rmtree(p, ignore_errors=True) if p.is_dir() and not p.is_symlink() else p.unlink(missing_ok=True)
             removed.append(p)
     return removed

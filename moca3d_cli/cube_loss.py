@@ -11,7 +11,7 @@ With the ground-truth box (Omni3D `bbox3D_cam`) split into centre, size and rota
 
 A box is placed with R_ego = R_y(yaw of the ray through *its* centre)·R_allo. The ground truth's
 allocentric rotation comes from its own ray, so the substituted ground-truth rotation is exactly
-the ground-truth box's; the reference rebuilt it with the predicted ray (spec/model.md §8.16), which
+the ground-truth box's; the reference rebuilt it with the predicted ray (docs/differences.md, MoCA3D-Cube), which
 tilts the "ground truth" in the centre and size terms by the predicted centre's yaw error.
 """
 

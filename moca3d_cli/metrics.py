@@ -1,6 +1,6 @@
 """MoCA3D's evaluation metrics, per instance and pooled (no I/O; numpy, float64).
 
-Per instance (one annotation), with the reference's definitions (spec/data_eval.md §e):
+Per instance (one annotation), with the reference's definitions (docs/metrics.md):
 
 * PAG_uv — Hungarian matching of the 8 predicted to the 8 GT corners on 2D distance, then the
   mean matched distance. `pag_uv_px512` is in 512-letterbox pixels (the reference's number),
@@ -30,13 +30,47 @@ invalid box scores 0 and stays in the mean; `n_invalid["iou3d"]` counts those bo
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from .geometry.camera import project, unproject
 from .geometry.cuboid import linear_assignment, pairwise_distances, rectify_cuboid
 from .geometry.iou3d import box3d_overlap, box3d_validity, box3d_vertex_order
 
-METRICS = ("pag_uv_px512", "pag_uv_px", "pag_uv_naive_px512", "pag_d_pct", "depth_abs_m", "nhd", "nhd_sum", "iou3d")
+
+@dataclass(frozen=True)
+class Metric:
+    """A per-instance metric's name as eval, the report, compare, training logs and the demo print it."""
+
+    key: str
+    label: str                  # as the paper names it
+    unit: str                   # short, for table headers ("" for a ratio)
+    unit_text: str              # in words, for plot axes
+    higher_is_better: bool
+
+    def column(self, sep: str = "\n") -> str:
+        return f"{self.label}{sep}{self.unit}" if self.unit else self.label
+
+    def axis(self) -> str:
+        return f"{self.label} ({self.unit_text})" if self.unit_text else self.label
+
+    def arrow(self) -> str:
+        return "↑" if self.higher_is_better else "↓"
+
+
+# The one table of metric names, labels and directions (the letterbox's pixels are px512 by the paper's frame).
+METRIC_TABLE = {m.key: m for m in (
+    Metric("pag_uv_px512", "PAG_uv", "px512", "512-letterbox px", False),
+    Metric("pag_uv_px", "PAG_uv", "px", "image px", False),
+    Metric("pag_uv_naive_px512", "PAG_uv naive", "px512", "512-letterbox px", False),
+    Metric("pag_d_pct", "PAG_d", "%", "%", False),
+    Metric("depth_abs_m", "|Δz|", "m", "m", False),
+    Metric("nhd", "NHD", "", "", False),
+    Metric("nhd_sum", "NHD sum", "", "", False),
+    Metric("iou3d", "IoU3D", "", "", True),
+)}
+METRICS = tuple(METRIC_TABLE)
 NHD_THRESHOLDS = (0.05, 0.1, 0.2, 0.5, 1.0, 2.0)
 MIN_DEPTH_M = 1e-3
 # Larger per-instance errors (px, %, m, diagonals) are no measurement: no image-scale predictor is
@@ -98,6 +132,17 @@ def _cuboid_iou(points: np.ndarray, gt_box: np.ndarray, pred_box_cam, box_rows: 
     return cuboid, iou, valid, reason
 
 
+def _nhd(gt_box: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The Hungarian matching of GT vertices to predicted points (N, 8) and the NHD: the matched
+    distances' mean over the GT box's diagonal (N,)."""
+    cost_3d = pairwise_distances(gt_box, points)
+    match_3d = linear_assignment(cost_3d)
+    dist_3d = np.take_along_axis(cost_3d, match_3d[..., None], axis=2)[..., 0]
+    diagonal = pairwise_distances(gt_box, gt_box).max(axis=(1, 2))
+    diagonal = np.where(diagonal < 1e-6, 1.0, diagonal)
+    return match_3d, dist_3d.mean(axis=1) / diagonal
+
+
 def instance_metrics(pred_uv_px512: np.ndarray, pred_depth_m: np.ndarray, gt_uv_px512: np.ndarray,
                      gt_depth_m: np.ndarray, K: np.ndarray, letterbox: np.ndarray, gt_bbox3d_cam: np.ndarray,
                      reference_yaw: bool = True, pred_box_cam: np.ndarray | None = None,
@@ -134,12 +179,7 @@ def instance_metrics(pred_uv_px512: np.ndarray, pred_depth_m: np.ndarray, gt_uv_
     points = unproject_letterboxed(pred_uv, pred_z, K, letterbox)
     box_rows = np.zeros(len(points), dtype=bool) if pred_box_cam is None else (
         np.ones(len(points), dtype=bool) if is_box is None else np.asarray(is_box, dtype=bool))
-    cost_3d = pairwise_distances(gt_box, points)
-    match_3d = linear_assignment(cost_3d)
-    dist_3d = np.take_along_axis(cost_3d, match_3d[..., None], axis=2)[..., 0]
-    diagonal = pairwise_distances(gt_box, gt_box).max(axis=(1, 2))
-    diagonal = np.where(diagonal < 1e-6, 1.0, diagonal)
-    nhd = dist_3d.mean(axis=1) / diagonal
+    match_3d, nhd = _nhd(gt_box, points)
 
     cuboid, iou, valid, reason = _cuboid_iou(points, gt_box, pred_box_cam, box_rows, reference_yaw, cuboid_tol_deg)
 

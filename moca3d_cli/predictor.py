@@ -31,6 +31,7 @@ from .errors import MocaError
 from .geometry import Letterbox, letterbox, unproject, virtual_to_depth
 from .geometry.camera import VIRTUAL_FOCAL_PX, VIRTUAL_HEIGHT_PX
 from .geometry.cuboid import infer_vertex_order, kabsch_cuboid
+from .inference import model_inputs
 
 # A focal length outside this multiple of the image height is a typo, not a lens (FOV 180° .. 0.06°):
 # it would push metric depths to overflow and the JSON to `Infinity`.
@@ -278,8 +279,9 @@ class Predictor:
         owner = torch.repeat_interleave(torch.arange(len(items), device=dev), counts)
         masks = torch.from_numpy(np.stack([it.lb.padding_mask() for it in items])).to(dev)
         box_norm = torch.as_tensor(np.concatenate([it.box_norm for it in items]), dtype=torch.float32, device=dev)
+        batch = {"features": feats[owner], "box_norm": box_norm, "padding_mask": masks[owner]}
         with torch.inference_mode():
-            outputs = self.model(feats[owner], box_norm, masks[owner])
+            outputs = self.model(*model_inputs(self.model, batch))
         maps = outputs["heatmaps"].float().cpu().numpy() if heatmaps and "heatmaps" in outputs else None
         return outputs["corners_px"].float().cpu().numpy(), outputs["depths_virtual"].float().cpu().numpy(), maps
 

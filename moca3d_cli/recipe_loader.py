@@ -95,6 +95,14 @@ def unknown_name(what: str, key: str, valid: list[str], prefix: str = "") -> str
     return f"unknown {what} '{prefix}{key}' (valid: {', '.join(prefix + v for v in valid)})"
 
 
+def parse_value(raw: str) -> Any:
+    """An override's value as YAML reads it (`3e-4`, `[a,b]`, `true`), or the text itself."""
+    try:
+        return yaml.safe_load(raw) if raw != "" else ""
+    except yaml.YAMLError:
+        return raw
+
+
 def parse_overrides(pairs: list[str] | None) -> dict:
     """`["a.b=1", "c=x"]` -> nested dict with YAML-typed values."""
     out: dict = {}
@@ -102,10 +110,7 @@ def parse_overrides(pairs: list[str] | None) -> dict:
         if "=" not in pair:
             raise MocaError(f"override '{pair}': expected key=value (e.g. train.lr=3e-4)")
         key, raw = pair.split("=", 1)
-        try:
-            value = yaml.safe_load(raw) if raw != "" else ""
-        except yaml.YAMLError:
-            value = raw
+        value = parse_value(raw)
         node = out
         parts = key.strip().split(".")
         for part in parts[:-1]:
@@ -121,6 +126,31 @@ def deep_merge(base: dict, update: dict) -> dict:
     for k, v in update.items():
         out[k] = deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
     return out
+
+
+def _coerce_scalar(value: Any, tp: Any, key: str, source: str) -> Any:
+    if tp is float:
+        if isinstance(value, str):  # YAML 1.1 reads `2e-4` (no dot) as a string
+            try:
+                value = float(value)
+            except ValueError:
+                pass
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise MocaError(f"{source}: '{key}' must be a number, got {value!r}")
+        return float(value)
+    if tp is int:
+        if isinstance(value, bool) or not (isinstance(value, int) or (isinstance(value, float) and value.is_integer())):
+            raise MocaError(f"{source}: '{key}' must be an integer, got {value!r}")
+        return int(value)
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise MocaError(f"{source}: '{key}' must be true or false, got {value!r}")
+        return value
+    if tp is str:
+        if not isinstance(value, (str, int, float)) or isinstance(value, bool):
+            raise MocaError(f"{source}: '{key}' must be a string, got {value!r}")
+        return str(value)
+    return value
 
 
 def _coerce(value: Any, tp: Any, key: str, source: str) -> Any:
@@ -163,28 +193,7 @@ def _coerce(value: Any, tp: Any, key: str, source: str) -> Any:
         if not isinstance(value, dict):
             raise MocaError(f"{source}: '{key}' must be a mapping, got {value!r}")
         return dict(value)
-    if tp is float:
-        if isinstance(value, str):  # YAML 1.1 reads `2e-4` (no dot) as a string
-            try:
-                value = float(value)
-            except ValueError:
-                pass
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise MocaError(f"{source}: '{key}' must be a number, got {value!r}")
-        return float(value)
-    if tp is int:
-        if isinstance(value, bool) or not (isinstance(value, int) or (isinstance(value, float) and value.is_integer())):
-            raise MocaError(f"{source}: '{key}' must be an integer, got {value!r}")
-        return int(value)
-    if tp is bool:
-        if not isinstance(value, bool):
-            raise MocaError(f"{source}: '{key}' must be true or false, got {value!r}")
-        return value
-    if tp is str:
-        if not isinstance(value, (str, int, float)) or isinstance(value, bool):
-            raise MocaError(f"{source}: '{key}' must be a string, got {value!r}")
-        return str(value)
-    return value
+    return _coerce_scalar(value, tp, key, source)
 
 
 def _build(cls: type[C], data: dict, source: str, prefix: str = "") -> C:

@@ -9,7 +9,8 @@ prepare:
   box_fill: projected
   sam2_checkpoint: null
 
-# moca3d train: a short schedule for a CPU (`moca3d demo`: ~4600 samples, 9 epochs: the PAG_uv margin over the box-corner baseline is thin at 6). Small batches without
+# moca3d train: a short schedule for a CPU (`moca3d demo`: ~4600 samples, 9 epochs: the PAG_uv margin over
+# the box-corner baseline is thin at 6). Small batches without
 # accumulation give more optimizer steps for the same CPU time, which is what a short run needs.
 train:
   seed: 0

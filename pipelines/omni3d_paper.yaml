@@ -5,7 +5,7 @@
 # `moca3d config omni3d_paper` prints it resolved.
 
 # moca3d prepare: MoCA3D's filtered_annotations rule set with Cube R-CNN's Base.yaml thresholds
-# (spec/data_eval.md §b). Each dropped annotation is counted under the first rule it fails.
+# (docs/prepare.md). Each dropped annotation is counted under the first rule it fails.
 prepare:
   qualities: [Good]              # quality groups kept: Good = all 8 projected corners inside the image
   ignore_names: [dontcare, ignore, void]
@@ -17,14 +17,14 @@ prepare:
   max_height_frac: 1.5           # drop if tight-box height >= this * image height
   min_area_px: 1024              # keep if the tight box covers >= this many px² in the letterbox (model.input_size)
   # The paper's data: ARKitScenes, nuScenes and Objectron have no bbox2D_tight; SAM2 completes them
-  # from the projected box (spec/data_eval.md). none (drop them) | projected | sam2.
+  # from the projected box (docs/boxfill.md). none (drop them) | projected | sam2.
   box_fill: sam2
   # A SAM2 checkpoint you supply (not downloaded): a path relative to where you run, or pass --sam2 PATH.
   sam2_checkpoint: sam2.1_hiera_large.pt
   device: null                   # SAM2's device; null: CUDA if available
   splits: [train, val, test]
 
-# moca3d train: the paper's schedule (spec/model.md §6), with the LR schedule stepped per optimizer
+# moca3d train: the paper's schedule (docs/train.md), with the LR schedule stepped per optimizer
 # step (the reference's runs at half speed) and batch × accumulation × GPUs kept at 192.
 train:
   seed: 42
@@ -59,7 +59,7 @@ aug:
   noise_start_epoch: 5
   clamp_corners: true            # reference: rotated corner labels clamped to [0, 1]; false keeps them unclamped
 
-# The network (spec/model.md §2–§3): the released model's sizes and in-model augmentation.
+# The network (docs/train.md): the released model's sizes and in-model augmentation.
 # Keys with "reference" comments keep the reference's behaviour so its checkpoint reproduces.
 model:
   head: heatmap                  # heatmap (MoCA3D) | direct (regression ablation)
@@ -98,7 +98,7 @@ model:
   direct_hidden: 512
   direct_max_depth: 100.0        # virtual depth that a normalised output of 1 means
 
-# Losses (spec/model.md §5). schedule: reference (what the released weights used: fine steps to
+# Losses (docs/train.md). schedule: reference (what the released weights used: fine steps to
 # 2 and depth to 1 after the 5% warm-up, depth ramps to 5) | paper (fine 0→2, depth 0→5).
 loss:
   schedule: reference
@@ -122,7 +122,7 @@ loss:
   direct_weight_depth: 5.0
   direct_beta: 0.01
 
-# moca3d eval (spec/data_eval.md §e): the reference's protocol on the test split. rectify:
+# moca3d eval (docs/eval.md): the reference's protocol on the test split. rectify:
 # reference (its IoU3D rectification, mirrored-yaw order inference included) | corrected.
 eval:
   split: test
@@ -134,9 +134,9 @@ eval:
   baseline_height_m: 1.0         # box_corners baseline: depth of an object this tall filling its 2D box
   match_iou: 0.5                 # Omni3D-format predictions: a detection matches GT at 2D IoU >= this (Hungarian)
   match_category: false          # true: the matched detection must have the GT's category
-  omni3d_bbox: xyxy              # how the file writes `bbox`: xyxy (DESIGN §6) or xywh (COCO, detectron2's json dumps)
+  # how the file writes `bbox`: xyxy (docs/formats.md) or xywh (COCO, detectron2's json dumps)
+  omni3d_bbox: xyxy
   cuboid_tol_deg: 1.0            # a predicted box whose corner angles stray further from 90° is no cuboid (IoU3D 0)
-  nhead: null                    # head count of a checkpoint that records no config (model.nhead=N); null: its own
 
 # moca3d cache-features: frozen DINOv3 ViT-L/16, last block after the final LayerNorm, patch tokens,
 # letterbox of the prepared artifact (model.input_size) -> (1024, 32, 32) float16 per image (2 MiB); the
@@ -163,8 +163,8 @@ predict:
   categories: []                 # detections: keep these category_id (empty: all)
   ignore_exif: false             # read pictures in stored orientation (boxes then refer to stored pixels)
   max_side_px: 4096              # longer pictures are decoded at 1/2, 1/4 or 1/8 (boxes stay in full pixels)
-  min_box_area_px: null          # warn below this 512-frame box area; null: prepare.min_area_px (training's smallest)
-  nhead: null                    # head count of a checkpoint that records no config (model.nhead=N); null: its own
+  # warn below this letterbox-frame box area; null: prepare.min_area_px (the smallest box training saw)
+  min_box_area_px: null
 
 # MoCA3D-Cube (train.task: cube, moca3d_cube.yaml): the reference's MoCA_cube_config adapter and loss.
 cube:

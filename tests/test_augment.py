@@ -2,6 +2,7 @@
 
 import numpy as np
 import torch
+from oracles import hflip
 from recipes import letterbox_px, section
 
 from moca3d_cli.data.augment import (
@@ -10,7 +11,6 @@ from moca3d_cli.data.augment import (
     apply_batch,
     augment_sample,
     box_jitter,
-    hflip,
     rotate,
     rotate_points,
 )

@@ -2,6 +2,7 @@
 
 import json
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import pytest
 import yaml
@@ -217,3 +218,19 @@ def test_predict_and_demo_take_recipe_overrides(tmp_path, capsys):
         assert len(err) == 1, (args, err)
         assert needle in err[0], (args, err)
     assert (demo_out / "synth").is_dir()
+
+
+def test_the_override_grammar_is_unambiguous(tmp_path, monkeypatch):
+    from moca3d_cli.commands import split_arguments
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "predict.min_score=0.9").write_text("a file named like an override")
+    overrides, paths = split_arguments("predict", ["a.png", "predict.min_score=0.3", "./predict.min_score=0.9"],
+                                       paths=True)
+    # the same text is an override whether or not a file of that name exists; ./ makes it the file
+    assert overrides == ["predict.min_score=0.3"] and paths == [Path("a.png"), Path("predict.min_score=0.9")]
+    assert split_arguments("predict", ["predict.min_score=0.9"], paths=True) == (["predict.min_score=0.9"], [])
+    with pytest.raises(MocaError, match=r"unknown recipe section 'predcit' — did you mean 'predict'\?; a file"):
+        split_arguments("predict", ["predcit.min_score=1"], paths=True)
+    with pytest.raises(MocaError, match="not an override of a recipe section"):
+        split_arguments("eval", ["some/path"], paths=False)

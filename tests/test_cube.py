@@ -5,6 +5,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from oracles import egocentric_to_allocentric, matrix_to_rotation_6d
 from recipes import model_config, section
 from safetensors.torch import load_file
 
@@ -16,8 +17,6 @@ from moca3d_cli.geometry.rotation import (
     allocentric_to_egocentric,
     box_corners,
     box_parameters,
-    egocentric_to_allocentric,
-    matrix_to_rotation_6d,
     ray_yaw,
     rotation_6d_to_matrix,
     yaw_matrix,
@@ -109,7 +108,7 @@ def test_priors_recover_centre_and_cube_radius_from_exact_corners():
 
 
 def test_letterbox_corners_and_virtual_depth_back_project_metrically():
-    # The reference back-projects 512-frame pixels with the original K and virtual depth (§8.16);
+    # The reference back-projects 512-frame pixels with the original K and virtual depth (docs/differences.md);
     # undoing the letterbox and the virtual scale first gives the metric box.
     boxes = random_boxes(6, seed=2)
     W, H = 1242, 375

@@ -18,7 +18,7 @@ SMALL = dict(feature_channels=32, d_model=64, nhead=4, encoder_layers=1, decoder
 
 
 def test_image_pe_is_unnormalised_and_y_first():
-    pe = PositionEmbeddingSine(192)(torch.zeros(1, 1, 32, 32))
+    pe = PositionEmbeddingSine(192, model_config().pe_temperature)(torch.zeros(1, 1, 32, 32))
     assert pe.shape == (1, 384, 32, 32)
     i, j = 2, 5                              # row 2 -> y = 3, column 5 -> x = 6 (1-based, no 2π)
     assert pe[0, 0, i, j].item() == pytest.approx(math.sin(3))
@@ -120,8 +120,9 @@ def test_soft_argmax_padding_fix():
     heat[0, 0, 100, 20] = 0.05                # a weak peak inside the image, padding is 0
     valid = torch.zeros(1, 1, 128, 128)
     valid[:, :, 64:] = 1
-    ref = SoftArgmax2D(100.0)(heat, valid)[0, 0]
-    fixed = SoftArgmax2D(100.0, mask_padding=True)(heat, valid)[0, 0]
+    beta = model_config().soft_argmax_beta
+    ref = SoftArgmax2D(beta)(heat, valid)[0, 0]
+    fixed = SoftArgmax2D(beta, mask_padding=True)(heat, valid)[0, 0]
     # Reference: exp(0) weight on every padded cell pulls the estimate towards the map's centre.
     assert ref[1] < 90
     w = torch.exp(100 * heat[0, 0]) * valid[0, 0]

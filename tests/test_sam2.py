@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 import yaml
+from oracles import sam2_hf_folder
 from safetensors.torch import load_file, save_file
 
 from moca3d_cli.data.sam2_boxes import Sam2BoxFiller, mask_boxes
@@ -19,7 +20,6 @@ from moca3d_cli.model.sam2 import (
     RELEASED_SIZES,
     Sam2Arch,
     Sam2Predictor,
-    convert_to_hf,
     infer_architecture,
     load_sam2,
     original_state_dict_from_hf,
@@ -52,7 +52,7 @@ def original(tiny_pt):
 
 @pytest.fixture(scope="module")
 def hf_dir(tiny_pt, tmp_path_factory):
-    return convert_to_hf(tiny_pt, tmp_path_factory.mktemp("sam2_hf") / "tiny")
+    return sam2_hf_folder(tiny_pt, tmp_path_factory.mktemp("sam2_hf") / "tiny")
 
 
 @pytest.fixture(scope="module")
@@ -246,12 +246,6 @@ def test_hf_folder_key_errors(tmp_path, hf_dir, change):
         load_sam2(folder, device="cpu")
     msg = _one_line_naming(e, key)
     assert "model.safetensors" in msg and ("missing" if change == "missing" else "wrong shapes") in msg
-
-
-def test_convert_refuses_existing_folder(tiny_pt, hf_dir):
-    with pytest.raises(MocaError) as e:
-        convert_to_hf(tiny_pt, hf_dir)
-    _one_line_naming(e, str(hf_dir))
 
 
 @pytest.mark.parametrize("change", ["missing", "shape"])

@@ -79,3 +79,38 @@ def test_each_module_imports_alone():
               "    importlib.import_module(name)\n")
     done = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
+
+
+# run_demo belongs to the demo's own rework (its settings moving into pipelines/demo.yaml); the rule holds
+# for every other function.
+LONG_FUNCTION_EXEMPT = {("moca3d_cli/stages/demo.py", "run_demo")}
+
+
+def test_no_function_is_over_60_lines():
+    long = []
+    for path in sorted(PACKAGE.rglob("*.py")):
+        rel = str(path.relative_to(ROOT))
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                lines = node.end_lineno - node.lineno + 1
+                if lines > 60 and (rel, node.name) not in LONG_FUNCTION_EXEMPT:
+                    long.append(f"{rel}:{node.lineno} {node.name} ({lines} lines)")
+    assert long == []
+
+
+def test_cli_is_thin():
+    assert len((PACKAGE / "cli.py").read_text().splitlines()) < 300
+
+
+def test_no_line_is_over_120_characters():
+    # ruff holds Python to 120 (E501); the other text the repository runs or reads (recipes, scripts,
+    # pyproject) keeps the same limit.
+    listed = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True, check=True).stdout.split()
+    long = []
+    for name in listed:
+        path = ROOT / name
+        if name.startswith("tests/fixtures/") or not path.is_file():
+            continue
+        if path.suffix in {".py", ".yaml", ".yml", ".toml", ".sh", ".cfg"} or path.name == "Makefile":
+            long += [f"{name}:{i}" for i, line in enumerate(path.read_text().splitlines(), 1) if len(line) > 120]
+    assert long == []

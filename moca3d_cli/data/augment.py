@@ -1,4 +1,5 @@
-"""Feature-space augmentation for training on cached DINOv3 maps (spec/model.md §7, fixed per §8).
+"""Feature-space augmentation for training on cached DINOv3 maps (docs/train.md; what differs from the
+reference: docs/differences.md).
 
 A sample is a dict of tensors: `features` (C, h, w) float, `padding_mask` (S, S) bool (True =
 padding), `corners_norm` (8, 2), `depth_virtual` (8,), `box_norm` (4,) x1,y1,x2,y2, all in [0, 1]
@@ -57,14 +58,6 @@ def hflip_labels(sample: dict) -> dict:
     out["depth_virtual"] = sample["depth_virtual"][_FLIP]
     x1, y1, x2, y2 = sample["box_norm"].unbind(-1)
     out["box_norm"] = torch.stack([1.0 - x2, y1, 1.0 - x1, y2])
-    return out
-
-
-def hflip(sample: dict) -> dict:
-    """Mirror features, padding mask and labels left-right."""
-    out = hflip_labels(sample)
-    out["features"] = sample["features"].flip(-1)
-    out["padding_mask"] = sample["padding_mask"].flip(-1)
     return out
 
 

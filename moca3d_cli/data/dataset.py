@@ -4,7 +4,7 @@ The sampler draws an epoch of a fixed number of annotations with replacement: a 
 with probability ∝ √(its image count, counted from the data), then an annotation uniformly inside it.
 Each drawn key is `(row, epoch, draw)`; the epoch and the draw number travel to the DataLoader worker
 with the key, so augmentation switches on with the epoch in every worker (the reference's
-`set_epoch` never reaches persistent workers, spec/model.md §8.3), and each sample's random numbers
+`set_epoch` never reaches persistent workers, docs/differences.md), and each sample's random numbers
 come from (seed, epoch, draw) alone — the same with 0 or N workers, on any rank, after a resume.
 """
 
@@ -15,7 +15,7 @@ import torch
 from torch.utils.data import Dataset, Sampler
 
 from ..errors import MocaError
-from ..geometry import letterbox_arrays, padding_masks
+from ..geometry import letterbox_arrays, padding_masks, virtual_scale
 from .augment import FeatureAugment, neutral_params
 from .samples import Samples
 
@@ -121,8 +121,9 @@ class FeatureSamples(Dataset):
         self._new_wh = np.stack([new_w[img], new_h[img]], 1)
         self._pads = np.rint(samples.letterbox[:, 1:3]).astype(np.int64)
         fy = samples.K[:, 1, 1].astype(np.float64)
-        # metres = virtual / (H / f_y): what validation needs to turn predicted depths into metres.
-        self._virtual_per_m = (samples.height[img] / fy).astype(np.float32)
+        self._height_px = samples.height[img]
+        # virtual depth per metre, H / f_y: MoCA3D-Cube's input for turning its depths into metres
+        self._virtual_per_m = virtual_scale(self._height_px, fy).astype(np.float32)
 
     def __len__(self) -> int:
         return len(self.samples)
@@ -154,6 +155,7 @@ class FeatureSamples(Dataset):
             item["K"] = torch.from_numpy(s.K[row].copy())
             item["letterbox"] = torch.from_numpy(s.letterbox[row].copy())
             item["bbox3d_cam"] = torch.from_numpy(s.bbox3d_cam[row].copy())
+            item["height_px"] = torch.tensor(int(self._height_px[row]))
         item["virtual_per_m"] = torch.tensor(self._virtual_per_m[row])
         item["ann_id"] = torch.tensor(int(s.ann_id[row]))
         item["row"] = torch.tensor(int(row))

@@ -22,7 +22,7 @@ from typing import Callable
 import h5py
 import numpy as np
 
-from ..artifacts import atomic_path, write_atomic
+from ..artifacts import atomic_path, write_json_atomic
 from ..console import log
 from ..errors import MocaError
 
@@ -59,10 +59,6 @@ def _plain(value):
 
 def read_attrs(f: h5py.File) -> dict:
     return {k: _plain(v) for k, v in f.attrs.items()}
-
-
-def atomic_write_json(path: Path, data: dict) -> None:
-    write_atomic(path, json.dumps(data, indent=1) + "\n")
 
 
 def check_compatible(path: Path, stored: dict, wanted: dict) -> None:
@@ -154,7 +150,7 @@ class StoreWriter:
         tail = [r for r in attempted if r >= self.progress["next"]]
         if tail:
             self.progress["next"] = max(tail) + 1
-        atomic_write_json(self.progress_path, self.progress)
+        write_json_atomic(self.progress_path, self.progress)
 
     def close(self) -> None:
         if self._file.id.valid:
@@ -162,7 +158,7 @@ class StoreWriter:
 
 
 def write_shard_manifest(directory: Path, stem: str, info: dict) -> None:
-    atomic_write_json(Path(directory) / f"{stem}.json", info)
+    write_json_atomic(Path(directory) / f"{stem}.json", info)
 
 
 def shard_manifests(directory: Path, pattern: re.Pattern = _SHARD_RE) -> dict[int, dict]:

@@ -1,4 +1,4 @@
-"""Which annotations become samples: the reference's rule set (spec/data_eval.md §b), vectorised.
+"""Which annotations become samples: the reference's rule set (docs/prepare.md), vectorised.
 
 Every dropped annotation gets exactly one reason, the first rule it fails in `REASONS` order
 (the reference's order, with our structural drops first). Thresholds come from the recipe's

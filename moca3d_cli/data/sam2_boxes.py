@@ -6,13 +6,12 @@ extent becomes the box, as the reference's `fill_missing_bbox2d_sam2.py` does.
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
 
-from ..artifacts import cached_sha256
+from ..artifacts import atomic_path, cached_sha256
 from ..errors import MocaError
 from ..geometry import project
 
@@ -227,12 +226,10 @@ _STR_COLUMNS = ("file_name", "file_path")
 
 
 def write_box_table(path: Path, table: BoxTable, attrs: dict) -> None:
-    """`boxes.h5`: one dataset per BoxTable column; written under a temporary name and renamed."""
+    """`boxes.h5`: one dataset per BoxTable column, written atomically (artifacts.atomic_path)."""
     import h5py
 
-    path = Path(path)
-    tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
-    with h5py.File(tmp, "w") as f:
+    with atomic_path(Path(path)) as tmp, h5py.File(tmp, "w") as f:
         for fld in fields(BoxTable):
             value = getattr(table, fld.name)
             if fld.name in _STR_COLUMNS:
@@ -241,7 +238,6 @@ def write_box_table(path: Path, table: BoxTable, attrs: dict) -> None:
                 f.create_dataset(fld.name, data=value)
         for k, v in attrs.items():
             f.attrs[k] = v
-    os.replace(tmp, path)
 
 
 def read_box_table(path: Path) -> tuple[BoxTable, dict]:

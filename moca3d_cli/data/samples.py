@@ -1,4 +1,4 @@
-"""`prepared/samples.h5`: the training/eval table, one row per kept annotation (DESIGN §5).
+"""`prepared/samples.h5`: the training/eval table, one row per kept annotation (docs/formats.md).
 
 Rows reference an image table (`images/` group) by `image_index`; training, feature caching and
 evaluation read this file, never the annotation JSON.

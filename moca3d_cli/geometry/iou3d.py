@@ -210,6 +210,38 @@ def _polygon_areas(poly: np.ndarray, count: np.ndarray, n: np.ndarray) -> np.nda
     return 0.5 * np.abs(np.where(np.arange(poly.shape[1] - 1) < count[:, None], triple, 0.0).sum(axis=1))
 
 
+def _clip_by_planes(poly: np.ndarray, count: np.ndarray, src: np.ndarray, rows: tuple, planes: tuple,
+                    same: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every polygon clipped by the 6 planes of the other box (`rows`: side, pair, face of each polygon;
+    `planes`: normals and offsets by side, pair, plane); returns the buffer, the counts and `src`."""
+    side, pair, face = rows
+    clip_n, clip_d = planes
+    for k in range(6):
+        if not count.size:
+            break
+        sd, pr = side[src], pair[src]
+        n_k = clip_n[sd, pr, k]
+        # A's face i is not clipped by the plane of a B face it duplicates (d = +inf never cuts).
+        d_k = np.where((sd == 0) & same[pr, face[src], k], np.inf, clip_d[sd, pr, k])
+        width = int(count.max()) + 1
+        s = _dot(poly[:, :width], n_k) - d_k[:, None]
+        live = np.arange(width) < count[:, None]
+        inside = s <= 0.0
+        survives = (live & inside).any(axis=1)
+        cut = np.flatnonzero(survives & (live & ~inside).any(axis=1))
+        if cut.size:
+            clipped, clipped_count = _clip(poly[cut, :width], count[cut], s[cut])
+            if clipped.shape[1] > poly.shape[1]:
+                poly = np.concatenate([poly, np.zeros((poly.shape[0], clipped.shape[1] - poly.shape[1], 3))], axis=1)
+            poly[cut, :clipped.shape[1]] = clipped
+            count[cut] = clipped_count
+        count[~survives] = 0
+        if (count == 0).mean() > 0.25:
+            keep = count > 0
+            poly, count, src = poly[keep], count[keep], src[keep]
+    return poly, count, src
+
+
 def _overlap_chunk(a: np.ndarray, b: np.ndarray):
     shift = a.mean(axis=1, keepdims=True)  # small coordinates: no cancellation far from the origin
     a, b = a - shift, b - shift
@@ -250,29 +282,7 @@ def _overlap_chunk(a: np.ndarray, b: np.ndarray):
     poly[:, :4], poly[:, 4] = quads, quads[:, 0]
     count = np.full(quads.shape[0], 4)
     src = np.arange(quads.shape[0])
-    for k in range(6):
-        if not count.size:
-            break
-        sd, pr = side[src], pair[src]
-        n_k = clip_n[sd, pr, k]
-        # A's face i is not clipped by the plane of a B face it duplicates (d = +inf never cuts).
-        d_k = np.where((sd == 0) & same[pr, face[src], k], np.inf, clip_d[sd, pr, k])
-        width = int(count.max()) + 1
-        s = _dot(poly[:, :width], n_k) - d_k[:, None]
-        live = np.arange(width) < count[:, None]
-        inside = s <= 0.0
-        survives = (live & inside).any(axis=1)
-        cut = np.flatnonzero(survives & (live & ~inside).any(axis=1))
-        if cut.size:
-            clipped, clipped_count = _clip(poly[cut, :width], count[cut], s[cut])
-            if clipped.shape[1] > poly.shape[1]:
-                poly = np.concatenate([poly, np.zeros((poly.shape[0], clipped.shape[1] - poly.shape[1], 3))], axis=1)
-            poly[cut, :clipped.shape[1]] = clipped
-            count[cut] = clipped_count
-        count[~survives] = 0
-        if (count == 0).mean() > 0.25:
-            keep = count > 0
-            poly, count, src = poly[keep], count[keep], src[keep]
+    poly, count, src = _clip_by_planes(poly, count, src, (side, pair, face), (clip_n, clip_d), same)
     width = int(count.max()) + 1 if count.size else 1
     own_n, own_d = (np.stack([na, nb])[side[src], pair[src], face[src]],
                     np.stack([da, db])[side[src], pair[src], face[src]])

@@ -32,11 +32,6 @@ def rotation_6d_to_matrix(d6: torch.Tensor) -> torch.Tensor:
     return torch.stack([b1, b2, b3], dim=-2)
 
 
-def matrix_to_rotation_6d(R: torch.Tensor) -> torch.Tensor:
-    """(…, 3, 3) -> (…, 6): its first two rows; the inverse of `rotation_6d_to_matrix` on rotations."""
-    return R[..., :2, :].reshape(*R.shape[:-2], 6)
-
-
 def yaw_matrix(yaw: torch.Tensor) -> torch.Tensor:
     """(…,) angles -> (…, 3, 3) rotations about the camera's y axis, taking +z to (sin, 0, cos)."""
     c, s = torch.cos(yaw), torch.sin(yaw)
@@ -54,11 +49,6 @@ def ray_yaw(centre: torch.Tensor) -> torch.Tensor:
 def allocentric_to_egocentric(R_allo: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
     """(…, 3, 3) allocentric rotations of boxes at `centre` (…, 3) -> camera-frame rotations."""
     return yaw_matrix(ray_yaw(centre)) @ R_allo
-
-
-def egocentric_to_allocentric(R_ego: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
-    """Inverse of `allocentric_to_egocentric`."""
-    return yaw_matrix(ray_yaw(centre)).transpose(-1, -2) @ R_ego
 
 
 def box_corners(centre: torch.Tensor, size: torch.Tensor, R: torch.Tensor) -> torch.Tensor:

@@ -16,7 +16,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from ..artifacts import cached_sha256
+from ..artifacts import atomic_path, cached_sha256
 from ..devices import resolve_device
 from ..errors import MocaError
 
@@ -161,10 +161,8 @@ def original_config(sd: dict, source: str) -> dict:
         _layerscale="blocks.0.ls1.gamma" in sd, _bias_mask=bias_mask)
 
 
-def convert_original(sd: dict, source: str = "checkpoint") -> tuple[dict, dict, dict]:
-    """(transformers state dict, config kwargs, {transformers key: original key}) — strict on both sides."""
-    kw = original_config(sd, source)
-    layerscale, bias_mask = kw.pop("_layerscale"), kw.pop("_bias_mask")
+def _check_keys(sd: dict, kw: dict, layerscale: bool, bias_mask: bool, source: str) -> None:
+    """The original state dict holds exactly the keys of the ViT its shapes describe (one line otherwise)."""
     dim, depth, ffn = kw["hidden_size"], kw["num_hidden_layers"], "swiglu" if kw["use_gated_mlp"] else "mlp"
     expected = ["cls_token", "mask_token", "patch_embed.proj.weight", "patch_embed.proj.bias", "norm.weight",
                 "norm.bias"]
@@ -181,6 +179,14 @@ def convert_original(sd: dict, source: str = "checkpoint") -> tuple[dict, dict, 
         more = f" and {len(unexpected) - 1} more" if len(unexpected) > 1 else ""
         raise MocaError(f"{source}: unexpected key '{unexpected[0]}'{more} (not part of a DINOv3 ViT with "
                         f"width {dim}, depth {depth}, ffn {ffn})")
+
+
+def convert_original(sd: dict, source: str = "checkpoint") -> tuple[dict, dict, dict]:
+    """(transformers state dict, config kwargs, {transformers key: original key}) — strict on both sides."""
+    kw = original_config(sd, source)
+    layerscale, bias_mask = kw.pop("_layerscale"), kw.pop("_bias_mask")
+    dim, depth, ffn = kw["hidden_size"], kw["num_hidden_layers"], "swiglu" if kw["use_gated_mlp"] else "mlp"
+    _check_keys(sd, kw, layerscale, bias_mask, source)
 
     out: dict = {}
     origin: dict = {}
@@ -394,5 +400,6 @@ def make_random_original_checkpoint(path: str | Path, embed_dim: int = 64, depth
     sd["norm.weight"], sd["norm.bias"] = 1 + 0.2 * randn(d), 0.1 * randn(d)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    torch.save(sd, path)
+    with atomic_path(path) as tmp:
+        torch.save(sd, tmp)
     return path

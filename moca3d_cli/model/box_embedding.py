@@ -26,7 +26,7 @@ def box_keypoints(box_norm: torch.Tensor) -> torch.Tensor:
 class BoxEmbedding(nn.Module):
     """Unlike the image PE, coordinates in [0, 1] are scaled by 2π and channels are [x, y]."""
 
-    def __init__(self, d_model: int, temperature: float = 10000.0):
+    def __init__(self, d_model: int, temperature: float):
         super().__init__()
         self.num_pos_feats = d_model // 2
         self.temperature = temperature

@@ -15,7 +15,7 @@ feature and the intrinsics K:
   (dx_n, dy_n, dlog z), log-size residual (3), 6D allocentric rotation, uncertainty μ.
 
 Unlike the reference, which back-projects 512-letterbox pixels with the original K and virtual
-depth (spec/model.md §8.16), the corners are back-projected in original-image pixels with metric
+depth (docs/differences.md, MoCA3D-Cube), the corners are back-projected in original-image pixels with metric
 depth, so the priors are metric and a zero residual means "the box the corners describe".
 """
 
@@ -200,6 +200,8 @@ class CubeHead(nn.Module):
 
 class MoCA3DCube(nn.Module):
     """MoCA3D (`moca`) with the Cube adapter (`cube`) on its corners, depths and decoder feature."""
+
+    INPUTS = MoCA3D.INPUTS + ("K", "letterbox", "virtual_per_m")
 
     def __init__(self, moca: MoCA3D, config: CubeConfig):
         super().__init__()

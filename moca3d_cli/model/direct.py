@@ -2,7 +2,7 @@
 fed to a 2-layer MLP that regresses the 8 corners and 8 depths (no heatmaps, no soft-argmax).
 
 Corners are predicted relative to the box (centre + offset × size) so that the regression target
-is box-invariant; depths as a sigmoid fraction of `max_depth` (the §10 loss's clamp(d/100, 0, 1)).
+is box-invariant; depths as a sigmoid fraction of `max_depth` (the reference loss's clamp(d/100, 0, 1)).
 """
 
 from __future__ import annotations

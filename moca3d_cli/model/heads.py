@@ -18,12 +18,12 @@ def _head(channels: int, final: nn.Module) -> nn.Sequential:
 
 class DenseHeads(nn.Module):
     """Conv3×3 → ReLU → Conv1×1 → activation. Conv biases start at 0, the heatmap's last at
-    `heatmap_bias` so that initial heatmaps are ≈ sigmoid(−2.19) = 0.1, not 0.5.
+    `heatmap_bias` (the recipe's model.heatmap_bias_init: −2.19 makes initial heatmaps ≈ 0.1, not 0.5).
 
     Both heads run as one: a 3×3 convolution with both heads' filters stacked (one pass over the
     128×128 input instead of two) and a grouped 1×1 convolution (each head reads its own half)."""
 
-    def __init__(self, channels: int, heatmap_bias: float = -2.19):
+    def __init__(self, channels: int, heatmap_bias: float):
         super().__init__()
         self.heads_dict = nn.ModuleDict({HEATMAPS: _head(channels, nn.Sigmoid()),
                                          DEPTHS: _head(channels, nn.Softplus())})

@@ -34,6 +34,9 @@ from .upsample import UpsampleLayer, map_format
 
 
 class MoCA3D(nn.Module):
+    # the batch keys `forward` takes, in order (inference.model_inputs)
+    INPUTS = ("features", "box_norm", "padding_mask")
+
     def __init__(self, config: MoCA3DConfig):
         super().__init__()
         cfg = self.config = config.validate()

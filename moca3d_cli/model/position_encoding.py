@@ -22,7 +22,7 @@ class PositionEmbeddingSine(nn.Module):
     """Image-grid encoding, as the reference calls DETR's: mask None, positions 1..H and 1..W
     (cumulative sums of ones, not normalised, no 2π), channels [pos_y, pos_x]."""
 
-    def __init__(self, num_pos_feats: int, temperature: float = 10000.0):
+    def __init__(self, num_pos_feats: int, temperature: float):
         super().__init__()
         self.num_pos_feats = num_pos_feats
         self.temperature = temperature

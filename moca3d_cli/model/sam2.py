@@ -18,9 +18,7 @@ config enables it), logits upsampled to the original size and thresholded at 0.
 from __future__ import annotations
 
 import json
-import os
 import re
-import shutil
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -522,23 +520,3 @@ def hf_model_from_original(ckpt_path, config_path=None) -> torch.nn.Module:
         model = Sam2Model(arch.hf_config())
     model.load_state_dict(hf_state_dict_from_original(sd, model, ckpt_path, arch), strict=True, assign=True)
     return model.float().eval()
-
-
-def convert_to_hf(ckpt_path, out_dir, config_path=None) -> Path:
-    """Write an original SAM2 checkpoint as a Hugging Face folder that `Sam2Model.from_pretrained` loads.
-
-    Written to a temporary sibling and renamed, so an interrupted conversion leaves no folder that
-    looks complete.
-    """
-    ckpt_path, out_dir = Path(ckpt_path), Path(out_dir)
-    if out_dir.exists():
-        raise MocaError(f"{out_dir}: already exists; choose another output folder")
-    model = hf_model_from_original(ckpt_path, config_path)
-    tmp = out_dir.with_name(f".{out_dir.name}.tmp-{os.getpid()}")
-    try:
-        with _transformers_silent():
-            model.save_pretrained(tmp)
-        tmp.rename(out_dir)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-    return out_dir

@@ -12,7 +12,7 @@ from torch import nn
 
 
 class SoftArgmax2D(nn.Module):
-    def __init__(self, beta: float = 100.0, mask_padding: bool = False):
+    def __init__(self, beta: float, mask_padding: bool = False):
         super().__init__()
         self.beta = beta
         self.mask_padding = mask_padding

@@ -20,9 +20,9 @@ from typing import Optional
 
 import numpy as np
 
-from ..artifacts import MANIFEST, input_ref, read_manifest, write_manifest
+from ..artifacts import MANIFEST, input_ref, read_manifest, write_json_atomic, write_manifest
 from ..console import log, progress_bar
-from ..data.features import atomic_write_json, last_shard_merges, shard_manifests, shard_rows
+from ..data.features import last_shard_merges, shard_manifests, shard_rows
 from ..data.omni3d import SPLITS, no_gc
 from ..data.paths import image_path
 from ..data.sam2_boxes import (
@@ -138,7 +138,7 @@ def _check_out(out: Path, stem: str, count: int, resume: bool) -> None:
     if part.exists() and not resume:
         raise MocaError(f"{out}: holds a started run ({part.name}); pass --resume to continue it or choose another "
                         "--out")
-    ours = rf"boxes-\d{{5}}-of-{count:05d}\.(part\.jsonl|json)(\.tmp-\d+)?"
+    ours = rf"\.?boxes-\d{{5}}-of-{count:05d}\.(part\.jsonl|json)(\.tmp-\d+)?"
     foreign = [p.name for p in out.iterdir() if p != part and (count == 1 or not re.fullmatch(ours, p.name))]
     if foreign and not resume:
         raise MocaError(f"{out}: exists and holds {foreign[0]}; choose another --out")
@@ -150,6 +150,22 @@ def _load(cfg: BoxfillConfig, omni3d: list, sam2: Path) -> tuple[list, list[Imag
     work = [w for f in files for w in missing_box_work(f)]
     inputs = [input_ref(f.name, f.path) for f in files] + [input_ref("sam2", sam2)]
     return files, work, inputs
+
+
+def run_boxfill_command(omni3d: list | None, images_root: Path | None, sam2: Path | None, out: Path, *,
+                        device: str | None, sam2_config: Path | None, splits: list[str] | None, shard: str | None,
+                        resume: bool, dry_run: bool, merge_only: bool) -> dict:
+    """`moca3d boxfill`: `merge_only` joins the shards in `out`; otherwise complete the boxes (shard `I/N`)."""
+    from .cache_features import parse_shard
+
+    if merge_only:
+        return merge(out)
+    if not omni3d or images_root is None or sam2 is None:
+        raise MocaError("--omni3d, --images-root and --sam2 are required (except with --merge)")
+    cfg = BoxfillConfig(device=device, sam2_config=str(sam2_config) if sam2_config else None)
+    if splits:
+        cfg.splits = list(splits)
+    return run_boxfill(cfg, omni3d, images_root, sam2, out, shard=parse_shard(shard), resume=resume, dry_run=dry_run)
 
 
 def run_boxfill(cfg: BoxfillConfig, omni3d: list, images_root: Path, sam2: Path, out: Path, *,
@@ -192,7 +208,7 @@ def run_boxfill(cfg: BoxfillConfig, omni3d: list, images_root: Path, sam2: Path,
         log(f"boxfill: {manifest['stats']['ok']} of {manifest['stats']['annotations']} boxes from "
             f"{len(records)} images -> {out}")
         return manifest["stats"]
-    atomic_write_json(out / f"{stem}.json",
+    write_json_atomic(out / f"{stem}.json",
                       {**header, "inputs_full": inputs, "seconds": seconds, "images": len(records)})
     return _maybe_merge(out, count)
 

@@ -161,6 +161,20 @@ def _estimate(backbone, batch: int, size: int) -> float:
     return (time.perf_counter() - t0) / batch
 
 
+def run_cache_features_command(cfg: FeaturesConfig, prepared: Path | None, backbone: Path | None, out: Path, *,
+                               shard: str | None, resume: bool, dry_run: bool, merge_only: bool) -> dict:
+    """`moca3d cache-features`: `merge_only` joins the shards in `out`; otherwise compute (shard `I/N`).
+    `backbone` may be a Hub id."""
+    from ..hub import resolve_backbone
+
+    if merge_only:
+        return merge(out)
+    if prepared is None or backbone is None:
+        raise MocaError("--prepared and --backbone are required (except with --merge)")
+    return run_cache_features(prepared, resolve_backbone(backbone), out, cfg, shard=parse_shard(shard),
+                              resume=resume, dry_run=dry_run)
+
+
 def run_cache_features(prepared: Path, backbone: Path, out: Path, cfg: FeaturesConfig,
                        shard: tuple[int, int] | None = None, resume: bool = False, dry_run: bool = False) -> dict:
     """Compute the features of every unique image of `prepared` (or of one shard). Returns the stats."""

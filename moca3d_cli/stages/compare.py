@@ -20,17 +20,18 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..artifacts import read_manifest
+from ..artifacts import read_manifest, write_atomic
 from ..console import print_table
 from ..errors import MocaError
+from ..metrics import METRIC_TABLE
 from . import eval_report as report
 
 PAPER_SOURCES = {"KITTI": "KITTI", "nuScenes": "nuScenes", "Objectron": "Objectron", "ARKitScenes": "ARKitScenes",
                  "SUNRGBD": "SUN RGB-D", "Hypersim": "Hypersim"}
-# metric key, column label, higher is better
-TABLES = {"Table 1: projected corners (PAG_uv in 512-letterbox px, PAG_d in %)":
-          [("pag_uv_px512", "PAG_uv", False), ("pag_d_pct", "PAG_d", False)],
-          "Table 2: 3D box (NHD, IoU3D)": [("nhd", "NHD", False), ("iou3d", "IoU3D", True)]}
+# metric key, column label, higher is better (metrics.METRIC_TABLE)
+TABLES = {title: [(k, METRIC_TABLE[k].label, METRIC_TABLE[k].higher_is_better) for k in keys] for title, keys in
+          (("Table 1: projected corners (PAG_uv in 512-letterbox px, PAG_d in %)", ("pag_uv_px512", "pag_d_pct")),
+           ("Table 2: 3D box (NHD, IoU3D)", ("nhd", "iou3d")))}
 TOTAL = "Total"
 
 
@@ -230,5 +231,5 @@ def run_compare(runs: list[Path], out: Path | None = None, *, baseline: bool = T
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
         for name, text in texts.items():
-            (out / name).write_text(text, encoding="utf-8")
+            write_atomic(out / name, text)
     return texts

@@ -32,6 +32,7 @@ from ..console import log, print_table
 from ..data.samples import read_samples
 from ..data.synth_scenes import OMNI3D_DIR, SynthConfig, write_synth
 from ..errors import MocaError
+from ..metrics import METRIC_TABLE
 from ..model.backbone import make_random_original_checkpoint
 from ..recipe_loader import load_sections, unknown_name
 
@@ -101,8 +102,8 @@ def _final_table(metrics: dict, timings: dict):
     from rich.table import Table
 
     table = Table(title=f"moca3d demo — test split, {metrics['total']['n']} boxes")
-    cols = [("pag_uv_px512", "PAG_uv px512 ↓"), ("pag_uv_px", "PAG_uv px ↓"), ("pag_d_pct", "PAG_d % ↓"),
-            ("nhd", "NHD ↓"), ("iou3d", "IoU3D ↑")]
+    cols = [(k, f"{METRIC_TABLE[k].column(' ')} {METRIC_TABLE[k].arrow()}")
+            for k in ("pag_uv_px512", "pag_uv_px", "pag_d_pct", "nhd", "iou3d")]
     table.add_column("predictor")
     for _, label in cols:
         table.add_column(label, justify="right")

@@ -18,13 +18,14 @@ import numpy as np
 
 from .. import artifacts
 from ..data.samples import Samples
-from ..metrics import METRICS, nhd_threshold_key
+from ..metrics import METRIC_TABLE, METRICS, nhd_threshold_key
 
 # Per-instance arrays written to predictions.h5 besides the metrics themselves.
 INSTANCE_ARRAYS = ("match_uv", "match_3d", "pred_points_cam", "pred_cuboid_cam", "iou3d_valid")
 # Columns of the printed and HTML tables: summary key, label.
-TABLE_COLUMNS = [("n", "n"), ("pag_uv_px512", "PAG_uv\npx512"), ("pag_uv_px", "PAG_uv\npx"), ("pag_d_pct", "PAG_d\n%"),
-                 ("depth_abs_m", "|Δz|\nm"), ("nhd", "NHD"), (nhd_threshold_key(0.1), "NHD\n≤0.1"), ("iou3d", "IoU3D")]
+TABLE_COLUMNS = [("n", "n"), *[(k, METRIC_TABLE[k].column()) for k in ("pag_uv_px512", "pag_uv_px", "pag_d_pct",
+                                                                        "depth_abs_m", "nhd")],
+                 (nhd_threshold_key(0.1), "NHD\n≤0.1"), ("iou3d", METRIC_TABLE["iou3d"].column())]
 WORST = 12
 
 
@@ -122,7 +123,7 @@ def write_h5(path: Path, samples: Samples, scored: dict) -> None:
                              dtype=h5py.string_dtype("utf-8"))
 
 
-_SHOWN = [("pag_uv_px512", "PAG_uv (512-letterbox px)"), ("pag_d_pct", "PAG_d (%)"), ("nhd", "NHD"), ("iou3d", "IoU3D")]
+_SHOWN = [(k, METRIC_TABLE[k].axis()) for k in ("pag_uv_px512", "pag_d_pct", "nhd", "iou3d")]
 
 
 def _histograms(path: Path, scored: dict) -> None:

@@ -76,13 +76,10 @@ class EvalConfig:
     # image), of any category unless match_category.
     match_iou: float
     match_category: bool
-    # how an Omni3D-format `bbox` is written: x1, y1, x2, y2 (DESIGN §6) or COCO's x, y, w, h
+    # how an Omni3D-format `bbox` is written: x1, y1, x2, y2 (docs/formats.md) or COCO's x, y, w, h
     omni3d_bbox: Literal["xyxy", "xywh"]
     # a predicted box whose corner angles are further than this from 90° is no cuboid (IoU3D 0)
     cuboid_tol_deg: float
-    # the attention head count of a checkpoint that records no config (a plain state dict of another size
-    # than the released model; `model.nhead=N` on the command line); None: the checkpoint's
-    nhead: int | None
 
 
 @dataclass
@@ -181,14 +178,15 @@ def _from_omni3d(samples: Samples, path: Path, cfg: EvalConfig, prepared: Path) 
     return Predicted(rows, uv_px512, depth_m, box, np.ones(rows.size, dtype=bool), matching=matching)
 
 
-def _from_checkpoint(samples: Samples, checkpoint: Path, features: Path, cfg: EvalConfig) -> Predicted | None:
-    uv, depth, boxes, rows = _run_model(samples, checkpoint, features, cfg)
+def _from_checkpoint(samples: Samples, checkpoint: Path, features: Path, cfg: EvalConfig,
+                     nhead: int | None) -> Predicted | None:
+    uv, depth, boxes, rows = _run_model(samples, checkpoint, features, cfg, nhead)
     if uv is None:
         return None
     return Predicted(rows, uv, depth, cube_box_cam=boxes)
 
 
-def _run_model(samples: Samples, checkpoint: Path, features: Path, cfg: EvalConfig):
+def _run_model(samples: Samples, checkpoint: Path, features: Path, cfg: EvalConfig, nhead: int | None):
     """Model corners (M, 8, 2) px512, depths (M, 8) m and, for a MoCA3D-Cube checkpoint, its boxes
     (M, 8, 3) camera frame (else None), on rank 0 (None elsewhere), and the rows that were scored
     (images without features are skipped)."""
@@ -199,11 +197,12 @@ def _run_model(samples: Samples, checkpoint: Path, features: Path, cfg: EvalConf
     from ..data.dataset import FeatureSamples, check_features_fit
     from ..data.features import FeatureReader
     from ..distributed import init_distributed, shutdown_distributed
+    from ..inference import run_batch
     from ..model import has_cube_head, load_cube_model, load_model
 
     reader = FeatureReader(features)
     cube = has_cube_head(checkpoint)
-    arch = {} if cfg.nhead is None else {"nhead": cfg.nhead}
+    arch = {} if nhead is None else {"nhead": nhead}
     model = load_cube_model(checkpoint, **arch) if cube else load_model(checkpoint, **arch)
     check_features_fit(samples, reader, model.config.input_size, model.config.feature_channels,
                        prepared="the prepared artifact", features=features, network=str(checkpoint),
@@ -221,15 +220,14 @@ def _run_model(samples: Samples, checkpoint: Path, features: Path, cfg: EvalConf
         loader = DataLoader(Subset(FeatureSamples(samples, reader), mine.tolist()), batch_size=cfg.batch_size,
                             shuffle=False, num_workers=cfg.num_workers)
         uv, depth, boxes = [], [], []
-        inputs = ("features", "box_norm", "padding_mask") + (("K", "letterbox", "virtual_per_m") if cube else ())
         bar_ctx = progress_bar(len(mine), "eval", "samples") if d.is_main else nullcontext()
         with torch.inference_mode(), bar_ctx as bar:
             for batch in loader:
-                out = model(*[batch[k].to(device) for k in inputs])
-                uv.append(out["corners_px"].double().cpu().numpy())
+                out = run_batch(model, batch, device)
+                uv.append(out["corners_px512"])
+                depth.append(out["depth_m"])
                 if cube:
-                    boxes.append(out["cube_corners_m"].double().cpu().numpy())
-                depth.append((out["depths_virtual"].double().cpu() / batch["virtual_per_m"].double()[:, None]).numpy())
+                    boxes.append(out["box_cam_m"])
                 if bar is not None:
                     bar.advance(len(batch["row"]))
         uv = np.concatenate(uv) if uv else np.zeros((0, 8, 2))
@@ -296,7 +294,8 @@ def export_omni3d(samples: Samples, scored: dict, prepared: Path, split: str) ->
                           samples.box_px[ok], box[ok], corners_px[ok], s.pred_depth_m[ok])
 
 
-def _gather(cfg: EvalConfig, prepared: Path, samples: Samples, checkpoint, features, predictions, fmt: str):
+def _gather(cfg: EvalConfig, prepared: Path, samples: Samples, checkpoint, features, predictions, fmt: str,
+            nhead: int | None):
     """Run or read the source: (Predicted or None off rank 0, the manifest inputs, the source record)."""
     inputs = [input_ref("prepared", prepared, "prepared")]
     if predictions is not None:
@@ -310,7 +309,7 @@ def _gather(cfg: EvalConfig, prepared: Path, samples: Samples, checkpoint, featu
         return pred, inputs, {"kind": "predictions", "format": fmt, "path": str(predictions.resolve())}
     check_made_from(Path(features), "features", prepared, "prepared")
     inputs += [input_ref("checkpoint", Path(checkpoint)), input_ref("features", Path(features), "features")]
-    return (_from_checkpoint(samples, Path(checkpoint), Path(features), cfg), inputs,
+    return (_from_checkpoint(samples, Path(checkpoint), Path(features), cfg, nhead), inputs,
             {"kind": "checkpoint", "path": str(Path(checkpoint).resolve())})
 
 
@@ -369,17 +368,21 @@ def _tables(cfg: EvalConfig, source: dict, summaries: dict) -> list:
 
 def run_eval(cfg: EvalConfig, prepared: Path, out: Path, *, checkpoint: Path | None = None,
              features: Path | None = None, predictions: Path | None = None, format: str = "auto",
-             export: str | None = None, overwrite: bool = False) -> dict | None:
+             export: str | None = None, overwrite: bool = False, nhead: int | None = None) -> dict | None:
     """Evaluate into the artifact `out`; returns metrics.json's content (None on ranks other than 0).
 
     Give `checkpoint` and `features`, or `predictions` (JSON lines, data/predictions.py, or the
     Omni3D evaluator's format, data/omni3d_predictions.py; `format` auto-detects). `export="omni3d"`
-    also writes the predictions in the Omni3D evaluator's format.
+    also writes the predictions in the Omni3D evaluator's format. `checkpoint` may be a Hub id; `nhead`
+    is the head count of a checkpoint that records no config (`model.nhead=N` on the command line).
     """
+    from ..hub import resolve_checkpoint
+
     prepared, out = Path(prepared), Path(out)
+    checkpoint = None if checkpoint is None else resolve_checkpoint(checkpoint)
     _check_args(cfg, out, checkpoint, features, predictions, format, export, overwrite)
     everything = _select(read_samples(prepared, split=cfg.split), cfg, str(prepared))
-    pred, inputs, source = _gather(cfg, prepared, everything, checkpoint, features, predictions, format)
+    pred, inputs, source = _gather(cfg, prepared, everything, checkpoint, features, predictions, format, nhead)
     if pred is None:
         return None
     samples = everything.select(pred.rows)

@@ -10,6 +10,7 @@ Pictures are read as displayed (EXIF orientation applied, data/images.py `read_p
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -25,7 +26,7 @@ from ..model.backbone import checkpoint_file
 from ..predictor import check_boxes
 from .predict_many import run_predict_many
 from .predict_output import objects_json, overlay, round_floats, write_control, write_png
-from .predict_setup import PredictConfig, is_video, load_predictor, train_run
+from .predict_setup import PredictConfig, is_video, load_predictor, parse_K, parse_numbers, read_boxes_file, train_run
 
 PREDICTIONS_FILE = "predictions.json"
 OVERLAY_FILE = "overlay.png"
@@ -33,11 +34,33 @@ HEATMAPS_FILE = "heatmaps.png"
 CONTROL_DIR = "control"
 
 
+def run_predict_command(sections: dict, inputs: list[Path], out: Path, *, checkpoint, backbone, box: list[str],
+                        boxes: Path | None, detections: Path | None, K: str | None, resume: bool,
+                        overwrite: bool) -> dict:
+    """`moca3d predict`: the boxes typed (`--box X1,Y1,X2,Y2`) and from a box file or folder, the intrinsics
+    `FX,FY,CX,CY`, the recipe's predict section (warning below the training filter's smallest box unless it
+    names its own) and the command line's model.nhead, then `run_predict`."""
+    cfg = sections["predict"]
+    if cfg.min_box_area_px is None:  # the training filter's smallest box is the one definition of "too small"
+        cfg = dataclasses.replace(cfg, min_box_area_px=sections["prepare.min_area_px"])
+    given = [parse_numbers(b, 4, "--box") for b in box]
+    ids = list(range(len(given)))
+    boxes_dir = boxes if boxes is not None and boxes.is_dir() else None
+    if boxes is not None and boxes_dir is None:
+        more, more_ids = read_boxes_file(boxes)
+        given += more
+        ids += more_ids
+    return run_predict(cfg, inputs, out, checkpoint=checkpoint, backbone=backbone, boxes=given or None, ids=ids,
+                       boxes_dir=boxes_dir, detections=detections, K=parse_K(K), resume=resume, overwrite=overwrite,
+                       nhead=sections["model.nhead"])
+
+
 def run_predict(cfg: PredictConfig, inputs: list[Path], out: Path, *, checkpoint, backbone,
                 boxes: list[list[float]] | None = None, ids: list | None = None, boxes_dir: Path | None = None,
                 detections: Path | None = None, K: np.ndarray | None = None, resume: bool = False,
-                overwrite: bool = False) -> dict:
-    """Predict into `out`. One image with `boxes`: predictions.json (returned); else predictions.jsonl (stats)."""
+                overwrite: bool = False, nhead: int | None = None) -> dict:
+    """Predict into `out`. One image with `boxes`: predictions.json (returned); else predictions.jsonl (stats).
+    `nhead`: the head count of a checkpoint that records no config."""
     inputs = [Path(p) for p in inputs]
     if not inputs:
         raise MocaError("predict: name an image, a folder of images or a video")
@@ -50,20 +73,21 @@ def run_predict(cfg: PredictConfig, inputs: list[Path], out: Path, *, checkpoint
         with out_lock(out):  # the JSONL grows in place, so two runs on one --out must not interleave
             return run_predict_many(cfg, inputs, out, checkpoint=checkpoint, backbone=backbone, boxes=boxes,
                                     boxes_dir=boxes_dir, detections=detections, K=K, resume=resume,
-                                    overwrite=overwrite)
+                                    overwrite=overwrite, nhead=nhead)
     return run_predict_image(cfg, inputs[0], boxes or [], out, checkpoint=checkpoint, backbone=backbone, ids=ids,
-                             K=K, overwrite=overwrite)
+                             K=K, overwrite=overwrite, nhead=nhead)
 
 
 def run_predict_image(cfg: PredictConfig, image: Path, boxes: list[list[float]], out: Path, *, checkpoint, backbone,
-                      ids: list | None = None, K: np.ndarray | None = None, overwrite: bool = False) -> dict:
+                      ids: list | None = None, K: np.ndarray | None = None, overwrite: bool = False,
+                      nhead: int | None = None) -> dict:
     """Predict the cuboid of every box of `image` into `out`; returns the predictions.json content."""
     image, out = Path(image), Path(out)
     photo = read_photo(image, apply_exif=not cfg.ignore_exif, max_side_px=cfg.max_side_px)
     check_boxes(boxes, photo.width, photo.height, image)
     if out.exists() and not overwrite and any(out.iterdir()):
         raise MocaError(f"{out}: already exists; choose another --out or pass --overwrite")
-    predictor = load_predictor(cfg, checkpoint, backbone)
+    predictor = load_predictor(cfg, checkpoint, backbone, nhead)
     item = predictor.prepare(photo, boxes, K, name=str(image))
     [(dec, heatmaps)] = predictor.run([item], heatmaps=cfg.heatmaps)
     if not dec["valid"].all():

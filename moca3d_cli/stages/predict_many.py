@@ -27,7 +27,7 @@ from typing import Iterator
 import cv2
 import numpy as np
 
-from ..artifacts import MANIFEST, input_ref, sha256_file, write_manifest
+from ..artifacts import MANIFEST, input_ref, sha256_file, write_atomic, write_manifest
 from ..console import log, progress_bar
 from ..data.images import Photo, read_photo
 from ..errors import MocaError
@@ -203,9 +203,7 @@ def read_done(path: Path) -> set:
         counts[key] = counts.get(key, 0) + 1
     done = {key for key, n, _ in records if counts[key] == n}
     if len(whole) != len(raw) or len(done) != len(counts):
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_bytes(b"".join(line + b"\n" for key, _, line in records if key in done))
-        os.replace(tmp, path)
+        write_atomic(path, b"".join(line + b"\n" for key, _, line in records if key in done))
     return done
 
 
@@ -340,14 +338,14 @@ def _lines(item: Item, prepared, dec: dict, kept: list[Detection]) -> str:
 def run_predict_many(cfg: PredictConfig, inputs: list[Path], out: Path, *, checkpoint, backbone,
                      boxes: list[list[float]] | None = None, boxes_dir: Path | None = None,
                      detections: Path | None = None, K: np.ndarray | None = None, resume: bool = False,
-                     overwrite: bool = False) -> dict:
+                     overwrite: bool = False, nhead: int | None = None) -> dict:
     """Predict every box of every picture into `out`/predictions.jsonl; returns the run's stats."""
     out = Path(out)
     dets, source = _box_source(cfg, boxes, boxes_dir, detections)
     entries = _list_inputs(inputs)
     videos = [p for p, _ in entries if is_video(p)]
     _check_out(out, cfg, bool(videos), resume, overwrite)
-    predictor = load_predictor(cfg, checkpoint, backbone)
+    predictor = load_predictor(cfg, checkpoint, backbone, nhead)
 
     if overwrite and not resume and out.exists():
         shutil.rmtree(out)

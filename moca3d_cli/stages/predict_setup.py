@@ -34,8 +34,7 @@ class PredictConfig:
     categories: list   # detections: keep these category_id (empty: all)
     ignore_exif: bool   # read pictures in stored orientation (boxes refer to the stored pixels)
     max_side_px: int   # longer pictures are decoded reduced (1/2, 1/4, 1/8): a batch of them fits
-    min_box_area_px: Optional[float]   # warn below this 512-frame area; None: the recipe's prepare.min_area_px
-    nhead: Optional[int]   # head count of a checkpoint that records no config (model.nhead=N); None: its own
+    min_box_area_px: Optional[float]   # warn below this letterbox-frame area; None: the recipe's prepare.min_area_px
 
 
 def parse_numbers(text: str, count: int, what: str) -> list[float]:
@@ -101,11 +100,12 @@ def is_video(path: Path) -> bool:
     return Path(path).suffix.lower() in VIDEO_SUFFIXES
 
 
-def load_predictor(cfg: PredictConfig, checkpoint, backbone) -> Predictor:
-    """The network for this run (checkpoint and backbone: paths or Hub ids), with the config's checks."""
+def load_predictor(cfg: PredictConfig, checkpoint, backbone, nhead: int | None = None) -> Predictor:
+    """The network for this run (checkpoint and backbone: paths or Hub ids), with the config's checks;
+    `nhead`: the head count of a checkpoint that records no config (model.nhead=N on the command line)."""
     predictor = Predictor.from_files(checkpoint, backbone, device=cfg.device or "auto", dtype=cfg.dtype,
                                      batch_size=cfg.batch_size, min_box_area_px=cfg.min_box_area_px,
-                                     model_overrides={} if cfg.nhead is None else {"nhead": cfg.nhead})
+                                     model_overrides={} if nhead is None else {"nhead": nhead})
     if cfg.heatmaps and predictor.model.config.head != "heatmap":
         raise MocaError(f"--heatmaps: {predictor.checkpoint} is a '{predictor.model.config.head}' model, "
                         f"which predicts no heatmaps")

@@ -1,6 +1,6 @@
 """`moca3d config`: a recipe resolved (its `base:` chain, then overrides), every section a stage reads.
 
-`RECIPE_SECTIONS` is the one table of the recipe sections and the dataclasses that read them.
+`RECIPE_SECTIONS`: every recipe section and the dataclass that reads it (commands.py's `SECTIONS`).
 """
 
 from __future__ import annotations
@@ -10,15 +10,10 @@ from pathlib import Path
 
 import yaml
 
+from ..commands import SECTIONS, section_class
 from ..recipe_loader import load_sections, recipe_path, to_dict
-from .cache_features import FeaturesConfig
-from .evaluate import EvalConfig
-from .predict_setup import PredictConfig
-from .prepare import PrepareConfig
-from .train import SECTIONS as TRAIN_SECTIONS
 
-RECIPE_SECTIONS: dict[str, type] = {"prepare": PrepareConfig, "features": FeaturesConfig, **TRAIN_SECTIONS,
-                                    "eval": EvalConfig, "predict": PredictConfig}
+RECIPE_SECTIONS: dict[str, type] = {name: section_class(name) for name in SECTIONS}
 
 
 def resolve_recipe(recipe: str | Path, overrides: list[str] | None = None, *, as_dict: bool = False) -> dict:

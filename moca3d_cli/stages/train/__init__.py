@@ -1,6 +1,6 @@
 """`moca3d train`: fit MoCA3D on cached features (prepared + features artifacts -> runs/train/NAME/).
 
-The rooms: `config` (the recipe's sections, loading and range checks), `plan` (batch/accumulation plan,
+The rooms: `train_recipe` (the recipe's sections, loading and checks), `plan` (batch/accumulation plan,
 train/val subsets, loaders), `loop` (the model, optimizer and epochs) and `rundir` (everything the run
 folder holds: config.yaml, results.csv, plots, TensorBoard, checkpoints and the resume state, manifest).
 
@@ -19,8 +19,8 @@ picked by validation IoU3D of the parametric box.
 
 from .loop import run_train
 from .rundir import BEST_WEIGHTS, LAST_STATE, LAST_WEIGHTS, read_results
-from .train_recipe import SECTIONS, TrainConfig, TrainRecipe, default_out, load_recipe, resume_recipe
+from .train_recipe import SECTIONS, TrainConfig, TrainRecipe, default_out, load_recipe, resolve_run, resume_recipe
 
 __all__ = ["BEST_WEIGHTS", "LAST_STATE", "LAST_WEIGHTS", "SECTIONS",
            "TrainConfig", "TrainRecipe", "default_out", "load_recipe",
-           "read_results", "resume_recipe", "run_train"]
+           "read_results", "resolve_run", "resume_recipe", "run_train"]

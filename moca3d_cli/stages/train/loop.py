@@ -19,8 +19,10 @@ from ...cube_loss import CubeLoss
 from ...data.augment import apply_batch
 from ...distributed import Dist, init_distributed, shutdown_distributed
 from ...errors import MocaError
+from ...hub import resolve_checkpoint
+from ...inference import model_inputs, run_batch
 from ...losses import MoCA3DLoss
-from ...metrics import instance_metrics, project_letterboxed
+from ...metrics import METRIC_TABLE, instance_metrics, project_letterboxed
 from ...model import MoCA3DCube, build_model, has_cube_head, load_cube_model, load_model, unwrap
 from ...model.checkpoint import check_state_dict
 from ...recipe_loader import dump_yaml
@@ -33,14 +35,17 @@ VAL_METRICS = ("pag_uv_px512", "pag_d_pct", "nhd", "iou3d")
 CUBE_VAL_METRICS = ("cube_nhd", "cube_iou3d")    # of MoCA3D-Cube's parametric box
 
 
-def model_inputs(b: dict, cube: bool) -> tuple:
-    """The network's positional inputs from a batch (MoCA3D-Cube also takes the camera)."""
-    x = (b["features"], b["box_norm"], b["padding_mask"])
-    return x + (b["K"], b["letterbox"], b["virtual_per_m"]) if cube else x
+def build_criterion(model, recipe: TrainRecipe):
+    """The loss for this network: MoCA3D-Cube's box loss, or MoCA3D's corner and depth losses in its frame."""
+    net = unwrap(model)
+    return CubeLoss(recipe.cube_loss) if isinstance(net, MoCA3DCube) else MoCA3DLoss(recipe.loss, net.config.input_size)
 
 
-def _to_device(batch: dict, device: torch.device) -> dict:
-    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+def best_metric(model) -> tuple[str, float]:
+    """The validation metric that picks the best weights and its sign (lower signed value is better): PAG_uv
+    for MoCA3D, the IoU3D of its box for MoCA3D-Cube (as the reference)."""
+    key = "cube_iou3d" if isinstance(unwrap(model), MoCA3DCube) else "pag_uv_px512"
+    return key, -1.0 if METRIC_TABLE[key.removeprefix("cube_")].higher_is_better else 1.0
 
 
 @torch.inference_mode()
@@ -53,14 +58,12 @@ def _validate(model, loader, device: torch.device, d: Dist) -> dict:
     keys = VAL_METRICS + (CUBE_VAL_METRICS if cube else ())
     sums = torch.zeros(len(keys) + 1, dtype=torch.float64)
     for batch in loader:
-        b = _to_device(batch, device)
-        out = model(*model_inputs(b, cube))
-        depth_m = out["depths_virtual"].float() / b["virtual_per_m"][:, None]
+        out = run_batch(model, batch, device)
         gt = (batch["corners_norm"].numpy() * unwrap(model).config.input_size, batch["depth_m"].numpy(),
               batch["K"].numpy(), batch["letterbox"].numpy(), batch["bbox3d_cam"].numpy())
-        m = instance_metrics(out["corners_px"].float().cpu().numpy(), depth_m.cpu().numpy(), *gt)
+        m = instance_metrics(out["corners_px512"], out["depth_m"], *gt)
         if cube:
-            box = out["cube_corners_m"].double().cpu().numpy()
+            box = out["box_cam_m"]
             mc = instance_metrics(*project_letterboxed(box, gt[2], gt[3]), *gt, pred_box_cam=box)
             m = {**m, **{f"cube_{k}": mc[k] for k in ("nhd", "iou3d")}}
         sums += torch.tensor([float(m[k].sum()) for k in keys] + [len(batch["row"])], dtype=torch.float64)
@@ -72,8 +75,9 @@ def _validate(model, loader, device: torch.device, d: Dist) -> dict:
 
 def run_train(recipe: TrainRecipe, prepared: Path, features: Path, out: Path, *, init: Path | None = None,
               resume: bool = False, stop_after: int | None = None) -> Path:
-    """Train into `out`; returns `out`. `stop_after` ends this invocation after that many epochs,
-    leaving a run that `resume=True` continues (for jobs with a time limit)."""
+    """Train into `out`; returns `out`. `init`: a checkpoint path or a Hub id. `stop_after` ends this
+    invocation after that many epochs, leaving a run that `resume=True` continues (for jobs with a time limit)."""
+    init = None if init is None else resolve_checkpoint(init)
     d, device = init_distributed(recipe.train.device)
     trainer = None
     try:
@@ -143,8 +147,7 @@ class _Trainer:
         self.scheduler = build_scheduler(self.optimizer, self.plan.steps_per_epoch, cfg.warmup_epochs, cfg.epochs)
         self.amp = resolve_amp(cfg.amp, self.device)
         self.scaler = self.amp.scaler()
-        recipe = self.recipe
-        self.criterion = CubeLoss(recipe.cube_loss) if self.cube else MoCA3DLoss(recipe.loss, recipe.model.input_size)
+        self.criterion = build_criterion(self.model, self.recipe)
 
     def _load_init(self, model, init: Path) -> None:
         net = model.moca if self.cube else model
@@ -206,8 +209,7 @@ class _Trainer:
     def _epoch(self, epoch: int, tb) -> None:
         """Train one epoch, validate both weights, record the row, and save (rank 0)."""
         d = self.d
-        # The weights to keep: lowest PAG_uv; for MoCA3D-Cube highest IoU3D of its box (as the reference).
-        key, sign = ("cube_iou3d", -1.0) if self.cube else ("pag_uv_px512", 1.0)
+        key, sign = best_metric(self.model)
         t0 = time.perf_counter()
         losses = self._train_epoch(epoch)
         train_seconds = time.perf_counter() - t0
@@ -232,10 +234,9 @@ class _Trainer:
         d.barrier()
 
     def _log_epoch(self, row: dict, val: dict, improved: bool) -> None:
-        cube = self.cube
         log(f"epoch {row['epoch'] + 1}/{self.recipe.train.epochs}: loss {row['loss']:.4g}, lr {row['lr']:.3g}, "
             + ", ".join(f"{w} PAG_uv {m['pag_uv_px512']:.2f} px PAG_d {m['pag_d_pct']:.1f}%"
-                        + (f" IoU3D cube {m['cube_iou3d']:.3f} corners {m['iou3d']:.3f}" if cube else "")
+                        + (f" IoU3D cube {m['cube_iou3d']:.3f} corners {m['iou3d']:.3f}" if "cube_iou3d" in m else "")
                         for w, m in val.items())
             + f", {row['seconds']:.1f} s" + (" (best)" if improved else ""))
 
@@ -256,7 +257,7 @@ class _Trainer:
                 sync = self.ddp_model.no_sync() if d.enabled and not last_micro else nullcontext()
                 with sync:
                     with self.amp.autocast():
-                        outputs = self.ddp_model(*model_inputs(b, self.cube))
+                        outputs = self.ddp_model(*model_inputs(self.model, b))
                         terms = self.criterion(outputs, b, epoch, cfg.epochs)
                     loss = terms["total"]
                     self._check_finite(loss, epoch, i, batch)
@@ -322,7 +323,9 @@ class _Trainer:
 
     def _finish(self) -> None:
         rundir.finish(self.out, self.recipe, self.prepared, self.features_dir, self.init, self.rows, self.best)
-        score = (f"val IoU3D of the cube {self.best['val_cube_iou3d']:.3f}" if self.cube
-                 else f"val PAG_uv {self.best['val_pag_uv_px512']:.2f} px")
+        key, _ = best_metric(self.model)
+        metric = METRIC_TABLE[key.removeprefix("cube_")]
+        score = (f"val {metric.label}{' of the cube' * key.startswith('cube_')} {self.best[f'val_{key}']:.3g}"
+                 f"{' ' + metric.unit if metric.unit else ''}")
         log(f"train: done; best {self.best['weights']} weights of epoch {self.best['epoch'] + 1} "
             f"({score}) in {self.out / rundir.BEST_WEIGHTS}")

@@ -1,8 +1,8 @@
 """Optimisation pieces of the training loop: parameter groups, LR schedule, EMA, AMP, RNG state.
 
-Parameter groups reproduce the reference's table (spec/model.md §6); the schedule is the reference's
+Parameter groups reproduce the reference's table (docs/train.md); the schedule is the reference's
 warm-up + cosine, but stepped once per *optimizer* step with the number of optimizer steps per epoch
-(the reference counts micro-batches and so runs at half speed with accumulation 2, §8.1).
+(the reference counts micro-batches and so runs at half speed with accumulation 2, docs/differences.md).
 """
 
 from __future__ import annotations

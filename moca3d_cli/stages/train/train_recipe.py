@@ -11,6 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
+from ...commands import COMMANDS, TRAIN_SECTIONS
 from ...cube_loss import CubeLossConfig
 from ...data.augment import AugConfig
 from ...errors import MocaError
@@ -20,6 +21,7 @@ from ...model.cube import fine_tune_config
 from ...recipe_loader import load_sections, recipe_path
 
 CONFIG_FILE = "config.yaml"
+PAPER = "omni3d_paper"
 
 
 @dataclass
@@ -73,12 +75,15 @@ class TrainRecipe:
     cube_loss: CubeLossConfig
 
 
-SECTIONS = {"model": MoCA3DConfig, "loss": LossConfig, "train": TrainConfig, "aug": AugConfig,
-            "cube": CubeConfig, "cube_loss": CubeLossConfig}
+SECTIONS = dict(zip(TRAIN_SECTIONS, (MoCA3DConfig, LossConfig, TrainConfig, AugConfig, CubeConfig, CubeLossConfig),
+                    strict=True))
 
 
-def load_recipe(recipe: str | Path | None, overrides: list[str] | None = None) -> TrainRecipe:
-    sections = load_sections(recipe_path(recipe) if recipe is not None else None, overrides, SECTIONS)
+def load_recipe(recipe: str | Path | None, overrides: list[str] | None = None,
+                values: dict | None = None) -> TrainRecipe:
+    """The train sections of `recipe` with `values` (typed, by dotted key) and `overrides` on top, checked."""
+    sections = load_sections(recipe_path(recipe) if recipe is not None else None, overrides, SECTIONS,
+                             values=values)
     out = TrainRecipe(**sections)
     source = str(recipe or "recipe")
     out.model.validate(str(recipe or "model"))
@@ -103,12 +108,27 @@ def cube_recipe(recipe: TrainRecipe, init: Path | None) -> TrainRecipe:
     return dataclasses.replace(recipe, model=fine_tune_config(arch, recipe.model))
 
 
-def resume_recipe(out: Path, overrides: list[str] | None = None) -> TrainRecipe:
+def resume_recipe(out: Path, overrides: list[str] | None = None, values: dict | None = None) -> TrainRecipe:
     """The run's saved `config.yaml`, with overrides on top (e.g. more epochs, other workers)."""
     path = Path(out) / CONFIG_FILE
     if not path.is_file():
         raise MocaError(f"{out}: no {CONFIG_FILE}; nothing to resume (start it without --resume)")
-    return load_recipe(path, overrides)
+    return load_recipe(path, overrides, values)
+
+
+def resolve_run(recipe: str | None, overrides: list[str], flags: dict, out: Path | None,
+                resume: bool) -> tuple[TrainRecipe, Path]:
+    """`moca3d train`'s recipe and run folder: a new run reads `recipe` (default the paper's) into `out`
+    (default runs/train/<recipe>); `resume` continues `out` with its own config.yaml unless a recipe is
+    named. `flags` are train's options by name (commands.py maps them to keys)."""
+    flag_keys = COMMANDS["train"].flags
+    values = {flag_keys[k]: v for k, v in flags.items() if v is not None}
+    if resume:
+        if out is None:
+            raise MocaError("--resume: name the run to continue with --out DIR")
+        cfg = load_recipe(recipe, overrides, values) if recipe is not None else resume_recipe(out, overrides, values)
+        return cfg, out
+    return load_recipe(recipe or PAPER, overrides, values), out or default_out(recipe or PAPER)
 
 
 def default_out(recipe: str | Path, root: Path = Path("runs/train")) -> Path:

@@ -5,7 +5,7 @@
 # `moca3d config omni3d_paper` prints it resolved.
 
 # moca3d prepare: MoCA3D's filtered_annotations rule set with Cube R-CNN's Base.yaml thresholds
-# (spec/data_eval.md §b). Each dropped annotation is counted under the first rule it fails.
+# (docs/prepare.md). Each dropped annotation is counted under the first rule it fails.
 prepare:
   qualities: [Good]              # quality groups kept: Good = all 8 projected corners inside the image
   ignore_names: [dontcare, ignore, void]
@@ -17,14 +17,14 @@ prepare:
   max_height_frac: 1.5           # drop if tight-box height >= this * image height
   min_area_px: 1024              # keep if the tight box covers >= this many px² in the letterbox (model.input_size)
   # The paper's data: ARKitScenes, nuScenes and Objectron have no bbox2D_tight; SAM2 completes them
-  # from the projected box (spec/data_eval.md). none (drop them) | projected | sam2.
+  # from the projected box (docs/boxfill.md). none (drop them) | projected | sam2.
   box_fill: sam2
   # A SAM2 checkpoint you supply (not downloaded): a path relative to where you run, or pass --sam2 PATH.
   sam2_checkpoint: sam2.1_hiera_large.pt
   device: null                   # SAM2's device; null: CUDA if available
   splits: [train, val, test]
 
-# moca3d train: the paper's schedule (spec/model.md §6), with the LR schedule stepped per optimizer
+# moca3d train: the paper's schedule (docs/train.md), with the LR schedule stepped per optimizer
 # step (the reference's runs at half speed) and batch × accumulation × GPUs kept at 192.
 train:
   seed: 42
@@ -60,7 +60,7 @@ aug:
   noise_start_epoch: 5
   clamp_corners: true            # reference: rotated corner labels clamped to [0, 1]; false keeps them unclamped
 
-# The network (spec/model.md §2–§3): the released model's sizes and in-model augmentation.
+# The network (docs/train.md): the released model's sizes and in-model augmentation.
 # Keys with "reference" comments keep the reference's behaviour so its checkpoint reproduces.
 model:
   head: heatmap                  # heatmap (MoCA3D) | direct (regression ablation)
@@ -99,7 +99,7 @@ model:
   direct_hidden: 512
   direct_max_depth: 100.0        # virtual depth that a normalised output of 1 means
 
-# Losses (spec/model.md §5). schedule: reference (what the released weights used: fine steps to
+# Losses (docs/train.md). schedule: reference (what the released weights used: fine steps to
 # 2 and depth to 1 after the 5% warm-up, depth ramps to 5) | paper (fine 0→2, depth 0→5).
 loss:
   schedule: reference
@@ -123,7 +123,7 @@ loss:
   direct_weight_depth: 5.0
   direct_beta: 0.01
 
-# moca3d eval (spec/data_eval.md §e): the reference's protocol on the test split. rectify:
+# moca3d eval (docs/eval.md): the reference's protocol on the test split. rectify:
 # reference (its IoU3D rectification, mirrored-yaw order inference included) | corrected.
 eval:
   split: test
@@ -133,11 +133,12 @@ eval:
   num_workers: 2
   rectify: reference
   baseline_height_m: 1.0         # box_corners baseline: depth of an object this tall filling its 2D box
-  match_iou: 0.5                 # Omni3D-format predictions: by descending score, each detection takes the unmatched GT of highest 2D IoU >= this
+  # Omni3D-format predictions: by descending score, each detection takes the unmatched GT of highest 2D IoU >= this
+  match_iou: 0.5
   match_category: false          # true: the matched detection must have the GT's category
   min_score: 0.0                 # Omni3D-format detections scoring below this are left out (matching and --ap)
   omni3d_bbox: xywh              # how the file writes `bbox`: xywh (Cube R-CNN's instances_to_coco_json) or xyxy
-  omni3d_categories: null        # Cube R-CNN's category_meta.json for contiguous category ids; null: the one beside the file
+  omni3d_categories: null        # Cube R-CNN's category_meta.json for contiguous ids; null: the one beside the file
   # --ap: Omni3D's test-time ignore rules (Base.yaml's TEST thresholds, is_ignore's fixed 1.5) and its proximity sources
   ap_truncation_max: 0.33333333  # GT with truncation >= this is ignored
   ap_visibility_min: 0.33333333  # GT with 0 <= visibility <= this is ignored
@@ -146,7 +147,6 @@ eval:
   ap_max_depth_m: 1.0e+8         # GT centre farther than this is ignored
   ap_proximity_sources: [Objectron, SUNRGBD]   # not exhaustively annotated: only detections near a GT count
   cuboid_tol_deg: 1.0            # a predicted box whose corner angles stray further from 90° is no cuboid (IoU3D 0)
-  nhead: null                    # head count of a checkpoint that records no config (model.nhead=N); null: its own
 
 # moca3d cache-features: frozen DINOv3 ViT-L/16, last block after the final LayerNorm, patch tokens,
 # letterbox of the prepared artifact (model.input_size) -> (1024, 32, 32) float16 per image (2 MiB); the
@@ -173,8 +173,8 @@ predict:
   categories: []                 # detections: keep these category_id (empty: all)
   ignore_exif: false             # read pictures in stored orientation (boxes then refer to stored pixels)
   max_side_px: 4096              # longer pictures are decoded at 1/2, 1/4 or 1/8 (boxes stay in full pixels)
-  min_box_area_px: null          # warn below this 512-frame box area; null: prepare.min_area_px (training's smallest)
-  nhead: null                    # head count of a checkpoint that records no config (model.nhead=N); null: its own
+  # warn below this letterbox-frame box area; null: prepare.min_area_px (the smallest box training saw)
+  min_box_area_px: null
 
 # MoCA3D-Cube (train.task: cube, moca3d_cube.yaml): the reference's MoCA_cube_config adapter and loss.
 cube:

@@ -28,15 +28,17 @@ from pathlib import Path
 from ..artifacts import read_manifest, write_atomic
 from ..console import print_table
 from ..errors import MocaError
+from ..metrics import METRIC_TABLE
 from . import eval_report as report
 
 PAPER_SOURCES = {"KITTI": "KITTI", "nuScenes": "nuScenes", "Objectron": "Objectron", "ARKitScenes": "ARKitScenes",
                  "SUNRGBD": "SUN RGB-D", "Hypersim": "Hypersim"}
-# metric key, column label, higher is better
-TABLES = {"Table 1: projected corners (PAG_uv in 512-letterbox px, PAG_d in %)":
-          [("pag_uv_px512", "PAG_uv", False), ("pag_d_pct", "PAG_d", False)],
-          "Table 2: 3D box (NHD mean form, the paper's sum form is 8x; IoU3D)":
-          [("nhd", "NHD_mean", False), ("iou3d", "IoU3D", True)]}
+# metric key, column label, higher is better (metrics.METRIC_TABLE); NHD's column names its form
+_LABELS = {"nhd": "NHD_mean"}
+TABLES = {title: [(k, _LABELS.get(k, METRIC_TABLE[k].label), METRIC_TABLE[k].higher_is_better) for k in keys]
+          for title, keys in
+          (("Table 1: projected corners (PAG_uv in 512-letterbox px, PAG_d in %)", ("pag_uv_px512", "pag_d_pct")),
+           ("Table 2: 3D box (NHD mean form, the paper's sum form is 8x; IoU3D)", ("nhd", "iou3d")))}
 TOTAL = "Total"
 DAGGER = "†"
 FOOTNOTE = (f"Bold: best in the column; underlined: second; {DAGGER}: scored fewer instances than the column's "

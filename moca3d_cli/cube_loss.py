@@ -46,6 +46,9 @@ def corner_l1(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 
 class CubeLoss(nn.Module):
+    # ground truth beyond a training item's: the camera and the 3D box (samples.h5 fields of these names)
+    TARGETS = ("K", "letterbox", "bbox3d_cam")
+
     def __init__(self, cfg: CubeLossConfig):
         super().__init__()
         self.cfg = cfg

@@ -99,6 +99,8 @@ class MoCA3DLoss(nn.Module):
     `input_size_px` is the letterbox side the network's `corners_px` are in (its `model.input_size`).
     """
 
+    TARGETS = ()   # ground truth beyond a training item's: none
+
     def __init__(self, cfg: LossConfig, input_size_px: int):
         super().__init__()
         self.cfg = cfg

@@ -174,14 +174,13 @@ class _Trainer:
         self.rows = [r for r in rows if int(r["epoch"]) <= state["epoch"]]
 
     def _with_targets(self, batch: dict) -> dict:
-        """The Cube loss's ground truth for a training batch: geometric augmentation is off in cube
-        runs (load_recipe), so each sample's camera and 3D box are its row's."""
-        if not self.cube:
+        """The ground truth the criterion takes beyond a training item's (the Cube loss's camera and 3D
+        box): geometric augmentation is off in cube runs (load_recipe), so each sample's are its row's."""
+        need = [k for k in self.criterion.TARGETS if k not in batch]
+        if not need:
             return batch
         rows = batch["row"].numpy()
-        s = self.data.train
-        return {**batch, "K": torch.from_numpy(s.K[rows]), "letterbox": torch.from_numpy(s.letterbox[rows]),
-                "bbox3d_cam": torch.from_numpy(s.bbox3d_cam[rows])}
+        return {**batch, **{k: torch.from_numpy(getattr(self.data.train, k)[rows]) for k in need}}
 
     # -- training -------------------------------------------------------------------------------------
     def fit(self, stop_after: int | None) -> None:

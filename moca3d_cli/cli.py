@@ -35,6 +35,7 @@ COMMAND_SECTIONS = {
     "predict": ("predict", "prepare"),   # prepare.min_area_px: the smallest box training saw
     "demo": ("prepare", "model", "loss", "train", "aug", "cube", "cube_loss", "eval"),
     "model-info": ("model",),
+    "serve": ("serve",),
 }
 EPILOG = "Global options (anywhere on the line): --quiet / -q silences progress bars, logs and tables; --debug " \
          "shows the traceback of an error."
@@ -474,6 +475,33 @@ def demo(out: Path = typer.Option(Path("demo_out"), "--out", help="Folder for ev
     from .stages.demo import run_demo
 
     run_demo(out, quick=quick, recipe_name=recipe, overrides=list(overrides or []))
+
+@app.command(epilog=EPILOG)
+def serve(checkpoint: str = typer.Option(..., "--checkpoint", help="MoCA3D weights (path or Hub id ORG/NAME[:FILE])."),
+          backbone: str = typer.Option(..., "--backbone", help="DINOv3 the model was trained with (path or Hub id)."),
+          host: Optional[str] = typer.Option(None, "--host", help="Address to listen on (default: the recipe's, "
+                                                                  "127.0.0.1); another needs --token or --no-auth."),
+          port: Optional[int] = typer.Option(None, "--port", help="TCP port (default: the recipe's, 8000)."),
+          token: Optional[str] = typer.Option(None, "--token", envvar="MOCA3D_SERVE_TOKEN",
+                                              help="Bearer token clients must send to /v1/ (or MOCA3D_SERVE_TOKEN)."),
+          no_auth: bool = typer.Option(False, "--no-auth", help="Serve a non-loopback --host without a token."),
+          workers: Optional[int] = typer.Option(None, "--workers", min=1,
+                                                help="Processes, one model copy each (default: the recipe's, 1)."),
+          device: Optional[str] = DEVICE_OPTION,
+          recipe: str = typer.Option("omni3d_paper", "--recipe", help=_recipe_help("omni3d_paper")),
+          overrides: Optional[List[str]] = typer.Argument(None, help=_overrides_help("serve")),
+          threads: Optional[int] = THREADS_OPTION) -> None:
+    """A local HTTP service and a page: POST an image and 2D boxes, get corners, depths and cuboids
+    (docs/serve.md)."""
+    from .config import load_sections
+    from .serve.limits import ServeConfig
+    from .stages.serve import run_serve
+
+    flags = {"host": host, "port": port, "workers": workers, "device": device, "threads": threads}
+    given = [f"serve.{k}={v}" for k, v in flags.items() if v is not None]
+    cfg = load_sections(recipe, given + list(overrides or []), {"serve": ServeConfig})["serve"]
+    run_serve(cfg, checkpoint, backbone, token=token, no_auth=no_auth, recipe=recipe)
+
 
 def main(argv: list[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)

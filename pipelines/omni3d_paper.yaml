@@ -165,6 +165,24 @@ predict:
   min_box_area_px: null          # warn below this 512-frame box area; null: prepare.min_area_px (training's smallest)
   nhead: null                    # head count of a checkpoint that records no config (model.nhead=N); null: its own
 
+# moca3d serve: a local HTTP service (docs/serve.md); its limits bound what one request may cost.
+serve:
+  host: 127.0.0.1                # another address needs --token or --no-auth
+  port: 8000
+  workers: 1                     # processes, one model copy each (uvicorn's supervisor)
+  device: null                   # null: CUDA if available
+  dtype: auto                    # backbone compute dtype, as cache-features: auto | fp32 | bf16 | fp16
+  threads: null                  # torch threads per worker; null: the free cores (shared among the workers)
+  max_request_bytes: 20000000    # the whole request body, checked while it arrives (413 beyond)
+  max_image_pixels: 40000000     # width x height from the image header, before any decoding (413 beyond)
+  max_boxes: 100                 # boxes (or detections) per request
+  request_timeout_s: 30.0        # queue wait + network pass; 504 beyond
+  max_queue: 64                  # requests waiting or running per worker; 503 with Retry-After beyond
+  retry_after_s: 1               # the Retry-After a 503 answers with
+  batch_wait_ms: 5.0             # gather concurrent requests this long into one backbone/head batch
+  max_batch_images: 16           # images per batch (one backbone pass)
+  min_score: 0.0                 # JSON detections: keep score >= min_score
+
 # MoCA3D-Cube (train.task: cube, moca3d_cube.yaml): the reference's MoCA_cube_config adapter and loss.
 cube:
   roi_size: 7                    # RoI-Align of the decoder feature on the 2D box

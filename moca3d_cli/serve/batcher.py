@@ -1,0 +1,100 @@
+"""Dynamic batching: concurrent requests gathered into one backbone + head pass, on one model thread.
+
+A request is *admitted* when it arrives (before its image is decoded): at most `max_queue` are
+admitted at once, the next is refused (the server answers 503 with Retry-After). Decoded and checked,
+it is queued for the model thread, which takes what is queued and, while other admitted requests are
+still decoding, waits up to `wait_s` for them (a lone client is never kept waiting), up to
+`max_images` images per pass. One pass runs `Predictor.run` over the whole batch: one backbone call,
+one head call over every box of every image. A request that gave up (its timeout) before its batch
+started is skipped.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+from concurrent.futures import Future
+from contextlib import contextmanager
+
+from ..predictor import Predictor, Prepared
+
+
+class Busy(Exception):
+    """The bounded queue is full."""
+
+
+class Batcher:
+    def __init__(self, predictor: Predictor, max_images: int, wait_s: float, max_queue: int):
+        self.predictor, self.max_images, self.wait_s, self.max_queue = predictor, max_images, wait_s, max_queue
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._lock = threading.Lock()
+        self._admitted = 0       # requests between arrival and answer
+        self._unqueued = 0       # admitted, not yet taken into a batch (decoding, or queued)
+        self.batches = 0         # passes run, and the images in them: the batching actually achieved
+        self.images = 0
+        self._thread = threading.Thread(target=self._loop, name="moca3d-batcher", daemon=True)
+        self._thread.start()
+
+    @contextmanager
+    def admit(self):
+        """A place in the bounded queue for one request, for as long as it is being answered."""
+        with self._lock:
+            if self._admitted >= self.max_queue:
+                raise Busy()
+            self._admitted += 1
+            self._unqueued += 1
+        taken = [False]
+        try:
+            yield taken
+        finally:
+            with self._lock:
+                self._admitted -= 1
+                if not taken[0]:        # refused before it reached the model thread
+                    self._unqueued -= 1
+
+    def submit(self, item: Prepared, taken: list) -> Future:
+        """Queue one prepared image; the future gets `Predictor.run`'s (decode dict, None) for it."""
+        future: Future = Future()
+        taken[0] = True
+        self._queue.put((item, future))
+        return future
+
+    def close(self) -> None:
+        """Finish the batch in hand and stop the thread (the server drains requests before this)."""
+        self._queue.put(None)
+        self._thread.join()
+
+    def _gather(self, first) -> list:
+        batch, deadline = [first], time.monotonic() + self.wait_s
+        while len(batch) < self.max_images:
+            with self._lock:
+                others_decoding = self._unqueued > len(batch)
+            remaining = deadline - time.monotonic() if others_decoding else 0.0
+            try:
+                entry = self._queue.get(timeout=remaining) if remaining > 0 else self._queue.get_nowait()
+            except queue.Empty:
+                break
+            if entry is None:       # close() arrived while gathering: finish this batch, then stop
+                self._queue.put(None)
+                break
+            batch.append(entry)
+        with self._lock:
+            self._unqueued -= len(batch)
+        return batch
+
+    def _loop(self) -> None:
+        while (first := self._queue.get()) is not None:
+            live = [(item, fut) for item, fut in self._gather(first) if fut.set_running_or_notify_cancel()]
+            if not live:
+                continue
+            try:
+                outputs = self.predictor.run([item for item, _ in live])
+            except Exception as exc:        # a failing pass fails its requests, never the server
+                for _, fut in live:
+                    fut.set_exception(exc)
+                continue
+            self.batches += 1
+            self.images += len(live)
+            for (_, fut), out in zip(live, outputs, strict=True):
+                fut.set_result(out)

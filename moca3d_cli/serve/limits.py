@@ -1,0 +1,194 @@
+"""What one request may ask of the server, and the checks that turn a bad request into a 4xx naming its field.
+
+Everything a client sends is bytes or JSON: an image is decoded from the upload (never from a path the
+client names), after its header has told its size, so a picture declaring 40000 x 40000 pixels is
+refused before any pixel is allocated. Boxes and intrinsics get the Predictor's own checks, with the
+request field named in the message.
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import io
+import json
+import math
+from dataclasses import dataclass
+from typing import Optional
+
+import cv2
+import numpy as np
+
+from ..data.images import Photo
+from ..errors import MocaError
+from ..predictor import check_boxes, check_K
+
+
+@dataclass
+class ServeConfig:
+    """The `serve:` recipe section (every key overridable as serve.KEY=VALUE)."""
+
+    host: str   # another address than loopback needs --token or --no-auth
+    port: int
+    workers: int   # processes, one model copy each
+    device: Optional[str]   # None: CUDA when available
+    dtype: str   # backbone compute dtype, as `cache-features`
+    threads: Optional[int]   # torch threads per worker; None: the free cores shared among the workers
+    max_request_bytes: int   # the whole request body
+    max_image_pixels: int   # width x height from the image header
+    max_boxes: int   # boxes or detections per request
+    request_timeout_s: float   # queue wait + network pass
+    max_queue: int   # requests admitted (decoding, waiting or running) per worker; 503 beyond
+    retry_after_s: int   # the Retry-After of a 503
+    batch_wait_ms: float   # how long a batch waits for requests still being decoded
+    max_batch_images: int   # images per backbone pass
+    min_score: float   # JSON detections: keep score >= min_score
+
+
+class BadRequest(Exception):
+    """A client's mistake: answered `status` with `{"error": message, "field": field}`."""
+
+    def __init__(self, field: str, message: str, status: int = 400):
+        super().__init__(f"{field}: {message}")
+        self.field, self.status = field, status
+
+
+def check_config(cfg: ServeConfig) -> ServeConfig:
+    """Every limit positive: a zero or negative one would refuse everything or nothing."""
+    for key in ("max_request_bytes", "max_image_pixels", "max_boxes", "request_timeout_s", "max_queue",
+                "max_batch_images", "workers"):
+        if not getattr(cfg, key) > 0:
+            raise MocaError(f"serve.{key} = {getattr(cfg, key)}: must be positive")
+    if cfg.batch_wait_ms < 0 or cfg.retry_after_s < 0:
+        raise MocaError("serve.batch_wait_ms and serve.retry_after_s must be ≥ 0")
+    if not 0 < cfg.port < 65536:
+        raise MocaError(f"serve.port = {cfg.port}: not a TCP port (1..65535)")
+    return cfg
+
+
+def header_size(data: bytes, field: str = "image") -> tuple[int, int]:
+    """(width, height) from the image header alone (Pillow opens lazily and decodes nothing)."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(io.BytesIO(data)) as im:
+            return im.size
+    except Image.DecompressionBombError as exc:       # Pillow's own ceiling, far above ours
+        raise BadRequest(field, f"too many pixels ({exc})", 413) from None
+    except (UnidentifiedImageError, OSError, ValueError):
+        raise BadRequest(field, "not an image in a known format (JPEG, PNG, WebP, BMP, TIFF, ...)", 415) from None
+
+
+def decode_image(data: bytes, max_pixels: int, field: str = "image") -> Photo:
+    """The picture as displayed (EXIF orientation applied, any mode -> 8-bit RGB), as `predict` reads files."""
+    if not data:
+        raise BadRequest(field, "empty file")
+    width, height = header_size(data, field)
+    if width * height > max_pixels:
+        raise BadRequest(field, f"{width}x{height} = {width * height} pixels is over the limit of {max_pixels} "
+                                f"(serve.max_image_pixels); send a smaller picture", 413)
+    # IMREAD_COLOR: the decoder and flags of data/images.py read_photo, so an upload gives predict's pixels.
+    image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
+    if image is None:
+        raise BadRequest(field, "not a decodable image (corrupt or unsupported format)", 415)
+    cv2.cvtColor(image, cv2.COLOR_BGR2RGB, dst=image)
+    return Photo(image, image.shape[1], image.shape[0])
+
+
+def decode_base64(text, field: str) -> bytes:
+    if not isinstance(text, str):
+        raise BadRequest(field, "expected a base64 string")
+    if text.startswith("data:") and "," in text:      # a data URL, as browsers make them
+        text = text.split(",", 1)[1]
+    try:
+        return base64.b64decode(text, validate=True)
+    except (binascii.Error, ValueError):
+        raise BadRequest(field, "not valid base64") from None
+
+
+def parse_json(text, field: str):
+    """A JSON form field (or a value already parsed from a JSON body)."""
+    if not isinstance(text, (str, bytes)):
+        return text
+    try:
+        return json.loads(text)
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise BadRequest(field, f"not valid JSON ({exc})") from None
+
+
+def parse_boxes(value, max_boxes: int, field: str = "boxes") -> np.ndarray:
+    """[[x1, y1, x2, y2], ...] finite numbers in original pixels -> (N, 4); the image bounds come later."""
+    value = parse_json(value, field)
+    if not isinstance(value, list) or not value:
+        raise BadRequest(field, "expected a non-empty JSON list of boxes [[x1, y1, x2, y2], ...]")
+    if len(value) > max_boxes:
+        raise BadRequest(field, f"{len(value)} boxes, over the limit of {max_boxes} (serve.max_boxes)", 413)
+    for i, box in enumerate(value):
+        if (not isinstance(box, list) or len(box) != 4
+                or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+                           for v in box)):
+            raise BadRequest(field, f"box {i}: expected 4 finite numbers x1, y1, x2, y2, got {json.dumps(box)[:80]}")
+    return np.asarray(value, dtype=np.float64)
+
+
+def parse_detections(value, max_boxes: int, min_score: float, field: str = "detections") -> tuple[np.ndarray, list]:
+    """COCO results [{"bbox": [x, y, w, h], "score", "category_id", ...}] -> (N, 4) x1,y1,x2,y2 and their
+    fields (echoed in the answer), those under `min_score` dropped."""
+    if not isinstance(value, list) or not value:
+        raise BadRequest(field, 'expected a non-empty list of COCO detections [{"bbox": [x, y, w, h], ...}]')
+    if len(value) > max_boxes:
+        raise BadRequest(field, f"{len(value)} detections, over the limit of {max_boxes} (serve.max_boxes)", 413)
+    boxes, meta = [], []
+    for i, det in enumerate(value):
+        if not isinstance(det, dict) or "bbox" not in det:
+            raise BadRequest(field, f"detection {i}: expected an object with 'bbox': [x, y, w, h]")
+        [(x, y, w, h)] = parse_boxes([det["bbox"]], 1, f"{field}[{i}].bbox")
+        score = det.get("score")
+        if score is not None and (isinstance(score, bool) or not isinstance(score, (int, float))):
+            raise BadRequest(f"{field}[{i}].score", f"expected a number, got {json.dumps(score)[:40]}")
+        if score is not None and score < min_score:
+            continue
+        boxes.append([x, y, x + w, y + h])
+        meta.append({"detection": i, **{k: det[k] for k in ("score", "category_id", "image_id", "id") if k in det}})
+    if not boxes:
+        raise BadRequest(field, f"no detection scores at least {min_score:g} (serve.min_score)")
+    return np.asarray(boxes, dtype=np.float64), meta
+
+
+def parse_K(value, field: str = "K") -> np.ndarray | None:
+    """Optional 3x3 intrinsics in pixels; the plausibility check needs the image size (`check_inputs`)."""
+    if value is None or value == "":
+        return None
+    value = parse_json(value, field)
+    try:
+        K = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise BadRequest(field, "expected a 3x3 list of numbers [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]") from None
+    if K.shape != (3, 3):
+        raise BadRequest(field, f"expected a 3x3 matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], got shape {K.shape}")
+    return K
+
+
+def check_inputs(photo: Photo, boxes: np.ndarray, K: np.ndarray | None, box_field: str = "boxes"
+                 ) -> tuple[np.ndarray, np.ndarray | None]:
+    """The Predictor's box and intrinsics checks against this image, their message under the request's field."""
+    try:
+        boxes = check_boxes(boxes, photo.width, photo.height, "'image'")
+    except MocaError as exc:
+        raise BadRequest(box_field, str(exc)) from None
+    try:
+        K = None if K is None else check_K(K, photo.width, photo.height, "K")
+    except MocaError as exc:
+        raise BadRequest("K", str(exc).removeprefix("K: ")) from None
+    return boxes, K
+
+
+def parse_flag(value, field: str) -> bool:
+    if isinstance(value, bool):
+        return value
+    text = str(value).strip().lower() if value is not None else ""
+    if text in ("", "0", "false", "no", "off"):
+        return False
+    if text in ("1", "true", "yes", "on"):
+        return True
+    raise BadRequest(field, f"expected true or false, got {text[:40]!r}")

@@ -1,0 +1,106 @@
+"""`moca3d serve`: the Predictor behind a local HTTP service and a page (moca3d_cli/serve/, docs/serve.md).
+
+Safe by default: loopback only unless `--host` names another address, and then only with a bearer
+`--token` or an explicit `--no-auth`. One worker process serves the model loaded here; `--workers N`
+hands uvicorn's supervisor the settings and each worker loads its own copy (after one load here has
+checked the files, so a bad checkpoint is one error line, not N crashing workers). SIGTERM drains the
+requests in flight and exits 0.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import json
+import os
+import signal
+import socket
+from pathlib import Path
+
+from .. import __version__
+from ..artifacts import cached_sha256
+from ..config import from_dict, to_dict
+from ..console import log
+from ..devices import configure_threads, free_cores
+from ..errors import MocaError
+from ..serve.limits import ServeConfig, check_config
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def check_exposure(host: str, token: str | None, no_auth: bool) -> None:
+    """Another machine may reach a non-loopback address: it must be a decision, with a token or without."""
+    if token is not None and not token.strip():
+        raise MocaError("--token: empty; pass a secret string (or set MOCA3D_SERVE_TOKEN)")
+    if token is not None and no_auth:
+        raise MocaError("--token and --no-auth: choose one")
+    if not is_loopback(host) and token is None and not no_auth:
+        raise MocaError(f"--host {host}: other machines can reach this address; pass --token SECRET (clients send "
+                        f"'Authorization: Bearer SECRET') or --no-auth to serve it open")
+
+
+def check_port_free(host: str, port: int) -> None:
+    """Fail before the model loads (seconds) rather than after, when the address is taken."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+        except OSError as exc:
+            raise MocaError(f"--host {host} --port {port}: cannot listen there ({exc.strerror or exc}); pick another "
+                            f"--port") from None
+
+
+def load(settings: dict):
+    """-> (Predictor, ServeConfig, the /v1/model answer) for one worker, from `run_serve`'s settings."""
+    from ..predictor import Predictor
+
+    cfg = from_dict(ServeConfig, settings["cfg"], "serve settings")
+    configure_threads(cfg.threads or max(1, free_cores() // cfg.workers))
+    predictor = Predictor.from_files(settings["checkpoint"], settings["backbone"], device=cfg.device or "auto",
+                                     dtype=cfg.dtype, batch_size=cfg.max_batch_images)
+    net, mc = predictor.backbone, predictor.model.config
+    info = {
+        "checkpoint": {"id": settings["checkpoint"], "file": Path(predictor.checkpoint).name,
+                       "sha256": cached_sha256(predictor.checkpoint), "head": mc.head, "input_size": mc.input_size},
+        "backbone": {"id": settings["backbone"], "name": net.name, "sha256": net.checkpoint_sha256,
+                     "format": net.source_format},
+        "recipe": settings["recipe"], "device": str(predictor.device),
+        "dtype": str(net.dtype).removeprefix("torch."), "workers": cfg.workers, "version": __version__,
+        "limits": {k: v for k, v in to_dict(cfg).items() if k not in ("host", "port")},
+    }
+    return predictor, cfg, info
+
+
+def run_serve(cfg: ServeConfig, checkpoint: str, backbone: str, *, token: str | None = None, no_auth: bool = False,
+              recipe: str = "omni3d_paper") -> None:
+    """Serve until SIGTERM or Ctrl-C."""
+    import uvicorn
+
+    from ..serve.app import ENV_SETTINGS, create_app
+
+    check_config(cfg)
+    check_exposure(cfg.host, token, no_auth)
+    check_port_free(cfg.host, cfg.port)
+    settings = {"cfg": to_dict(cfg), "checkpoint": str(checkpoint), "backbone": str(backbone), "token": token,
+                "recipe": recipe}
+    predictor, cfg, info = load(settings)
+    common = {"host": cfg.host, "port": cfg.port, "timeout_graceful_shutdown": int(cfg.request_timeout_s) + 5,
+              "log_level": "warning"}
+    where = f"http://{'[' + cfg.host + ']' if ':' in cfg.host else cfg.host}:{cfg.port}"
+    log(f"serve: {info['checkpoint']['file']} on {info['device']}, {cfg.workers} worker(s): the page at {where}/, "
+        f"POST {where}/v1/predict, the API at {where}/docs" + ("" if token is None else " (bearer token required)"))
+    # uvicorn re-raises the SIGTERM it drained for; absorbed here, so that a drained server exits 0.
+    signal.signal(signal.SIGTERM, lambda *_: None)
+    if cfg.workers == 1:
+        uvicorn.run(create_app(predictor, cfg, info, token), **common)
+        return
+    del predictor                # each worker loads its own copy; this one only checked the files
+    os.environ[ENV_SETTINGS] = json.dumps(settings)
+    uvicorn.run("moca3d_cli.serve.app:create_app_from_env", factory=True, workers=cfg.workers, **common)

@@ -1,0 +1,228 @@
+"""The page at `/` driven in headless Chromium (Debian's `chromium`; skipped with a reason where none is
+installed — `.ci/run` installs it): upload a synthetic image, draw a box with mouse events, click Predict,
+and check that the cuboid is drawn (pixels change inside the box, around the corners the server answered)
+and that the table shows the server's numbers.
+
+Chromium is driven over the DevTools protocol on a pipe (`--remote-debugging-pipe`: JSON messages,
+NUL-separated, on file descriptors 3 and 4), so no WebDriver or websocket library is needed.
+"""
+
+import base64
+import fcntl
+import json
+import os
+import select
+import shutil
+import subprocess
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from test_serve import Server, tiny_model
+
+from moca3d_cli.serve.client import Client
+
+BROWSER = shutil.which("chromium") or shutil.which("chromium-browser")
+pytestmark = pytest.mark.skipif(BROWSER is None, reason="no chromium on PATH (Debian: apt-get install -y chromium; "
+                                                        ".ci/run installs it)")
+VIEW_W, VIEW_H = 1280, 1000
+
+
+class DevTools:
+    """A headless Chromium and one page, spoken to over the DevTools protocol on a pipe."""
+
+    def __init__(self, profile: Path, log: Path):
+        cmd_r, cmd_w = os.pipe()
+        out_r, out_w = os.pipe()
+        # The browser reads commands on fd 3 and writes answers on fd 4; its ends move above 9 first, so that
+        # putting one on 3 or 4 never overwrites the other.
+        cmd_r, out_w = (self._above_9(fd) for fd in (cmd_r, out_w))
+        script = f'exec "$@" 3<&{cmd_r} 4>&{out_w} {cmd_r}<&- {out_w}>&-'
+        with open(log, "wb") as err:
+            self.proc = subprocess.Popen(
+                ["bash", "-c", script, "bash", BROWSER, "--headless", "--no-sandbox", "--disable-gpu",
+                 "--remote-debugging-pipe", f"--user-data-dir={profile}", "--no-first-run",
+                 "--disable-extensions", "--hide-scrollbars", "about:blank"],
+                pass_fds=(cmd_r, out_w), stdin=subprocess.DEVNULL, stdout=err, stderr=err)
+        os.close(cmd_r)
+        os.close(out_w)
+        self.cmd, self.out, self.buffer, self.next_id, self.session = cmd_w, out_r, b"", 0, None
+        target = self.send("Target.createTarget", {"url": "about:blank"})["targetId"]
+        self.session = self.send("Target.attachToTarget", {"targetId": target, "flatten": True})["sessionId"]
+        self.send("Emulation.setDeviceMetricsOverride", {"width": VIEW_W, "height": VIEW_H, "deviceScaleFactor": 1,
+                                                         "mobile": False})
+        for domain in ("Page", "DOM", "Runtime"):
+            self.send(f"{domain}.enable")
+
+    @staticmethod
+    def _above_9(fd: int) -> int:
+        high = fcntl.fcntl(fd, fcntl.F_DUPFD, 10)
+        os.close(fd)
+        return high
+
+    def send(self, method: str, params: dict | None = None, timeout_s: float = 30.0) -> dict:
+        self.next_id += 1
+        message = {"id": self.next_id, "method": method, "params": params or {}}
+        if self.session:
+            message["sessionId"] = self.session
+        os.write(self.cmd, json.dumps(message).encode() + b"\0")
+        deadline = time.monotonic() + timeout_s
+        while True:
+            while b"\0" not in self.buffer:
+                left = deadline - time.monotonic()
+                ready, _, _ = select.select([self.out], [], [], max(left, 0))
+                assert ready, f"{method}: no answer from chromium within {timeout_s} s"
+                chunk = os.read(self.out, 1 << 20)
+                assert chunk, f"{method}: chromium closed the pipe"
+                self.buffer += chunk
+            raw, self.buffer = self.buffer.split(b"\0", 1)
+            reply = json.loads(raw)
+            if reply.get("id") == self.next_id:
+                assert "error" not in reply, (method, reply["error"])
+                return reply["result"]
+
+    def js(self, expression: str):
+        result = self.send("Runtime.evaluate", {"expression": expression, "returnByValue": True,
+                                                "awaitPromise": True})
+        assert "exceptionDetails" not in result, result["exceptionDetails"]
+        return result["result"].get("value")
+
+    def wait_for(self, expression: str, timeout_s: float = 60.0):
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            value = self.js(expression)
+            if value:
+                return value
+            time.sleep(0.1)
+        raise AssertionError(f"not true within {timeout_s} s: {expression}; status: {self.js(STATUS)!r}")
+
+    def mouse(self, kind: str, x: float, y: float, buttons: int = 1) -> None:
+        self.send("Input.dispatchMouseEvent", {"type": kind, "x": x, "y": y, "button": "left",
+                                               "buttons": buttons, "clickCount": 1})
+
+    def screenshot(self) -> np.ndarray:
+        png = base64.b64decode(self.send("Page.captureScreenshot", {"format": "png"})["data"])
+        return cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+
+    def close(self) -> None:
+        os.close(self.cmd)
+        os.close(self.out)
+        self.proc.terminate()
+        try:
+            self.proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+
+
+STATUS = "document.getElementById('status').textContent"
+
+
+def synthetic_photo(path: Path) -> np.ndarray:
+    """A 320x240 scene: a lit box on a floor, as a person would photograph one (not noise)."""
+    image = np.zeros((240, 320, 3), np.uint8)
+    image[:] = (70, 90, 110)
+    image[150:] = (60, 120, 80)
+    cv2.fillConvexPoly(image, np.array([[110, 90], [200, 80], [230, 110], [140, 120]]), (200, 200, 210))
+    cv2.fillConvexPoly(image, np.array([[110, 90], [140, 120], [140, 190], [110, 160]]), (120, 120, 140))
+    cv2.fillConvexPoly(image, np.array([[140, 120], [230, 110], [230, 180], [140, 190]]), (160, 160, 180))
+    cv2.imwrite(str(path), image)
+    return image
+
+
+class Page:
+    """The page as a person uses it: pick a photo, drag boxes, press Predict."""
+
+    def __init__(self, browser: DevTools, url: str, photo: Path):
+        self.browser = browser
+        browser.send("Page.navigate", {"url": url + "/"})
+        browser.wait_for("document.readyState === 'complete' && !!document.getElementById('file')")
+        node = browser.send("Runtime.evaluate", {"expression": "document.getElementById('file')"})["result"]
+        browser.send("DOM.setFileInputFiles", {"files": [str(photo)], "objectId": node["objectId"]})
+        browser.wait_for(f"{STATUS}.includes('Drag a box')")
+        self.rect = json.loads(browser.js("JSON.stringify(document.getElementById('canvas').getBoundingClientRect())"))
+        self.scale = self.rect["width"] / browser.js("document.getElementById('canvas').width")
+
+    def screen(self, x: float, y: float) -> tuple[float, float]:
+        """Image pixels -> viewport (CSS) pixels."""
+        return self.rect["left"] + x * self.scale, self.rect["top"] + y * self.scale
+
+    def drag_box(self, box) -> list[float]:
+        """Corner to corner in a few moves, as a hand would; -> the box as the page recorded it."""
+        (x0, y0), (x1, y1) = self.screen(box[0], box[1]), self.screen(box[2], box[3])
+        self.browser.mouse("mousePressed", x0, y0)
+        for t in np.linspace(0.2, 1.0, 5):
+            self.browser.mouse("mouseMoved", x0 + t * (x1 - x0), y0 + t * (y1 - y0))
+        self.browser.mouse("mouseReleased", x1, y1, buttons=0)
+        return json.loads(self.browser.wait_for("[...document.querySelectorAll('#boxes li')].length > 0 && "
+                                                "[...document.querySelectorAll('#boxes li')].at(-1).dataset.box"))
+
+    def predict(self) -> list[list[str]]:
+        """Click Predict; -> the results table's cells."""
+        button = json.loads(self.browser.js(
+            "JSON.stringify(document.getElementById('predict').getBoundingClientRect())"))
+        cx, cy = button["left"] + button["width"] / 2, button["top"] + button["height"] / 2
+        self.browser.mouse("mousePressed", cx, cy)
+        self.browser.mouse("mouseReleased", cx, cy, buttons=0)
+        self.browser.wait_for(f"{STATUS}.includes('cuboid')")
+        return self.browser.js("[...document.querySelectorAll('#results tbody tr')].map("
+                               "r => [...r.children].map(c => c.textContent))")
+
+
+def test_page_draws_the_cuboid_and_tabulates_the_servers_numbers(tmp_path):
+    ckpt, backbone = tiny_model(tmp_path)
+    photo = tmp_path / "scene.png"
+    synthetic_photo(photo)
+    server = Server(ckpt, backbone, log=tmp_path / "server.log")
+    browser = DevTools(tmp_path / "profile", tmp_path / "chromium.log")
+    try:
+        page = Page(browser, server.url, photo)
+        box = page.drag_box([90, 60, 250, 205])
+        np.testing.assert_allclose(box, [90, 60, 250, 205], atol=1.0)
+        before = browser.screenshot()
+        cells = page.predict()
+        after = browser.screenshot()
+    finally:
+        browser.close()
+    try:
+        status, answer = Client(server.url).predict(photo.read_bytes(), [box])
+    finally:
+        server.stop()
+    assert status == 200
+    [result] = answer["results"]
+    # The table: one row, the server's size and distance to the 3 decimals it shows.
+    assert len(cells) == 1 and cells[0][:2] == ["#0", "yes"]
+    dims = [float(v) for v in cells[0][2:5]]
+    np.testing.assert_allclose(dims, result["cuboid"]["dimensions_m"], atol=6e-4)
+    assert abs(float(cells[0][5]) - float(np.linalg.norm(result["cuboid"]["center_m"]))) < 6e-4
+    # The drawing: pixels inside the box change, and they change where the server put the corners.
+    changed = (np.abs(after.astype(int) - before.astype(int)).sum(axis=2) > 60)
+
+    def region(x_a, y_a, x_b, y_b):
+        (u0, v0), (u1, v1) = page.screen(x_a, y_a), page.screen(x_b, y_b)
+        return changed[int(v0):int(np.ceil(v1)), int(u0):int(np.ceil(u1))]
+
+    assert region(*box).sum() > 30, "nothing drawn inside the box"
+    for u, v in result["corners_px"]:
+        assert region(u - 6, v - 6, u + 6, v + 6).any(), f"no mark near the corner ({u:.1f}, {v:.1f})"
+
+
+if __name__ == "__main__":
+    # The screenshot in docs/serve.md, taken by the driver above against a running server:
+    #   python tests/test_serve_browser.py URL PHOTO OUT.png X1,Y1,X2,Y2 [X1,Y1,X2,Y2 ...]
+    import sys
+    import tempfile
+
+    url, photo, out = sys.argv[1], Path(sys.argv[2]).resolve(), Path(sys.argv[3])
+    with tempfile.TemporaryDirectory() as tmp:
+        browser = DevTools(Path(tmp) / "profile", Path(tmp) / "chromium.log")
+        try:
+            page = Page(browser, url, photo)
+            for text in sys.argv[4:]:
+                page.drag_box([float(v) for v in text.split(",")])
+            page.predict()
+            out.write_bytes(cv2.imencode(".png", browser.screenshot())[1].tobytes())
+        finally:
+            browser.close()

@@ -181,6 +181,7 @@ serve:
   retry_after_s: 1               # the Retry-After a 503 answers with
   batch_wait_ms: 5.0             # gather concurrent requests this long into one backbone/head batch
   max_batch_images: 16           # images per batch (one backbone pass)
+  max_batch_boxes: 64            # boxes per head pass (its memory grows with them; a bigger request runs alone)
   min_score: 0.0                 # JSON detections: keep score >= min_score
 
 # MoCA3D-Cube (train.task: cube, moca3d_cube.yaml): the reference's MoCA_cube_config adapter and loss.

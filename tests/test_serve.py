@@ -342,6 +342,7 @@ def test_exposure_and_limit_settings_are_checked_before_loading(files, capsys):
     assert "cannot listen there" in capsys.readouterr().err
 
 
+@pytest.mark.slow   # three model loads (the parent's check, two workers): ~40 s on a busy 2-core machine
 def test_two_workers_serve_and_stop_on_sigterm(files):
     srv = Server(files["ckpt"], files["backbone"], "--workers", "2", log=files["root"] / "workers.log")
     try:

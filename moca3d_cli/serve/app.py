@@ -157,10 +157,11 @@ async def handle(request: Request, taken: list) -> Response:
     def prepare():
         photo = decode_image(data, state.cfg.max_image_pixels)
         checked, K_checked = check_inputs(photo, boxes, K)
-        return state.predictor.prepare(photo, checked, K_checked, name="image", warn=False)
+        item = state.predictor.prepare(photo, checked, K_checked, name="image", warn=False)
+        return item, state.predictor.pixels([item])[0]
 
-    item = await run_in_threadpool(prepare)
-    dec, _ = await asyncio.wrap_future(state.batcher.submit(item, taken))
+    item, pixels = await run_in_threadpool(prepare)
+    dec = await asyncio.wrap_future(state.batcher.submit(item, pixels, taken))
     return json_response(await run_in_threadpool(answer, item, dec, meta, overlay))
 
 
@@ -237,7 +238,8 @@ def add_auth(app: FastAPI, token: str | None) -> None:
 def create_app(predictor: Predictor, cfg: ServeConfig, model_info: dict, token: str | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        app.state.batcher = Batcher(predictor, cfg.max_batch_images, cfg.batch_wait_ms / 1000.0, cfg.max_queue)
+        app.state.batcher = Batcher(predictor, cfg.max_batch_images, cfg.max_batch_boxes, cfg.batch_wait_ms / 1000.0,
+                                    cfg.max_queue)
         yield
         app.state.batcher.close()      # uvicorn has drained the requests in flight by now
 

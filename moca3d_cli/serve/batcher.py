@@ -4,9 +4,10 @@ A request is *admitted* when it arrives (before its image is decoded): at most `
 admitted at once, the next is refused (the server answers 503 with Retry-After). Decoded and checked,
 it is queued for the model thread, which takes what is queued and, while other admitted requests are
 still decoding, waits up to `wait_s` for them (a lone client is never kept waiting), up to
-`max_images` images per pass. One pass runs `Predictor.run` over the whole batch: one backbone call,
-one head call over every box of every image. A request that gave up (its timeout) before its batch
-started is skipped.
+`max_images` images and `max_boxes` boxes per pass (the head's memory grows with its boxes). One pass
+is one backbone call over the batch's images and one head call over all their boxes. Decoding and
+letterboxing happen in the request's own thread, so they overlap the model's pass rather than
+queue behind it. A request that gave up (its timeout) before its batch started is skipped.
 """
 
 from __future__ import annotations
@@ -17,6 +18,8 @@ import time
 from concurrent.futures import Future
 from contextlib import contextmanager
 
+import torch
+
 from ..predictor import Predictor, Prepared
 
 
@@ -25,9 +28,11 @@ class Busy(Exception):
 
 
 class Batcher:
-    def __init__(self, predictor: Predictor, max_images: int, wait_s: float, max_queue: int):
-        self.predictor, self.max_images, self.wait_s, self.max_queue = predictor, max_images, wait_s, max_queue
+    def __init__(self, predictor: Predictor, max_images: int, max_boxes: int, wait_s: float, max_queue: int):
+        self.predictor, self.max_images, self.max_boxes = predictor, max_images, max_boxes
+        self.wait_s, self.max_queue = wait_s, max_queue
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._held = None        # an entry that did not fit the last batch: the next one starts with it
         self._lock = threading.Lock()
         self._admitted = 0       # requests between arrival and answer
         self._unqueued = 0       # admitted, not yet taken into a batch (decoding, or queued)
@@ -53,11 +58,11 @@ class Batcher:
                 if not taken[0]:        # refused before it reached the model thread
                     self._unqueued -= 1
 
-    def submit(self, item: Prepared, taken: list) -> Future:
-        """Queue one prepared image; the future gets `Predictor.run`'s (decode dict, None) for it."""
+    def submit(self, item: Prepared, pixels: torch.Tensor, taken: list) -> Future:
+        """Queue one prepared image and its letterboxed input; the future gets its `decode` dict."""
         future: Future = Future()
         taken[0] = True
-        self._queue.put((item, future))
+        self._queue.put((item, pixels, future))
         return future
 
     def close(self) -> None:
@@ -65,36 +70,50 @@ class Batcher:
         self._queue.put(None)
         self._thread.join()
 
+    def _next(self, timeout: float):
+        if self._held is not None:
+            entry, self._held = self._held, None
+            return entry
+        return self._queue.get(timeout=timeout) if timeout > 0 else self._queue.get_nowait()
+
     def _gather(self, first) -> list:
-        batch, deadline = [first], time.monotonic() + self.wait_s
+        batch, boxes, deadline = [first], len(first[0].boxes_px), time.monotonic() + self.wait_s
         while len(batch) < self.max_images:
             with self._lock:
                 others_decoding = self._unqueued > len(batch)
-            remaining = deadline - time.monotonic() if others_decoding else 0.0
             try:
-                entry = self._queue.get(timeout=remaining) if remaining > 0 else self._queue.get_nowait()
+                entry = self._next(deadline - time.monotonic() if others_decoding else 0.0)
             except queue.Empty:
                 break
             if entry is None:       # close() arrived while gathering: finish this batch, then stop
                 self._queue.put(None)
                 break
+            if boxes + len(entry[0].boxes_px) > self.max_boxes:
+                self._held = entry
+                break
             batch.append(entry)
+            boxes += len(entry[0].boxes_px)
         with self._lock:
             self._unqueued -= len(batch)
         return batch
 
+    def _run(self, items: list[Prepared], pixels: list[torch.Tensor]) -> list[dict]:
+        p = self.predictor
+        outputs = p.heads(items, p.features(torch.stack(pixels)))
+        return [dec for dec, _ in p.decode(items, *outputs)]
+
     def _loop(self) -> None:
-        while (first := self._queue.get()) is not None:
-            live = [(item, fut) for item, fut in self._gather(first) if fut.set_running_or_notify_cancel()]
+        while (first := self._next(0.0) if self._held is not None else self._queue.get()) is not None:
+            live = [entry for entry in self._gather(first) if entry[2].set_running_or_notify_cancel()]
             if not live:
                 continue
             try:
-                outputs = self.predictor.run([item for item, _ in live])
+                outputs = self._run([item for item, _, _ in live], [px for _, px, _ in live])
             except Exception as exc:        # a failing pass fails its requests, never the server
-                for _, fut in live:
+                for _, _, fut in live:
                     fut.set_exception(exc)
                 continue
             self.batches += 1
             self.images += len(live)
-            for (_, fut), out in zip(live, outputs, strict=True):
-                fut.set_result(out)
+            for (_, _, fut), dec in zip(live, outputs, strict=True):
+                fut.set_result(dec)

@@ -42,6 +42,7 @@ class ServeConfig:
     retry_after_s: int   # the Retry-After of a 503
     batch_wait_ms: float   # how long a batch waits for requests still being decoded
     max_batch_images: int   # images per backbone pass
+    max_batch_boxes: int   # boxes per head pass (its memory grows with them)
     min_score: float   # JSON detections: keep score >= min_score
 
 
@@ -56,7 +57,7 @@ class BadRequest(Exception):
 def check_config(cfg: ServeConfig) -> ServeConfig:
     """Every limit positive: a zero or negative one would refuse everything or nothing."""
     for key in ("max_request_bytes", "max_image_pixels", "max_boxes", "request_timeout_s", "max_queue",
-                "max_batch_images", "workers"):
+                "max_batch_images", "max_batch_boxes", "workers"):
         if not getattr(cfg, key) > 0:
             raise MocaError(f"serve.{key} = {getattr(cfg, key)}: must be positive")
     if cfg.batch_wait_ms < 0 or cfg.retry_after_s < 0:

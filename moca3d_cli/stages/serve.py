@@ -2,15 +2,16 @@
 
 Safe by default: loopback only unless `--host` names another address, and then only with a bearer
 `--token` or an explicit `--no-auth`. One worker process serves the model loaded here; `--workers N`
-hands uvicorn's supervisor the settings and each worker loads its own copy (after one load here has
-checked the files, so a bad checkpoint is one error line, not N crashing workers). SIGTERM drains the
-requests in flight and exits 0.
+hands uvicorn's supervisor the settings and each worker loads its own copy, after a throw-away child
+process has loaded it once: a bad checkpoint is one error line (not N workers restarted forever),
+and the supervisor holds no model copy. SIGTERM drains the requests in flight and exits 0.
 """
 
 from __future__ import annotations
 
 import ipaddress
 import json
+import multiprocessing
 import os
 import signal
 import socket
@@ -78,6 +79,22 @@ def load(settings: dict):
     return predictor, cfg, info
 
 
+def load_error(settings: dict) -> str | None:
+    """In a child process: the MocaError that loading these settings raises, or None."""
+    try:
+        load(settings)
+    except MocaError as exc:
+        return str(exc)
+    return None
+
+
+def check_loads(settings: dict) -> None:
+    with multiprocessing.get_context("spawn").Pool(1) as pool:
+        error = pool.apply(load_error, (settings,))
+    if error is not None:
+        raise MocaError(error)
+
+
 def run_serve(cfg: ServeConfig, checkpoint: str, backbone: str, *, token: str | None = None, no_auth: bool = False,
               recipe: str = "omni3d_paper") -> None:
     """Serve until SIGTERM or Ctrl-C."""
@@ -90,17 +107,19 @@ def run_serve(cfg: ServeConfig, checkpoint: str, backbone: str, *, token: str | 
     check_port_free(cfg.host, cfg.port)
     settings = {"cfg": to_dict(cfg), "checkpoint": str(checkpoint), "backbone": str(backbone), "token": token,
                 "recipe": recipe}
-    predictor, cfg, info = load(settings)
     common = {"host": cfg.host, "port": cfg.port, "timeout_graceful_shutdown": int(cfg.request_timeout_s) + 5,
               "log_level": "warning"}
+    if cfg.workers == 1:
+        predictor, cfg, info = load(settings)
+    else:
+        check_loads(settings)
     where = f"http://{'[' + cfg.host + ']' if ':' in cfg.host else cfg.host}:{cfg.port}"
-    log(f"serve: {info['checkpoint']['file']} on {info['device']}, {cfg.workers} worker(s): the page at {where}/, "
+    log(f"serve: {Path(checkpoint).name}, {cfg.workers} worker(s): the page at {where}/, "
         f"POST {where}/v1/predict, the API at {where}/docs" + ("" if token is None else " (bearer token required)"))
     # uvicorn re-raises the SIGTERM it drained for; absorbed here, so that a drained server exits 0.
     signal.signal(signal.SIGTERM, lambda *_: None)
     if cfg.workers == 1:
         uvicorn.run(create_app(predictor, cfg, info, token), **common)
         return
-    del predictor                # each worker loads its own copy; this one only checked the files
     os.environ[ENV_SETTINGS] = json.dumps(settings)
     uvicorn.run("moca3d_cli.serve.app:create_app_from_env", factory=True, workers=cfg.workers, **common)

@@ -1,0 +1,226 @@
+"""`moca3d serve` under load: N concurrent clients on loopback against one client sending one request at a time.
+
+The demo's network (recipe `demo`, random weights) and its tiny random DINOv3 (64 wide, 2 blocks), as
+benchmarks/predict.py builds them, serve synthetic pictures (`moca3d synth`) with their objects'
+2D boxes. A real `moca3d serve` process; each phase sends a bounded number of requests within a
+bounded time: first one client, request after request, then `--clients` clients at once, the two
+alternating `--rounds` times so that a neighbour's load hits both alike. Printed per phase:
+requests/s, p50/p99 latency, errors, the server's CPU seconds per request and its peak RSS (every
+worker process summed), and the mean images per backbone pass the batcher achieved.
+
+    python benchmarks/serve.py [--clients 16] [--requests 200] [--seconds 60] [--rounds 2] [--threads 2]
+                               [--workers 1] [--images 24]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+from rich.table import Table
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from predict import build  # noqa: E402  (benchmarks/predict.py: the same model and pictures)
+
+from moca3d_cli.console import print_table  # noqa: E402
+from moca3d_cli.serve.client import Client  # noqa: E402
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def processes(pid: int) -> list[int]:
+    """The server and its worker processes."""
+    try:
+        children = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+    except OSError:
+        children = []
+    return [pid] + [q for c in children for q in processes(int(c))]
+
+
+def proc_status(pid: int, key: str) -> int:
+    """A /proc/PID/status field in bytes (VmHWM: peak RSS, VmRSS: now)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith(key + ":"):
+            return int(line.split()[1]) * 1024
+    return 0
+
+
+def cpu_seconds(pids: list[int]) -> float:
+    ticks = os.sysconf("SC_CLK_TCK")
+    total = 0
+    for pid in pids:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        total += int(fields[11]) + int(fields[12])          # utime + stime
+    return total / ticks
+
+
+def workers_loaded(pid: int, workers: int) -> bool:
+    """Every worker up, its RSS no longer growing (the first to load answers /healthz before the others)."""
+    if workers == 1:
+        return True
+    before = [proc_status(p, "VmRSS") for p in processes(pid)]
+    time.sleep(1.0)
+    after = [proc_status(p, "VmRSS") for p in processes(pid)]
+    big = [b for b in after if b > 200 * 2**20]     # the workers, not uvicorn's small helper processes
+    return len(big) >= workers and len(before) == len(after) and all(
+        abs(a - b) < 2**20 for a, b in zip(before, after, strict=True))
+
+
+def start_server(data: dict, port: int, threads: int, workers: int, log: Path) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "moca3d_cli.cli", "serve", "--checkpoint", str(data["checkpoint"]),
+           "--backbone", str(data["backbone"]), "--port", str(port), "--threads", str(threads),
+           "--workers", str(workers), "--device", "cpu", "serve.max_queue=256"]
+    proc = subprocess.Popen(cmd, stdout=open(log, "wb"), stderr=subprocess.STDOUT, cwd=ROOT,
+                            env={**os.environ, "PYTHONPATH": str(ROOT)})
+    deadline = time.monotonic() + 180
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise SystemExit(f"server exited: {log.read_text()[-2000:]}")
+        try:
+            if (Client(f"http://127.0.0.1:{port}", timeout_s=2).request("GET", "/healthz")[0] == 200
+                    and workers_loaded(proc.pid, workers)):
+                return proc
+        except OSError:
+            pass
+        time.sleep(0.2)
+    proc.kill()
+    raise SystemExit("server not up within 180 s")
+
+
+def requests_of(data: dict) -> list[tuple[bytes, list]]:
+    """(picture bytes, its boxes x1,y1,x2,y2) per synthetic image."""
+    per_file: dict = {}
+    for d in data["dets"]:
+        x, y, w, h = d["bbox"]
+        per_file.setdefault(d["file_name"], []).append([x, y, x + w, y + h])
+    return [((data["images"] / name).read_bytes(), boxes) for name, boxes in sorted(per_file.items())]
+
+
+def phase(url: str, jobs: list, clients: int, count: int, seconds: float) -> dict:
+    """`clients` threads, each with its own connection, sending requests until `count` or `seconds` are spent."""
+    latencies: list[float] = []
+    errors = [0]
+    sent = [0]
+    lock = threading.Lock()
+    stop_at = time.monotonic() + seconds
+
+    def client():
+        c = Client(url, timeout_s=120)
+        while True:
+            with lock:
+                if sent[0] >= count or time.monotonic() > stop_at:
+                    return
+                k = sent[0]
+                sent[0] += 1
+            image, boxes = jobs[k % len(jobs)]
+            t0 = time.perf_counter()
+            try:
+                status, _ = c.predict(image, boxes, filename="x.jpg")
+            except OSError:
+                status = 0
+            dt = time.perf_counter() - t0
+            with lock:
+                latencies.append(dt)
+                errors[0] += status != 200
+
+    threads = [threading.Thread(target=client) for _ in range(clients)]
+    t0 = time.perf_counter()
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    wall = time.perf_counter() - t0
+    lat = np.array(latencies) * 1000
+    return {"requests": len(lat), "errors": errors[0], "rps": len(lat) / wall, "p50": float(np.percentile(lat, 50)),
+            "p99": float(np.percentile(lat, 99))}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--clients", type=int, default=16)
+    ap.add_argument("--requests", type=int, default=200, help="per phase, at most")
+    ap.add_argument("--seconds", type=float, default=60.0, help="per phase, at most")
+    ap.add_argument("--rounds", type=int, default=2, help="one-client and N-client phases, alternating")
+    ap.add_argument("--threads", type=int, default=2, help="torch threads per server worker")
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--images", type=int, default=24, help="synthetic pictures the clients cycle through")
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        data = build(Path(tmp), args.images)
+        jobs = requests_of(data)
+        port = free_port()
+        proc = start_server(data, port, args.threads, args.workers, Path(tmp) / "server.log")
+        url = f"http://127.0.0.1:{port}"
+        try:
+            loaded = [proc_status(p, "VmRSS") for p in processes(proc.pid)]     # models loaded, no request yet
+            phase(url, jobs, 1, 5, 30)      # warm-up: first-call allocations out of the figures
+            rows = run_rounds(url, jobs, proc, args)
+            peak = [proc_status(p, "VmHWM") for p in processes(proc.pid)]
+        finally:
+            proc.send_signal(signal.SIGTERM)
+            code = proc.wait(timeout=120)
+    report(rows, loaded, peak, args, code)
+
+
+def run_rounds(url: str, jobs: list, proc: subprocess.Popen, args) -> list[dict]:
+    rows = []
+    for r in range(args.rounds):
+        for clients in (1, args.clients):
+            pids = processes(proc.pid)
+            _, before = Client(url).json("GET", "/v1/stats")
+            cpu0 = cpu_seconds(pids)
+            t0 = time.perf_counter()
+            row = phase(url, jobs, clients, args.requests, args.seconds)
+            wall = time.perf_counter() - t0
+            _, after = Client(url).json("GET", "/v1/stats")
+            cpu = cpu_seconds(pids) - cpu0
+            row.update(round=r + 1, clients=clients, cpu_per_request_ms=1000 * cpu / max(row["requests"], 1),
+                       cores_busy=cpu / wall)
+            passes = after["batches"] - before["batches"]
+            # /v1/stats answers for the one worker that took the call: a batching figure only with one worker
+            row["images_per_pass"] = ((after["images"] - before["images"]) / max(passes, 1)
+                                      if args.workers == 1 else None)
+            rows.append(row)
+    return rows
+
+
+def report(rows: list[dict], loaded: list[int], peak: list[int], args, exit_code: int) -> None:
+    table = Table(title=f"moca3d serve, demo network + tiny DINOv3, {args.workers} worker(s) x {args.threads} "
+                        f"thread(s), {os.cpu_count()} CPUs")
+    for col in ("round", "clients", "requests", "errors", "req/s", "p50 ms", "p99 ms", "server CPU ms/req",
+                "server cores busy", "images/pass"):
+        table.add_column(col, justify="right")
+    for r in rows:
+        table.add_row(str(r["round"]), str(r["clients"]), str(r["requests"]), str(r["errors"]), f"{r['rps']:.1f}",
+                      f"{r['p50']:.0f}", f"{r['p99']:.0f}", f"{r['cpu_per_request_ms']:.1f}",
+                      f"{r['cores_busy']:.2f}",
+                      "—" if r["images_per_pass"] is None else f"{r['images_per_pass']:.1f}")
+    print_table(table)
+    one = np.median([r["rps"] for r in rows if r["clients"] == 1])
+    many = np.median([r["rps"] for r in rows if r["clients"] == args.clients])
+    print(f"throughput ratio, {args.clients} clients / 1 client (medians over {args.rounds} interleaved rounds): "
+          f"{many / one:.2f}x")
+    def mib(values):
+        return ", ".join(f"{b / 2**20:.0f}" for b in values) + f" (total {sum(values) / 2**20:.0f}) MiB"
+
+    print(f"errors: {sum(r['errors'] for r in rows)}; server exit status after SIGTERM: {exit_code}")
+    print(f"RSS per process (the server, then uvicorn's workers), models loaded: {mib(loaded)}; peak: {mib(peak)}")
+
+
+if __name__ == "__main__":
+    main()

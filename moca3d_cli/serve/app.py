@@ -1,8 +1,7 @@
 """The ASGI application: routes, bearer auth, the request-size guard and the JSON error answers.
 
-`create_app(predictor, cfg, ...)` serves one loaded `Predictor`; `create_app_from_env()` is the
-factory each `--workers` process calls (uvicorn spawns them), loading its own model copy from the
-settings the parent put in the environment. Every error a client can cause is a 4xx (5xx for a
+`create_app(predictor, cfg, ...)` serves one loaded `Predictor` (stages/serve.py loads it, in each
+`--workers` process its own copy). Every error a client can cause is a 4xx (5xx for a
 full queue or a timeout) with `{"error": "FIELD: what is wrong", "field": FIELD}`.
 """
 
@@ -11,8 +10,6 @@ from __future__ import annotations
 import asyncio
 import base64
 import hmac
-import json
-import os
 from contextlib import asynccontextmanager
 from pathlib import Path
 
@@ -44,7 +41,6 @@ from .limits import (
 )
 
 STATIC = Path(__file__).resolve().parent / "static"
-ENV_SETTINGS = "MOCA3D_SERVE_SETTINGS"     # JSON handed from `moca3d serve` to each worker process
 FORM_FIELDS = ("image", "boxes", "K", "overlay")
 JSON_FIELDS = ("image", "boxes", "detections", "K", "overlay")
 
@@ -260,12 +256,3 @@ def create_app(predictor: Predictor, cfg: ServeConfig, model_info: dict, token: 
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
     app.add_middleware(BodyLimit, limit=cfg.max_request_bytes)
     return app
-
-
-def create_app_from_env() -> FastAPI:
-    """uvicorn's factory in each worker process: load this worker's model copy, then serve it."""
-    from ..stages.serve import load
-
-    settings = json.loads(os.environ[ENV_SETTINGS])
-    predictor, cfg, info = load(settings)
-    return create_app(predictor, cfg, info, settings.get("token"))

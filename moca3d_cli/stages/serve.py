@@ -25,6 +25,8 @@ from ..devices import configure_threads, free_cores
 from ..errors import MocaError
 from ..serve.limits import ServeConfig, check_config
 
+ENV_SETTINGS = "MOCA3D_SERVE_SETTINGS"     # JSON handed from `moca3d serve` to each worker process
+
 
 def is_loopback(host: str) -> bool:
     if host == "localhost":
@@ -79,6 +81,15 @@ def load(settings: dict):
     return predictor, cfg, info
 
 
+def create_app_from_env():
+    """uvicorn's factory in each worker process: load this worker's model copy, then serve it."""
+    from ..serve.app import create_app
+
+    settings = json.loads(os.environ[ENV_SETTINGS])
+    predictor, cfg, info = load(settings)
+    return create_app(predictor, cfg, info, settings.get("token"))
+
+
 def load_error(settings: dict) -> str | None:
     """In a child process: the MocaError that loading these settings raises, or None."""
     try:
@@ -100,7 +111,7 @@ def run_serve(cfg: ServeConfig, checkpoint: str, backbone: str, *, token: str | 
     """Serve until SIGTERM or Ctrl-C."""
     import uvicorn
 
-    from ..serve.app import ENV_SETTINGS, create_app
+    from ..serve.app import create_app
 
     check_config(cfg)
     check_exposure(cfg.host, token, no_auth)
@@ -122,4 +133,4 @@ def run_serve(cfg: ServeConfig, checkpoint: str, backbone: str, *, token: str | 
         uvicorn.run(create_app(predictor, cfg, info, token), **common)
         return
     os.environ[ENV_SETTINGS] = json.dumps(settings)
-    uvicorn.run("moca3d_cli.serve.app:create_app_from_env", factory=True, workers=cfg.workers, **common)
+    uvicorn.run("moca3d_cli.stages.serve:create_app_from_env", factory=True, workers=cfg.workers, **common)

@@ -130,7 +130,7 @@ def synth(out: Path = typer.Argument(..., help="Output folder: Omni3D/<Source>_<
           threads: Optional[int] = THREADS_OPTION) -> None:
     """Write a synthetic dataset in the Omni3D layout (rendered cuboids, every annotation field filled)."""
     _threads(threads)
-    from .data.synth import SynthConfig
+    from .data.synth_scenes import SynthConfig
     from .stages.synth import run_synth
 
     run_synth(SynthConfig(images=images, seed=seed), out, overwrite=overwrite)
@@ -162,7 +162,7 @@ def prepare(omni3d: List[Path] = typer.Option(..., "--omni3d",
             threads: Optional[int] = THREADS_OPTION) -> None:
     """Filter, project and order Omni3D annotations into prepared/ (annotations, samples.h5, report)."""
     _threads(threads)
-    from .config import load_sections
+    from .recipe_loader import load_sections
     from .stages.prepare import PrepareConfig, run_prepare
 
     if boxes is not None and box_fill is None:
@@ -288,8 +288,8 @@ def cache_features(prepared: Optional[Path] = typer.Option(None, "--prepared",
                    threads: Optional[int] = THREADS_OPTION) -> None:
     """Cache frozen DINOv3 features of every image of a prepared artifact (HDF5, one row per image)."""
     _threads(threads)
-    from .config import load_sections
     from .hub import resolve_backbone
+    from .recipe_loader import load_sections
     from .stages.cache_features import FeaturesConfig, parse_shard, run_cache_features
     from .stages.cache_features import merge as merge_shards
 
@@ -346,8 +346,8 @@ def eval_(prepared: Path = typer.Option(..., "--prepared",
           threads: Optional[int] = THREADS_OPTION) -> None:
     """Score a checkpoint or a predictions file: PAG_uv, PAG_d, NHD, IoU3D per dataset and pooled."""
     _threads(threads)
-    from .config import load_sections
     from .hub import resolve_checkpoint
+    from .recipe_loader import load_sections
     from .stages.evaluate import EvalConfig, run_eval
 
     given = [f"eval.{k}={v}" for k, v in (("split", split), ("device", device)) if v is not None]
@@ -424,8 +424,9 @@ def predict(args: List[str] = typer.Argument(..., metavar="IMAGES_OR_DIRS_OR_VID
 
     _threads(threads)
 
-    from .config import load_sections
-    from .stages.predict import PredictConfig, parse_K, parse_numbers, read_boxes_file, run_predict
+    from .recipe_loader import load_sections
+    from .stages.predict import run_predict
+    from .stages.predict_setup import PredictConfig, parse_K, parse_numbers, read_boxes_file
     from .stages.prepare import PrepareConfig
 
     overrides = [a for a in args if "=" in a and not Path(a).exists()]
@@ -476,6 +477,7 @@ def demo(out: Path = typer.Option(Path("demo_out"), "--out", help="Folder for ev
 
     run_demo(out, quick=quick, recipe_name=recipe, overrides=list(overrides or []))
 
+
 @app.command(epilog=EPILOG)
 def serve(checkpoint: str = typer.Option(..., "--checkpoint", help="MoCA3D weights (path or Hub id ORG/NAME[:FILE])."),
           backbone: str = typer.Option(..., "--backbone", help="DINOv3 the model was trained with (path or Hub id)."),
@@ -493,7 +495,7 @@ def serve(checkpoint: str = typer.Option(..., "--checkpoint", help="MoCA3D weigh
           threads: Optional[int] = THREADS_OPTION) -> None:
     """A local HTTP service and a page: POST an image and 2D boxes, get corners, depths and cuboids
     (docs/serve.md)."""
-    from .config import load_sections
+    from .recipe_loader import load_sections
     from .serve.limits import ServeConfig
     from .stages.serve import run_serve
 

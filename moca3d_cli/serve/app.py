@@ -99,7 +99,7 @@ def answer(item, dec: dict, meta: list | None, overlay: bool) -> dict:
             "K_assumed": item.K_assumed,
             "results": [result_json(r, None if meta is None else meta[i]) for i, r in enumerate(results)]}
     if overlay:
-        from ..stages.predict import overlay as draw_overlay
+        from ..stages.predict_output import overlay as draw_overlay
 
         picture = draw_overlay(item.photo.rgb, item.boxes_px, dec)
         ok, png = cv2.imencode(".png", np.ascontiguousarray(picture[..., ::-1]))

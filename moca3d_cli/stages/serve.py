@@ -19,10 +19,10 @@ from pathlib import Path
 
 from .. import __version__
 from ..artifacts import cached_sha256
-from ..config import from_dict, to_dict
 from ..console import log
 from ..devices import configure_threads, free_cores
 from ..errors import MocaError
+from ..recipe_loader import from_dict, to_dict
 from ..serve.limits import ServeConfig, check_config
 
 ENV_SETTINGS = "MOCA3D_SERVE_SETTINGS"     # JSON handed from `moca3d serve` to each worker process

@@ -25,6 +25,7 @@ from starlette.exceptions import HTTPException
 from starlette.requests import ClientDisconnect
 
 from .. import __version__
+from ..geometry import letterbox_image
 from ..predictor import Predictor, box_results
 from .batcher import Batcher, Busy
 from .limits import (
@@ -154,10 +155,10 @@ async def handle(request: Request, taken: list) -> Response:
         photo = decode_image(data, state.cfg.max_image_pixels)
         checked, K_checked = check_inputs(photo, boxes, K)
         item = state.predictor.prepare(photo, checked, K_checked, name="image", warn=False)
-        return item, state.predictor.pixels([item])[0]
+        return item, letterbox_image(photo.rgb, photo.letterbox_of_pixels(item.lb))
 
-    item, pixels = await run_in_threadpool(prepare)
-    dec = await asyncio.wrap_future(state.batcher.submit(item, pixels, taken))
+    item, boxed = await run_in_threadpool(prepare)
+    dec = await asyncio.wrap_future(state.batcher.submit(item, boxed, taken))
     return json_response(await run_in_threadpool(answer, item, dec, meta, overlay))
 
 

@@ -6,8 +6,10 @@ it is queued for the model thread, which takes what is queued and, while other a
 still decoding, waits up to `wait_s` for them (a lone client is never kept waiting), up to
 `max_images` images and `max_boxes` boxes per pass (the head's memory grows with its boxes). One pass
 is one backbone call over the batch's images and one head call over all their boxes. Decoding and
-letterboxing happen in the request's own thread, so they overlap the model's pass rather than
-queue behind it. A request that gave up (its timeout) before its batch started is skipped.
+letterboxing (OpenCV, uint8) happen in the request's own thread, so they overlap the model's pass
+rather than queue behind it; the float normalisation runs batched on the model thread, because
+torch ops in many request threads would each start a team of OpenMP threads and oversubscribe the
+cores. A request that gave up (its timeout) before its batch started is skipped.
 """
 
 from __future__ import annotations
@@ -18,9 +20,20 @@ import time
 from concurrent.futures import Future
 from contextlib import contextmanager
 
+import numpy as np
 import torch
 
+from ..data.images import IMAGENET_MEAN, IMAGENET_STD
 from ..predictor import Predictor, Prepared
+
+
+def normalise(boxed: np.ndarray) -> torch.Tensor:
+    """(B, size, size, 3) uint8 letterboxes -> (B, 3, size, size) float inputs: data/images.py `to_model_input`'s
+    arithmetic (/255, then ImageNet mean and std, in float32), element for element, for a whole batch."""
+    x = torch.from_numpy(boxed).permute(0, 3, 1, 2).float().div_(255.0)
+    mean = torch.tensor(IMAGENET_MEAN, dtype=torch.float32).view(1, 3, 1, 1)
+    std = torch.tensor(IMAGENET_STD, dtype=torch.float32).view(1, 3, 1, 1)
+    return x.sub_(mean).div_(std).contiguous()   # NCHW, as torch.stack of to_model_input makes it
 
 
 class Busy(Exception):
@@ -58,11 +71,11 @@ class Batcher:
                 if not taken[0]:        # refused before it reached the model thread
                     self._unqueued -= 1
 
-    def submit(self, item: Prepared, pixels: torch.Tensor, taken: list) -> Future:
-        """Queue one prepared image and its letterboxed input; the future gets its `decode` dict."""
+    def submit(self, item: Prepared, boxed: np.ndarray, taken: list) -> Future:
+        """Queue one prepared image and its (size, size, 3) uint8 letterbox; the future gets its `decode` dict."""
         future: Future = Future()
         taken[0] = True
-        self._queue.put((item, pixels, future))
+        self._queue.put((item, boxed, future))
         return future
 
     def close(self) -> None:
@@ -97,9 +110,9 @@ class Batcher:
             self._unqueued -= len(batch)
         return batch
 
-    def _run(self, items: list[Prepared], pixels: list[torch.Tensor]) -> list[dict]:
+    def _run(self, items: list[Prepared], boxed: list[np.ndarray]) -> list[dict]:
         p = self.predictor
-        outputs = p.heads(items, p.features(torch.stack(pixels)))
+        outputs = p.heads(items, p.features(normalise(np.stack(boxed))))
         return [dec for dec, _ in p.decode(items, *outputs)]
 
     def _loop(self) -> None:

@@ -496,7 +496,7 @@ def serve(checkpoint: str = typer.Option(..., "--checkpoint", help="MoCA3D weigh
     """A local HTTP service and a page: POST an image and 2D boxes, get corners, depths and cuboids
     (docs/serve.md)."""
     from .recipe_loader import load_sections
-    from .serve.limits import ServeConfig
+    from .serve.settings import ServeConfig
     from .stages.serve import run_serve
 
     flags = {"host": host, "port": port, "workers": workers, "device": device, "threads": threads}

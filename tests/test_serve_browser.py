@@ -49,11 +49,12 @@ class DevTools:
         os.close(cmd_r)
         os.close(out_w)
         self.cmd, self.out, self.buffer, self.next_id, self.session = cmd_w, out_r, b"", 0, None
+        self.requested: list[str] = []       # every URL the page asked for (Network.requestWillBeSent)
         target = self.send("Target.createTarget", {"url": "about:blank"})["targetId"]
         self.session = self.send("Target.attachToTarget", {"targetId": target, "flatten": True})["sessionId"]
         self.send("Emulation.setDeviceMetricsOverride", {"width": VIEW_W, "height": VIEW_H, "deviceScaleFactor": 1,
                                                          "mobile": False})
-        for domain in ("Page", "DOM", "Runtime"):
+        for domain in ("Page", "DOM", "Runtime", "Network"):
             self.send(f"{domain}.enable")
 
     @staticmethod
@@ -79,6 +80,8 @@ class DevTools:
                 self.buffer += chunk
             raw, self.buffer = self.buffer.split(b"\0", 1)
             reply = json.loads(raw)
+            if reply.get("method") == "Network.requestWillBeSent":
+                self.requested.append(reply["params"]["request"]["url"])
             if reply.get("id") == self.next_id:
                 assert "error" not in reply, (method, reply["error"])
                 return reply["result"]
@@ -184,6 +187,7 @@ def test_page_draws_the_cuboid_and_tabulates_the_servers_numbers(tmp_path):
         before = browser.screenshot()
         cells = page.predict()
         after = browser.screenshot()
+        browser.js("1")          # the last events in
     finally:
         browser.close()
     try:
@@ -191,6 +195,10 @@ def test_page_draws_the_cuboid_and_tabulates_the_servers_numbers(tmp_path):
     finally:
         server.stop()
     assert status == 200
+    # Offline: the page, its script and style, and the prediction all came from this server.
+    assert {u.split("?")[0] for u in browser.requested} >= {server.url + "/", server.url + "/static/app.js",
+                                                            server.url + "/v1/predict"}, browser.requested
+    assert all(u.startswith((server.url + "/", "blob:", "data:")) for u in browser.requested), browser.requested
     [result] = answer["results"]
     # The table: one row, the server's size and distance to the 3 decimals it shows.
     assert len(cells) == 1 and cells[0][:2] == ["#0", "yes"]

@@ -30,7 +30,6 @@ from ..predictor import Predictor, box_results
 from .batcher import Batcher, Busy
 from .limits import (
     BadRequest,
-    ServeConfig,
     check_inputs,
     decode_base64,
     decode_image,
@@ -40,6 +39,7 @@ from .limits import (
     parse_json,
     parse_K,
 )
+from .settings import ServeConfig
 
 STATIC = Path(__file__).resolve().parent / "static"
 FORM_FIELDS = ("image", "boxes", "K", "overlay")

@@ -23,7 +23,7 @@ from ..console import log
 from ..devices import configure_threads, free_cores
 from ..errors import MocaError
 from ..recipe_loader import from_dict, to_dict
-from ..serve.limits import ServeConfig, check_config
+from ..serve.settings import ServeConfig, check_config
 
 ENV_SETTINGS = "MOCA3D_SERVE_SETTINGS"     # JSON handed from `moca3d serve` to each worker process
 
@@ -111,8 +111,6 @@ def run_serve(cfg: ServeConfig, checkpoint: str, backbone: str, *, token: str | 
     """Serve until SIGTERM or Ctrl-C."""
     import uvicorn
 
-    from ..serve.app import create_app
-
     check_config(cfg)
     check_exposure(cfg.host, token, no_auth)
     check_port_free(cfg.host, cfg.port)
@@ -130,6 +128,8 @@ def run_serve(cfg: ServeConfig, checkpoint: str, backbone: str, *, token: str | 
     # uvicorn re-raises the SIGTERM it drained for; absorbed here, so that a drained server exits 0.
     signal.signal(signal.SIGTERM, lambda *_: None)
     if cfg.workers == 1:
+        from ..serve.app import create_app
+
         uvicorn.run(create_app(predictor, cfg, info, token), **common)
         return
     os.environ[ENV_SETTINGS] = json.dumps(settings)

@@ -172,7 +172,8 @@ serve:
   workers: 1                     # processes, one model copy each (uvicorn's supervisor)
   device: null                   # null: CUDA if available
   dtype: auto                    # backbone compute dtype, as cache-features: auto | fp32 | bf16 | fp16
-  threads: null                  # torch threads per worker; null: the free cores (shared among the workers)
+  threads: null                  # torch threads; null: the free cores shared among workers x model_threads
+  model_threads: 1               # threads per worker running batches side by side on its one model copy
   max_request_bytes: 20000000    # the whole request body, checked while it arrives (413 beyond)
   max_image_pixels: 40000000     # width x height from the image header, before any decoding (413 beyond)
   max_boxes: 100                 # boxes (or detections) per request

@@ -35,7 +35,7 @@ TOKEN = "test-secret"
 MAX_QUEUE = 8
 LIMITS = [f"serve.max_queue={MAX_QUEUE}", "serve.max_boxes=5", "serve.max_image_pixels=1000000",
           "serve.max_request_bytes=300000", "serve.batch_wait_ms=20", "serve.request_timeout_s=20",
-          "serve.retry_after_s=2"]
+          "serve.retry_after_s=2", "serve.model_threads=2"]
 
 
 def free_port() -> int:

@@ -236,7 +236,7 @@ def create_app(predictor: Predictor, cfg: ServeConfig, model_info: dict, token: 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         app.state.batcher = Batcher(predictor, cfg.max_batch_images, cfg.max_batch_boxes, cfg.batch_wait_ms / 1000.0,
-                                    cfg.max_queue)
+                                    cfg.max_queue, cfg.model_threads)
         yield
         app.state.batcher.close()      # uvicorn has drained the requests in flight by now
 

@@ -1,15 +1,19 @@
-"""Dynamic batching: concurrent requests gathered into one backbone + head pass, on one model thread.
+"""Dynamic batching: concurrent requests gathered into one backbone + head pass, on `model_threads` threads.
 
 A request is *admitted* when it arrives (before its image is decoded): at most `max_queue` are
 admitted at once, the next is refused (the server answers 503 with Retry-After). Decoded and checked,
-it is queued for the model thread, which takes what is queued and, while other admitted requests are
+it is queued for a model thread, which takes what is queued and, while other admitted requests are
 still decoding, waits up to `wait_s` for them (a lone client is never kept waiting), up to
 `max_images` images and `max_boxes` boxes per pass (the head's memory grows with its boxes). One pass
 is one backbone call over the batch's images and one head call over all their boxes. Decoding and
 letterboxing (OpenCV, uint8) happen in the request's own thread, so they overlap the model's pass
 rather than queue behind it; the float normalisation runs batched on the model thread, because
 torch ops in many request threads would each start a team of OpenMP threads and oversubscribe the
-cores. A request that gave up (its timeout) before its batch started is skipped.
+cores. With `model_threads` > 1, several batches run side by side on the one model copy (inference
+changes no state; torch releases the GIL inside its ops): on a CPU, two single-threaded passes keep
+two cores busier than one pass split over two OpenMP threads, whose per-op barriers stall whenever
+a neighbour takes either core. A request that gave up (its timeout) before its batch started is
+skipped.
 """
 
 from __future__ import annotations
@@ -41,18 +45,20 @@ class Busy(Exception):
 
 
 class Batcher:
-    def __init__(self, predictor: Predictor, max_images: int, max_boxes: int, wait_s: float, max_queue: int):
+    def __init__(self, predictor: Predictor, max_images: int, max_boxes: int, wait_s: float, max_queue: int,
+                 model_threads: int = 1):
         self.predictor, self.max_images, self.max_boxes = predictor, max_images, max_boxes
         self.wait_s, self.max_queue = wait_s, max_queue
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
-        self._held = None        # an entry that did not fit the last batch: the next one starts with it
         self._lock = threading.Lock()
         self._admitted = 0       # requests between arrival and answer
         self._unqueued = 0       # admitted, not yet taken into a batch (decoding, or queued)
         self.batches = 0         # passes run, and the images in them: the batching actually achieved
         self.images = 0
-        self._thread = threading.Thread(target=self._loop, name="moca3d-batcher", daemon=True)
-        self._thread.start()
+        self._threads = [threading.Thread(target=self._loop, name=f"moca3d-batcher-{i}", daemon=True)
+                         for i in range(model_threads)]
+        for t in self._threads:
+            t.start()
 
     @contextmanager
     def admit(self):
@@ -79,36 +85,34 @@ class Batcher:
         return future
 
     def close(self) -> None:
-        """Finish the batch in hand and stop the thread (the server drains requests before this)."""
-        self._queue.put(None)
-        self._thread.join()
+        """Finish the batches in hand and stop the threads (the server drains requests before this)."""
+        self._queue.put(None)           # each thread passes it on to the next as it stops
+        for t in self._threads:
+            t.join()
 
-    def _next(self, timeout: float):
-        if self._held is not None:
-            entry, self._held = self._held, None
-            return entry
-        return self._queue.get(timeout=timeout) if timeout > 0 else self._queue.get_nowait()
-
-    def _gather(self, first) -> list:
+    def _gather(self, first) -> tuple[list, tuple | None]:
+        """-> the batch that starts with `first`, and the entry that did not fit it (the next batch's first)."""
         batch, boxes, deadline = [first], len(first[0].boxes_px), time.monotonic() + self.wait_s
+        held = None
         while len(batch) < self.max_images:
             with self._lock:
                 others_decoding = self._unqueued > len(batch)
+            remaining = deadline - time.monotonic() if others_decoding else 0.0
             try:
-                entry = self._next(deadline - time.monotonic() if others_decoding else 0.0)
+                entry = self._queue.get(timeout=remaining) if remaining > 0 else self._queue.get_nowait()
             except queue.Empty:
                 break
             if entry is None:       # close() arrived while gathering: finish this batch, then stop
                 self._queue.put(None)
                 break
             if boxes + len(entry[0].boxes_px) > self.max_boxes:
-                self._held = entry
+                held = entry
                 break
             batch.append(entry)
             boxes += len(entry[0].boxes_px)
         with self._lock:
             self._unqueued -= len(batch)
-        return batch
+        return batch, held
 
     def _run(self, items: list[Prepared], boxed: list[np.ndarray]) -> list[dict]:
         p = self.predictor
@@ -116,8 +120,10 @@ class Batcher:
         return [dec for dec, _ in p.decode(items, *outputs)]
 
     def _loop(self) -> None:
-        while (first := self._next(0.0) if self._held is not None else self._queue.get()) is not None:
-            live = [entry for entry in self._gather(first) if entry[2].set_running_or_notify_cancel()]
+        held = None
+        while (first := held if held is not None else self._queue.get()) is not None:
+            batch, held = self._gather(first)
+            live = [entry for entry in batch if entry[2].set_running_or_notify_cancel()]
             if not live:
                 continue
             try:
@@ -126,7 +132,9 @@ class Batcher:
                 for _, _, fut in live:
                     fut.set_exception(exc)
                 continue
-            self.batches += 1
-            self.images += len(live)
+            with self._lock:
+                self.batches += 1
+                self.images += len(live)
             for (_, _, fut), dec in zip(live, outputs, strict=True):
                 fut.set_result(dec)
+        self._queue.put(None)           # the next thread's stop

@@ -18,7 +18,8 @@ class ServeConfig:
     workers: int   # processes, one model copy each
     device: Optional[str]   # None: CUDA when available
     dtype: str   # backbone compute dtype, as `cache-features`
-    threads: Optional[int]   # torch threads per worker; None: the free cores shared among the workers
+    threads: Optional[int]   # torch threads; None: the free cores shared among workers x model_threads
+    model_threads: int   # threads per worker running batches, side by side on one model copy
     max_request_bytes: int   # the whole request body
     max_image_pixels: int   # width x height from the image header
     max_boxes: int   # boxes or detections per request
@@ -34,7 +35,7 @@ class ServeConfig:
 def check_config(cfg: ServeConfig) -> ServeConfig:
     """Every limit positive: a zero or negative one would refuse everything or nothing."""
     for key in ("max_request_bytes", "max_image_pixels", "max_boxes", "request_timeout_s", "max_queue",
-                "max_batch_images", "max_batch_boxes", "workers"):
+                "max_batch_images", "max_batch_boxes", "workers", "model_threads"):
         if not getattr(cfg, key) > 0:
             raise MocaError(f"serve.{key} = {getattr(cfg, key)}: must be positive")
     if cfg.batch_wait_ms < 0 or cfg.retry_after_s < 0:

@@ -65,7 +65,7 @@ def load(settings: dict):
     from ..predictor import Predictor
 
     cfg = from_dict(ServeConfig, settings["cfg"], "serve settings")
-    configure_threads(cfg.threads or max(1, free_cores() // cfg.workers))
+    configure_threads(cfg.threads or max(1, free_cores() // (cfg.workers * cfg.model_threads)))
     predictor = Predictor.from_files(settings["checkpoint"], settings["backbone"], device=cfg.device or "auto",
                                      dtype=cfg.dtype, batch_size=cfg.max_batch_images)
     net, mc = predictor.backbone, predictor.model.config

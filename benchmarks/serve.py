@@ -9,7 +9,7 @@ requests/s, p50/p99 latency, errors, the server's CPU seconds per request and it
 worker process summed), and the mean images per backbone pass the batcher achieved.
 
     python benchmarks/serve.py [--clients 16] [--requests 200] [--seconds 60] [--rounds 2] [--threads 2]
-                               [--workers 1] [--images 24]
+                               [--workers 1] [--model-threads 1] [--images 24]
 """
 
 from __future__ import annotations
@@ -54,7 +54,11 @@ def processes(pid: int) -> list[int]:
 
 def proc_status(pid: int, key: str) -> int:
     """A /proc/PID/status field in bytes (VmHWM: peak RSS, VmRSS: now)."""
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+    try:
+        text = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return 0
+    for line in text.splitlines():
         if line.startswith(key + ":"):
             return int(line.split()[1]) * 1024
     return 0
@@ -64,7 +68,10 @@ def cpu_seconds(pids: list[int]) -> float:
     ticks = os.sysconf("SC_CLK_TCK")
     total = 0
     for pid in pids:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        try:
+            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:         # a helper process that has exited
+            continue
         total += int(fields[11]) + int(fields[12])          # utime + stime
     return total / ticks
 
@@ -81,10 +88,11 @@ def workers_loaded(pid: int, workers: int) -> bool:
         abs(a - b) < 2**20 for a, b in zip(before, after, strict=True))
 
 
-def start_server(data: dict, port: int, threads: int, workers: int, log: Path) -> subprocess.Popen:
+def start_server(data: dict, port: int, args, log: Path) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "moca3d_cli.cli", "serve", "--checkpoint", str(data["checkpoint"]),
-           "--backbone", str(data["backbone"]), "--port", str(port), "--threads", str(threads),
-           "--workers", str(workers), "--device", "cpu", "serve.max_queue=256"]
+           "--backbone", str(data["backbone"]), "--port", str(port), "--threads", str(args.threads),
+           "--workers", str(args.workers), "--device", "cpu", "serve.max_queue=256",
+           f"serve.model_threads={args.model_threads}"]
     proc = subprocess.Popen(cmd, stdout=open(log, "wb"), stderr=subprocess.STDOUT, cwd=ROOT,
                             env={**os.environ, "PYTHONPATH": str(ROOT)})
     deadline = time.monotonic() + 180
@@ -93,7 +101,7 @@ def start_server(data: dict, port: int, threads: int, workers: int, log: Path) -
             raise SystemExit(f"server exited: {log.read_text()[-2000:]}")
         try:
             if (Client(f"http://127.0.0.1:{port}", timeout_s=2).request("GET", "/healthz")[0] == 200
-                    and workers_loaded(proc.pid, workers)):
+                    and workers_loaded(proc.pid, args.workers)):
                 return proc
         except OSError:
             pass
@@ -158,13 +166,14 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=2, help="one-client and N-client phases, alternating")
     ap.add_argument("--threads", type=int, default=2, help="torch threads per server worker")
     ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--model-threads", type=int, default=1, help="serve.model_threads: batches side by side")
     ap.add_argument("--images", type=int, default=24, help="synthetic pictures the clients cycle through")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         data = build(Path(tmp), args.images)
         jobs = requests_of(data)
         port = free_port()
-        proc = start_server(data, port, args.threads, args.workers, Path(tmp) / "server.log")
+        proc = start_server(data, port, args, Path(tmp) / "server.log")
         url = f"http://127.0.0.1:{port}"
         try:
             loaded = [proc_status(p, "VmRSS") for p in processes(proc.pid)]     # models loaded, no request yet
@@ -200,8 +209,8 @@ def run_rounds(url: str, jobs: list, proc: subprocess.Popen, args) -> list[dict]
 
 
 def report(rows: list[dict], loaded: list[int], peak: list[int], args, exit_code: int) -> None:
-    table = Table(title=f"moca3d serve, demo network + tiny DINOv3, {args.workers} worker(s) x {args.threads} "
-                        f"thread(s), {os.cpu_count()} CPUs")
+    table = Table(title=f"moca3d serve, demo network + tiny DINOv3, {args.workers} worker(s) x "
+                        f"{args.model_threads} model thread(s) x {args.threads} torch thread(s), {os.cpu_count()} CPUs")
     for col in ("round", "clients", "requests", "errors", "req/s", "p50 ms", "p99 ms", "server CPU ms/req",
                 "server cores busy", "images/pass"):
         table.add_column(col, justify="right")

@@ -68,6 +68,11 @@ RANGES: dict[str, dict[str, Range]] = {
              "match_iou": FRACTION, "cuboid_tol_deg": AT_LEAST_0},
     "predict": {"batch_size": AT_LEAST_1, "decode_workers": AT_LEAST_0, "control_thickness_px": AT_LEAST_1,
                 "max_side_px": AT_LEAST_1},
+    # A zero limit would refuse every request; a negative wait or Retry-After means nothing.
+    "serve": {"port": Range(1, 65535), "request_timeout_s": POSITIVE,
+              **dict.fromkeys(("workers", "threads", "model_threads", "max_request_bytes", "max_image_pixels",
+                               "max_boxes", "max_queue", "max_batch_images", "max_batch_boxes"), AT_LEAST_1),
+              **dict.fromkeys(("retry_after_s", "batch_wait_ms"), AT_LEAST_0)},
 }
 
 

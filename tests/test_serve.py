@@ -327,8 +327,8 @@ def test_exposure_and_limit_settings_are_checked_before_loading(files, capsys):
         (["--host", "0.0.0.0"], "--token SECRET"),
         (["--host", "0.0.0.0", "--token", "t", "--no-auth"], "choose one"),
         (["--token", " "], "--token: empty"),
-        (["serve.max_boxes=0"], "serve.max_boxes = 0"),
-        (["serve.port=70000"], "not a TCP port"),
+        (["serve.max_boxes=0"], "serve.max_boxes must be ≥ 1"),
+        (["serve.port=70000"], "serve.port must be in [1, 65535]"),
         (["serve.max_boxez=3"], "serve.max_boxes"),
     ]
     for extra, needle in cases:

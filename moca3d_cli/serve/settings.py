@@ -1,12 +1,10 @@
-"""The `serve:` recipe section and its checks: torch-free, so that `moca3d serve --workers N`'s supervisor
-process (which serves nothing itself) never loads torch."""
+"""The `serve:` recipe section (its ranges: ranges.py): torch-free, so that `moca3d serve --workers N`'s
+supervisor process (which serves nothing itself) never loads torch."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from typing import Optional
-
-from ..errors import MocaError
 
 
 @dataclass
@@ -30,16 +28,3 @@ class ServeConfig:
     max_batch_images: int   # images per backbone pass
     max_batch_boxes: int   # boxes per head pass (its memory grows with them)
     min_score: float   # JSON detections: keep score >= min_score
-
-
-def check_config(cfg: ServeConfig) -> ServeConfig:
-    """Every limit positive: a zero or negative one would refuse everything or nothing."""
-    for key in ("max_request_bytes", "max_image_pixels", "max_boxes", "request_timeout_s", "max_queue",
-                "max_batch_images", "max_batch_boxes", "workers", "model_threads"):
-        if not getattr(cfg, key) > 0:
-            raise MocaError(f"serve.{key} = {getattr(cfg, key)}: must be positive")
-    if cfg.batch_wait_ms < 0 or cfg.retry_after_s < 0:
-        raise MocaError("serve.batch_wait_ms and serve.retry_after_s must be ≥ 0")
-    if not 0 < cfg.port < 65536:
-        raise MocaError(f"serve.port = {cfg.port}: not a TCP port (1..65535)")
-    return cfg

@@ -23,7 +23,7 @@ from ..console import log
 from ..devices import configure_threads, free_cores
 from ..errors import MocaError
 from ..recipe_loader import from_dict, to_dict
-from ..serve.settings import ServeConfig, check_config
+from ..serve.settings import ServeConfig
 
 ENV_SETTINGS = "MOCA3D_SERVE_SETTINGS"     # JSON handed from `moca3d serve` to each worker process
 
@@ -111,7 +111,6 @@ def run_serve(cfg: ServeConfig, checkpoint: str, backbone: str, *, token: str | 
     """Serve until SIGTERM or Ctrl-C."""
     import uvicorn
 
-    check_config(cfg)
     check_exposure(cfg.host, token, no_auth)
     check_port_free(cfg.host, cfg.port)
     settings = {"cfg": to_dict(cfg), "checkpoint": str(checkpoint), "backbone": str(backbone), "token": token,

@@ -150,6 +150,8 @@ def test_health_model_and_the_predictors_numbers(server, files, predictor):
     assert info["checkpoint"]["file"] == "tiny.safetensors" and len(info["checkpoint"]["sha256"]) == 64
     assert len(info["backbone"]["sha256"]) == 64 and info["device"] == "cpu" and info["dtype"] == "float32"
     assert info["recipe"] == "omni3d_paper" and info["limits"]["max_boxes"] == 5
+    status, schema = c.json("GET", "/openapi.json")
+    assert status == 200 and "multipart/form-data" in schema["paths"]["/v1/predict"]["post"]["requestBody"]["content"]
     boxes = [[10, 20, 80, 100], [90, 10, 150, 60]]
     K = [[150.0, 0, 82], [0, 140.0, 58], [0, 0, 1]]
     status, body = c.predict(files["png"], boxes, overlay=True)

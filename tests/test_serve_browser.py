@@ -50,12 +50,16 @@ class DevTools:
         os.close(out_w)
         self.cmd, self.out, self.buffer, self.next_id, self.session = cmd_w, out_r, b"", 0, None
         self.requested: list[str] = []       # every URL the page asked for (Network.requestWillBeSent)
-        target = self.send("Target.createTarget", {"url": "about:blank"})["targetId"]
-        self.session = self.send("Target.attachToTarget", {"targetId": target, "flatten": True})["sessionId"]
-        self.send("Emulation.setDeviceMetricsOverride", {"width": VIEW_W, "height": VIEW_H, "deviceScaleFactor": 1,
-                                                         "mobile": False})
-        for domain in ("Page", "DOM", "Runtime", "Network"):
-            self.send(f"{domain}.enable")
+        try:
+            target = self.send("Target.createTarget", {"url": "about:blank"})["targetId"]
+            self.session = self.send("Target.attachToTarget", {"targetId": target, "flatten": True})["sessionId"]
+            self.send("Emulation.setDeviceMetricsOverride", {"width": VIEW_W, "height": VIEW_H,
+                                                             "deviceScaleFactor": 1, "mobile": False})
+            for domain in ("Page", "DOM", "Runtime", "Network"):
+                self.send(f"{domain}.enable")
+        except BaseException:
+            self.close()
+            raise
 
     @staticmethod
     def _above_9(fd: int) -> int:
@@ -179,18 +183,18 @@ def test_page_draws_the_cuboid_and_tabulates_the_servers_numbers(tmp_path):
     photo = tmp_path / "scene.png"
     synthetic_photo(photo)
     server = Server(ckpt, backbone, log=tmp_path / "server.log")
-    browser = DevTools(tmp_path / "profile", tmp_path / "chromium.log")
     try:
-        page = Page(browser, server.url, photo)
-        box = page.drag_box([90, 60, 250, 205])
-        np.testing.assert_allclose(box, [90, 60, 250, 205], atol=1.0)
-        before = browser.screenshot()
-        cells = page.predict()
-        after = browser.screenshot()
-        browser.js("1")          # the last events in
-    finally:
-        browser.close()
-    try:
+        browser = DevTools(tmp_path / "profile", tmp_path / "chromium.log")
+        try:
+            page = Page(browser, server.url, photo)
+            box = page.drag_box([90, 60, 250, 205])
+            np.testing.assert_allclose(box, [90, 60, 250, 205], atol=1.0)
+            before = browser.screenshot()
+            cells = page.predict()
+            after = browser.screenshot()
+            browser.js("1")          # the last events in
+        finally:
+            browser.close()
         status, answer = Client(server.url).predict(photo.read_bytes(), [box])
     finally:
         server.stop()

@@ -25,6 +25,7 @@ from starlette.exceptions import HTTPException
 from starlette.requests import ClientDisconnect
 
 from .. import __version__
+from ..errors import MocaError
 from ..geometry import letterbox_image
 from ..predictor import Predictor, box_results
 from .batcher import Batcher, Busy
@@ -209,6 +210,14 @@ def add_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(HTTPException)
     async def http_error(_request, exc: HTTPException):
         return error_response(exc.status_code, f"request: {exc.detail}", "request")
+
+    @app.exception_handler(MocaError)
+    async def user_error(_request, exc: MocaError):       # a check of the Predictor's that ours did not pre-empt
+        return error_response(400, f"request: {exc}", "request")
+
+    @app.exception_handler(Exception)
+    async def internal(_request, exc: Exception):         # answered as JSON too; uvicorn logs the traceback
+        return error_response(500, f"internal error: {type(exc).__name__}: {exc}", None)
 
     @app.exception_handler(RequestValidationError)
     async def invalid(_request, exc: RequestValidationError):

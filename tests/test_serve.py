@@ -337,6 +337,10 @@ def test_exposure_and_limit_settings_are_checked_before_loading(files, capsys):
         assert main(base + extra) == 1, extra
         err = capsys.readouterr().err
         assert err.startswith("error:") and needle in err and "Traceback" not in err, (extra, err)
+    missing = ["serve", "--checkpoint", str(files["root"] / "nope.safetensors"), "--backbone", str(files["backbone"]),
+               "--port", str(free_port())]
+    assert main(missing) == 1
+    assert "nope.safetensors: checkpoint not found" in capsys.readouterr().err
     with socket.socket() as taken:
         taken.bind(("127.0.0.1", 0))
         taken.listen()

@@ -125,6 +125,9 @@ class DevTools:
 
 
 STATUS = "document.getElementById('status').textContent"
+DETECTIONS = [{"bbox": [100, 70, 140, 120], "score": 0.9, "category_id": 1},
+              {"bbox": [20, 140, 80, 60], "score": 0.7, "category_id": 2}]
+K = [[300.0, 0.0, 160.0], [0.0, 300.0, 120.0], [0.0, 0.0, 1.0]]
 
 
 def synthetic_photo(path: Path) -> np.ndarray:
@@ -166,14 +169,24 @@ class Page:
         return json.loads(self.browser.wait_for("[...document.querySelectorAll('#boxes li')].length > 0 && "
                                                 "[...document.querySelectorAll('#boxes li')].at(-1).dataset.box"))
 
-    def predict(self) -> list[list[str]]:
-        """Click Predict; -> the results table's cells."""
-        button = json.loads(self.browser.js(
-            "JSON.stringify(document.getElementById('predict').getBoundingClientRect())"))
-        cx, cy = button["left"] + button["width"] / 2, button["top"] + button["height"] / 2
+    def click(self, selector: str) -> None:
+        self.browser.js(f"document.querySelector({selector!r}).scrollIntoView({{block: 'center'}})")
+        r = json.loads(self.browser.js(f"JSON.stringify(document.querySelector({selector!r}).getBoundingClientRect())"))
+        cx, cy = r["left"] + r["width"] / 2, r["top"] + r["height"] / 2
         self.browser.mouse("mousePressed", cx, cy)
         self.browser.mouse("mouseReleased", cx, cy, buttons=0)
-        self.browser.wait_for(f"{STATUS}.includes('cuboid')")
+
+    def type(self, selector: str, text: str) -> None:
+        """Click into a field and type, as the keyboard would."""
+        self.click(selector)
+        self.browser.send("Input.insertText", {"text": text})
+
+    def predict(self) -> list[list[str]]:
+        """Click Predict; -> the results table's cells once the answer is drawn."""
+        self.browser.js("document.getElementById('status').textContent = ''")
+        self.click("#predict")
+        self.browser.wait_for(f"{STATUS}.includes('cuboid') || {STATUS}.includes('error')")
+        assert "cuboid" in self.browser.js(STATUS), self.browser.js(STATUS)
         return self.browser.js("[...document.querySelectorAll('#results tbody tr')].map("
                                "r => [...r.children].map(c => c.textContent))")
 
@@ -192,10 +205,21 @@ def test_page_draws_the_cuboid_and_tabulates_the_servers_numbers(tmp_path):
             before = browser.screenshot()
             cells = page.predict()
             after = browser.screenshot()
+            # A detector's COCO list pasted instead, and intrinsics typed in.
+            page.click("#detections-toggle")
+            page.type("#detections", json.dumps(DETECTIONS))
+            page.click("#use-detections")
+            for field, value in zip(("fx", "fy", "cx", "cy"), (K[0][0], K[1][1], K[0][2], K[1][2]), strict=True):
+                page.type(f"#{field}", str(value))
+            cells_k = page.predict()
+            note = browser.js("document.getElementById('camera-note').textContent")
             browser.js("1")          # the last events in
         finally:
             browser.close()
-        status, answer = Client(server.url).predict(photo.read_bytes(), [box])
+        client = Client(server.url)
+        status, answer = client.predict(photo.read_bytes(), [box])
+        status_k, answer_k = client.json("POST", "/v1/predict", {
+            "image": base64.b64encode(photo.read_bytes()).decode(), "detections": DETECTIONS, "K": K})
     finally:
         server.stop()
     assert status == 200
@@ -203,6 +227,10 @@ def test_page_draws_the_cuboid_and_tabulates_the_servers_numbers(tmp_path):
     assert {u.split("?")[0] for u in browser.requested} >= {server.url + "/", server.url + "/static/app.js",
                                                             server.url + "/v1/predict"}, browser.requested
     assert all(u.startswith((server.url + "/", "blob:", "data:")) for u in browser.requested), browser.requested
+    assert status_k == 200 and note.startswith("Metric sizes and distances for the K given")
+    assert [row[0] for row in cells_k] == ["#0", "#1"]
+    for row, res in zip(cells_k, answer_k["results"], strict=True):
+        np.testing.assert_allclose([float(v) for v in row[2:5]], res["cuboid"]["dimensions_m"], atol=6e-4)
     [result] = answer["results"]
     # The table: one row, the server's size and distance to the 3 decimals it shows.
     assert len(cells) == 1 and cells[0][:2] == ["#0", "yes"]

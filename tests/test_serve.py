@@ -6,6 +6,7 @@ One server per module (bearer token on, small limits); the SIGTERM test ends it 
 """
 
 import base64
+import http.client
 import json
 import os
 import signal
@@ -250,6 +251,14 @@ def test_every_bad_request_is_a_4xx_naming_its_field_and_the_server_keeps_servin
         assert got == status, (what, got, body)
         assert body.get("field") == field and body["error"].startswith(field), (what, body)
         assert time.monotonic() - t0 < 10, f"{what}: slow (decoded?)"
+    # A chunked body declares no length: it is counted as it streams in.
+    conn = http.client.HTTPConnection("127.0.0.1", server.port, timeout=30)
+    body, kind = multipart({"boxes": "[[10, 20, 80, 100]]"}, {"image": ("x.png", b"\0" * 400_000)})
+    conn.request("POST", "/v1/predict", body=(body[i:i + 65536] for i in range(0, len(body), 65536)),
+                 headers={"Content-Type": kind, "Authorization": f"Bearer {TOKEN}"}, encode_chunked=True)
+    response = conn.getresponse()
+    assert response.status == 413 and json.loads(response.read())["field"] == "request"
+    conn.close()
     # No bearer token, or a wrong one: 401; the page and /healthz stay open.
     for token in (None, "wrong"):
         status, headers, raw = Client(server.url, token=token).request("GET", "/v1/model")

@@ -224,21 +224,23 @@ def add_error_handlers(app: FastAPI) -> None:
         return error_response(400, f"request: {exc.errors()[:1]}", "request")
 
 
-def add_auth(app: FastAPI, token: str | None) -> None:
-    """A bearer token guards /v1/ (the page, its files and /healthz stay open: they hold no data)."""
-    if token is None:
-        return
-    expected = f"Bearer {token}".encode()
+class BearerAuth:
+    """ASGI middleware: a bearer token guards /v1/ (the page, its files and /healthz stay open: they hold no data).
 
-    @app.middleware("http")
-    async def bearer(request: Request, call_next):
-        if request.url.path.startswith("/v1/"):
-            given = request.headers.get("authorization", "").encode()
-            if not hmac.compare_digest(given, expected):
-                return error_response(401, "Authorization: missing or wrong bearer token (header "
-                                           "'Authorization: Bearer TOKEN')", "Authorization",
-                                      {"WWW-Authenticate": "Bearer"})
-        return await call_next(request)
+    Plain ASGI rather than Starlette's `BaseHTTPMiddleware`, which runs the app in a task group and so
+    turns BodyLimit's 413 into an exception group (a 500)."""
+
+    def __init__(self, app, token: str):
+        self.app, self.expected = app, f"Bearer {token}".encode()
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] == "http" and scope["path"].startswith("/v1/"):
+            given = dict(scope["headers"]).get(b"authorization", b"")
+            if not hmac.compare_digest(given, self.expected):
+                return await error_response(401, "Authorization: missing or wrong bearer token (header "
+                                                 "'Authorization: Bearer TOKEN')", "Authorization",
+                                            {"WWW-Authenticate": "Bearer"})(scope, receive, send)
+        return await self.app(scope, receive, send)
 
 
 def create_app(predictor: Predictor, cfg: ServeConfig, model_info: dict, token: str | None = None) -> FastAPI:
@@ -253,7 +255,6 @@ def create_app(predictor: Predictor, cfg: ServeConfig, model_info: dict, token: 
                   description="MoCA3D: 2D boxes in, 3D cuboids out. Contract: docs/serve.md.")
     app.state.predictor, app.state.cfg = predictor, cfg
     add_error_handlers(app)
-    add_auth(app, token)
     app.add_api_route("/v1/predict", predict, methods=["POST"], openapi_extra=PREDICT_DOC,
                       summary="Boxes of one image -> corners, depths and cuboids")
     app.add_api_route("/healthz", lambda: {"status": "ok"}, methods=["GET"], summary="200 once the model is loaded")
@@ -265,4 +266,6 @@ def create_app(predictor: Predictor, cfg: ServeConfig, model_info: dict, token: 
     app.add_api_route("/", lambda: FileResponse(STATIC / "index.html"), methods=["GET"], include_in_schema=False)
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
     app.add_middleware(BodyLimit, limit=cfg.max_request_bytes)
+    if token is not None:
+        app.add_middleware(BearerAuth, token=token)       # outermost: a refused client sends no body
     return app

@@ -22,7 +22,8 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
                   help="MoCA3D: 3D box corners from one image and a 2D box.\n\n"
                        "Stages: synth, boxfill, prepare, cache-features, train, eval, predict, demo. Tools: config "
                        "(a recipe resolved), status (an artifact's chain), model-info (a network's parts), viz (a "
-                       "prepared sample). --quiet and --debug work anywhere on the line.")
+                       "prepared sample), serve (an HTTP service and a page). --quiet and --debug work anywhere on "
+                       "the line.")
 
 _flags = {"debug": False}
 

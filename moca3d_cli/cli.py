@@ -23,7 +23,8 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
                   help="MoCA3D: 3D box corners from one image and a 2D box.\n\n"
                        "Stages: synth, boxfill, prepare, cache-features, train, eval, predict, demo. Tools: config "
                        "(a recipe resolved), status (an artifact's chain), model-info (a network's parts), viz (a "
-                       "prepared sample). --quiet and --debug work anywhere on the line.")
+                       "prepared sample), serve (an HTTP service and a page). --quiet and --debug work anywhere on "
+                       "the line.")
 command = app.command
 _flags = {"debug": False}
 
@@ -219,6 +220,20 @@ def demo(out: Path = o.DEMO_OUT, quick: bool = o.DEMO_QUICK, recipe: str = o.DEM
     from .stages.demo import run_demo
 
     run_demo(out, quick=quick, recipe_name=recipe, overrides=list(overrides or []))
+
+
+@command(epilog=o.EPILOG)
+def serve(checkpoint: str = o.PREDICT_CHECKPOINT, backbone: str = o.PREDICT_BACKBONE, host: Optional[str] = o.HOST,
+          port: Optional[int] = o.PORT, token: Optional[str] = o.TOKEN, no_auth: bool = o.NO_AUTH,
+          workers: Optional[int] = o.WORKERS, device: Optional[str] = o.DEVICE, recipe: str = o.RECIPE,
+          overrides: Optional[List[str]] = o.overrides("serve"), threads: Optional[int] = o.THREADS) -> None:
+    """A local HTTP service and a page: POST an image and 2D boxes, get corners, depths and cuboids
+    (docs/serve.md)."""
+    from .stages.serve import run_serve
+
+    cfg = load("serve", recipe, _overrides("serve", overrides),
+               {"host": host, "port": port, "workers": workers, "device": device, "threads": threads})
+    run_serve(cfg["serve"], checkpoint, backbone, token=token, no_auth=no_auth, recipe=recipe)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -154,3 +154,11 @@ IGNORE_EXIF = opt(False, "--ignore-exif", "Read pictures in stored orientation (
 DEMO_OUT = opt(Path("demo_out"), "--out", "Folder for every stage's artifact.")
 DEMO_QUICK = opt(False, "--quick", "A smaller run (under a minute) for CI.")
 DEMO_RECIPE = recipe("demo", "demo")
+# serve
+HOST = opt(None, "--host", "Address to listen on (default: the recipe's, 127.0.0.1); another needs --token or "
+                           "--no-auth.")
+PORT = opt(None, "--port", "TCP port (default: the recipe's, 8000).")
+TOKEN = opt(None, "--token", "Bearer token clients must send to /v1/ (or MOCA3D_SERVE_TOKEN).",
+            envvar="MOCA3D_SERVE_TOKEN")
+NO_AUTH = opt(False, "--no-auth", "Serve a non-loopback --host without a token.")
+WORKERS = opt(None, "--workers", "Processes, one model copy each (default: the recipe's, 1).", min=1)

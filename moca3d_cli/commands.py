@@ -33,6 +33,7 @@ SECTIONS = {
     "cube_loss": "moca3d_cli.cube_loss:CubeLossConfig",
     "eval": "moca3d_cli.stages.evaluate:EvalConfig",
     "predict": "moca3d_cli.stages.predict_setup:PredictConfig",
+    "serve": "moca3d_cli.serve.settings:ServeConfig",
 }
 TRAIN_SECTIONS = ("model", "loss", "train", "aug", "cube", "cube_loss")
 
@@ -68,6 +69,7 @@ COMMANDS = {
                        line_keys={"model.nhead": Optional[int]}),
     "demo": Command(("prepare", *TRAIN_SECTIONS, "eval", "demo")),
     "model-info": Command(("model",)),
+    "serve": Command(("serve",), flags={k: f"serve.{k}" for k in ("host", "port", "workers", "device", "threads")}),
 }
 
 _OVERRIDE = re.compile(r"([A-Za-z_]\w*)\.[\w.]+=.*", re.S)

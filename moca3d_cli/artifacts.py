@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import IO, Any, Iterable, Iterator, Sequence
 
 from . import __version__
+from .bounded import MAX_SMALL_BYTES, read_json
 from .config import to_dict
 from .errors import MocaError
 
@@ -120,6 +121,39 @@ def remove_stale_temps(out: Path) -> list[Path]:
 _held_locks: dict[Path, int] = {}
 
 
+def check_out_path(out: Path) -> None:
+    """Refuse an `--out` that a stage cannot make its folder at: an existing file, or a symlink (publishing
+    renames the folder into place, which would replace the link itself, not write where it points)."""
+    out = Path(out)
+    if out.is_symlink():
+        raise MocaError(f"{out}: --out is a symbolic link (to {os.readlink(out)}); give the folder it points to "
+                        f"or another --out")
+    if out.exists() and not out.is_dir():
+        raise MocaError(f"{out}: --out exists and is not a folder; choose another --out")
+    for parent in out.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise MocaError(f"{out}: {parent} is not a folder; choose another --out")
+            break
+
+
+# What a full or read-only disk, or a folder the user may not write, raises from any writer.
+_FILESYSTEM_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EFBIG,
+                      errno.ENOTDIR, errno.EISDIR, errno.EEXIST, errno.ENAMETOOLONG, errno.EIO}
+
+
+def filesystem_error(exc: BaseException) -> str | None:
+    """One line for a filesystem fault (`<file>: <why>`), or None when `exc` is not one. The atomic writers
+    have already removed their temporary files, so what was there before is what remains."""
+    if not isinstance(exc, OSError) or exc.errno not in _FILESYSTEM_ERRNOS:
+        return None
+    name = exc.filename or "a file"
+    advice = {errno.ENOSPC: "free some space and rerun (a long stage continues with --resume)",
+              errno.EDQUOT: "free some space and rerun (a long stage continues with --resume)",
+              errno.EROFS: "choose an --out on a writable disk"}.get(exc.errno, "check the path and its permissions")
+    return f"{name}: cannot write ({exc.strerror or os.strerror(exc.errno)}); {advice}"
+
+
 @contextmanager
 def out_lock(out: Path) -> Iterator[Path]:
     """Hold an exclusive lock on `<out>.lock` (beside `out`: the folder itself may be renamed into place)
@@ -131,8 +165,13 @@ def out_lock(out: Path) -> Iterator[Path]:
     if key in _held_locks:
         yield lock
         return
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+    check_out_path(out)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as exc:
+        raise MocaError(f"{out}: cannot write here ({exc.strerror or exc}: {exc.filename or lock}); "
+                        f"choose another --out") from None
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError as exc:
@@ -167,23 +206,34 @@ def sha256_file(path: Path, chunk: int = 1 << 22) -> str:
     return h.hexdigest()
 
 
+def checksum_cache_dir() -> Path:
+    """Where checksums of large inputs are cached: `$XDG_CACHE_HOME/moca3d/sha256` (default ~/.cache), never
+    beside the inputs themselves (users' dataset folders and Hub caches are not ours to write in)."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "moca3d" / "sha256"
+
+
 def cached_sha256(path: Path) -> str:
-    """sha256 of a large file (a checkpoint), cached in `<file>.sha256` keyed by size and mtime."""
+    """sha256 of a large file (a checkpoint), cached in the checksum cache keyed by its resolved path,
+    device, inode, size and mtime (a file replaced or touched is hashed again)."""
     path = Path(path)
-    st = path.stat()
-    key = f"{st.st_size}:{st.st_mtime_ns}"
-    side = path.with_name(path.name + ".sha256")
+    real = os.path.realpath(path)
+    st = os.stat(real)
+    key = f"{real}\0{st.st_dev}:{st.st_ino}:{st.st_size}:{st.st_mtime_ns}"
+    entry = checksum_cache_dir() / hashlib.sha256(real.encode(errors="surrogateescape")).hexdigest()
     try:
-        stored_key, digest = side.read_text().split()
-        if stored_key == key:
+        stored_key, digest = entry.read_text(encoding="utf-8", errors="surrogateescape").rsplit("\n", 2)[:2]
+        if stored_key == key and re.fullmatch(r"[0-9a-f]{64}", digest):
             return digest
     except (OSError, ValueError):
         pass
     digest = sha256_file(path)
     try:
-        write_atomic(side, f"{key} {digest}\n")
+        entry.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_write(entry, "w", encoding="utf-8", errors="surrogateescape") as f:
+            f.write(f"{key}\n{digest}\n")
     except OSError:
-        pass  # read-only location: recompute next time
+        pass  # no writable cache folder: recompute next time
     return digest
 
 
@@ -225,18 +275,19 @@ def environment() -> dict:
 
 
 def fingerprint(path: Path) -> str:
-    """sha256 of a plain input: a file, or a folder that is not an artifact (a Hugging Face model
-    folder is identified by its `model.safetensors`; any other folder by all of its files)."""
+    """sha256 of a plain input: a file, or a Hugging Face model folder (identified by its
+    `model.safetensors`). Any other folder is refused: hashing every file under a mistyped `.` would
+    read a whole dataset to say that it is not a checkpoint."""
     path = Path(path)
     if path.is_file():
         return cached_sha256(path)
     weights = path / "model.safetensors"
     if weights.is_file():
         return cached_sha256(weights)
-    h = hashlib.sha256()
-    for p in sorted(q for q in path.rglob("*") if q.is_file() and not q.name.endswith(".sha256")):
-        h.update(f"{p.relative_to(path)}:{cached_sha256(p)}\n".encode())
-    return h.hexdigest()
+    if path.is_dir():
+        raise MocaError(f"{path}: a folder that is neither a moca3d artifact ({MANIFEST}) nor a model folder "
+                        f"(model.safetensors); give the file itself")
+    raise MocaError(f"{path}: not a regular file")
 
 
 def input_ref(role: str, path: Path, kind: str | None = None) -> dict:
@@ -261,8 +312,45 @@ def _incomplete(directory: Path, kind: str | None) -> str:
         if kind in (None, k) and any(any(directory.glob(p)) for p in patterns):
             return (f"{directory}: incomplete {k} artifact (no {MANIFEST}: its run stopped part-way); continue it "
                     f"with `moca3d {command} ... --out {directory} --resume`")
+    real = directory.resolve()
+    if real == Path(real.anchor) or real == Path.home().resolve() or os.path.ismount(real):
+        # never advise `--overwrite` for a folder that cannot be a stage's own output
+        return f"{directory}: not a moca3d artifact (no {MANIFEST}); name an artifact folder a stage wrote"
     return (f"{directory}: incomplete artifact (no {MANIFEST}); rerun the stage that makes it with --out {directory} "
             f"--overwrite")
+
+
+def _manifest_fault(manifest) -> str | None:
+    """Why a parsed manifest cannot be used (`field ... why`), or None: types first, so no reader of it meets
+    a list where a string belongs, and output paths relative and inside the artifact, so nothing reads or
+    reports a file elsewhere (an `outputs` path `/etc/shadow`)."""
+    if not isinstance(manifest, dict) or "kind" not in manifest or "id" not in manifest:
+        return "not a moca3d manifest (fields 'kind' and 'id' missing)"
+    for key in ("kind", "id"):
+        if not isinstance(manifest[key], str):
+            return f"field '{key}' must be a string, got {type(manifest[key]).__name__}"
+    for key in ("inputs", "outputs"):
+        if not isinstance(manifest.get(key, []), list):
+            return f"field '{key}' must be a list, got {type(manifest[key]).__name__}"
+    for i, inp in enumerate(manifest.get("inputs", [])):
+        missing = [k for k in ("role", "path", "id") if not isinstance(inp, dict) or k not in inp]
+        if missing:
+            return f"inputs[{i}] has no '{missing[0]}'"
+        wrong = [k for k in ("role", "path", "id", "kind") if k in inp and not isinstance(inp[k], str)]
+        if wrong:
+            return f"inputs[{i}] field '{wrong[0]}' must be a string"
+    for i, out in enumerate(manifest.get("outputs", [])):
+        if not isinstance(out, dict) or not isinstance(out.get("path"), str):
+            return f"outputs[{i}] field 'path' must be a string"
+        rel = Path(out["path"])
+        if rel.is_absolute() or ".." in rel.parts or not rel.parts:
+            return f"outputs[{i}] path {out['path']!r} is not a relative path inside the artifact"
+        if "bytes" in out and (type(out["bytes"]) is not int or out["bytes"] < 0):
+            return f"outputs[{i}] field 'bytes' must be a non-negative integer"
+        shapes = out.get("shapes", {})
+        if not isinstance(shapes, dict) or not all(isinstance(v, list) for v in shapes.values()):
+            return f"outputs[{i}] field 'shapes' must map dataset names to lists"
+    return None
 
 
 def read_manifest(directory: Path, kind: str | None = None) -> dict:
@@ -273,22 +361,16 @@ def read_manifest(directory: Path, kind: str | None = None) -> dict:
         raise MocaError(f"{directory}: no such artifact directory")
     if not path.is_file():
         raise MocaError(_incomplete(directory, kind))
-    try:
-        manifest = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise MocaError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
-    if not isinstance(manifest, dict) or "kind" not in manifest or "id" not in manifest:
-        raise MocaError(f"{path}: not a moca3d manifest (fields 'kind' and 'id' missing)")
+    manifest = read_json(path, "manifest", MAX_SMALL_BYTES)
+    fault = _manifest_fault(manifest)
+    if fault is not None:
+        raise MocaError(f"{path}: {fault}; the manifest is damaged, rebuild the artifact")
     if kind is not None and manifest["kind"] != kind:
         raise MocaError(f"{directory}: is a '{manifest['kind']}' artifact, expected '{kind}'")
     expected = SCHEMAS.get(manifest["kind"])
     if expected is not None and manifest.get("schema") != expected:
         raise MocaError(f"{path}: field 'schema' is {manifest.get('schema')}, this moca3d reads {expected}; "
                         f"rebuild the artifact with this version")
-    for i, inp in enumerate(manifest.get("inputs", [])):
-        missing = [k for k in ("role", "path", "id") if not isinstance(inp, dict) or k not in inp]
-        if missing:
-            raise MocaError(f"{path}: inputs[{i}] has no '{missing[0]}'; the manifest is damaged, rebuild the artifact")
     return manifest
 
 

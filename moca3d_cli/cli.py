@@ -490,6 +490,14 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except OSError as exc:
+        from .artifacts import filesystem_error
+
+        line = filesystem_error(exc)
+        if line is None or _flags["debug"]:
+            raise
+        print(f"error: {line}", file=sys.stderr)
+        return 1
     except typer.Exit as exc:
         return exc.exit_code
     except SystemExit as exc:

@@ -22,6 +22,7 @@ from typing import Any, TypeVar
 
 import yaml
 
+from .bounded import loads_yaml, read_text
 from .errors import MocaError
 
 C = TypeVar("C")
@@ -46,7 +47,7 @@ def recipe_path(name_or_path: str | Path) -> Path:
 
 def read_yaml(path: Path) -> dict:
     try:
-        data = yaml.safe_load(Path(path).read_text()) or {}
+        data = loads_yaml(read_text(path, "recipe")) or {}
     except yaml.YAMLError as exc:
         raise MocaError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
     if not isinstance(data, dict):
@@ -103,7 +104,7 @@ def parse_overrides(pairs: list[str] | None) -> dict:
             raise MocaError(f"override '{pair}': expected key=value (e.g. train.lr=3e-4)")
         key, raw = pair.split("=", 1)
         try:
-            value = yaml.safe_load(raw) if raw != "" else ""
+            value = loads_yaml(raw) if raw != "" else ""
         except yaml.YAMLError:
             value = raw
         node = out

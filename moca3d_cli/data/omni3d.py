@@ -16,7 +16,6 @@ import functools
 import gc
 import io
 import itertools
-import json
 import math
 import operator
 import re
@@ -27,6 +26,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import orjson
 
+from ..bounded import JSONError, loads_json, read_bytes, short
 from ..errors import MocaError, where
 
 if TYPE_CHECKING:
@@ -34,6 +34,8 @@ if TYPE_CHECKING:
 
 SPLITS = ("train", "val", "test")
 FILE_NAME = re.compile(r"^(?P<source>.+)_(?P<split>train|val|test)\.json$")
+# A source name that is one safe file name (info.name; a file's own name is one already).
+SOURCE_NAME = re.compile(r"[\w\-][\w\-. ]{0,199}")
 
 _chain = itertools.chain.from_iterable
 
@@ -130,11 +132,6 @@ class Omni3DFile:
     def coco(self) -> COCO:
         """pycocotools index over images and annotations (built on first use: only SAM2 completion needs it)."""
         return _index(self.data["images"], self.data["annotations"])
-
-
-def _short(value, limit: int = 60) -> str:
-    text = repr(value)
-    return text if len(text) <= limit else text[:limit] + "..."
 
 
 def _record(items: list, i: int, kind: str) -> str:
@@ -235,7 +232,7 @@ def _ids(path, items: list, kind: str, field: str) -> np.ndarray:
         i = int(np.flatnonzero(bad)[0])
         if field not in items[i]:
             raise MocaError(f"{where(path, _record(items, i, kind), field)} is missing")
-        raise MocaError(f"{where(path, _record(items, i, kind), field)} must be an integer, got {_short(col[i])}")
+        raise MocaError(f"{where(path, _record(items, i, kind), field)} must be an integer, got {short(col[i])}")
     return value
 
 
@@ -280,7 +277,7 @@ def _vectors(path, items, kind, field, rows, cols, structural) -> tuple[np.ndarr
             elif structural:
                 desc = (f"a list of {rows} numbers" if cols is None
                         else f"a list of {rows} lists of {cols} numbers ({rows}x{cols})")
-                state = "is missing" if field not in items[i] else f"must be {desc}, got {_short(v)}"
+                state = "is missing" if field not in items[i] else f"must be {desc}, got {short(v)}"
                 raise MocaError(f"{where(path, _record(items, i, kind), field)} {state}")
     return arr, ~np.isfinite(arr.reshape(n, -1)).all(axis=1)
 
@@ -301,29 +298,24 @@ def _source_split(path: Path, data: dict) -> tuple[str, str]:
     info = data.get("info")
     info = info[0] if isinstance(info, list) and info else info
     if isinstance(info, dict) and isinstance(info.get("name"), str) and info.get("split") in SPLITS:
+        # the name becomes prepare's `annotations/<name>_<split>.json`: one plain file name, nothing that climbs
+        if not SOURCE_NAME.fullmatch(info["name"]):
+            raise MocaError(f"{where(path, None, 'info.name')} {short(info['name'])} cannot name the prepared file "
+                            f"(letters, digits, '_', '-', '.' and spaces, not starting with '.' or a space); "
+                            f"rename the file <Source>_<split>.json or fix info.name")
         return info["name"], info["split"]
     raise MocaError(f"{path}: cannot tell its source and split; name it <Source>_<split>.json "
                     f"(split one of {', '.join(SPLITS)}) or set info.name and info.split")
 
 
 def parse_json(path: Path) -> dict:
-    try:
-        raw = Path(path).read_bytes()
-    except OSError as exc:
-        raise MocaError(f"{path}: cannot read ({exc.strerror})") from None
+    raw = read_bytes(path, "annotation file")
     try:
         with no_gc():
-            data = orjson.loads(raw)
-    except orjson.JSONDecodeError:
-        # Python's json writes NaN/Infinity, which orjson rejects; the standard parser reads them.
-        try:
-            with no_gc():
-                data = json.loads(raw)
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            where_ = f" at line {exc.lineno} column {exc.colno}" if isinstance(exc, json.JSONDecodeError) else ""
-            msg = exc.msg if isinstance(exc, json.JSONDecodeError) else "not UTF-8 text"
-            raise MocaError(f"{path}: not valid JSON ({msg}{where_}); "
-                            f"the file is truncated or not an Omni3D annotation file") from None
+            data = loads_json(raw)
+    except JSONError as exc:
+        raise MocaError(f"{path}: not valid JSON ({exc.msg}{exc.where}); "
+                        f"the file is truncated or not an Omni3D annotation file") from None
     if not isinstance(data, dict):
         raise MocaError(f"{path}: not an Omni3D annotation file "
                         "(top level must be an object with 'images' and 'annotations')")
@@ -333,7 +325,7 @@ def parse_json(path: Path) -> dict:
 def _records(path, items: list, kind: str) -> None:
     if not set(map(type, items)) <= {dict}:
         i = next(i for i, it in enumerate(items) if type(it) is not dict)
-        raise MocaError(f"{where(path, f'{kind} #{i}')} must be an object, got {_short(items[i])}")
+        raise MocaError(f"{where(path, f'{kind} #{i}')} must be an object, got {short(items[i])}")
 
 
 def _images(path, images: list) -> Images:

@@ -19,9 +19,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import orjson
 from scipy.optimize import linear_sum_assignment
 
+from ..bounded import JSONError, loads_json, read_bytes
 from ..errors import MocaError, where
 from ..geometry import box2d_iou
 from .omni3d import parse_json
@@ -115,9 +115,10 @@ def load_omni3d_file(path: str | Path) -> list:
         data = _plain(_torch_load(path))
     else:
         try:
-            data = orjson.loads(path.read_bytes())
-        except orjson.JSONDecodeError as exc:
-            raise MocaError(f"{path}: not valid JSON ({exc}); NaN and Infinity are not allowed") from None
+            data = loads_json(read_bytes(path, "predictions file"), allow_nan=False)
+        except JSONError as exc:
+            raise MocaError(f"{path}: not valid JSON ({exc.msg}{exc.where}); NaN and Infinity are not "
+                            f"allowed") from None
     if not isinstance(data, list):
         raise MocaError(f"{path}: expected a list with one entry per image (the Omni3D evaluator's format), "
                         f"got {type(data).__name__}")

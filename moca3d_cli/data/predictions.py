@@ -10,13 +10,13 @@ Every problem is a MocaError naming the file and line.
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from ..bounded import JSONError, iter_lines, loads_json
 from ..errors import MocaError, where
 from ..geometry import project
 
@@ -53,9 +53,10 @@ def _matrix(record: dict, key: str, shape: tuple, path: Path, line: int) -> np.n
 
 def _parse(text: str, path: Path, line: int):
     try:
-        record = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise MocaError(f"{where(path, f'line {line}')}: not valid JSON ({exc.msg} at column {exc.colno})") from None
+        record = loads_json(text)
+    except JSONError as exc:
+        at = f" at column {exc.colno}" if exc.colno is not None else ""
+        raise MocaError(f"{where(path, f'line {line}')}: not valid JSON ({exc.msg}{at})") from None
     if not isinstance(record, dict):
         raise MocaError(f"{where(path, f'line {line}')}: expected a JSON object "
                         '{"ann_id": …, "corners_px": …, "depths_m": …} or {"ann_id": …, "bbox3d_cam": …}')
@@ -92,21 +93,21 @@ def read_predictions(path: str | Path) -> Predictions:
     first_line: dict[int, int] = {}
     nan8 = np.full(8, np.nan)
     try:
-        with path.open(encoding="utf-8") as handle:
-            for n, text in enumerate(handle, start=1):
-                if not text.strip():
-                    continue
-                ann_id, c, d, b = _parse(text, path, n)
-                if ann_id in first_line:
-                    raise MocaError(f"{where(path, f'line {n}', 'ann_id')}: {ann_id} already predicted on line "
-                                    f"{first_line[ann_id]}; give one line per annotation")
-                first_line[ann_id] = n
-                ids.append(ann_id)
-                corners.append(c if c is not None else np.full((8, 2), np.nan))
-                depths.append(d if d is not None else nan8)
-                boxes.append(b if b is not None else np.full((8, 3), np.nan))
-                is_box.append(b is not None)
-                lines.append(n)
+        for n, raw in iter_lines(path, "predictions file"):
+            text = raw.decode("utf-8")
+            if not text.strip():
+                continue
+            ann_id, c, d, b = _parse(text, path, n)
+            if ann_id in first_line:
+                raise MocaError(f"{where(path, f'line {n}', 'ann_id')}: {ann_id} already predicted on line "
+                                f"{first_line[ann_id]}; give one line per annotation")
+            first_line[ann_id] = n
+            ids.append(ann_id)
+            corners.append(c if c is not None else np.full((8, 2), np.nan))
+            depths.append(d if d is not None else nan8)
+            boxes.append(b if b is not None else np.full((8, 3), np.nan))
+            is_box.append(b is not None)
+            lines.append(n)
     except UnicodeDecodeError:
         raise MocaError(f"{path}: not UTF-8 text; expected JSON lines") from None
     if not ids:

@@ -21,6 +21,7 @@ import numpy as np
 
 from .. import draw
 from ..artifacts import MANIFEST, input_ref, out_lock, publish, sha256_file
+from ..bounded import MAX_SMALL_BYTES, read_json, short
 from ..console import log
 from ..data.images import read_photo
 from ..errors import MocaError
@@ -81,12 +82,7 @@ def parse_K(text: str | None) -> np.ndarray | None:
 def read_boxes_file(path: Path) -> tuple[list[list[float]], list]:
     """A JSON list of boxes: `[[x1,y1,x2,y2], ...]` or `[{"box": [x1,y1,x2,y2], "id": ...}, ...]`."""
     path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except OSError as exc:
-        raise MocaError(f"{path}: cannot read --boxes file ({exc.strerror or exc})") from None
-    except json.JSONDecodeError as exc:
-        raise MocaError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
+    data = read_json(path, "--boxes file", MAX_SMALL_BYTES)
     if isinstance(data, dict) and "boxes" in data:
         data = data["boxes"]
     if not isinstance(data, list) or not data:
@@ -97,7 +93,7 @@ def read_boxes_file(path: Path) -> tuple[list[list[float]], list]:
         box, label = (item.get("box"), item.get("id", i)) if isinstance(item, dict) else (item, i)
         if not isinstance(box, list) or len(box) != 4 or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
                                                                  for v in box):
-            raise MocaError(f"{path}: box {i} field 'box': expected 4 numbers x1,y1,x2,y2, got {json.dumps(box)[:80]}")
+            raise MocaError(f"{path}: box {i} field 'box': expected 4 numbers x1,y1,x2,y2, got {short(box, 80)}")
         boxes.append([float(v) for v in box])
         ids.append(label)
     return boxes, ids

@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 
 from ..artifacts import MANIFEST, input_ref, sha256_file, write_manifest
+from ..bounded import read_json, short
 from ..console import log, progress_bar
 from ..data.images import Photo, read_photo
 from ..errors import MocaError
@@ -86,12 +87,7 @@ def _number(value) -> bool:
 def read_detections(path: Path, min_score: float = 0.0, categories: list | None = None) -> Detections:
     """COCO results: a list, or {"images": [...], "annotations" | "detections": [...]}; a MocaError names the record."""
     path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except OSError as exc:
-        raise MocaError(f"{path}: cannot read --detections file ({exc.strerror or exc})") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise MocaError(f"{path}: not valid JSON ({getattr(exc, 'msg', exc)})") from None
+    data = read_json(path, "--detections file")
     images = {}
     if isinstance(data, dict):
         for i, im in enumerate(data.get("images") or []):
@@ -108,15 +104,15 @@ def read_detections(path: Path, min_score: float = 0.0, categories: list | None 
     for i, d in enumerate(data):
         where = f"{path}: detection {i}"
         if not isinstance(d, dict):
-            raise MocaError(f"{where}: expected an object, got {json.dumps(d)[:60]}")
+            raise MocaError(f"{where}: expected an object, got {short(d)}")
         bbox = d.get("bbox")
         if not isinstance(bbox, list) or len(bbox) != 4 or not all(_number(v) for v in bbox):
-            raise MocaError(f"{where} field 'bbox': expected 4 finite numbers x, y, w, h, got {json.dumps(bbox)[:60]}")
+            raise MocaError(f"{where} field 'bbox': expected 4 finite numbers x, y, w, h, got {short(bbox)}")
         if bbox[2] <= 0 or bbox[3] <= 0:
             raise MocaError(f"{where} field 'bbox': width and height must be positive, got {bbox}")
         score = d.get("score")
         if score is not None and not _number(score):
-            raise MocaError(f"{where} field 'score': expected a number, got {json.dumps(score)[:40]}")
+            raise MocaError(f"{where} field 'score': expected a number, got {short(score, 40)}")
         category = d.get("category_id")
         if (score is not None and score < min_score) or (wanted and str(category) not in wanted):
             out.dropped += 1

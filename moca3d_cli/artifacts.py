@@ -513,7 +513,10 @@ def chain(directory: Path, _seen: set | None = None, depth: int = 0) -> list[dic
         if not p.exists():
             row["state"] = "missing"
         elif inp["id"].startswith("sha256:"):
-            row["state"] = "fresh" if "sha256:" + fingerprint(p) == inp["id"] else "stale (file changed)"
+            try:
+                row["state"] = "fresh" if "sha256:" + fingerprint(p) == inp["id"] else "stale (file changed)"
+            except (MocaError, OSError) as exc:
+                row["state"] = f"broken ({exc})"
         else:
             try:
                 current = read_manifest(p)

@@ -17,6 +17,7 @@ from rich.progress import (
     TimeElapsedColumn,
     TimeRemainingColumn,
 )
+from rich.table import Table
 from rich.text import Text
 
 T = TypeVar("T")
@@ -32,6 +33,24 @@ def set_quiet(quiet: bool) -> None:
 def log(message: str) -> None:
     if not _state["quiet"]:
         console.print(message, markup=False, highlight=False)
+
+
+def _literal(value):
+    return Text(value) if isinstance(value, str) else value
+
+
+class PlainTable(Table):
+    """A Rich table whose strings are shown as they are: a path or name holding `[/x]` or `[bold]` is text,
+    not markup (which would raise, or swallow the name). Style a cell by passing a `Text` with a style."""
+
+    def __init__(self, *headers, title=None, **kwargs):
+        super().__init__(*map(_literal, headers), title=_literal(title), **kwargs)
+
+    def add_column(self, header="", *args, **kwargs) -> None:
+        super().add_column(_literal(header), *args, **kwargs)
+
+    def add_row(self, *renderables, **kwargs) -> None:
+        super().add_row(*map(_literal, renderables), **kwargs)
 
 
 def print_table(table) -> None:
@@ -87,8 +106,9 @@ def progress_bar(total: int | None, description: str, unit: str = "items", log_e
     if _state["quiet"] or not sys.stdout.isatty():
         yield _Bar(None, None, total, description, unit, log_every_s)
         return
-    columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), _RateColumn(unit),
-               TimeElapsedColumn(), TimeRemainingColumn(), TextColumn("{task.fields[postfix]}")]
+    # descriptions name users' files: shown as text, not markup
+    columns = [TextColumn("{task.description}", markup=False), BarColumn(), MofNCompleteColumn(), _RateColumn(unit),
+               TimeElapsedColumn(), TimeRemainingColumn(), TextColumn("{task.fields[postfix]}", markup=False)]
     with Progress(*columns, console=console, transient=False) as progress:
         task = progress.add_task(description, total=total, postfix="")
         yield _Bar(progress, task, total, description, unit, log_every_s)

@@ -15,6 +15,7 @@ import sys
 import h5py
 import numpy as np
 import pytest
+from image_files import touch_images
 
 from moca3d_cli.cli import main
 from moca3d_cli.config import load_sections
@@ -33,6 +34,12 @@ def good(reference):
     assert data["annotations"][ANN]["id"] == 100003 and data["images"][IMAGE]["id"] == 1001
     assert (data["images"][IMAGE]["width"], data["images"][IMAGE]["height"]) == (W, H)
     return data
+
+
+@pytest.fixture(autouse=True)
+def _images(tmp_path, good):
+    # the images of `good` exist (empty) under each test's --images-root: prepare drops rows whose image does not
+    touch_images(good, tmp_path)
 
 
 def _cfg() -> PrepareConfig:

@@ -7,6 +7,7 @@ import shutil
 import h5py
 import numpy as np
 import pytest
+from image_files import touch_images
 
 from moca3d_cli.cli import main
 from moca3d_cli.config import load_sections
@@ -28,6 +29,7 @@ def case(reference, tmp_path_factory):
     # a copy, so the input fingerprint's sha256 sidecar stays out of the reference folder
     src = tmp_path_factory.mktemp("case") / "input.json"
     shutil.copy(d / "input.json", src)
+    touch_images(src, src.parent)
     return {
         "input": src,
         "expected_prepared": d / "expected_prepared.json",
@@ -160,7 +162,7 @@ def test_reference_format_input_gives_the_same_samples(case, prepared, tmp_path)
     """The reference pipeline's output (MoCA3D format) is accepted and gives the same kept rows."""
     src = tmp_path / "Synthetic_test.json"
     src.write_text(case["expected_prepared"].read_text())
-    run_prepare(paper_config(), [tmp_path], tmp_path, tmp_path / "out")
+    run_prepare(paper_config(), [tmp_path], touch_images(src, tmp_path), tmp_path / "out")
     a, b = read_samples(prepared[0]), read_samples(tmp_path / "out")
     # the two annotations the reference dropped during projection were never going to be kept
     assert a.ann_id.tolist() == b.ann_id.tolist()
@@ -169,7 +171,8 @@ def test_reference_format_input_gives_the_same_samples(case, prepared, tmp_path)
 
 def test_cli_prepare_and_existing_out(case, tmp_path, capsys):
     out = tmp_path / "p"
-    args = ["prepare", "--omni3d", str(case["input"]), "--images-root", str(tmp_path), "--out", str(out),
+    args = ["prepare", "--omni3d", str(case["input"]), "--images-root", str(touch_images(case["input"], tmp_path)),
+            "--out", str(out),
             "--box-fill", "projected", "prepare.min_area_px=2000"]
     assert main(["--quiet", *args]) == 0
     manifest = json.loads((out / "manifest.json").read_text())
@@ -204,7 +207,7 @@ def test_kept_counts_next_to_the_reference(case, tmp_path, capsys):
     for a in data["annotations"]:
         a["id"] += 10**6        # ids must be unique across files
     (folder / "Synthetic_val.json").write_text(json.dumps(data))
-    result = run_prepare(paper_config(), [folder], folder, tmp_path / "out")
+    result = run_prepare(paper_config(), [folder], touch_images(case["input"], folder), tmp_path / "out")
     rows = {(r["source"], r["split"]): r for r in result.report["files"]}
     assert rows[("KITTI", "train")]["reference_kept"] == 4435
     assert rows[("Synthetic", "val")]["reference_kept"] is None

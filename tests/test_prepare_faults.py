@@ -9,6 +9,7 @@ import json
 import math
 
 import pytest
+from image_files import touch_images
 
 from moca3d_cli.cli import main
 
@@ -16,6 +17,12 @@ from moca3d_cli.cli import main
 @pytest.fixture(scope="module")
 def good(reference):
     return json.loads((reference / "prepare_case_seed1" / "input.json").read_text())
+
+
+@pytest.fixture(autouse=True)
+def _images(tmp_path, good):
+    # the images of `good` exist (empty) under each test's --images-root: prepare drops rows whose image does not
+    touch_images(good, tmp_path)
 
 
 def _run(tmp_path, capsys, content, name="KITTI_train.json"):

@@ -11,6 +11,7 @@ from moca3d_cli.cli import main
 from moca3d_cli.config import load_sections
 from moca3d_cli.data.boxfill import Sam2BoxFiller
 from moca3d_cli.data.omni3d import read_omni3d
+from moca3d_cli.data.samples import read_samples
 from moca3d_cli.data.synth import SynthConfig, write_synth
 from moca3d_cli.stages.prepare import PrepareConfig, process_file
 
@@ -104,8 +105,9 @@ def _escape(root, tmp_path, how):
 
 
 @pytest.mark.parametrize("how", ["dotdot", "absolute", "symlink"])
-def test_file_path_outside_images_root_is_refused(setup, tmp_path, capsys, how):
-    # a copy of the synth data as the root, and a JSON whose image that SAM2 would read leaves it
+def test_file_path_outside_images_root_is_a_counted_drop(setup, tmp_path, capsys, how):
+    # a copy of the synth data as the root, and a JSON whose image that SAM2 would read leaves it: its
+    # annotations are dropped as image_outside_root before SAM2 runs, and the artifact never lists the path
     root = tmp_path / "root"
     shutil.copytree(setup["data"], root)
     data = json.loads(setup["file"].read_text())
@@ -119,7 +121,8 @@ def test_file_path_outside_images_root_is_refused(setup, tmp_path, capsys, how):
     out = tmp_path / "prepared"
     rc = main(["--quiet", "prepare", "--omni3d", str(src), "--images-root", str(root), "--out", str(out),
                "--recipe", "demo", "--box-fill", "sam2", "--sam2", str(setup["ckpt"]), "--device", "cpu"])
-    err = capsys.readouterr().err.strip().splitlines()
-    assert rc == 1 and len(err) == 1, err
-    assert str(src) in err[0] and repr(image["file_path"]) in err[0] and "outside the images root" in err[0]
-    assert not out.exists() and not [p for p in tmp_path.iterdir() if p.name.startswith(".prepared")]
+    assert rc == 0, capsys.readouterr().err
+    report = json.loads((out / "report.json").read_text())
+    on_image = sum(a["image_id"] == needs_fill for a in data["annotations"])
+    assert report["total"]["dropped"]["image_outside_root"] == on_image
+    assert image["file_path"] not in list(read_samples(out).file_path)

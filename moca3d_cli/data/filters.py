@@ -20,6 +20,8 @@ REASONS = (
     # A value that cannot be judged (wrong type, not finite) drops its annotation, not the file:
     "bad_image_size",      # the image's width/height not a positive integer
     "bad_file_path",       # the image's file_path not a non-empty string
+    "image_outside_root",  # the image's file_path leaves --images-root (../, absolute, a symlink out)
+    "image_not_found",     # the image's file_path names no regular file under --images-root
     "bad_intrinsics",      # the image's K not finite, or fx/fy <= 0 (no projection, no virtual depth)
     "bad_bbox3D_cam",      # a corner coordinate null or not finite
     "bad_center_cam",      # not 3 finite numbers

@@ -8,8 +8,11 @@ through `image_path`.
 
 from __future__ import annotations
 
+import os
 import stat
 from pathlib import Path
+
+import numpy as np
 
 from ..errors import MocaError
 
@@ -37,3 +40,25 @@ def image_path(root: Path | str, file_path: str, source: str) -> Path:
 def image_paths(root: Path | str, file_paths, source: str) -> list[Path]:
     """`image_path` for each of `file_paths`, checked all before any is read; `source` names their file."""
     return [image_path(root, str(p), f"{source}: image row {i}") for i, p in enumerate(file_paths)]
+
+
+def image_file_faults(root: Path | str, file_paths) -> dict[str, np.ndarray]:
+    """Per image row, whether its `file_path` leaves `root` once symlinks are followed
+    (`image_outside_root`) or names no regular file there (`image_not_found`) — prepare's counted drops,
+    so a prepared artifact never lists a path outside its root or one no later stage can open."""
+    real_root = os.path.realpath(root)
+    prefix = real_root.rstrip(os.sep) + os.sep
+    outside = np.zeros(len(file_paths), dtype=bool)
+    missing = np.zeros(len(file_paths), dtype=bool)
+    for i, file_path in enumerate(file_paths):
+        if not file_path:
+            continue  # bad_file_path already drops it
+        real = os.path.realpath(os.path.join(real_root, file_path))
+        if not real.startswith(prefix):
+            outside[i] = True
+            continue
+        try:
+            missing[i] = not stat.S_ISREG(os.stat(real).st_mode)
+        except (OSError, ValueError):  # ValueError: a NUL in the path
+            missing[i] = True
+    return {"image_outside_root": outside, "image_not_found": missing}

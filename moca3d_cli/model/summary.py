@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-from rich.table import Table
 from torch import nn
 
 from ..config import load_sections, parse_overrides
-from ..console import print_table
+from ..console import PlainTable, print_table
 from ..errors import MocaError
 from .checkpoint import load_model
 from .config import PAPER_RECIPE, MoCA3DConfig
@@ -79,7 +78,7 @@ def parameter_rows(model: nn.Module) -> list[tuple[str, str, int]]:
 
 
 def print_model_info(model: nn.Module, title: str) -> None:
-    table = Table(title=title)
+    table = PlainTable(title=title)
     table.add_column("module (state-dict prefix)")
     table.add_column("layers")
     table.add_column("params", justify="right")

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..artifacts import read_manifest
-from ..console import print_table
+from ..console import PlainTable, print_table
 from ..errors import MocaError
 from . import eval_report as report
 
@@ -133,16 +133,16 @@ def _fmt(v: float) -> str:
 
 
 def rich_table(title: str, rows: list[Row], metrics):
-    from rich.table import Table
+    from rich.text import Text
 
     header, values, ranks = table_values(rows, metrics)
-    t = Table(title=title)
+    t = PlainTable(title=title)
     t.add_column("model", no_wrap=True)
     for source, m in header:
         t.add_column(f"{source}\n{m}", justify="right")
     for r, vals, rk in zip(rows, values, ranks, strict=True):
-        t.add_row(r.name, *[f"[bold]{_fmt(v)}[/bold]" if k == 1 else f"[underline]{_fmt(v)}[/underline]" if k == 2
-                            else _fmt(v) for v, k in zip(vals, rk, strict=True)])
+        t.add_row(r.name, *[Text(_fmt(v), style="bold" if k == 1 else "underline" if k == 2 else "")
+                            for v, k in zip(vals, rk, strict=True)])
     return t
 
 

@@ -29,7 +29,7 @@ import numpy as np
 
 from ..artifacts import LOCK_SUFFIX
 from ..config import load_sections, unknown_name
-from ..console import log, print_table
+from ..console import PlainTable, log, print_table
 from ..data.samples import read_samples
 from ..data.synth import OMNI3D_DIR, SynthConfig, write_synth
 from ..errors import MocaError
@@ -98,9 +98,7 @@ def _pick_image(prepared: Path) -> tuple[Path, np.ndarray, np.ndarray]:
 
 
 def _final_table(metrics: dict, timings: dict):
-    from rich.table import Table
-
-    table = Table(title=f"moca3d demo — test split, {metrics['total']['n']} boxes")
+    table = PlainTable(title=f"moca3d demo — test split, {metrics['total']['n']} boxes")
     cols = [("pag_uv_px512", "PAG_uv px512 ↓"), ("pag_uv_px", "PAG_uv px ↓"), ("pag_d_pct", "PAG_d % ↓"),
             ("nhd", "NHD ↓"), ("iou3d", "IoU3D ↑")]
     table.add_column("predictor")
@@ -109,7 +107,7 @@ def _final_table(metrics: dict, timings: dict):
     for name, block in (("MoCA3D (demo model)", metrics["total"]),
                         (f"baseline: {metrics['baseline']['name']}", metrics["baseline"]["total"])):
         table.add_row(name, *[f"{block[k]:.3f}" for k, _ in cols])
-    times = Table(title="stage times (s)")
+    times = PlainTable(title="stage times (s)")
     for name in timings:
         times.add_column(name, justify="right")
     times.add_row(*[f"{t:.1f}" for t in timings.values()])

@@ -17,6 +17,7 @@ import h5py
 import numpy as np
 
 from .. import artifacts
+from ..console import PlainTable
 from ..data.samples import Samples
 from ..geometry.letterbox import LETTERBOX_SIZE
 from ..metrics import METRICS, nhd_threshold_key
@@ -68,9 +69,7 @@ def _invalid_cell(block: dict) -> str:
 
 
 def table(title: str, summary: dict):
-    from rich.table import Table
-
-    out = Table(title=title)
+    out = PlainTable(title=title)
     heads = TABLE_COLUMNS + _extra_columns(summary)
     out.add_column("dataset", no_wrap=True)
     for _, label in heads:

@@ -17,7 +17,7 @@ import numpy as np
 
 from ..artifacts import input_ref, out_lock, publish
 from ..config import to_dict
-from ..console import log, print_table
+from ..console import PlainTable, log, print_table
 from ..data.boxfill import BoxTable, fill_file, image_rows, projected_boxes, read_boxes_artifact
 from ..data.filters import (
     KEPT,
@@ -32,6 +32,7 @@ from ..data.filters import (
     quality_index,
 )
 from ..data.omni3d import FILE_NAME, SPLITS, Omni3DFile, dumps, find_json_files, no_gc, read_omni3d
+from ..data.paths import image_file_faults
 from ..data.reference_counts import reference_kept
 from ..data.samples import SAMPLES_FILE, Samples, write_samples
 from ..errors import MocaError
@@ -134,8 +135,10 @@ def process_file(file: Omni3DFile, cfg: PrepareConfig, filler=None, images_root:
     order = canonical_order(uv)
 
     reason = np.full(n, KEPT, dtype=np.int16)
+    image_faults = {**file.images.faults, **({} if images_root is None
+                                             else image_file_faults(images_root, file.images.file_path))}
     masks = {"missing_image": ~found, "bad_intrinsics": bad_intrinsics(K), "corner_z_le_0": corner_z_bad,
-             **{name: np.append(bad, False)[lookup] for name, bad in file.images.faults.items()}, **ann.faults}
+             **{name: np.append(bad, False)[lookup] for name, bad in image_faults.items()}, **ann.faults}
     apply_pre_box_rules(cfg, reason, masks, ann.category_name, quality)
 
     box_px = ann.tight_px.copy()
@@ -269,10 +272,8 @@ def _vs_reference(row: dict) -> str:
 
 
 def _report_table(report: dict):
-    from rich.table import Table
-
-    table = Table(title="moca3d prepare: annotations kept (next to the reference's), and dropped by the first rule "
-                        "they fail")
+    table = PlainTable(title="moca3d prepare: annotations kept (next to the reference's), and dropped by the first "
+                             "rule they fail")
     for col, justify in (("source", "left"), ("split", "left"), ("in", "right"), ("kept", "right"),
                          ("reference (ours/ref)", "right"), ("dropped by reason", "left")):
         table.add_column(col, justify=justify, overflow="fold")
@@ -297,6 +298,18 @@ def _total(counts: list[dict]) -> dict:
     refs = [c["reference_kept"] for c in counts]
     total["reference_kept"] = sum(refs) if refs and None not in refs else None
     return total
+
+
+def _check_kept(counts: list[dict], images_root: Path) -> None:
+    """An artifact without a sample is of no use downstream: one line with what dropped everything."""
+    total = _total(counts)
+    if total["kept"]:
+        return
+    top = sorted(total["dropped"].items(), key=lambda kv: -kv[1])[:3]
+    hint = (f"; are the images under --images-root {images_root}?"
+            if any(r in ("image_not_found", "image_outside_root") for r, _ in top) else "")
+    raise MocaError(f"{', '.join(c['file'] for c in counts)}: no annotation kept of {total['annotations']} "
+                    f"(dropped: {', '.join(f'{r} {n}' for r, n in top) or 'none'}){hint}")
 
 
 def _check_options(cfg: PrepareConfig, images_root: Path, out: Path, boxes: Path | None, overwrite: bool,
@@ -367,16 +380,11 @@ def _prepare(cfg: PrepareConfig, omni3d: list, images_root: Path, out: Path, box
         inputs = [input_ref(f.name, f.path) for f in files]
         clock.lap("parse")
 
-        if cfg.box_fill == "sam2" and boxes is None:
-            # SAM2 reads the images: a file_path out of the root stops the run before any work
-            from ..data.paths import image_paths
-
-            for f in files:
-                image_paths(images_root, f.images.file_path, str(f.path))
         filler, table, box_inputs = _box_source(cfg, files, boxes)
         results = [process_file(f, cfg, filler, images_root, boxes=table) for f in files]
-        samples = build_samples(results, images_root)
         counts = [r.counts() for r in results]
+        _check_kept(counts, images_root)
+        samples = build_samples(results, images_root)
         report = {"reasons": list(REASONS), "files": counts, "total": _total(counts),
                   "images": samples.num_images, "samples": len(samples)}
         clock.lap("process")

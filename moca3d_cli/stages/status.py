@@ -4,10 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from rich.table import Table
-
 from ..artifacts import chain
-from ..console import print_table
+from ..console import PlainTable, print_table
 
 BAD_STATES = ("stale", "missing", "broken", "incomplete")
 
@@ -15,7 +13,7 @@ BAD_STATES = ("stale", "missing", "broken", "incomplete")
 def run_status(directory: Path) -> bool:
     """Print the chain of `directory`; returns whether every link is fresh and whole."""
     rows = chain(Path(directory))
-    table = Table(title=f"moca3d status {directory}")
+    table = PlainTable(title=f"moca3d status {directory}")
     for col in ("artifact", "kind", "role", "id", "state"):
         table.add_column(col)
     for r in rows:

@@ -23,6 +23,7 @@ import h5py
 import numpy as np
 
 from ..artifacts import atomic_path, write_atomic
+from ..bounded import MAX_SMALL_BYTES, JSONError, loads_json, read_bytes, short
 from ..console import log
 from ..errors import MocaError
 
@@ -89,16 +90,47 @@ def progress_path(store: Path) -> Path:
     return Path(store).with_suffix(".progress.json")
 
 
-def read_progress(store: Path) -> dict:
-    """{"next": rows before it were all attempted, "failed": {row: reason}} of a store being filled."""
+def _load_progress(store: Path, num_rows: int) -> tuple[dict, str | None]:
+    """The progress record of a store being filled, and why it was set aside (None when it was not)."""
     p = progress_path(store)
-    return json.loads(p.read_text()) if p.exists() else {"next": 0, "failed": {}}
+    fresh = {"next": 0, "failed": {}}
+    if not p.exists():
+        return fresh, None
+    try:
+        progress = loads_json(read_bytes(p, "progress record", MAX_SMALL_BYTES))
+    except (MocaError, JSONError) as exc:
+        return fresh, f"does not parse ({exc})"
+    if not isinstance(progress, dict) or set(progress) != {"next", "failed"}:
+        return fresh, "is not a progress record"
+    nxt, failed = progress["next"], progress["failed"]
+    if type(nxt) is not int or not 0 <= nxt <= num_rows:
+        return fresh, f"has next {short(nxt)}, outside the store's {num_rows} rows"
+    if not isinstance(failed, dict) or not all(re.fullmatch(r"\d{1,18}", k) and int(k) < nxt and isinstance(v, str)
+                                               for k, v in failed.items()):
+        return fresh, "lists failed rows that are not rows it attempted"
+    return progress, None
+
+
+def read_progress(store: Path, num_rows: int) -> dict:
+    """{"next": rows before it were all attempted, "failed": {row: reason}} of a store being filled; a record
+    that does not parse or does not fit the store counts for nothing (every row is computed again)."""
+    return _load_progress(store, num_rows)[0]
 
 
 def pending_rows(store: Path, num_rows: int) -> list[int]:
-    """Rows still to compute: earlier failures first (retried), then everything from `next`."""
-    progress = read_progress(store)
-    return sorted(int(r) for r in progress["failed"]) + list(range(int(progress["next"]), num_rows))
+    """Rows still to compute: earlier failures first (retried), rows the record claims done that the store
+    does not hold (`valid` unset), then everything from `next`. The record is checked, not trusted."""
+    progress, problem = _load_progress(store, num_rows)
+    if problem is not None:
+        log(f"{progress_path(store)}: {problem}; computing every row of {Path(store).name} again")
+    with h5py.File(store, "r") as f:
+        valid = f["valid"][...] if "valid" in f else np.zeros(num_rows, dtype=bool)
+    failed = {int(r) for r in progress["failed"]}
+    unwritten = [r for r in np.flatnonzero(~valid[:progress["next"]]).tolist() if r not in failed]
+    if unwritten:
+        log(f"{progress_path(store)}: claims {len(unwritten)} rows done that {Path(store).name} does not hold; "
+            f"computing them again")
+    return sorted(failed | set(unwritten)) + list(range(progress["next"], num_rows))
 
 
 class StoreWriter:
@@ -111,7 +143,7 @@ class StoreWriter:
         self._features = self._file["features"]
         self._valid = self._file["valid"]
         self.num_rows = int(self._features.shape[0])
-        self.progress = read_progress(self.path)
+        self.progress = read_progress(self.path, self.num_rows)
 
     @classmethod
     def create(cls, path: Path, file_paths: list[str], channels: int, grid: tuple[int, int], attrs: dict,

@@ -8,6 +8,7 @@ continues a killed run from its progress record and gives the same bytes as an u
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import multiprocessing as mp
 import os
@@ -20,7 +21,7 @@ from typing import Literal, Optional
 import h5py
 import torch
 
-from ..artifacts import MANIFEST, input_ref, read_manifest, write_manifest
+from ..artifacts import MANIFEST, input_ref, out_lock, read_manifest, write_manifest
 from ..console import log, progress_bar
 from ..data.features import (
     FEATURES_FILE,
@@ -162,17 +163,24 @@ def run_cache_features(prepared: Path, backbone: Path, out: Path, cfg: FeaturesC
                        shard: tuple[int, int] | None = None, resume: bool = False, dry_run: bool = False) -> dict:
     """Compute the features of every unique image of `prepared` (or of one shard). Returns the stats."""
     prepared, backbone_path, out = Path(prepared), Path(backbone), Path(out)
+    shard = shard or _launcher_shard() or (0, 1)
+    # One writer per store: a second run on the same store (two --resume) stops at once, naming the first.
+    # Shards of one store are written side by side, so each takes the lock of its own file, beside --out.
+    lock = out if shard[1] == 1 else out.with_name(f"{out.name}.{shard_stem(*shard)}")
+    with contextlib.nullcontext() if dry_run else out_lock(lock):
+        return _run(prepared, backbone_path, out, cfg, shard, resume, dry_run)
+
+
+def _run(prepared: Path, backbone_path: Path, out: Path, cfg: FeaturesConfig, shard: tuple[int, int], resume: bool,
+         dry_run: bool) -> dict:
     prepared_manifest = read_manifest(prepared, "prepared")
     samples = read_samples(prepared)
-    shard = shard or _launcher_shard() or (0, 1)
     index, count = shard
     start, stop = shard_rows(samples.num_images, index, count)
     # every image this shard reads, kept inside the images root, checked before the backbone loads
     paths = image_paths(samples.images_root, samples.file_path[start:stop], str(prepared / SAMPLES_FILE))
     net, batch_size = _load_net(backbone_path, cfg)
     attrs = _attrs(net, prepared_manifest, cfg, samples.num_images)
-    stem = shard_stem(index, count)
-    store_path = out / f"{stem}.h5"
 
     if dry_run:
         return _dry_run(net, cfg, batch_size, attrs, paths, shard, (start, stop), samples.num_images)
@@ -182,6 +190,15 @@ def run_cache_features(prepared: Path, backbone: Path, out: Path, cfg: FeaturesC
             log(f"{out}: already complete ({manifest['stats'].get('images')} images)")
             return manifest["stats"]
         raise MocaError(f"{out}: already exists; choose another --out")
+    return _fill(out, prepared, samples, net, paths, attrs, cfg, shard, resume, batch_size)
+
+
+def _fill(out: Path, prepared: Path, samples, net, paths: list[Path], attrs: dict, cfg: FeaturesConfig,
+          shard: tuple[int, int], resume: bool, batch_size: int) -> dict:
+    """Compute (or continue) this shard's store under its lock, then publish it or its shard marker."""
+    (index, count), stem = shard, shard_stem(*shard)
+    start, stop = shard_rows(samples.num_images, index, count)
+    store_path = out / f"{stem}.h5"
     _check_out(out, store_path, count, resume, attrs)
     inputs = _inputs(prepared, net)
 

@@ -178,8 +178,7 @@ class _Trainer:
         self.loaders.sampler.load_state_dict(state["sampler"])
         set_rng_state(state["rng"][self.d.rank])
         self.start_epoch, self.best = state["epoch"] + 1, state["best"]
-        rows = rundir.read_results(self.out / rundir.RESULTS_FILE)
-        self.rows = [r for r in rows if int(r["epoch"]) <= state["epoch"]]
+        self.rows = rundir.resumed_results(self.out, state["epoch"])
 
     def _with_targets(self, batch: dict) -> dict:
         """The Cube loss's ground truth for a training batch: geometric augmentation is off in cube

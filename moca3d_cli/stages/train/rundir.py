@@ -12,7 +12,9 @@ is replaced by a new run, with or without `--resume`; anything else there is ref
 from __future__ import annotations
 
 import csv
+import io
 import math
+import os
 import re
 import shutil
 from pathlib import Path
@@ -20,6 +22,7 @@ from pathlib import Path
 import torch
 
 from ...artifacts import atomic_path, input_ref, write_atomic, write_csv, write_manifest
+from ...bounded import read_text
 from ...config import dump_yaml, to_dict
 from ...console import log
 from ...errors import MocaError
@@ -44,10 +47,25 @@ def _is_dead_run(out: Path) -> bool:
     return not (out / LAST_STATE).exists() and all(n in RUN_ENTRIES or TEMP_NAME.fullmatch(n) for n in names)
 
 
+def launcher_restart() -> int:
+    """How many times torchrun (`--max-restarts N`) has restarted this job's workers after one was lost; 0 on
+    the first attempt and outside torchrun."""
+    try:
+        return max(int(os.environ.get("TORCHELASTIC_RESTART_COUNT", "0")), 0)
+    except ValueError:
+        return 0
+
+
 def check_out(out: Path, resume: bool, world_size: int, epochs: int, is_main: bool) -> tuple[dict | None, bool]:
     """(the state to resume from or None, whether the folder is to be replaced), refusing a folder that
-    cannot be used before anything in it changes."""
+    cannot be used before anything in it changes. A job torchrun restarted after losing a worker resumes
+    by itself: the folder is its own first attempt's."""
     state_path = out / LAST_STATE
+    restart = launcher_restart()
+    if restart and not resume:
+        resume = True
+        if is_main:
+            log(f"train: torchrun restart {restart} after a lost worker; resuming {out} from its last checkpoint")
     if resume and state_path.is_file():
         return load_state(state_path, world_size, epochs), False
     if not out.exists() or not any(out.iterdir()):
@@ -120,6 +138,38 @@ def write_results(path: Path, rows: list[dict]) -> None:
 def read_results(path: Path) -> list[dict]:
     with open(path, newline="") as f:
         return list(csv.DictReader(f))
+
+
+def resumed_results(out: Path, last_epoch: int) -> list[dict]:
+    """The rows of epochs 0..`last_epoch` from a run's results.csv, checked before a resume builds on them:
+    one per epoch, in order, every cell a number. A missing or damaged file is one line (the state file
+    is written after it each epoch, so a healthy folder always has these rows)."""
+    path = out / RESULTS_FILE
+    where = f"{path}: cannot resume from {out / LAST_STATE} (epoch {last_epoch + 1})"
+    try:
+        rows = list(csv.DictReader(io.StringIO(read_text(path, RESULTS_FILE), newline="")))
+    except csv.Error as exc:
+        raise MocaError(f"{where}: {RESULTS_FILE} is not CSV ({exc}); start the run again in another --out") from None
+    except MocaError as exc:
+        raise MocaError(f"{where}: {exc}; start the run again in another --out") from None
+    kept = rows[:last_epoch + 1]
+    for i, row in enumerate(kept):
+        bad = [k for k, v in row.items() if k is None or v is None or (v != "" and not _is_number(v))]
+        if row.get("epoch") != str(i) or bad:
+            what = f"column '{bad[0]}' is not a number" if bad else f"epoch {row.get('epoch')!r} where {i} belongs"
+            raise MocaError(f"{where}: row {i + 1} of {RESULTS_FILE}: {what}; start the run again in another --out")
+    if len(kept) < last_epoch + 1:
+        raise MocaError(f"{where}: {RESULTS_FILE} has {len(kept)} epoch rows, the state is after epoch "
+                        f"{last_epoch + 1}; start the run again in another --out")
+    return kept
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
 
 
 def _figure(path: Path, name: str, epochs: list[int], panels: list[list[str]], series) -> None:

@@ -453,7 +453,8 @@ def predict(args: List[str] = typer.Argument(..., metavar="IMAGES_OR_DIRS_OR_VID
 @app.command(epilog=EPILOG)
 def viz(prepared: Path = typer.Argument(..., help="prepared/ folder (moca3d prepare)."),
         ann_id: int = typer.Option(..., "--ann-id", help="Annotation id (the Omni3D annotation 'id')."),
-        out: Optional[Path] = typer.Option(None, "--out", help="PNG to write (default: viz_ann<ID>.png).")) -> None:
+        out: Optional[Path] = typer.Option(None, "--out", help="PNG to write, or a folder for viz_ann<ID>.png "
+                                                                 "(default: viz_ann<ID>.png).")) -> None:
     """Draw a prepared sample: image, GT cuboid and canonical corner indices, box, and its 512 letterbox."""
     from .stages.viz import run_viz
 

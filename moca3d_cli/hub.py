@@ -33,7 +33,22 @@ def hub_id(spec: str | Path) -> tuple[str, str | None] | None:
         return None
     if Path(text.split("/")[0]).is_dir():       # `runs/best`: a local folder that is missing a part
         return None
+    _check_hub_id(text, m["repo"], m["file"])
     return m["repo"], m["file"]
+
+
+def _check_hub_id(spec: str, repo: str, file: str | None) -> None:
+    """The Hub's own rules for a repository id (no '..' or '--', no part starting or ending with '.' or '-'),
+    and a file path that stays inside the repository, as one line before the library is asked."""
+    bad_part = next((part for part in repo.split("/") if part in (".", "..") or ".." in part or "--" in part
+                     or part[0] in ".-" or part[-1] in ".-" or len(part) > 96), None)
+    if bad_part is not None:
+        raise MocaError(f"'{spec}': not a local path, and '{repo}' is not a Hugging Face Hub repository id "
+                        f"(ORG/NAME of letters, digits, '-', '_', '.'; no '..' or '--', no part starting or ending "
+                        f"with '.' or '-')")
+    if file is not None and (file.startswith("/") or ".." in Path(file).parts or "\\" in file or not file.strip()):
+        raise MocaError(f"'{spec}': the file '{file}' after ':' must be a path inside the repository "
+                        f"(no leading '/', no '..')")
 
 
 def _offline() -> bool:

@@ -264,11 +264,25 @@ def _split_of(r: float) -> str:
     return SPLIT_SHARES[-1][0]
 
 
+# image_id is dataset_id * 1_000_000 + the image's index: more images would repeat ids
+MAX_IMAGES = 1_000_000
+
+
+def check_config(cfg: SynthConfig) -> None:
+    """One line for a setting out of range, before anything is written or allocated."""
+    if not 1 <= cfg.images <= MAX_IMAGES:
+        raise MocaError(f"--images must be between 1 and {MAX_IMAGES:,} (image ids are unique up to there), "
+                        f"got {cfg.images:,}")
+    if not 0 <= cfg.seed < 2 ** 63:
+        raise MocaError(f"--seed must be between 0 and 2**63 - 1, got {cfg.seed}")
+    if not 1 <= cfg.jpeg_quality <= 100:
+        raise MocaError(f"jpeg_quality must be between 1 and 100, got {cfg.jpeg_quality}")
+
+
 def write_synth(cfg: SynthConfig, out: Path, overwrite: bool = False) -> dict:
     """Write `cfg.images` images and the Omni3D JSONs under `out`; returns per-file counts."""
     out = Path(out)
-    if cfg.images < 1:
-        raise MocaError(f"--images must be at least 1, got {cfg.images}")
+    check_config(cfg)
     with publish_dir(out, overwrite) as tmp:
         counts = _write(cfg, tmp)
     log(f"synth: {cfg.images} images, {sum(c['annotations'] for c in counts.values())} annotations -> {out}")

@@ -58,8 +58,11 @@ def sample_picture(image_rgb: np.ndarray, corners_norm: np.ndarray, box_norm: np
 
 
 def run_viz(prepared: Path, ann_id: int, out: Path) -> Path:
-    """Write the picture of annotation `ann_id` of a prepared artifact to `out` (PNG)."""
+    """Write the picture of annotation `ann_id` of a prepared artifact to `out` (PNG; an existing folder gets
+    `viz_ann<ID>.png` in it)."""
     prepared, out = Path(prepared), Path(out)
+    if out.is_dir():
+        out = out / f"viz_ann{ann_id}.png"
     samples = read_samples(prepared)
     rows = np.flatnonzero(samples.ann_id == ann_id)
     if not len(rows):

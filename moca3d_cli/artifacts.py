@@ -139,7 +139,7 @@ def check_out_path(out: Path) -> None:
 
 # What a full or read-only disk, or a folder the user may not write, raises from any writer.
 _FILESYSTEM_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EFBIG,
-                      errno.ENOTDIR, errno.EISDIR, errno.EEXIST, errno.ENAMETOOLONG, errno.EIO}
+                      errno.ENOTDIR, errno.EISDIR, errno.EEXIST, errno.ENAMETOOLONG, errno.EIO, errno.EBUSY}
 
 
 def filesystem_error(exc: BaseException) -> str | None:

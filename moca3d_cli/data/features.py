@@ -13,9 +13,11 @@ middle of a write leaves its metadata intact — prefer the default for runs tha
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import re
+import shutil
 from pathlib import Path
 from typing import Callable
 
@@ -133,6 +135,25 @@ def pending_rows(store: Path, num_rows: int) -> list[int]:
     return sorted(failed | set(unwritten)) + list(range(progress["next"], num_rows))
 
 
+def _reserve(tmp: Path, store: Path) -> None:
+    """Reserve the disk blocks of a new uncompressed store (allocated, but sparse until written): a disk too
+    small is then one line before any work, where a write failing mid-run leaves HDF5 unable to close the
+    file (it crashes the process at exit)."""
+    fd = os.open(tmp, os.O_RDWR)
+    try:
+        size = os.fstat(fd).st_size
+        os.posix_fallocate(fd, 0, size)
+    except OSError as exc:
+        if exc.errno not in (errno.ENOSPC, errno.EDQUOT):
+            raise
+        free = shutil.disk_usage(tmp.parent).free
+        raise MocaError(f"{store}: the store needs {size / 2**30:.3f} GiB, its disk has {free / 2**30:.3f} GiB free "
+                        f"(No space left on device); free some space and rerun (a started run continues with "
+                        f"--resume)") from None
+    finally:
+        os.close(fd)
+
+
 class StoreWriter:
     """One store file being filled: rows are written in blocks, flushed, then recorded as done."""
 
@@ -163,12 +184,16 @@ class StoreWriter:
             dcpl.set_deflate(4)
         else:
             raise MocaError(f"compression '{compression}': use none, lzf or gzip")
-        with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
-            f.create_dataset("features", shape=(n, channels) + tuple(grid), dtype=np.float16, dcpl=dcpl)
-            f.create_dataset("file_path", data=np.asarray(file_paths, dtype=object), dtype=h5py.string_dtype("utf-8"))
-            f.create_dataset("valid", data=np.zeros(n, dtype=bool))
-            for k, v in attrs.items():
-                f.attrs[k] = v
+        with atomic_path(path) as tmp:
+            with h5py.File(tmp, "w") as f:
+                f.create_dataset("features", shape=(n, channels) + tuple(grid), dtype=np.float16, dcpl=dcpl)
+                f.create_dataset("file_path", data=np.asarray(file_paths, dtype=object),
+                                 dtype=h5py.string_dtype("utf-8"))
+                f.create_dataset("valid", data=np.zeros(n, dtype=bool))
+                for k, v in attrs.items():
+                    f.attrs[k] = v
+            if compression == "none":
+                _reserve(tmp, path)
         progress_path(path).unlink(missing_ok=True)
 
     def write(self, rows: list[int], features: np.ndarray) -> None:

@@ -147,7 +147,7 @@ def resumed_results(out: Path, last_epoch: int) -> list[dict]:
     path = out / RESULTS_FILE
     where = f"{path}: cannot resume from {out / LAST_STATE} (epoch {last_epoch + 1})"
     try:
-        rows = list(csv.DictReader(io.StringIO(read_text(path, RESULTS_FILE), newline="")))
+        rows = list(csv.DictReader(io.StringIO(read_text(path, RESULTS_FILE), newline=""), strict=True))
     except csv.Error as exc:
         raise MocaError(f"{where}: {RESULTS_FILE} is not CSV ({exc}); start the run again in another --out") from None
     except MocaError as exc:

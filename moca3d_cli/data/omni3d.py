@@ -279,7 +279,7 @@ def _vectors(path, items, kind, field, rows, cols, structural) -> tuple[np.ndarr
                         else f"a list of {rows} lists of {cols} numbers ({rows}x{cols})")
                 state = "is missing" if field not in items[i] else f"must be {desc}, got {short(v)}"
                 raise MocaError(f"{where(path, _record(items, i, kind), field)} {state}")
-    return arr, ~np.isfinite(arr.reshape(n, -1)).all(axis=1)
+    return arr, ~np.isfinite(arr.reshape(n, rows * (cols or 1))).all(axis=1)   # n may be 0
 
 
 def _check_unique(path, ids: np.ndarray, items: list, kind: str) -> None:

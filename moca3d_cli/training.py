@@ -178,7 +178,14 @@ def init_distributed(device_name: str | None) -> tuple[Dist, torch.device]:
         device = torch.device("cuda", local)
         torch.cuda.set_device(device)
     if not dist.is_initialized():
-        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
+        # torchrun keeps one store for the job: after a restart (a lost worker), the ranks would read the
+        # previous attempt's addresses from it and connect to processes that are gone. Each attempt gets
+        # its own keys.
+        store, _, _ = next(dist.rendezvous("env://"))
+        attempt = os.environ.get("TORCHELASTIC_RESTART_COUNT", "0")
+        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo",
+                                store=dist.PrefixStore(f"moca3d/attempt{attempt}", store), rank=rank,
+                                world_size=world)
     return Dist(rank, world, local), device
 
 

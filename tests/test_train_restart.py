@@ -105,6 +105,9 @@ def test_torchrun_restarts_a_lost_worker_from_the_last_checkpoint(small_pipeline
         diff = max(float((a[k].double() - b[k].double()).abs().max()) for k in a)
         print(f"{name}: max |restarted - uninterrupted| = {diff}")
         assert diff == 0.0 and all(torch.equal(a[k], b[k]) for k in a)
+    sa = torch.load(straight / "checkpoints" / "last.state.pt", weights_only=True)
+    sb = torch.load(out / "checkpoints" / "last.state.pt", weights_only=True)
+    assert all(torch.equal(sa["ema"][k], sb["ema"][k]) for k in sa["ema"])
     ra, rb = read_results(straight / "results.csv"), read_results(out / "results.csv")
     cols = [k for k in ra[0] if k.startswith(("loss", "val_", "lr"))]
     assert [[r[k] for k in cols] for r in ra] == [[r[k] for k in cols] for r in rb]

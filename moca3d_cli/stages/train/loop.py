@@ -139,11 +139,13 @@ class _Trainer:
         if init is not None:
             self._load_init(model, init)
         model.to(self.device)
-        self.ema = ModelEma(model, cfg.ema_decay) if cfg.ema_decay > 0 else None
         self.model = self.ddp_model = model
         if self.d.enabled:
             self.ddp_model = torch.nn.parallel.DistributedDataParallel(
                 model, device_ids=[self.device.index] if self.device.type == "cuda" else None)
+        # after DDP has given every rank rank 0's weights: an EMA copied before would start from this
+        # rank's own initialisation, and a resumed run (every rank loads rank 0's EMA) would differ
+        self.ema = ModelEma(model, cfg.ema_decay) if cfg.ema_decay > 0 else None
 
     def _build_optimization(self) -> None:
         """AdamW over the reference's parameter groups, the warm-up + cosine schedule, AMP and the loss."""
@@ -221,6 +223,11 @@ class _Trainer:
         t0 = time.perf_counter()
         losses = self._train_epoch(epoch)
         train_seconds = time.perf_counter() - t0
+        if self.ema is not None and d.enabled:
+            # Each rank's EMA averages its own BatchNorm statistics; rank 0's is the one saved, so every
+            # rank validates it and goes on from it (as a resumed run, which loads it on every rank, does).
+            for t in self.ema.module.state_dict().values():
+                dist.broadcast(t, src=0)
         val = {"ema": _validate(self.ema.module, self.loaders.val, self.device, d)} if self.ema else {}
         val["online"] = _validate(self.model, self.loaders.val, self.device, d)
         pick = min(val, key=lambda k: sign * val[k][key])

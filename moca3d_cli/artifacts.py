@@ -31,8 +31,8 @@ from typing import IO, Any, Iterable, Iterator, Sequence
 
 from . import __version__
 from .bounded import MAX_SMALL_BYTES, read_json
-from .config import to_dict
 from .errors import MocaError
+from .recipe_loader import to_dict
 
 MANIFEST = "manifest.json"
 LOCK_SUFFIX = ".lock"

@@ -3,9 +3,9 @@ is the paper's `model:` section with the given keys changed."""
 
 import dataclasses
 
-from moca3d_cli.config import load_sections
 from moca3d_cli.losses import LossConfig
-from moca3d_cli.model.config import MoCA3DConfig
+from moca3d_cli.model.model_config import MoCA3DConfig
+from moca3d_cli.recipe_loader import load_sections
 
 
 def section(name: str, cls: type, recipe: str = "omni3d_paper", **changes):
@@ -15,6 +15,11 @@ def section(name: str, cls: type, recipe: str = "omni3d_paper", **changes):
 
 def model_config(**changes) -> MoCA3DConfig:
     return section("model", MoCA3DConfig, **changes)
+
+
+def letterbox_px(recipe: str = "omni3d_paper") -> int:
+    """The recipe's letterbox side (model.input_size): what prepare, cache-features and the network share."""
+    return section("model", MoCA3DConfig, recipe).input_size
 
 
 def loss_config(**changes) -> LossConfig:

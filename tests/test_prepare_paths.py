@@ -31,10 +31,10 @@ def _prepare(src, root, out, *extra):
                  "--box-fill", "none", *extra])
 
 
-@pytest.mark.parametrize("name", ["/tmp/moca3d_t23_evil", "../../evil", "a/b", "..", ".hidden", ""])
+@pytest.mark.parametrize("name", ["ABSOLUTE", "../../evil", "a/b", "..", ".hidden", ""])
 def test_info_name_that_is_not_one_file_name_is_refused(tmp_path, capsys, good, name):
     data = copy.deepcopy(good)
-    data["info"]["name"] = name
+    data["info"]["name"] = str(tmp_path / "evil") if name == "ABSOLUTE" else name
     inputs = tmp_path / "in" / "deep"
     inputs.mkdir(parents=True)
     src = inputs / "annotations.json"           # not <Source>_<split>.json: info.name is what names it
@@ -46,7 +46,6 @@ def test_info_name_that_is_not_one_file_name_is_refused(tmp_path, capsys, good, 
     assert len(err) == 1 and err[0].startswith("error: ") and "info.name" in err[0], err
     created = {p for p in tmp_path.rglob("*")} - before
     assert not [p for p in created if p.name.endswith("_test.json")], created
-    assert not os.path.exists("/tmp/moca3d_t23_evil_test.json")
 
 
 def test_a_plain_info_name_names_the_prepared_file(tmp_path, good):

@@ -161,9 +161,15 @@ def test_a_plain_folder_as_checkpoint_is_not_hashed(tmp_path, capsys, small_pipe
     assert not (tmp_path / "eval").exists()
 
 
-def test_hub_ids_that_climb_are_one_line(capsys):
+def test_hub_ids_that_climb_are_one_line(tmp_path, capsys):
+    import cv2
+    import numpy as np
+
+    image = tmp_path / "x.jpg"
+    cv2.imwrite(str(image), np.zeros((32, 32, 3), np.uint8))
     for spec in ("org/..", "a..b/name", "org/name:../../etc/passwd", "org/name:/etc/passwd", "-org/name"):
-        rc = main(["--quiet", "predict", "x.jpg", "--box", "1,2,3,4", "--checkpoint", spec, "--backbone", spec])
+        rc = main(["--quiet", "predict", str(image), "--box", "1,2,3,4", "--checkpoint", spec, "--backbone", spec,
+                   "--out", str(tmp_path / "p")])
         assert rc == 1, spec
         line = _one_error(capsys)
         assert spec in line, line

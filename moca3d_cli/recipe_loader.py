@@ -22,6 +22,7 @@ from typing import Any, TypeVar
 
 import yaml
 
+from .bounded import loads_yaml, read_text
 from .errors import MocaError
 
 C = TypeVar("C")
@@ -46,7 +47,7 @@ def recipe_path(name_or_path: str | Path) -> Path:
 
 def read_yaml(path: Path) -> dict:
     try:
-        data = yaml.safe_load(Path(path).read_text()) or {}
+        data = loads_yaml(read_text(path, "recipe")) or {}
     except yaml.YAMLError as exc:
         raise MocaError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
     if not isinstance(data, dict):
@@ -98,7 +99,7 @@ def unknown_name(what: str, key: str, valid: list[str], prefix: str = "") -> str
 def parse_value(raw: str) -> Any:
     """An override's value as YAML reads it (`3e-4`, `[a,b]`, `true`), or the text itself."""
     try:
-        return yaml.safe_load(raw) if raw != "" else ""
+        return loads_yaml(raw) if raw != "" else ""
     except yaml.YAMLError:
         return raw
 

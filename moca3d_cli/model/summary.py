@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-from rich.table import Table
 from torch import nn
 
-from ..console import print_table
+from ..console import PlainTable, print_table
 from ..errors import MocaError
 from ..recipe_loader import load_sections, parse_overrides
 from .checkpoint import load_model
@@ -79,7 +78,7 @@ def parameter_rows(model: nn.Module) -> list[tuple[str, str, int]]:
 
 
 def print_model_info(model: nn.Module, title: str) -> None:
-    table = Table(title=title)
+    table = PlainTable(title=title)
     table.add_column("module (state-dict prefix)")
     table.add_column("layers")
     table.add_column("params", justify="right")

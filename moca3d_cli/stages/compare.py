@@ -26,7 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..artifacts import read_manifest, write_atomic
-from ..console import print_table
+from ..console import PlainTable, print_table
 from ..errors import MocaError
 from ..metrics import METRIC_TABLE
 from . import eval_report as report
@@ -175,29 +175,32 @@ def _mark(text: str, rank: int, partial: bool, bold: str, under: str) -> str:
     return bold.format(text) if rank == 1 else under.format(text) if rank == 2 else text
 
 
+def _styled(text: str, rank: int, partial: bool):
+    """A Rich cell styled as text (a run name holding `[bold]` stays a name, not markup)."""
+    from rich.text import Text
+
+    text = text + DAGGER if partial else text
+    return Text(text, style="bold" if rank == 1 else "underline" if rank == 2 else "")
+
+
 def rich_tables(title: str, rows: list[Row], metrics) -> list:
     """One table per metric (sources as columns), then the coverage: each fits 80 columns."""
-    from rich.table import Table
-
     header, values, ranks, partial = table_values(rows, metrics)
     out = []
     for key, m_label, _ in metrics:
-        t = Table(title=f"{title}: {m_label}", caption=FOOTNOTE if key == metrics[-1][0] else None)
+        t = PlainTable(title=f"{title}: {m_label}", caption=FOOTNOTE if key == metrics[-1][0] else None)
         t.add_column("model", overflow="fold", min_width=12, ratio=2)
         idx = [j for j, (_, m) in enumerate(header) if m == m_label]
         for j in idx:
             t.add_column(header[j][0], justify="right", overflow="fold", min_width=5)
         for i, r in enumerate(rows):
-            t.add_row(r.name, *[_mark(_fmt(values[i][j]), ranks[i][j], partial[i][j], "[bold]{}[/bold]",
-                                      "[underline]{}[/underline]") for j in idx])
+            t.add_row(r.name, *[_styled(_fmt(values[i][j]), ranks[i][j], partial[i][j]) for j in idx])
         out.append(t)
     return out
 
 
 def coverage_table(rows: list[Row]):
-    from rich.table import Table
-
-    t = Table(title="Coverage: instances scored, GT missed, extra detections (all sources)")
+    t = PlainTable(title="Coverage: instances scored, GT missed, extra detections (all sources)")
     t.add_column("model", overflow="fold")
     for _, label in COVERAGE:
         t.add_column(label, justify="right")

@@ -132,11 +132,13 @@ class _Trainer:
         if init is not None:
             self._load_init(model, init)
         model.to(self.device)
-        self.ema = ModelEma(model, cfg.ema_decay) if cfg.ema_decay > 0 else None
         self.model = self.ddp_model = model
         if self.d.enabled:
             self.ddp_model = torch.nn.parallel.DistributedDataParallel(
                 model, device_ids=[self.device.index] if self.device.type == "cuda" else None)
+        # after DDP has given every rank rank 0's weights: an EMA copied before would start from this
+        # rank's own initialisation, and a resumed run (every rank loads rank 0's EMA) would differ
+        self.ema = ModelEma(model, cfg.ema_decay) if cfg.ema_decay > 0 else None
 
     def _build_optimization(self) -> None:
         """AdamW over the reference's parameter groups, the warm-up + cosine schedule, AMP and the loss."""
@@ -170,8 +172,7 @@ class _Trainer:
         self.loaders.sampler.load_state_dict(state["sampler"])
         set_rng_state(state["rng"][self.d.rank])
         self.start_epoch, self.best = state["epoch"] + 1, state["best"]
-        rows = rundir.read_results(self.out / rundir.RESULTS_FILE)
-        self.rows = [r for r in rows if int(r["epoch"]) <= state["epoch"]]
+        self.rows = rundir.resumed_results(self.out, state["epoch"])
 
     def _with_targets(self, batch: dict) -> dict:
         """The ground truth the criterion takes beyond a training item's (the Cube loss's camera and 3D
@@ -212,6 +213,11 @@ class _Trainer:
         t0 = time.perf_counter()
         losses = self._train_epoch(epoch)
         train_seconds = time.perf_counter() - t0
+        if self.ema is not None and d.enabled:
+            # Each rank's EMA averages its own BatchNorm statistics; rank 0's is the one saved, so every
+            # rank validates it and goes on from it (as a resumed run, which loads it on every rank, does).
+            for t in self.ema.module.state_dict().values():
+                dist.broadcast(t, src=0)
         val = {"ema": _validate(self.ema.module, self.loaders.val, self.device, d)} if self.ema else {}
         val["online"] = _validate(self.model, self.loaders.val, self.device, d)
         pick = min(val, key=lambda k: sign * val[k][key])

@@ -93,8 +93,8 @@ def read_detections(path: Path, min_score: float = 0.0, categories: list | None 
     if isinstance(data, dict):
         for i, im in enumerate(data.get("images") or []):
             name = im.get("file_name", im.get("file_path")) if isinstance(im, dict) else None
-            if not isinstance(name, str) or "id" not in im:
-                raise MocaError(f"{path}: images[{i}]: needs 'id' and 'file_name'")
+            if not isinstance(name, str) or not isinstance(im.get("id"), (int, str)):
+                raise MocaError(f"{path}: images[{i}]: needs 'id' (a number or name) and 'file_name'")
             images[im["id"]] = name.removeprefix("./")
         data = data.get("annotations", data.get("detections"))
     if not isinstance(data, list):
@@ -120,14 +120,15 @@ def read_detections(path: Path, min_score: float = 0.0, categories: list | None 
             continue
         x, y, w, h = (float(v) for v in bbox)
         det = Detection(i, (x, y, x + w, y + h), None if score is None else float(score), category)
+        image_id = d.get("image_id")
         if isinstance(d.get("file_name"), str):
             out._add(out.by_file, d["file_name"].removeprefix("./"), det)
-        elif "image_id" in d and d["image_id"] in images:
-            out._add(out.by_file, images[d["image_id"]], det)
-        elif isinstance(d.get("image_id"), (int, str)) and not isinstance(d.get("image_id"), bool):
-            out._add(out.by_id, d["image_id"], det)
-        else:
+        elif not isinstance(image_id, (int, str)) or isinstance(image_id, bool):
             raise MocaError(f"{where}: needs 'image_id' (a number or name) or 'file_name'")
+        elif image_id in images:
+            out._add(out.by_file, images[image_id], det)
+        else:
+            out._add(out.by_id, image_id, det)
     return out
 
 

@@ -2,8 +2,9 @@
 direct regressor, trained on the same synthetic data with the same sample budget and seed, each
 evaluated on the test split.
 
-Data: `moca3d synth` -> prepare (demo recipe) -> cache-features with the demo's small random DINOv3
-(the original .pth layout through the real loader). Models: the demo recipe's sizes; the variants
+Data: `moca3d synth` -> prepare (demo recipe) -> cache-features with the demo's backbone (by default
+the shipped tiny ViT pretrained on our renders, `--backbone random` the random one; the original
+.pth layout through the real loader). Models: the demo recipe's sizes; the variants
 change one key each, as the recipes `ablation_no_box_prior` (`model.use_box_prior=false`) and
 `ablation_direct` (`model.head=direct`) do on the paper's recipe. Any `section.key=value` given on
 the command line applies to all three. The budget is the number of training samples drawn
@@ -12,10 +13,10 @@ samples within its 4 min 19 s on an idle 2-core CPU) to about 30 minutes there; 
 full. On a shared machine it is far slower: `--budget-samples 2048` took 37 min at load ~10.
 
 The paper's numbers (Omni3D, DINOv3 ViT-L/16, 120 x 50,000 samples) are printed beside ours for
-the layout only: a random backbone on synthetic boxes says which way a change goes here, not there.
+the layout only: a tiny backbone on synthetic boxes says which way a change goes here, not there.
 
     python benchmarks/ablations.py [--budget-samples 12288] [--images 500] [--seed 0] [--out DIR] [--quick]
-                                   [section.key=value ...]
+                                   [--backbone pretrained|random] [section.key=value ...]
 """
 
 from __future__ import annotations
@@ -33,9 +34,8 @@ from moca3d_cli.config import load_sections
 from moca3d_cli.console import log, print_table, set_quiet
 from moca3d_cli.data.synth import OMNI3D_DIR, SynthConfig, write_synth
 from moca3d_cli.model import load_model
-from moca3d_cli.model.backbone import make_random_original_checkpoint
 from moca3d_cli.stages.cache_features import FeaturesConfig, run_cache_features
-from moca3d_cli.stages.demo import DemoConfig
+from moca3d_cli.stages.demo import DemoConfig, write_backbone
 from moca3d_cli.stages.evaluate import EvalConfig, run_eval
 from moca3d_cli.stages.prepare import PrepareConfig, run_prepare
 from moca3d_cli.stages.train import BEST_WEIGHTS, load_recipe, run_train
@@ -58,15 +58,15 @@ def schedule(budget: int, epoch_length: int = EPOCH_LENGTH) -> list[str]:
     return [f"train.epochs={max(1, budget // length)}", f"train.epoch_length={length}"]
 
 
-def build_data(out: Path, images: int, seed: int, channels: int) -> tuple[Path, Path]:
+def build_data(out: Path, images: int, seed: int, model, backbone_kind: str = "pretrained") -> tuple[Path, Path]:
     """synth -> prepared -> features, shared by every variant."""
     synth, prepared, features = out / "synth", out / "prepared", out / "features"
     write_synth(SynthConfig(images=images, seed=seed), synth)
-    sections = load_sections(RECIPE, None, {"prepare": PrepareConfig, "features": FeaturesConfig})
+    sections = load_sections(RECIPE, [f"demo.backbone={backbone_kind}"],
+                             {"prepare": PrepareConfig, "features": FeaturesConfig, "demo": DemoConfig})
     run_prepare(sections["prepare"], [synth / OMNI3D_DIR], synth, prepared, source=f"recipe {RECIPE}")
-    size = DemoConfig()
-    backbone = make_random_original_checkpoint(out / "dinov3_vit_tiny.pth", embed_dim=channels,
-                                               depth=size.backbone_depth, num_heads=size.backbone_heads, seed=seed)
+    backbone = out / "dinov3_vit_tiny.pth"
+    write_backbone(sections["demo"], model, backbone, seed)
     run_cache_features(prepared, backbone, features,
                        dataclasses.replace(sections["features"], batch_size=8, num_workers=0, dtype="fp32",
                                            device="cpu"))
@@ -105,17 +105,19 @@ def main(argv: list[str] | None = None) -> list[tuple[str, tuple, dict]]:
     ap.add_argument("--seed", type=int, default=0, help="data, backbone and training seed, the same for all")
     ap.add_argument("--out", type=Path, default=None, help="keep every artifact here (default: a temporary folder)")
     ap.add_argument("--quick", action="store_true", help="a tiny budget: checks the script end to end")
+    ap.add_argument("--backbone", choices=("pretrained", "random"), default="pretrained",
+                    help="the demo's shipped pretrained backbone (default) or its random one")
     ap.add_argument("overrides", nargs="*", help="section.key=value for all three variants")
     args = ap.parse_args(argv)
     images = args.images or (QUICK["images"] if args.quick else 500)
     budget = args.budget_samples or (QUICK["budget"] if args.quick else DEFAULT_BUDGET)
     shared = [*schedule(budget), f"train.seed={args.seed}", *(QUICK["extra"] if args.quick else []), *args.overrides]
-    channels = load_recipe(RECIPE, shared).model.feature_channels
+    model = load_recipe(RECIPE, shared).model
     out = args.out or Path(tempfile.mkdtemp(prefix="moca3d-ablations-"))
     set_quiet(True)
     try:
         t0 = time.perf_counter()
-        prepared, features = build_data(out, images, args.seed, channels)
+        prepared, features = build_data(out, images, args.seed, model, args.backbone)
         data_s = time.perf_counter() - t0
         rows = [(name, paper, run_variant(out / name.replace(" ", "_").replace("/", ""), prepared, features,
                                           [*shared, *changes])) for name, changes, paper in VARIANTS]
@@ -126,7 +128,7 @@ def main(argv: list[str] | None = None) -> list[tuple[str, tuple, dict]]:
     n = rows[0][2]["n"]
     label = "" if budget == DEFAULT_BUDGET and images == 500 else " (REDUCED)"
     print_table(table(rows, f"Table 4 in miniature{label}: {budget} samples, {images} synth images, seed {args.seed}, "
-                            f"test {n} boxes; paper: Omni3D, 6M samples"))
+                            f"{args.backbone} backbone, test {n} boxes; paper: Omni3D, 6M samples"))
     log(f"data (synth, prepare, features): {data_s:.0f} s; overrides: {' '.join(shared)}")
     return rows
 

@@ -1,14 +1,15 @@
-"""`moca3d demo` as a user runs it, twice: on the machine as it is, and next to one competing busy
-process (a `yes > /dev/null` burner this script starts and stops). Prints both wall times, the CPU
-time the demo used (its process and children, getrusage), and the test-split PAG_uv against the
-box-corner baseline and IoU3D from the demo's eval/metrics.json, with the targets of issue 17:
-≤ 4 min quiet and ≤ 5 min with one busy competitor on a 2-core machine, PAG_uv ≤ 0.6× the
-baseline, IoU3D ≥ 0.15. On a machine shared with other work the wall times measure the neighbours
-too; the CPU time does not (much).
+"""`moca3d demo` as a user runs it: on the machine as it is (quiet) for each of three seeds, and next
+to one competing busy process (a `yes > /dev/null` burner this script starts and stops) for the
+first seed. Prints each run's wall time, the CPU time the demo used (its process and children,
+getrusage), and the test-split metrics from the demo's eval/metrics.json against the targets of
+issue 20: ≤ 4 min quiet and ≤ 5 min with one busy competitor on a slow 2-core machine (≤ 2 min quiet
+on a 2x faster one), PAG_uv ≤ 0.5× and PAG_d ≤ 0.3× the box-corner baseline's, IoU3D ≥ 0.20, on
+every seed. On a machine shared with other work the wall times measure the neighbours too; the CPU
+time does not (much).
 
-    python benchmarks/demo.py [--runs quiet,busy] [--out DIR] [--threads N] [KEY=VALUE ...]
+    python benchmarks/demo.py [--runs quiet,busy] [--seeds 0,1,2] [--out DIR] [--threads N] [KEY=VALUE ...]
 
-KEY=VALUE are passed to `moca3d demo` (e.g. train.epochs=12 demo.images=800 model.d_model=96).
+KEY=VALUE are passed to `moca3d demo` (e.g. train.epochs=12 demo.images=800 demo.backbone=random).
 """
 
 from __future__ import annotations
@@ -28,8 +29,9 @@ from rich.table import Table
 from moca3d_cli.console import log, print_table
 
 TARGETS_S = {"quiet": 240.0, "busy": 300.0}
-TARGET_PAG_RATIO = 0.6
-TARGET_IOU3D = 0.15
+TARGET_PAG_UV_RATIO = 0.5
+TARGET_PAG_D_RATIO = 0.3
+TARGET_IOU3D = 0.20
 
 
 def _children_cpu_s() -> float:
@@ -37,9 +39,9 @@ def _children_cpu_s() -> float:
     return usage.ru_utime + usage.ru_stime
 
 
-def run_demo(out: Path, busy: bool, overrides: list[str], threads: int | None) -> dict:
+def run_demo(out: Path, busy: bool, overrides: list[str], threads: int | None, seed: int = 0) -> dict:
     """One `moca3d demo` in a subprocess: wall and CPU seconds, the per-stage times and metrics."""
-    cmd = [sys.executable, "-m", "moca3d_cli.cli", "demo", "--out", str(out)] + \
+    cmd = [sys.executable, "-m", "moca3d_cli.cli", "demo", "--out", str(out), "--seed", str(seed)] + \
         (["--threads", str(threads)] if threads else []) + overrides
     burner = subprocess.Popen(["yes"], stdout=subprocess.DEVNULL) if busy else None
     try:
@@ -55,32 +57,49 @@ def run_demo(out: Path, busy: bool, overrides: list[str], threads: int | None) -
     metrics = json.loads((out / "eval" / "metrics.json").read_text())
     model, base = metrics["total"], metrics["baseline"]["total"]
     return {"wall_s": wall, "cpu_s": cpu, "pag_uv": model["pag_uv_px512"], "baseline_pag_uv": base["pag_uv_px512"],
+            "pag_d": model["pag_d_pct"], "baseline_pag_d": base["pag_d_pct"],
             "iou3d": model["iou3d"], "baseline_iou3d": base["iou3d"], "n": model["n"],
             "stages": run.stdout.strip().splitlines()[-8:]}
+
+
+def _row(table: Table, name: str, res: dict) -> bool:
+    """Add one run's row; True when it meets the metric targets."""
+    uv, d = res["pag_uv"] / res["baseline_pag_uv"], res["pag_d"] / res["baseline_pag_d"]
+    ok = uv <= TARGET_PAG_UV_RATIO and d <= TARGET_PAG_D_RATIO and res["iou3d"] >= TARGET_IOU3D
+    table.add_row(name, f"{res['wall_s']:.0f}", f"{res['cpu_s']:.0f}", f"{res['n']}",
+                  f"{res['pag_uv']:.2f} / {res['baseline_pag_uv']:.2f} = {uv:.2f}",
+                  f"{res['pag_d']:.1f} / {res['baseline_pag_d']:.1f} = {d:.2f}", f"{res['iou3d']:.3f}",
+                  "yes" if ok else "NO")
+    return ok
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", default="quiet,busy", help="comma-separated: quiet, busy")
+    ap.add_argument("--seeds", default="0,1,2", help="comma-separated demo seeds for the quiet runs (busy: the first)")
     ap.add_argument("--out", type=Path, help="folder for the demo's artifacts (default: a temporary one)")
     ap.add_argument("--threads", type=int, help="passed to moca3d demo --threads (default: its automatic choice)")
     ap.add_argument("overrides", nargs="*", help="key=value overrides for moca3d demo")
     args = ap.parse_args()
     root = args.out or Path(tempfile.mkdtemp(prefix="moca3d_demo_bench_"))
     cores = len(os.sched_getaffinity(0))
+    seeds = [int(s) for s in args.seeds.split(",")]
     table = Table(title=f"moca3d demo {' '.join(args.overrides)} — {cores} cores, load average "
-                        f"{os.getloadavg()[0]:.1f} at start")
-    for col in ("run", "wall s", "target s", "CPU s", "PAG_uv px512", "baseline", "ratio (≤ 0.6)", "IoU3D (≥ 0.15)"):
+                        f"{os.getloadavg()[0]:.1f} at start; targets: wall ≤ {TARGETS_S['quiet']:.0f} s quiet, "
+                        f"≤ {TARGETS_S['busy']:.0f} s busy (slow 2-core CPU)")
+    for col in ("run", "wall s", "CPU s", "test boxes", "PAG_uv px512 / baseline", f"PAG_d % (≤ {TARGET_PAG_D_RATIO}×)",
+                f"IoU3D (≥ {TARGET_IOU3D})", "targets met"):
         table.add_column(col, justify="left" if col == "run" else "right")
-    for name in args.runs.split(","):
-        log(f"demo, {name} ...")
-        res = run_demo(root / name, name == "busy", args.overrides, args.threads)
+    plan = [(name, seed) for name in args.runs.split(",") for seed in (seeds if name == "quiet" else seeds[:1])]
+    met = []
+    for name, seed in plan:
+        log(f"demo, {name}, seed {seed} ...")
+        res = run_demo(root / f"{name}_seed{seed}", name == "busy", args.overrides, args.threads, seed)
         log("\n".join(res["stages"]))
-        ratio = res["pag_uv"] / res["baseline_pag_uv"]
-        table.add_row(name + (" (+1 busy process)" if name == "busy" else ""), f"{res['wall_s']:.0f}",
-                      f"{TARGETS_S[name]:.0f}", f"{res['cpu_s']:.0f}", f"{res['pag_uv']:.2f}",
-                      f"{res['baseline_pag_uv']:.2f}", f"{ratio:.2f}", f"{res['iou3d']:.3f}")
+        met.append(_row(table, f"{name}{' (+1 busy process)' if name == 'busy' else ''}, seed {seed}", res))
     print_table(table)
+    log(f"metric targets met on {sum(met)} of {len(met)} runs (PAG_uv ≤ {TARGET_PAG_UV_RATIO}×, "
+        f"PAG_d ≤ {TARGET_PAG_D_RATIO}× the box-corner baseline, IoU3D ≥ {TARGET_IOU3D})")
 
 
 if __name__ == "__main__":

@@ -35,6 +35,7 @@ COMMAND_SECTIONS = {
     "predict": ("predict", "prepare"),   # prepare.min_area_px: the smallest box training saw
     "demo": ("prepare", "model", "loss", "train", "aug", "cube", "cube_loss", "eval"),
     "model-info": ("model",),
+    "pretrain-backbone": ("pretrain",),
 }
 EPILOG = "Global options (anywhere on the line): --quiet / -q silences progress bars, logs and tables; --debug " \
          "shows the traceback of an error."
@@ -464,16 +465,37 @@ def viz(prepared: Path = typer.Argument(..., help="prepared/ folder (moca3d prep
 def demo(out: Path = typer.Option(Path("demo_out"), "--out", help="Folder for every stage's artifact."),
          quick: bool = typer.Option(False, "--quick", help="A smaller run (under a minute) for CI."),
          recipe: str = typer.Option("demo", "--recipe", help=_recipe_help("demo")),
+         seed: int = typer.Option(0, "--seed", help="Seed of the synthetic scenes and of training, 0..999 "
+                                                    "(1000 on are the pretrained backbone's scenes)."),
          threads: Optional[int] = THREADS_OPTION,
          overrides: Optional[List[str]] = typer.Argument(None, help=_overrides_help("demo") + "; demo.images=N, "
-                                                         "demo.backbone_depth=N, demo.backbone_heads=N")) -> None:
+                                                         "demo.backbone=pretrained|random, demo.backbone_depth=N, "
+                                                         "demo.backbone_heads=N")) -> None:
     """The whole chain on synthetic data on a CPU: synth, prepare, cache-features, train, eval, predict.
 
     An earlier demo's artifacts in --out are replaced; a folder holding anything else is refused."""
     _threads(threads)
     from .stages.demo import run_demo
 
-    run_demo(out, quick=quick, recipe_name=recipe, overrides=list(overrides or []))
+    run_demo(out, quick=quick, seed=seed, recipe_name=recipe, overrides=list(overrides or []))
+
+
+@app.command("pretrain-backbone", epilog=EPILOG)
+def pretrain_backbone(out: Path = typer.Option(Path("demo_backbone"), "--out",
+                                               help="Folder for backbone.pth and report.json."),
+                      quick: bool = typer.Option(False, "--quick", help="A tiny run (seconds) for CI."),
+                      recipe: str = typer.Option("demo", "--recipe", help=_recipe_help("demo")),
+                      threads: Optional[int] = THREADS_OPTION,
+                      overrides: Optional[List[str]] = typer.Argument(
+                          None, help=_overrides_help("pretrain-backbone"))) -> None:
+    """Train the demo's tiny DINOv3-layout ViT on synthetic renders (seed >= 1000; not DINOv3).
+
+    It writes OUT/backbone.pth in the original DINOv3 .pth layout, read back through the real loader,
+    and OUT/report.json (sha256, config, losses, this command)."""
+    _threads(threads)
+    from .stages.pretrain_backbone import run_pretrain_command
+
+    run_pretrain_command(out, quick=quick, recipe=recipe, overrides=list(overrides or []))
 
 def main(argv: list[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)

@@ -31,6 +31,7 @@ aug:
 # 128×128 convolutions cost 2.5× more) and no dropout (attention dropout doubles the step time).
 model:
   feature_channels: 64
+  patch_size: 32
   d_model: 64
   nhead: 2
   encoder_layers: 1
@@ -53,3 +54,32 @@ loss:
 # moca3d eval: the demo's test split on a CPU.
 eval:
   num_workers: 0
+
+# moca3d demo: the parts of the demo that are not a stage's section (`demo.KEY=VALUE` overrides).
+demo:
+  images: 500                    # synthetic images over all sources and splits
+  # pretrained: the shipped tiny ViT trained on our renders (the `pretrain:` section below; not DINOv3);
+  # random: a random DINOv3-layout ViT of width model.feature_channels and backbone_depth/heads.
+  backbone: pretrained
+  backbone_depth: 2
+  backbone_heads: 2
+
+# moca3d pretrain-backbone: the demo's backbone, a tiny ViT in the DINOv3 original .pth layout trained
+# on `moca3d synth` scenes of seed 1000 (the demo refuses seeds >= 1000, so it never sees them) to carry
+# the dense geometry the renderer knows (geometry/surface_maps.py). Not DINOv3.
+pretrain:
+  seed: 1000
+  images: 3000
+  val_images: 100
+  image_size: 512
+  embed_dim: 64
+  depth: 4
+  num_heads: 2
+  patch_size: 32
+  num_register_tokens: 4
+  readout_up: 4
+  epochs: 4
+  batch_size: 16
+  lr: 1.0e-3
+  weight_decay: 0.02
+  warmup_steps: 50

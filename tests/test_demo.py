@@ -5,8 +5,9 @@ import json
 import numpy as np
 import pytest
 
-from moca3d_cli.artifacts import chain, read_manifest
+from moca3d_cli.artifacts import chain, read_manifest, sha256_file
 from moca3d_cli.cli import main
+from moca3d_cli.stages.pretrain_backbone import SHIPPED_WEIGHTS
 
 KINDS = {"prepared": "prepared", "features": "features", "train": "train", "eval": "eval", "predict": "predict"}
 
@@ -39,6 +40,8 @@ def test_quick_demo_end_to_end(tmp_path, capsys):
     for name in ("overlay.png", "heatmaps.png", "control/control.json"):
         assert (out / "predict" / name).is_file(), name
     assert main(["status", str(out / "predict")]) == 0
+    # By default the demo runs the shipped pretrained backbone.
+    assert sha256_file(out / "dinov3_vit_tiny.pth") == sha256_file(SHIPPED_WEIGHTS)
     # A rerun replaces the demo's own artifacts, but never a folder holding something else.
     (out / "notes.txt").write_text("mine")
     capsys.readouterr()
@@ -47,16 +50,18 @@ def test_quick_demo_end_to_end(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_full_demo_beats_the_box_corner_baseline(tmp_path):
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_full_demo_learns_beyond_the_box_corner_baseline(tmp_path, seed):
     out = tmp_path / "demo"
-    assert main(["demo", "--out", str(out)]) == 0
+    assert main(["demo", "--out", str(out), "--seed", str(seed)]) == 0
     _check_chain(out)
     metrics = json.loads((out / "eval" / "metrics.json").read_text())
     model, baseline = metrics["total"], metrics["baseline"]["total"]
     assert model["n"] >= 50
-    # Measured: PAG_uv 16.2 px against the baseline's 19.8 (0.82x); depth and 3D by far more.
-    assert model["pag_uv_px512"] < 0.9 * baseline["pag_uv_px512"], (model["pag_uv_px512"], baseline["pag_uv_px512"])
-    assert model["pag_d_pct"] < 0.5 * baseline["pag_d_pct"] and model["nhd"] < 0.5 * baseline["nhd"]
+    # Issue 20's targets on the test split (docs/demo.md has the measured values of each seed).
+    assert model["pag_uv_px512"] <= 0.5 * baseline["pag_uv_px512"], (model["pag_uv_px512"], baseline["pag_uv_px512"])
+    assert model["pag_d_pct"] <= 0.3 * baseline["pag_d_pct"], (model["pag_d_pct"], baseline["pag_d_pct"])
+    assert model["iou3d"] >= 0.20, model["iou3d"]
     pred = json.loads((out / "predict" / "predictions.json").read_text())
     for obj in pred["objects"]:
         corners = np.asarray(obj["corners_px"])

@@ -6,15 +6,17 @@ folder so `moca3d status DIR/eval` or `DIR/predict` shows the chain:
 
   DIR/synth/        Omni3D-layout synthetic dataset (JSONs + JPEGs)
   DIR/prepared/     moca3d prepare (box_fill projected, as the demo recipe says)
-  DIR/dinov3_vit_tiny.pth   a small random DINOv3 ViT in the original hub .pth layout, read back
-                    through the real loader (no weights are downloaded)
+  DIR/dinov3_vit_tiny.pth   the backbone, in the original DINOv3 hub .pth layout, read through the
+                    real loader: by default the shipped tiny ViT that `moca3d pretrain-backbone` trained
+                    on our own renders (seed 1000; not DINOv3), with `demo.backbone=random` a random one
   DIR/features/     moca3d cache-features
   DIR/train/        moca3d train --recipe demo
   DIR/eval/         moca3d eval on the test split (model and the box-corner baseline)
   DIR/predict/      moca3d predict on a test image (held out from training) with its K
 
-A random backbone still gives features that carry the image content, so the network learns the
-geometry of the synthetic boxes from them; the numbers say nothing about DINOv3 itself.
+MoCA3D reads a frozen pretrained backbone whose features already carry geometry; the shipped one
+learnt the synthetic scenes' geometry (never the demo's scenes: `--seed` is below 1000, its scenes'
+seed 1000), so the numbers say nothing about DINOv3 itself.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -34,6 +37,7 @@ from ..data.samples import read_samples
 from ..data.synth import OMNI3D_DIR, SynthConfig, write_synth
 from ..errors import MocaError
 from ..model.backbone import make_random_original_checkpoint
+from .pretrain_backbone import MIN_SEED, shipped_backbone
 
 RECIPE = "demo"
 PARTS = ("synth", "prepared", "dinov3_vit_tiny.pth", "features", "train", "eval", "predict")
@@ -41,11 +45,12 @@ PARTS = ("synth", "prepared", "dinov3_vit_tiny.pth", "features", "train", "eval"
 
 @dataclass
 class DemoConfig:
-    """`demo.KEY=VALUE` overrides: the parts of the demo that are not a stage's recipe section."""
+    """The recipe's `demo:` section: the parts of the demo that are not a stage's section."""
 
-    images: int = 500           # synthetic images over all sources and splits
-    backbone_depth: int = 2     # the random DINOv3 ViT's blocks and heads (its width is model.feature_channels)
-    backbone_heads: int = 2
+    images: int                 # synthetic images over all sources and splits
+    backbone: Literal["pretrained", "random"]
+    backbone_depth: int         # the random DINOv3 ViT's blocks and heads (its width is model.feature_channels)
+    backbone_heads: int
 
 
 @dataclass(frozen=True)
@@ -116,76 +121,102 @@ def _final_table(metrics: dict, timings: dict):
     return table, times
 
 
+def write_backbone(demo: DemoConfig, model, path: Path, seed: int) -> str:
+    """Write the demo's backbone to `path`: the shipped pretrained ViT or a random one; returns what it is."""
+    if demo.backbone == "random":
+        make_random_original_checkpoint(path, embed_dim=model.feature_channels, depth=demo.backbone_depth,
+                                        num_heads=demo.backbone_heads, patch_size=model.patch_size, seed=seed)
+        return f"a random DINOv3-layout ViT ({demo.backbone_depth} blocks)"
+    shipped, info = shipped_backbone()
+    cfg = info["config"]
+    if (cfg["embed_dim"], cfg["patch_size"]) != (model.feature_channels, model.patch_size):
+        raise MocaError(f"demo.backbone=pretrained: the shipped backbone has width {cfg['embed_dim']} and patch "
+                        f"{cfg['patch_size']}, the recipe's model.feature_channels/patch_size are "
+                        f"{model.feature_channels}/{model.patch_size} (use demo.backbone=random for other sizes)")
+    shutil.copyfile(shipped, path)
+    return (f"the shipped tiny ViT pretrained on our renders (seed {cfg['seed']}, sha256 {info['sha256'][:12]}; "
+            f"not DINOv3)")
+
+
+def _check_seed(seed: int) -> None:
+    if not 0 <= seed < MIN_SEED:
+        raise MocaError(f"--seed {seed}: the demo's seeds are 0..{MIN_SEED - 1} "
+                        f"(seeds from {MIN_SEED} on are the pretrained backbone's scenes)")
+
+
 def run_demo(out: Path = Path("demo_out"), quick: bool = False, seed: int = 0, *, recipe_name: str = RECIPE,
              overrides: list[str] | None = None) -> dict:
-    """Run the chain into `out` with `recipe_name` (its prepare, train and eval sections); returns
+    """Run the chain into `out` with `recipe_name` (its demo, prepare, train and eval sections); returns
     {"metrics": eval's metrics.json, "timings_s", "paths"}.
 
-    `overrides`: key=value on top of the recipe (and of --quick's sizes), e.g. `train.epochs=12`,
-    `model.d_model=96`, `demo.images=800`, `demo.backbone_depth=1`."""
-    from ..stages.cache_features import FeaturesConfig, run_cache_features
-    from ..stages.evaluate import EvalConfig, run_eval
-    from ..stages.predict import PredictConfig, run_predict
-    from ..stages.prepare import PrepareConfig, run_prepare
-    from ..stages.train import BEST_WEIGHTS, SECTIONS, load_recipe, run_train
+    `seed` (0..999) seeds the synthetic scenes and the training. `overrides`: key=value on top of the
+    recipe (and of --quick's sizes), e.g. `train.epochs=12`, `model.d_model=96`, `demo.images=800`,
+    `demo.backbone=random`."""
+    from ..stages.cache_features import FeaturesConfig
+    from ..stages.evaluate import EvalConfig
+    from ..stages.prepare import PrepareConfig
+    from ..stages.train import SECTIONS, load_recipe
 
+    _check_seed(seed)
     out = Path(out)
     size = QUICK if quick else FULL
     given = _split_overrides(list(overrides or []), SECTIONS)
     # Every override is checked before anything is removed or written.
-    recipe = load_recipe(recipe_name, list(size.train) + given["train"])
-    sections = load_sections(recipe_name, given["prepare"] + given["eval"],
-                             {"prepare": PrepareConfig, "eval": EvalConfig, "features": FeaturesConfig})
-    demo = load_sections(None, list(size.demo) + given["demo"], {"demo": DemoConfig})["demo"]
+    recipe = load_recipe(recipe_name, [f"train.seed={seed}"] + list(size.train) + given["train"])
+    sections = load_sections(recipe_name, given["prepare"] + given["eval"] + list(size.demo) + given["demo"],
+                             {"prepare": PrepareConfig, "eval": EvalConfig, "features": FeaturesConfig,
+                              "demo": DemoConfig})
     _clear(out)
     paths = {name.split(".")[0]: out / name for name in PARTS}
     paths["backbone"] = paths.pop("dinov3_vit_tiny")
-    timings: dict[str, float] = {}
+    metrics, timings = _run_stages(recipe, sections, recipe_name, paths, seed)
+    for table in _final_table(metrics, timings):
+        print_table(table)
+    log(f"overlay: {paths['predict'] / 'overlay.png'}\n"
+        f"chain:   moca3d status {paths['predict']}   (and {paths['eval']})")
+    return {"metrics": metrics, "timings_s": timings, "paths": {k: str(v) for k, v in paths.items()}}
 
-    def stage(name: str, step: int):
-        log(f"\n[{step}/6] {name}")
-        return time.perf_counter()
 
-    t0 = t = stage(f"synth: {demo.images} images", 1)
+def _run_stages(recipe, sections: dict, recipe_name: str, paths: dict, seed: int) -> tuple[dict, dict]:
+    """synth -> prepare -> cache-features -> train -> eval -> predict; eval's metrics and the stage times (s)."""
+    from ..stages.cache_features import run_cache_features
+    from ..stages.evaluate import run_eval
+    from ..stages.predict import PredictConfig, run_predict
+    from ..stages.prepare import run_prepare
+    from ..stages.train import BEST_WEIGHTS, run_train
+
+    demo = sections["demo"]
+    marks: list[tuple[str, float]] = []
+
+    def stage(name: str, step: int, title: str) -> None:
+        log(f"\n[{step}/6] {title}")
+        marks.append((name, time.perf_counter()))
+
+    stage("synth", 1, f"synth: {demo.images} images, seed {seed}")
     write_synth(SynthConfig(images=demo.images, seed=seed), paths["synth"])
-    timings["synth"] = time.perf_counter() - t
-
-    t = stage("prepare", 2)
+    stage("prepare", 2, "prepare")
     run_prepare(sections["prepare"], [paths["synth"] / OMNI3D_DIR], paths["synth"], paths["prepared"],
                 source=f"recipe {recipe_name}")
-    timings["prepare"] = time.perf_counter() - t
-
-    t = stage("cache-features (a small random DINOv3 in the original .pth layout)", 3)
-    make_random_original_checkpoint(paths["backbone"], embed_dim=recipe.model.feature_channels,
-                                    depth=demo.backbone_depth, num_heads=demo.backbone_heads, seed=seed)
+    stage("cache-features", 3, "cache-features")
+    log(f"backbone: {write_backbone(demo, recipe.model, paths['backbone'], seed)}")
     # fp32 and no workers: on a 2-core CPU the tiny backbone is faster without either.
     run_cache_features(paths["prepared"], paths["backbone"], paths["features"],
                        dataclasses.replace(sections["features"], batch_size=8, num_workers=0, dtype="fp32",
                                            device="cpu"))
-    timings["cache-features"] = time.perf_counter() - t
-
-    t = stage(f"train (recipe {recipe_name})", 4)
+    stage("train", 4, f"train (recipe {recipe_name})")
     run_train(recipe, paths["prepared"], paths["features"], paths["train"])
-    timings["train"] = time.perf_counter() - t
-
-    t = stage("eval (test split)", 5)
+    stage("eval", 5, "eval (test split)")
     checkpoint = paths["train"] / BEST_WEIGHTS
     metrics = run_eval(sections["eval"], paths["prepared"], paths["eval"], checkpoint=checkpoint,
                        features=paths["features"])
-    timings["eval"] = time.perf_counter() - t
-
-    t = stage("predict (a test image, held out from training, with its K)", 6)
+    stage("predict", 6, "predict (a test image, held out from training, with its K)")
     image, boxes, K = _pick_image(paths["prepared"])
     predict_cfg = dataclasses.replace(load_sections(recipe_name, None, {"predict": PredictConfig})["predict"],
                                       device="cpu", dtype="fp32", heatmaps=True, control=True,
                                       min_box_area_px=sections["prepare"].min_area_px)
     run_predict(predict_cfg, [image], paths["predict"],
                 checkpoint=checkpoint, backbone=paths["backbone"], boxes=boxes.tolist(), K=K.astype(np.float64))
-    timings["predict"] = time.perf_counter() - t
-    timings["total"] = time.perf_counter() - t0
-
-    for table in _final_table(metrics, timings):
-        print_table(table)
-    log(f"overlay: {paths['predict'] / 'overlay.png'}\n"
-        f"chain:   moca3d status {paths['predict']}   (and {paths['eval']})")
-    return {"metrics": metrics, "timings_s": timings, "paths": {k: str(v) for k, v in paths.items()}}
+    marks.append(("end", time.perf_counter()))
+    timings = {name: t1 - t0 for (name, t0), (_, t1) in zip(marks[:-1], marks[1:], strict=True)}
+    timings["total"] = marks[-1][1] - marks[0][1]
+    return metrics, timings

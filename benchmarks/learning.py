@@ -26,9 +26,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from moca3d_cli.config import load_sections
 from moca3d_cli.console import log, set_quiet
-from moca3d_cli.data.synth import OMNI3D_DIR, SynthConfig, write_synth
+from moca3d_cli.data.synth_scenes import OMNI3D_DIR, SynthConfig, write_synth
+from moca3d_cli.recipe_loader import load_sections
 from moca3d_cli.stages.cache_features import FeaturesConfig, run_cache_features
 from moca3d_cli.stages.demo import DemoConfig, write_backbone
 from moca3d_cli.stages.prepare import PrepareConfig, run_prepare

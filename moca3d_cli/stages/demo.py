@@ -31,12 +31,12 @@ from typing import Literal
 import numpy as np
 
 from ..artifacts import LOCK_SUFFIX
-from ..config import load_sections, unknown_name
 from ..console import log, print_table
 from ..data.samples import read_samples
-from ..data.synth import OMNI3D_DIR, SynthConfig, write_synth
+from ..data.synth_scenes import OMNI3D_DIR, SynthConfig, write_synth
 from ..errors import MocaError
 from ..model.backbone import make_random_original_checkpoint
+from ..recipe_loader import load_sections, unknown_name
 from .pretrain_backbone import MIN_SEED, shipped_backbone
 
 RECIPE = "demo"
@@ -181,7 +181,8 @@ def _run_stages(recipe, sections: dict, recipe_name: str, paths: dict, seed: int
     """synth -> prepare -> cache-features -> train -> eval -> predict; eval's metrics and the stage times (s)."""
     from ..stages.cache_features import run_cache_features
     from ..stages.evaluate import run_eval
-    from ..stages.predict import PredictConfig, run_predict
+    from ..stages.predict import run_predict
+    from ..stages.predict_setup import PredictConfig
     from ..stages.prepare import run_prepare
     from ..stages.train import BEST_WEIGHTS, run_train
 

@@ -28,13 +28,13 @@ import torch
 import torch.nn.functional as F
 
 from ..artifacts import atomic_path, sha256_file, write_atomic
-from ..config import load_sections
 from ..console import log, progress_bar
 from ..data.images import IMAGENET_MEAN, IMAGENET_STD, load_image_rgb
-from ..data.synth import OMNI3D_DIR, SynthConfig, write_synth
+from ..data.synth_scenes import OMNI3D_DIR, SynthConfig, write_synth
 from ..errors import MocaError
 from ..geometry import letterbox, letterbox_image
 from ..geometry.surface_maps import NUM_CHANNELS, channel_slices, scene_targets
+from ..recipe_loader import load_sections
 
 RECIPE = "demo"
 WEIGHTS_FILE = "backbone.pth"

@@ -105,8 +105,10 @@ def test_demo_and_cube_resolve_as_before_inheritance(reference):
     """demo.yaml and moca3d_cube.yaml became `base: omni3d_paper` + their changes; every section
     resolves as it did when they listed everything. Two changes are on purpose: the cube's
     augmentation is off (as the reference's train_cube.py builds its loader), and `loss.input_size`
-    is gone (the loss reads the letterbox side from `model.input_size`, its one definition)."""
-    for name, intended in (("demo", {}), ("moca3d_cube", {"aug": {"enabled": False}})):
+    is gone (the loss reads the letterbox side from `model.input_size`, its one definition). The demo
+    changed since for its pretrained backbone (issue 20)."""
+    # The demo's pretrained backbone has 32-pixel patches (issue 20: a 16×16 grid fits a 2-core CPU).
+    for name, intended in (("demo", {"model": {"patch_size": 32}}), ("moca3d_cube", {"aug": {"enabled": False}})):
         before = yaml.safe_load((reference / "recipes" / f"{name}_resolved_before_base.yaml").read_text())
         now = resolve_recipe(name, as_dict=True)
         assert now["model"]["input_size"] == before["loss"].pop("input_size"), name

@@ -22,11 +22,11 @@ from moca3d_cli.stages.pretrain_backbone import (
 )
 
 # The shipped file's checksum, written here by hand: a changed file must change this line too.
-SHIPPED_SHA256 = json.loads(SHIPPED_REPORT.read_text())["sha256"]
+SHIPPED_SHA256 = "46dd117985d4dd098e77caea59e4f6c82dabad94953db3c4411e789155b09901"
 
 
 def test_the_shipped_backbone_is_the_recorded_file_and_loads_through_the_dinov3_loader():
-    assert sha256_file(SHIPPED_WEIGHTS) == SHIPPED_SHA256
+    assert sha256_file(SHIPPED_WEIGHTS) == SHIPPED_SHA256 == json.loads(SHIPPED_REPORT.read_text())["sha256"]
     assert SHIPPED_WEIGHTS.stat().st_size <= 2 * 1024 * 1024
     path, info = shipped_backbone()
     assert "not DINOv3" in info["what"] and info["command"].startswith("moca3d pretrain-backbone")

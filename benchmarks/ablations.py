@@ -64,7 +64,8 @@ def build_data(out: Path, images: int, seed: int, model, backbone_kind: str = "p
     write_synth(SynthConfig(images=images, seed=seed), synth)
     sections = load_sections(RECIPE, [f"demo.backbone={backbone_kind}"],
                              {"prepare": PrepareConfig, "features": FeaturesConfig, "demo": DemoConfig})
-    run_prepare(sections["prepare"], [synth / OMNI3D_DIR], synth, prepared, source=f"recipe {RECIPE}")
+    run_prepare(sections["prepare"], [synth / OMNI3D_DIR], synth, prepared, letterbox_px=model.input_size,
+                source=f"recipe {RECIPE}")
     backbone = out / "dinov3_vit_tiny.pth"
     write_backbone(sections["demo"], model, backbone, seed)
     run_cache_features(prepared, backbone, features,

@@ -48,8 +48,9 @@ def build_features(out: Path, images: int, seed: int) -> tuple[Path, dict[str, P
     synth, prepared = out / "synth", out / "prepared"
     write_synth(SynthConfig(images=images, seed=seed), synth)
     sections = load_sections(RECIPE, None, {"prepare": PrepareConfig, "features": FeaturesConfig, "demo": DemoConfig})
-    run_prepare(sections["prepare"], [synth / OMNI3D_DIR], synth, prepared, source=f"recipe {RECIPE}")
     model = load_recipe(RECIPE).model
+    run_prepare(sections["prepare"], [synth / OMNI3D_DIR], synth, prepared, letterbox_px=model.input_size,
+                source=f"recipe {RECIPE}")
     features = {}
     for name in BACKBONES:
         demo = dataclasses.replace(sections["demo"], backbone=name)

@@ -197,7 +197,7 @@ def _run_stages(recipe, sections: dict, recipe_name: str, paths: dict, seed: int
     write_synth(SynthConfig(images=demo.images, seed=seed), paths["synth"])
     stage("prepare", 2, "prepare")
     run_prepare(sections["prepare"], [paths["synth"] / OMNI3D_DIR], paths["synth"], paths["prepared"],
-                source=f"recipe {recipe_name}")
+                letterbox_px=recipe.model.input_size, source=f"recipe {recipe_name}")
     stage("cache-features", 3, "cache-features")
     log(f"backbone: {write_backbone(demo, recipe.model, paths['backbone'], seed)}")
     # fp32 and no workers: on a 2-core CPU the tiny backbone is faster without either.

@@ -54,7 +54,7 @@ class PretrainConfig:
     seed: int                 # synth seed of the training scenes (>= 1000) and of the initialisation
     images: int               # synthetic images rendered; the last `val_images` are held out
     val_images: int
-    image_size: int           # the letterbox side (the demo's features.image_size)
+    image_size: int           # the letterbox side (the demo's model.input_size)
     embed_dim: int            # the ViT: width (the demo model's feature_channels), blocks, heads, patch
     depth: int
     num_heads: int

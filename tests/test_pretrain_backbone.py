@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -25,13 +26,16 @@ from moca3d_cli.stages.pretrain_backbone import (
 SHIPPED_SHA256 = "46dd117985d4dd098e77caea59e4f6c82dabad94953db3c4411e789155b09901"
 
 
-def test_the_shipped_backbone_is_the_recorded_file_and_loads_through_the_dinov3_loader():
+def test_the_shipped_backbone_is_the_recorded_file_and_loads_through_the_dinov3_loader(tmp_path):
     assert sha256_file(SHIPPED_WEIGHTS) == SHIPPED_SHA256 == json.loads(SHIPPED_REPORT.read_text())["sha256"]
     assert SHIPPED_WEIGHTS.stat().st_size <= 2 * 1024 * 1024
     path, info = shipped_backbone()
     assert "not DINOv3" in info["what"] and info["command"].startswith("moca3d pretrain-backbone")
     assert info["config"]["seed"] >= 1000 and info["read_back_max_rel_error"] < 0.02
-    backbone = load_backbone(path, device="cpu")
+    # A copy, as the demo loads it: the loader caches a checksum beside the file, never in the package.
+    copy = tmp_path / "dinov3_vit_tiny.pth"
+    shutil.copyfile(path, copy)
+    backbone = load_backbone(copy, device="cpu")
     assert backbone.source_format == "original" and backbone.checkpoint_sha256 == SHIPPED_SHA256
     assert (backbone.embed_dim, backbone.patch_size) == (info["config"]["embed_dim"], info["config"]["patch_size"])
     feats = backbone.features(torch.zeros(1, 3, 128, 128))

@@ -193,7 +193,7 @@ def train_net(cfg: PretrainConfig, pixels: torch.Tensor, targets: torch.Tensor) 
             loss.backward()
             torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
             opt.step()
-            running += float(loss)
+            running += float(loss.detach())
             step += 1
         net.eval()
         val = evaluate(net, pixels[n_train:], targets[n_train:], cfg.batch_size)

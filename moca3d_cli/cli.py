@@ -210,16 +210,33 @@ def viz(prepared: Path = o.VIZ_PREPARED, ann_id: int = o.VIZ_ANN, out: Optional[
 
 @command(epilog=o.EPILOG)
 def demo(out: Path = o.DEMO_OUT, quick: bool = o.DEMO_QUICK, recipe: str = o.DEMO_RECIPE,
+         seed: int = o.opt(0, "--seed", "Seed of the synthetic scenes and of training, 0..999 (1000 on are the "
+                                        "pretrained backbone's scenes)."),
          threads: Optional[int] = o.THREADS,
-         overrides: Optional[List[str]] = o.overrides("demo", "; demo.images=N, demo.backbone_depth=N, "
-                                                              "demo.backbone_heads=N")) -> None:
+         overrides: Optional[List[str]] = o.overrides("demo", "; demo.images=N, demo.backbone=pretrained|random, "
+                                                              "demo.backbone_depth=N, demo.backbone_heads=N")) -> None:
     """The whole chain on synthetic data on a CPU: synth, prepare, cache-features, train, eval, predict.
 
     An earlier demo's artifacts in --out are replaced; a folder holding anything else is refused."""
     _threads(threads)
     from .stages.demo import run_demo
 
-    run_demo(out, quick=quick, recipe_name=recipe, overrides=list(overrides or []))
+    run_demo(out, quick=quick, seed=seed, recipe_name=recipe, overrides=list(overrides or []))
+
+
+@command("pretrain-backbone", epilog=o.EPILOG)
+def pretrain_backbone(out: Path = o.opt(Path("demo_backbone"), "--out", "Folder for backbone.pth and report.json."),
+                      quick: bool = o.opt(False, "--quick", "A tiny run (seconds) for CI."),
+                      recipe: str = o.recipe("demo", "demo"), threads: Optional[int] = o.THREADS,
+                      overrides: Optional[List[str]] = o.overrides("pretrain-backbone")) -> None:
+    """Train the demo's tiny DINOv3-layout ViT on synthetic renders (seed >= 1000; not DINOv3).
+
+    It writes OUT/backbone.pth in the original DINOv3 .pth layout, read back through the real loader,
+    and OUT/report.json (sha256, config, losses, this command)."""
+    _threads(threads)
+    from .stages.pretrain_backbone import run_pretrain_command
+
+    run_pretrain_command(out, quick=quick, recipe=recipe, overrides=list(overrides or []))
 
 
 @command(epilog=o.EPILOG)

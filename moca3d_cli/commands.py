@@ -70,6 +70,7 @@ COMMANDS = {
     "demo": Command(("prepare", *TRAIN_SECTIONS, "eval", "demo")),
     "model-info": Command(("model",)),
     "serve": Command(("serve",), flags={k: f"serve.{k}" for k in ("host", "port", "workers", "device", "threads")}),
+    "pretrain-backbone": Command(("pretrain",)),   # stages/pretrain_backbone.load_config reads it
 }
 
 _OVERRIDE = re.compile(r"([A-Za-z_]\w*)\.[\w.]+=.*", re.S)

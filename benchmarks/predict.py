@@ -33,8 +33,8 @@ from moca3d_cli.data.synth_scenes import SynthConfig, write_synth  # noqa: E402
 from moca3d_cli.model import build_model, save_checkpoint  # noqa: E402
 from moca3d_cli.model.backbone import make_random_original_checkpoint  # noqa: E402
 from moca3d_cli.predictor import Predictor  # noqa: E402
-from moca3d_cli.stages.predict_many import JSONL_EXTRA_DIGITS  # noqa: E402
-from moca3d_cli.stages.predict_output import object_json  # noqa: E402
+from moca3d_cli.predictor import box_results  # noqa: E402
+from moca3d_cli.stages.predict_many import JSON_DIGITS, JSONL_EXTRA_DIGITS  # noqa: E402
 from moca3d_cli.stages.train import load_recipe  # noqa: E402
 
 
@@ -100,8 +100,8 @@ def breakdown(data: dict, predictor: Predictor) -> tuple[dict, int, int]:
         decoded = predictor.decode(items, *outputs)
         t5 = time.perf_counter()
         for it, (dec, _) in zip(items, decoded, strict=True):
-            for i in range(len(it.boxes_px)):
-                json.dumps(object_json(it.boxes_px[i], dec, i, JSONL_EXTRA_DIGITS), allow_nan=False)
+            for r in box_results(it.boxes_px, dec, it.K, it.K_assumed):
+                json.dumps(r.to_dict(JSON_DIGITS + JSONL_EXTRA_DIGITS), allow_nan=False)
         t6 = time.perf_counter()
         boxes += len(np.concatenate([it.boxes_px for it in items]))
         for key, a, b in (("decode image", t0, t1), ("letterbox + normalise", t1, t2), ("backbone", t2, t3),

@@ -254,3 +254,30 @@ def hstack(images: list[np.ndarray], gap: int = 8, background: int = 24) -> np.n
         out[:im.shape[0], x:x + im.shape[1]] = im
         x += im.shape[1] + gap
     return out
+
+
+def draw_results(image_rgb: np.ndarray, results, labels=None, scale: float = 1.0,
+                 free_corners: bool = False) -> np.ndarray:
+    """A copy of the image with each result's box (dashed), rectified cuboid (near face solid, far face
+    dashed) and label (`labels[i]`, default `#i`); `free_corners`: also the network's 8 corners with
+    their canonical indices. `results`: `predictor.BoxResult`s; `scale`: the image's size over their
+    pixel frame (a picture decoded reduced). A box whose outputs were not finite gets its 2D box only.
+    """
+    out = image_rgb.copy()
+    t, s = line_width(out), text_scale(out)
+    labels = [f"#{i}" for i in range(len(results))] if labels is None else list(labels)
+    if len(labels) != len(results):
+        raise ValueError(f"{len(labels)} labels for {len(results)} results")
+    depth = [float(np.mean(r.cuboid.corners_cam_m[:, 2])) if r.valid else -np.inf for r in results]
+    for i in np.argsort(-np.asarray(depth, dtype=np.float64), kind="stable"):     # far first, near on top
+        r, rgb = results[i], color(int(i))
+        draw_box(out, np.asarray(r.box_px) * scale, (235, 235, 235), t)
+        if r.valid:
+            draw_cuboid(out, np.asarray(r.cuboid.corners_px) * scale, np.arange(8), r.cuboid.corners_cam_m[:, 2],
+                        rgb, t)
+    for i, r in enumerate(results):
+        box = np.asarray(r.box_px) * scale
+        if r.valid and free_corners:
+            draw_corner_labels(out, np.asarray(r.corners_px) * scale, color(i), scale=0.8 * s)
+        draw_text(out, labels[i], (box[0] + 2, box[1] - 4 if box[1] > 20 * s else box[3] + 18 * s), color(i), s)
+    return out

@@ -3,7 +3,7 @@
     from moca3d_cli import Predictor
     predictor = Predictor.from_files("moca3d.safetensors", "facebook/dinov3-vitl16-pretrain-lvd1689m")
     for r in predictor("street.jpg", [[512, 300, 780, 470]]):
-        print(r.corners_px, r.depths_m, r.cuboid.center_m, r.K_assumed)
+        print(r.corners_px, r.depths_m, r.cuboid.center_cam_m, r.K_assumed, r.to_dict())
 
 The image is letterboxed exactly as `cache-features` does (data/images.py), so a model trained on
 cached features sees the same pixels; the network's 512-frame corners are un-letterboxed back to
@@ -13,6 +13,12 @@ f = H for this image, principal point at the image centre), flagged as assumed. 
 are rectified to a cuboid with the evaluation's geometry (PCA vertex order + Kabsch). A box whose
 network output is not finite comes back with `valid` False and NaN arrays, never an exception.
 Nothing is written to disk.
+
+Colour: a path is read as RGB (as displayed, EXIF applied); a numpy colour array must say its order
+(`color="rgb"` or `"bgr"`, what `cv2.imread` gives), since a BGR picture taken as RGB still "works"
+and moves the corners; a gray array needs no order. The boxes of all images of a backbone batch go
+through the head together, at most `head_boxes` per pass (from the `head_memory_mb` budget), so
+the head's memory does not grow with the number of boxes.
 """
 
 from __future__ import annotations
@@ -25,8 +31,9 @@ import numpy as np
 import torch
 
 from .console import log
-from .data.images import Photo, as_rgb8, read_photo, to_model_input
-from .devices import resolve_device
+from .data.images import Photo, ReadLimits, as_rgb8, read_photo, to_model_input
+from .devices import configure_threads, resolve_device
+from .draw import cuboid_edges, draw_results
 from .errors import MocaError
 from .geometry import Letterbox, letterbox, unproject, virtual_to_depth
 from .geometry.camera import VIRTUAL_FOCAL_PX, VIRTUAL_HEIGHT_PX
@@ -36,18 +43,24 @@ from .geometry.cuboid import infer_vertex_order, kabsch_cuboid
 # it would push metric depths to overflow and the JSON to `Infinity`.
 FOCAL_PER_HEIGHT_RANGE = (0.01, 1000.0)
 DEFAULT_BATCH_SIZE = 8        # images per backbone pass
+COLORS = ("rgb", "bgr")
 
 
 @dataclass(frozen=True)
 class Cuboid:
     """The rectified 3D box in the camera frame (metres), in Omni3D vertex order."""
 
-    center_m: np.ndarray          # (3,)
+    center_cam_m: np.ndarray      # (3,)
     dimensions_m: np.ndarray      # (3,) [w, h, l] as Omni3D
     R_cam: np.ndarray             # (3, 3) object -> camera rotation
-    corners_cam: np.ndarray       # (8, 3) metres, Omni3D vertex order
+    corners_cam_m: np.ndarray     # (8, 3) metres, Omni3D vertex order
     corners_px: np.ndarray        # (8, 2) its projection, original pixels
     vertex_to_corner: np.ndarray  # (8,) the predicted canonical corner at each Omni3D vertex
+
+
+def _round(x, digits: int | None):
+    a = np.asarray(x, dtype=np.float64)
+    return (a if digits is None else np.round(a, digits)).tolist()
 
 
 @dataclass(frozen=True)
@@ -58,11 +71,33 @@ class BoxResult:
     corners_px: np.ndarray        # (8, 2) canonical order: the 4 lowest corners in the image by u, then the 4 upper
     depths_m: np.ndarray          # (8,) metric depth of each corner (for K, or the assumed virtual camera)
     depths_virtual: np.ndarray    # (8,) the network's virtual depth Z·H/f_y
-    corners_cam: np.ndarray       # (8, 3) metres, the corners unprojected with K
+    corners_cam_m: np.ndarray     # (8, 3) metres, the corners unprojected with K
     cuboid: Cuboid
     K: np.ndarray                 # (3, 3) the intrinsics used
     K_assumed: bool               # True: no K given, MoCA3D's virtual camera (f = H, centred) was assumed
     valid: bool = True            # False: the network returned non-finite values (arrays are NaN)
+
+    def to_dict(self, digits: int | None = None) -> dict:
+        """The box as JSON-ready lists, with the names `predict`'s files use (`digits`: pixels to
+        `digits` decimals, metres to one more, rotations to three more; None: full precision).
+        A box whose outputs were not finite has nulls and valid false."""
+        px, m, r = (None, None, None) if digits is None else (digits, digits + 1, digits + 3)
+        if not self.valid:
+            return {"box_px": _round(self.box_px, px), "valid": False,
+                    **dict.fromkeys(("corners_px", "depths_virtual", "depths_m", "corners_cam_m", "edges", "cuboid"))}
+        c = self.cuboid
+        return {"box_px": _round(self.box_px, px), "valid": True,
+                "corners_px": _round(self.corners_px, px),
+                "depths_virtual": _round(self.depths_virtual, m),
+                "depths_m": _round(self.depths_m, m),
+                "corners_cam_m": _round(self.corners_cam_m, m),
+                "edges": cuboid_edges(c.vertex_to_corner).tolist(),
+                "cuboid": {"vertex_to_corner": np.asarray(c.vertex_to_corner).tolist(),
+                           "corners_cam_m": _round(c.corners_cam_m, m),
+                           "corners_px": _round(c.corners_px, px),
+                           "center_cam_m": _round(c.center_cam_m, m),
+                           "dimensions_m": _round(c.dimensions_m, m),
+                           "R_cam": _round(c.R_cam, r)}}
 
 
 def check_boxes(boxes, width: int, height: int, image) -> np.ndarray:
@@ -181,12 +216,34 @@ class Prepared:
     small: np.ndarray             # (B,) boxes under the training filter's smallest area: expect a rough answer
 
 
+def head_box_bytes(mc) -> int:
+    """An upper bound of the head's working memory per box: the padding mask at 512 (bool + two float
+    copies) and about eight float maps of the last upsampling stage at heatmap size. Measured peak
+    RSS growth per box: 4.3 MB demo, 43 MB paper model (estimate: 6.6 and 53; benchmarks/predict.py)."""
+    grid = mc.input_size // mc.patch_size
+    maps = (grid << mc.upsample_stages) ** 2 * max(mc.d_model >> mc.upsample_stages, 16) if mc.head == "heatmap" \
+        else grid ** 2 * mc.d_model
+    return 4 * 8 * maps + 9 * mc.input_size ** 2
+
+
+def _recipe_predict() -> dict:
+    """The paper recipe's `predict:` section: the Python API's defaults are the CLI's."""
+    from .recipe_loader import read_recipe
+
+    return read_recipe("omni3d_paper")[0]["predict"]
+
+
 class Predictor:
-    """The MoCA3D network and its frozen DINOv3, loaded once; call it on images and their 2D boxes."""
+    """The MoCA3D network and its frozen DINOv3, loaded once; call it on images and their 2D boxes.
+
+    `limits`: what a picture may claim before it is decoded (file size, pixels; data/images.py);
+    `head_memory_mb`: the head's working-memory budget, which sets how many boxes go through it at once;
+    `threads`: torch's CPU threads (None: the CLI's choice, the cores other processes leave free)."""
 
     def __init__(self, model, backbone, device: torch.device, batch_size: int = DEFAULT_BATCH_SIZE,
                  checkpoint: Path | None = None, backbone_path: Path | None = None,
-                 min_box_area_px: float | None = None):
+                 min_box_area_px: float | None = None, *, limits: ReadLimits | None = None,
+                 head_memory_mb: float | None = None, threads: int | None = None):
         mc = model.config
         what_ckpt, what_bb = checkpoint or "the model", backbone_path or "the backbone"
         if backbone.embed_dim != mc.feature_channels:
@@ -197,49 +254,75 @@ class Predictor:
                             f"has {backbone.patch_size}")
         if batch_size < 1:
             raise MocaError(f"batch_size {batch_size}: must be at least 1 image per backbone pass")
+        if head_memory_mb is not None and not head_memory_mb > 0:
+            raise MocaError(f"head_memory_mb {head_memory_mb}: must be a positive number of MB")
+        self.threads = configure_threads(threads)
         self.model, self.backbone, self.device = model.eval(), backbone, device
         self.batch_size = batch_size
         self.checkpoint, self.backbone_path = checkpoint, backbone_path
         # the recipe's prepare.min_area_px: boxes smaller than training ever saw get a warning (None: no check)
         self.min_box_area_px = min_box_area_px
+        self.limits = limits or ReadLimits()
+        budget = float(_recipe_predict()["head_memory_mb"] if head_memory_mb is None else head_memory_mb)
+        self.head_boxes = max(1, int(budget * 2 ** 20 // head_box_bytes(mc)))
 
     @classmethod
     def from_files(cls, checkpoint: str | Path, backbone: str | Path, device: str = "auto", dtype: str = "auto",
                    batch_size: int = DEFAULT_BATCH_SIZE, min_box_area_px: float | None = None,
-                   model_overrides: dict | None = None) -> "Predictor":
+                   model_overrides: dict | None = None, *, limits: ReadLimits | None = None,
+                   head_memory_mb: float | None = None, threads: int | None = None) -> "Predictor":
         """Load a MoCA3D checkpoint and its DINOv3 (paths, or Hugging Face Hub ids `ORG/NAME[:file]`).
 
-        `model_overrides`: architecture a checkpoint without a recorded config cannot tell, e.g. {"nhead": 2}."""
+        `model_overrides`: architecture a checkpoint without a recorded config cannot tell, e.g. {"nhead": 2}.
+        `limits` None: the recipe's predict.max_pixels and predict.max_file_mb."""
         from .hub import resolve_backbone, resolve_checkpoint
         from .model import load_model
         from .model.backbone import load_backbone
 
-        checkpoint, backbone = resolve_checkpoint(checkpoint), resolve_backbone(backbone)
+        # The checkpoint first: a missing model is the first error, before any backbone download.
+        checkpoint = resolve_checkpoint(checkpoint)
         if not checkpoint.is_file():
             raise MocaError(f"{checkpoint}: checkpoint not found (a MoCA3D .safetensors or torch.save'd state dict)")
+        backbone = resolve_backbone(backbone)
+        if limits is None:
+            recipe = _recipe_predict()
+            limits = ReadLimits(int(recipe["max_pixels"]), int(float(recipe["max_file_mb"]) * 2 ** 20))
+        configure_threads(threads)         # before the first torch work, as the CLI does
         dev = resolve_device(device)
         model = load_model(checkpoint, **(model_overrides or {})).to(dev)
         net = load_backbone(backbone, dev, dtype)
-        return cls(model, net, dev, batch_size, checkpoint, backbone, min_box_area_px)
+        return cls(model, net, dev, batch_size, checkpoint, backbone, min_box_area_px, limits=limits,
+                   head_memory_mb=head_memory_mb, threads=threads)
 
     @property
     def input_size(self) -> int:
         return self.model.config.input_size
 
+    def photo(self, image, name: str, color: str | None = None, apply_exif: bool = True,
+              max_side_px: int | None = None) -> Photo:
+        """A path (read as displayed, RGB, within `limits`), a `Photo`, or an array in the order `color` names."""
+        if isinstance(image, Photo):
+            return image
+        if isinstance(image, (str, Path)):
+            return read_photo(image, apply_exif, max_side_px, self.limits)
+        rgb = as_rgb8(image, name)
+        if np.asarray(image).ndim == 3 and np.asarray(image).shape[2] >= 3:
+            if color not in COLORS:
+                raise MocaError(f"{name}: a colour array needs color='rgb' or color='bgr' (cv2.imread gives BGR); "
+                                f"got color={color!r}")
+            if color == "bgr":
+                rgb = np.ascontiguousarray(rgb[..., ::-1])
+        elif color is not None and color not in COLORS:
+            raise MocaError(f"{name}: color={color!r}: use 'rgb' or 'bgr'")
+        return Photo(rgb, rgb.shape[1], rgb.shape[0])
+
     def prepare(self, image, boxes_xyxy, K=None, name: str | None = None, apply_exif: bool = True,
-                max_side_px: int | None = None, warn: bool = True) -> Prepared:
+                max_side_px: int | None = None, warn: bool = True, color: str | None = None) -> Prepared:
         """Read and check one image's inputs (a MocaError names what is wrong); no network pass.
 
         `warn`: log each box smaller than training ever saw (else only flag it in `Prepared.small`)."""
-        if isinstance(image, Photo):
-            photo = image
-        elif isinstance(image, (str, Path)):
-            photo = read_photo(image, apply_exif, max_side_px)
-            name = name or str(image)
-        else:
-            rgb = as_rgb8(image, name or "image")
-            photo = Photo(rgb, rgb.shape[1], rgb.shape[0])
-        name = name or "image"
+        name = name or (str(image) if isinstance(image, (str, Path)) else "image")
+        photo = self.photo(image, name, color, apply_exif, max_side_px)
         W, H = photo.width, photo.height
         boxes_px = check_boxes(boxes_xyxy, W, H, name)
         K_used, assumed = camera(None if K is None else check_K(K, W, H, f"K of {name}"), W, H)
@@ -272,16 +355,23 @@ class Predictor:
             return self.backbone.features(pixels.to(self.device)).float()
 
     def heads(self, items: Sequence[Prepared], feats: torch.Tensor, heatmaps: bool = False):
-        """The MoCA3D network over every box of every item -> (corners_px512, depths_virtual, heatmaps or None)."""
+        """The MoCA3D network over every box of every item, `head_boxes` boxes per pass
+        -> (corners_px512, depths_virtual, heatmaps or None), each over all boxes in item order."""
         dev = self.device
         counts = torch.tensor([len(it.boxes_px) for it in items], device=dev)
         owner = torch.repeat_interleave(torch.arange(len(items), device=dev), counts)
         masks = torch.from_numpy(np.stack([it.lb.padding_mask() for it in items])).to(dev)
         box_norm = torch.as_tensor(np.concatenate([it.box_norm for it in items]), dtype=torch.float32, device=dev)
+        corners, depths, maps = [], [], []
         with torch.inference_mode():
-            outputs = self.model(feats[owner], box_norm, masks[owner])
-        maps = outputs["heatmaps"].float().cpu().numpy() if heatmaps and "heatmaps" in outputs else None
-        return outputs["corners_px"].float().cpu().numpy(), outputs["depths_virtual"].float().cpu().numpy(), maps
+            for start in range(0, len(owner), self.head_boxes):
+                part = owner[start:start + self.head_boxes]
+                out = self.model(feats[part], box_norm[start:start + self.head_boxes], masks[part])
+                corners.append(out["corners_px"].float().cpu().numpy())
+                depths.append(out["depths_virtual"].float().cpu().numpy())
+                if heatmaps and "heatmaps" in out:
+                    maps.append(out["heatmaps"].float().cpu().numpy())
+        return np.concatenate(corners), np.concatenate(depths), np.concatenate(maps) if maps else None
 
     def decode(self, items: Sequence[Prepared], corners512: np.ndarray, depths: np.ndarray,
                maps: np.ndarray | None = None) -> list[tuple[dict, np.ndarray | None]]:
@@ -293,12 +383,15 @@ class Predictor:
             out.append((decode(corners512[sl], depths[sl], it.lb, it.K), None if maps is None else maps[sl]))
         return out
 
-    def __call__(self, image, boxes_xyxy, K=None) -> list[BoxResult]:
-        """One image (RGB array, any of uint8/uint16/gray/RGBA, or a path) and its (N, 4) boxes -> N results."""
-        return self.batch([image], [boxes_xyxy], None if K is None else [K])[0]
+    def __call__(self, image, boxes_xyxy, K=None, *, color: str | None = None) -> list[BoxResult]:
+        """One image and its (N, 4) boxes -> N results. `image`: a path (read as RGB, EXIF applied) or an
+        array (gray, RGB/BGR, RGBA/BGRA; uint8, uint16 or float in [0, 1]); a colour array needs `color`."""
+        return self.batch([image], [boxes_xyxy], None if K is None else [K], color=color)[0]
 
-    def batch(self, images: Sequence, boxes_list: Sequence, Ks: Sequence | None = None) -> list[list[BoxResult]]:
-        """Several images at once, `batch_size` per backbone pass -> per image, one result per box."""
+    def batch(self, images: Sequence, boxes_list: Sequence, Ks: Sequence | None = None, *,
+              color: str | None = None) -> list[list[BoxResult]]:
+        """Several images at once, `batch_size` per backbone pass, all their boxes through the head
+        together (`head_boxes` per pass) -> per image, one result per box."""
         if len(boxes_list) != len(images) or (Ks is not None and len(Ks) != len(images)):
             raise MocaError(f"Predictor.batch: {len(images)} images, {len(boxes_list)} box arrays"
                             + ("" if Ks is None else f", {len(Ks)} K") + " (one per image needed)")
@@ -306,8 +399,17 @@ class Predictor:
         for start in range(0, len(images), self.batch_size):
             # Read a batch at a time: only `batch_size` full-size pictures are held at once.
             chunk = [self.prepare(images[i], boxes_list[i], None if Ks is None else Ks[i],
-                                  name=None if isinstance(images[i], (str, Path)) else f"image {i}")
+                                  name=None if isinstance(images[i], (str, Path)) else f"image {i}", color=color)
                      for i in range(start, min(start + self.batch_size, len(images)))]
             for it, (dec, _) in zip(chunk, self.run(chunk), strict=True):
                 results.append(box_results(it.boxes_px, dec, it.K, it.K_assumed))
         return results
+
+    def draw(self, image, results: Sequence[BoxResult], *, color: str | None = None,
+             labels: Sequence[str] | None = None, free_corners: bool = False) -> np.ndarray:
+        """`image` with each box, its rectified cuboid (near face solid) and a label (default `#i`), in the
+        same colour order as given (an array in `color` order comes back in that order; a path: RGB).
+        `free_corners`: also the network's 8 free corners with their canonical indices."""
+        photo = self.photo(image, "image", color)
+        out = draw_results(photo.rgb, results, labels, photo.scale, free_corners)
+        return np.ascontiguousarray(out[..., ::-1]) if color == "bgr" else out

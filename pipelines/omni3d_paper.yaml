@@ -162,6 +162,9 @@ predict:
   categories: []                 # detections: keep these category_id (empty: all)
   ignore_exif: false             # read pictures in stored orientation (boxes then refer to stored pixels)
   max_side_px: 4096              # longer pictures are decoded at 1/2, 1/4 or 1/8 (boxes stay in full pixels)
+  max_pixels: 100000000          # a header declaring more: a JPEG is decoded at 1/2..1/8, anything else refused
+  max_file_mb: 512               # a larger picture file is refused before it is read
+  head_memory_mb: 1024           # the head's working memory: boxes go through it in chunks that fit (docs/predict.md)
   min_box_area_px: null          # warn below this 512-frame box area; null: prepare.min_area_px (training's smallest)
   nhead: null                    # head count of a checkpoint that records no config (model.nhead=N); null: its own
 

@@ -4,7 +4,6 @@
 import hashlib
 import json
 import os
-import re
 from pathlib import Path
 
 import cv2
@@ -90,35 +89,6 @@ def test_uncached_id_offline_is_one_line(cache, tmp_path, capsys):
                  "facebook/no-such-model", "--out", str(tmp_path / "p"), "--device", "cpu"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "backbone 'facebook/no-such-model'" in err[0] and "hf download" in err[0], err
-
-
-def _readme_python() -> str:
-    blocks = re.findall(r"```python\n(.*?)```", (ROOT / "README.md").read_text(), flags=re.S)
-    example = [b for b in blocks if "Predictor" in b]
-    assert len(example) == 1, "README.md: one Python block with the Predictor example"
-    return example[0]
-
-
-def test_readme_example_runs_as_written(cache, tmp_path, monkeypatch, capsys):
-    """The README's Python block, executed unchanged in a folder holding the files it names."""
-    monkeypatch.chdir(tmp_path)             # moca3d.safetensors is already there (the cache fixture wrote it)
-    rng = np.random.default_rng(0)
-    for name in ("street.jpg", "kitchen.jpg"):
-        cv2.imwrite(name, rng.integers(0, 255, (720, 1280, 3), dtype=np.uint8))
-    code = _readme_python()
-    scope: dict = {}
-    exec(compile(code, "README.md", "exec"), scope)
-    printed = capsys.readouterr().out
-    assert printed.count("(8, 2)") == 2 and "True" in printed
-    per_image = scope["per_image"]
-    assert [len(r) for r in per_image] == [2, 1]
-    first = per_image[0][0]
-    assert first.K_assumed is False and first.corners_px.shape == (8, 2) and first.corners_cam.shape == (8, 3)
-    np.testing.assert_allclose(first.K, np.array(scope["K"], dtype=float))
-    # Same picture and box, assumed vs given camera: identical pixels, depths scaled by f_y / H.
-    [assumed] = scope["predictor"]("street.jpg", scope["boxes"][:1])
-    np.testing.assert_allclose(first.corners_px, assumed.corners_px, rtol=1e-5, atol=1e-4)
-    np.testing.assert_allclose(first.depths_m, assumed.depths_m * 721.5 / 720, rtol=1e-5)
 
 
 def test_cli_predict_with_hub_ids(cache, tmp_path):

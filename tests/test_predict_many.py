@@ -136,21 +136,21 @@ def test_folder_matches_single_image_calls_and_loads_once(folder, tmp_path, monk
     by_det = {(line["image"], line["detection"]): line for line in lines}
     for p, single, batch in zip(paths, singles, batched, strict=True):
         for (det_index, det), s, b in zip(per_image[p], single, batch, strict=True):
-            for key in ("corners_px", "depths_m", "depths_virtual", "corners_cam"):
+            for key in ("corners_px", "depths_m", "depths_virtual", "corners_cam_m"):
                 np.testing.assert_allclose(getattr(b, key), getattr(s, key), rtol=1e-5, atol=1e-5, err_msg=key)
-            np.testing.assert_allclose(b.cuboid.center_m, s.cuboid.center_m, rtol=1e-5, atol=1e-5)
+            np.testing.assert_allclose(b.cuboid.center_cam_m, s.cuboid.center_cam_m, rtol=1e-5, atol=1e-5)
             line = by_det[(str(p), det_index)]
             assert line["score"] == det["score"] and line["category_id"] == det["category_id"]
             assert line["valid"] is True and line["K_assumed"] is True
             # The folder run's JSONL (written to 1e-5 px, 1e-6 m) holds the single calls' numbers to 1e-5.
             np.testing.assert_allclose(line["corners_px"], s.corners_px, rtol=1e-5, atol=1e-5)
             np.testing.assert_allclose(line["depths_m"], s.depths_m, rtol=1e-5, atol=1e-6)
-            np.testing.assert_allclose(line["corners_cam_m"], s.corners_cam, rtol=1e-5, atol=1e-6)
+            np.testing.assert_allclose(line["corners_cam_m"], s.corners_cam_m, rtol=1e-5, atol=1e-6)
             # (Not the dimensions: a random model's near-flat cuboids make the rectified sizes ill-conditioned.)
-            np.testing.assert_allclose(line["cuboid"]["center_cam_m"], s.cuboid.center_m, rtol=1e-5, atol=1e-6)
+            np.testing.assert_allclose(line["cuboid"]["center_cam_m"], s.cuboid.center_cam_m, rtol=1e-5, atol=1e-6)
     # Overlays: one PNG per image with boxes, same size as the picture.
     first = paths[0]
-    over = cv2.imread(str(out / "overlays" / first.relative_to(folder["images"]).with_suffix(".png")))
+    over = cv2.imread(str(out / "overlays" / (first.relative_to(folder["images"]).as_posix() + ".png")))
     assert over.shape == cv2.imread(str(first)).shape
 
     # A single-image CLI call writes the same object as the folder run's line.
@@ -286,7 +286,7 @@ def test_video_frames_and_overlay_mp4(folder, tmp_path):
     assert np.abs(first.astype(int) - decoded.astype(int)).mean() > 0.5
     # The frame's prediction is the picture's prediction (same pixels, same box), up to the codec.
     predictor = Predictor.from_files(folder["checkpoint"], folder["backbone"], device="cpu")
-    [r] = predictor(decoded[..., ::-1], [box])
+    [r] = predictor(decoded, [box], color="bgr")
     np.testing.assert_allclose(lines[0]["corners_px"], r.corners_px, atol=1e-3)
 
 

@@ -75,7 +75,7 @@ def test_exif6_photo_boxes_land_on_the_displayed_pixels(models, tmp_path, capsys
     assert (pred["width"], pred["height"]) == (480, 320)
     # The same as the API on the upright pixels.
     predictor = Predictor.from_files(checkpoint, backbone, device="cpu")
-    expected = predictor(np.rot90(stored, k=-1), boxes)
+    expected = predictor(np.rot90(stored, k=-1), boxes, color="rgb")
     for obj, r in zip(pred["objects"], expected, strict=True):
         np.testing.assert_allclose(obj["corners_px"], r.corners_px, atol=1.001e-3)
     assert cv2.imread(str(out / "overlay.png")).shape == (320, 480, 3)

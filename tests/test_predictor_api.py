@@ -1,17 +1,19 @@
 """The Python API's surface: a light package import, and its input errors as MocaErrors naming what is wrong."""
 
+import re
 import subprocess
 import sys
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import torch
-from recipes import model_config
+from recipes import model_config, section
 
 from moca3d_cli import BoxResult, Predictor
 from moca3d_cli.errors import MocaError
-from moca3d_cli.model import build_model, save_checkpoint
+from moca3d_cli.model import MoCA3DConfig, build_model, save_checkpoint
 from moca3d_cli.model.backbone import make_random_original_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -26,6 +28,20 @@ def test_package_import_and_help_stay_free_of_torch():
                    env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"})
 
 
+def test_an_original_pth_backbone_loads_without_transformers(tmp_path):
+    """transformers costs seconds of import; only a Hugging Face folder needs it."""
+    cfg = model_config(feature_channels=32, d_model=32, nhead=2, encoder_layers=1, decoder_layers=1,
+                       dim_feedforward=64)
+    ckpt = save_checkpoint(tmp_path / "tiny.safetensors", build_model(cfg).eval(), cfg)
+    backbone = make_random_original_checkpoint(tmp_path / "b.pth", embed_dim=32, depth=1, num_heads=2)
+    code = ("import sys, numpy as np\nfrom moca3d_cli import Predictor\n"
+            f"p = Predictor.from_files({str(ckpt)!r}, {str(backbone)!r}, device='cpu', threads=1)\n"
+            "r = p(np.zeros((64, 80, 3), np.uint8), [[10, 10, 50, 40]], color='rgb')\n"
+            "assert r[0].valid\nassert 'transformers' not in sys.modules, 'transformers imported'\n")
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT, env={"PYTHONPATH": str(ROOT),
+                                                                          "PATH": "/usr/bin:/bin"})
+
+
 @pytest.fixture(scope="module")
 def predictor(tmp_path_factory, one_thread):
     root = tmp_path_factory.mktemp("api")
@@ -34,16 +50,16 @@ def predictor(tmp_path_factory, one_thread):
     torch.manual_seed(0)
     ckpt = save_checkpoint(root / "tiny.safetensors", build_model(cfg).eval(), cfg)
     backbone = make_random_original_checkpoint(root / "b.pth", embed_dim=32, depth=1, num_heads=2)
-    return Predictor.from_files(ckpt, backbone, device="cpu", batch_size=2)
+    return Predictor.from_files(ckpt, backbone, device="cpu", batch_size=2, threads=1)
 
 
 def test_results_and_input_errors(predictor):
     rgb = np.random.default_rng(0).integers(0, 255, (120, 160, 3), dtype=np.uint8)
     boxes = np.array([[10, 20, 80, 100], [90, 10, 150, 60]], dtype=float)
-    results = predictor(rgb, boxes)
+    results = predictor(rgb, boxes, color="rgb")
     assert len(results) == 2 and all(isinstance(r, BoxResult) and r.valid and r.K_assumed for r in results)
     r = results[0]
-    assert r.corners_px.shape == (8, 2) and r.depths_m.shape == (8,) and r.corners_cam.shape == (8, 3)
+    assert r.corners_px.shape == (8, 2) and r.depths_m.shape == (8,) and r.corners_cam_m.shape == (8, 3)
     assert r.cuboid.R_cam.shape == (3, 3) and r.cuboid.dimensions_m.shape == (3,)
     np.testing.assert_allclose(r.K, [[120, 0, 80], [0, 120, 60], [0, 0, 1]])
     # Gray and 16-bit arrays of the same picture are the same picture.
@@ -51,20 +67,66 @@ def test_results_and_input_errors(predictor):
     np.testing.assert_allclose(predictor(gray, boxes[:1])[0].corners_px,
                                predictor(gray.astype(np.uint16) * 257, boxes[:1])[0].corners_px)
     # Three pictures with batch_size 2: two backbone passes, the same answers as one at a time.
-    many = predictor.batch([rgb, rgb[::-1].copy(), rgb], [boxes, boxes[:1], boxes[1:]])
+    many = predictor.batch([rgb, rgb[::-1].copy(), rgb], [boxes, boxes[:1], boxes[1:]], color="rgb")
     assert [len(x) for x in many] == [2, 1, 1]
     np.testing.assert_allclose(many[2][0].corners_px, results[1].corners_px, rtol=1e-5)
     cases = [
-        (lambda: predictor(rgb, [[10, 20, 80]]), "(N, 4)"),
-        (lambda: predictor(rgb, [[10, 20, 200, 100]]), "outside the 160x120 image"),
-        (lambda: predictor(rgb, []), "no box given"),
+        (lambda: predictor(rgb, [[10, 20, 80]], color="rgb"), "(N, 4)"),
+        (lambda: predictor(rgb, [[10, 20, 200, 100]], color="rgb"), "outside the 160x120 image"),
+        (lambda: predictor(rgb, [], color="rgb"), "no box given"),
         (lambda: predictor(rgb[..., :2], boxes), "shape"),
-        (lambda: predictor(rgb, boxes, K=np.eye(2)), "3x3"),
-        (lambda: predictor(rgb, boxes, K=[[1e9, 0, 80], [0, 1e9, 60], [0, 0, 1]]), "focal length"),
+        (lambda: predictor(rgb, boxes, K=np.eye(2), color="rgb"), "3x3"),
+        (lambda: predictor(rgb, boxes, K=[[1e9, 0, 80], [0, 1e9, 60], [0, 0, 1]], color="rgb"), "focal length"),
         (lambda: predictor.batch([rgb, rgb], [boxes]), "one per image"),
         (lambda: predictor("/no/such/picture.jpg", boxes), "cannot read image"),
+        (lambda: predictor(rgb, boxes), "needs color='rgb' or color='bgr'"),
+        (lambda: predictor(rgb, boxes, color="RGB"), "needs color='rgb' or color='bgr'"),
     ]
     for call, needle in cases:
         with pytest.raises(MocaError) as info:
             call()
         assert needle in str(info.value), (needle, str(info.value))
+
+
+def _readme_python() -> str:
+    blocks = re.findall(r"```python\n(.*?)```", (ROOT / "README.md").read_text(), flags=re.S)
+    example = [b for b in blocks if "Predictor" in b]
+    assert len(example) == 1, "README.md: one Python block with the Predictor example"
+    return example[0]
+
+
+def _demo_like(root: Path) -> None:
+    """The files `make demo` leaves that the README's example names: a demo-recipe model, the tiny
+    .pth backbone and a KITTI-sized test picture."""
+    cfg = section("model", MoCA3DConfig, recipe="demo")
+    torch.manual_seed(0)
+    save_checkpoint(root / "demo_out/train/checkpoints/best.safetensors", build_model(cfg).eval(), cfg)
+    make_random_original_checkpoint(root / "demo_out/dinov3_vit_tiny.pth", embed_dim=cfg.feature_channels, depth=1,
+                                    num_heads=2)
+    image = root / "demo_out/synth/SynKITTI/images/test/000002.jpg"
+    image.parent.mkdir(parents=True)
+    cv2.imwrite(str(image), np.random.default_rng(0).integers(0, 255, (375, 1242, 3), dtype=np.uint8))
+
+
+def test_readme_example_runs_as_written(tmp_path, monkeypatch, capsys, one_thread):
+    """The README's Python block, executed unchanged beside demo-like files."""
+    _demo_like(tmp_path)
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    scope: dict = {}
+    exec(compile(_readme_python(), "README.md", "exec"), scope)
+    printed = capsys.readouterr().out
+    assert printed.count("(8, 2)") == 2 and "True" in printed
+    assert [len(r) for r in scope["per_image"]] == [2, 1]
+    first = scope["per_image"][0][0]
+    assert first.K_assumed is False and first.corners_cam_m.shape == (8, 3)
+    np.testing.assert_allclose(first.K, np.array(scope["K"], dtype=float))
+    # The BGR array, said to be BGR, is the picture the path gave: the same corners.
+    path_results = scope["predictor"](scope["image"], scope["boxes"])
+    for a, b in zip(scope["results"], path_results, strict=True):
+        np.testing.assert_allclose(a.corners_px, b.corners_px, rtol=1e-5, atol=1e-4)
+    # Same picture and box, assumed vs given camera: identical pixels, depths scaled by f_y / H.
+    np.testing.assert_allclose(first.corners_px, path_results[0].corners_px, rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(first.depths_m, path_results[0].depths_m * 721.5 / 375, rtol=1e-5)
+    overlay = cv2.imread(str(tmp_path / "overlay.png"))
+    assert overlay.shape == (375, 1242, 3)

@@ -8,6 +8,7 @@ very large pictures decoded reduced) for `predict`, whose boxes are drawn on the
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -79,53 +80,120 @@ def as_rgb8(array: np.ndarray, what: str = "image") -> np.ndarray:
 
 # OpenCV decodes JPEGs at 1/2, 1/4, 1/8 scale directly (DCT scaling), never holding the full-size pixels.
 _REDUCED = ((2, cv2.IMREAD_REDUCED_COLOR_2), (4, cv2.IMREAD_REDUCED_COLOR_4), (8, cv2.IMREAD_REDUCED_COLOR_8))
+_HEADER_LOCK = threading.Lock()     # Pillow's bomb limit is a module global, lifted only around a header read
 
 
-def _header_size(path: Path) -> tuple[int, int] | None:
-    """(width, height) as stored, from the file header only (Pillow opens lazily), or None if unknown."""
+@dataclass(frozen=True)
+class ReadLimits:
+    """What a picture may claim before a byte of it is decoded (the recipe's predict.max_pixels and
+    predict.max_file_mb): memory follows these, never the file. 0: no limit (callers that trust their files)."""
+
+    max_pixels: int = 0           # decoded pixels; a JPEG past it is decoded at 1/2 .. 1/8, anything else refused
+    max_file_bytes: int = 0       # the file is not read past this size
+
+    def check(self) -> "ReadLimits":
+        for name, value in (("predict.max_pixels", self.max_pixels), ("predict.max_file_mb", self.max_file_bytes)):
+            if value < 0:
+                raise MocaError(f"{name}={value}: must be 0 (no limit) or positive")
+        return self
+
+
+def header_size(path: Path) -> tuple[int, int, str] | None:
+    """(width, height, format) as stored, from the file header only (Pillow opens lazily), or None.
+
+    Pillow's decompression-bomb check raises on headers past ~179 MP before telling the size; the
+    size is what the limits here judge, so the check is lifted for this read (nothing is decoded).
+    """
     from PIL import Image
 
-    try:
-        with Image.open(path) as im:
-            return im.size
-    except Exception:       # any format Pillow does not know: decode at full size
-        return None
+    with _HEADER_LOCK:
+        limit, Image.MAX_IMAGE_PIXELS = Image.MAX_IMAGE_PIXELS, None
+        try:
+            with Image.open(path) as im:
+                return im.size[0], im.size[1], str(im.format)
+        except Exception:       # any format Pillow does not know
+            return None
+        finally:
+            Image.MAX_IMAGE_PIXELS = limit
 
 
-def read_photo(path: str | Path, apply_exif: bool = True, max_side_px: int | None = None) -> Photo:
+def _reduction(path: Path, stored: tuple[int, int, str], max_side_px: int | None, limits: ReadLimits) -> int:
+    """The JPEG reduction (1, 2, 4 or 8) that brings the picture within `max_side_px` and the pixel limit;
+    a picture past the pixel limit that cannot be decoded reduced is refused here, naming its size."""
+    w, h, fmt = stored
+
+    def pixels_ok(f: int) -> bool:
+        return not limits.max_pixels or (w / f) * (h / f) <= limits.max_pixels
+
+    def side_ok(f: int) -> bool:
+        return not max_side_px or max(w, h) / f <= max_side_px
+
+    if pixels_ok(1) and side_ok(1):
+        return 1
+    # Only a JPEG decodes reduced without the full-size pixels; other formats must fit whole.
+    if fmt == "JPEG" or pixels_ok(1):
+        fit = [f for f, _ in _REDUCED if pixels_ok(f) and side_ok(f)] or [f for f, _ in _REDUCED if pixels_ok(f)]
+        if fit:
+            return fit[0]
+    raise MocaError(f"{path}: {w}x{h} pixels ({w * h / 1e6:.0f} MP) exceeds predict.max_pixels="
+                    f"{limits.max_pixels} ({limits.max_pixels / 1e6:.0f} MP); scale the picture down first"
+                    + (" (even 1/8 of it is too large)" if fmt == "JPEG" else ""))
+
+
+def read_photo(path: str | Path, apply_exif: bool = True, max_side_px: int | None = None,
+               limits: ReadLimits | None = None) -> Photo:
     """A user's picture as displayed: EXIF orientation applied (unless `apply_exif` is False), any mode -> RGB.
 
     OpenCV's IMREAD_COLOR (the decoder `cache-features` uses, so an upright picture gives the same
     pixels) applies the EXIF orientation and turns gray, RGBA, 16-bit and CMYK into 8-bit colour. A
     picture whose longer side exceeds `max_side_px` is decoded reduced (1/2, 1/4 or 1/8), since the
-    network sees 512 pixels anyway; boxes and corners stay in full-size pixels.
+    network sees 512 pixels anyway; boxes and corners stay in full-size pixels. With `limits`, the
+    file's size and its header's dimensions are checked before it is read (see `ReadLimits`).
     """
     path = Path(path)
+    limits = limits or ReadLimits()
+    try:
+        size = path.stat().st_size
+    except OSError as exc:
+        raise MocaError(f"{path}: cannot read image ({exc.strerror or exc})") from None
+    if limits.max_file_bytes and size > limits.max_file_bytes:
+        raise MocaError(f"{path}: {size / 2 ** 20:.0f} MB exceeds predict.max_file_mb="
+                        f"{limits.max_file_bytes / 2 ** 20:g}; not read")
     flags = cv2.IMREAD_COLOR if apply_exif else cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION
-    stored = _header_size(path) if max_side_px else None
-    factor = 1
-    if stored is not None and max(stored) > max_side_px:
-        factor, reduced = next(((f, m) for f, m in _REDUCED if max(stored) / f <= max_side_px), _REDUCED[-1])
-        flags = (flags & ~cv2.IMREAD_COLOR) | reduced
+    stored = header_size(path) if (max_side_px or limits.max_pixels) else None
+    if stored is None and limits.max_pixels:
+        raise MocaError(f"{path}: not a decodable image (no size in its header: corrupt or unsupported format)")
+    factor = _reduction(path, stored, max_side_px, limits) if stored is not None else 1
+    if factor > 1:
+        flags = (flags & ~cv2.IMREAD_COLOR) | dict(_REDUCED)[factor]
+    image = _decode(path, flags)
+    h, w = image.shape[:2]
+    if stored is None or (factor == 1 and not (max_side_px and max(h, w) > max_side_px)):
+        return Photo(image, w, h)
+    # The decoded picture is upright; it is turned from the stored one when their aspects disagree.
+    turned = (w > h) != (stored[0] > stored[1])
+    width, height = (stored[1], stored[0]) if turned else stored[:2]
+    if max_side_px and max(h, w) > max_side_px:
+        s = max_side_px / max(h, w)
+        image = cv2.resize(image, (max(1, round(w * s)), max(1, round(h * s))), interpolation=cv2.INTER_AREA)
+    return Photo(image, width, height, image.shape[1] / width)
+
+
+def _decode(path: Path, flags: int) -> np.ndarray:
+    """(h, w, 3) uint8 RGB, or a MocaError naming the file (OpenCV's own errors included)."""
     try:
         data = np.fromfile(path, dtype=np.uint8)
     except OSError as exc:
         raise MocaError(f"{path}: cannot read image ({exc.strerror or exc})") from None
-    image = cv2.imdecode(data, flags) if data.size else None
+    try:
+        image = cv2.imdecode(data, flags) if data.size else None
+    except cv2.error as exc:
+        raise MocaError(f"{path}: not a decodable image ({str(exc).strip().splitlines()[-1][:120]})") from None
     del data
     if image is None:
         raise MocaError(f"{path}: not a decodable image (corrupt or unsupported format)")
     cv2.cvtColor(image, cv2.COLOR_BGR2RGB, dst=image)       # in place: no second full-size copy
-    h, w = image.shape[:2]
-    if factor == 1:
-        return Photo(image, w, h)
-    # The decoded picture is upright; it is turned from the stored one when their aspects disagree.
-    turned = (w > h) != (stored[0] > stored[1])
-    width, height = (stored[1], stored[0]) if turned else stored
-    if max(h, w) > max_side_px:
-        s = max_side_px / max(h, w)
-        image = cv2.resize(image, (max(1, round(w * s)), max(1, round(h * s))), interpolation=cv2.INTER_AREA)
-    return Photo(image, width, height, image.shape[1] / width)
+    return image
 
 
 def to_model_input(image_rgb: np.ndarray, lb: Letterbox, mean=IMAGENET_MEAN, std=IMAGENET_STD) -> torch.Tensor:

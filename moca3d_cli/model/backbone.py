@@ -1,4 +1,5 @@
-"""The frozen DINOv3 backbone: load the original `.pth` or a Hugging Face directory into transformers' DINOv3ViTModel.
+"""The frozen DINOv3 backbone: the original `.pth` into our DINOv3ViT (model/dinov3.py), a Hugging Face
+directory into transformers' DINOv3ViTModel (transformers is imported only then).
 
 MoCA3D reads the last block after the final LayerNorm, patch tokens only: (B, C, H/16, W/16).
 Both checkpoint forms load strictly — every tensor must land somewhere and every weight of the model
@@ -229,15 +230,13 @@ def convert_original(sd: dict, source: str = "checkpoint") -> tuple[dict, dict, 
     return out, kw, origin
 
 
-def _build_strict(config, state: dict, origin, source: str):
-    """DINOv3ViTModel with exactly `state`; no random init (the weights all come from the file).
+def _build_strict(make, state: dict, origin, source: str):
+    """`make()` (a DINOv3 ViT with transformers' key names) holding exactly `state`; no random init.
 
     `origin(key)` names a transformers key as the checkpoint spells it, for the error messages.
     """
-    from transformers.models.dinov3_vit.modeling_dinov3_vit import DINOv3ViTModel, DINOv3ViTRotaryEmbedding
-
     with torch.device("meta"):
-        model = DINOv3ViTModel(config)
+        model = make()
     wanted = model.state_dict()
     missing = [k for k in wanted if k not in state]
     if missing:
@@ -252,13 +251,12 @@ def _build_strict(config, state: dict, origin, source: str):
             raise MocaError(f"{source}: key '{origin(k)}' has shape {tuple(t.shape)}, the architecture read "
                             f"from the checkpoint needs {tuple(wanted[k].shape)}")
     model.load_state_dict(state, strict=True, assign=True)
-    # The RoPE frequencies are a non-persistent buffer, so they are not in any file: build them for real.
-    model.rotary_emb = DINOv3ViTRotaryEmbedding(config)
     return model.eval()
 
 
 def _load_original(path: Path):
-    from transformers import DINOv3ViTConfig
+    # Our own DINOv3 (model/dinov3.py): importing transformers costs seconds that a .pth never needs.
+    from .dinov3 import DINOv3Config, DINOv3ViT
 
     try:
         try:
@@ -271,7 +269,8 @@ def _load_original(path: Path):
     if not isinstance(sd, dict) or not all(isinstance(v, torch.Tensor) for v in sd.values()):
         raise MocaError(f"{path}: not a flat state dict of tensors (expected the original DINOv3 .pth layout)")
     state, kw, origin = convert_original(sd, str(path))
-    return _build_strict(DINOv3ViTConfig(**kw), state, lambda k: origin.get(k, k), str(path))
+    config = DINOv3Config(**kw)
+    return _build_strict(lambda: DINOv3ViT(config), state, lambda k: origin.get(k, k), str(path))
 
 
 def _hf_files(path: Path) -> tuple[Path, Path]:
@@ -288,6 +287,7 @@ def _load_hf(path: Path):
     from safetensors import SafetensorError
     from safetensors.torch import load_file
     from transformers import DINOv3ViTConfig
+    from transformers.models.dinov3_vit.modeling_dinov3_vit import DINOv3ViTModel, DINOv3ViTRotaryEmbedding
 
     config_path, weights = _hf_files(path)
     try:
@@ -308,7 +308,10 @@ def _load_hf(path: Path):
     def origin(key: str) -> str:
         return key.removeprefix("model.") if hub_style and key.startswith("model.layer.") else key
 
-    return _build_strict(config, state, origin, str(weights)), weights
+    model = _build_strict(lambda: DINOv3ViTModel(config), state, origin, str(weights))
+    # The RoPE frequencies are a non-persistent buffer, so they are not in any file: build them for real.
+    model.rotary_emb = DINOv3ViTRotaryEmbedding(config)
+    return model, weights
 
 
 def load_backbone(path: str | Path, device: str | torch.device | None = None, dtype: str = "fp32") -> Backbone:

@@ -22,10 +22,10 @@ from ..data.images import read_photo
 from ..errors import MocaError
 from ..geometry import letterbox_image
 from ..model.backbone import checkpoint_file
-from ..predictor import check_boxes
-from .predict_many import run_predict_many
-from .predict_output import objects_json, overlay, round_floats, write_control, write_png
-from .predict_setup import PredictConfig, is_video, load_predictor, train_run
+from ..predictor import box_results, check_boxes
+from .predict_many import JSON_DIGITS, Detection, clip_detections, read_detections, run_predict_many
+from .predict_output import detection_fields, overlay_labels, round_floats, write_control, write_png
+from .predict_setup import PredictConfig, check_config, is_video, load_predictor, read_limits, train_run
 
 PREDICTIONS_FILE = "predictions.json"
 OVERLAY_FILE = "overlay.png"
@@ -37,42 +37,88 @@ def run_predict(cfg: PredictConfig, inputs: list[Path], out: Path, *, checkpoint
                 boxes: list[list[float]] | None = None, ids: list | None = None, boxes_dir: Path | None = None,
                 detections: Path | None = None, K: np.ndarray | None = None, resume: bool = False,
                 overwrite: bool = False) -> dict:
-    """Predict into `out`. One image with `boxes`: predictions.json (returned); else predictions.jsonl (stats)."""
+    """Predict into `out`. One image (boxes typed, in a box file or in --detections): predictions.json +
+    overlay.png (returned); folders, several images, videos: predictions.jsonl (stats)."""
+    check_config(cfg)
     inputs = [Path(p) for p in inputs]
     if not inputs:
         raise MocaError("predict: name an image, a folder of images or a video")
-    single = (len(inputs) == 1 and not inputs[0].is_dir() and not is_video(inputs[0]) and detections is None
-              and boxes_dir is None and not resume)
+    single = (len(inputs) == 1 and not inputs[0].is_dir() and not is_video(inputs[0]) and boxes_dir is None
+              and not resume)
     if not single:
         if cfg.heatmaps or cfg.control:
-            raise MocaError("--heatmaps/--control: for one image with --box/--boxes only, not with --detections, "
-                            "folders, videos or several images")
+            raise MocaError("--heatmaps/--control: for one image only, not with folders, videos or several images")
         with out_lock(out):  # the JSONL grows in place, so two runs on one --out must not interleave
             return run_predict_many(cfg, inputs, out, checkpoint=checkpoint, backbone=backbone, boxes=boxes,
                                     boxes_dir=boxes_dir, detections=detections, K=K, resume=resume,
                                     overwrite=overwrite)
     return run_predict_image(cfg, inputs[0], boxes or [], out, checkpoint=checkpoint, backbone=backbone, ids=ids,
-                             K=K, overwrite=overwrite)
+                             K=K, overwrite=overwrite, detections=detections)
+
+
+def _image_boxes(cfg: PredictConfig, image: Path, photo, boxes, ids, detections: Path | None):
+    """(boxes (N, 4), their Detections, the box ids) of the one image: typed or from a box file, or its
+    detections in a COCO results file (clipped to the picture, as a folder run does)."""
+    if detections is None:
+        check_boxes(boxes, photo.width, photo.height, image)
+        ids = list(ids or []) or list(range(len(boxes)))
+        dets = [Detection(i, tuple(b), None, None) for i, b in enumerate(boxes)]
+        return np.asarray(boxes, dtype=np.float64).reshape(-1, 4), dets, ids
+    if boxes:
+        raise MocaError("predict: give one source of boxes: --detections or --box/--boxes, not both")
+    found = read_detections(detections, cfg.min_score, cfg.categories).lookup(image.name, image, None)
+    box_arr, kept = clip_detections(found, photo)
+    if not kept:
+        raise MocaError(f"{detections}: no detection for {image} (matched by file_name or image_id = its stem"
+                        f"{', after --min-score/--categories' if cfg.min_score or cfg.categories else ''})")
+    return box_arr, kept, [d.index for d in kept]
 
 
 def run_predict_image(cfg: PredictConfig, image: Path, boxes: list[list[float]], out: Path, *, checkpoint, backbone,
-                      ids: list | None = None, K: np.ndarray | None = None, overwrite: bool = False) -> dict:
+                      ids: list | None = None, K: np.ndarray | None = None, overwrite: bool = False,
+                      detections: Path | None = None) -> dict:
     """Predict the cuboid of every box of `image` into `out`; returns the predictions.json content."""
     image, out = Path(image), Path(out)
-    photo = read_photo(image, apply_exif=not cfg.ignore_exif, max_side_px=cfg.max_side_px)
-    check_boxes(boxes, photo.width, photo.height, image)
+    photo = read_photo(image, not cfg.ignore_exif, cfg.max_side_px, read_limits(cfg))
+    boxes_px, dets, ids = _image_boxes(cfg, image, photo, boxes, ids, detections)
     if out.exists() and not overwrite and any(out.iterdir()):
         raise MocaError(f"{out}: already exists; choose another --out or pass --overwrite")
     predictor = load_predictor(cfg, checkpoint, backbone)
-    item = predictor.prepare(photo, boxes, K, name=str(image))
+    item = predictor.prepare(photo, boxes_px, K, name=str(image))
     [(dec, heatmaps)] = predictor.run([item], heatmaps=cfg.heatmaps)
     if not dec["valid"].all():
         raise MocaError(f"{predictor.checkpoint}: the model returned non-finite corners or depths for box(es) "
                         f"{np.flatnonzero(~dec['valid']).tolist()} (a broken checkpoint?)")
-    W, H, lb, K_used, assumed, boxes_px = photo.width, photo.height, item.lb, item.K, item.K_assumed, item.boxes_px
+    results = box_results(item.boxes_px, dec, item.K, item.K_assumed)
+    result = _predictions_json(image, item, predictor, [
+        {"index": i, "id": ids[i] if i < len(ids) else i, **detection_fields(d, image.name), **r.to_dict(JSON_DIGITS)}
+        for i, (r, d) in enumerate(zip(results, dets, strict=True))])
+    params = {"boxes_px": round_floats(item.boxes_px, 3), "K": None if item.K_assumed else round_floats(item.K, 6),
+              "detections": None if detections is None else str(detections),
+              "heatmaps": cfg.heatmaps, "control": cfg.control, "dtype": cfg.dtype, "exif": not cfg.ignore_exif}
+    inputs = [{"role": "image", "path": str(image.resolve()), "id": "sha256:" + sha256_file(image)},
+              input_ref("checkpoint", predictor.checkpoint),
+              input_ref("backbone", checkpoint_file(predictor.backbone.checkpoint))]
+    if detections is not None:
+        inputs.append({"role": "detections", "path": str(Path(detections).resolve()),
+                       "id": "sha256:" + sha256_file(Path(detections))})
+    run = train_run(predictor.checkpoint)
+    if run is not None:
+        inputs.append(input_ref("train", run, "train"))
+    with publish(out, "predict", params, inputs, overwrite=overwrite) as pub:
+        (pub.path / PREDICTIONS_FILE).write_text(json.dumps(result, indent=1, allow_nan=False) + "\n")
+        write_png(pub.path / OVERLAY_FILE, draw.draw_results(photo.rgb, results, overlay_labels(dets), photo.scale))
+        _extras(cfg, pub.path, photo, item, predictor, dec, heatmaps, ids)
+        pub.stats = {"boxes": len(results), "K_assumed": item.K_assumed}
+    log(f"predict: {len(results)} box(es) -> {out / PREDICTIONS_FILE}, {out / OVERLAY_FILE}"
+        + (f", {out / HEATMAPS_FILE}" if cfg.heatmaps else "") + (f", {out / CONTROL_DIR}/" if cfg.control else ""))
+    return result
+
+
+def _predictions_json(image: Path, item, predictor, objects: list[dict]) -> dict:
+    W, H, lb, K_used, assumed = item.photo.width, item.photo.height, item.lb, item.K, item.K_assumed
     mc, net = predictor.model.config, predictor.backbone
-    ids = list(ids or []) or list(range(len(boxes_px)))
-    result = {
+    return {
         "image": str(image.resolve()), "width": W, "height": H,
         "camera": {"K": round_floats(K_used, 6), "assumed": assumed,
                    "note": ("given with --K" if not assumed else
@@ -84,29 +130,18 @@ def run_predict_image(cfg: PredictConfig, image: Path, boxes: list[list[float]],
         "model": {"checkpoint": str(predictor.checkpoint.resolve()), "head": mc.head, "backbone": net.name,
                   "backbone_sha256": net.checkpoint_sha256, "device": str(predictor.device)},
         "corner_order": "MoCA3D canonical 2D order: the 4 lowest corners in the image by u, then the 4 upper by u",
-        "objects": objects_json(boxes_px, ids, dec),
+        "objects": objects,
     }
-    params = {"boxes_px": round_floats(boxes_px, 3), "K": None if assumed else round_floats(K_used, 6),
-              "heatmaps": cfg.heatmaps, "control": cfg.control, "dtype": cfg.dtype,
-              "exif": not cfg.ignore_exif}
-    inputs = [{"role": "image", "path": str(image.resolve()), "id": "sha256:" + sha256_file(image)},
-              input_ref("checkpoint", predictor.checkpoint), input_ref("backbone", checkpoint_file(net.checkpoint))]
-    run = train_run(predictor.checkpoint)
-    if run is not None:
-        inputs.append(input_ref("train", run, "train"))
-    with publish(out, "predict", params, inputs, overwrite=overwrite) as pub:
-        (pub.path / PREDICTIONS_FILE).write_text(json.dumps(result, indent=1, allow_nan=False) + "\n")
-        write_png(pub.path / OVERLAY_FILE, overlay(photo.rgb, boxes_px, dec, photo.scale))
-        if cfg.heatmaps:
-            boxes512 = item.box_norm * mc.input_size
-            corners512 = lb.to_letterbox_px(dec["corners_px"])
-            image512 = letterbox_image(photo.rgb, photo.letterbox_of_pixels(lb))
-            montage = draw.heatmap_montage(image512, heatmaps, boxes512, corners512)
-            write_png(pub.path / HEATMAPS_FILE, montage)
-        if cfg.control:
-            write_control(pub.path / CONTROL_DIR, (H, W), boxes_px, ids, dec, K_used, assumed,
-                          cfg.control_thickness_px)
-        pub.stats = {"boxes": len(boxes_px), "K_assumed": assumed}
-    log(f"predict: {len(boxes_px)} box(es) -> {out / PREDICTIONS_FILE}, {out / OVERLAY_FILE}"
-        + (f", {out / HEATMAPS_FILE}" if cfg.heatmaps else "") + (f", {out / CONTROL_DIR}/" if cfg.control else ""))
-    return result
+
+
+def _extras(cfg: PredictConfig, folder: Path, photo, item, predictor, dec: dict, heatmaps, ids: list) -> None:
+    """heatmaps.png and control/, when asked for."""
+    if cfg.heatmaps:
+        lb = item.lb
+        boxes512 = item.box_norm * predictor.input_size
+        corners512 = lb.to_letterbox_px(dec["corners_px"])
+        image512 = letterbox_image(photo.rgb, photo.letterbox_of_pixels(lb))
+        write_png(folder / HEATMAPS_FILE, draw.heatmap_montage(image512, heatmaps, boxes512, corners512))
+    if cfg.control:
+        write_control(folder / CONTROL_DIR, (photo.height, photo.width), item.boxes_px, ids, dec, item.K,
+                      item.K_assumed, cfg.control_thickness_px)

@@ -30,16 +30,19 @@ import numpy as np
 from ..artifacts import MANIFEST, input_ref, sha256_file, write_manifest
 from ..console import log, progress_bar
 from ..data.images import Photo, read_photo
+from ..draw import draw_results
 from ..errors import MocaError
 from ..model.backbone import checkpoint_file
-from .predict_output import object_json, overlay, round_floats, write_png
-from .predict_setup import PredictConfig, is_video, load_predictor, read_boxes_file
+from ..predictor import box_results
+from .predict_output import detection_fields, overlay_labels, round_floats, write_png
+from .predict_setup import PredictConfig, is_video, load_predictor, read_boxes_file, read_limits
 
 JSONL_FILE = "predictions.jsonl"
 OVERLAY_DIR = "overlays"
 VIDEO_OVERLAY_FILE = "overlay.mp4"
 # Two more decimals than predictions.json (1e-5 px, 1e-6 m): a batched run can be checked against single calls.
 JSONL_EXTRA_DIGITS = 2
+JSON_DIGITS = 3               # predictions.json: pixels to 3 decimals, metres to 4, rotations to 6
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".jp2", ".pgm", ".ppm", ".pnm")
 
 
@@ -49,6 +52,8 @@ class Detection:
     box_px: tuple                 # x1, y1, x2, y2
     score: float | None
     category_id: int | str | None
+    image_id: int | str | None = None     # as the detector gave it
+    file_name: str | None = None          # the detector's (its own, or its images table's for the image_id)
 
 
 @dataclass
@@ -123,7 +128,10 @@ def read_detections(path: Path, min_score: float = 0.0, categories: list | None 
             out.dropped += 1
             continue
         x, y, w, h = (float(v) for v in bbox)
-        det = Detection(i, (x, y, x + w, y + h), None if score is None else float(score), category)
+        image_id = d.get("image_id") if isinstance(d.get("image_id"), (int, str)) else None
+        file_name = d["file_name"] if isinstance(d.get("file_name"), str) else images.get(image_id)
+        det = Detection(i, (x, y, x + w, y + h), None if score is None else float(score), category,
+                        None if isinstance(image_id, bool) else image_id, file_name)
         if isinstance(d.get("file_name"), str):
             out._add(out.by_file, d["file_name"].removeprefix("./"), det)
         elif "image_id" in d and d["image_id"] in images:
@@ -160,6 +168,15 @@ def _list_inputs(inputs: list[Path]) -> list[tuple[Path, str]]:
         else:
             found.append((p, p.name))   # a missing file is reported by name and skipped, like any bad image
     return found
+
+
+def overlay_names(inputs: list[Path], entries: list[tuple[Path, str]]) -> dict[Path, str]:
+    """Each picture's overlay name: its path from the inputs' common folder, suffix kept, so that
+    `a.jpg` and `a.png`, or `d1/x.jpg` and `d2/x.jpg`, never share one (the same inputs give the same
+    names, so --resume continues them)."""
+    roots = [p.absolute() if p.is_dir() else p.absolute().parent for p in inputs]
+    base = Path(os.path.commonpath(roots))
+    return {path: path.absolute().relative_to(base).as_posix() for path, _ in entries}
 
 
 def _frames(path: Path) -> Iterator[tuple[int, np.ndarray]]:
@@ -255,7 +272,7 @@ def _start(path: Path, rel: str, source, cfg: PredictConfig, done: set, pool):
         return Item(str(path), rel, None, [], error=str(exc))
     if (str(path), None) in done or not found:
         return Item(str(path), rel, None, [], skipped="done" if found else "no boxes")
-    return found, pool.submit(read_photo, path, not cfg.ignore_exif, cfg.max_side_px)
+    return found, pool.submit(read_photo, path, not cfg.ignore_exif, cfg.max_side_px, read_limits(cfg))
 
 
 def _items(entries, source, cfg: PredictConfig, done: set, video_sink) -> Iterator[Item]:
@@ -291,14 +308,15 @@ def _items(entries, source, cfg: PredictConfig, done: set, video_sink) -> Iterat
 class _VideoSink:
     """overlay.mp4 (one video) or overlays/<name>.mp4: every frame, annotated where it had boxes."""
 
-    def __init__(self, out: Path, single: bool):
-        self.out, self.single, self.writer, self.path = out, single, None, None
+    def __init__(self, out: Path, single: bool, names: dict[Path, str]):
+        self.out, self.single, self.names, self.writer, self.path = out, single, names, None, None
 
     def open(self, video: Path) -> None:
         self.close()
         self.path = video
+        name = self.names[video]
         self.target = (self.out / VIDEO_OVERLAY_FILE if self.single else
-                       self.out / OVERLAY_DIR / (video.stem + ".mp4"))
+                       self.out / OVERLAY_DIR / (name if name.lower().endswith(".mp4") else name + ".mp4"))
         self.target.parent.mkdir(parents=True, exist_ok=True)
 
     def write(self, rgb: np.ndarray) -> None:
@@ -316,7 +334,7 @@ class _VideoSink:
             self.writer = None
 
 
-def _clip(found: list[Detection], photo: Photo) -> tuple[np.ndarray, list[Detection]]:
+def clip_detections(found: list[Detection], photo: Photo) -> tuple[np.ndarray, list[Detection]]:
     """Detector boxes clipped to the picture (detectors overshoot the border by a pixel or so); empty ones dropped."""
     kept, boxes = [], []
     for d in found:
@@ -329,11 +347,11 @@ def _clip(found: list[Detection], photo: Photo) -> tuple[np.ndarray, list[Detect
     return np.asarray(boxes, dtype=np.float64).reshape(-1, 4), kept
 
 
-def _lines(item: Item, prepared, dec: dict, kept: list[Detection]) -> str:
+def _lines(item: Item, results: list, kept: list[Detection], prepared) -> str:
     base = {"image": item.name, "frame": item.frame, "width": prepared.photo.width, "height": prepared.photo.height,
             "K": round_floats(prepared.K, 6), "K_assumed": prepared.K_assumed, "boxes_in_image": len(kept)}
-    rows = [{**base, "detection": d.index, "score": d.score, "category_id": d.category_id,
-             **object_json(prepared.boxes_px[i], dec, i, JSONL_EXTRA_DIGITS)} for i, d in enumerate(kept)]
+    rows = [{**base, **detection_fields(d, item.rel), **r.to_dict(JSON_DIGITS + JSONL_EXTRA_DIGITS)}
+            for r, d in zip(results, kept, strict=True)]
     return "".join(json.dumps(r, allow_nan=False, separators=(",", ":")) + "\n" for r in rows)
 
 
@@ -354,8 +372,9 @@ def run_predict_many(cfg: PredictConfig, inputs: list[Path], out: Path, *, check
     out.mkdir(parents=True, exist_ok=True)
     (out / MANIFEST).unlink(missing_ok=True)       # incomplete until this run finishes
     done = read_done(out / JSONL_FILE) if resume else set()
-    sink = _VideoSink(out, len(videos) == 1) if cfg.overlays and videos else None
-    run = _Batches(cfg, predictor, out, sink, K, len(done))
+    names = overlay_names(inputs, entries)
+    sink = _VideoSink(out, len(videos) == 1, names) if cfg.overlays and videos else None
+    run = _Batches(cfg, predictor, out, sink, K, len(done), names)
     total = None if videos else len(entries)
     with open(out / JSONL_FILE, "a") as f, progress_bar(total, "predict", "images") as bar:
         try:
@@ -412,8 +431,9 @@ def _check_out(out: Path, cfg: PredictConfig, videos: bool, resume: bool, overwr
 class _Batches:
     """Pictures in input order, gathered into backbone batches and written (lines, overlays) batch by batch."""
 
-    def __init__(self, cfg: PredictConfig, predictor, out: Path, sink, K: np.ndarray | None, skipped_done: int):
-        self.cfg, self.predictor, self.out, self.sink, self.K = cfg, predictor, out, sink, K
+    def __init__(self, cfg: PredictConfig, predictor, out: Path, sink, K: np.ndarray | None, skipped_done: int,
+                 names: dict[Path, str]):
+        self.cfg, self.predictor, self.out, self.sink, self.K, self.names = cfg, predictor, out, sink, K, names
         self.stats = {"images": 0, "frames": 0, "boxes": 0, "invalid_boxes": 0, "skipped_done": skipped_done,
                       "bad_images": 0, "without_boxes": 0, "clipped_or_empty_dropped": 0, "small_boxes": 0}
         self.bad: list[str] = []
@@ -435,7 +455,7 @@ class _Batches:
             return
         prepared, kept = None, []
         if item.photo is not None and item.detections:
-            box_arr, kept = _clip(item.detections, item.photo)
+            box_arr, kept = clip_detections(item.detections, item.photo)
             stats["clipped_or_empty_dropped"] += len(item.detections) - len(kept)
             if kept:
                 try:
@@ -459,25 +479,26 @@ class _Batches:
         nets = [(i, p) for i, (_, p, _) in enumerate(self.pending) if p is not None]
         results = dict(zip((i for i, _ in nets), self.predictor.run([p for _, p in nets]), strict=True))
         for i, (item, prepared, kept) in enumerate(self.pending):
-            dec = None
+            boxes = None
             if prepared is not None:
                 dec = results[i][0]
-                f.write(_lines(item, prepared, dec, kept))
+                boxes = box_results(prepared.boxes_px, dec, prepared.K, prepared.K_assumed)
+                f.write(_lines(item, boxes, kept, prepared))
                 self.stats["boxes"] += len(kept)
                 self.stats["invalid_boxes"] += int((~dec["valid"]).sum())
             if self.cfg.overlays and item.photo is not None:
-                self._overlay(item, prepared, dec)
+                self._overlay(item, boxes, kept)
         f.flush()
         os.fsync(f.fileno())
         self.pending.clear()
 
-    def _overlay(self, item: Item, prepared, dec: dict | None) -> None:
-        image = (overlay(item.photo.rgb, prepared.boxes_px, dec, item.photo.scale) if prepared is not None
+    def _overlay(self, item: Item, boxes: list | None, kept: list[Detection]) -> None:
+        image = (draw_results(item.photo.rgb, boxes, overlay_labels(kept), item.photo.scale) if boxes is not None
                  else item.photo.rgb)
         if item.frame is not None:
             self.sink.write(image)
-        elif prepared is not None:
-            target = self.out / OVERLAY_DIR / (item.rel.rsplit(".", 1)[0] + ".png")
+        elif boxes is not None:
+            target = self.out / OVERLAY_DIR / (self.names[Path(item.name)] + ".png")
             target.parent.mkdir(parents=True, exist_ok=True)
             write_png(target, image)
 

@@ -19,55 +19,18 @@ def round_floats(x, digits: int = 4):
     return np.round(np.asarray(x, dtype=np.float64), digits).tolist()
 
 
-def object_json(box_px: np.ndarray, dec: dict, i: int, extra_digits: int = 0) -> dict:
-    """Box i of `decode`'s arrays as strict JSON (pixels to 3 decimals, metres to 4, plus `extra_digits`);
-    a box whose outputs were not finite has nulls and valid false."""
-    px, m, r = 3 + extra_digits, 4 + extra_digits, 6 + extra_digits
-    if not dec["valid"][i]:
-        return {"box_px": round_floats(box_px, px), "valid": False,
-                **dict.fromkeys(("corners_px", "depths_virtual", "depths_m", "corners_cam_m", "edges", "cuboid"))}
-    return {"box_px": round_floats(box_px, px), "valid": True,
-            "corners_px": round_floats(dec["corners_px"][i], px),
-            "depths_virtual": round_floats(dec["depths_virtual"][i], m),
-            "depths_m": round_floats(dec["depths_m"][i], m),
-            "corners_cam_m": round_floats(dec["corners_cam_m"][i], m),
-            "edges": draw.cuboid_edges(dec["vertex_to_corner"][i]).tolist(),
-            "cuboid": {"vertex_to_corner": dec["vertex_to_corner"][i].tolist(),
-                       "corners_cam_m": round_floats(dec["cuboid_cam_m"][i], m),
-                       "corners_px": round_floats(dec["cuboid_px"][i], px),
-                       "center_cam_m": round_floats(dec["center_cam_m"][i], m),
-                       "dimensions_m": round_floats(dec["dimensions_m"][i], m),
-                       "R_cam": round_floats(dec["R_cam"][i], r)}}
+def detection_fields(det, file_name: str) -> dict:
+    """What a box came with, as every predict output names it: its index among the detections (or the
+    --box/--boxes boxes), the detector's score, category_id and image_id, and the file name it gave
+    (else the picture's own name)."""
+    return {"detection": det.index, "score": det.score, "category_id": det.category_id, "image_id": det.image_id,
+            "file_name": det.file_name if det.file_name is not None else file_name}
 
 
-def objects_json(boxes: np.ndarray, ids: list, dec: dict) -> list[dict]:
-    return [{"index": i, "id": ids[i] if i < len(ids) else i, **object_json(boxes[i], dec, i)}
-            for i in range(len(boxes))]
-
-
-def overlay(image_rgb: np.ndarray, boxes: np.ndarray, dec: dict, scale: float = 1.0) -> np.ndarray:
-    """The image with each box (dashed), its cuboid (near face solid) and canonical corner indices.
-
-    `scale`: the image's size over the pixel frame of boxes and corners (a picture decoded reduced).
-    Boxes whose outputs were not finite get their 2D box only.
-    """
-    out = image_rgb.copy()
-    t = draw.line_width(out)
-    s = draw.text_scale(out)
-    boxes, corners = np.asarray(boxes) * scale, dec["corners_px"] * scale
-    valid = dec["valid"]
-    for i in np.argsort(-np.where(valid, np.nan_to_num(dec["depths_m"].mean(axis=1)), -np.inf)):   # far first
-        rgb = draw.color(int(i))
-        draw.draw_box(out, boxes[i], (235, 235, 235), t)
-        if valid[i]:
-            draw.draw_cuboid(out, corners[i], dec["vertex_to_corner"][i], dec["depths_m"][i], rgb, t)
-    for i in range(len(boxes)):
-        if valid[i]:
-            draw.draw_corner_labels(out, corners[i], draw.color(i), scale=0.8 * s)
-        draw.draw_text(out, f"#{i}",
-                       (boxes[i][0] + 2, boxes[i][1] - 4 if boxes[i][1] > 20 * s else boxes[i][3] + 18 * s),
-                       draw.color(i), s)
-    return out
+def overlay_labels(dets) -> list[str]:
+    """`#detection score category` per box: the overlay's numbers are the output's."""
+    return [" ".join([f"#{d.index}"] + ([f"{d.score:.2f}"] if d.score is not None else [])
+                     + ([str(d.category_id)] if d.category_id is not None else [])) for d in dets]
 
 
 def write_png(path: Path, image: np.ndarray) -> None:

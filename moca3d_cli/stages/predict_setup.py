@@ -12,10 +12,13 @@ from typing import Optional
 import numpy as np
 
 from ..artifacts import MANIFEST
+from ..data.images import ReadLimits
 from ..errors import MocaError
 from ..predictor import Predictor
 
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v")
+# A picture reduced below this is no picture (predict.max_side_px=-5 once predicted from 1x1 pixels).
+MIN_SIDE_PX = 64
 
 
 @dataclass
@@ -34,6 +37,9 @@ class PredictConfig:
     categories: list   # detections: keep these category_id (empty: all)
     ignore_exif: bool   # read pictures in stored orientation (boxes refer to the stored pixels)
     max_side_px: int   # longer pictures are decoded reduced (1/2, 1/4, 1/8): a batch of them fits
+    max_pixels: int   # a picture whose header declares more is decoded reduced (JPEG) or refused, never decoded
+    max_file_mb: float   # a bigger picture file is refused before it is read
+    head_memory_mb: float   # the head's working-memory budget: it sets how many boxes go through it at once
     min_box_area_px: Optional[float]   # warn below this 512-frame area; None: the recipe's prepare.min_area_px
     nhead: Optional[int]   # head count of a checkpoint that records no config (model.nhead=N); None: its own
 
@@ -101,11 +107,27 @@ def is_video(path: Path) -> bool:
     return Path(path).suffix.lower() in VIDEO_SUFFIXES
 
 
+def check_config(cfg: PredictConfig) -> PredictConfig:
+    """The limits make sense before anything is read: a MocaError names the key."""
+    if cfg.max_side_px < MIN_SIDE_PX:
+        raise MocaError(f"predict.max_side_px={cfg.max_side_px}: must be at least {MIN_SIDE_PX} px (pictures "
+                        f"longer than this are decoded reduced; the network itself sees 512)")
+    for key in ("max_pixels", "max_file_mb", "head_memory_mb"):
+        if not getattr(cfg, key) > 0:
+            raise MocaError(f"predict.{key}={getattr(cfg, key)}: must be positive")
+    return cfg
+
+
+def read_limits(cfg: PredictConfig) -> ReadLimits:
+    return ReadLimits(int(cfg.max_pixels), int(cfg.max_file_mb * 2 ** 20))
+
+
 def load_predictor(cfg: PredictConfig, checkpoint, backbone) -> Predictor:
     """The network for this run (checkpoint and backbone: paths or Hub ids), with the config's checks."""
     predictor = Predictor.from_files(checkpoint, backbone, device=cfg.device or "auto", dtype=cfg.dtype,
                                      batch_size=cfg.batch_size, min_box_area_px=cfg.min_box_area_px,
-                                     model_overrides={} if cfg.nhead is None else {"nhead": cfg.nhead})
+                                     model_overrides={} if cfg.nhead is None else {"nhead": cfg.nhead},
+                                     limits=read_limits(cfg), head_memory_mb=cfg.head_memory_mb)
     if cfg.heatmaps and predictor.model.config.head != "heatmap":
         raise MocaError(f"--heatmaps: {predictor.checkpoint} is a '{predictor.model.config.head}' model, "
                         f"which predicts no heatmaps")

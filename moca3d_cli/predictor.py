@@ -362,16 +362,23 @@ class Predictor:
         owner = torch.repeat_interleave(torch.arange(len(items), device=dev), counts)
         masks = torch.from_numpy(np.stack([it.lb.padding_mask() for it in items])).to(dev)
         box_norm = torch.as_tensor(np.concatenate([it.box_norm for it in items]), dtype=torch.float32, device=dev)
-        corners, depths, maps = [], [], []
+        n = len(owner)
+        # Filled in place: a small array kept per chunk would pin the heap between the chunks' large maps
+        # (glibc's dynamic mmap threshold) and let the process grow with the box count after all.
+        corners, depths = np.empty((n, 8, 2), np.float32), np.empty((n, 8), np.float32)
+        maps = None
         with torch.inference_mode():
-            for start in range(0, len(owner), self.head_boxes):
-                part = owner[start:start + self.head_boxes]
-                out = self.model(feats[part], box_norm[start:start + self.head_boxes], masks[part])
-                corners.append(out["corners_px"].float().cpu().numpy())
-                depths.append(out["depths_virtual"].float().cpu().numpy())
+            for start in range(0, n, self.head_boxes):
+                sl = slice(start, start + self.head_boxes)
+                out = self.model(feats[owner[sl]], box_norm[sl], masks[owner[sl]])
+                corners[sl] = out["corners_px"].float().cpu().numpy()
+                depths[sl] = out["depths_virtual"].float().cpu().numpy()
                 if heatmaps and "heatmaps" in out:
-                    maps.append(out["heatmaps"].float().cpu().numpy())
-        return np.concatenate(corners), np.concatenate(depths), np.concatenate(maps) if maps else None
+                    if maps is None:
+                        maps = np.empty((n, *out["heatmaps"].shape[1:]), np.float32)
+                    maps[sl] = out["heatmaps"].float().cpu().numpy()
+                del out
+        return corners, depths, maps
 
     def decode(self, items: Sequence[Prepared], corners512: np.ndarray, depths: np.ndarray,
                maps: np.ndarray | None = None) -> list[tuple[dict, np.ndarray | None]]:

@@ -32,8 +32,10 @@ from moca3d_cli.data.images import read_photo  # noqa: E402
 from moca3d_cli.data.synth_scenes import SynthConfig, write_synth  # noqa: E402
 from moca3d_cli.model import build_model, save_checkpoint  # noqa: E402
 from moca3d_cli.model.backbone import make_random_original_checkpoint  # noqa: E402
-from moca3d_cli.predictor import Predictor  # noqa: E402
-from moca3d_cli.predictor import box_results  # noqa: E402
+from moca3d_cli.predictor import (
+    Predictor,  # noqa: E402
+    box_results,  # noqa: E402
+)
 from moca3d_cli.stages.predict_many import JSON_DIGITS, JSONL_EXTRA_DIGITS  # noqa: E402
 from moca3d_cli.stages.train import load_recipe  # noqa: E402
 

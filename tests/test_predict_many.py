@@ -373,3 +373,41 @@ def test_box_files_per_picture_and_fixed_boxes(folder, tmp_path, capsys):
     lines = _lines(out2 / "predictions.jsonl")
     assert [(Path(line["image"]).name, line["box_px"]) for line in lines] == [("a.jpg", [10, 10, 60, 50]),
                                                                                ("c.jpg", [10, 10, 60, 50])]
+
+
+def test_one_schema_for_box_detections_and_folder_runs(folder, tmp_path):
+    """`--box` and `--detections` on one picture write the same files; a folder run's lines hold the same
+    objects, and every record names its detection as the detector gave it (image_id, file_name)."""
+    name = folder["dets"][0]["file_name"]
+    image = folder["images"] / name
+    mine = [(i, d) for i, d in enumerate(folder["dets"]) if d["file_name"] == name]
+    table = {"images": [{"id": 7, "file_name": name}],
+             "annotations": [{"image_id": 7, "bbox": d["bbox"], "score": d["score"], "category_id": d["category_id"]}
+                             for _, d in mine]}
+    (tmp_path / "coco.json").write_text(json.dumps(table))
+    common = ["--checkpoint", str(folder["checkpoint"]), "--backbone", str(folder["backbone"]), "--device", "cpu",
+              "--quiet"]
+    assert main(["predict", str(image), "--detections", str(tmp_path / "coco.json"), "--out", str(tmp_path / "det"),
+                 *common]) == 0
+    h, w = cv2.imread(str(image)).shape[:2]
+    boxes = [_clipped(d, w, h) for _, d in mine]
+    args = [a for b in boxes for a in ("--box", ",".join(f"{v:.6f}" for v in b))]
+    assert main(["predict", str(image), *args, "--out", str(tmp_path / "box"), *common]) == 0
+    assert main(["predict", str(image), str(image), "--detections", str(tmp_path / "coco.json"), "--out",
+                 str(tmp_path / "many"), *common]) == 0
+    for run in ("det", "box"):
+        assert sorted(p.name for p in (tmp_path / run).iterdir()) == ["manifest.json", "overlay.png",
+                                                                       "predictions.json"]
+    det = json.loads((tmp_path / "det" / "predictions.json").read_text())["objects"]
+    box = json.loads((tmp_path / "box" / "predictions.json").read_text())["objects"]
+    lines = _lines(tmp_path / "many" / "predictions.jsonl")[:len(mine)]
+    assert [o["detection"] for o in det] == list(range(len(mine))) == [line["detection"] for line in lines]
+    assert all(o["image_id"] == 7 and o["file_name"] == name and o["score"] == d["score"]
+               for o, (_, d) in zip(det, mine, strict=True))
+    assert all(o["image_id"] is None and o["file_name"] == image.name and o["score"] is None for o in box)
+    assert all(line["image_id"] == 7 and line["file_name"] == name for line in lines)
+    shared = set(det[0]) - {"index", "id"}
+    for o_det, o_box, line in zip(det, box, lines, strict=True):
+        assert shared <= set(o_box) and shared <= set(line)
+        np.testing.assert_allclose(o_det["corners_px"], o_box["corners_px"], atol=2e-3)
+        np.testing.assert_allclose(o_det["cuboid"]["center_cam_m"], line["cuboid"]["center_cam_m"], atol=2e-4)

@@ -1,5 +1,6 @@
 """The Python API's surface: a light package import, and its input errors as MocaErrors naming what is wrong."""
 
+import json
 import re
 import subprocess
 import sys
@@ -130,3 +131,51 @@ def test_readme_example_runs_as_written(tmp_path, monkeypatch, capsys, one_threa
     np.testing.assert_allclose(first.depths_m, path_results[0].depths_m * 721.5 / 375, rtol=1e-5)
     overlay = cv2.imread(str(tmp_path / "overlay.png"))
     assert overlay.shape == (375, 1242, 3)
+
+
+def test_bgr_arrays_to_dict_and_draw(predictor):
+    rgb = np.random.default_rng(3).integers(0, 255, (120, 160, 3), dtype=np.uint8)
+    boxes = [[10, 20, 80, 100], [90, 10, 150, 60]]
+    as_rgb = predictor(rgb, boxes, color="rgb")
+    as_bgr = predictor(np.ascontiguousarray(rgb[..., ::-1]), boxes, color="bgr")
+    for a, b in zip(as_rgb, as_bgr, strict=True):
+        np.testing.assert_allclose(a.corners_px, b.corners_px, rtol=1e-6)
+    taken_as_rgb = predictor(np.ascontiguousarray(rgb[..., ::-1]), boxes, color="rgb")
+    assert not np.allclose(taken_as_rgb[0].corners_px, as_rgb[0].corners_px, atol=1e-3)   # the colour matters
+    # to_dict: JSON-ready, with the files' names; full precision unless digits are asked for.
+    d = as_rgb[0].to_dict()
+    assert json.loads(json.dumps(d, allow_nan=False)) == d
+    assert {"box_px", "corners_px", "depths_m", "depths_virtual", "corners_cam_m", "edges", "cuboid", "valid"} <= set(d)
+    assert set(d["cuboid"]) == {"vertex_to_corner", "corners_cam_m", "corners_px", "center_cam_m", "dimensions_m",
+                                "R_cam"}
+    np.testing.assert_array_equal(d["cuboid"]["center_cam_m"], as_rgb[0].cuboid.center_cam_m)
+    assert as_rgb[0].to_dict(3)["corners_px"][0][0] == round(float(as_rgb[0].corners_px[0, 0]), 3)
+    # draw: the picture in its own channel order, changed where the boxes are, untouched far from them.
+    drawn = predictor.draw(rgb, as_rgb, color="rgb")
+    drawn_bgr = predictor.draw(np.ascontiguousarray(rgb[..., ::-1]), as_bgr, color="bgr")
+    np.testing.assert_array_equal(drawn_bgr[..., ::-1], drawn)
+    assert drawn.shape == rgb.shape and (drawn != rgb).any()
+    with pytest.raises(MocaError, match="needs color="):
+        predictor.draw(rgb, as_rgb)
+
+
+def test_threads_default_to_the_clis_choice(predictor, monkeypatch):
+    import moca3d_cli.devices as devices
+
+    assert predictor.threads == 1 and torch.get_num_threads() == 1          # threads=1 as asked
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    monkeypatch.setattr(devices, "free_cores", lambda: 2)                   # what the CLI would find free
+    try:
+        again = Predictor(predictor.model, predictor.backbone, predictor.device)
+        assert again.threads == 2 and torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(1)
+
+
+def test_a_missing_checkpoint_is_the_first_error(tmp_path, monkeypatch):
+    """Not a backbone download (the Hub id names a repository that no cache holds, offline)."""
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "cache"))
+    with pytest.raises(MocaError) as info:
+        Predictor.from_files(tmp_path / "moca3d.safetensors", "facebook/dinov3-vitl16-pretrain-lvd1689m")
+    assert "moca3d.safetensors: checkpoint not found" in str(info.value)

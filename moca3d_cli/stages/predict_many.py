@@ -64,21 +64,33 @@ class Detections:
     by_id: dict = field(default_factory=dict)
     dropped: int = 0              # below --min-score or outside --categories
     used: set = field(default_factory=set)
+    _base: dict | None = None     # file names by their last component, for `lookup`'s suffix match
 
     def _add(self, table: dict, key, det: Detection) -> None:
         table.setdefault(key, []).append(det)
 
     def lookup(self, rel: str, path: Path, frame: int | None) -> list[Detection]:
-        """The detections of an image (its name relative to its input, its path, its stem as id) or a frame."""
+        """The detections of an image (its name relative to its input, its path, its stem as id, or a
+        file_name that ends its path, e.g. `SynKITTI/images/x.jpg` for one picture named alone) or a frame."""
         keys = ([("id", frame)] if frame is not None else
                 [("file", rel), ("file", path.as_posix()), ("file", path.name), ("id", path.stem)]
                 + ([("id", int(path.stem))] if path.stem.isdigit() else []))
+        if frame is None:
+            whole = path.absolute().as_posix()
+            keys += [("file", k) for k in self._by_base().get(path.name, ()) if whole.endswith("/" + k)]
         for kind, key in keys:
             table = self.by_file if kind == "file" else self.by_id
             if key in table:
                 self.used.add((kind, key))
                 return table[key]
         return []
+
+    def _by_base(self) -> dict:
+        if self._base is None:
+            self._base = {}
+            for key in self.by_file:
+                self._base.setdefault(Path(key).name, []).append(key)
+        return self._base
 
     def unused(self) -> int:
         return sum(len(v) for k, v in self.by_file.items() if ("file", k) not in self.used) + sum(

@@ -1,43 +1,54 @@
-"""`moca3d predict` over a folder: images/s end to end, and where an image's time goes.
+"""`moca3d predict` over a folder: images/s end to end, where an image's time goes, and worst-case memory.
 
 A folder of synthetic images (`moca3d synth`) with their 2D boxes as a detector's COCO results,
 the demo's network (recipe `demo`, random weights) and its tiny random DINOv3 (64 wide, 2 blocks,
-in the original .pth layout). First the real CLI run (`predict FOLDER --detections ...`), timed
-whole; then the same work, stage by stage, through the components that run calls (read_photo,
-the backbone pass, the head, decode/rectify, the JSON line), per image. With the tiny backbone the
-numbers say what the pipeline around the network costs; a ViT-L/16 pass (~3-5 s per image on 2 CPU
-cores) would dominate everything else.
+in the original .pth layout). Each measurement runs in a fresh process: the model loading
+(imports included), the real CLI run (`predict FOLDER --detections ...`), then the same work stage
+by stage through the components that run calls (read_photo, the backbone pass, the head,
+decode/rectify), per image. With the tiny backbone the numbers say what the pipeline around the
+network costs; a ViT-L/16 pass (~3-5 s per image on 2 CPU cores) would dominate everything else.
 
-    python benchmarks/predict.py [--images 50] [--batch-size 8] [--threads 1] [--device cpu] [--overlays]
+`--against REV` measures this tree (A) and an earlier commit (B, exported with `git archive`, no
+git worktree) on the same data and weights, one torch thread, A and B interleaved round by round so
+that a machine shared with other work slows both alike; it prints wall and CPU time (the process's
+user + sys, steadier on a busy machine) and their ratios A / B.
+
+`--worst-case` (this tree) feeds single hostile inputs, each in a fresh process, and prints the
+process's peak RSS: a PNG declaring 32000 x 32000, a JPEG declaring 180 MP (past Pillow's bomb
+check), a 2 GiB sparse .jpg, and one picture with `--boxes` detections.
+
+    python benchmarks/predict.py [--images 50] [--batch-size 8] [--threads 1] [--overlays]
+    python benchmarks/predict.py --against c47bd92 [--rounds 3] [--images 50]
+    python benchmarks/predict.py --worst-case [--boxes 5000]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import statistics
+import struct
+import subprocess
 import sys
 import tempfile
 import time
+import zlib
 from pathlib import Path
 
-import numpy as np
-import torch
-from rich.table import Table
+# --tree: the checkout whose moca3d_cli this process measures (a --against side), else this one.
+_TREE = Path(sys.argv[sys.argv.index("--tree") + 1] if "--tree" in sys.argv else Path(__file__).resolve().parents[1])
+sys.path.insert(0, str(_TREE))
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from rich.table import Table  # noqa: E402
 
 from moca3d_cli.cli import main as cli  # noqa: E402
 from moca3d_cli.console import print_table, set_quiet  # noqa: E402
-from moca3d_cli.data.images import read_photo  # noqa: E402
-from moca3d_cli.data.synth_scenes import SynthConfig, write_synth  # noqa: E402
-from moca3d_cli.model import build_model, save_checkpoint  # noqa: E402
-from moca3d_cli.model.backbone import make_random_original_checkpoint  # noqa: E402
-from moca3d_cli.predictor import (
-    Predictor,  # noqa: E402
-    box_results,  # noqa: E402
-)
-from moca3d_cli.stages.predict_many import JSON_DIGITS, JSONL_EXTRA_DIGITS  # noqa: E402
-from moca3d_cli.stages.train import load_recipe  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+STAGES = ("decode image", "letterbox + normalise", "backbone", "head", "decode/rectify")
 
 
 def coco_results(synth: Path) -> list[dict]:
@@ -58,7 +69,13 @@ def coco_results(synth: Path) -> list[dict]:
     return dets
 
 
-def build(root: Path, n_images: int) -> dict:
+def build(root: Path, n_images: int) -> Path:
+    """Synthetic pictures, their detections, the demo network and the tiny backbone under `root`."""
+    from moca3d_cli.model import build_model, save_checkpoint
+    from moca3d_cli.model.backbone import make_random_original_checkpoint
+    from moca3d_cli.data.synth_scenes import SynthConfig, write_synth
+    from moca3d_cli.stages.train import load_recipe
+
     set_quiet(True)
     try:
         write_synth(SynthConfig(images=n_images, seed=1), root / "synth")
@@ -66,95 +83,239 @@ def build(root: Path, n_images: int) -> dict:
         set_quiet(False)
     recipe = load_recipe("demo", [])
     torch.manual_seed(0)
-    checkpoint = save_checkpoint(root / "demo_random.safetensors", build_model(recipe.model).eval(), recipe.model)
-    backbone = make_random_original_checkpoint(root / "dinov3_tiny.pth", embed_dim=recipe.model.feature_channels,
-                                               depth=2, num_heads=2)
-    dets = coco_results(root / "synth")
-    (root / "dets.json").write_text(json.dumps(dets))
-    return {"images": root / "synth", "dets": dets, "dets_file": root / "dets.json", "checkpoint": checkpoint,
-            "backbone": backbone}
+    save_checkpoint(root / "demo_random.safetensors", build_model(recipe.model).eval(), recipe.model)
+    make_random_original_checkpoint(root / "dinov3_tiny.pth", embed_dim=recipe.model.feature_channels, depth=2,
+                                    num_heads=2)
+    (root / "dets.json").write_text(json.dumps(coco_results(root / "synth")))
+    return root
 
 
-def breakdown(data: dict, predictor: Predictor) -> tuple[dict, int, int]:
-    """Seconds per stage over all images, run as the folder run does (batches of `batch_size` images)."""
-    batch_size = predictor.batch_size
+def _clock() -> tuple[float, float]:
+    return time.perf_counter(), time.process_time()
+
+
+def breakdown(root: Path, predictor) -> tuple[dict, int, int]:
+    """Wall seconds per stage over all images, as the folder run does them (batches of `batch_size`)."""
+    from moca3d_cli.data.images import read_photo
+
     per_file: dict = {}
-    for d in data["dets"]:
+    for d in json.loads((root / "dets.json").read_text()):
         x, y, w, h = d["bbox"]
-        per_file.setdefault(data["images"] / d["file_name"], []).append([x, y, x + w, y + h])
+        per_file.setdefault(root / "synth" / d["file_name"], []).append([x, y, x + w, y + h])
     paths = sorted(per_file)
-    t = dict.fromkeys(("decode image", "letterbox + normalise", "backbone", "head", "decode/rectify",
-                       "JSON line"), 0.0)
-    boxes = 0
-    sync = torch.cuda.synchronize if predictor.device.type == "cuda" else (lambda: None)
-    for start in range(0, len(paths), batch_size):
-        chunk = paths[start:start + batch_size]
-        t0 = time.perf_counter()
+    t = dict.fromkeys(STAGES, 0.0)
+    for start in range(0, len(paths), predictor.batch_size):
+        chunk = paths[start:start + predictor.batch_size]
+        marks = [time.perf_counter()]
         items = [predictor.prepare(read_photo(p), per_file[p], name=str(p), warn=False) for p in chunk]
-        t1 = time.perf_counter()
+        marks.append(time.perf_counter())
         pixels = predictor.pixels(items)
-        t2 = time.perf_counter()
+        marks.append(time.perf_counter())
         feats = predictor.features(pixels)
-        sync()
-        t3 = time.perf_counter()
+        marks.append(time.perf_counter())
         outputs = predictor.heads(items, feats)
-        t4 = time.perf_counter()
-        decoded = predictor.decode(items, *outputs)
-        t5 = time.perf_counter()
-        for it, (dec, _) in zip(items, decoded, strict=True):
-            for r in box_results(it.boxes_px, dec, it.K, it.K_assumed):
-                json.dumps(r.to_dict(JSON_DIGITS + JSONL_EXTRA_DIGITS), allow_nan=False)
-        t6 = time.perf_counter()
-        boxes += len(np.concatenate([it.boxes_px for it in items]))
-        for key, a, b in (("decode image", t0, t1), ("letterbox + normalise", t1, t2), ("backbone", t2, t3),
-                          ("head", t3, t4), ("decode/rectify", t4, t5), ("JSON line", t5, t6)):
+        marks.append(time.perf_counter())
+        predictor.decode(items, *outputs)
+        marks.append(time.perf_counter())
+        for key, a, b in zip(STAGES, marks[:-1], marks[1:], strict=True):
             t[key] += b - a
-    return t, len(paths), boxes
+    return t, len(paths), sum(len(v) for v in per_file.values())
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--images", type=int, default=50)
-    ap.add_argument("--batch-size", type=int, default=8)
-    ap.add_argument("--threads", type=int, default=1, help="torch threads (1: steadier on a shared machine)")
-    ap.add_argument("--device", default="cpu")
-    ap.add_argument("--overlays", action="store_true", help="also write overlays in the CLI run")
-    args = ap.parse_args()
-    torch.set_num_threads(args.threads)
+def measure(root: Path, batch_size: int, overlays: bool) -> dict:
+    """One fresh process's figures: loading, the CLI folder run, the stage breakdown (this process's tree)."""
+    from moca3d_cli.predictor import Predictor
+
+    w0, c0 = _clock()
+    predictor = Predictor.from_files(root / "demo_random.safetensors", root / "dinov3_tiny.pth", device="cpu",
+                                     batch_size=batch_size)
+    w1, c1 = _clock()
+    out = Path(tempfile.mkdtemp(prefix="pred_", dir=root))
+    argv = ["predict", str(root / "synth"), "--detections", str(root / "dets.json"), "--checkpoint",
+            str(root / "demo_random.safetensors"), "--backbone", str(root / "dinov3_tiny.pth"), "--out", str(out),
+            "--device", "cpu", "--batch-size", str(batch_size), "--quiet"] + (["--overlays"] if overlays else [])
+    if cli(argv) != 0:
+        raise SystemExit("the predict run failed")
+    w2, c2 = _clock()
+    set_quiet(False)            # the CLI's --quiet stays set for the process
+    torch.set_num_threads(1)
+    with torch.inference_mode():
+        stages, n_images, n_boxes = breakdown(root, predictor)
+    return {"load_s": w1 - w0, "load_cpu_s": c1 - c0, "run_s": w2 - w1, "run_cpu_s": c2 - c1,
+            "images": n_images, "boxes": n_boxes, "stages_s": stages}
+
+
+def _export(rev: str) -> Path:
+    """`rev`'s files in /tmp (git archive: no worktree, nothing added to the repository)."""
+    sha = subprocess.run(["git", "rev-parse", rev], cwd=ROOT, check=True, capture_output=True,
+                         text=True).stdout.strip()
+    tree = Path(tempfile.gettempdir()) / f"moca3d-bench-{sha[:12]}"
+    if not (tree / "moca3d_cli").is_dir():
+        tree.mkdir(parents=True, exist_ok=True)
+        archive = subprocess.run(["git", "archive", sha], cwd=ROOT, check=True, capture_output=True).stdout
+        subprocess.run(["tar", "-x", "-C", str(tree)], input=archive, check=True)
+    # The recipes are the package `moca3d_cli.pipelines`; an editable install maps it to this checkout's.
+    link = tree / "moca3d_cli" / "pipelines"
+    if not link.exists():
+        link.symlink_to(Path("..") / "pipelines")
+    return tree
+
+
+def _side(tree: Path, root: Path, args) -> dict:
+    cmd = [sys.executable, __file__, "--measure", str(root), "--tree", str(tree), "--batch-size",
+           str(args.batch_size)] + (["--overlays"] if args.overlays else [])
+    env = {**os.environ, "PYTHONPATH": str(tree), "OMP_NUM_THREADS": "1"}
+    done = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    if done.returncode:
+        raise SystemExit(f"{tree}: the measurement failed:\n{done.stderr[-3000:]}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def against(rev: str, args) -> None:
+    sides = {"A": ROOT, "B": _export(rev)}
+    with tempfile.TemporaryDirectory() as tmp:
+        root = build(Path(tmp), args.images)
+        runs: dict = {"A": [], "B": []}
+        for r in range(args.rounds):
+            for name, tree in sides.items():
+                runs[name].append(_side(tree, root, args))
+                m = runs[name][-1]
+                print(f"round {r + 1} {name}: load {m['load_s']:.2f} s, run {m['run_s']:.2f} s "
+                      f"({m['run_cpu_s']:.2f} s CPU), head {1000 * m['stages_s']['head'] / m['images']:.1f} ms/image",
+                      flush=True)
+    n = runs["A"][0]["images"]
+    rows = {"model loading, wall s": lambda m: m["load_s"], "model loading, CPU s": lambda m: m["load_cpu_s"],
+            "folder run, images/s (wall)": lambda m: n / m["run_s"],
+            "folder run, images per CPU s": lambda m: n / m["run_cpu_s"]}
+    rows.update({f"{k}, ms/image": (lambda m, k=k: 1000 * m["stages_s"][k] / n) for k in STAGES})
+    table = Table(title=f"predict, {n} images, {runs['A'][0]['boxes']} boxes, batch {args.batch_size}, 1 thread: "
+                        f"A = this tree vs B = {rev}, median of {args.rounds} interleaved rounds; load average "
+                        f"{os.getloadavg()[0]:.1f}")
+    for col in ("measure", "A", "B", "A / B"):
+        table.add_column(col, justify="right")
+    for label, f in rows.items():
+        a, b = (statistics.median(f(m) for m in runs[s]) for s in "AB")
+        table.add_row(label, f"{a:.2f}", f"{b:.2f}", f"{a / b:.2f}")
+    print_table(table)
+
+
+_WORST = """
+import json, resource, sys, time
+sys.path.insert(0, {root!r})
+import numpy as np
+from moca3d_cli import Predictor
+p = Predictor.from_files({ckpt!r}, {backbone!r}, device="cpu", threads=1)
+rgb = np.random.default_rng(0).integers(0, 255, (720, 1280, 3), dtype=np.uint8)
+rng = np.random.default_rng(1)
+xy = rng.uniform(0, 1100, ({n}, 2)) * [1, 0.5]
+boxes = np.concatenate([xy, xy + rng.uniform(20, 180, ({n}, 2))], axis=1).clip(0, [1280, 720, 1280, 720])
+t = time.perf_counter()
+try:
+    outcome = "ok: " + str(len({call}))
+except Exception as exc:
+    outcome = type(exc).__name__ + ": " + str(exc)
+print(json.dumps({{"peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                  "s": time.perf_counter() - t, "outcome": outcome}}))
+"""
+
+
+def _chunk(kind: bytes, data: bytes) -> bytes:
+    return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+
+def hostile_files(root: Path) -> dict[str, Path]:
+    """A 1-bit PNG declaring 32000 x 32000 (~100 KB), a JPEG whose header declares 15000 x 12000
+    (past Pillow's bomb check), a 2 GiB sparse .jpg (no disk)."""
+    import cv2
+
+    z, row = zlib.compressobj(9), bytes(1 + 4000)
+    body = b"".join(z.compress(row) for _ in range(32000)) + z.flush()
+    png = root / "declares_32000x32000.png"
+    png.write_bytes(b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", struct.pack(">IIBBBBB", 32000, 32000, 1, 0, 0, 0, 0))
+                    + _chunk(b"IDAT", body) + _chunk(b"IEND", b""))
+    raw = bytearray(cv2.imencode(".jpg", np.full((64, 64, 3), 128, np.uint8))[1].tobytes())
+    sof = raw.index(b"\xff\xc0")
+    raw[sof + 5:sof + 9] = struct.pack(">HH", 12000, 15000)
+    jpeg = root / "declares_15000x12000.jpg"
+    jpeg.write_bytes(bytes(raw))
+    sparse = root / "sparse_2GiB.jpg"
+    with open(sparse, "wb") as f:
+        f.truncate(2 << 30)
+    return {"png": png, "jpeg": jpeg, "sparse": sparse}
+
+
+def worst_case(n_boxes: int) -> None:
+    """Peak RSS of a fresh process that loads the demo network and predicts one hostile input."""
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
-        data = build(root, args.images)
-        n_files = len({d["file_name"] for d in data["dets"]})
-        argv = ["predict", str(data["images"]), "--detections", str(data["dets_file"]), "--checkpoint",
-                str(data["checkpoint"]), "--backbone", str(data["backbone"]), "--out", str(root / "pred"),
-                "--device", args.device, "--batch-size", str(args.batch_size), "--quiet"]
-        # Loading first, in this fresh process: the imports (transformers' DINOv3) are most of it.
-        t0 = time.perf_counter()
-        predictor = Predictor.from_files(data["checkpoint"], data["backbone"], device=args.device,
-                                         batch_size=args.batch_size)
-        load_s = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        if cli(argv + (["--overlays"] if args.overlays else [])) != 0:
-            raise SystemExit("the predict run failed")
-        wall = time.perf_counter() - t0
-        set_quiet(False)            # the CLI's --quiet stays set for the process
-        stages, n_images, n_boxes = breakdown(data, predictor)
+        from moca3d_cli.model import build_model, save_checkpoint
+        from moca3d_cli.model.backbone import make_random_original_checkpoint
+        from moca3d_cli.stages.train import load_recipe
 
-    table = Table(title=f"predict: {n_images} images, {n_boxes} boxes, batch {args.batch_size}, "
-                        f"{args.threads} torch thread(s), {args.device}")
-    table.add_column("stage")
-    table.add_column("ms / image", justify="right")
-    table.add_column("share", justify="right")
-    total = sum(stages.values())
-    for name, sec in stages.items():
-        table.add_row(name, f"{1000 * sec / n_images:.1f}", f"{100 * sec / total:.0f} %")
-    table.add_row("sum of stages", f"{1000 * total / n_images:.1f}", "100 %")
+        mc = load_recipe("demo", []).model
+        ckpt = save_checkpoint(root / "demo.safetensors", build_model(mc).eval(), mc)
+        backbone = make_random_original_checkpoint(root / "tiny.pth", embed_dim=mc.feature_channels, depth=2,
+                                                   num_heads=2)
+        files = hostile_files(root)
+        cases = {"baseline: one box on a 1280x720 array": ("p(rgb, boxes[:1], color='rgb')", 1),
+                 "PNG declaring 32000x32000 (125 KB)": (f"p({str(files['png'])!r}, boxes[:1])", 1),
+                 "JPEG declaring 15000x12000 = 180 MP": (f"p({str(files['jpeg'])!r}, [[0, 0, 9000, 9000]])", 1),
+                 "2 GiB sparse .jpg": (f"p({str(files['sparse'])!r}, boxes[:1])", 1),
+                 f"{n_boxes} boxes on one 1280x720 array": ("p(rgb, boxes, color='rgb')", n_boxes)}
+        from moca3d_cli.recipe_loader import read_recipe
+
+        limits = read_recipe("demo")[0]["predict"]
+        table = Table(title=f"predict's worst single inputs: demo network, tiny backbone, 1 thread, peak RSS of a "
+                            f"fresh process (loading included); max_pixels {limits['max_pixels']:,}, max_file_mb "
+                            f"{limits['max_file_mb']}, head_memory_mb {limits['head_memory_mb']}")
+        for col in ("input", "peak RSS MB", "s", "outcome"):
+            table.add_column(col)
+        for name, (call, n) in cases.items():
+            code = _WORST.format(root=str(ROOT), ckpt=str(ckpt), backbone=str(backbone), n=n, call=call)
+            done = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True,
+                                  env={**os.environ, "OMP_NUM_THREADS": "1"})
+            m = json.loads(done.stdout.strip().splitlines()[-1])
+            table.add_row(name, f"{m['peak_mb']:.0f}", f"{m['s']:.1f}", m["outcome"][:110])
+            print(f"{name}: peak {m['peak_mb']:.0f} MB, {m['s']:.1f} s, {m['outcome'][:110]}", flush=True)
+        print_table(table)
+
+
+def plain(args) -> None:
+    with tempfile.TemporaryDirectory() as tmp:
+        root = build(Path(tmp), args.images)
+        m = _side(ROOT, root, args)
+    n = m["images"]
+    table = Table(title=f"predict: {n} images, {m['boxes']} boxes, batch {args.batch_size}, 1 torch thread, cpu")
+    for col in ("stage", "ms / image", "share"):
+        table.add_column(col, justify="right" if col != "stage" else "left")
+    total = sum(m["stages_s"].values())
+    for name, sec in m["stages_s"].items():
+        table.add_row(name, f"{1000 * sec / n:.1f}", f"{100 * sec / total:.0f} %")
+    table.add_row("sum of stages", f"{1000 * total / n:.1f}", "100 %")
     print_table(table)
-    print(f"model loading in a fresh process (imports included): {load_s:.2f} s")
-    print(f"CLI folder run ({n_files} images with boxes{', overlays' if args.overlays else ''}; it loads the "
-          f"models once more, imports warm, and writes the manifest): {wall:.2f} s wall = {n_files / wall:.2f} "
-          f"images/s, {n_boxes / wall:.1f} boxes/s")
+    print(f"model loading in a fresh process: {m['load_s']:.2f} s ({m['load_cpu_s']:.2f} s CPU)")
+    print(f"CLI folder run ({n} images{', overlays' if args.overlays else ''}; it loads the models once more): "
+          f"{m['run_s']:.2f} s wall = {n / m['run_s']:.2f} images/s, {m['run_cpu_s']:.2f} s CPU")
 
 
 if __name__ == "__main__":
-    main()
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--images", type=int, default=50)
+    ap.add_argument("--batch-size", type=int, default=8)
+    ap.add_argument("--overlays", action="store_true", help="also write overlays in the CLI run")
+    ap.add_argument("--against", metavar="REV", help="compare with this git revision (interleaved, 1 thread)")
+    ap.add_argument("--rounds", type=int, default=3, help="with --against: A, B rounds")
+    ap.add_argument("--worst-case", action="store_true", help="peak memory for single hostile inputs")
+    ap.add_argument("--boxes", type=int, default=5000, help="with --worst-case: detections on one picture")
+    ap.add_argument("--measure", help=argparse.SUPPRESS)
+    ap.add_argument("--tree", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.measure:
+        torch.set_num_threads(1)
+        print(json.dumps(measure(Path(args.measure), args.batch_size, args.overlays)))
+    elif args.against:
+        against(args.against, args)
+    elif args.worst_case:
+        worst_case(args.boxes)
+    else:
+        plain(args)

@@ -71,9 +71,9 @@ def coco_results(synth: Path) -> list[dict]:
 
 def build(root: Path, n_images: int) -> Path:
     """Synthetic pictures, their detections, the demo network and the tiny backbone under `root`."""
+    from moca3d_cli.data.synth_scenes import SynthConfig, write_synth
     from moca3d_cli.model import build_model, save_checkpoint
     from moca3d_cli.model.backbone import make_random_original_checkpoint
-    from moca3d_cli.data.synth_scenes import SynthConfig, write_synth
     from moca3d_cli.stages.train import load_recipe
 
     set_quiet(True)

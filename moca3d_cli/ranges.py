@@ -66,8 +66,10 @@ RANGES: dict[str, dict[str, Range]] = {
     "features": {"batch_size": AT_LEAST_1, "num_workers": AT_LEAST_0},
     "eval": {"batch_size": AT_LEAST_1, "num_workers": AT_LEAST_0, "baseline_height_m": POSITIVE,
              "match_iou": FRACTION, "cuboid_tol_deg": AT_LEAST_0},
+    # A picture reduced below 64 px is no picture (max_side_px=-5 once predicted from 1x1 pixels).
     "predict": {"batch_size": AT_LEAST_1, "decode_workers": AT_LEAST_0, "control_thickness_px": AT_LEAST_1,
-                "max_side_px": AT_LEAST_1},
+                "max_side_px": Range(64), "max_pixels": AT_LEAST_1, "max_file_mb": POSITIVE,
+                "head_memory_mb": POSITIVE},
 }
 
 

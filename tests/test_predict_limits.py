@@ -131,7 +131,7 @@ def test_max_side_px_must_be_a_real_size(models, tmp_path, capsys):
     image = _picture(tmp_path / "a.jpg")
     code, err, _ = _predict(models, [str(image), "--box", "10,10,100,100", "--out", str(tmp_path / "o"),
                                   "predict.max_side_px=-5"], capsys)
-    assert code == 1 and len(err) == 1 and "predict.max_side_px=-5" in err[0], err
+    assert code == 1 and len(err) == 1 and "predict.max_side_px must be ≥ 64, got -5" in err[0], err
 
 
 def test_overlays_are_named_uniquely(models, tmp_path, capsys):

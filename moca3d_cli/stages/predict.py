@@ -25,7 +25,7 @@ from ..model.backbone import checkpoint_file
 from ..predictor import box_results, check_boxes
 from .predict_many import JSON_DIGITS, Detection, clip_detections, read_detections, run_predict_many
 from .predict_output import detection_fields, overlay_labels, round_floats, write_control, write_png
-from .predict_setup import PredictConfig, check_config, is_video, load_predictor, read_limits, train_run
+from .predict_setup import PredictConfig, is_video, load_predictor, read_limits, train_run
 
 PREDICTIONS_FILE = "predictions.json"
 OVERLAY_FILE = "overlay.png"
@@ -39,7 +39,6 @@ def run_predict(cfg: PredictConfig, inputs: list[Path], out: Path, *, checkpoint
                 overwrite: bool = False) -> dict:
     """Predict into `out`. One image (boxes typed, in a box file or in --detections): predictions.json +
     overlay.png (returned); folders, several images, videos: predictions.jsonl (stats)."""
-    check_config(cfg)
     inputs = [Path(p) for p in inputs]
     if not inputs:
         raise MocaError("predict: name an image, a folder of images or a video")

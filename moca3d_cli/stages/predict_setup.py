@@ -17,8 +17,6 @@ from ..errors import MocaError
 from ..predictor import Predictor
 
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v")
-# A picture reduced below this is no picture (predict.max_side_px=-5 once predicted from 1x1 pixels).
-MIN_SIDE_PX = 64
 
 
 @dataclass
@@ -105,17 +103,6 @@ def train_run(checkpoint: Path) -> Path | None:
 
 def is_video(path: Path) -> bool:
     return Path(path).suffix.lower() in VIDEO_SUFFIXES
-
-
-def check_config(cfg: PredictConfig) -> PredictConfig:
-    """The limits make sense before anything is read: a MocaError names the key."""
-    if cfg.max_side_px < MIN_SIDE_PX:
-        raise MocaError(f"predict.max_side_px={cfg.max_side_px}: must be at least {MIN_SIDE_PX} px (pictures "
-                        f"longer than this are decoded reduced; the network itself sees 512)")
-    for key in ("max_pixels", "max_file_mb", "head_memory_mb"):
-        if not getattr(cfg, key) > 0:
-            raise MocaError(f"predict.{key}={getattr(cfg, key)}: must be positive")
-    return cfg
 
 
 def read_limits(cfg: PredictConfig) -> ReadLimits:

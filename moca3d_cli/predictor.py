@@ -236,7 +236,8 @@ def _recipe_predict() -> dict:
 class Predictor:
     """The MoCA3D network and its frozen DINOv3, loaded once; call it on images and their 2D boxes.
 
-    `limits`: what a picture may claim before it is decoded (file size, pixels; data/images.py);
+    `limits`: what a picture may claim before it is decoded (file size, pixels; data/images.py; None:
+    the recipe's predict.max_pixels and predict.max_file_mb);
     `head_memory_mb`: the head's working-memory budget, which sets how many boxes go through it at once;
     `threads`: torch's CPU threads (None: the CLI's choice, the cores other processes leave free)."""
 
@@ -262,7 +263,10 @@ class Predictor:
         self.checkpoint, self.backbone_path = checkpoint, backbone_path
         # the recipe's prepare.min_area_px: boxes smaller than training ever saw get a warning (None: no check)
         self.min_box_area_px = min_box_area_px
-        self.limits = limits or ReadLimits()
+        if limits is None:
+            recipe = _recipe_predict()
+            limits = ReadLimits(int(recipe["max_pixels"]), int(float(recipe["max_file_mb"]) * 2 ** 20))
+        self.limits = limits.check()
         budget = float(_recipe_predict()["head_memory_mb"] if head_memory_mb is None else head_memory_mb)
         self.head_boxes = max(1, int(budget * 2 ** 20 // head_box_bytes(mc)))
 
@@ -273,8 +277,7 @@ class Predictor:
                    head_memory_mb: float | None = None, threads: int | None = None) -> "Predictor":
         """Load a MoCA3D checkpoint and its DINOv3 (paths, or Hugging Face Hub ids `ORG/NAME[:file]`).
 
-        `model_overrides`: architecture a checkpoint without a recorded config cannot tell, e.g. {"nhead": 2}.
-        `limits` None: the recipe's predict.max_pixels and predict.max_file_mb."""
+        `model_overrides`: architecture a checkpoint without a recorded config cannot tell, e.g. {"nhead": 2}."""
         from .hub import resolve_backbone, resolve_checkpoint
         from .model import load_model
         from .model.backbone import load_backbone
@@ -284,9 +287,6 @@ class Predictor:
         if not checkpoint.is_file():
             raise MocaError(f"{checkpoint}: checkpoint not found (a MoCA3D .safetensors or torch.save'd state dict)")
         backbone = resolve_backbone(backbone)
-        if limits is None:
-            recipe = _recipe_predict()
-            limits = ReadLimits(int(recipe["max_pixels"]), int(float(recipe["max_file_mb"]) * 2 ** 20))
         configure_threads(threads)         # before the first torch work, as the CLI does
         dev = resolve_device(device)
         model = load_model(checkpoint, **(model_overrides or {})).to(dev)

@@ -159,6 +159,7 @@ predict:
   batch_size: 8                  # images per backbone pass
   decode_workers: 2              # many images: threads decoding the next pictures while the network runs
   overlays: false                # many images: overlays/<image>.png (a video: overlay.mp4)
+  free_corners: false            # overlays: also the network's 8 free corners (the rectified cuboid is always drawn)
   min_score: 0.0                 # detections: keep score >= min_score
   categories: []                 # detections: keep these category_id (empty: all)
   ignore_exif: false             # read pictures in stored orientation (boxes then refer to stored pixels)

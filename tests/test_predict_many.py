@@ -395,9 +395,13 @@ def test_one_schema_for_box_detections_and_folder_runs(folder, tmp_path):
     assert main(["predict", str(image), *args, "--out", str(tmp_path / "box"), *common]) == 0
     assert main(["predict", str(image), str(image), "--detections", str(tmp_path / "coco.json"), "--out",
                  str(tmp_path / "many"), *common]) == 0
-    for run in ("det", "box"):
+    assert main(["predict", str(image), *args, "--out", str(tmp_path / "free"), *common,
+                 "predict.free_corners=true"]) == 0
+    for run in ("det", "box", "free"):
         assert sorted(p.name for p in (tmp_path / run).iterdir()) == ["manifest.json", "overlay.png",
                                                                        "predictions.json"]
+    plain, free = (cv2.imread(str(tmp_path / run / "overlay.png")).astype(int) for run in ("box", "free"))
+    assert (np.abs(plain - free).sum(axis=2) > 30).sum() > 50          # the free corners' labels drawn
     det = json.loads((tmp_path / "det" / "predictions.json").read_text())["objects"]
     box = json.loads((tmp_path / "box" / "predictions.json").read_text())["objects"]
     lines = _lines(tmp_path / "many" / "predictions.jsonl")[:len(mine)]

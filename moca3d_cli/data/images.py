@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 import torch
 
+from ..console import log
 from ..errors import MocaError
 from ..geometry import Letterbox, letterbox, letterbox_image
 
@@ -134,6 +135,9 @@ def _reduction(path: Path, stored: tuple[int, int, str], max_side_px: int | None
     if fmt == "JPEG" or pixels_ok(1):
         fit = [f for f, _ in _REDUCED if pixels_ok(f) and side_ok(f)] or [f for f, _ in _REDUCED if pixels_ok(f)]
         if fit:
+            if not pixels_ok(1):
+                log(f"predict: {path}: {w}x{h} pixels ({w * h / 1e6:.0f} MP) is over predict.max_pixels="
+                    f"{limits.max_pixels}; decoded at 1/{fit[0]}")
             return fit[0]
     raise MocaError(f"{path}: {w}x{h} pixels ({w * h / 1e6:.0f} MP) exceeds predict.max_pixels="
                     f"{limits.max_pixels} ({limits.max_pixels / 1e6:.0f} MP); scale the picture down first"

@@ -106,7 +106,8 @@ def run_predict_image(cfg: PredictConfig, image: Path, boxes: list[list[float]],
         inputs.append(input_ref("train", run, "train"))
     with publish(out, "predict", params, inputs, overwrite=overwrite) as pub:
         (pub.path / PREDICTIONS_FILE).write_text(json.dumps(result, indent=1, allow_nan=False) + "\n")
-        write_png(pub.path / OVERLAY_FILE, draw.draw_results(photo.rgb, results, overlay_labels(dets), photo.scale))
+        write_png(pub.path / OVERLAY_FILE, draw.draw_results(photo.rgb, results, overlay_labels(dets), photo.scale,
+                                                                    cfg.free_corners))
         _extras(cfg, pub.path, photo, item, predictor, dec, heatmaps, ids)
         pub.stats = {"boxes": len(results), "K_assumed": item.K_assumed}
     log(f"predict: {len(results)} box(es) -> {out / PREDICTIONS_FILE}, {out / OVERLAY_FILE}"

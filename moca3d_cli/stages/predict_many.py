@@ -505,8 +505,8 @@ class _Batches:
         self.pending.clear()
 
     def _overlay(self, item: Item, boxes: list | None, kept: list[Detection]) -> None:
-        image = (draw_results(item.photo.rgb, boxes, overlay_labels(kept), item.photo.scale) if boxes is not None
-                 else item.photo.rgb)
+        image = (draw_results(item.photo.rgb, boxes, overlay_labels(kept), item.photo.scale, self.cfg.free_corners)
+                 if boxes is not None else item.photo.rgb)
         if item.frame is not None:
             self.sink.write(image)
         elif boxes is not None:

@@ -31,6 +31,7 @@ class PredictConfig:
     control: bool   # one image: write control/ (edge and depth maps for generation pipelines)
     control_thickness_px: int
     overlays: bool   # many images: overlays/<image>.png (videos: overlay.mp4)
+    free_corners: bool   # overlays: also the network's 8 free corners with their indices (else the cuboid only)
     min_score: float   # detections: keep score >= min_score
     categories: list   # detections: keep these category_id (empty: all)
     ignore_exif: bool   # read pictures in stored orientation (boxes refer to the stored pixels)

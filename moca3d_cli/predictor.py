@@ -263,11 +263,13 @@ class Predictor:
         self.checkpoint, self.backbone_path = checkpoint, backbone_path
         # the recipe's prepare.min_area_px: boxes smaller than training ever saw get a warning (None: no check)
         self.min_box_area_px = min_box_area_px
+        recipe = _recipe_predict()
         if limits is None:
-            recipe = _recipe_predict()
             limits = ReadLimits(int(recipe["max_pixels"]), int(float(recipe["max_file_mb"]) * 2 ** 20))
         self.limits = limits.check()
-        budget = float(_recipe_predict()["head_memory_mb"] if head_memory_mb is None else head_memory_mb)
+        # a path's longer side past this is decoded reduced (the CLI's predict.max_side_px)
+        self.max_side_px = int(recipe["max_side_px"])
+        budget = float(recipe["head_memory_mb"] if head_memory_mb is None else head_memory_mb)
         self.head_boxes = max(1, int(budget * 2 ** 20 // head_box_bytes(mc)))
 
     @classmethod
@@ -304,7 +306,8 @@ class Predictor:
         if isinstance(image, Photo):
             return image
         if isinstance(image, (str, Path)):
-            return read_photo(image, apply_exif, max_side_px, self.limits)
+            return read_photo(image, apply_exif, self.max_side_px if max_side_px is None else max_side_px,
+                              self.limits)
         rgb = as_rgb8(image, name)
         if np.asarray(image).ndim == 3 and np.asarray(image).shape[2] >= 3:
             if color not in COLORS:

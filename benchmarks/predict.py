@@ -95,7 +95,8 @@ def _clock() -> tuple[float, float]:
 
 
 def breakdown(root: Path, predictor) -> tuple[dict, int, int]:
-    """Wall seconds per stage over all images, as the folder run does them (batches of `batch_size`)."""
+    """CPU seconds per stage over all images (one thread: the stage's own work, however busy the machine),
+    as the folder run does them (batches of `batch_size`)."""
     from moca3d_cli.data.images import read_photo
 
     per_file: dict = {}
@@ -106,17 +107,17 @@ def breakdown(root: Path, predictor) -> tuple[dict, int, int]:
     t = dict.fromkeys(STAGES, 0.0)
     for start in range(0, len(paths), predictor.batch_size):
         chunk = paths[start:start + predictor.batch_size]
-        marks = [time.perf_counter()]
+        marks = [time.process_time()]
         items = [predictor.prepare(read_photo(p), per_file[p], name=str(p), warn=False) for p in chunk]
-        marks.append(time.perf_counter())
+        marks.append(time.process_time())
         pixels = predictor.pixels(items)
-        marks.append(time.perf_counter())
+        marks.append(time.process_time())
         feats = predictor.features(pixels)
-        marks.append(time.perf_counter())
+        marks.append(time.process_time())
         outputs = predictor.heads(items, feats)
-        marks.append(time.perf_counter())
+        marks.append(time.process_time())
         predictor.decode(items, *outputs)
-        marks.append(time.perf_counter())
+        marks.append(time.process_time())
         for key, a, b in zip(STAGES, marks[:-1], marks[1:], strict=True):
             t[key] += b - a
     return t, len(paths), sum(len(v) for v in per_file.values())
@@ -180,14 +181,14 @@ def against(rev: str, args) -> None:
             for name, tree in sides.items():
                 runs[name].append(_side(tree, root, args))
                 m = runs[name][-1]
+                head_ms = 1000 * m["stages_s"]["head"] / m["images"]
                 print(f"round {r + 1} {name}: load {m['load_s']:.2f} s, run {m['run_s']:.2f} s "
-                      f"({m['run_cpu_s']:.2f} s CPU), head {1000 * m['stages_s']['head'] / m['images']:.1f} ms/image",
-                      flush=True)
+                      f"({m['run_cpu_s']:.2f} s CPU), head {head_ms:.1f} CPU ms/image", flush=True)
     n = runs["A"][0]["images"]
     rows = {"model loading, wall s": lambda m: m["load_s"], "model loading, CPU s": lambda m: m["load_cpu_s"],
             "folder run, images/s (wall)": lambda m: n / m["run_s"],
             "folder run, images per CPU s": lambda m: n / m["run_cpu_s"]}
-    rows.update({f"{k}, ms/image": (lambda m, k=k: 1000 * m["stages_s"][k] / n) for k in STAGES})
+    rows.update({f"{k}, CPU ms/image": (lambda m, k=k: 1000 * m["stages_s"][k] / n) for k in STAGES})
     table = Table(title=f"predict, {n} images, {runs['A'][0]['boxes']} boxes, batch {args.batch_size}, 1 thread: "
                         f"A = this tree vs B = {rev}, median of {args.rounds} interleaved rounds; load average "
                         f"{os.getloadavg()[0]:.1f}")
@@ -286,7 +287,7 @@ def plain(args) -> None:
         m = _side(ROOT, root, args)
     n = m["images"]
     table = Table(title=f"predict: {n} images, {m['boxes']} boxes, batch {args.batch_size}, 1 torch thread, cpu")
-    for col in ("stage", "ms / image", "share"):
+    for col in ("stage", "CPU ms / image", "share"):
         table.add_column(col, justify="right" if col != "stage" else "left")
     total = sum(m["stages_s"].values())
     for name, sec in m["stages_s"].items():

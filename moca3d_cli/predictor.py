@@ -38,6 +38,7 @@ from .errors import MocaError
 from .geometry import Letterbox, letterbox, unproject, virtual_to_depth
 from .geometry.camera import VIRTUAL_FOCAL_PX, VIRTUAL_HEIGHT_PX
 from .geometry.cuboid import infer_vertex_order, kabsch_cuboid
+from .inference import model_inputs
 
 # A focal length outside this multiple of the image height is a typo, not a lens (FOV 180° .. 0.06°):
 # it would push metric depths to overflow and the JSON to `Infinity`.
@@ -373,7 +374,8 @@ class Predictor:
         with torch.inference_mode():
             for start in range(0, n, self.head_boxes):
                 sl = slice(start, start + self.head_boxes)
-                out = self.model(feats[owner[sl]], box_norm[sl], masks[owner[sl]])
+                part = {"features": feats[owner[sl]], "box_norm": box_norm[sl], "padding_mask": masks[owner[sl]]}
+                out = self.model(*model_inputs(self.model, part))
                 corners[sl] = out["corners_px"].float().cpu().numpy()
                 depths[sl] = out["depths_virtual"].float().cpu().numpy()
                 if heatmaps and "heatmaps" in out:

@@ -10,6 +10,7 @@ Pictures are read as displayed (EXIF orientation applied, data/images.py `read_p
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -25,7 +26,16 @@ from ..model.backbone import checkpoint_file
 from ..predictor import box_results, check_boxes
 from .predict_many import JSON_DIGITS, Detection, clip_detections, read_detections, run_predict_many
 from .predict_output import detection_fields, overlay_labels, round_floats, write_control, write_png
-from .predict_setup import PredictConfig, is_video, load_predictor, read_limits, train_run
+from .predict_setup import (
+    PredictConfig,
+    is_video,
+    load_predictor,
+    parse_K,
+    parse_numbers,
+    read_boxes_file,
+    read_limits,
+    train_run,
+)
 
 PREDICTIONS_FILE = "predictions.json"
 OVERLAY_FILE = "overlay.png"
@@ -33,12 +43,34 @@ HEATMAPS_FILE = "heatmaps.png"
 CONTROL_DIR = "control"
 
 
+def run_predict_command(sections: dict, inputs: list[Path], out: Path, *, checkpoint, backbone, box: list[str],
+                        boxes: Path | None, detections: Path | None, K: str | None, resume: bool,
+                        overwrite: bool) -> dict:
+    """`moca3d predict`: the boxes typed (`--box X1,Y1,X2,Y2`) and from a box file or folder, the intrinsics
+    `FX,FY,CX,CY`, the recipe's predict section (warning below the training filter's smallest box unless it
+    names its own) and the command line's model.nhead, then `run_predict`."""
+    cfg = sections["predict"]
+    if cfg.min_box_area_px is None:  # the training filter's smallest box is the one definition of "too small"
+        cfg = dataclasses.replace(cfg, min_box_area_px=sections["prepare.min_area_px"])
+    given = [parse_numbers(b, 4, "--box") for b in box]
+    ids = list(range(len(given)))
+    boxes_dir = boxes if boxes is not None and boxes.is_dir() else None
+    if boxes is not None and boxes_dir is None:
+        more, more_ids = read_boxes_file(boxes)
+        given += more
+        ids += more_ids
+    return run_predict(cfg, inputs, out, checkpoint=checkpoint, backbone=backbone, boxes=given or None, ids=ids,
+                       boxes_dir=boxes_dir, detections=detections, K=parse_K(K), resume=resume, overwrite=overwrite,
+                       nhead=sections["model.nhead"])
+
+
 def run_predict(cfg: PredictConfig, inputs: list[Path], out: Path, *, checkpoint, backbone,
                 boxes: list[list[float]] | None = None, ids: list | None = None, boxes_dir: Path | None = None,
                 detections: Path | None = None, K: np.ndarray | None = None, resume: bool = False,
-                overwrite: bool = False) -> dict:
+                overwrite: bool = False, nhead: int | None = None) -> dict:
     """Predict into `out`. One image (boxes typed, in a box file or in --detections): predictions.json +
-    overlay.png (returned); folders, several images, videos: predictions.jsonl (stats)."""
+    overlay.png (returned); folders, several images, videos: predictions.jsonl (stats).
+    `nhead`: the head count of a checkpoint that records no config."""
     inputs = [Path(p) for p in inputs]
     if not inputs:
         raise MocaError("predict: name an image, a folder of images or a video")
@@ -50,9 +82,9 @@ def run_predict(cfg: PredictConfig, inputs: list[Path], out: Path, *, checkpoint
         with out_lock(out):  # the JSONL grows in place, so two runs on one --out must not interleave
             return run_predict_many(cfg, inputs, out, checkpoint=checkpoint, backbone=backbone, boxes=boxes,
                                     boxes_dir=boxes_dir, detections=detections, K=K, resume=resume,
-                                    overwrite=overwrite)
+                                    overwrite=overwrite, nhead=nhead)
     return run_predict_image(cfg, inputs[0], boxes or [], out, checkpoint=checkpoint, backbone=backbone, ids=ids,
-                             K=K, overwrite=overwrite, detections=detections)
+                             K=K, overwrite=overwrite, detections=detections, nhead=nhead)
 
 
 def _image_boxes(cfg: PredictConfig, image: Path, photo, boxes, ids, detections: Path | None):
@@ -75,14 +107,14 @@ def _image_boxes(cfg: PredictConfig, image: Path, photo, boxes, ids, detections:
 
 def run_predict_image(cfg: PredictConfig, image: Path, boxes: list[list[float]], out: Path, *, checkpoint, backbone,
                       ids: list | None = None, K: np.ndarray | None = None, overwrite: bool = False,
-                      detections: Path | None = None) -> dict:
+                      detections: Path | None = None, nhead: int | None = None) -> dict:
     """Predict the cuboid of every box of `image` into `out`; returns the predictions.json content."""
     image, out = Path(image), Path(out)
     photo = read_photo(image, not cfg.ignore_exif, cfg.max_side_px, read_limits(cfg))
     boxes_px, dets, ids = _image_boxes(cfg, image, photo, boxes, ids, detections)
     if out.exists() and not overwrite and any(out.iterdir()):
         raise MocaError(f"{out}: already exists; choose another --out or pass --overwrite")
-    predictor = load_predictor(cfg, checkpoint, backbone)
+    predictor = load_predictor(cfg, checkpoint, backbone, nhead)
     item = predictor.prepare(photo, boxes_px, K, name=str(image))
     [(dec, heatmaps)] = predictor.run([item], heatmaps=cfg.heatmaps)
     if not dec["valid"].all():

@@ -4,7 +4,7 @@ Boxes come from a COCO results file (`--detections`: what YOLO, DETR, Grounding 
 export), from a box file per picture (`--boxes DIR`), or from `--box`/`--boxes FILE` applied to every
 picture. Each line of `predictions.jsonl` is one
 box: the image (and video frame), the detection's index in the file, its score and category, and
-the prediction (`predict.object_json`). A picture that cannot be read is reported by name and
+the prediction (`BoxResult.to_dict`). A picture that cannot be read is reported by name and
 skipped; the run goes on and counts it.
 
 The folder is written in place and is complete when `manifest.json` appears (last). Lines are
@@ -27,7 +27,7 @@ from typing import Iterator
 import cv2
 import numpy as np
 
-from ..artifacts import MANIFEST, input_ref, sha256_file, write_manifest
+from ..artifacts import MANIFEST, input_ref, sha256_file, write_atomic, write_manifest
 from ..console import log, progress_bar
 from ..data.images import Photo, read_photo
 from ..draw import draw_results
@@ -232,9 +232,7 @@ def read_done(path: Path) -> set:
         counts[key] = counts.get(key, 0) + 1
     done = {key for key, n, _ in records if counts[key] == n}
     if len(whole) != len(raw) or len(done) != len(counts):
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_bytes(b"".join(line + b"\n" for key, _, line in records if key in done))
-        os.replace(tmp, path)
+        write_atomic(path, b"".join(line + b"\n" for key, _, line in records if key in done))
     return done
 
 
@@ -370,14 +368,14 @@ def _lines(item: Item, results: list, kept: list[Detection], prepared) -> str:
 def run_predict_many(cfg: PredictConfig, inputs: list[Path], out: Path, *, checkpoint, backbone,
                      boxes: list[list[float]] | None = None, boxes_dir: Path | None = None,
                      detections: Path | None = None, K: np.ndarray | None = None, resume: bool = False,
-                     overwrite: bool = False) -> dict:
+                     overwrite: bool = False, nhead: int | None = None) -> dict:
     """Predict every box of every picture into `out`/predictions.jsonl; returns the run's stats."""
     out = Path(out)
     dets, source = _box_source(cfg, boxes, boxes_dir, detections)
     entries = _list_inputs(inputs)
     videos = [p for p, _ in entries if is_video(p)]
     _check_out(out, cfg, bool(videos), resume, overwrite)
-    predictor = load_predictor(cfg, checkpoint, backbone)
+    predictor = load_predictor(cfg, checkpoint, backbone, nhead)
 
     if overwrite and not resume and out.exists():
         shutil.rmtree(out)

@@ -39,8 +39,7 @@ class PredictConfig:
     max_pixels: int   # a picture whose header declares more is decoded reduced (JPEG) or refused, never decoded
     max_file_mb: float   # a bigger picture file is refused before it is read
     head_memory_mb: float   # the head's working-memory budget: it sets how many boxes go through it at once
-    min_box_area_px: Optional[float]   # warn below this 512-frame area; None: the recipe's prepare.min_area_px
-    nhead: Optional[int]   # head count of a checkpoint that records no config (model.nhead=N); None: its own
+    min_box_area_px: Optional[float]   # warn below this letterbox-frame area; None: the recipe's prepare.min_area_px
 
 
 def parse_numbers(text: str, count: int, what: str) -> list[float]:
@@ -110,11 +109,12 @@ def read_limits(cfg: PredictConfig) -> ReadLimits:
     return ReadLimits(int(cfg.max_pixels), int(cfg.max_file_mb * 2 ** 20))
 
 
-def load_predictor(cfg: PredictConfig, checkpoint, backbone) -> Predictor:
-    """The network for this run (checkpoint and backbone: paths or Hub ids), with the config's checks."""
+def load_predictor(cfg: PredictConfig, checkpoint, backbone, nhead: int | None = None) -> Predictor:
+    """The network for this run (checkpoint and backbone: paths or Hub ids), with the config's checks;
+    `nhead`: the head count of a checkpoint that records no config (model.nhead=N on the command line)."""
     predictor = Predictor.from_files(checkpoint, backbone, device=cfg.device or "auto", dtype=cfg.dtype,
                                      batch_size=cfg.batch_size, min_box_area_px=cfg.min_box_area_px,
-                                     model_overrides={} if cfg.nhead is None else {"nhead": cfg.nhead},
+                                     model_overrides={} if nhead is None else {"nhead": nhead},
                                      limits=read_limits(cfg), head_memory_mb=cfg.head_memory_mb)
     if cfg.heatmaps and predictor.model.config.head != "heatmap":
         raise MocaError(f"--heatmaps: {predictor.checkpoint} is a '{predictor.model.config.head}' model, "

@@ -169,10 +169,14 @@ predict:
   batch_size: 8                  # images per backbone pass
   decode_workers: 2              # many images: threads decoding the next pictures while the network runs
   overlays: false                # many images: overlays/<image>.png (a video: overlay.mp4)
+  free_corners: false            # overlays: also the network's 8 free corners (the rectified cuboid is always drawn)
   min_score: 0.0                 # detections: keep score >= min_score
   categories: []                 # detections: keep these category_id (empty: all)
   ignore_exif: false             # read pictures in stored orientation (boxes then refer to stored pixels)
   max_side_px: 4096              # longer pictures are decoded at 1/2, 1/4 or 1/8 (boxes stay in full pixels)
+  max_pixels: 100000000          # a header declaring more: a JPEG is decoded at 1/2..1/8, anything else refused
+  max_file_mb: 512               # a larger picture file is refused before it is read
+  head_memory_mb: 1024           # the head's working memory: boxes go through it in chunks that fit (docs/predict.md)
   # warn below this letterbox-frame box area; null: prepare.min_area_px (the smallest box training saw)
   min_box_area_px: null
 

@@ -136,21 +136,21 @@ def test_folder_matches_single_image_calls_and_loads_once(folder, tmp_path, monk
     by_det = {(line["image"], line["detection"]): line for line in lines}
     for p, single, batch in zip(paths, singles, batched, strict=True):
         for (det_index, det), s, b in zip(per_image[p], single, batch, strict=True):
-            for key in ("corners_px", "depths_m", "depths_virtual", "corners_cam"):
+            for key in ("corners_px", "depths_m", "depths_virtual", "corners_cam_m"):
                 np.testing.assert_allclose(getattr(b, key), getattr(s, key), rtol=1e-5, atol=1e-5, err_msg=key)
-            np.testing.assert_allclose(b.cuboid.center_m, s.cuboid.center_m, rtol=1e-5, atol=1e-5)
+            np.testing.assert_allclose(b.cuboid.center_cam_m, s.cuboid.center_cam_m, rtol=1e-5, atol=1e-5)
             line = by_det[(str(p), det_index)]
             assert line["score"] == det["score"] and line["category_id"] == det["category_id"]
             assert line["valid"] is True and line["K_assumed"] is True
             # The folder run's JSONL (written to 1e-5 px, 1e-6 m) holds the single calls' numbers to 1e-5.
             np.testing.assert_allclose(line["corners_px"], s.corners_px, rtol=1e-5, atol=1e-5)
             np.testing.assert_allclose(line["depths_m"], s.depths_m, rtol=1e-5, atol=1e-6)
-            np.testing.assert_allclose(line["corners_cam_m"], s.corners_cam, rtol=1e-5, atol=1e-6)
+            np.testing.assert_allclose(line["corners_cam_m"], s.corners_cam_m, rtol=1e-5, atol=1e-6)
             # (Not the dimensions: a random model's near-flat cuboids make the rectified sizes ill-conditioned.)
-            np.testing.assert_allclose(line["cuboid"]["center_cam_m"], s.cuboid.center_m, rtol=1e-5, atol=1e-6)
+            np.testing.assert_allclose(line["cuboid"]["center_cam_m"], s.cuboid.center_cam_m, rtol=1e-5, atol=1e-6)
     # Overlays: one PNG per image with boxes, same size as the picture.
     first = paths[0]
-    over = cv2.imread(str(out / "overlays" / first.relative_to(folder["images"]).with_suffix(".png")))
+    over = cv2.imread(str(out / "overlays" / (first.relative_to(folder["images"]).as_posix() + ".png")))
     assert over.shape == cv2.imread(str(first)).shape
 
     # A single-image CLI call writes the same object as the folder run's line.
@@ -286,7 +286,7 @@ def test_video_frames_and_overlay_mp4(folder, tmp_path):
     assert np.abs(first.astype(int) - decoded.astype(int)).mean() > 0.5
     # The frame's prediction is the picture's prediction (same pixels, same box), up to the codec.
     predictor = Predictor.from_files(folder["checkpoint"], folder["backbone"], device="cpu")
-    [r] = predictor(decoded[..., ::-1], [box])
+    [r] = predictor(decoded, [box], color="bgr")
     np.testing.assert_allclose(lines[0]["corners_px"], r.corners_px, atol=1e-3)
 
 
@@ -373,3 +373,45 @@ def test_box_files_per_picture_and_fixed_boxes(folder, tmp_path, capsys):
     lines = _lines(out2 / "predictions.jsonl")
     assert [(Path(line["image"]).name, line["box_px"]) for line in lines] == [("a.jpg", [10, 10, 60, 50]),
                                                                                ("c.jpg", [10, 10, 60, 50])]
+
+
+def test_one_schema_for_box_detections_and_folder_runs(folder, tmp_path):
+    """`--box` and `--detections` on one picture write the same files; a folder run's lines hold the same
+    objects, and every record names its detection as the detector gave it (image_id, file_name)."""
+    name = folder["dets"][0]["file_name"]
+    image = folder["images"] / name
+    mine = [(i, d) for i, d in enumerate(folder["dets"]) if d["file_name"] == name]
+    table = {"images": [{"id": 7, "file_name": name}],
+             "annotations": [{"image_id": 7, "bbox": d["bbox"], "score": d["score"], "category_id": d["category_id"]}
+                             for _, d in mine]}
+    (tmp_path / "coco.json").write_text(json.dumps(table))
+    common = ["--checkpoint", str(folder["checkpoint"]), "--backbone", str(folder["backbone"]), "--device", "cpu",
+              "--quiet"]
+    assert main(["predict", str(image), "--detections", str(tmp_path / "coco.json"), "--out", str(tmp_path / "det"),
+                 *common]) == 0
+    h, w = cv2.imread(str(image)).shape[:2]
+    boxes = [_clipped(d, w, h) for _, d in mine]
+    args = [a for b in boxes for a in ("--box", ",".join(f"{v:.6f}" for v in b))]
+    assert main(["predict", str(image), *args, "--out", str(tmp_path / "box"), *common]) == 0
+    assert main(["predict", str(image), str(image), "--detections", str(tmp_path / "coco.json"), "--out",
+                 str(tmp_path / "many"), *common]) == 0
+    assert main(["predict", str(image), *args, "--out", str(tmp_path / "free"), *common,
+                 "predict.free_corners=true"]) == 0
+    for run in ("det", "box", "free"):
+        assert sorted(p.name for p in (tmp_path / run).iterdir()) == ["manifest.json", "overlay.png",
+                                                                       "predictions.json"]
+    plain, free = (cv2.imread(str(tmp_path / run / "overlay.png")).astype(int) for run in ("box", "free"))
+    assert (np.abs(plain - free).sum(axis=2) > 30).sum() > 50          # the free corners' labels drawn
+    det = json.loads((tmp_path / "det" / "predictions.json").read_text())["objects"]
+    box = json.loads((tmp_path / "box" / "predictions.json").read_text())["objects"]
+    lines = _lines(tmp_path / "many" / "predictions.jsonl")[:len(mine)]
+    assert [o["detection"] for o in det] == list(range(len(mine))) == [line["detection"] for line in lines]
+    assert all(o["image_id"] == 7 and o["file_name"] == name and o["score"] == d["score"]
+               for o, (_, d) in zip(det, mine, strict=True))
+    assert all(o["image_id"] is None and o["file_name"] == image.name and o["score"] is None for o in box)
+    assert all(line["image_id"] == 7 and line["file_name"] == name for line in lines)
+    shared = set(det[0]) - {"index", "id"}
+    for o_det, o_box, line in zip(det, box, lines, strict=True):
+        assert shared <= set(o_box) and shared <= set(line)
+        np.testing.assert_allclose(o_det["corners_px"], o_box["corners_px"], atol=2e-3)
+        np.testing.assert_allclose(o_det["cuboid"]["center_cam_m"], line["cuboid"]["center_cam_m"], atol=2e-4)

@@ -132,14 +132,14 @@ def assert_same(answer: dict, expected, rtol=1e-5, cuboid_shape: bool = True) ->
     for got, want in zip(answer["results"], expected, strict=True):
         assert got["valid"] == want.valid and got["K_assumed"] == want.K_assumed
         for key, value in (("corners_px", want.corners_px), ("depths_m", want.depths_m),
-                           ("corners_cam", want.corners_cam), ("box_px", want.box_px)):
+                           ("corners_cam_m", want.corners_cam_m), ("box_px", want.box_px)):
             np.testing.assert_allclose(got[key], value, rtol=rtol, atol=1e-6, err_msg=key)
         cub = got["cuboid"]
-        np.testing.assert_allclose(cub["center_m"], want.cuboid.center_m, rtol=rtol, atol=1e-6)
+        np.testing.assert_allclose(cub["center_cam_m"], want.cuboid.center_cam_m, rtol=rtol, atol=1e-6)
         if not cuboid_shape:
             continue
         for key, value in (("dimensions_m", want.cuboid.dimensions_m), ("R_cam", want.cuboid.R_cam),
-                           ("corners_px", want.cuboid.corners_px), ("corners_cam", want.cuboid.corners_cam)):
+                           ("corners_px", want.cuboid.corners_px), ("corners_cam_m", want.cuboid.corners_cam_m)):
             np.testing.assert_allclose(cub[key], value, rtol=rtol, atol=1e-6, err_msg=key)
         assert cub["vertex_to_corner"] == want.cuboid.vertex_to_corner.tolist()
 
@@ -190,7 +190,7 @@ def test_exif_orientation_applied_as_predict_does(server, files, predictor, tmp_
     status, body = client(server).predict(path.read_bytes(), [[10, 20, 80, 100]], filename="turned.jpg")
     assert status == 200, body
     assert (body["width"], body["height"]) == (160, 120)
-    assert_same(body, predictor(shown.rgb, [[10, 20, 80, 100]]))
+    assert_same(body, predictor(shown.rgb, [[10, 20, 80, 100]], color="rgb"))
 
 
 def bad_cases(files) -> list:

@@ -236,7 +236,7 @@ def test_page_draws_the_cuboid_and_tabulates_the_servers_numbers(tmp_path):
     assert len(cells) == 1 and cells[0][:2] == ["#0", "yes"]
     dims = [float(v) for v in cells[0][2:5]]
     np.testing.assert_allclose(dims, result["cuboid"]["dimensions_m"], atol=6e-4)
-    assert abs(float(cells[0][5]) - float(np.linalg.norm(result["cuboid"]["center_m"]))) < 6e-4
+    assert abs(float(cells[0][5]) - float(np.linalg.norm(result["cuboid"]["center_cam_m"]))) < 6e-4
     # The drawing: pixels inside the box change, and they change where the server put the corners.
     changed = (np.abs(after.astype(int) - before.astype(int)).sum(axis=2) > 60)
 

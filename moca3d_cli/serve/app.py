@@ -25,6 +25,7 @@ from starlette.exceptions import HTTPException
 from starlette.requests import ClientDisconnect
 
 from .. import __version__
+from ..draw import draw_results
 from ..errors import MocaError
 from ..geometry import letterbox_image
 from ..predictor import Predictor, box_results
@@ -84,14 +85,8 @@ class BodyLimit:
 
 
 def result_json(r, meta: dict | None) -> dict:
-    """One `BoxResult` as JSON, full float precision (the Predictor's numbers, bit for bit)."""
-    c = r.cuboid
-    return {**(meta or {}), "box_px": r.box_px.tolist(), "valid": r.valid, "K_assumed": r.K_assumed,
-            "corners_px": r.corners_px.tolist(), "depths_m": r.depths_m.tolist(),
-            "depths_virtual": r.depths_virtual.tolist(), "corners_cam": r.corners_cam.tolist(),
-            "cuboid": {"center_m": c.center_m.tolist(), "dimensions_m": c.dimensions_m.tolist(),
-                       "R_cam": c.R_cam.tolist(), "corners_cam": c.corners_cam.tolist(),
-                       "corners_px": c.corners_px.tolist(), "vertex_to_corner": c.vertex_to_corner.tolist()}}
+    """One `BoxResult` as JSON in `predict`'s names, full float precision (the Predictor's numbers, bit for bit)."""
+    return {**(meta or {}), **r.to_dict(), "K_assumed": r.K_assumed}
 
 
 def answer(item, dec: dict, meta: list | None, overlay: bool) -> dict:
@@ -101,9 +96,7 @@ def answer(item, dec: dict, meta: list | None, overlay: bool) -> dict:
             "K_assumed": item.K_assumed,
             "results": [result_json(r, None if meta is None else meta[i]) for i, r in enumerate(results)]}
     if overlay:
-        from ..stages.predict_output import overlay as draw_overlay
-
-        picture = draw_overlay(item.photo.rgb, item.boxes_px, dec)
+        picture = draw_results(item.photo.rgb, results, scale=item.photo.scale)
         ok, png = cv2.imencode(".png", np.ascontiguousarray(picture[..., ::-1]))
         body["overlay_png"] = base64.b64encode(png.tobytes()).decode() if ok else None
     return body
@@ -195,7 +188,7 @@ PREDICT_DOC = {
                            "items": {"type": "object"}},
             "K": {"type": "array"}, "overlay": {"type": "boolean"}}}}}},
     "responses": {"200": {"description": '{"width", "height", "K", "K_assumed", "results": [{"corners_px", '
-                                         '"depths_m", "corners_cam", "cuboid", "K_assumed", "valid", ...}], '
+                                         '"depths_m", "corners_cam_m", "cuboid", "K_assumed", "valid", ...}], '
                                          '"overlay_png"?}'},
                   "4XX": {"description": '{"error": "FIELD: what is wrong", "field": "FIELD"}'},
                   "503": {"description": "queue full; Retry-After says when to come back"}},

@@ -13,6 +13,7 @@ import numpy as np
 
 from ..artifacts import MANIFEST
 from ..bounded import MAX_SMALL_BYTES, read_json, short
+from ..data.images import ReadLimits
 from ..errors import MocaError
 from ..predictor import Predictor
 
@@ -31,10 +32,14 @@ class PredictConfig:
     control: bool   # one image: write control/ (edge and depth maps for generation pipelines)
     control_thickness_px: int
     overlays: bool   # many images: overlays/<image>.png (videos: overlay.mp4)
+    free_corners: bool   # overlays: also the network's 8 free corners with their indices (else the cuboid only)
     min_score: float   # detections: keep score >= min_score
     categories: list   # detections: keep these category_id (empty: all)
     ignore_exif: bool   # read pictures in stored orientation (boxes refer to the stored pixels)
     max_side_px: int   # longer pictures are decoded reduced (1/2, 1/4, 1/8): a batch of them fits
+    max_pixels: int   # a picture whose header declares more is decoded reduced (JPEG) or refused, never decoded
+    max_file_mb: float   # a bigger picture file is refused before it is read
+    head_memory_mb: float   # the head's working-memory budget: it sets how many boxes go through it at once
     min_box_area_px: Optional[float]   # warn below this letterbox-frame area; None: the recipe's prepare.min_area_px
 
 
@@ -96,12 +101,17 @@ def is_video(path: Path) -> bool:
     return Path(path).suffix.lower() in VIDEO_SUFFIXES
 
 
+def read_limits(cfg: PredictConfig) -> ReadLimits:
+    return ReadLimits(int(cfg.max_pixels), int(cfg.max_file_mb * 2 ** 20))
+
+
 def load_predictor(cfg: PredictConfig, checkpoint, backbone, nhead: int | None = None) -> Predictor:
     """The network for this run (checkpoint and backbone: paths or Hub ids), with the config's checks;
     `nhead`: the head count of a checkpoint that records no config (model.nhead=N on the command line)."""
     predictor = Predictor.from_files(checkpoint, backbone, device=cfg.device or "auto", dtype=cfg.dtype,
                                      batch_size=cfg.batch_size, min_box_area_px=cfg.min_box_area_px,
-                                     model_overrides={} if nhead is None else {"nhead": nhead})
+                                     model_overrides={} if nhead is None else {"nhead": nhead},
+                                     limits=read_limits(cfg), head_memory_mb=cfg.head_memory_mb)
     if cfg.heatmaps and predictor.model.config.head != "heatmap":
         raise MocaError(f"--heatmaps: {predictor.checkpoint} is a '{predictor.model.config.head}' model, "
                         f"which predicts no heatmaps")

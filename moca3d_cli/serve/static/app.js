@@ -193,9 +193,9 @@ function showTable(answer) {
   answer.results.forEach((r, k) => {
     const row = document.createElement("tr");
     const c = r.valid ? r.cuboid : null;
-    const distance = c ? Math.hypot(...c.center_m) : null;
+    const distance = c ? Math.hypot(...c.center_cam_m) : null;
     const cells = [`#${k}`, r.valid ? "yes" : "no", c && c.dimensions_m[0], c && c.dimensions_m[1],
-                   c && c.dimensions_m[2], distance, c ? c.center_m.map((v) => fmt(v)).join(", ") : "—"];
+                   c && c.dimensions_m[2], distance, c ? c.center_cam_m.map((v) => fmt(v)).join(", ") : "—"];
     cells.forEach((v, i) => {
       const td = document.createElement("td");
       td.textContent = i === 0 || i === 1 || i === 6 ? v : fmt(v);

@@ -103,7 +103,7 @@ def _demo_like(root: Path) -> None:
     torch.manual_seed(0)
     save_checkpoint(root / "demo_out/train/checkpoints/best.safetensors", build_model(cfg).eval(), cfg)
     make_random_original_checkpoint(root / "demo_out/dinov3_vit_tiny.pth", embed_dim=cfg.feature_channels, depth=1,
-                                    num_heads=2)
+                                    num_heads=2, patch_size=cfg.patch_size)
     image = root / "demo_out/synth/SynKITTI/images/test/000002.jpg"
     image.parent.mkdir(parents=True)
     cv2.imwrite(str(image), np.random.default_rng(0).integers(0, 255, (375, 1242, 3), dtype=np.uint8))

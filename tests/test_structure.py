@@ -22,7 +22,7 @@ def test_the_wheel_lists_every_package():
     listed = set(setuptools["packages"])
     on_disk = {".".join(p.parent.relative_to(ROOT).parts) for p in PACKAGE.rglob("__init__.py")}
     assert on_disk - listed == set(), "pyproject.toml's packages must name every package (a wheel lacks the rest)"
-    assert listed - on_disk == {"moca3d_cli.pipelines"}
+    assert listed - on_disk == {"moca3d_cli.pipelines", "moca3d_cli.serve.static", "moca3d_cli.weights"}
     assert setuptools["package-dir"]["moca3d_cli.pipelines"] == "pipelines"
 
 

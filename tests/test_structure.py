@@ -81,11 +81,6 @@ def test_each_module_imports_alone():
     assert done.returncode == 0, done.stderr[-2000:]
 
 
-# run_demo belongs to the demo's own rework (its settings moving into pipelines/demo.yaml); the rule holds
-# for every other function.
-LONG_FUNCTION_EXEMPT = {("moca3d_cli/stages/demo.py", "run_demo")}
-
-
 def test_no_function_is_over_60_lines():
     long = []
     for path in sorted(PACKAGE.rglob("*.py")):
@@ -93,7 +88,7 @@ def test_no_function_is_over_60_lines():
         for node in ast.walk(ast.parse(path.read_text())):
             if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
                 lines = node.end_lineno - node.lineno + 1
-                if lines > 60 and (rel, node.name) not in LONG_FUNCTION_EXEMPT:
+                if lines > 60:
                     long.append(f"{rel}:{node.lineno} {node.name} ({lines} lines)")
     assert long == []
 

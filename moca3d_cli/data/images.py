@@ -99,8 +99,9 @@ class ReadLimits:
         return self
 
 
-def header_size(path: Path) -> tuple[int, int, str] | None:
-    """(width, height, format) as stored, from the file header only (Pillow opens lazily), or None.
+def header_size(path) -> tuple[int, int, str] | None:
+    """(width, height, format) as stored, from the header of a file path or object only (Pillow opens
+    lazily), or None.
 
     Pillow's decompression-bomb check raises on headers past ~179 MP before telling the size; the
     size is what the limits here judge, so the check is lifted for this read (nothing is decoded).

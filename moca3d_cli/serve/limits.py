@@ -17,6 +17,7 @@ import math
 import cv2
 import numpy as np
 
+from ..data import images
 from ..data.images import Photo
 from ..errors import MocaError
 from ..predictor import check_boxes, check_K
@@ -31,16 +32,11 @@ class BadRequest(Exception):
 
 
 def header_size(data: bytes, field: str = "image") -> tuple[int, int]:
-    """(width, height) from the image header alone (Pillow opens lazily and decodes nothing)."""
-    from PIL import Image, UnidentifiedImageError
-
-    try:
-        with Image.open(io.BytesIO(data)) as im:
-            return im.size
-    except Image.DecompressionBombError as exc:       # Pillow's own ceiling, far above ours
-        raise BadRequest(field, f"too many pixels ({exc})", 413) from None
-    except (UnidentifiedImageError, OSError, ValueError):
-        raise BadRequest(field, "not an image in a known format (JPEG, PNG, WebP, BMP, TIFF, ...)", 415) from None
+    """(width, height) from the image header alone: `predict`'s own header read, on the upload's bytes."""
+    size = images.header_size(io.BytesIO(data))
+    if size is None:
+        raise BadRequest(field, "not an image in a known format (JPEG, PNG, WebP, BMP, TIFF, ...)", 415)
+    return size[0], size[1]
 
 
 def decode_image(data: bytes, max_pixels: int, field: str = "image") -> Photo:

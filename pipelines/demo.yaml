@@ -9,12 +9,12 @@ prepare:
   box_fill: projected
   sam2_checkpoint: null
 
-# moca3d train: a short schedule for a CPU (`moca3d demo`: ~4600 samples, 9 epochs: the PAG_uv margin over
+# moca3d train: a short schedule for a CPU (`moca3d demo`: 6144 samples, 12 epochs; the PAG_uv margin over
 # the box-corner baseline is thin at 6). Small batches without
 # accumulation give more optimizer steps for the same CPU time, which is what a short run needs.
 train:
   seed: 0
-  epochs: 9
+  epochs: 12
   epoch_length: 512
   warmup_epochs: 0.25
   batch_size: 8
@@ -27,19 +27,21 @@ train:
 aug:
   noise_start_epoch: 2
 
-# A small network for the tiny demo backbone (64-channel 32×32 features); everything else as the paper.
-# Sized for a 2-core CPU (`moca3d demo`): one encoder and one decoder layer, 64×64 heatmaps (the
-# 128×128 convolutions cost 2.5× more) and no dropout (attention dropout doubles the step time).
+# A small network for the tiny demo backbone (64-channel 16×16 features); everything else as the paper.
+# Sized for a 2-core CPU (`moca3d demo`): 32×32 heatmaps, one upsampling stage (a training step costs
+# 0.6× the 64×64 one's CPU time at the same validation PAG_uv), three encoder and three decoder
+# layers (on 256 tokens nearly free beside the convolutions) and no dropout (attention dropout
+# doubles the step time).
 model:
   feature_channels: 64
   patch_size: 32
   d_model: 64
   nhead: 2
-  encoder_layers: 1
-  decoder_layers: 1
+  encoder_layers: 3
+  decoder_layers: 3
   dim_feedforward: 128
   dropout: 0.0
-  heatmap_size: 64
+  heatmap_size: 32
   # The box-prior gate open from the start (sigmoid 0.95; the paper's −3 gives 0.047): where the
   # box is is what a short run must learn first.
   box_prior_init_logit: 3.0

@@ -109,8 +109,11 @@ def test_demo_and_cube_resolve_as_before_inheritance(reference):
     is gone (the loss reads the letterbox side from `model.input_size`, its one definition), as are
     `prepare.area_image_size` and `features.image_size` (prepare and cache-features read it too). The
     demo changed since for its pretrained backbone (issue 20)."""
-    # The demo's pretrained backbone has 32-pixel patches (issue 20: a 16×16 grid fits a 2-core CPU).
-    for name, intended in (("demo", {"model": {"patch_size": 32}}), ("moca3d_cube", {"aug": {"enabled": False}})):
+    # The demo's pretrained backbone has 32-pixel patches (issue 20: a 16×16 grid fits a 2-core CPU);
+    # its head then got 32×32 heatmaps and 3+3 transformer layers, trained 12 epochs (the same CPU time).
+    demo = {"model": {"patch_size": 32, "heatmap_size": 32, "encoder_layers": 3, "decoder_layers": 3},
+            "train": {"epochs": 12}}
+    for name, intended in (("demo", demo), ("moca3d_cube", {"aug": {"enabled": False}})):
         before = yaml.safe_load((reference / "recipes" / f"{name}_resolved_before_base.yaml").read_text())
         now = resolve_recipe(name, as_dict=True)
         assert now["model"]["input_size"] == before["loss"].pop("input_size"), name

@@ -1,12 +1,16 @@
 """Throughput of the evaluation metrics on synthetic prediction / ground-truth pairs, and of AP.
 
-    python benchmarks/eval.py [--instances 50000] [--detections-per-gt 10] [--seed 0]
+    python benchmarks/eval.py [--instances 50000] [--detections-per-gt 10] [--seed 0] [--no-ap] [--numpy]
 
 GT: gravity-aligned boxes (yaw only, 0.3-5 m, 4-40 m away) seen by six Omni3D-like cameras, in
 the 512 letterbox frame. Predictions: the GT corners with 3 px noise in the 512 frame and 5 %
-depth noise, in canonical order. Times each stage of `metrics.instance_metrics` on its own and
-the whole call (all metrics, IoU3D included), in wall-clock and process CPU seconds, then
-pooling per dataset. Target: all metrics + pooling for 50,000 instances in <= 3 s.
+depth noise, in canonical order. Times the whole call of `metrics.instance_metrics` (all metrics,
+IoU3D included) first, as `moca3d eval` pays it in a fresh process: numba's import and the
+compiled kernels (geometry.kernels) loaded from their cache, or compiled where the cache is cold
+(the line says which; `NUMBA_CACHE_DIR=$(mktemp -d)` forces a cold one). Then each stage on its
+own, the whole call again (warm), and pooling per dataset, in wall-clock and process CPU seconds.
+Target: all metrics + pooling for 50,000 instances in <= 3 s. `--numpy` runs the numpy paths
+only (geometry.compiled's threshold lifted), the figures before the compiled kernels.
 
 AP (metrics_ap, Omni3D's AP2D and AP3D): the same GT, 5 per image in 10 categories, and per GT
 `--detections-per-gt` detections as a detector writes them — boxes around the object with centre,
@@ -19,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
 
 import numpy as np
@@ -26,6 +31,7 @@ import numpy as np
 from moca3d_cli.geometry import (
     box3d_overlap,
     box3d_validity,
+    compiled,
     letterbox_arrays,
     linear_assignment,
     project,
@@ -115,6 +121,15 @@ def ap_rows(d: dict, per_gt: int, seed: int) -> list:
     return rows
 
 
+def first_call_note() -> str:
+    """Whether this process compiled the kernels, loaded them from numba's cache, or used none."""
+    kernels = sys.modules.get("moca3d_cli.geometry.kernels")
+    if kernels is None:
+        return "numpy only"
+    stats = [f.stats for f in (kernels.validity_codes, kernels.overlap_rows, kernels.linear_assignment)]
+    return "kernels compiled" if any(s.cache_misses for s in stats) else "kernels from cache"
+
+
 def timed(fn):
     w0, c0 = time.perf_counter(), time.process_time()
     out = fn()
@@ -127,10 +142,14 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--detections-per-gt", type=int, default=10)
     ap.add_argument("--no-ap", action="store_true", help="time the per-instance metrics only")
+    ap.add_argument("--numpy", action="store_true", help="numpy paths only, no compiled kernels")
     args = ap.parse_args()
+    if args.numpy:
+        compiled.COMPILED_MIN_ROWS = 1 << 62
     n = args.instances
     d = synthetic(n, args.seed)
     inputs = {k: v for k, v in d.items() if k != "dataset"}
+    _, first_wall, first_cpu = timed(lambda: instance_metrics(**inputs))
 
     points = unproject_letterboxed(d["pred_uv_px512"], d["pred_depth_m"], d["K"], d["letterbox"])
     cuboid = rectify_cuboid(points)
@@ -143,25 +162,27 @@ def main() -> None:
         ("IoU3D validity (both boxes)", lambda: (box3d_validity(cuboid), box3d_validity(d["gt_bbox3d_cam"]))),
         ("IoU3D exact overlap", lambda: box3d_overlap(cuboid, d["gt_bbox3d_cam"])),
     ]
-    rows = []
+    rows = [(f"all metrics, first call ({first_call_note()})", first_wall, first_cpu)]
     for name, fn in stages:
         _, wall, cpu = timed(fn)
         rows.append((name, wall, cpu))
     values, wall, cpu = timed(lambda: instance_metrics(**inputs))
-    rows.append(("all metrics (instance_metrics)", wall, cpu))
-    _, wall, cpu = timed(lambda: summarize(values, d["dataset"]))
-    rows.append(("pooling per dataset + total", wall, cpu))
+    rows.append(("all metrics, warm", wall, cpu))
+    _, pool_wall, pool_cpu = timed(lambda: summarize(values, d["dataset"]))
+    rows.append(("pooling per dataset + total", pool_wall, pool_cpu))
 
-    print(f"{n} synthetic instances (6 sources), float64, one process")
-    print(f"{'stage':38s} {'wall s':>8s} {'cpu s':>8s} {'inst/s wall':>12s} {'inst/s cpu':>12s}")
+    print(f"{n} synthetic instances (6 sources), float64, one process, "
+          f"{'numpy paths only' if args.numpy else 'compiled kernels'}")
+    print(f"{'stage':52s} {'wall s':>8s} {'cpu s':>8s} {'inst/s wall':>12s} {'inst/s cpu':>12s}")
     for name, wall, cpu in rows:
-        print(f"{name:38s} {wall:8.2f} {cpu:8.2f} {n / max(wall, 1e-9):12,.0f} {n / max(cpu, 1e-9):12,.0f}")
-    wall, cpu = rows[-2][1] + rows[-1][1], rows[-2][2] + rows[-1][2]
+        print(f"{name:52s} {wall:8.2f} {cpu:8.2f} {n / max(wall, 1e-9):12,.0f} {n / max(cpu, 1e-9):12,.0f}")
     # On a shared machine wall time includes waiting for a core; CPU time is what the work costs.
     load = os.getloadavg()[0]
-    print(f"target: all metrics + pooling for 50,000 instances <= 3 s: wall {wall * 50000 / n:.2f} s, "
-          f"CPU {cpu * 50000 / n:.2f} s -> {'met' if min(wall, cpu) * 50000 / n <= 3 else 'NOT met'} "
-          f"(load average {load:.1f} on {os.cpu_count()} CPUs)")
+    for label, (_, wall, cpu) in (("first call", rows[0]), ("warm", rows[-2])):
+        wall, cpu = (wall + pool_wall) * 50000 / n, (cpu + pool_cpu) * 50000 / n
+        print(f"target: all metrics + pooling for 50,000 instances <= 3 s ({label}): wall {wall:.2f} s, "
+              f"CPU {cpu:.2f} s -> {'met' if min(wall, cpu) <= 3 else 'NOT met'} "
+              f"(load average {load:.1f} on {os.cpu_count()} CPUs)")
     print(f"sanity: mean PAG_uv {values['pag_uv_px512'].mean():.2f} px512, PAG_d {values['pag_d_pct'].mean():.2f} %, "
           f"NHD {values['nhd'].mean():.3f}, IoU3D {values['iou3d'].mean():.3f}, "
           f"invalid {(~values['iou3d_valid']).sum()}")

@@ -1,4 +1,4 @@
-"""Corner orderings: MoCA3D's canonical 2D order and the flip re-index.
+"""Corner orderings: MoCA3D's canonical 2D order, the flip re-index and a box's faces.
 
 Canonical order (the reference's `ordering_new`): stable sort of the 8 projected corners by v
 descending; the first four (lowest on screen) are "bottom", the rest "top"; each group is then
@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
+# The six faces of a box in Omni3D vertex order as vertex cycles (pytorch3d's `_box_planes`).
+FACES = np.array([[0, 1, 2, 3], [3, 2, 6, 7], [0, 1, 5, 4], [0, 3, 7, 4], [1, 2, 6, 5], [4, 5, 6, 7]])
 # Horizontal flip reverses left-to-right inside the bottom and the top quartet.
 FLIP_INDEX = np.array([3, 2, 1, 0, 7, 6, 5, 4])
 

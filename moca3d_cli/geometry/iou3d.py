@@ -14,10 +14,15 @@ each face is first projected onto its own fitted plane, so that a face of A and 
 meet at a tiny angle are cut along the same line, P_A ∩ P_B, from both sides (with vertices left
 off-plane by float noise the two cuts disagree by noise / angle); and a face of B that lies in a
 face plane of A with the same outward normal (within 1e-8 of the size) is dropped while that
-face of A is not clipped by it, since A's face then covers the shared region once.
+face of A is not clipped by it, since A's face then covers the shared region once; and where a
+face of B lies in a face plane of A facing the other way, the boxes meet in a face at most and
+the volume is 0, exactly (clipping would leave it to the rounding of two opposite contributions).
 
 Boxes that are not convex hexahedra in this vertex order are reported by `box3d_validity` and give
 NaN, never an exception.
+
+Large batches run the same computations compiled, one box or pair at a time (geometry.kernels, numba;
+geometry.compiled says when), small ones in numpy, all boxes at once.
 """
 
 from __future__ import annotations
@@ -26,9 +31,11 @@ import itertools
 
 import numpy as np
 
-# The six faces as vertex cycles (pytorch3d's `_box_planes`).
-FACES = np.array([[0, 1, 2, 3], [3, 2, 6, 7], [0, 1, 5, 4], [0, 3, 7, 4], [1, 2, 6, 5], [4, 5, 6, 7]])
+from .compiled import kernels as compiled_kernels
+from .corners import FACES
 
+# Why a box is invalid, by the first check it fails ("" valid); geometry.kernels returns indices into it.
+REASONS = ("", "non-finite", "zero volume", "degenerate face", "non-planar face", "wrong vertex order")
 
 def _scale(corners: np.ndarray) -> np.ndarray:
     """Box size (N,): the largest vertex distance from the centroid, times 2 (≈ space diagonal)."""
@@ -71,11 +78,23 @@ def box3d_validity(corners: np.ndarray, planar_rtol: float = 1e-4, min_area: flo
     at 90° within that tolerance, else "not a cuboid" — planar faces with right angles at all
     corners make a cuboid, so a box another model predicts can be scored as it is.
     """
-    x = np.asarray(corners, dtype=np.float64)
+    x = np.ascontiguousarray(corners, dtype=np.float64)
+    kernels = compiled_kernels(x.shape[0])
+    if kernels is None:
+        reason = _reasons(x, planar_rtol, min_area)
+    else:
+        reason = np.array(REASONS, dtype=object)[kernels.validity_codes(x, planar_rtol, min_area)]
+    if right_angle_tol_deg is not None:
+        reason[(reason == "") & (corner_angle_error_deg(x) > right_angle_tol_deg)] = "not a cuboid"
+    return reason == "", reason.astype(str)
+
+
+def _reasons(x: np.ndarray, planar_rtol: float, min_area: float) -> np.ndarray:
+    """box3d_validity's reasons (N,) object, but "not a cuboid", on all boxes at once."""
     n_boxes = x.shape[0]
     reason = np.full(n_boxes, "", dtype=object)
     finite = np.isfinite(x).all(axis=(1, 2))
-    reason[~finite] = "non-finite"
+    reason[~finite] = REASONS[1]
     x = np.where(finite[:, None, None], x, 0.0)
     x = x - x.mean(axis=1, keepdims=True)
     size = np.maximum(_scale(x), 1e-300)
@@ -98,15 +117,11 @@ def box3d_validity(corners: np.ndarray, planar_rtol: float = 1e-4, min_area: flo
     s = np.einsum("nkc,nfc->nfk", x, n) - d[..., None]
     supporting = ((s < -1e-6 * size[:, None, None]) | ~off_face[None]).all(axis=(1, 2))
 
-    checks = [("zero volume", volume <= 1e-9 * size ** 3),
-              ("degenerate face", tri_area <= np.maximum(1e-9 * size ** 2, min_area)),
-              ("non-planar face", off_plane > planar_rtol * size),
-              ("wrong vertex order", ~(convex_quads & supporting))]
-    if right_angle_tol_deg is not None:
-        checks.append(("not a cuboid", corner_angle_error_deg(x) > right_angle_tol_deg))
-    for name, bad in checks:
+    checks = [volume <= 1e-9 * size ** 3, tri_area <= np.maximum(1e-9 * size ** 2, min_area),
+              off_plane > planar_rtol * size, ~(convex_quads & supporting)]
+    for name, bad in zip(REASONS[2:], checks, strict=True):
         reason[(reason == "") & bad] = name
-    return reason == "", reason.astype(str)
+    return reason
 
 
 # The 3 edge neighbours of each vertex in Omni3D vertex order.
@@ -242,6 +257,18 @@ def _clip_by_planes(poly: np.ndarray, count: np.ndarray, src: np.ndarray, rows: 
     return poly, count, src
 
 
+def _on_each_other(candidates, flat_a, flat_b, na, da, nb, db, eps) -> np.ndarray:
+    """(N, 6, 6): A's face i and B's face j (of the candidate pairs only, the few nearly parallel
+    ones) have their flattened vertices on each other's planes within eps (N,)."""
+    out = np.zeros(candidates.shape, dtype=bool)
+    n_i, i_i, j_i = np.nonzero(candidates)
+    if n_i.size:
+        on_a = np.abs(np.einsum("pkc,pc->pk", flat_b[n_i, j_i], na[n_i, i_i]) - da[n_i, i_i, None]).max(axis=1)
+        on_b = np.abs(np.einsum("pkc,pc->pk", flat_a[n_i, i_i], nb[n_i, j_i]) - db[n_i, j_i, None]).max(axis=1)
+        out[n_i, i_i, j_i] = (on_a <= eps[n_i]) & (on_b <= eps[n_i])
+    return out
+
+
 def _overlap_chunk(a: np.ndarray, b: np.ndarray):
     shift = a.mean(axis=1, keepdims=True)  # small coordinates: no cancellation far from the origin
     a, b = a - shift, b - shift
@@ -256,15 +283,16 @@ def _overlap_chunk(a: np.ndarray, b: np.ndarray):
     flat_b = qb - (np.einsum("nfkc,nfc->nfk", qb, nb) - db[..., None])[..., None] * nb[:, :, None]
 
     # B's face j duplicates A's face i: same orientation and each face's vertices on the other's
-    # plane (checked only for the few nearly parallel pairs). The flattened faces are compared, so
-    # that a box against itself dedups even when float32 storage left its faces 1e-8 off planar.
-    same = np.zeros((a.shape[0], 6, 6), dtype=bool)
-    n_i, i_i, j_i = np.nonzero(np.einsum("nic,njc->nij", na, nb) > 1.0 - 1e-6)
-    if n_i.size:
-        on_a = np.abs(np.einsum("pkc,pc->pk", flat_b[n_i, j_i], na[n_i, i_i]) - da[n_i, i_i, None]).max(axis=1)
-        on_b = np.abs(np.einsum("pkc,pc->pk", flat_a[n_i, i_i], nb[n_i, j_i]) - db[n_i, j_i, None]).max(axis=1)
-        same[n_i, i_i, j_i] = (on_a <= eps[n_i]) & (on_b <= eps[n_i])
+    # plane. The flattened faces are compared, so that a box against itself dedups even when
+    # float32 storage left its faces 1e-8 off planar.
+    cos = np.einsum("nic,njc->nij", na, nb)
+    planes = (flat_a, flat_b, na, da, nb, db, eps)
+    same = _on_each_other(cos > 1.0 - 1e-6, *planes)
     keep_b = ~same.any(axis=1).ravel()                              # (N·6,)
+    # B's face j on A's face plane i facing the other way: the boxes lie on either side of that
+    # plane and meet in a face at most (volume 0), which clipping would leave to the rounding of
+    # the two opposite faces' contributions.
+    touch = _on_each_other(cos < -1.0 + 1e-6, *planes).any(axis=(1, 2))
 
     # Working set: one row per face polygon (A's 6 faces, then B's non-duplicate ones), each on its plane.
     m = a.shape[0]
@@ -288,7 +316,7 @@ def _overlap_chunk(a: np.ndarray, b: np.ndarray):
                     np.stack([da, db])[side[src], pair[src], face[src]])
     areas = _polygon_areas(poly[:, :width], count, own_n)
     inter = np.bincount(pair[src], weights=own_d * areas, minlength=m) / 3.0
-    inter = np.clip(inter, 0.0, np.minimum(vol_a, vol_b))
+    inter = np.where(touch, 0.0, np.clip(inter, 0.0, np.minimum(vol_a, vol_b)))
     return inter, inter / (vol_a + vol_b - inter)
 
 
@@ -308,6 +336,10 @@ def box3d_overlap(a: np.ndarray, b: np.ndarray, chunk: int = 8192, valid: np.nda
     # Boxes whose axis-aligned bounds are apart do not overlap: no clipping needed.
     apart = ((a.min(axis=1) > b.max(axis=1)) | (b.min(axis=1) > a.max(axis=1))).any(axis=1)
     rows = np.flatnonzero(valid & ~apart)
+    kernels = compiled_kernels(rows.size)
+    if kernels is not None:
+        kernels.overlap_rows(np.ascontiguousarray(a), np.ascontiguousarray(b), rows.astype(np.int64), inter, iou)
+        return inter, iou
     for start in range(0, rows.size, chunk):
         r = rows[start:start + chunk]
         inter[r], iou[r] = _overlap_chunk(a[r], b[r])

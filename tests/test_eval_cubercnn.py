@@ -15,7 +15,7 @@ from recipes import eval_config
 from moca3d_cli.cli import main
 from moca3d_cli.data.omni3d_predictions import category_meta, split_index
 from moca3d_cli.data.samples import read_samples
-from moca3d_cli.stages.eval_ap import AP_FILE
+from moca3d_cli.stages.eval_ap import AP_FILE, OMNI3D_ROWS
 from moca3d_cli.stages.evaluate import run_eval
 
 
@@ -94,6 +94,19 @@ def test_cubercnn_file_scores_as_its_gt(small_pipeline, tmp_path):
     for key in ("AP3D", "AP3D@15", "AP3D@25", "AP3D@50"):
         assert ap["total"][key] <= 100.0 and ap["total"][key] > 50.0
     assert set(ap["categories"]) <= set(split_index(p.prepared, "test")[2].values())
+    # Omni3D's summary rows: the synthetic sources map onto the benchmarks by name; `Omni3D` takes
+    # every image, so it is the mean of the total's per-category APs over Omni3D's 50 categories
+    rows = ap["omni3d"]
+    assert list(rows) == ["Omni3D_Out", "Omni3D_In", "Omni3D"]
+    assert rows["Omni3D_Out"]["sources"] == sorted(s for s in ap["datasets"] if "kitti" in s.lower()
+                                                   or "nuscenes" in s.lower()) != []
+    assert rows["Omni3D_In"]["sources"] == sorted(s for s in ap["datasets"] if "SUNRGBD" in s) != []
+    assert rows["Omni3D"]["sources"] == sorted(ap["datasets"])
+    per_category = [v["AP3D"] for n, v in ap["categories"].items() if n in OMNI3D_ROWS["Omni3D"][1]
+                    and v["AP3D"] is not None]
+    assert rows["Omni3D"]["AP3D"] == pytest.approx(np.mean(per_category), abs=1e-3)
+    assert rows["Omni3D"]["n_categories"] == len(per_category) and rows["Omni3D"]["of_categories"] == 50
+    assert rows["Omni3D_Out"]["of_categories"] == 11 and 0 < rows["Omni3D_Out"]["n_categories"] <= 11
 
 
 def test_cubercnn_file_with_every_image_predicted_reads_100_ap3d(small_pipeline, tmp_path):
@@ -118,7 +131,7 @@ def test_cubercnn_file_with_every_image_predicted_reads_100_ap3d(small_pipeline,
     ap = json.loads((tmp_path / "eval" / AP_FILE).read_text())
     for key in ("AP3D", "AP3D@15", "AP3D@25", "AP3D@50"):
         assert ap["total"][key] == pytest.approx(100.0), key
-    for name, row in ap["datasets"].items():
+    for name, row in [*ap["datasets"].items(), *ap["omni3d"].items()]:
         assert row["AP3D"] == pytest.approx(100.0), name
 
 

@@ -7,6 +7,15 @@ detections count as false positives, as in Omni3D. Detections are the file's val
 ≥ eval.min_score whose category the GT has. Categories are averaged; per source only that source's
 images count; sources named in `eval.ap_proximity_sources` (a substring of the source name, as
 Omni3D tests it) are scored by proximity. Every number is in percent, as Omni3D prints it.
+
+Omni3D's summary rows (its evaluator's `Omni3D_Out`, `Omni3D_In` and `Omni3D` table, the paper's
+benchmarks): a row's AP is the mean per-category AP over the benchmark's categories (11 outdoor, 38
+indoor, all 50), on the images of its sources (KITTI and nuScenes; SUN RGB-D, ARKitScenes and
+Hypersim; all) — what Cube R-CNN's evaluator prints when run on those test sets. A source belongs to
+a benchmark when one of its dataset names is in the source's name, case aside, so the synthetic
+SynKITTI, SynNuScenes and SynSUNRGBD count as KITTI, nuScenes and SUN RGB-D (SynObjectron is in
+`Omni3D` only). As per source, the mean is over the benchmark's categories that have a non-ignored
+GT there (`n_categories` of `of_categories`), where Omni3D's is NaN unless every one is present.
 """
 
 from __future__ import annotations
@@ -22,6 +31,20 @@ AP_FILE = "ap.json"
 COLUMNS = {"AP2D": ("2D", "AP"), "AP3D": ("3D", "AP"), "AP3D@15": ("3D", "AP15"), "AP3D@25": ("3D", "AP25"),
            "AP3D@50": ("3D", "AP50"), "AP3D-N": ("3D", "AP_near"), "AP3D-M": ("3D", "AP_medium"),
            "AP3D-F": ("3D", "AP_far")}
+
+
+# The benchmarks' categories (cubercnn/data/builtin.py, get_omni3d_categories).
+OMNI3D_OUT_CATEGORIES = frozenset({"cyclist", "pedestrian", "trailer", "bus", "motorcycle", "car", "barrier", "truck",
+                                   "van", "traffic cone", "bicycle"})
+OMNI3D_IN_CATEGORIES = frozenset({
+    "stationery", "sink", "table", "floor mat", "bottle", "bookcase", "bin", "blinds", "pillow", "bicycle",
+    "refrigerator", "night stand", "chair", "sofa", "books", "oven", "towel", "cabinet", "window", "curtain", "bathtub",
+    "laptop", "desk", "television", "clothes", "stove", "cup", "shelves", "box", "shoes", "mirror", "door", "picture",
+    "lamp", "machine", "counter", "bed", "toilet"})
+# row -> (its sources' dataset names, None for every source; its categories), in Omni3D's print order
+OMNI3D_ROWS = {"Omni3D_Out": (("KITTI", "nuScenes"), OMNI3D_OUT_CATEGORIES),
+               "Omni3D_In": (("SUNRGBD", "ARKitScenes", "Hypersim"), OMNI3D_IN_CATEGORIES),
+               "Omni3D": (None, OMNI3D_OUT_CATEGORIES | OMNI3D_IN_CATEGORIES | {"camera", "cereal box"})}
 
 
 def _boxes(samples: Samples, pred, cfg, prepared):
@@ -49,6 +72,27 @@ def _boxes(samples: Samples, pred, cfg, prepared):
     return out, sources, images
 
 
+def _omni3d_row(summarize_images, members, wanted, names: dict, categories: np.ndarray, sources: dict,
+                images: np.ndarray) -> dict:
+    """One of Omni3D's summary rows (module docstring): AP2D and AP3D in percent, the sources and
+    how many of the benchmark's categories it averages."""
+    theirs = sorted({s for s in sources.values() if members is None or any(m.casefold() in s.casefold()
+                                                                            for m in members)})
+    subset = np.array([i for i in images.tolist() if sources[i] in theirs], dtype=np.int64)
+    row = {"AP2D": None, "AP3D": None, "n_categories": 0, "of_categories": len(wanted), "sources": theirs}
+    if not subset.size:
+        return row
+    summary = summarize_images(subset)
+    ours = [k for k, c in enumerate(categories.tolist()) if names.get(int(c)) in wanted]
+    for key, mode in (("AP2D", "2D"), ("AP3D", "3D")):
+        ap = np.array([summary[mode]["per_category"][k] for k in ours], dtype=np.float64)
+        ap = ap[np.isfinite(ap)]
+        row[key] = _percent(float(ap.mean())) if ap.size else None
+        if mode == "3D":
+            row["n_categories"] = int(ap.size)
+    return row
+
+
 def _percent(v: float):
     return None if not np.isfinite(v) else round(100.0 * v, 4)
 
@@ -74,7 +118,9 @@ def ap_metrics(samples: Samples, pred, cfg, prepared) -> dict:
     per_category = {names.get(int(c), str(c)): {"AP2D": _percent(total_summary["2D"]["per_category"][k]),
                                                  "AP3D": _percent(total_summary["3D"]["per_category"][k])}
                     for k, c in enumerate(categories.tolist())}
-    return {"total": total, "datasets": datasets, "categories": per_category,
+    omni3d = {row: _omni3d_row(lambda subset: block(subset)[0], members, wanted, names, categories, sources, images)
+              for row, (members, wanted) in OMNI3D_ROWS.items()}
+    return {"total": total, "datasets": datasets, "categories": per_category, "omni3d": omni3d,
             "n_gt": int(sides["3D"][0].image.size), "n_gt_ignored": int(sides["3D"][0].ignore.sum()),
             "n_detections": int(sides["3D"][1].image.size), "n_images": int(images.size),
             "proximity_sources": list(cfg.ap_proximity_sources), "min_score": cfg.min_score}
@@ -91,4 +137,18 @@ def ap_table(ap: dict):
     for name, row in [*ap["datasets"].items(), ("TOTAL", ap["total"])]:
         t.add_row(name, *["–" if row[k] is None else f"{row[k]:.2f}" for k in COLUMNS],
                   style="bold" if name == "TOTAL" else None)
+    return t
+
+
+def omni3d_table(ap: dict):
+    """Omni3D's summary rows as its evaluator prints them, with the categories each one averages."""
+    from rich.table import Table
+
+    t = Table(title="Omni3D benchmarks (%): mean over the benchmark's categories present, on its sources' images")
+    t.add_column("benchmark", overflow="fold", min_width=10)
+    for key in ("AP2D", "AP3D", "categories", "sources"):
+        t.add_column(key, justify="left" if key == "sources" else "right", overflow="fold")
+    for name, row in ap["omni3d"].items():
+        t.add_row(name, *["–" if row[k] is None else f"{row[k]:.2f}" for k in ("AP2D", "AP3D")],
+                  f"{row['n_categories']}/{row['of_categories']}", ", ".join(row["sources"]) or "–")
     return t

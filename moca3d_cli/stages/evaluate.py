@@ -56,7 +56,7 @@ from ..errors import MocaError
 from ..metrics import METRICS, NHD_THRESHOLDS, instance_metrics, project_letterboxed, summarize
 from ..recipe_loader import to_dict
 from . import eval_report as report
-from .eval_ap import AP_FILE, ap_metrics, ap_table
+from .eval_ap import AP_FILE, ap_metrics, ap_table, omni3d_table
 
 BASELINE = "box_corners"
 CUBE = "cube"
@@ -448,7 +448,7 @@ def run_eval(cfg: EvalConfig, prepared: Path, out: Path, *, checkpoint: Path | N
     tables = _tables(cfg, source, summaries)
     ap_record = ap_metrics(everything, pred, cfg, prepared) if ap else None
     if ap_record is not None:
-        tables.append(ap_table(ap_record))
+        tables += [ap_table(ap_record), omni3d_table(ap_record)]
     title = f"moca3d eval — {metrics['model_name']}, split {cfg.split}"
     with publish(out, "eval", to_dict(cfg), inputs, overwrite=overwrite) as pub:
         report.write_json(pub.path / "metrics.json", metrics)

@@ -121,7 +121,8 @@ EVAL_FEATURES = opt(None, "--features", "features/ folder of the prepared artifa
 EVAL_PREDICTIONS = opt(None, "--predictions", "JSON lines from any model: ann_id + corners_px + depths_m, or ann_id "
                                               "+ bbox3d_cam; or the Omni3D evaluator's per-image list (.json or "
                                               ".pth).")
-EVAL_FORMAT = opt("auto", "--format", "Predictions format: auto, jsonl or omni3d.")
+EVAL_FORMAT = opt("auto", "--format", "Predictions format: auto, jsonl, omni3d or predict (predict's "
+                                     "predictions.jsonl).")
 EVAL_EXPORT = opt(None, "--export", "Also write the predictions as omni3d (predictions_omni3d.json + "
                                     "category_meta.json, as Cube R-CNN writes them).")
 EVAL_AP = opt(False, "--ap", "Omni3D-format predictions: also Omni3D's AP2D/AP3D (ap.json, in percent).")

@@ -207,12 +207,13 @@ def _entry_instances(entry, path: Path, e: int) -> tuple[int, list]:
     return image_id, instances
 
 
-def read_omni3d_predictions(path: str | Path, bbox_xywh: bool = True, cuboid_tol_deg: float = 1.0
-                            ) -> Omni3DPredictions:
+def read_omni3d_predictions(path: str | Path, bbox_xywh: bool = True, cuboid_tol_deg: float = 1.0,
+                            data: list | None = None) -> Omni3DPredictions:
     """Parse and check every entry; an image_id given by two entries is an error; detections that
-    cannot be scored are dropped and counted (module docstring)."""
+    cannot be scored are dropped and counted (module docstring). `data`: the entries when the caller
+    made them from another format (eval's predict reader), else the file at `path` is loaded."""
     path = Path(path)
-    data = load_omni3d_file(path)
+    data = load_omni3d_file(path) if data is None else data
     keys = ("image_id", "box", "category", "score", "depth", "box3d", "corners", "depths", "entry", "instance")
     cols: dict[str, list] = {k: [] for k in keys}
     n_invalid = dict.fromkeys(INVALID_REASONS, 0)

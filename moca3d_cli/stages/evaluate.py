@@ -12,7 +12,8 @@ trivial baseline for context:
   coplanar, so its IoU3D is 0 by construction.
 
 Sources: a checkpoint on cached features; a JSON-lines file (data/predictions.py, one line per
-annotation); an Omni3D evaluator file (data/omni3d_predictions.py), whose instances are matched to
+annotation); an Omni3D evaluator file (data/omni3d_predictions.py) or `predict`'s predictions.jsonl
+(stages/eval_predict.py, turned into one), whose instances are matched to
 the ground truth by 2D IoU — GT left unmatched is counted per source as `n_missed` and the metrics
 are over the matched instances (the paper's oracle-2D protocol). Boxes (`bbox3d_cam`, Omni3D
 `bbox3D`, the Cube head) are scored as the boxes they are; free corners are rectified for IoU3D.
@@ -57,6 +58,7 @@ from ..metrics import METRICS, NHD_THRESHOLDS, instance_metrics, project_letterb
 from ..recipe_loader import to_dict
 from . import eval_report as report
 from .eval_ap import AP_FILE, ap_metrics, ap_table, omni3d_table
+from .eval_predict import is_predict_file, predict_entries
 
 BASELINE = "box_corners"
 CUBE = "cube"
@@ -174,10 +176,13 @@ def _omni3d_categories(preds, cfg: EvalConfig, names_by_id: dict[int, str], need
     return category
 
 
-def _from_omni3d(samples: Samples, path: Path, cfg: EvalConfig, prepared: Path, ap: bool) -> Predicted:
+def _from_omni3d(samples: Samples, path: Path, cfg: EvalConfig, prepared: Path, ap: bool,
+                 entries: list | None = None) -> Predicted:
     """Match the file's detections to the evaluated GT (module docstring); corners from `corners_px`
-    where the file has them (our export), else the projection of `bbox3D`."""
-    preds = read_omni3d_predictions(path, bbox_xywh=cfg.omni3d_bbox == "xywh", cuboid_tol_deg=cfg.cuboid_tol_deg)
+    where the file has them (our export), else the projection of `bbox3D`. `entries`: the file read
+    in another format (predict's lines), in the evaluator's layout with bbox x, y, w, h."""
+    xywh = cfg.omni3d_bbox == "xywh" or entries is not None
+    preds = read_omni3d_predictions(path, bbox_xywh=xywh, cuboid_tol_deg=cfg.cuboid_tol_deg, data=entries)
     split_images, category, names_by_id = split_index(prepared, cfg.split)
     foreign = np.flatnonzero(~np.isin(preds.entry_image_ids, np.array(sorted(split_images), dtype=np.int64)))
     if foreign.size:
@@ -343,12 +348,16 @@ def _gather(cfg: EvalConfig, prepared: Path, samples: Samples, checkpoint, featu
         predictions = Path(predictions)
         if not predictions.is_file():
             raise MocaError(f"{predictions}: predictions file not found")
-        fmt = ("omni3d" if is_omni3d_file(predictions) else "jsonl") if fmt == "auto" else fmt
-        if ap and fmt != "omni3d":
+        if fmt == "auto":
+            fmt = "omni3d" if is_omni3d_file(predictions) else "predict" if is_predict_file(predictions) else "jsonl"
+        if ap and fmt == "jsonl":
             raise MocaError(f"{predictions}: --ap scores detections; give a predictions file in the Omni3D "
-                            f"evaluator's format (--format omni3d), not JSON lines")
-        pred = (_from_omni3d(samples, predictions, cfg, prepared, ap) if fmt == "omni3d"
-                else _from_jsonl(samples, predictions, cfg))
+                            f"evaluator's format (--format omni3d) or predict's output, not JSON lines")
+        if fmt == "jsonl":
+            pred = _from_jsonl(samples, predictions, cfg)
+        else:
+            entries = predict_entries(predictions, prepared, cfg.split) if fmt == "predict" else None
+            pred = _from_omni3d(samples, predictions, cfg, prepared, ap, entries)
         inputs.append(input_ref("predictions", predictions))   # after the checks: no sidecar for a bad file
         return pred, inputs, {"kind": "predictions", "format": fmt, "path": str(predictions.resolve())}
     check_made_from(Path(features), "features", prepared, "prepared")
@@ -363,8 +372,8 @@ def _check_args(cfg: EvalConfig, out: Path, checkpoint, features, predictions, f
         raise MocaError("eval: give --checkpoint CKPT --features DIR, or --predictions FILE (one of the two)")
     if predictions is None and (checkpoint is None or features is None):
         raise MocaError("eval: --checkpoint and --features go together (the model runs on cached features)")
-    if fmt not in ("auto", "jsonl", "omni3d") or (fmt != "auto" and predictions is None):
-        raise MocaError(f"eval: --format is auto, jsonl or omni3d and goes with --predictions, got {fmt}")
+    if fmt not in ("auto", "jsonl", "omni3d", "predict") or (fmt != "auto" and predictions is None):
+        raise MocaError(f"eval: --format is auto, jsonl, omni3d or predict and goes with --predictions, got {fmt}")
     if export not in (None, "omni3d"):
         raise MocaError(f"eval: --export takes omni3d, got {export}")
     if cfg.baseline_height_m <= 0:
@@ -373,7 +382,8 @@ def _check_args(cfg: EvalConfig, out: Path, checkpoint, features, predictions, f
         raise MocaError(f"eval.batch_size must be ≥ 1 and eval.num_workers ≥ 0, "
                         f"got {cfg.batch_size} and {cfg.num_workers}")
     if ap and predictions is None:
-        raise MocaError("eval: --ap scores detections: give --predictions FILE in the Omni3D evaluator's format")
+        raise MocaError("eval: --ap scores detections: give --predictions FILE in the Omni3D evaluator's format "
+                        "or predict's predictions.jsonl")
     if cfg.ap_min_height_frac >= cfg.ap_max_height_frac:       # each alone is checked at load (ranges.py)
         raise MocaError(f"eval.ap_min_height_frac must be below eval.ap_max_height_frac, got "
                         f"{cfg.ap_min_height_frac} and {cfg.ap_max_height_frac}")

@@ -59,6 +59,8 @@ def test_overlap_and_validity_match_the_numpy_path(monkeypatch):
     a, b = pairs(np.random.default_rng(7))
     (numpy_inter, numpy_iou), (inter, iou) = both(monkeypatch, lambda: box3d_overlap(a, b))
     assert np.isnan(numpy_iou).sum() == 10 and (numpy_iou == 0).sum() > 5
+    # turned boxes touching at a face and at a corner (rows 1200, 1202): no volume, exactly, on both paths
+    assert numpy_iou[[1200, 1202]].tolist() == iou[[1200, 1202]].tolist() == [0.0, 0.0]
     np.testing.assert_array_equal(np.isnan(iou), np.isnan(numpy_iou))
     np.testing.assert_allclose(iou, numpy_iou, rtol=0, atol=1e-12)
     np.testing.assert_allclose(inter, numpy_inter, rtol=1e-12, atol=1e-12)

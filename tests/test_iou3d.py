@@ -158,6 +158,18 @@ def test_touching_boxes_and_shared_faces():
     np.testing.assert_allclose(box3d_iou(a, b), [0.0, 1 / 3], atol=1e-12)
 
 
+def test_turned_boxes_touching_at_a_face_do_not_overlap():
+    # Clipping leaves such a pair to the rounding of two opposite faces' contributions: 782 of these
+    # 2000 pairs scored up to IoU 1/11 before the touching-face rule.
+    rng = np.random.default_rng(12)
+    rot = Rotation.random(2000, random_state=rng).as_matrix()
+    shift = rng.normal(0.0, 3.0, (2000, 1, 3))
+    unit = 0.5 * TEMPLATE_SIGNS
+    a = np.einsum("nij,kj->nki", rot, unit) + shift
+    for offset in ([1.0, 0, 0], [0, -1.0, 0], [1.0, 1.0, 1.0], [1.0, 0.3, 0]):
+        assert (box3d_iou(a, np.einsum("nij,kj->nki", rot, unit + offset) + shift) == 0).all(), offset
+
+
 def test_partly_shared_faces_match_the_exact_solver():
     unit = 0.5 * TEMPLATE_SIGNS
     others = [unit * [2, 1, 1], unit * [2, 1, 1] + [0.5, 0, 0], unit + [0.5, 0.5, 0], unit * [0.5, 1, 1] + [0.25, 0, 0],

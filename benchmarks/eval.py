@@ -4,13 +4,14 @@
 
 GT: gravity-aligned boxes (yaw only, 0.3-5 m, 4-40 m away) seen by six Omni3D-like cameras, in
 the 512 letterbox frame. Predictions: the GT corners with 3 px noise in the 512 frame and 5 %
-depth noise, in canonical order. Times the whole call of `metrics.instance_metrics` (all metrics,
-IoU3D included) first, as `moca3d eval` pays it in a fresh process: numba's import and the
-compiled kernels (geometry.kernels) loaded from their cache, or compiled where the cache is cold
-(the line says which; `NUMBA_CACHE_DIR=$(mktemp -d)` forces a cold one). Then each stage on its
-own, the whole call again (warm), and pooling per dataset, in wall-clock and process CPU seconds.
-Target: all metrics + pooling for 50,000 instances in <= 3 s. `--numpy` runs the numpy paths
-only (geometry.compiled's threshold lifted), the figures before the compiled kernels.
+depth noise, in canonical order. First what a fresh process pays once, on its own line: numba's
+import and the compiled kernels (geometry.kernels) loaded from their cache, or compiled where the
+cache is cold (the line says which; `NUMBA_CACHE_DIR=$(mktemp -d)` forces a cold one). Then the
+whole call of `metrics.instance_metrics` (all metrics, IoU3D included), each stage on its own, the
+whole call again (warm) and pooling per dataset, in wall-clock and process CPU seconds. Target: all
+metrics + pooling for 50,000 instances <= 3 s, printed steady-state and end to end in a fresh
+process. `--numpy` runs the numpy paths only (geometry.compiled's threshold lifted), the figures
+before the compiled kernels.
 
 AP (metrics_ap, Omni3D's AP2D and AP3D): the same GT, 5 per image in 10 categories, and per GT
 `--detections-per-gt` detections as a detector writes them — boxes around the object with centre,
@@ -23,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import time
 
 import numpy as np
@@ -121,12 +121,19 @@ def ap_rows(d: dict, per_gt: int, seed: int) -> list:
     return rows
 
 
-def first_call_note() -> str:
-    """Whether this process compiled the kernels, loaded them from numba's cache, or used none."""
-    kernels = sys.modules.get("moca3d_cli.geometry.kernels")
+def load_kernels(n: int) -> str:
+    """Import and compile (or load from numba's cache) the kernels a batch of n rows uses, each called
+    once on one row of the types iou3d and cuboid pass; what happened."""
+    kernels = compiled.kernels(n)
     if kernels is None:
-        return "numpy only"
+        return "none: numpy paths" + ("" if n < compiled.COMPILED_MIN_ROWS else " (no numba cache folder)")
+    box = np.ascontiguousarray(TEMPLATE_SIGNS[None] * 0.5)
+    kernels.validity_codes(box, 1e-3, 0.0)
+    kernels.overlap_rows(box, box + 0.25, np.zeros(1, dtype=np.int64), np.zeros(1), np.zeros(1))
+    kernels.linear_assignment(np.zeros((1, 8, 8)), np.empty((1, 8), dtype=np.int64))
     stats = [f.stats for f in (kernels.validity_codes, kernels.overlap_rows, kernels.linear_assignment)]
+    if not kernels.CACHED:
+        return "kernels compiled, no cache folder"
     return "kernels compiled" if any(s.cache_misses for s in stats) else "kernels from cache"
 
 
@@ -134,6 +141,22 @@ def timed(fn):
     w0, c0 = time.perf_counter(), time.process_time()
     out = fn()
     return out, time.perf_counter() - w0, time.process_time() - c0
+
+
+def stage_rows(d: dict) -> list:
+    """(name, wall s, CPU s) of each stage of instance_metrics on its own."""
+    points = unproject_letterboxed(d["pred_uv_px512"], d["pred_depth_m"], d["K"], d["letterbox"])
+    cuboid = rectify_cuboid(points)
+    stages = [
+        ("PAG_uv + PAG_d (2D Hungarian)",
+         lambda: linear_assignment(pairwise_distances(d["gt_uv_px512"], d["pred_uv_px512"]))),
+        ("NHD (unproject + 3D Hungarian)", lambda: linear_assignment(pairwise_distances(
+            d["gt_bbox3d_cam"], unproject_letterboxed(d["pred_uv_px512"], d["pred_depth_m"], d["K"], d["letterbox"])))),
+        ("rectification (PCA order + Kabsch)", lambda: rectify_cuboid(points)),
+        ("IoU3D validity (both boxes)", lambda: (box3d_validity(cuboid), box3d_validity(d["gt_bbox3d_cam"]))),
+        ("IoU3D exact overlap", lambda: box3d_overlap(cuboid, d["gt_bbox3d_cam"])),
+    ]
+    return [(name, *timed(fn)[1:]) for name, fn in stages]
 
 
 def main() -> None:
@@ -149,23 +172,10 @@ def main() -> None:
     n = args.instances
     d = synthetic(n, args.seed)
     inputs = {k: v for k, v in d.items() if k != "dataset"}
+    note, once_wall, once_cpu = timed(lambda: load_kernels(n))
     _, first_wall, first_cpu = timed(lambda: instance_metrics(**inputs))
 
-    points = unproject_letterboxed(d["pred_uv_px512"], d["pred_depth_m"], d["K"], d["letterbox"])
-    cuboid = rectify_cuboid(points)
-    stages = [
-        ("PAG_uv + PAG_d (2D Hungarian)",
-         lambda: linear_assignment(pairwise_distances(d["gt_uv_px512"], d["pred_uv_px512"]))),
-        ("NHD (unproject + 3D Hungarian)", lambda: linear_assignment(pairwise_distances(
-            d["gt_bbox3d_cam"], unproject_letterboxed(d["pred_uv_px512"], d["pred_depth_m"], d["K"], d["letterbox"])))),
-        ("rectification (PCA order + Kabsch)", lambda: rectify_cuboid(points)),
-        ("IoU3D validity (both boxes)", lambda: (box3d_validity(cuboid), box3d_validity(d["gt_bbox3d_cam"]))),
-        ("IoU3D exact overlap", lambda: box3d_overlap(cuboid, d["gt_bbox3d_cam"])),
-    ]
-    rows = [(f"all metrics, first call ({first_call_note()})", first_wall, first_cpu)]
-    for name, fn in stages:
-        _, wall, cpu = timed(fn)
-        rows.append((name, wall, cpu))
+    rows = [("all metrics, first call", first_wall, first_cpu)] + stage_rows(d)
     values, wall, cpu = timed(lambda: instance_metrics(**inputs))
     rows.append(("all metrics, warm", wall, cpu))
     _, pool_wall, pool_cpu = timed(lambda: summarize(values, d["dataset"]))
@@ -174,15 +184,16 @@ def main() -> None:
     print(f"{n} synthetic instances (6 sources), float64, one process, "
           f"{'numpy paths only' if args.numpy else 'compiled kernels'}")
     print(f"{'stage':52s} {'wall s':>8s} {'cpu s':>8s} {'inst/s wall':>12s} {'inst/s cpu':>12s}")
+    print(f"{'once per process: ' + note:52s} {once_wall:8.2f} {once_cpu:8.2f}")
     for name, wall, cpu in rows:
         print(f"{name:52s} {wall:8.2f} {cpu:8.2f} {n / max(wall, 1e-9):12,.0f} {n / max(cpu, 1e-9):12,.0f}")
     # On a shared machine wall time includes waiting for a core; CPU time is what the work costs.
-    load = os.getloadavg()[0]
-    for label, (_, wall, cpu) in (("first call", rows[0]), ("warm", rows[-2])):
-        wall, cpu = (wall + pool_wall) * 50000 / n, (cpu + pool_cpu) * 50000 / n
+    load = f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs"
+    for label, (_, wall, cpu), add in (("steady state", rows[-2], (0.0, 0.0)),
+                                       ("end to end in a fresh process", rows[0], (once_wall, once_cpu))):
+        wall, cpu = add[0] + (wall + pool_wall) * 50000 / n, add[1] + (cpu + pool_cpu) * 50000 / n
         print(f"target: all metrics + pooling for 50,000 instances <= 3 s ({label}): wall {wall:.2f} s, "
-              f"CPU {cpu:.2f} s -> {'met' if min(wall, cpu) <= 3 else 'NOT met'} "
-              f"(load average {load:.1f} on {os.cpu_count()} CPUs)")
+              f"CPU {cpu:.2f} s -> {'met' if min(wall, cpu) <= 3 else 'NOT met'} ({load})")
     print(f"sanity: mean PAG_uv {values['pag_uv_px512'].mean():.2f} px512, PAG_d {values['pag_d_pct'].mean():.2f} %, "
           f"NHD {values['nhd'].mean():.3f}, IoU3D {values['iou3d'].mean():.3f}, "
           f"invalid {(~values['iou3d_valid']).sum()}")
@@ -192,7 +203,7 @@ def main() -> None:
         print(f"{name:38s} {wall:8.2f} {cpu:8.2f}   AP {100 * value:.2f} %")
         if name.startswith("AP3D"):
             print(f"target: AP3D over 50,000 GT and 500,000 detections <= 60 s: wall {wall:.2f} s, CPU {cpu:.2f} s "
-                  f"-> {'met' if min(wall, cpu) <= 60 else 'NOT met'} (at this size)")
+                  f"-> {'met' if min(wall, cpu) <= 60 else 'NOT met'} (at this size, {load})")
 
 
 if __name__ == "__main__":

@@ -50,7 +50,8 @@ def test_predict_output_is_read_matched_and_scored_with_ap(small_pipeline, predi
     assert matching["n_matched"] == m["total"]["n"] > n_dets / 2 and matching["n_extra"] == 0
     assert m["total"]["n_missed"] == dropped
     ap = json.loads((tmp_path / "eval" / AP_FILE).read_text())
-    assert ap["n_detections"] == n_dets - dropped and ap["total"]["AP3D"] is not None and ap["omni3d"]["Omni3D"]["sources"]
+    assert ap["n_detections"] == n_dets - dropped and ap["total"]["AP3D"] is not None
+    assert ap["omni3d"]["Omni3D"]["sources"]
 
 
 def _oracle_lines(prepared, path, out):

@@ -2,6 +2,7 @@
 validity on random, degenerate, touching, nested and disjoint boxes, the reference cases, and the
 Hungarian matchings against scipy, ties included."""
 
+import os
 import subprocess
 import sys
 
@@ -19,10 +20,11 @@ UNIT = 0.5 * TEMPLATE_SIGNS
 
 
 def both(monkeypatch, fn):
-    """fn() on the numpy path, then on the compiled one (geometry.compiled's threshold moved)."""
+    """fn() on the numpy path, then on the compiled one (geometry.compiled's thresholds moved)."""
     out = []
     for threshold in (1 << 62, 0):
         monkeypatch.setattr(compiled, "COMPILED_MIN_ROWS", threshold)
+        monkeypatch.setattr(compiled, "UNCACHED_MIN_ROWS", threshold)
         out.append(fn())
     return out
 
@@ -74,6 +76,7 @@ def test_overlap_and_validity_match_the_numpy_path(monkeypatch):
 
 def test_reference_cases_on_the_compiled_path(monkeypatch, reference):
     monkeypatch.setattr(compiled, "COMPILED_MIN_ROWS", 0)
+    monkeypatch.setattr(compiled, "UNCACHED_MIN_ROWS", 0)
     for case in cases(reference):
         a, b = np.array(case["box1"])[None], np.array(case["box2"])[None]
         if case["corner_order"].startswith("objectron"):
@@ -115,3 +118,18 @@ def test_kernels_compile_without_a_cache_where_none_is_writable(monkeypatch):
 
     fn = kernels._jit(twice)
     assert fn(1.5) == 3.0 and fn.stats.cache_path is None
+
+
+def test_without_a_cache_folder_mid_size_batches_stay_on_numpy_quietly():
+    # A read-only install and home, as numba sees them: compiling anew in every process would cost more
+    # than the kernels save on 10,000 rows, so nothing is compiled, and nothing is printed.
+    script = ("import numpy as np\n"
+              "from moca3d_cli.geometry import box3d_iou, compiled, kernels\n"
+              "from moca3d_cli.geometry.cuboid import UNIT_CUBE\n"
+              "boxes = np.repeat(UNIT_CUBE[None], 10000, axis=0)\n"
+              "assert (box3d_iou(boxes, boxes + 0.5) > 0).all()\n"
+              "assert not kernels.CACHED and not kernels.overlap_rows.signatures\n"
+              "assert compiled.kernels(compiled.UNCACHED_MIN_ROWS) is kernels\n")
+    env = {**os.environ, "NUMBA_CACHE_LOCATOR_CLASSES": "UserProvidedCacheLocator", "NUMBA_CACHE_DIR": ""}
+    done = subprocess.run([sys.executable, "-W", "default", "-c", script], env=env, capture_output=True, text=True)
+    assert (done.returncode, done.stdout, done.stderr) == (0, "", "")

@@ -11,7 +11,8 @@ vertices: 4 · 2⁶ = 256).
 Compiled code is cached (numba's `cache=True`: beside this file when its folder is writable, else
 in the user's cache folder), so only the first call on a machine pays the compile. Where no cache
 folder is writable (a read-only install and home), numba refuses `cache=True` when the function is
-decorated; the kernels are then compiled without a cache, in every process that uses them.
+decorated; the kernels are then compiled without a cache, in every process that uses them, and
+geometry.compiled keeps all but the largest batches on numpy.
 """
 
 from __future__ import annotations
@@ -317,3 +318,8 @@ def linear_assignment(cost, perm):
     seen_row, seen_col = np.empty(n, dtype=np.bool_), np.empty(n, dtype=np.bool_)
     for k in range(cost.shape[0]):
         _assign(cost[k], perm[k], u, v, shortest, path, row4col, remaining, seen_row, seen_col)
+
+
+# False where numba found no writable cache folder: each process then compiles the kernels anew
+# (geometry.compiled weighs that cost).
+CACHED = all(f.stats.cache_path is not None for f in (validity_codes, overlap_rows, linear_assignment))

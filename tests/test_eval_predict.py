@@ -76,6 +76,8 @@ def _oracle_lines(prepared, path, out):
 
 def test_lines_with_the_gt_corners_score_as_the_gt(small_pipeline, predicted, tmp_path):
     path = _oracle_lines(small_pipeline.prepared, predicted[0], tmp_path / "predictions.jsonl")
+    # predict's category ids are the detector's dataset ids: a Cube R-CNN category_meta.json nearby is not theirs
+    (tmp_path / "category_meta.json").write_text(json.dumps({"thing_classes": ["chair"]}))
     m = run_eval(eval_config(), small_pipeline.prepared, tmp_path / "eval", predictions=path, ap=True)
     total = m["total"]
     assert total["n_missed"] == 0 and m["matching"]["n_invalid_detections"]["non_finite"] == 1

@@ -280,14 +280,14 @@ def match_to_ground_truth(preds: Omni3DPredictions, gt_image_id: np.ndarray, gt_
     return out
 
 
-def find_category_meta(path: Path, given: str | None) -> Path | None:
-    """`given`, else a category_meta.json beside the predictions or up to two folders above (Cube
-    R-CNN keeps it in OUTPUT_DIR and writes OUTPUT_DIR/inference/<dataset>/instances_predictions.pth)."""
+def find_category_meta(path: Path, given: str | None, search: bool = True) -> Path | None:
+    """`given`, else (with `search`) a category_meta.json beside the predictions or up to two folders
+    above (Cube R-CNN keeps it in OUTPUT_DIR and writes OUTPUT_DIR/inference/<dataset>/instances_predictions.pth)."""
     if given:
         if not Path(given).is_file():
             raise MocaError(f"eval.omni3d_categories: {given} not found (Cube R-CNN's category_meta.json)")
         return Path(given)
-    for folder in list(Path(path).resolve().parents)[:3]:
+    for folder in list(Path(path).resolve().parents)[:3] if search else []:
         if (folder / CATEGORY_META).is_file():
             return folder / CATEGORY_META
     return None

@@ -166,9 +166,11 @@ def _from_jsonl(samples: Samples, path: Path, cfg: EvalConfig) -> Predicted:
     return Predicted(np.arange(len(samples)), _to_px512(samples, corners_px), depth_m, box_cam, is_box)
 
 
-def _omni3d_categories(preds, cfg: EvalConfig, names_by_id: dict[int, str], needed: bool) -> np.ndarray:
-    """The detections' categories as GT category ids (contiguous ids through category_meta.json)."""
-    meta = find_category_meta(preds.path, cfg.omni3d_categories)
+def _omni3d_categories(preds, cfg: EvalConfig, names_by_id: dict[int, str], needed: bool,
+                       dataset_ids: bool = False) -> np.ndarray:
+    """The detections' categories as GT category ids (contiguous ids through category_meta.json).
+    `dataset_ids` (predict's lines, the detector's COCO ids): no category_meta.json is looked for."""
+    meta = find_category_meta(preds.path, cfg.omni3d_categories, search=not dataset_ids)
     names = read_category_meta(meta) if meta is not None else None
     category = map_categories(preds, names, {n: i for i, n in names_by_id.items()}, meta)
     if needed:
@@ -193,7 +195,7 @@ def _from_omni3d(samples: Samples, path: Path, cfg: EvalConfig, prepared: Path, 
     if sum(preds.n_invalid.values()):
         log(f"eval: {path}: dropped detections that cannot be scored: "
             + ", ".join(f"{n} {k.replace('_', ' ')}" for k, n in preds.n_invalid.items() if n))
-    preds.category_id = _omni3d_categories(preds, cfg, names_by_id, cfg.match_category or ap)
+    preds.category_id = _omni3d_categories(preds, cfg, names_by_id, cfg.match_category or ap, entries is not None)
     gt_image_id = samples.image_id[samples.image_index]
     gt_category = np.array([category.get(int(a), -1) for a in samples.ann_id], dtype=np.int64)
     match = match_to_ground_truth(preds, gt_image_id, samples.box_px.astype(np.float64), gt_category,

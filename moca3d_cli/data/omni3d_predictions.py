@@ -207,12 +207,13 @@ def _entry_instances(entry, path: Path, e: int) -> tuple[int, list]:
     return image_id, instances
 
 
-def read_omni3d_predictions(path: str | Path, bbox_xywh: bool = True, cuboid_tol_deg: float = 1.0
-                            ) -> Omni3DPredictions:
+def read_omni3d_predictions(path: str | Path, bbox_xywh: bool = True, cuboid_tol_deg: float = 1.0,
+                            data: list | None = None) -> Omni3DPredictions:
     """Parse and check every entry; an image_id given by two entries is an error; detections that
-    cannot be scored are dropped and counted (module docstring)."""
+    cannot be scored are dropped and counted (module docstring). `data`: the entries when the caller
+    made them from another format (eval's predict reader), else the file at `path` is loaded."""
     path = Path(path)
-    data = load_omni3d_file(path)
+    data = load_omni3d_file(path) if data is None else data
     keys = ("image_id", "box", "category", "score", "depth", "box3d", "corners", "depths", "entry", "instance")
     cols: dict[str, list] = {k: [] for k in keys}
     n_invalid = dict.fromkeys(INVALID_REASONS, 0)
@@ -279,14 +280,14 @@ def match_to_ground_truth(preds: Omni3DPredictions, gt_image_id: np.ndarray, gt_
     return out
 
 
-def find_category_meta(path: Path, given: str | None) -> Path | None:
-    """`given`, else a category_meta.json beside the predictions or up to two folders above (Cube
-    R-CNN keeps it in OUTPUT_DIR and writes OUTPUT_DIR/inference/<dataset>/instances_predictions.pth)."""
+def find_category_meta(path: Path, given: str | None, search: bool = True) -> Path | None:
+    """`given`, else (with `search`) a category_meta.json beside the predictions or up to two folders
+    above (Cube R-CNN keeps it in OUTPUT_DIR and writes OUTPUT_DIR/inference/<dataset>/instances_predictions.pth)."""
     if given:
         if not Path(given).is_file():
             raise MocaError(f"eval.omni3d_categories: {given} not found (Cube R-CNN's category_meta.json)")
         return Path(given)
-    for folder in list(Path(path).resolve().parents)[:3]:
+    for folder in list(Path(path).resolve().parents)[:3] if search else []:
         if (folder / CATEGORY_META).is_file():
             return folder / CATEGORY_META
     return None

@@ -136,7 +136,8 @@ def _select(samples: Samples, cfg: EvalConfig, source: str) -> Samples:
     return samples.select(np.isin(samples.dataset, cfg.datasets))
 
 
-def _ground_truth(samples: Samples) -> dict:
+def ground_truth(samples: Samples) -> dict:
+    """The arrays `metrics.instance_metrics` scores a prediction against, by its keyword names."""
     return {"gt_uv_px512": report.gt_corners_px512(samples),
             "gt_depth_m": samples.depth_m.astype(np.float64),
             "K": samples.K.astype(np.float64),
@@ -295,7 +296,7 @@ def _run_model(samples: Samples, checkpoint: Path, features: Path, cfg: EvalConf
 
 def score(samples: Samples, pred: Predicted, cfg: EvalConfig) -> dict[str, Scored]:
     """The predictors of one run on the covered rows: model (+ cube) and the baseline."""
-    gt = _ground_truth(samples)
+    gt = ground_truth(samples)
     common = {"reference_yaw": cfg.rectify == "reference", "cuboid_tol_deg": cfg.cuboid_tol_deg}
     scored = {MODEL: Scored(pred.uv_px512, pred.depth_m,
                             instance_metrics(pred.uv_px512, pred.depth_m, **gt, pred_box_cam=pred.box_cam,

@@ -85,7 +85,7 @@ def build(root: Path, n_images: int) -> Path:
     torch.manual_seed(0)
     save_checkpoint(root / "demo_random.safetensors", build_model(recipe.model).eval(), recipe.model)
     make_random_original_checkpoint(root / "dinov3_tiny.pth", embed_dim=recipe.model.feature_channels, depth=2,
-                                    num_heads=2)
+                                    num_heads=2, patch_size=recipe.model.patch_size)
     (root / "dets.json").write_text(json.dumps(coco_results(root / "synth")))
     return root
 
@@ -256,7 +256,7 @@ def worst_case(n_boxes: int) -> None:
         mc = load_recipe("demo", []).model
         ckpt = save_checkpoint(root / "demo.safetensors", build_model(mc).eval(), mc)
         backbone = make_random_original_checkpoint(root / "tiny.pth", embed_dim=mc.feature_channels, depth=2,
-                                                   num_heads=2)
+                                                   num_heads=2, patch_size=mc.patch_size)
         files = hostile_files(root)
         cases = {"baseline: one box on a 1280x720 array": ("p(rgb, boxes[:1], color='rgb')", 1),
                  "PNG declaring 32000x32000 (125 KB)": (f"p({str(files['png'])!r}, boxes[:1])", 1),

@@ -38,7 +38,6 @@ from .errors import MocaError
 from .geometry import Letterbox, letterbox, unproject, virtual_to_depth
 from .geometry.camera import VIRTUAL_FOCAL_PX, VIRTUAL_HEIGHT_PX
 from .geometry.cuboid import infer_vertex_order, kabsch_cuboid
-from .inference import model_inputs
 
 # A focal length outside this multiple of the image height is a typo, not a lens (FOV 180° .. 0.06°):
 # it would push metric depths to overflow and the JSON to `Infinity`.
@@ -372,10 +371,10 @@ class Predictor:
         corners, depths = np.empty((n, 8, 2), np.float32), np.empty((n, 8), np.float32)
         maps = None
         with torch.inference_mode():
+            context = self.model.image_context(feats, masks)     # once per image, not per box
             for start in range(0, n, self.head_boxes):
                 sl = slice(start, start + self.head_boxes)
-                part = {"features": feats[owner[sl]], "box_norm": box_norm[sl], "padding_mask": masks[owner[sl]]}
-                out = self.model(*model_inputs(self.model, part))
+                out = self.model.boxes(context, box_norm[sl], owner[sl])
                 corners[sl] = out["corners_px"].float().cpu().numpy()
                 depths[sl] = out["depths_virtual"].float().cpu().numpy()
                 if heatmaps and "heatmaps" in out:

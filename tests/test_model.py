@@ -182,6 +182,24 @@ def test_forward_shapes_and_units():
         model(x[:, :32], box, mask)
 
 
+@pytest.mark.parametrize("head", ["heatmap", "direct"])
+def test_image_context_once_per_image_equals_forward_per_box(head):
+    # Predictor.heads computes the box-independent part once per image and gathers it per box (`owner`).
+    cfg = model_config(**SMALL, head=head)
+    model = build_model(cfg).eval()
+    x, _, mask = _inputs(cfg, batch=3)
+    mask[2, :, -200:] = True
+    owner = torch.tensor([0, 0, 1, 2, 2, 2])
+    xy = torch.rand(len(owner), 2, generator=torch.Generator().manual_seed(1)) * 0.5
+    box = torch.cat([xy, xy + 0.4], dim=1)
+    with torch.inference_mode():
+        per_box = model(x[owner], box, mask[owner])
+        shared = model.boxes(model.image_context(x, mask), box, owner)
+    assert per_box.keys() == shared.keys()
+    for key, value in per_box.items():
+        torch.testing.assert_close(shared[key], value, rtol=1e-5, atol=1e-5, msg=key)
+
+
 def test_init_gate_and_heatmap_bias():
     model = build_model(model_config(**SMALL))
     assert model.box_prior_alpha_logit.item() == -3.0

@@ -8,6 +8,8 @@ Attribute names are the reference's state-dict prefixes, so its 203-key checkpoi
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -31,6 +33,14 @@ from .transformer import (
     patch_padding_mask,
 )
 from .upsample import UpsampleLayer, map_format
+
+
+class ImageContext(NamedTuple):
+    """What the head computes once per image, whichever its boxes (`MoCA3D.image_context`)."""
+
+    features: torch.Tensor          # (I, d, H, W) the features' first 1×1 projection, in `map_format()`
+    key_padding: torch.Tensor       # (I, H·W) bool: tokens whose whole patch is letterbox padding
+    valid: torch.Tensor | None      # (I, 1, h, w) float, 1 on heatmap cells inside the picture (heatmap head)
 
 
 class MoCA3D(nn.Module):
@@ -69,15 +79,33 @@ class MoCA3D(nn.Module):
         `depth_maps` (B,8,128,128), `corners_px` (B,8,2) letterbox pixels, `depths_virtual` (B,8)
         [+ `decoder_feat` (B,d,32,32)]. The direct head returns corners_px and depths_virtual only."""
         self._check_inputs(features, box_norm, padding_mask)
-        cfg = self.config
+        return self.boxes(self.image_context(features, padding_mask), box_norm, None, return_decoder_feat)
+
+    def image_context(self, features: torch.Tensor, padding_mask: torch.Tensor) -> ImageContext:
+        """The part of the forward pass that does not depend on the box, for I images: features
+        (I, C, H, W), padding_mask (I, S, S). An image with several boxes needs it once (`boxes`' owner)."""
         # e.g. float16 straight from the feature store. Channels-last (without autograd, `map_format`)
         # from the first convolution on: (B, C, H, W) maps and (B, H·W, C) tokens are views of one another.
         features = features.to(self.conv1x1.weight.dtype).contiguous(memory_format=map_format())
         x = self.conv1x1(features)
+        H, W = x.shape[-2:]
+        valid = None
+        if self.config.head == "heatmap":
+            size = (H << self.config.upsample_stages, W << self.config.upsample_stages)
+            valid = 1.0 - F.interpolate(padding_mask[:, None].float(), size=size, mode="nearest")
+        return ImageContext(x, patch_padding_mask(padding_mask, (H, W)), valid)
+
+    def boxes(self, ctx: ImageContext, box_norm: torch.Tensor, owner: torch.Tensor | None = None,
+              return_decoder_feat: bool = False) -> dict[str, torch.Tensor]:
+        """`forward` for B boxes on the images of `ctx`: box_norm (B, 4), owner (B,) the index in `ctx` of each
+        box's image (None: box i lies on image i)."""
+        cfg = self.config
+        x, key_padding, valid = ctx if owner is None else (None if t is None else t[owner] for t in ctx)
+        x = x.contiguous(memory_format=map_format())      # indexing gives NCHW
         B, C, H, W = x.shape
         if cfg.use_box_prior:
             # In the input's precision, not autocast's: bf16 would quantise the ±4 offsets.
-            prior = box_prior_map(box_norm, H, W, cfg.box_prior_clamp, dtype=features.dtype)
+            prior = box_prior_map(box_norm, H, W, cfg.box_prior_clamp, dtype=x.dtype)
             if self.training and cfg.box_prior_dropout > 0.0:
                 # Dropping the map (not the projection) still lets the projection biases through.
                 drop = (torch.rand((B, 1, 1, 1) if cfg.augment_per_sample else (), device=x.device)
@@ -96,7 +124,6 @@ class MoCA3D(nn.Module):
                 x = x / keep.to(x.dtype).mean(dim=(1, 2, 3), keepdim=True).clamp(min=1e-6)
 
         pos = self.position_encoding.tokens(H, W, x.device)                  # (1, HW, C)
-        key_padding = patch_padding_mask(padding_mask, (H, W))
         if keep is not None and cfg.exclude_masked_token_attn:
             key_padding = key_padding | ~keep.flatten(1)
         keys = compact_keys(guard_key_padding(key_padding), x.dtype)
@@ -111,12 +138,10 @@ class MoCA3D(nn.Module):
             out = self.direct_head(fused, box_norm)
         else:
             maps = self.prediction_heads(fused)
-            hm_h, hm_w = maps[HEATMAPS].shape[-2:]
-            valid = 1.0 - F.interpolate(padding_mask[:, None].float(), size=(hm_h, hm_w), mode="nearest")
             heatmaps = maps[HEATMAPS] * valid
             coords = self.soft_argmax(heatmaps, valid)
             out = {"heatmaps": heatmaps, "depth_maps": maps[DEPTHS],
-                   "corners_px": coords * (cfg.input_size / hm_w),
+                   "corners_px": coords * (cfg.input_size / heatmaps.shape[-1]),
                    "depths_virtual": sample_depths(maps[DEPTHS], coords)}
         if return_decoder_feat:
             out["decoder_feat"] = decoder_feat

@@ -31,11 +31,11 @@ import numpy as np
 import torch
 
 from .console import log
-from .data.images import Photo, ReadLimits, as_rgb8, read_photo, to_model_input
+from .data.images import IMAGENET_MEAN, IMAGENET_STD, Photo, ReadLimits, as_rgb8, read_photo
 from .devices import configure_threads, resolve_device
 from .draw import cuboid_edges, draw_results
 from .errors import MocaError
-from .geometry import Letterbox, letterbox, unproject, virtual_to_depth
+from .geometry import Letterbox, letterbox, letterbox_image, unproject, virtual_to_depth
 from .geometry.camera import VIRTUAL_FOCAL_PX, VIRTUAL_HEIGHT_PX
 from .geometry.cuboid import infer_vertex_order, kabsch_cuboid
 
@@ -214,6 +214,16 @@ class Prepared:
     lb: Letterbox
     box_norm: np.ndarray
     small: np.ndarray             # (B,) boxes under the training filter's smallest area: expect a rough answer
+    boxed: np.ndarray | None = None   # (size, size, 3) uint8 network letterbox, if made ahead (`letterbox_photo`)
+
+
+def normalise(boxed: np.ndarray) -> torch.Tensor:
+    """(B, size, size, 3) uint8 letterboxes -> (B, 3, size, size) float inputs: data/images.py `to_model_input`'s
+    arithmetic (/255, then ImageNet mean and std, in float32), element for element, for a whole batch."""
+    x = torch.from_numpy(boxed).permute(0, 3, 1, 2).float().div_(255.0)
+    mean = torch.tensor(IMAGENET_MEAN, dtype=torch.float32).view(1, 3, 1, 1)
+    std = torch.tensor(IMAGENET_STD, dtype=torch.float32).view(1, 3, 1, 1)
+    return x.sub_(mean).div_(std).contiguous()   # NCHW, as torch.stack of to_model_input makes it
 
 
 def head_box_bytes(mc) -> int:
@@ -319,11 +329,19 @@ class Predictor:
             raise MocaError(f"{name}: color={color!r}: use 'rgb' or 'bgr'")
         return Photo(rgb, rgb.shape[1], rgb.shape[0])
 
+    def letterbox_photo(self, photo: Photo) -> np.ndarray:
+        """(size, size, 3) uint8: `photo` letterboxed for the network, as `cache-features` does. OpenCV's resize
+        releases the GIL, so a reading or request thread can do it while the network runs."""
+        return letterbox_image(photo.rgb, photo.letterbox_of_pixels(letterbox(photo.width, photo.height,
+                                                                              self.input_size)))
+
     def prepare(self, image, boxes_xyxy, K=None, name: str | None = None, apply_exif: bool = True,
-                max_side_px: int | None = None, warn: bool = True, color: str | None = None) -> Prepared:
+                max_side_px: int | None = None, warn: bool = True, color: str | None = None,
+                boxed: np.ndarray | None = None) -> Prepared:
         """Read and check one image's inputs (a MocaError names what is wrong); no network pass.
 
-        `warn`: log each box smaller than training ever saw (else only flag it in `Prepared.small`)."""
+        `warn`: log each box smaller than training ever saw (else only flag it in `Prepared.small`);
+        `boxed`: the image's `letterbox_photo`, if already made."""
         name = name or (str(image) if isinstance(image, (str, Path)) else "image")
         photo = self.photo(image, name, color, apply_exif, max_side_px)
         W, H = photo.width, photo.height
@@ -336,7 +354,7 @@ class Predictor:
         for i in np.flatnonzero(small) if warn else ():
             log(f"predict: {name} box {i} covers less than {self.min_box_area_px:g} px² of the {self.input_size} "
                 f"frame; training saw no boxes that small, expect a rough answer")
-        return Prepared(photo, boxes_px, K_used, assumed, lb, box_norm, small)
+        return Prepared(photo, boxes_px, K_used, assumed, lb, box_norm, small, boxed)
 
     def run(self, items: Sequence[Prepared], heatmaps: bool = False) -> list[tuple[dict, np.ndarray | None]]:
         """One backbone pass over all `items` (at most `batch_size` of them), the head over all their boxes.
@@ -350,7 +368,7 @@ class Predictor:
 
     def pixels(self, items: Sequence[Prepared]) -> torch.Tensor:
         """(B, 3, size, size) letterboxed, normalised inputs, as `cache-features` makes them."""
-        return torch.stack([to_model_input(it.photo.rgb, it.photo.letterbox_of_pixels(it.lb)) for it in items])
+        return normalise(np.stack([self.letterbox_photo(it.photo) if it.boxed is None else it.boxed for it in items]))
 
     def features(self, pixels: torch.Tensor) -> torch.Tensor:
         """The frozen backbone's patch tokens, one pass for the whole batch."""

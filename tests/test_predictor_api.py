@@ -179,3 +179,19 @@ def test_a_missing_checkpoint_is_the_first_error(tmp_path, monkeypatch):
     with pytest.raises(MocaError) as info:
         Predictor.from_files(tmp_path / "moca3d.safetensors", "facebook/dinov3-vitl16-pretrain-lvd1689m")
     assert "moca3d.safetensors: checkpoint not found" in str(info.value)
+
+
+def test_pixels_are_cache_features_inputs_with_or_without_a_letterbox_made_ahead(predictor):
+    """Batched normalisation, from a letterbox made here or on a reading thread, gives cache-features' inputs."""
+    from moca3d_cli.data.images import to_model_input
+    from moca3d_cli.geometry import letterbox
+
+    rng = np.random.default_rng(3)
+    images = [rng.integers(0, 255, (120, 160, 3), dtype=np.uint8), rng.integers(0, 255, (300, 90, 3), dtype=np.uint8)]
+    items = [predictor.prepare(im, [[5, 5, 40, 40]], color="rgb") for im in images]
+    ahead = [predictor.prepare(im, [[5, 5, 40, 40]], color="rgb", boxed=predictor.letterbox_photo(it.photo))
+             for im, it in zip(images, items, strict=True)]
+    expected = torch.stack([to_model_input(im, letterbox(im.shape[1], im.shape[0], predictor.input_size))
+                            for im in images])
+    assert torch.equal(predictor.pixels(items), expected)
+    assert torch.equal(predictor.pixels(ahead), expected)

@@ -27,7 +27,6 @@ from starlette.requests import ClientDisconnect
 from .. import __version__
 from ..draw import draw_results
 from ..errors import MocaError
-from ..geometry import letterbox_image
 from ..predictor import Predictor, box_results
 from .batcher import Batcher, Busy
 from .limits import (
@@ -148,11 +147,11 @@ async def handle(request: Request, taken: list) -> Response:
     def prepare():
         photo = decode_image(data, state.cfg.max_image_pixels)
         checked, K_checked = check_inputs(photo, boxes, K)
-        item = state.predictor.prepare(photo, checked, K_checked, name="image", warn=False)
-        return item, letterbox_image(photo.rgb, photo.letterbox_of_pixels(item.lb))
+        return state.predictor.prepare(photo, checked, K_checked, name="image", warn=False,
+                                       boxed=state.predictor.letterbox_photo(photo))
 
-    item, boxed = await run_in_threadpool(prepare)
-    dec = await asyncio.wrap_future(state.batcher.submit(item, boxed, taken))
+    item = await run_in_threadpool(prepare)
+    dec = await asyncio.wrap_future(state.batcher.submit(item, taken))
     return json_response(await run_in_threadpool(answer, item, dec, meta, overlay))
 
 

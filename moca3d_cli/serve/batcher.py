@@ -24,20 +24,7 @@ import time
 from concurrent.futures import Future
 from contextlib import contextmanager
 
-import numpy as np
-import torch
-
-from ..data.images import IMAGENET_MEAN, IMAGENET_STD
 from ..predictor import Predictor, Prepared
-
-
-def normalise(boxed: np.ndarray) -> torch.Tensor:
-    """(B, size, size, 3) uint8 letterboxes -> (B, 3, size, size) float inputs: data/images.py `to_model_input`'s
-    arithmetic (/255, then ImageNet mean and std, in float32), element for element, for a whole batch."""
-    x = torch.from_numpy(boxed).permute(0, 3, 1, 2).float().div_(255.0)
-    mean = torch.tensor(IMAGENET_MEAN, dtype=torch.float32).view(1, 3, 1, 1)
-    std = torch.tensor(IMAGENET_STD, dtype=torch.float32).view(1, 3, 1, 1)
-    return x.sub_(mean).div_(std).contiguous()   # NCHW, as torch.stack of to_model_input makes it
 
 
 class Busy(Exception):
@@ -77,11 +64,11 @@ class Batcher:
                 if not taken[0]:        # refused before it reached the model thread
                     self._unqueued -= 1
 
-    def submit(self, item: Prepared, boxed: np.ndarray, taken: list) -> Future:
-        """Queue one prepared image and its (size, size, 3) uint8 letterbox; the future gets its `decode` dict."""
+    def submit(self, item: Prepared, taken: list) -> Future:
+        """Queue one prepared image (its letterbox made: `Prepared.boxed`); the future gets its `decode` dict."""
         future: Future = Future()
         taken[0] = True
-        self._queue.put((item, boxed, future))
+        self._queue.put((item, future))
         return future
 
     def close(self) -> None:
@@ -114,27 +101,25 @@ class Batcher:
             self._unqueued -= len(batch)
         return batch, held
 
-    def _run(self, items: list[Prepared], boxed: list[np.ndarray]) -> list[dict]:
-        p = self.predictor
-        outputs = p.heads(items, p.features(normalise(np.stack(boxed))))
-        return [dec for dec, _ in p.decode(items, *outputs)]
+    def _run(self, items: list[Prepared]) -> list[dict]:
+        return [dec for dec, _ in self.predictor.run(items)]
 
     def _loop(self) -> None:
         held = None
         while (first := held if held is not None else self._queue.get()) is not None:
             batch, held = self._gather(first)
-            live = [entry for entry in batch if entry[2].set_running_or_notify_cancel()]
+            live = [entry for entry in batch if entry[1].set_running_or_notify_cancel()]
             if not live:
                 continue
             try:
-                outputs = self._run([item for item, _, _ in live], [px for _, px, _ in live])
+                outputs = self._run([item for item, _ in live])
             except Exception as exc:        # a failing pass fails its requests, never the server
-                for _, _, fut in live:
+                for _, fut in live:
                     fut.set_exception(exc)
                 continue
             with self._lock:
                 self.batches += 1
                 self.images += len(live)
-            for (_, _, fut), dec in zip(live, outputs, strict=True):
+            for (_, fut), dec in zip(live, outputs, strict=True):
                 fut.set_result(dec)
         self._queue.put(None)           # the next thread's stop

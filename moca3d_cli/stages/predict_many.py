@@ -160,6 +160,7 @@ class Item:
     frame: int | None
     detections: list
     photo: Photo | None = None
+    boxed: np.ndarray | None = None   # the network's letterbox of `photo`, made on a reading thread
     error: str = ""               # unreadable: the reason, naming the file
     skipped: str = ""             # "done" (in the output already) or "no boxes"
 
@@ -270,22 +271,30 @@ def _video_items(path: Path, rel: str, source, done: set, video_sink) -> Iterato
         yield Item(str(path), rel, None, [], error=str(exc))
 
 
-def _start(path: Path, rel: str, source, cfg: PredictConfig, done: set, pool):
-    """A finished Item (skipped, or its boxes unreadable), or (its boxes, the future of its decoded picture)."""
+def _read(path: Path, cfg: PredictConfig, letterboxed) -> tuple[Photo, np.ndarray]:
+    """The decoded picture and its network letterbox (`letterboxed`: Predictor.letterbox_photo)."""
+    photo = read_photo(path, not cfg.ignore_exif, cfg.max_side_px, read_limits(cfg))
+    return photo, letterboxed(photo)
+
+
+def _start(path: Path, rel: str, source, cfg: PredictConfig, done: set, pool, letterboxed):
+    """A finished Item (skipped, or its boxes unreadable), or (its boxes, the future of its decoded picture
+    and letterbox)."""
     try:
         found = source.lookup(rel, path, None)
     except MocaError as exc:
         return Item(str(path), rel, None, [], error=str(exc))
     if (str(path), None) in done or not found:
         return Item(str(path), rel, None, [], skipped="done" if found else "no boxes")
-    return found, pool.submit(read_photo, path, not cfg.ignore_exif, cfg.max_side_px, read_limits(cfg))
+    return found, pool.submit(_read, path, cfg, letterboxed)
 
 
-def _items(entries, source, cfg: PredictConfig, done: set, video_sink) -> Iterator[Item]:
+def _items(entries, source, cfg: PredictConfig, done: set, video_sink, letterboxed) -> Iterator[Item]:
     """Every picture in input order; pictures with no boxes still pass (videos draw every frame).
 
-    Pictures are decoded ahead, at most a batch ahead, on `decode_workers` threads (OpenCV's decoder
-    releases the GIL), so on a GPU the decoding of the next batch overlaps the network's pass.
+    Pictures are decoded and letterboxed ahead, at most a batch ahead, on `decode_workers` threads
+    (OpenCV releases the GIL), so the next batch's reading overlaps the network's pass: on a GPU, or
+    on a second CPU core.
     """
     ahead = cfg.batch_size + cfg.decode_workers
     with ThreadPoolExecutor(max(1, cfg.decode_workers)) as pool:
@@ -296,7 +305,8 @@ def _items(entries, source, cfg: PredictConfig, done: set, video_sink) -> Iterat
             while pos < len(entries) and len(window) < ahead and not (window and window[-1][2] is None):
                 path, rel = entries[pos]
                 pos += 1
-                window.append((path, rel, None if is_video(path) else _start(path, rel, source, cfg, done, pool)))
+                window.append((path, rel, None if is_video(path) else _start(path, rel, source, cfg, done, pool,
+                                                                                 letterboxed)))
             path, rel, started = window.popleft()
             if started is None:
                 yield from _video_items(path, rel, source, done, video_sink)
@@ -305,10 +315,10 @@ def _items(entries, source, cfg: PredictConfig, done: set, video_sink) -> Iterat
             else:
                 found, future = started
                 try:
-                    photo, error = future.result(), ""
+                    (photo, boxed), error = future.result(), ""
                 except MocaError as exc:
-                    photo, error = None, str(exc)
-                yield Item(str(path), rel, None, found, photo, error)
+                    photo, boxed, error = None, None, str(exc)
+                yield Item(str(path), rel, None, found, photo, boxed, error)
 
 
 class _VideoSink:
@@ -384,7 +394,7 @@ def run_predict_many(cfg: PredictConfig, inputs: list[Path], out: Path, *, check
     total = None if videos else len(entries)
     with open(out / JSONL_FILE, "a") as f, progress_bar(total, "predict", "images") as bar:
         try:
-            for item in _items(entries, source, cfg, done, sink):
+            for item in _items(entries, source, cfg, done, sink, predictor.letterbox_photo):
                 run.add(item, f)
                 bar.advance(1)
             run.flush(f)
@@ -465,7 +475,8 @@ class _Batches:
             stats["clipped_or_empty_dropped"] += len(item.detections) - len(kept)
             if kept:
                 try:
-                    prepared = self.predictor.prepare(item.photo, box_arr, self.K, name=item.name, warn=False)
+                    prepared = self.predictor.prepare(item.photo, box_arr, self.K, name=item.name, warn=False,
+                                                      boxed=item.boxed)
                 except MocaError as exc:      # e.g. a --K that is no camera for this picture's size
                     item.error = str(exc)
                     self._skip(item.name, f"{item.name}: {exc}")

@@ -15,6 +15,7 @@ worker process summed), and the mean images per backbone pass the batcher achiev
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import signal
 import socket
@@ -170,7 +171,9 @@ def main() -> None:
     ap.add_argument("--images", type=int, default=24, help="synthetic pictures the clients cycle through")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
-        data = build(Path(tmp), args.images)
+        root = build(Path(tmp), args.images)
+        data = {"checkpoint": root / "demo_random.safetensors", "backbone": root / "dinov3_tiny.pth",
+                "dets": json.loads((root / "dets.json").read_text()), "images": root / "synth"}
         jobs = requests_of(data)
         port = free_port()
         proc = start_server(data, port, args, Path(tmp) / "server.log")

@@ -392,7 +392,7 @@ class Predictor:
             context = self.model.image_context(feats, masks)     # once per image, not per box
             for start in range(0, n, self.head_boxes):
                 sl = slice(start, start + self.head_boxes)
-                out = self.model.boxes(context, box_norm[sl], owner[sl])
+                out = self.model.boxes(context, box_norm[sl], owner[sl], depth_maps=False)
                 corners[sl] = out["corners_px"].float().cpu().numpy()
                 depths[sl] = out["depths_virtual"].float().cpu().numpy()
                 if heatmaps and "heatmaps" in out:

@@ -194,10 +194,15 @@ def test_image_context_once_per_image_equals_forward_per_box(head):
     box = torch.cat([xy, xy + 0.4], dim=1)
     with torch.inference_mode():
         per_box = model(x[owner], box, mask[owner])
-        shared = model.boxes(model.image_context(x, mask), box, owner)
+        context = model.image_context(x, mask)
+        shared = model.boxes(context, box, owner)
+        sparse = model.boxes(context, box, owner, depth_maps=False)     # the depth head only at the corners
     assert per_box.keys() == shared.keys()
     for key, value in per_box.items():
         torch.testing.assert_close(shared[key], value, rtol=1e-5, atol=1e-5, msg=key)
+    assert sparse.keys() == per_box.keys() - ({"depth_maps"} if head == "heatmap" else set())
+    for key, value in sparse.items():
+        torch.testing.assert_close(value, per_box[key], rtol=1e-5, atol=1e-5, msg=key)
 
 
 def test_init_gate_and_heatmap_bias():

@@ -154,6 +154,27 @@ def test_depth_sampling_is_bilinear_align_corners():
     assert got.tolist() == pytest.approx([2.0 * 4 + 1.5, 0.25 * 4 + 3.0])
 
 
+def test_depth_head_at_the_corners_equals_sampling_its_dense_map():
+    """Inference runs the depth head only at the 4 cells around each corner (DenseHeads.depths_at)."""
+    from moca3d_cli.model.heads import DEPTHS, HEATMAPS, DenseHeads
+
+    torch.manual_seed(0)
+    heads = DenseHeads(8, -2.19).eval()
+    for p in heads.parameters():
+        p.data.normal_(0, 0.5)
+    x = torch.randn(3, 8, 16, 12).contiguous(memory_format=torch.channels_last)
+    coords = torch.rand(3, 8, 2) * torch.tensor([11.0, 15.0])
+    # the map's corners and edges (a neighbour outside the map counts 0), cells exactly, in between
+    coords[0, :4] = torch.tensor([[0.0, 0.0], [11.0, 15.0], [11.0, 0.0], [0.0, 15.0]])
+    coords[1, :4] = torch.tensor([[10.5, 15.0], [11.0, 7.25], [0.0, 3.5], [4.0, 9.0]])
+    coords[2, :3] = torch.tensor([[-0.5, 3.0], [11.5, 15.5], [5.0, -0.25]])      # partly off the map
+    with torch.inference_mode():
+        dense = heads(x)
+        torch.testing.assert_close(heads.depths_at(x, coords), sample_depths(dense[DEPTHS], coords),
+                                   rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(heads.heatmaps(x), dense[HEATMAPS], rtol=1e-5, atol=1e-6)
+
+
 def test_box_prior_dropout_and_ablation():
     cfg = model_config(**SMALL, use_box_prior=False)
     model = build_model(cfg)

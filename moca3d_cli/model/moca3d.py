@@ -96,9 +96,10 @@ class MoCA3D(nn.Module):
         return ImageContext(x, patch_padding_mask(padding_mask, (H, W)), valid)
 
     def boxes(self, ctx: ImageContext, box_norm: torch.Tensor, owner: torch.Tensor | None = None,
-              return_decoder_feat: bool = False) -> dict[str, torch.Tensor]:
+              return_decoder_feat: bool = False, depth_maps: bool = True) -> dict[str, torch.Tensor]:
         """`forward` for B boxes on the images of `ctx`: box_norm (B, 4), owner (B,) the index in `ctx` of each
-        box's image (None: box i lies on image i)."""
+        box's image (None: box i lies on image i). `depth_maps` False: no `depth_maps` output, the depth
+        head runs only where `depths_virtual` samples it (inference)."""
         cfg = self.config
         x, key_padding, valid = ctx if owner is None else (None if t is None else t[owner] for t in ctx)
         x = x.contiguous(memory_format=map_format())      # indexing gives NCHW
@@ -137,12 +138,14 @@ class MoCA3D(nn.Module):
         if cfg.head == "direct":
             out = self.direct_head(fused, box_norm)
         else:
-            maps = self.prediction_heads(fused)
+            maps = self.prediction_heads(fused) if depth_maps else {HEATMAPS: self.prediction_heads.heatmaps(fused)}
             heatmaps = maps[HEATMAPS] * valid
             coords = self.soft_argmax(heatmaps, valid)
-            out = {"heatmaps": heatmaps, "depth_maps": maps[DEPTHS],
-                   "corners_px": coords * (cfg.input_size / heatmaps.shape[-1]),
-                   "depths_virtual": sample_depths(maps[DEPTHS], coords)}
+            out = {"heatmaps": heatmaps, "corners_px": coords * (cfg.input_size / heatmaps.shape[-1])}
+            if depth_maps:
+                out.update(depth_maps=maps[DEPTHS], depths_virtual=sample_depths(maps[DEPTHS], coords))
+            else:
+                out["depths_virtual"] = self.prediction_heads.depths_at(fused, coords)
         if return_decoder_feat:
             out["decoder_feat"] = decoder_feat
         return out

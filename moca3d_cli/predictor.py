@@ -24,9 +24,11 @@ the head's memory does not grow with the number of boxes.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 from typing import Sequence
 
+import cv2
 import numpy as np
 import torch
 
@@ -217,13 +219,24 @@ class Prepared:
     boxed: np.ndarray | None = None   # (size, size, 3) uint8 network letterbox, if made ahead (`letterbox_photo`)
 
 
-def normalise(boxed: np.ndarray) -> torch.Tensor:
-    """(B, size, size, 3) uint8 letterboxes -> (B, 3, size, size) float inputs: data/images.py `to_model_input`'s
-    arithmetic (/255, then ImageNet mean and std, in float32), element for element, for a whole batch."""
-    x = torch.from_numpy(boxed).permute(0, 3, 1, 2).float().div_(255.0)
-    mean = torch.tensor(IMAGENET_MEAN, dtype=torch.float32).view(1, 3, 1, 1)
-    std = torch.tensor(IMAGENET_STD, dtype=torch.float32).view(1, 3, 1, 1)
-    return x.sub_(mean).div_(std).contiguous()   # NCHW, as torch.stack of to_model_input makes it
+@lru_cache(maxsize=1)
+def _input_table() -> np.ndarray:
+    """(1, 256, 3) float32: each channel's 8-bit value -> network input, with `to_model_input`'s float32 arithmetic."""
+    values = torch.arange(256, dtype=torch.float32)[:, None].div(255.0)
+    mean, std = torch.tensor(IMAGENET_MEAN, dtype=torch.float32), torch.tensor(IMAGENET_STD, dtype=torch.float32)
+    return values.sub(mean).div(std).numpy()[None]
+
+
+def normalise(boxed: Sequence[np.ndarray]) -> torch.Tensor:
+    """(size, size, 3) uint8 letterboxes -> (B, 3, size, size) float inputs: data/images.py `to_model_input`'s
+    values (/255, then ImageNet mean and std, in float32), element for element. Looked up from a 256-entry
+    table per channel: one pass over the pixels instead of four float passes (a quarter of the time)."""
+    out = torch.empty((len(boxed), 3, *boxed[0].shape[:2]), dtype=torch.float32)
+    planes = out.numpy()
+    for i, image in enumerate(boxed):
+        for c, plane in enumerate(cv2.split(cv2.LUT(image, _input_table()))):
+            planes[i, c] = plane
+    return out
 
 
 def head_box_bytes(mc) -> int:
@@ -368,7 +381,7 @@ class Predictor:
 
     def pixels(self, items: Sequence[Prepared]) -> torch.Tensor:
         """(B, 3, size, size) letterboxed, normalised inputs, as `cache-features` makes them."""
-        return normalise(np.stack([self.letterbox_photo(it.photo) if it.boxed is None else it.boxed for it in items]))
+        return normalise([self.letterbox_photo(it.photo) if it.boxed is None else it.boxed for it in items])
 
     def features(self, pixels: torch.Tensor) -> torch.Tensor:
         """The frozen backbone's patch tokens, one pass for the whole batch."""

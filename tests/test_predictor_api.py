@@ -187,7 +187,7 @@ def test_pixels_are_cache_features_inputs_with_or_without_a_letterbox_made_ahead
     from moca3d_cli.geometry import letterbox
 
     rng = np.random.default_rng(3)
-    images = [rng.integers(0, 255, (120, 160, 3), dtype=np.uint8), rng.integers(0, 255, (300, 90, 3), dtype=np.uint8)]
+    images = [rng.integers(0, 256, (120, 160, 3), dtype=np.uint8), rng.integers(0, 256, (300, 90, 3), dtype=np.uint8)]
     items = [predictor.prepare(im, [[5, 5, 40, 40]], color="rgb") for im in images]
     ahead = [predictor.prepare(im, [[5, 5, 40, 40]], color="rgb", boxed=predictor.letterbox_photo(it.photo))
              for im, it in zip(images, items, strict=True)]

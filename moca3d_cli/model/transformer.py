@@ -141,8 +141,9 @@ def attention(attn: nn.MultiheadAttention, q_in: torch.Tensor, k_in: torch.Tenso
     C, h = attn.embed_dim, attn.num_heads
     bias = None if keys is None else keys.bias
     if keys is not None and keys.index is not None:
-        index = keys.index[..., None].expand(-1, -1, C)
-        k_in, v_in = k_in.gather(1, index), v_in.gather(1, index)
+        # Advanced indexing copies whole C-rows: half the time of gather with an index expanded over C.
+        rows = torch.arange(len(keys.index), device=keys.index.device)[:, None]
+        k_in, v_in = k_in[rows, keys.index], v_in[rows, keys.index]
     if bias is None and k_in is v_in and h * k_in.shape[1] < C and q_in.shape[1] > k_in.shape[1]:
         return _few_keys_attention(attn, q_in, k_in)
     w, b = attn.in_proj_weight, attn.in_proj_bias

@@ -27,7 +27,7 @@ from recipes import model_config
 
 from moca3d_cli.cli import main
 from moca3d_cli.model import build_model, save_checkpoint
-from moca3d_cli.model.backbone import make_random_original_checkpoint
+from moca3d_cli.model.backbone import make_random_original_checkpoint, resolve_dtype
 from moca3d_cli.predictor import Predictor
 from moca3d_cli.serve.client import Client, multipart
 
@@ -144,7 +144,9 @@ def test_health_model_and_the_predictors_numbers(server, files, predictor):
     status, info = c.json("GET", "/v1/model")
     assert status == 200
     assert info["checkpoint"]["file"] == "tiny.safetensors" and len(info["checkpoint"]["sha256"]) == 64
-    assert len(info["backbone"]["sha256"]) == 64 and info["device"] == "cpu" and info["dtype"] == "float32"
+    # dtype auto: bf16 on a CPU with native bf16 (AVX512-BF16, AMX), else fp32
+    auto = str(resolve_dtype("auto", torch.device("cpu"))).removeprefix("torch.")
+    assert len(info["backbone"]["sha256"]) == 64 and info["device"] == "cpu" and info["dtype"] == auto
     assert info["recipe"] == "omni3d_paper" and info["limits"]["max_boxes"] == 5
     status, schema = c.json("GET", "/openapi.json")
     assert status == 200 and "multipart/form-data" in schema["paths"]["/v1/predict"]["post"]["requestBody"]["content"]

@@ -9,7 +9,9 @@ decode/rectify), per image. With the tiny backbone the numbers say what the pipe
 network costs; a ViT-L/16 pass (~3-5 s per image on 2 CPU cores) would dominate everything else.
 
 `--against REV` measures this tree (A) and an earlier commit (B, exported with `git archive`, no
-git worktree) on the same data and weights, one torch thread, A and B interleaved round by round so
+git worktree) on the same pictures, each side with the network and backbone its own demo recipe
+describes (random weights, seed 0: the demo model of each side's day; `--same-model` runs this
+tree's on both, the code's effect alone), one torch thread, A and B interleaved round by round so
 that a machine shared with other work slows both alike; it prints wall and CPU time (the process's
 user + sys, steadier on a busy machine) and their ratios A / B.
 
@@ -18,7 +20,7 @@ process's peak RSS: a PNG declaring 32000 x 32000, a JPEG declaring 180 MP (past
 check), a 2 GiB sparse .jpg, and one picture with `--boxes` detections.
 
     python benchmarks/predict.py [--images 50] [--batch-size 8] [--threads 1] [--overlays]
-    python benchmarks/predict.py --against c47bd92 [--rounds 3] [--images 50]
+    python benchmarks/predict.py --against c47bd92 [--rounds 3] [--images 50] [--same-model]
     python benchmarks/predict.py --worst-case [--boxes 5000]
 """
 
@@ -69,23 +71,39 @@ def coco_results(synth: Path) -> list[dict]:
     return dets
 
 
+def demo_model():
+    """The demo recipe's network (random weights, seed 0) as the tree this process imports defines it, in eval
+    mode."""
+    from moca3d_cli.model import build_model
+    from moca3d_cli.stages.train import load_recipe
+
+    torch.manual_seed(0)
+    return build_model(load_recipe("demo", []).model).eval()
+
+
+def build_models(root: Path) -> None:
+    """`demo_model()` and its tiny backbone under `root` (in a --against side's process: its own recipe, the
+    demo model of its day)."""
+    from moca3d_cli.model import save_checkpoint
+    from moca3d_cli.model.backbone import make_random_original_checkpoint
+
+    model = demo_model()
+    root.mkdir(parents=True, exist_ok=True)
+    save_checkpoint(root / "demo_random.safetensors", model, model.config)
+    make_random_original_checkpoint(root / "dinov3_tiny.pth", embed_dim=model.config.feature_channels, depth=2,
+                                    num_heads=2, patch_size=model.config.patch_size)
+
+
 def build(root: Path, n_images: int) -> Path:
     """Synthetic pictures, their detections, the demo network and the tiny backbone under `root`."""
     from moca3d_cli.data.synth_scenes import SynthConfig, write_synth
-    from moca3d_cli.model import build_model, save_checkpoint
-    from moca3d_cli.model.backbone import make_random_original_checkpoint
-    from moca3d_cli.stages.train import load_recipe
 
     set_quiet(True)
     try:
         write_synth(SynthConfig(images=n_images, seed=1), root / "synth")
     finally:
         set_quiet(False)
-    recipe = load_recipe("demo", [])
-    torch.manual_seed(0)
-    save_checkpoint(root / "demo_random.safetensors", build_model(recipe.model).eval(), recipe.model)
-    make_random_original_checkpoint(root / "dinov3_tiny.pth", embed_dim=recipe.model.feature_channels, depth=2,
-                                    num_heads=2, patch_size=recipe.model.patch_size)
+    build_models(root)
     (root / "dets.json").write_text(json.dumps(coco_results(root / "synth")))
     return root
 
@@ -123,17 +141,18 @@ def breakdown(root: Path, predictor) -> tuple[dict, int, int]:
     return t, len(paths), sum(len(v) for v in per_file.values())
 
 
-def measure(root: Path, batch_size: int, overlays: bool) -> dict:
-    """One fresh process's figures: loading, the CLI folder run, the stage breakdown (this process's tree)."""
+def measure(root: Path, models: Path, batch_size: int, overlays: bool) -> dict:
+    """One fresh process's figures: loading, the CLI folder run, the stage breakdown (this process's tree), on
+    `root`'s pictures with `models`' network and backbone."""
     from moca3d_cli.predictor import Predictor
 
+    ckpt, backbone = models / "demo_random.safetensors", models / "dinov3_tiny.pth"
     w0, c0 = _clock()
-    predictor = Predictor.from_files(root / "demo_random.safetensors", root / "dinov3_tiny.pth", device="cpu",
-                                     batch_size=batch_size)
+    predictor = Predictor.from_files(ckpt, backbone, device="cpu", batch_size=batch_size)
     w1, c1 = _clock()
     out = Path(tempfile.mkdtemp(prefix="pred_", dir=root))
     argv = ["predict", str(root / "synth"), "--detections", str(root / "dets.json"), "--checkpoint",
-            str(root / "demo_random.safetensors"), "--backbone", str(root / "dinov3_tiny.pth"), "--out", str(out),
+            str(ckpt), "--backbone", str(backbone), "--out", str(out),
             "--device", "cpu", "--batch-size", str(batch_size), "--quiet"] + (["--overlays"] if overlays else [])
     if cli(argv) != 0:
         raise SystemExit("the predict run failed")
@@ -144,6 +163,28 @@ def measure(root: Path, batch_size: int, overlays: bool) -> dict:
         stages, n_images, n_boxes = breakdown(root, predictor)
     return {"load_s": w1 - w0, "load_cpu_s": c1 - c0, "run_s": w2 - w1, "run_cpu_s": c2 - c1,
             "images": n_images, "boxes": n_boxes, "stages_s": stages}
+
+
+def head_floor(model) -> tuple[float, float]:
+    """(GFLOP one box costs the head in convolutions and matrix products, as torch counts them; attention scores
+    and elementwise work left out, so a lower bound), and this core's one-thread sgemm GFLOP per CPU second."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    mc = model.config
+    grid = mc.input_size // mc.patch_size
+    with torch.inference_mode():
+        context = model.image_context(torch.randn(1, mc.feature_channels, grid, grid),
+                                      torch.zeros(1, mc.input_size, mc.input_size, dtype=torch.bool))
+        with FlopCounterMode(display=False) as counter:
+            model.boxes(context, torch.tensor([[0.2, 0.2, 0.6, 0.7]]), torch.tensor([0]), depth_maps=False)
+        torch.set_num_threads(1)
+        a, b = torch.randn(2048, 2048), torch.randn(2048, 2048)
+        a @ b
+        t = time.process_time()
+        for _ in range(5):
+            a @ b
+        rate = 5 * 2 * 2048 ** 3 / (time.process_time() - t) / 1e9
+    return counter.get_total_flops() / 1e9, rate
 
 
 def _export(rev: str) -> Path:
@@ -162,24 +203,35 @@ def _export(rev: str) -> Path:
     return tree
 
 
-def _side(tree: Path, root: Path, args) -> dict:
-    cmd = [sys.executable, __file__, "--measure", str(root), "--tree", str(tree), "--batch-size",
-           str(args.batch_size)] + (["--overlays"] if args.overlays else [])
+def _in_tree(tree: Path, flags: list[str]) -> str:
+    """This script run in a fresh process on `tree`'s moca3d_cli, one torch thread; -> its stdout."""
     env = {**os.environ, "PYTHONPATH": str(tree), "OMP_NUM_THREADS": "1"}
-    done = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    done = subprocess.run([sys.executable, __file__, "--tree", str(tree), *flags], capture_output=True, text=True,
+                          env=env)
     if done.returncode:
-        raise SystemExit(f"{tree}: the measurement failed:\n{done.stderr[-3000:]}")
-    return json.loads(done.stdout.strip().splitlines()[-1])
+        raise SystemExit(f"{tree}: {' '.join(flags[:2])} failed:\n{done.stderr[-3000:]}")
+    return done.stdout
+
+
+def _side(tree: Path, root: Path, models: Path, args) -> dict:
+    flags = ["--measure", str(root), "--models", str(models), "--batch-size", str(args.batch_size)]
+    out = _in_tree(tree, flags + (["--overlays"] if args.overlays else []))
+    return json.loads(out.strip().splitlines()[-1])
 
 
 def against(rev: str, args) -> None:
     sides = {"A": ROOT, "B": _export(rev)}
     with tempfile.TemporaryDirectory() as tmp:
         root = build(Path(tmp), args.images)
+        models = dict.fromkeys(sides, root)
+        if not args.same_model:     # each side its own demo recipe's network, built by its own code
+            models = {name: root / f"models_{name}" for name in sides}
+            for name, tree in sides.items():
+                _in_tree(tree, ["--build-models", str(models[name])])
         runs: dict = {"A": [], "B": []}
         for r in range(args.rounds):
             for name, tree in sides.items():
-                runs[name].append(_side(tree, root, args))
+                runs[name].append(_side(tree, root, models[name], args))
                 m = runs[name][-1]
                 head_ms = 1000 * m["stages_s"]["head"] / m["images"]
                 print(f"round {r + 1} {name}: load {m['load_s']:.2f} s, run {m['run_s']:.2f} s "
@@ -190,14 +242,28 @@ def against(rev: str, args) -> None:
             "folder run, images per CPU s": lambda m: n / m["run_cpu_s"]}
     rows.update({f"{k}, CPU ms/image": (lambda m, k=k: 1000 * m["stages_s"][k] / n) for k in STAGES})
     table = Table(title=f"predict, {n} images, {runs['A'][0]['boxes']} boxes, batch {args.batch_size}, 1 thread: "
-                        f"A = this tree vs B = {rev}, median of {args.rounds} interleaved rounds; load average "
+                        f"A = this tree vs B = {rev} ({'both on this tree' if args.same_model else 'each on its own'} "
+                        f"demo network), median of {args.rounds} interleaved rounds; load average "
                         f"{os.getloadavg()[0]:.1f}")
     for col in ("measure", "A", "B", "A / B"):
         table.add_column(col, justify="right")
+    ratio = {}
     for label, f in rows.items():
         a, b = (statistics.median(f(m) for m in runs[s]) for s in "AB")
+        ratio[label] = a / b
         table.add_row(label, f"{a:.2f}", f"{b:.2f}", f"{a / b:.2f}")
     print_table(table)
+    load_s = statistics.median(m["load_s"] for m in runs["A"])
+    per_image = runs["A"][0]["boxes"] / n
+    gflop, rate = head_floor(demo_model())
+    b_head = statistics.median(1000 * m["stages_s"]["head"] / n for m in runs["B"])
+    print(f"the head's arithmetic floor (this tree): {gflop:.3f} GFLOP per box in convolutions and matrix products "
+          f"alone, at this core's one-thread sgemm rate {rate:.0f} GFLOP/s = {1000 * gflop / rate:.2f} ms per box, "
+          f"{1000 * gflop / rate * per_image:.1f} ms per image of {per_image:.2f} boxes; the target B / 3 = "
+          f"{b_head / 3:.1f} ms per image")
+    print(f"issue 22's targets, A / B: head CPU per image {ratio['head, CPU ms/image']:.2f} (target <= 0.33); "
+          f"folder run images/s {ratio['folder run, images/s (wall)']:.2f} (target >= 2; per CPU s "
+          f"{ratio['folder run, images per CPU s']:.2f}); model loading {load_s:.2f} s (target <= 2 s)")
 
 
 _WORST = """
@@ -284,7 +350,7 @@ def worst_case(n_boxes: int) -> None:
 def plain(args) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         root = build(Path(tmp), args.images)
-        m = _side(ROOT, root, args)
+        m = _side(ROOT, root, root, args)
     n = m["images"]
     table = Table(title=f"predict: {n} images, {m['boxes']} boxes, batch {args.batch_size}, 1 torch thread, cpu")
     for col in ("stage", "CPU ms / image", "share"):
@@ -308,12 +374,18 @@ if __name__ == "__main__":
     ap.add_argument("--rounds", type=int, default=3, help="with --against: A, B rounds")
     ap.add_argument("--worst-case", action="store_true", help="peak memory for single hostile inputs")
     ap.add_argument("--boxes", type=int, default=5000, help="with --worst-case: detections on one picture")
+    ap.add_argument("--same-model", action="store_true",
+                    help="with --against: both sides run this tree's demo network (the code's effect alone)")
     ap.add_argument("--measure", help=argparse.SUPPRESS)
+    ap.add_argument("--models", help=argparse.SUPPRESS)
+    ap.add_argument("--build-models", help=argparse.SUPPRESS)
     ap.add_argument("--tree", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.measure:
         torch.set_num_threads(1)
-        print(json.dumps(measure(Path(args.measure), args.batch_size, args.overlays)))
+        print(json.dumps(measure(Path(args.measure), Path(args.models), args.batch_size, args.overlays)))
+    elif args.build_models:
+        build_models(Path(args.build_models))
     elif args.against:
         against(args.against, args)
     elif args.worst_case:

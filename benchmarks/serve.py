@@ -6,10 +6,16 @@ benchmarks/predict.py builds them, serve synthetic pictures (`moca3d synth`) wit
 bounded time: first one client, request after request, then `--clients` clients at once, the two
 alternating `--rounds` times so that a neighbour's load hits both alike. Printed per phase:
 requests/s, p50/p99 latency, errors, the server's CPU seconds per request and its peak RSS (every
-worker process summed), and the mean images per backbone pass the batcher achieved.
+worker process summed), the mean images per backbone pass the batcher achieved, and the cores the
+server's threads were runnable without getting one (a neighbour's load: then the ratio measures it),
+and this process's own CPU per request (the clients share the machine's cores with the server).
 
-    python benchmarks/serve.py [--clients 16] [--requests 200] [--seconds 60] [--rounds 2] [--threads 2]
-                               [--workers 1] [--model-threads 1] [--images 24]
+The default server is the 2-core throughput setting (docs/serve.md): `serve.model_threads=2` with one
+torch thread each, two single-threaded batches side by side; `--model-threads 1 --threads 2` is the
+recipe's default (one batch at a time on two OpenMP threads).
+
+    python benchmarks/serve.py [--clients 16] [--requests 200] [--seconds 60] [--rounds 2] [--threads 1]
+                               [--workers 1] [--model-threads 2] [--images 24]
 """
 
 from __future__ import annotations
@@ -65,16 +71,22 @@ def proc_status(pid: int, key: str) -> int:
     return 0
 
 
-def cpu_seconds(pids: list[int]) -> float:
-    ticks = os.sysconf("SC_CLK_TCK")
-    total = 0
+def sched_seconds(pids: list[int]) -> tuple[float, float]:
+    """(seconds on a CPU, seconds runnable but waiting for one) over every thread of `pids` (/proc schedstat):
+    the second is what neighbours' load took from the server."""
+    run = wait = 0
     for pid in pids:
         try:
-            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+            tasks = list(Path(f"/proc/{pid}/task").iterdir())
         except OSError:         # a helper process that has exited
             continue
-        total += int(fields[11]) + int(fields[12])          # utime + stime
-    return total / ticks
+        for task in tasks:
+            try:
+                on_cpu, queued, _ = (int(v) for v in (task / "schedstat").read_text().split())
+            except (OSError, ValueError):
+                continue
+            run, wait = run + on_cpu, wait + queued
+    return run / 1e9, wait / 1e9
 
 
 def workers_loaded(pid: int, workers: int) -> bool:
@@ -165,9 +177,9 @@ def main() -> None:
     ap.add_argument("--requests", type=int, default=200, help="per phase, at most")
     ap.add_argument("--seconds", type=float, default=60.0, help="per phase, at most")
     ap.add_argument("--rounds", type=int, default=2, help="one-client and N-client phases, alternating")
-    ap.add_argument("--threads", type=int, default=2, help="torch threads per server worker")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads per model thread")
     ap.add_argument("--workers", type=int, default=1)
-    ap.add_argument("--model-threads", type=int, default=1, help="serve.model_threads: batches side by side")
+    ap.add_argument("--model-threads", type=int, default=2, help="serve.model_threads: batches side by side")
     ap.add_argument("--images", type=int, default=24, help="synthetic pictures the clients cycle through")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
@@ -195,14 +207,16 @@ def run_rounds(url: str, jobs: list, proc: subprocess.Popen, args) -> list[dict]
         for clients in (1, args.clients):
             pids = processes(proc.pid)
             _, before = Client(url).json("GET", "/v1/stats")
-            cpu0 = cpu_seconds(pids)
-            t0 = time.perf_counter()
+            cpu0, wait0 = sched_seconds(pids)
+            t0, client0 = time.perf_counter(), time.process_time()
             row = phase(url, jobs, clients, args.requests, args.seconds)
-            wall = time.perf_counter() - t0
+            wall, client_cpu = time.perf_counter() - t0, time.process_time() - client0
             _, after = Client(url).json("GET", "/v1/stats")
-            cpu = cpu_seconds(pids) - cpu0
-            row.update(round=r + 1, clients=clients, cpu_per_request_ms=1000 * cpu / max(row["requests"], 1),
-                       cores_busy=cpu / wall)
+            cpu1, wait1 = sched_seconds(pids)
+            per_request_ms = 1000 / max(row["requests"], 1)
+            row.update(round=r + 1, clients=clients, cpu_per_request_ms=(cpu1 - cpu0) * per_request_ms,
+                       cores_busy=(cpu1 - cpu0) / wall, cores_waiting=(wait1 - wait0) / wall,
+                       client_cpu_per_request_ms=client_cpu * per_request_ms)
             passes = after["batches"] - before["batches"]
             # /v1/stats answers for the one worker that took the call: a batching figure only with one worker
             row["images_per_pass"] = ((after["images"] - before["images"]) / max(passes, 1)
@@ -215,22 +229,23 @@ def report(rows: list[dict], loaded: list[int], peak: list[int], args, exit_code
     table = Table(title=f"moca3d serve, demo network + tiny DINOv3, {args.workers} worker(s) x "
                         f"{args.model_threads} model thread(s) x {args.threads} torch thread(s), {os.cpu_count()} CPUs")
     for col in ("round", "clients", "requests", "errors", "req/s", "p50 ms", "p99 ms", "server CPU ms/req",
-                "server cores busy", "images/pass"):
+                "server cores busy", "cores runnable, no CPU", "client CPU ms/req", "images/pass"):
         table.add_column(col, justify="right")
     for r in rows:
         table.add_row(str(r["round"]), str(r["clients"]), str(r["requests"]), str(r["errors"]), f"{r['rps']:.1f}",
                       f"{r['p50']:.0f}", f"{r['p99']:.0f}", f"{r['cpu_per_request_ms']:.1f}",
-                      f"{r['cores_busy']:.2f}",
+                      f"{r['cores_busy']:.2f}", f"{r['cores_waiting']:.2f}", f"{r['client_cpu_per_request_ms']:.1f}",
                       "—" if r["images_per_pass"] is None else f"{r['images_per_pass']:.1f}")
     print_table(table)
     one = np.median([r["rps"] for r in rows if r["clients"] == 1])
     many = np.median([r["rps"] for r in rows if r["clients"] == args.clients])
+    errors = sum(r["errors"] for r in rows)
     print(f"throughput ratio, {args.clients} clients / 1 client (medians over {args.rounds} interleaved rounds): "
-          f"{many / one:.2f}x")
+          f"{many / one:.2f}x with {errors} errors (issue 22's target: >= 2x, no error)")
     def mib(values):
         return ", ".join(f"{b / 2**20:.0f}" for b in values) + f" (total {sum(values) / 2**20:.0f}) MiB"
 
-    print(f"errors: {sum(r['errors'] for r in rows)}; server exit status after SIGTERM: {exit_code}")
+    print(f"errors: {errors}; server exit status after SIGTERM: {exit_code}")
     print(f"RSS per process (the server, then uvicorn's workers), models loaded: {mib(loaded)}; peak: {mib(peak)}")
 
 

@@ -62,10 +62,16 @@ def check_port_free(host: str, port: int) -> None:
 
 def load(settings: dict):
     """-> (Predictor, ServeConfig, the /v1/model answer) for one worker, from `run_serve`'s settings."""
+    import cv2
+
     from ..predictor import Predictor
 
     cfg = from_dict(ServeConfig, settings["cfg"], "serve settings")
     configure_threads(cfg.threads or max(1, free_cores() // (cfg.workers * cfg.model_threads)))
+    # Requests decode and letterbox in threads of their own, side by side; OpenCV's pool on top (a thread per
+    # core, spinning after each call) only queued for the cores the model threads need: one client at a time,
+    # the request threads sat runnable without a CPU 57-73 ms per request with it, 7-15 ms without.
+    cv2.setNumThreads(1)
     predictor = Predictor.from_files(settings["checkpoint"], settings["backbone"], device=cfg.device or "auto",
                                      dtype=cfg.dtype, batch_size=cfg.max_batch_images)
     net, mc = predictor.backbone, predictor.model.config

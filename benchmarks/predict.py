@@ -13,7 +13,9 @@ git worktree) on the same pictures, each side with the network and backbone its 
 describes (random weights, seed 0: the demo model of each side's day; `--same-model` runs this
 tree's on both, the code's effect alone), one torch thread, A and B interleaved round by round so
 that a machine shared with other work slows both alike; it prints wall and CPU time (the process's
-user + sys, steadier on a busy machine) and their ratios A / B.
+user + sys, steadier on a busy machine) and their ratios A / B, issue 22's targets, and the head's
+arithmetic floor: its FLOPs per box (torch's FlopCounterMode, elementwise work left out) over this
+core's one-thread sgemm rate, what no rewrite of the same network on one thread can beat.
 
 `--worst-case` (this tree) feeds single hostile inputs, each in a fresh process, and prints the
 process's peak RSS: a PNG declaring 32000 x 32000, a JPEG declaring 180 MP (past Pillow's bomb
@@ -165,26 +167,38 @@ def measure(root: Path, models: Path, batch_size: int, overlays: bool) -> dict:
             "images": n_images, "boxes": n_boxes, "stages_s": stages}
 
 
-def head_floor(model) -> tuple[float, float]:
-    """(GFLOP one box costs the head in convolutions and matrix products, as torch counts them; attention scores
-    and elementwise work left out, so a lower bound), and this core's one-thread sgemm GFLOP per CPU second."""
-    from torch.utils.flop_counter import FlopCounterMode
+def head_floor(model, root: Path) -> tuple[float, float]:
+    """(GFLOP one box costs the head in convolutions, matrix products and attention, as torch counts them,
+    averaged over `root`'s boxes (the padding keys each picture's letterbox drops); elementwise work left out,
+    so a lower bound), and this core's one-thread sgemm GFLOP per CPU second."""
+    from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count
+
+    from moca3d_cli.data.images import header_size
+    from moca3d_cli.geometry.letterbox import letterbox
+
+    def cpu_sdpa(q, k, v, *_, **__):        # CPU's flash kernel has no formula of torch's own
+        return sdpa_flop_count(q, k, v)
 
     mc = model.config
     grid = mc.input_size // mc.patch_size
-    with torch.inference_mode():
-        context = model.image_context(torch.randn(1, mc.feature_channels, grid, grid),
-                                      torch.zeros(1, mc.input_size, mc.input_size, dtype=torch.bool))
-        with FlopCounterMode(display=False) as counter:
+    sizes = [header_size(root / "synth" / d["file_name"])[:2] for d in json.loads((root / "dets.json").read_text())]
+    flops = {}
+    with torch.inference_mode(), FlopCounterMode(display=False, custom_mapping={
+            torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: cpu_sdpa}) as counter:
+        for size in set(sizes):
+            mask = torch.from_numpy(letterbox(*size, mc.input_size).padding_mask())[None]
+            context = model.image_context(torch.randn(1, mc.feature_channels, grid, grid), mask)
+            before = counter.get_total_flops()
             model.boxes(context, torch.tensor([[0.2, 0.2, 0.6, 0.7]]), torch.tensor([0]), depth_maps=False)
-        torch.set_num_threads(1)
-        a, b = torch.randn(2048, 2048), torch.randn(2048, 2048)
+            flops[size] = counter.get_total_flops() - before
+    torch.set_num_threads(1)
+    a, b = torch.randn(2048, 2048), torch.randn(2048, 2048)
+    a @ b
+    t = time.process_time()
+    for _ in range(5):
         a @ b
-        t = time.process_time()
-        for _ in range(5):
-            a @ b
-        rate = 5 * 2 * 2048 ** 3 / (time.process_time() - t) / 1e9
-    return counter.get_total_flops() / 1e9, rate
+    rate = 5 * 2 * 2048 ** 3 / (time.process_time() - t) / 1e9
+    return statistics.mean(flops[size] for size in sizes) / 1e9, rate
 
 
 def _export(rev: str) -> Path:
@@ -236,7 +250,8 @@ def against(rev: str, args) -> None:
                 head_ms = 1000 * m["stages_s"]["head"] / m["images"]
                 print(f"round {r + 1} {name}: load {m['load_s']:.2f} s, run {m['run_s']:.2f} s "
                       f"({m['run_cpu_s']:.2f} s CPU), head {head_ms:.1f} CPU ms/image", flush=True)
-    n = runs["A"][0]["images"]
+        gflop, rate = head_floor(demo_model(), root)
+        n = runs["A"][0]["images"]
     rows = {"model loading, wall s": lambda m: m["load_s"], "model loading, CPU s": lambda m: m["load_cpu_s"],
             "folder run, images/s (wall)": lambda m: n / m["run_s"],
             "folder run, images per CPU s": lambda m: n / m["run_cpu_s"]}
@@ -255,10 +270,10 @@ def against(rev: str, args) -> None:
     print_table(table)
     load_s = statistics.median(m["load_s"] for m in runs["A"])
     per_image = runs["A"][0]["boxes"] / n
-    gflop, rate = head_floor(demo_model())
     b_head = statistics.median(1000 * m["stages_s"]["head"] / n for m in runs["B"])
-    print(f"the head's arithmetic floor (this tree): {gflop:.3f} GFLOP per box in convolutions and matrix products "
-          f"alone, at this core's one-thread sgemm rate {rate:.0f} GFLOP/s = {1000 * gflop / rate:.2f} ms per box, "
+    print(f"the head's arithmetic floor (this tree): {gflop:.3f} GFLOP per box in convolutions, matrix products and "
+          f"attention alone, at this core's one-thread sgemm rate {rate:.0f} GFLOP/s = {1000 * gflop / rate:.2f} ms "
+          f"per box, "
           f"{1000 * gflop / rate * per_image:.1f} ms per image of {per_image:.2f} boxes; the target B / 3 = "
           f"{b_head / 3:.1f} ms per image")
     print(f"issue 22's targets, A / B: head CPU per image {ratio['head, CPU ms/image']:.2f} (target <= 0.33); "

@@ -331,6 +331,7 @@ def test_bad_detections_files_are_one_line(folder, tmp_path, capsys):
         "no image": (json.dumps([{"bbox": [1, 2, 3, 4]}]), "needs 'image_id'"),
         "score text": (json.dumps([{"image_id": 1, "bbox": [1, 2, 3, 4], "score": "high"}]), "field 'score'"),
         "a number": ("5", "expected COCO results"),
+        "images not a list": (json.dumps({"images": True, "annotations": []}), "field 'images'"),
     }
     for name, (text, needle) in cases.items():
         path = tmp_path / f"{name.replace(' ', '_')}.json"

@@ -108,7 +108,10 @@ def read_detections(path: Path, min_score: float = 0.0, categories: list | None 
     data = read_json(path, "--detections file")
     images = {}
     if isinstance(data, dict):
-        for i, im in enumerate(data.get("images") or []):
+        listed = data.get("images") or []
+        if not isinstance(listed, list):
+            raise MocaError(f"{path}: field 'images': expected a list of {{id, file_name}}, got {short(listed)}")
+        for i, im in enumerate(listed):
             name = im.get("file_name", im.get("file_path")) if isinstance(im, dict) else None
             if not isinstance(name, str) or not isinstance(im.get("id"), (int, str)):
                 raise MocaError(f"{path}: images[{i}]: needs 'id' (a number or name) and 'file_name'")

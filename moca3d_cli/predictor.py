@@ -24,21 +24,22 @@ the head's memory does not grow with the number of boxes.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 from typing import Sequence
 
+import cv2
 import numpy as np
 import torch
 
 from .console import log
-from .data.images import Photo, ReadLimits, as_rgb8, read_photo, to_model_input
+from .data.images import IMAGENET_MEAN, IMAGENET_STD, Photo, ReadLimits, as_rgb8, read_photo
 from .devices import configure_threads, resolve_device
 from .draw import cuboid_edges, draw_results
 from .errors import MocaError
-from .geometry import Letterbox, letterbox, unproject, virtual_to_depth
+from .geometry import Letterbox, letterbox, letterbox_image, unproject, virtual_to_depth
 from .geometry.camera import VIRTUAL_FOCAL_PX, VIRTUAL_HEIGHT_PX
 from .geometry.cuboid import infer_vertex_order, kabsch_cuboid
-from .inference import model_inputs
 
 # A focal length outside this multiple of the image height is a typo, not a lens (FOV 180° .. 0.06°):
 # it would push metric depths to overflow and the JSON to `Infinity`.
@@ -215,6 +216,27 @@ class Prepared:
     lb: Letterbox
     box_norm: np.ndarray
     small: np.ndarray             # (B,) boxes under the training filter's smallest area: expect a rough answer
+    boxed: np.ndarray | None = None   # (size, size, 3) uint8 network letterbox, if made ahead (`letterbox_photo`)
+
+
+@lru_cache(maxsize=1)
+def _input_table() -> np.ndarray:
+    """(1, 256, 3) float32: each channel's 8-bit value -> network input, with `to_model_input`'s float32 arithmetic."""
+    values = torch.arange(256, dtype=torch.float32)[:, None].div(255.0)
+    mean, std = torch.tensor(IMAGENET_MEAN, dtype=torch.float32), torch.tensor(IMAGENET_STD, dtype=torch.float32)
+    return values.sub(mean).div(std).numpy()[None]
+
+
+def normalise(boxed: Sequence[np.ndarray]) -> torch.Tensor:
+    """(size, size, 3) uint8 letterboxes -> (B, 3, size, size) float inputs: data/images.py `to_model_input`'s
+    values (/255, then ImageNet mean and std, in float32), element for element. Looked up from a 256-entry
+    table per channel: one pass over the pixels instead of four float passes (a quarter of the time)."""
+    out = torch.empty((len(boxed), 3, *boxed[0].shape[:2]), dtype=torch.float32)
+    planes = out.numpy()
+    for i, image in enumerate(boxed):
+        for c, plane in enumerate(cv2.split(cv2.LUT(image, _input_table()))):
+            planes[i, c] = plane
+    return out
 
 
 def head_box_bytes(mc) -> int:
@@ -320,11 +342,19 @@ class Predictor:
             raise MocaError(f"{name}: color={color!r}: use 'rgb' or 'bgr'")
         return Photo(rgb, rgb.shape[1], rgb.shape[0])
 
+    def letterbox_photo(self, photo: Photo) -> np.ndarray:
+        """(size, size, 3) uint8: `photo` letterboxed for the network, as `cache-features` does. OpenCV's resize
+        releases the GIL, so a reading or request thread can do it while the network runs."""
+        return letterbox_image(photo.rgb, photo.letterbox_of_pixels(letterbox(photo.width, photo.height,
+                                                                              self.input_size)))
+
     def prepare(self, image, boxes_xyxy, K=None, name: str | None = None, apply_exif: bool = True,
-                max_side_px: int | None = None, warn: bool = True, color: str | None = None) -> Prepared:
+                max_side_px: int | None = None, warn: bool = True, color: str | None = None,
+                boxed: np.ndarray | None = None) -> Prepared:
         """Read and check one image's inputs (a MocaError names what is wrong); no network pass.
 
-        `warn`: log each box smaller than training ever saw (else only flag it in `Prepared.small`)."""
+        `warn`: log each box smaller than training ever saw (else only flag it in `Prepared.small`);
+        `boxed`: the image's `letterbox_photo`, if already made."""
         name = name or (str(image) if isinstance(image, (str, Path)) else "image")
         photo = self.photo(image, name, color, apply_exif, max_side_px)
         W, H = photo.width, photo.height
@@ -337,7 +367,7 @@ class Predictor:
         for i in np.flatnonzero(small) if warn else ():
             log(f"predict: {name} box {i} covers less than {self.min_box_area_px:g} px² of the {self.input_size} "
                 f"frame; training saw no boxes that small, expect a rough answer")
-        return Prepared(photo, boxes_px, K_used, assumed, lb, box_norm, small)
+        return Prepared(photo, boxes_px, K_used, assumed, lb, box_norm, small, boxed)
 
     def run(self, items: Sequence[Prepared], heatmaps: bool = False) -> list[tuple[dict, np.ndarray | None]]:
         """One backbone pass over all `items` (at most `batch_size` of them), the head over all their boxes.
@@ -351,7 +381,7 @@ class Predictor:
 
     def pixels(self, items: Sequence[Prepared]) -> torch.Tensor:
         """(B, 3, size, size) letterboxed, normalised inputs, as `cache-features` makes them."""
-        return torch.stack([to_model_input(it.photo.rgb, it.photo.letterbox_of_pixels(it.lb)) for it in items])
+        return normalise([self.letterbox_photo(it.photo) if it.boxed is None else it.boxed for it in items])
 
     def features(self, pixels: torch.Tensor) -> torch.Tensor:
         """The frozen backbone's patch tokens, one pass for the whole batch."""
@@ -372,10 +402,10 @@ class Predictor:
         corners, depths = np.empty((n, 8, 2), np.float32), np.empty((n, 8), np.float32)
         maps = None
         with torch.inference_mode():
+            context = self.model.image_context(feats, masks)     # once per image, not per box
             for start in range(0, n, self.head_boxes):
                 sl = slice(start, start + self.head_boxes)
-                part = {"features": feats[owner[sl]], "box_norm": box_norm[sl], "padding_mask": masks[owner[sl]]}
-                out = self.model(*model_inputs(self.model, part))
+                out = self.model.boxes(context, box_norm[sl], owner[sl], depth_maps=False)
                 corners[sl] = out["corners_px"].float().cpu().numpy()
                 depths[sl] = out["depths_virtual"].float().cpu().numpy()
                 if heatmaps and "heatmaps" in out:

@@ -9,12 +9,12 @@ prepare:
   box_fill: projected
   sam2_checkpoint: null
 
-# moca3d train: a short schedule for a CPU (`moca3d demo`: 6144 samples, 12 epochs; the PAG_uv margin over
+# moca3d train: a short schedule for a CPU (`moca3d demo`: 4608 samples, 9 epochs; the PAG_uv margin over
 # the box-corner baseline is thin at 6). Small batches without
 # accumulation give more optimizer steps for the same CPU time, which is what a short run needs.
 train:
   seed: 0
-  epochs: 12
+  epochs: 9
   epoch_length: 512
   warmup_epochs: 0.25
   batch_size: 8
@@ -29,8 +29,8 @@ aug:
 
 # A small network for the tiny demo backbone (64-channel 16×16 features); everything else as the paper.
 # Sized for a 2-core CPU (`moca3d demo`): 32×32 heatmaps, one upsampling stage (a training step costs
-# 0.6× the 64×64 one's CPU time at the same validation PAG_uv), three encoder and three decoder
-# layers (on 256 tokens nearly free beside the convolutions) and no dropout (attention dropout
+# 0.6× the 64×64 one's CPU time on one thread, about the same on two), three encoder and three
+# decoder layers (on 256 tokens nearly free beside the convolutions) and no dropout (attention dropout
 # doubles the step time).
 model:
   feature_channels: 64

@@ -53,18 +53,21 @@ def _dot(x, k, n, f):
 
 
 @_jit
-def _centre(box, shift, out):
-    """box − shift's centroid into out (8, 3); returns the box's size (2 × the largest vertex distance)."""
-    m0, m1, m2 = 0.0, 0.0, 0.0
-    for v in range(8):
-        m0, m1, m2 = m0 + shift[v, 0], m1 + shift[v, 1], m2 + shift[v, 2]
-    m0, m1, m2 = m0 / 8.0, m1 / 8.0, m2 / 8.0
-    for v in range(8):
-        out[v, 0], out[v, 1], out[v, 2] = box[v, 0] - m0, box[v, 1] - m1, box[v, 2] - m2
+def _mean8(x):
+    """The centroid of the 8 rows of x (8, 3), as three scalars."""
     c0, c1, c2 = 0.0, 0.0, 0.0
     for v in range(8):
-        c0, c1, c2 = c0 + out[v, 0], c1 + out[v, 1], c2 + out[v, 2]
-    c0, c1, c2 = c0 / 8.0, c1 / 8.0, c2 / 8.0
+        c0, c1, c2 = c0 + x[v, 0], c1 + x[v, 1], c2 + x[v, 2]
+    return c0 / 8.0, c1 / 8.0, c2 / 8.0
+
+
+@_jit
+def _centre(box, shift, out):
+    """box − shift's centroid into out (8, 3); returns the box's size (2 × the largest vertex distance)."""
+    m0, m1, m2 = _mean8(shift)
+    for v in range(8):
+        out[v, 0], out[v, 1], out[v, 2] = box[v, 0] - m0, box[v, 1] - m1, box[v, 2] - m2
+    c0, c1, c2 = _mean8(out)
     far = 0.0
     for v in range(8):
         far = max(far, (out[v, 0] - c0) ** 2 + (out[v, 1] - c1) ** 2 + (out[v, 2] - c2) ** 2)
@@ -75,10 +78,7 @@ def _centre(box, shift, out):
 def _planes(x, n, d, area):
     """Outward unit normals n (6, 3), offsets d (6,) and quad areas (6,) of a box's faces
     (iou3d._face_planes); returns the volume."""
-    c0, c1, c2 = 0.0, 0.0, 0.0
-    for v in range(8):
-        c0, c1, c2 = c0 + x[v, 0], c1 + x[v, 1], c2 + x[v, 2]
-    c0, c1, c2 = c0 / 8.0, c1 / 8.0, c2 / 8.0
+    c0, c1, c2 = _mean8(x)
     volume = 0.0
     for f in range(6):
         i0, i1, i2, i3 = FACES[f, 0], FACES[f, 1], FACES[f, 2], FACES[f, 3]

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from recipes import eval_config
 from test_eval_omni3d import perturbed_omni3d
-from test_eval_stage import gt_lines
+from test_eval_stage import gt_lines, noisy_gt_lines
 
 from moca3d_cli.cli import main
 from moca3d_cli.stages.compare import TABLES, collect_rows, run_compare, table_values
@@ -23,15 +23,8 @@ def three_runs(small_pipeline, tmp_path_factory):
     root = tmp_path_factory.mktemp("runs")
     exact = root / "exact.jsonl"
     exact.write_text("\n".join(gt_lines(p.prepared)) + "\n")
-    rng = np.random.default_rng(0)
-    noisy_lines = []
-    for line in gt_lines(p.prepared):
-        rec = json.loads(line)
-        rec["corners_px"] = (np.array(rec["corners_px"]) + rng.normal(0, 4, (8, 2))).tolist()
-        rec["depths_m"] = (np.array(rec["depths_m"]) * 1.1).tolist()
-        noisy_lines.append(json.dumps(rec))
     noisy = root / "noisy.jsonl"
-    noisy.write_text("\n".join(noisy_lines) + "\n")
+    noisy.write_text("\n".join(noisy_gt_lines(p.prepared, 4.0, 1.1)) + "\n")
     peer = root / "peer.json"
     peer.write_text(json.dumps(perturbed_omni3d(p.prepared)[0]))
     runs = []

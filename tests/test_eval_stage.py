@@ -32,6 +32,18 @@ def gt_lines(prepared, form="corners"):
     return lines
 
 
+def noisy_gt_lines(prepared, sigma_px: float, depth_factor: float, seed: int = 0) -> list[str]:
+    """gt_lines with Gaussian noise on the corners (original px) and every depth scaled by depth_factor."""
+    rng = np.random.default_rng(seed)
+    lines = []
+    for line in gt_lines(prepared):
+        rec = json.loads(line)
+        rec["corners_px"] = (np.array(rec["corners_px"]) + rng.normal(0, sigma_px, (8, 2))).tolist()
+        rec["depths_m"] = (np.array(rec["depths_m"]) * depth_factor).tolist()
+        lines.append(json.dumps(rec))
+    return lines
+
+
 @pytest.mark.parametrize("form", ["corners", "bbox3d"])
 def test_gt_predictions_score_zero_error(small_pipeline, tmp_path, form):
     p = small_pipeline

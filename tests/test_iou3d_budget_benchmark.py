@@ -2,12 +2,11 @@
 `moca3d eval` scores it, and the ground-truth rows behave as the table's reading of them needs."""
 
 import importlib.util
-import json
 
 import numpy as np
 from conftest import ROOT
 from recipes import eval_config
-from test_eval_stage import gt_lines
+from test_eval_stage import noisy_gt_lines
 
 from moca3d_cli.console import set_quiet
 from moca3d_cli.stages.evaluate import run_eval
@@ -15,15 +14,8 @@ from moca3d_cli.stages.evaluate import run_eval
 
 def test_budget_rows(small_pipeline, tmp_path):
     p = small_pipeline
-    rng = np.random.default_rng(0)
-    lines = []
-    for line in gt_lines(p.prepared):
-        rec = json.loads(line)
-        rec["corners_px"] = (np.array(rec["corners_px"]) + rng.normal(0, 3, (8, 2))).tolist()
-        rec["depths_m"] = (np.array(rec["depths_m"]) * 1.15).tolist()
-        lines.append(json.dumps(rec))
     pred = tmp_path / "noisy.jsonl"
-    pred.write_text("\n".join(lines) + "\n")
+    pred.write_text("\n".join(noisy_gt_lines(p.prepared, 3.0, 1.15)) + "\n")
     set_quiet(True)
     try:
         metrics = run_eval(eval_config(), p.prepared, tmp_path / "eval", predictions=pred)

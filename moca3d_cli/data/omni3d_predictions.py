@@ -373,16 +373,17 @@ def omni3d_records(image_id: np.ndarray, K: np.ndarray, width: np.ndarray, heigh
     return list(entries.values())
 
 
-def split_index(prepared: Path, split: str) -> tuple[set[int], dict[int, int], dict[int, str]]:
-    """The image ids of `split` in the prepared artifact's annotation files (images whose annotations
-    were all dropped included), each kept annotation's category_id, and the categories' names by id."""
+def split_index(prepared: Path, split: str) -> tuple[dict[int, dict], dict[int, int], dict[int, str]]:
+    """The images of `split` in the prepared artifact's annotation files by id (their records; images
+    whose annotations were all dropped included), each kept annotation's category_id, and the
+    categories' names by id."""
     files = sorted((Path(prepared) / "annotations").glob(f"*_{split}.json"))
-    images: set[int] = set()
+    images: dict[int, dict] = {}
     category: dict[int, int] = {}
     names: dict[int, str] = {}
     for f in files:
         data = parse_json(f)
-        images.update(int(im["id"]) for im in data.get("images", []))
+        images.update((int(im["id"]), im) for im in data.get("images", []))
         category.update((int(a["id"]), int(a["category_id"])) for a in data.get("annotations", []))
         names.update((int(c["id"]), str(c.get("name", c["id"]))) for c in data.get("categories", []))
     return images, category, names

@@ -25,7 +25,6 @@ from pathlib import Path
 import numpy as np
 
 from ..bounded import JSONError, iter_lines, loads_json
-from ..data.omni3d import parse_json
 from ..errors import MocaError, where
 from ..geometry import rectify_cuboid, unproject
 
@@ -44,14 +43,6 @@ def is_predict_file(path: Path) -> bool:
     except (MocaError, JSONError, UnicodeDecodeError):
         return False
     return False
-
-
-def _split_images(prepared: Path, split: str) -> dict[int, dict]:
-    """Every image of `split` in the prepared artifact: id -> {file_path, width, height, K}."""
-    images = {}
-    for f in sorted((Path(prepared) / "annotations").glob(f"*_{split}.json")):
-        images.update((int(im["id"]), im) for im in parse_json(f).get("images", []))
-    return images
 
 
 def _image_of(record: dict, images: dict, by_path: dict, path: Path, line: int, split: str) -> int:
@@ -100,9 +91,9 @@ def _parse(raw: bytes, path: Path, line: int) -> dict:
     return record
 
 
-def predict_entries(path: Path, prepared: Path, split: str) -> list[dict]:
-    """predict's lines -> the Omni3D evaluator's list, one entry per image with a line (module docstring)."""
-    images = _split_images(prepared, split)
+def predict_entries(path: Path, images: dict[int, dict], split: str) -> list[dict]:
+    """predict's lines -> the Omni3D evaluator's list, one entry per image with a line (module docstring);
+    `images`: the split's image records by id (`split_index`)."""
     by_path = {str(im.get("file_path", "")).replace("\\", "/"): i for i, im in images.items()}
     rows = []
     for n, raw in iter_lines(path, "predictions file"):

@@ -180,13 +180,14 @@ def _omni3d_categories(preds, cfg: EvalConfig, names_by_id: dict[int, str], need
 
 
 def _from_omni3d(samples: Samples, path: Path, cfg: EvalConfig, prepared: Path, ap: bool,
-                 entries: list | None = None) -> Predicted:
+                 from_predict: bool = False) -> Predicted:
     """Match the file's detections to the evaluated GT (module docstring); corners from `corners_px`
-    where the file has them (our export), else the projection of `bbox3D`. `entries`: the file read
-    in another format (predict's lines), in the evaluator's layout with bbox x, y, w, h."""
-    xywh = cfg.omni3d_bbox == "xywh" or entries is not None
-    preds = read_omni3d_predictions(path, bbox_xywh=xywh, cuboid_tol_deg=cfg.cuboid_tol_deg, data=entries)
+    where the file has them (our export), else the projection of `bbox3D`. `from_predict`: the file
+    is predict's lines, turned into the evaluator's layout (bbox x, y, w, h) with the split's images."""
     split_images, category, names_by_id = split_index(prepared, cfg.split)
+    entries = predict_entries(path, split_images, cfg.split) if from_predict else None
+    preds = read_omni3d_predictions(path, bbox_xywh=cfg.omni3d_bbox == "xywh" or from_predict,
+                                    cuboid_tol_deg=cfg.cuboid_tol_deg, data=entries)
     foreign = np.flatnonzero(~np.isin(preds.entry_image_ids, np.array(sorted(split_images), dtype=np.int64)))
     if foreign.size:
         e = int(foreign[0])
@@ -196,7 +197,7 @@ def _from_omni3d(samples: Samples, path: Path, cfg: EvalConfig, prepared: Path, 
     if sum(preds.n_invalid.values()):
         log(f"eval: {path}: dropped detections that cannot be scored: "
             + ", ".join(f"{n} {k.replace('_', ' ')}" for k, n in preds.n_invalid.items() if n))
-    preds.category_id = _omni3d_categories(preds, cfg, names_by_id, cfg.match_category or ap, entries is not None)
+    preds.category_id = _omni3d_categories(preds, cfg, names_by_id, cfg.match_category or ap, from_predict)
     gt_image_id = samples.image_id[samples.image_index]
     gt_category = np.array([category.get(int(a), -1) for a in samples.ann_id], dtype=np.int64)
     match = match_to_ground_truth(preds, gt_image_id, samples.box_px.astype(np.float64), gt_category,
@@ -359,8 +360,7 @@ def _gather(cfg: EvalConfig, prepared: Path, samples: Samples, checkpoint, featu
         if fmt == "jsonl":
             pred = _from_jsonl(samples, predictions, cfg)
         else:
-            entries = predict_entries(predictions, prepared, cfg.split) if fmt == "predict" else None
-            pred = _from_omni3d(samples, predictions, cfg, prepared, ap, entries)
+            pred = _from_omni3d(samples, predictions, cfg, prepared, ap, from_predict=fmt == "predict")
         inputs.append(input_ref("predictions", predictions))   # after the checks: no sidecar for a bad file
         return pred, inputs, {"kind": "predictions", "format": fmt, "path": str(predictions.resolve())}
     check_made_from(Path(features), "features", prepared, "prepared")

@@ -9,13 +9,13 @@ prepare:
   box_fill: projected
   sam2_checkpoint: null
 
-# moca3d train: a short schedule for a CPU (`moca3d demo`: 3072 samples, 6 epochs, ~90 s on a quiet 2-core
-# EPYC, so that the whole demo stays within 4 min on a CPU 2x slower; 9 epochs gained ~1.3 px PAG_uv for
-# 1.5x the time). Small batches without
+# moca3d train: a short schedule for a CPU (`moca3d demo`: 2048 samples, 4 epochs, so that the whole demo
+# stays within 2 min on a quiet 2-core EPYC whose speed varies 1.5x from run to run, 4 min on a CPU 2x
+# slower; 6 epochs took 125-144 s there, 9 epochs 137-183 s for ~1.3 px PAG_uv). Small batches without
 # accumulation give more optimizer steps for the same CPU time, which is what a short run needs.
 train:
   seed: 0
-  epochs: 6
+  epochs: 4
   epoch_length: 512
   warmup_epochs: 0.25
   batch_size: 8

@@ -111,9 +111,9 @@ def test_demo_and_cube_resolve_as_before_inheritance(reference):
     demo changed since for its pretrained backbone (issue 20)."""
     # The demo's pretrained backbone has 32-pixel patches (issue 20: a 16×16 grid fits a 2-core CPU);
     # its head then got 32×32 heatmaps and 3+3 transformer layers (about the same CPU time per sample), and
-    # 6 epochs keep the demo within 4 min on a CPU 2x slower than the one that measured it.
+    # 4 epochs keep the demo within 4 min on a CPU 2x slower than the one that measured it.
     demo = {"model": {"patch_size": 32, "heatmap_size": 32, "encoder_layers": 3, "decoder_layers": 3},
-            "train": {"epochs": 6}}
+            "train": {"epochs": 4}}
     for name, intended in (("demo", demo), ("moca3d_cube", {"aug": {"enabled": False}})):
         before = yaml.safe_load((reference / "recipes" / f"{name}_resolved_before_base.yaml").read_text())
         now = resolve_recipe(name, as_dict=True)

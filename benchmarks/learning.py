@@ -39,7 +39,7 @@ EPOCH_LENGTH = 512
 BACKBONES = ("pretrained", "random")
 METRICS = (("val_pag_uv_px512_ema", "val PAG_uv px512 ↓"), ("val_pag_d_pct_ema", "val PAG_d % ↓"),
            ("val_iou3d_ema", "val IoU3D ↑"))
-QUIET_RATE = 28.0          # training samples/s of the demo recipe, quiet 2-core EPYC (4608 in 166 s, docs/demo.md)
+QUIET_RATE = 28.0          # training samples/s of the demo recipe, quiet 2-core EPYC (24-47, docs/demo.md)
 QUICK = {"images": 60, "epochs": 2, "extra": ["train.val_samples=16", "train.epoch_length=64"]}
 
 

@@ -59,6 +59,8 @@ class Metric:
         return "↑" if self.higher_is_better else "↓"
 
 
+PAPER_FRAME_PX = 512   # the paper's letterbox side: every `*_px512` metric is in this frame (§4)
+
 # The one table of metric names, labels and directions (the letterbox's pixels are px512 by the paper's frame).
 METRIC_TABLE = {m.key: m for m in (
     Metric("pag_uv_px512", "PAG_uv", "px512", "512-letterbox px", False),
@@ -146,12 +148,15 @@ def _nhd(gt_box: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray
 def instance_metrics(pred_uv_px512: np.ndarray, pred_depth_m: np.ndarray, gt_uv_px512: np.ndarray,
                      gt_depth_m: np.ndarray, K: np.ndarray, letterbox: np.ndarray, gt_bbox3d_cam: np.ndarray,
                      reference_yaw: bool = True, pred_box_cam: np.ndarray | None = None,
-                     is_box: np.ndarray | None = None, cuboid_tol_deg: float = CUBOID_TOL_DEG) -> dict:
+                     is_box: np.ndarray | None = None, cuboid_tol_deg: float = CUBOID_TOL_DEG,
+                     frame_px: int = PAPER_FRAME_PX) -> dict:
     """Per-instance metrics for N instances.
 
-    pred_uv_px512 / gt_uv_px512 (N, 8, 2) in the 512 letterbox frame (GT in canonical order, the
-    prediction in its own order), pred_depth_m / gt_depth_m (N, 8) metric depth per corner,
-    K (N, 3, 3), letterbox (N, 4), gt_bbox3d_cam (N, 8, 3) in Omni3D vertex order.
+    pred_uv_px512 / gt_uv_px512 (N, 8, 2) in the letterbox frame of side `frame_px` (the model's
+    input_size; GT in canonical order, the prediction in its own order), pred_depth_m / gt_depth_m
+    (N, 8) metric depth per corner, K (N, 3, 3), letterbox (N, 4) for that frame, gt_bbox3d_cam
+    (N, 8, 3) in Omni3D vertex order. Whatever `frame_px`, the `*_px512` metrics are measured after
+    scaling to the paper's 512×512 frame, so a model run at 256 is scored on the paper's scale.
 
     Returns each name in METRICS as an (N,) array, plus `match_uv` (N, 8) (GT corner i ↔ predicted
     corner match_uv[i]), `match_3d` (N, 8) (GT vertex i ↔ predicted corner match_3d[i]),
@@ -163,8 +168,10 @@ def instance_metrics(pred_uv_px512: np.ndarray, pred_depth_m: np.ndarray, gt_uv_
     caller passes its projection, which unprojects to the box itself; for our own export, the free
     corners the box was fitted to.
     """
-    pred_uv = np.asarray(pred_uv_px512, dtype=np.float64)
-    gt_uv = np.asarray(gt_uv_px512, dtype=np.float64)
+    to512 = PAPER_FRAME_PX / float(frame_px)
+    pred_uv = np.asarray(pred_uv_px512, dtype=np.float64) * to512
+    gt_uv = np.asarray(gt_uv_px512, dtype=np.float64) * to512
+    letterbox = np.asarray(letterbox, dtype=np.float64) * np.array([to512, to512, to512, 1.0])
     pred_z = np.asarray(pred_depth_m, dtype=np.float64)
     gt_z = np.maximum(np.asarray(gt_depth_m, dtype=np.float64), MIN_DEPTH_M)
     gt_box = np.asarray(gt_bbox3d_cam, dtype=np.float64)

@@ -222,3 +222,23 @@ def test_absurd_and_non_finite_values_are_counted_not_hidden():
     json.dumps(out, allow_nan=False)
     none_left = pooled({k: np.full(2, np.nan) if k != "iou3d_valid" else np.zeros(2, bool) for k in m})
     assert none_left["n_invalid"]["nhd"] == 2 and np.isnan(none_left["nhd"])
+
+
+def test_px512_metrics_are_in_the_paper_frame_whatever_the_letterbox():
+    # One scene scored in a 256 frame (coordinates and letterbox halved) gives the 512 frame's px512 numbers.
+    rng = np.random.default_rng(4)
+    n = 6
+    box = rng.uniform(-1, 1, (n, 8, 3)) + np.array([0, 0, 8.0])
+    K = np.tile(np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]]), (n, 1, 1))
+    lb512 = np.tile([0.8, 0.0, 64.0, 0.0], (n, 1))
+    uv = np.einsum("nij,nkj->nki", K, box)
+    uv = uv[..., :2] / uv[..., 2:] * 0.8 + np.array([0.0, 64.0])
+    z = box[..., 2]
+    pred = uv + rng.normal(0, 5, uv.shape)
+    m512 = instance_metrics(pred, z * 1.1, uv, z, K, lb512, box)
+    lb256 = lb512 * np.array([0.5, 0.5, 0.5, 1.0])
+    m256 = instance_metrics(pred / 2, z * 1.1, uv / 2, z, K, lb256, box, frame_px=256)
+    for key in ("pag_uv_px512", "pag_uv_naive_px512", "pag_uv_px", "pag_d_pct", "nhd", "iou3d"):
+        assert np.allclose(m256[key], m512[key]), key
+    assert not np.allclose(instance_metrics(pred / 2, z, uv / 2, z, K, lb256, box)["pag_uv_px512"],
+                           m512["pag_uv_px512"])

@@ -35,7 +35,10 @@ ROW_FIELDS = {
     "letterbox": (np.float32, (4,)),
     "box_px": (np.float32, (4,)),
     "box_source": (str, ()),
+    "category": (str, ()),
 }
+# Row fields that files written before them lack: read as this value (the category-size baseline then skips).
+OPTIONAL_ROW_FIELDS = {"category": ""}
 IMAGE_FIELDS = {
     "file_path": (str, ()),
     "width": (np.int64, ()),
@@ -74,6 +77,11 @@ class Samples:
     image_id: np.ndarray
     images_root: str
     letterbox_px: int   # the frame's side in pixels: the recipe's model.input_size at prepare time
+    category: np.ndarray | None = None   # (M,) the annotation's category_name ("" where not recorded)
+
+    def __post_init__(self) -> None:
+        if self.category is None:
+            self.category = np.full(len(self.ann_id), OPTIONAL_ROW_FIELDS["category"], dtype=str)
 
     def __len__(self) -> int:
         return int(self.ann_id.shape[0])
@@ -169,7 +177,10 @@ def read_samples(prepared_dir_or_h5: str | Path, split: str | None = None) -> Sa
     with f:
         if "images" not in f:
             raise MocaError(f"{path}: group 'images' missing; rebuild it with `moca3d prepare`")
-        rows = {name: _read(f, name, dtype, path) for name, (dtype, _) in ROW_FIELDS.items()}
+        rows = {name: _read(f, name, dtype, path) for name, (dtype, _) in ROW_FIELDS.items()
+                if name in f or name not in OPTIONAL_ROW_FIELDS}
+        m = len(rows["ann_id"])
+        rows.update({name: np.full(m, fill, dtype=str) for name, fill in OPTIONAL_ROW_FIELDS.items() if name not in rows})
         images = {name: _read(f["images"], name, dtype, path) for name, (dtype, _) in IMAGE_FIELDS.items()}
         root = f.attrs.get("images_root")
         if root is None:

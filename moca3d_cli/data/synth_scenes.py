@@ -5,6 +5,12 @@ sensors, portrait object-centric phones); cuboids with random size, distance and
 as opaque shaded faces in depth order over a textured background. Every annotation field is
 filled the way Omni3D fills it (boxes from the rendered visible mask, truncation, visibility,
 -1 where a source lacks a measurement), including objects that the filters must drop.
+
+In a photo the category is visible, and with it a size prior: a car's width tells its distance.
+So each category has a look of its own (`LOOKS`): a body colour (jittered a little per object), a
+top colour, and a pattern family drawn in perspective on the faces (bands along the height, ribs
+along the length, a grid, or plain), with its proportions from `CATEGORY_DIMS`. The pattern lines
+also carry the faces' orientation, as edges and windows do in a photo.
 """
 
 from __future__ import annotations
@@ -36,6 +42,39 @@ CATEGORY_DIMS = {
     "shoes": (0.11, 0.11, 0.28), "cereal box": (0.08, 0.3, 0.2), "camera": (0.08, 0.09, 0.13),
     "dontcare": (1.0, 1.0, 1.0),
 }
+
+
+@dataclass(frozen=True)
+class Look:
+    body_rgb: tuple      # the side faces' colour, jittered ±JITTER per object
+    top_rgb: tuple       # the faces seen from above or below (roof, table top, lid)
+    pattern: str         # "plain" | "bands" (lines across the height) | "ribs" (across the length) | "grid"
+    lines: int           # pattern lines per face and direction
+
+
+JITTER = 18.0
+LOOKS = {
+    "car": Look((200, 30, 30), (60, 60, 70), "bands", 1), "pedestrian": Look((40, 90, 200), (230, 190, 150), "plain", 0),
+    "cyclist": Look((230, 200, 40), (40, 40, 40), "ribs", 2), "van": Look((235, 235, 235), (120, 120, 130), "bands", 2),
+    "truck": Look((40, 140, 60), (200, 200, 200), "ribs", 4), "bus": Look((240, 150, 30), (230, 230, 230), "grid", 3),
+    "traffic cone": Look((255, 110, 0), (250, 250, 250), "bands", 2), "barrier": Look((250, 250, 250), (200, 30, 30),
+                                                                                    "ribs", 5),
+    "motorcycle": Look((20, 20, 20), (180, 180, 190), "bands", 1), "chair": Look((150, 90, 40), (90, 50, 20), "ribs", 2),
+    "table": Look((210, 170, 110), (240, 220, 180), "plain", 0), "sofa": Look((110, 40, 120), (160, 90, 170), "bands", 1),
+    "bed": Look((240, 240, 255), (140, 170, 230), "bands", 2), "cabinet": Look((130, 80, 50), (200, 160, 120), "grid", 2),
+    "night stand": Look((90, 60, 40), (180, 140, 100), "bands", 2), "bookcase": Look((60, 40, 30), (200, 60, 60),
+                                                                                     "grid", 4),
+    "box": Look((190, 140, 80), (210, 170, 110), "ribs", 1), "lamp": Look((250, 240, 170), (255, 255, 220), "plain", 0),
+    "cup": Look((250, 250, 250), (60, 40, 30), "bands", 1), "bottle": Look((40, 160, 90), (220, 220, 220), "bands", 3),
+    "laptop": Look((170, 175, 185), (30, 30, 40), "plain", 0), "shoes": Look((230, 60, 120), (250, 250, 250), "ribs", 3),
+    "cereal box": Look((250, 200, 30), (220, 40, 40), "grid", 2), "camera": Look((30, 30, 30), (120, 120, 120), "ribs", 1),
+    "dontcare": Look((128, 128, 128), (128, 128, 128), "plain", 0),
+}
+assert LOOKS.keys() == CATEGORY_DIMS.keys()
+# FACES' indices by the object axis of their normal: top and bottom (y), and the two ends (x), whose
+# vertex order starts along the height rather than along the length.
+TOP_FACES = (2, 3)
+END_FACES = (4, 5)
 CATEGORIES = [{"id": i, "name": n, "supercategory": ""} for i, n in enumerate(CATEGORY_DIMS)]
 CATEGORY_ID = {c["name"]: c["id"] for c in CATEGORIES}
 
@@ -171,6 +210,37 @@ def _shade(color: np.ndarray, normal_cam: np.ndarray) -> tuple:
     return tuple(float(c) for c in np.clip(color * (0.45 + 0.75 * lambert), 0, 255))
 
 
+def _object_colors(category: str, jitter_u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Body and top colour (RGB floats) of one object: its category's, moved by `jitter_u` (3 uniforms in [0, 1))."""
+    look = LOOKS[category]
+    shift = (np.asarray(jitter_u) * 2.0 - 1.0) * JITTER
+    return (np.clip(np.array(look.body_rgb, np.float64) + shift, 0, 255),
+            np.clip(np.array(look.top_rgb, np.float64) + shift, 0, 255))
+
+
+def _pattern_segments(face_uv: np.ndarray, face_index: int, look: Look) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The pattern's lines on one face, as (start, end) pixel pairs, evenly spaced in the face's own frame.
+
+    `face_uv` (4, 2) are the face's projected corners in FACES order. The face's 3D edges 0-1 and 3-2 run
+    along one object axis, 0-3 and 1-2 along the other; lines are interpolated between opposite edges in
+    the object frame before projection, so perspective is kept up to the (small) non-linearity of the
+    projection along an edge."""
+    if look.pattern == "plain" or face_index in TOP_FACES:
+        return []
+    a, b, c, d = face_uv if face_index not in END_FACES else face_uv[[0, 3, 2, 1]]
+    # Now edge a-b runs along the length (x) or the width (z), a-d along the height (y).
+    across_height = look.pattern in ("bands", "grid")
+    across_length = look.pattern in ("ribs", "grid")
+    segments = []
+    for k in range(1, look.lines + 1):
+        t = k / (look.lines + 1)
+        if across_height:
+            segments.append((a + (d - a) * t, b + (c - b) * t))
+        if across_length:
+            segments.append((a + (b - a) * t, d + (c - d) * t))
+    return segments
+
+
 def _render_image(rng, src: Source, textures: _Textures):
     """One image: (BGR uint8, image record without id/file_path, object list)."""
     W, H, f0 = src.cameras[int(rng.integers(len(src.cameras)))]
@@ -188,7 +258,7 @@ def _render_image(rng, src: Source, textures: _Textures):
         center, dims, R = _place(rng, src, W, H, f, cx, cy, category)
         objects.append({"category": category, "center": center, "dims": dims, "R": R,
                         "corners": cuboid_corners(center, dims, R),
-                        "color": rng.uniform(40, 255, 3)})
+                        "colors": _object_colors(category, rng.random(3))})
     ids = np.zeros((H, W), dtype=np.uint8)
     for k in sorted(range(len(objects)), key=lambda i: -objects[i]["center"][2]):   # far to near
         obj = objects[k]
@@ -197,13 +267,19 @@ def _render_image(rng, src: Source, textures: _Textures):
         uv = obj["corners"] @ K.T
         uv = uv[:, :2] / uv[:, 2:]
         pts = np.round(uv * 16).astype(np.int32)
-        for face, normal in FACES:
+        look, (body, top) = LOOKS[obj["category"]], obj["colors"]
+        for f_i, (face, normal) in enumerate(FACES):
             n_cam = obj["R"] @ np.array(normal, dtype=np.float64)
             if n_cam @ obj["corners"][list(face)].mean(axis=0) >= 0:
                 continue                                   # faces away from the camera
             poly = pts[list(face)]
-            cv2.fillConvexPoly(image, poly, _shade(obj["color"], n_cam)[::-1], cv2.LINE_AA, shift=4)
+            cv2.fillConvexPoly(image, poly, _shade(top if f_i in TOP_FACES else body, n_cam)[::-1], cv2.LINE_AA,
+                               shift=4)
             cv2.fillConvexPoly(ids, poly, k + 1, cv2.LINE_8, shift=4)
+            line_bgr = _shade(top, n_cam)[::-1]
+            for p0, p1 in _pattern_segments(uv[list(face)], f_i, look):
+                cv2.line(image, tuple(np.round(p0 * 16).astype(int)), tuple(np.round(p1 * 16).astype(int)),
+                         line_bgr, 2, cv2.LINE_AA, shift=4)
             cv2.polylines(image, [poly], True, (20, 20, 20), 1, cv2.LINE_AA, shift=4)
         obj["uv"] = uv
     return image, K, (W, H), objects, ids
@@ -321,7 +397,7 @@ def _write(cfg: SynthConfig, root: Path) -> dict:
     for (name, split), entry in sorted(files.items()):
         src = entry["source"]
         data = {"info": {"id": f"{name}_{split}", "source": src.dataset_id, "name": name, "split": split,
-                         "version": "synth-1", "url": "", "seed": cfg.seed},
+                         "version": "synth-2", "url": "", "seed": cfg.seed},
                 "images": entry["images"], "categories": CATEGORIES, "annotations": entry["annotations"]}
         (root / OMNI3D_DIR / f"{name}_{split}.json").write_text(json.dumps(data))
         counts[f"{name}_{split}"] = {"images": len(entry["images"]), "annotations": len(entry["annotations"])}

@@ -142,7 +142,8 @@ def ground_truth(samples: Samples) -> dict:
             "gt_depth_m": samples.depth_m.astype(np.float64),
             "K": samples.K.astype(np.float64),
             "letterbox": samples.letterbox.astype(np.float64),
-            "gt_bbox3d_cam": samples.bbox3d_cam.astype(np.float64)}
+            "gt_bbox3d_cam": samples.bbox3d_cam.astype(np.float64),
+            "frame_px": samples.letterbox_px}
 
 
 def box_corner_baseline(samples: Samples, height_m: float) -> tuple[np.ndarray, np.ndarray]:

@@ -233,6 +233,7 @@ def build_samples(results: list[FileResult], images_root: Path, letterbox_px: in
         letterbox=lb.astype(np.float32),
         box_px=box.astype(np.float32),
         box_source=cat(lambda r: r.box_source).astype(str),
+        category=cat(lambda r: r.file.annotations.category_name[r.kept]).astype(str),
         file_path=table,
         width=width[first], height=height[first], image_id=image_id[first],
         images_root=str(images_root), letterbox_px=int(letterbox_px),

@@ -59,12 +59,13 @@ def _validate(model, loader, device: torch.device, d: Dist) -> dict:
     sums = torch.zeros(len(keys) + 1, dtype=torch.float64)
     for batch in loader:
         out = run_batch(model, batch, device)
-        gt = (batch["corners_norm"].numpy() * unwrap(model).config.input_size, batch["depth_m"].numpy(),
+        frame_px = unwrap(model).config.input_size
+        gt = (batch["corners_norm"].numpy() * frame_px, batch["depth_m"].numpy(),
               batch["K"].numpy(), batch["letterbox"].numpy(), batch["bbox3d_cam"].numpy())
-        m = instance_metrics(out["corners_px512"], out["depth_m"], *gt)
+        m = instance_metrics(out["corners_px512"], out["depth_m"], *gt, frame_px=frame_px)
         if cube:
             box = out["box_cam_m"]
-            mc = instance_metrics(*project_letterboxed(box, gt[2], gt[3]), *gt, pred_box_cam=box)
+            mc = instance_metrics(*project_letterboxed(box, gt[2], gt[3]), *gt, pred_box_cam=box, frame_px=frame_px)
             m = {**m, **{f"cube_{k}": mc[k] for k in ("nhd", "iou3d")}}
         sums += torch.tensor([float(m[k].sum()) for k in keys] + [len(batch["row"])], dtype=torch.float64)
     model.train(was_training)
@@ -210,7 +211,7 @@ class _Trainer:
         """Train one epoch, validate both weights, record the row, and save (rank 0)."""
         d = self.d
         key, sign = best_metric(self.model)
-        t0 = time.perf_counter()
+        t0, cpu0 = time.perf_counter(), time.process_time()
         losses = self._train_epoch(epoch)
         train_seconds = time.perf_counter() - t0
         if self.ema is not None and d.enabled:
@@ -226,6 +227,7 @@ class _Trainer:
             row.update({f"val_{k}_{which}": v for k, v in m.items()})
         row["train_samples_per_s"] = self.plan.samples_per_epoch / train_seconds
         row["seconds"] = time.perf_counter() - t0
+        row["cpu_s"] = time.process_time() - cpu0     # all of this process's threads: a run's CPU cost, resumes summed
         self.rows.append(row)
         improved = self.best is None or sign * val[pick][key] < sign * self.best[f"val_{key}"]
         if improved:

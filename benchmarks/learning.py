@@ -1,74 +1,133 @@
-"""Learning curves of the demo recipe: the random and the pretrained backbone, val PAG_uv, PAG_d and
-IoU3D against training samples seen, on the same data, schedule and seed.
+"""Learning curves of the demo recipe's network at several resolutions: test PAG_uv, PAG_d and IoU3D
+against training samples seen, one fixed budget, on 500 and on 5 000 synthetic images.
 
-Data: `moca3d synth` (the demo's images, `--seed`) -> prepare (demo recipe) -> cache-features twice,
-with the shipped pretrained backbone and with the demo's random one (`demo.backbone=random`).
-Training: the demo recipe with `train.epochs` set from the budget (the demo's 512-sample epochs);
-every epoch's validation row (EMA weights, `results.csv`) is one point. The budget is a number of
-samples per backbone, the same for both; the default (`--budget-min 40`, the issue's 30–45 min on 2
-cores for both runs) is converted at QUIET_RATE, the demo recipe's training rate on a quiet 2-core
-EPYC (docs/demo.md).
-It prints, for each curve, the samples after which it stays within 10% (of its whole range) of its
-final value: where it flattens.
+The variants keep the paper's architecture family (full-image heatmaps and depth maps, the box prior
+map, soft-argmax) and change only the letterbox, the token size and the heatmap cell:
 
-    python benchmarks/learning.py [--budget-min 40 | --budget-samples N] [--images 500] [--seed 0]
-                                  [--out DIR] [--png docs/images/learning_curves.png] [--quick]
+  cells16_tokens32_512   today's demo: 512 letterbox, 32-px tokens (16×16), 16-px cells (32×32 heatmaps)
+  cells8_tokens32_512    the same tokens, 8-px cells (64×64 heatmaps)
+  cells4_tokens16_256    the paper's ratios at a 256 letterbox: 16-px tokens (16×16), 4-px cells (64×64)
+  cells4_tokens16_512    the paper's ratios at 512: 16-px tokens (32×32), 4-px cells (128×128)
+  direct_tokens16_256    reference line: the direct regressor (RoI-Align + MLP) on the 256 tokens
+
+All variants read one backbone (`--backbone`, default the shipped one) with its patch embedding resampled
+exactly to the variant's token size: a 16-px kernel is the 32-px one summed over 2×2 pixel blocks, so on a
+256 letterbox it sees what the 32-px kernel sees on the same picture at 512 upsampled ×2 (and a 32-px kernel
+is the 16-px one spread over 2×2 blocks and divided by 4). The RoPE positions are relative, so the grid
+size is free. Every epoch's validation row (EMA weights) is scored on the **test** split (`train.val_split`);
+all PAG_uv figures are in the paper's 512 frame whatever the letterbox (metrics.PAPER_FRAME_PX). The
+box-corner and category-size baselines are drawn as reference lines. It prints per variant the final and best
+values, where the curve flattens, and the CPU seconds per training sample (`--threads`, default 1).
+
+    python benchmarks/learning.py [--budget-samples 4096] [--images 500,5000] [--variants a,b,...]
+                                  [--seed 0] [--threads 1] [--out DIR] [--png docs/images/learning_curves.png]
+                                  [--quick]
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
-import dataclasses
 import json
 import shutil
 import tempfile
 import time
 from pathlib import Path
 
-from moca3d_cli.console import log, set_quiet
+import numpy as np
+import torch
+
+from moca3d_cli.baselines import BASELINES
+from moca3d_cli.console import PlainTable, log, print_table, set_quiet
+from moca3d_cli.data.samples import read_samples
 from moca3d_cli.data.synth_scenes import OMNI3D_DIR, SynthConfig, write_synth
+from moca3d_cli.metrics import instance_metrics
 from moca3d_cli.recipe_loader import load_sections
 from moca3d_cli.stages.cache_features import FeaturesConfig, run_cache_features
-from moca3d_cli.stages.demo import DemoConfig, write_backbone
+from moca3d_cli.stages.evaluate import ground_truth
 from moca3d_cli.stages.prepare import PrepareConfig, run_prepare
+from moca3d_cli.stages.pretrain_backbone import shipped_backbone
 from moca3d_cli.stages.train import load_recipe, run_train
 
 RECIPE = "demo"
 EPOCH_LENGTH = 512
-BACKBONES = ("pretrained", "random")
-METRICS = (("val_pag_uv_px512_ema", "val PAG_uv px512 ↓"), ("val_pag_d_pct_ema", "val PAG_d % ↓"),
-           ("val_iou3d_ema", "val IoU3D ↑"))
-QUIET_RATE = 28.0          # training samples/s of the demo recipe, quiet 2-core EPYC (24-47, docs/demo.md)
-QUICK = {"images": 60, "epochs": 2, "extra": ["train.val_samples=16", "train.epoch_length=64"]}
+# name -> (input_size, patch_size, heatmap_size, head)
+VARIANTS = {
+    "cells16_tokens32_512": (512, 32, 32, "heatmap"),
+    "cells8_tokens32_512": (512, 32, 64, "heatmap"),
+    "cells4_tokens16_256": (256, 16, 64, "heatmap"),
+    "cells4_tokens16_512": (512, 16, 128, "heatmap"),
+    "direct_tokens16_256": (256, 16, 64, "direct"),
+}
+METRICS = (("val_pag_uv_px512_ema", "pag_uv_px512", "test PAG_uv px512 ↓"),
+           ("val_pag_d_pct_ema", "pag_d_pct", "test PAG_d % ↓"),
+           ("val_iou3d_ema", "iou3d", "test IoU3D ↑"))
+QUICK = {"images": [60], "budget": 128, "variants": ["cells16_tokens32_512", "cells4_tokens16_256"],
+         "extra": ["train.epoch_length=64"]}
 
 
-def build_features(out: Path, images: int, seed: int) -> tuple[Path, dict[str, Path]]:
-    """synth -> prepared, and one feature store per backbone."""
-    synth, prepared = out / "synth", out / "prepared"
+def resampled_patch_embedding(weight: torch.Tensor, patch_size: int) -> torch.Tensor:
+    """A (D, 3, P, P) patch kernel as the exact kernel of side `patch_size` (P·2^±k) on the picture resized by the
+    same factor: halving sums 2×2 blocks (the picture downsampled ×2 by block averaging... seen ×2 upsampled by
+    nearest), doubling spreads each weight over a 2×2 block divided by 4 (the picture seen through a 2×2 box mean)."""
+    while weight.shape[-1] > patch_size:
+        weight = torch.nn.functional.avg_pool2d(weight.float(), 2) * 4.0
+    while weight.shape[-1] < patch_size:
+        weight = weight.float().repeat_interleave(2, dim=-1).repeat_interleave(2, dim=-2) / 4.0
+    if weight.shape[-1] != patch_size:
+        raise ValueError(f"patch size {patch_size} is not the backbone's times a power of two")
+    return weight
+
+
+def write_backbone(src: Path, patch_size: int, out: Path) -> Path:
+    sd = torch.load(src, map_location="cpu", weights_only=True)
+    key = "patch_embed.proj.weight"
+    sd[key] = resampled_patch_embedding(sd[key], patch_size).to(sd[key].dtype)
+    torch.save(sd, out)
+    return out
+
+
+def build_data(out: Path, images: int, seed: int, variants: list[str], backbone: Path, threads: int) -> dict:
+    """synth once; prepared per letterbox; features per (letterbox, patch): {(size, patch): (prepared, features)}."""
+    synth = out / "synth"
     write_synth(SynthConfig(images=images, seed=seed), synth)
-    sections = load_sections(RECIPE, None, {"prepare": PrepareConfig, "features": FeaturesConfig, "demo": DemoConfig})
-    model = load_recipe(RECIPE).model
-    run_prepare(sections["prepare"], [synth / OMNI3D_DIR], synth, prepared, letterbox_px=model.input_size,
-                source=f"recipe {RECIPE}")
-    features = {}
-    for name in BACKBONES:
-        demo = dataclasses.replace(sections["demo"], backbone=name)
-        path = out / f"backbone_{name}.pth"
-        log(f"{name}: {write_backbone(demo, model, path, seed)}")
-        features[name] = out / f"features_{name}"
-        run_cache_features(prepared, path, features[name],
-                           dataclasses.replace(sections["features"], batch_size=8, num_workers=0, dtype="fp32",
-                                               device="cpu"))
-    return prepared, features
+    sections = load_sections(RECIPE, None, {"prepare": PrepareConfig, "features": FeaturesConfig})
+    data = {}
+    for size, patch, _, _ in sorted({VARIANTS[v] for v in variants}):
+        if (size, patch) in data:
+            continue
+        prepared = out / f"prepared_{size}"
+        if not prepared.exists():
+            run_prepare(sections["prepare"], [synth / OMNI3D_DIR], synth, prepared, letterbox_px=size,
+                        source=f"recipe {RECIPE}")
+        features = out / f"features_{size}_p{patch}"
+        path = write_backbone(backbone, patch, out / f"backbone_p{patch}.pth")
+        feat_cfg = sections["features"]
+        feat_cfg.batch_size, feat_cfg.num_workers, feat_cfg.dtype, feat_cfg.device = 8, 0, "fp32", "cpu"
+        run_cache_features(prepared, path, features, feat_cfg)
+        data[(size, patch)] = (prepared, features)
+    return data
+
+
+def baselines(prepared: Path) -> dict[str, dict[str, float]]:
+    """The reference lines: each baseline of eval (evaluate.BASELINES) pooled over the test split."""
+    samples = read_samples(prepared, split="test")
+    train = read_samples(prepared, split="train")
+    gt = ground_truth(samples)
+    out = {}
+    for name, make in BASELINES.items():
+        uv, depth = make(samples, train, 1.0)
+        m = instance_metrics(uv, depth, **gt)
+        out[name] = {key: float(np.mean(m[key])) for _, key, _ in METRICS}
+    return out
 
 
 def curve(results_csv: Path, epoch_length: int) -> dict[str, list[float]]:
     with open(results_csv, newline="") as f:
         rows = list(csv.DictReader(f))
     out = {"samples": [(int(r["epoch"]) + 1) * epoch_length for r in rows]}
-    for key, _ in METRICS:
-        out[key] = [float(r[key]) for r in rows]
+    for col, key, _ in METRICS:
+        out[key] = [float(r[col]) for r in rows]
     return out
 
 
@@ -87,65 +146,101 @@ def summary(samples: list[int], values: list[float], key: str) -> dict:
     return {"final": values[-1], "best": best, "flattens_at_samples": flattens_at(samples, values)}
 
 
-def plot(curves: dict[str, dict], png: Path, title: str) -> None:
+def plot(study: dict, png: Path, title: str) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(METRICS), figsize=(13, 3.6))
-    for ax, (key, label) in zip(axes, METRICS, strict=True):
-        for name, c in curves.items():
-            ax.plot(c["samples"], c[key], marker="o", markersize=2, label=f"{name} backbone")
-        ax.set_xlabel("training samples seen")
-        ax.set_title(label)
-        ax.grid(alpha=0.3)
-    axes[0].legend()
+    sizes = list(study)
+    fig, axes = plt.subplots(len(sizes), len(METRICS), figsize=(14, 3.6 * len(sizes)), squeeze=False)
+    for row, images in enumerate(sizes):
+        for ax, (_, key, label) in zip(axes[row], METRICS, strict=True):
+            for name, run in study[images]["variants"].items():
+                style = "--" if VARIANTS[name][3] == "direct" else "-"
+                ax.plot(run["curve"]["samples"], run["curve"][key], style, marker="o", markersize=2, label=name)
+            for (name, values), color in zip(study[images]["baselines"].items(), ("0.3", "0.6"), strict=False):
+                ax.axhline(values[key], color=color, linestyle=":", label=f"baseline: {name}")
+            ax.set_xlabel("training samples seen")
+            ax.set_title(f"{label}, {images} images", fontsize=9)
+            ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=7)
     fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(png, dpi=110)
+    fig.savefig(png, dpi=100)
     plt.close(fig)
+
+
+def train_variant(name: str, data: dict, out: Path, epochs: int, seed: int, extra: list[str]) -> dict:
+    size, patch, heatmap, head = VARIANTS[name]
+    prepared, features = data[(size, patch)]
+    recipe = load_recipe(RECIPE, [f"train.epochs={epochs}", f"train.seed={seed}", "train.val_split=test",
+                                  "train.val_samples=100000", f"model.input_size={size}", f"model.patch_size={patch}",
+                                  f"model.heatmap_size={heatmap}", f"model.head={head}", *extra])
+    t0 = time.process_time()
+    run_train(recipe, prepared, features, out)
+    cpu_s = time.process_time() - t0
+    c = curve(out / "results.csv", recipe.train.epoch_length)
+    samples = c["samples"][-1]
+    return {"curve": c, "cpu_s": cpu_s, "cpu_s_per_sample": cpu_s / samples,
+            **{key: summary(c["samples"], c[key], key) for _, key, _ in METRICS}}
+
+
+def print_study(study: dict) -> None:
+    table = PlainTable(title="resolution study: test split, EMA weights, PAG_uv in the 512 frame")
+    for col in ("images", "variant", "PAG_uv px512 ↓", "PAG_d % ↓", "IoU3D ↑", "PAG_uv flat at", "CPU s/sample"):
+        table.add_column(col, justify="left" if col == "variant" else "right")
+    for images, block in study.items():
+        for name, r in block["variants"].items():
+            table.add_row(str(images), name, f"{r['pag_uv_px512']['final']:.2f}", f"{r['pag_d_pct']['final']:.1f}",
+                          f"{r['iou3d']['final']:.3f}", str(r["pag_uv_px512"]["flattens_at_samples"]),
+                          f"{r['cpu_s_per_sample']:.4f}")
+        for name, b in block["baselines"].items():
+            table.add_row(str(images), f"baseline: {name}", f"{b['pag_uv_px512']:.2f}", f"{b['pag_d_pct']:.1f}",
+                          f"{b['iou3d']:.3f}", "", "")
+    print_table(table)
 
 
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--budget-min", type=float, default=40.0, help="wall minutes for both runs (default 40)")
-    ap.add_argument("--budget-samples", type=int, default=None, help="samples per backbone (overrides --budget-min)")
-    ap.add_argument("--images", type=int, default=500)
+    ap.add_argument("--budget-samples", type=int, default=4096, help="training samples per variant")
+    ap.add_argument("--images", default="500,5000", help="dataset sizes, comma-separated")
+    ap.add_argument("--variants", default=",".join(VARIANTS))
+    ap.add_argument("--backbone", type=Path, default=None, help="a DINOv3-layout .pth (default: the shipped one)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (CPU s/sample is measured with these)")
     ap.add_argument("--out", type=Path, default=None, help="keep the artifacts here (default: a temporary folder)")
     ap.add_argument("--png", type=Path, default=Path("docs/images/learning_curves.png"))
     ap.add_argument("--quick", action="store_true", help="a tiny budget: checks the script end to end")
     args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
     out = args.out or Path(tempfile.mkdtemp(prefix="moca3d-learning-"))
-    images = QUICK["images"] if args.quick else args.images
+    sizes = QUICK["images"] if args.quick else [int(x) for x in args.images.split(",")]
+    variants = QUICK["variants"] if args.quick else args.variants.split(",")
+    budget = QUICK["budget"] if args.quick else args.budget_samples
+    extra = QUICK["extra"] if args.quick else []
+    epoch_length = 64 if args.quick else EPOCH_LENGTH
+    backbone = args.backbone or shipped_backbone()[0]
+    study: dict = {}
     set_quiet(True)
     try:
-        prepared, features = build_features(out, images, args.seed)
-        samples = args.budget_samples or int(args.budget_min * 60 / len(BACKBONES) * QUIET_RATE)
-        epochs = QUICK["epochs"] if args.quick else max(1, samples // EPOCH_LENGTH)
-        recipe = load_recipe(RECIPE, [f"train.epochs={epochs}", f"train.seed={args.seed}",
-                                      *(QUICK["extra"] if args.quick else [])])
-        curves, times = {}, {}
-        for name in BACKBONES:
-            t0 = time.process_time()
-            run_train(recipe, prepared, features[name], out / f"train_{name}")
-            times[name] = time.process_time() - t0
-            curves[name] = curve(out / f"train_{name}" / "results.csv", recipe.train.epoch_length)
+        for images in sizes:
+            base = out / f"images{images}"
+            data = build_data(base, images, args.seed, variants, backbone, args.threads)
+            study[images] = {"baselines": baselines(next(iter(data.values()))[0]), "variants": {}}
+            for name in variants:
+                study[images]["variants"][name] = train_variant(name, data, base / f"train_{name}",
+                                                                max(1, budget // epoch_length), args.seed, extra)
+                args.png.with_suffix(".json").write_text(json.dumps(study, indent=1))
     finally:
         set_quiet(False)
         if args.out is None:
             shutil.rmtree(out, ignore_errors=True)
-    report = {name: {"train_cpu_s": times[name], **{key: summary(c["samples"], c[key], key) for key, _ in METRICS}}
-              for name, c in curves.items()}
-    plot(curves, args.png, f"demo recipe, synth seed {args.seed}, {images} images; val split, EMA weights")
-    args.png.with_suffix(".json").write_text(json.dumps({"curves": curves, "summary": report}, indent=1))
-    for name, r in report.items():
-        log(f"{name} ({r['train_cpu_s']:.0f} CPU s): " + "; ".join(
-            f"{k}: final {r[k]['final']:.3f}, best {r[k]['best']:.3f}, flattens at {r[k]['flattens_at_samples']} "
-            f"samples" for k, _ in METRICS))
+    plot(study, args.png, f"demo recipe at several resolutions, synth seed {args.seed}, {budget} samples per run, "
+                          f"{args.threads} thread(s); test split, EMA weights")
+    print_study(study)
     log(f"plot: {args.png}")
-    return report
+    return study
 
 
 if __name__ == "__main__":

@@ -180,7 +180,8 @@ def read_samples(prepared_dir_or_h5: str | Path, split: str | None = None) -> Sa
         rows = {name: _read(f, name, dtype, path) for name, (dtype, _) in ROW_FIELDS.items()
                 if name in f or name not in OPTIONAL_ROW_FIELDS}
         m = len(rows["ann_id"])
-        rows.update({name: np.full(m, fill, dtype=str) for name, fill in OPTIONAL_ROW_FIELDS.items() if name not in rows})
+        rows.update({name: np.full(m, fill, dtype=str) for name, fill in OPTIONAL_ROW_FIELDS.items()
+                     if name not in rows})
         images = {name: _read(f["images"], name, dtype, path) for name, (dtype, _) in IMAGE_FIELDS.items()}
         root = f.attrs.get("images_root")
         if root is None:

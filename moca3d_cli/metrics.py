@@ -37,6 +37,7 @@ import numpy as np
 from .geometry.camera import project, unproject
 from .geometry.cuboid import linear_assignment, pairwise_distances, rectify_cuboid
 from .geometry.iou3d import box3d_overlap, box3d_validity, box3d_vertex_order
+from .geometry.letterbox import PAPER_FRAME_PX
 
 
 @dataclass(frozen=True)
@@ -58,8 +59,6 @@ class Metric:
     def arrow(self) -> str:
         return "↑" if self.higher_is_better else "↓"
 
-
-PAPER_FRAME_PX = 512   # the paper's letterbox side: every `*_px512` metric is in this frame (§4)
 
 # The one table of metric names, labels and directions (the letterbox's pixels are px512 by the paper's frame).
 METRIC_TABLE = {m.key: m for m in (

@@ -15,7 +15,7 @@ prepare:
   visibility_thres: 0.25         # drop if 0 <= visibility <= this
   min_height_frac: 0.05          # drop if tight-box height <= this * image height
   max_height_frac: 1.5           # drop if tight-box height >= this * image height
-  min_area_px: 1024              # keep if the tight box covers >= this many px² in the letterbox (model.input_size)
+  min_area_px: 1024              # keep if the tight box covers >= this many px² in the 512 letterbox (any input_size)
   # The paper's data: ARKitScenes, nuScenes and Objectron have no bbox2D_tight; SAM2 completes them
   # from the projected box (docs/boxfill.md). none (drop them) | projected | sam2.
   box_fill: sam2

@@ -12,7 +12,6 @@ import uuid
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from recipes import letterbox_px
 
 from moca3d_cli.artifacts import chain, read_manifest
 from moca3d_cli.data.omni3d import read_omni3d
@@ -89,7 +88,6 @@ raw_json = st.one_of(st.binary(max_size=60), st.text(max_size=60),
 
 # -- the Omni3D annotation reader, and prepare's vectorised processing of what it accepts -----------------
 _PAPER = load_sections("omni3d_paper_3src", None, {"prepare": PrepareConfig})["prepare"]
-LETTERBOX_PX = letterbox_px("omni3d_paper_3src")
 
 
 def _omni3d(tmp_path_factory, doc, name):
@@ -98,7 +96,7 @@ def _omni3d(tmp_path_factory, doc, name):
     path = os.path.join(os.path.dirname(path), name)
     f = _one_line(read_omni3d, path)
     if f is not None:
-        r = process_file(f, _PAPER, letterbox_px=LETTERBOX_PX)
+        r = process_file(f, _PAPER)
         assert len(r.reason) == len(f.annotations)
         assert math.isfinite(float(r.uv_px.sum())) and math.isfinite(float(r.depth_m.sum()))
     os.unlink(path)

@@ -16,7 +16,6 @@ import h5py
 import numpy as np
 import pytest
 from image_files import touch_images
-from recipes import letterbox_px
 
 from moca3d_cli.cli import main
 from moca3d_cli.data.filters import REASONS
@@ -24,8 +23,6 @@ from moca3d_cli.data.omni3d import read_omni3d
 from moca3d_cli.data.samples import read_samples, write_samples
 from moca3d_cli.recipe_loader import load_sections
 from moca3d_cli.stages.prepare import PrepareConfig, process_file
-
-LETTERBOX_PX = letterbox_px()
 
 ANN, IMAGE = 2, 1                       # list positions of annotation 100003 and of its image 1001
 W, H = 640, 480
@@ -156,7 +153,7 @@ def _changed(good, name, i=ANN):
 def _result(tmp_path, data):
     src = tmp_path / "KITTI_train.json"
     src.write_text(json.dumps(data, allow_nan=True))
-    return process_file(read_omni3d(src), _cfg(), letterbox_px=LETTERBOX_PX)
+    return process_file(read_omni3d(src), _cfg())
 
 
 @pytest.mark.parametrize("name", list(CASES))

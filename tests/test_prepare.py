@@ -89,7 +89,7 @@ def test_reference_case_projection_of_every_annotation(case):
                        min_height_frac=-1.0, max_height_frac=1e9, min_area_px=-1.0, max_depth_error=1e9,
                        box_fill="projected")
     f = read_omni3d(case["input"])
-    r = process_file(f, cfg, letterbox_px=LETTERBOX_PX)
+    r = process_file(f, cfg)
     ids = f.annotations.ann_id
     # quality for every annotation the reference kept after projection
     for i, ann_id in enumerate(ids.tolist()):

@@ -6,7 +6,6 @@ import shutil
 
 import numpy as np
 import pytest
-from recipes import letterbox_px
 
 from moca3d_cli.cli import main
 from moca3d_cli.data.omni3d import read_omni3d
@@ -15,8 +14,6 @@ from moca3d_cli.data.samples import read_samples
 from moca3d_cli.data.synth_scenes import SynthConfig, write_synth
 from moca3d_cli.recipe_loader import load_sections
 from moca3d_cli.stages.prepare import PrepareConfig, process_file
-
-LETTERBOX_PX = letterbox_px()
 
 
 @pytest.fixture(scope="module")
@@ -30,7 +27,7 @@ def setup(reference, tmp_path_factory):
     files = []
     for path in sorted((data / "Omni3D").glob("Syn*_*.json")):
         f = read_omni3d(path)
-        counts = process_file(f, _cfg(box_fill="none"), letterbox_px=LETTERBOX_PX).counts()
+        counts = process_file(f, _cfg(box_fill="none")).counts()
         n_missing = counts["dropped"].get("no_tight_box", 0)
         if n_missing:
             files.append((len(f.images.image_id), path, n_missing))
@@ -59,7 +56,7 @@ def _cfg(**changes):
 def test_one_call_per_image_with_clamped_prompts(setup):
     filler = RecordingFiller(setup["ckpt"], device="cpu")
     f = read_omni3d(setup["file"])
-    r = process_file(f, _cfg(box_fill="sam2"), filler, setup["data"], letterbox_px=LETTERBOX_PX)
+    r = process_file(f, _cfg(box_fill="sam2"), filler, setup["data"])
     prompts = sum(len(p) for _, p in filler.calls)
     assert 0 < prompts <= setup["n_missing"]
     missing_images = {int(i) for i in f.annotations.image_id[~f.annotations.has_tight]}

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import MocaError
+from ..geometry.letterbox import PAPER_FRAME_PX
 
 QUALITIES = ("Good", "Moderate", "Poor")
 
@@ -74,7 +75,7 @@ class FilterConfig:
     visibility_thres: float     # drop if 0 <= visibility <= this
     min_height_frac: float      # drop if tight-box height <= this · H
     max_height_frac: float      # drop if tight-box height >= this · H
-    min_area_px: float          # keep if the tight box covers at least this many px² in the letterbox frame
+    min_area_px: float          # keep if the tight box covers at least this many px² in the paper's 512 frame
 
     def check(self, source: str) -> None:
         bad = [q for q in self.qualities if q not in QUALITIES]
@@ -131,8 +132,10 @@ def clip_to_image(reason, box_px: np.ndarray, width: np.ndarray, height: np.ndar
     return np.clip(box_px, 0.0, side)
 
 
-def apply_post_box_rules(cfg: FilterConfig, reason, ann, box_px, width, height, letterbox_px: int) -> None:
-    """The reference's remaining rules, on the (possibly completed) tight box and the image size."""
+def apply_post_box_rules(cfg: FilterConfig, reason, ann, box_px, width, height) -> None:
+    """The reference's remaining rules, on the (possibly completed) tight box and the image size. The area rule
+    measures in the paper's 512 letterbox whatever the model's input_size, so a model run at 256 trains and is
+    scored on the same annotations as one at 512."""
     assign(reason, "behind_camera", ann.behind_camera)
     assign(reason, "invalid_3d", ~ann.valid3D)
     assign(reason, "dimensions", (ann.dimensions <= 0).any(axis=1))
@@ -146,7 +149,7 @@ def apply_post_box_rules(cfg: FilterConfig, reason, ann, box_px, width, height, 
     H = height.astype(np.float64)
     assign(reason, "box_height", (h <= cfg.min_height_frac * H) | (h >= cfg.max_height_frac * H))
     # The reference scales the box corners first, then measures: keep that order for exact ties.
-    scale = letterbox_px / np.maximum(width, height).astype(np.float64)
+    scale = PAPER_FRAME_PX / np.maximum(width, height).astype(np.float64)
     scaled = box_px * scale[:, None]
     area = (scaled[:, 2] - scaled[:, 0]) * (scaled[:, 3] - scaled[:, 1])
     assign(reason, "min_area", ~(area >= cfg.min_area_px))

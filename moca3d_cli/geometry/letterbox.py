@@ -13,6 +13,10 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+# The paper's letterbox side. Whatever `model.input_size` a model runs at, pixel measures that compare across
+# models are taken in this frame: the `*_px512` metrics and prepare's min_area_px.
+PAPER_FRAME_PX = 512
+
 
 @dataclass(frozen=True)
 class Letterbox:

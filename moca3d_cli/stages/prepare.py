@@ -114,9 +114,8 @@ def _sam2_boxes(file: Omni3DFile, candidates: np.ndarray, filler, table: BoxTabl
 
 
 def process_file(file: Omni3DFile, cfg: PrepareConfig, filler=None, images_root: Path | None = None, *,
-                 letterbox_px: int, boxes: BoxTable | None = None) -> FileResult:
-    """Project, order, complete boxes and filter one file's annotations (all vectorised but SAM2);
-    `letterbox_px` is the letterbox side the area rule measures in (the recipe's model.input_size).
+                 boxes: BoxTable | None = None) -> FileResult:
+    """Project, order, complete boxes and filter one file's annotations (all vectorised but SAM2).
 
     With `box_fill: sam2` the boxes come from `boxes` (a `moca3d boxfill` table) or else from `filler`.
     """
@@ -157,7 +156,7 @@ def process_file(file: Omni3DFile, cfg: PrepareConfig, filler=None, images_root:
         source[candidates[ok]] = cfg.box_fill
         assign(reason, "box_fill_failed", source == "")
     box_px = clip_to_image(reason, box_px, W, H)
-    apply_post_box_rules(cfg, reason, ann, box_px, W, H, letterbox_px)
+    apply_post_box_rules(cfg, reason, ann, box_px, W, H)
 
     kept = np.flatnonzero(reason == KEPT)
     order_k = order[kept]
@@ -384,7 +383,7 @@ def _prepare(cfg: PrepareConfig, omni3d: list, images_root: Path, out: Path, let
         clock.lap("parse")
 
         filler, table, box_inputs = _box_source(cfg, files, boxes)
-        results = [process_file(f, cfg, filler, images_root, letterbox_px=letterbox_px, boxes=table) for f in files]
+        results = [process_file(f, cfg, filler, images_root, boxes=table) for f in files]
         counts = [r.counts() for r in results]
         _check_kept(counts, images_root)
         samples = build_samples(results, images_root, letterbox_px)

@@ -47,9 +47,19 @@ def test_a_smaller_frame_runs_end_to_end(small_frame):
 
 def test_stages_made_for_other_sides_refuse_each_other(small_frame, capsys):
     root, prepared, features = small_frame
-    # the paper's 512 network on 256 features and targets: one line at load, before any step
+    # a 512 network on 256 features and targets: one line at load, before any step
     assert main(["train", "--prepared", str(prepared), "--features", str(features), "--out", str(root / "bad"),
-                 "--recipe", "demo", "--device", "cpu", *SHORT]) == 1
+                 "--recipe", "demo", "--device", "cpu", "model.input_size=512", *SHORT]) == 1
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "letterbox sides disagree" in err and "256" in err and "512" in err
     assert not (root / "bad" / "checkpoints").exists()
+
+
+def test_the_area_rule_keeps_the_same_annotations_at_every_side(small_frame, tmp_path):
+    # min_area_px is measured in the paper's 512 frame: a model run at 256 trains and is scored on the same boxes.
+    root, prepared, _ = small_frame
+    at512 = tmp_path / "prepared512"
+    assert main(["-q", "prepare", "--omni3d", str(root / "synth" / "Omni3D"), "--images-root", str(root / "synth"),
+                 "--out", str(at512), "--recipe", "demo", "model.input_size=512"]) == 0
+    small, large = read_samples(prepared), read_samples(at512)
+    assert large.letterbox_px == 512 and sorted(small.ann_id) == sorted(large.ann_id) and len(small) > 0

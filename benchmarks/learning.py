@@ -47,7 +47,7 @@ from moca3d_cli.stages.cache_features import FeaturesConfig, run_cache_features
 from moca3d_cli.stages.evaluate import ground_truth
 from moca3d_cli.stages.prepare import PrepareConfig, run_prepare
 from moca3d_cli.stages.pretrain_backbone import shipped_backbone
-from moca3d_cli.stages.train import load_recipe, run_train
+from moca3d_cli.stages.train import load_recipe, read_results, run_train
 
 RECIPE = "demo"
 EPOCH_LENGTH = 512
@@ -67,9 +67,9 @@ QUICK = {"images": [60], "budget": 128, "variants": ["cells16_tokens32_512", "ce
 
 
 def resampled_patch_embedding(weight: torch.Tensor, patch_size: int) -> torch.Tensor:
-    """A (D, 3, P, P) patch kernel as the exact kernel of side `patch_size` (P·2^±k) on the picture resized by the
-    same factor: halving sums 2×2 blocks (the picture downsampled ×2 by block averaging... seen ×2 upsampled by
-    nearest), doubling spreads each weight over a 2×2 block divided by 4 (the picture seen through a 2×2 box mean)."""
+    """A (D, 3, P, P) patch kernel resized to side `patch_size` (P times a power of two) so that it sees exactly
+    what P saw: halving sums each 2×2 block (P on the picture upsampled ×2 by repetition), doubling spreads each
+    weight over a 2×2 block divided by 4 (P on the picture averaged over 2×2 blocks)."""
     while weight.shape[-1] > patch_size:
         weight = torch.nn.functional.avg_pool2d(weight.float(), 2) * 4.0
     while weight.shape[-1] < patch_size:
@@ -90,21 +90,23 @@ def write_backbone(src: Path, patch_size: int, out: Path) -> Path:
 def build_data(out: Path, images: int, seed: int, variants: list[str], backbone: Path, threads: int) -> dict:
     """synth once; prepared per letterbox; features per (letterbox, patch): {(size, patch): (prepared, features)}."""
     synth = out / "synth"
-    write_synth(SynthConfig(images=images, seed=seed), synth)
+    if not (synth / OMNI3D_DIR / "stats.json").is_file():          # a finished part of an earlier run is kept
+        write_synth(SynthConfig(images=images, seed=seed), synth, overwrite=True)
     sections = load_sections(RECIPE, None, {"prepare": PrepareConfig, "features": FeaturesConfig})
     data = {}
     for size, patch, _, _ in sorted({VARIANTS[v] for v in variants}):
         if (size, patch) in data:
             continue
         prepared = out / f"prepared_{size}"
-        if not prepared.exists():
+        if not (prepared / "manifest.json").is_file():
             run_prepare(sections["prepare"], [synth / OMNI3D_DIR], synth, prepared, letterbox_px=size,
-                        source=f"recipe {RECIPE}")
+                        source=f"recipe {RECIPE}", overwrite=True)
         features = out / f"features_{size}_p{patch}"
         path = write_backbone(backbone, patch, out / f"backbone_p{patch}.pth")
         feat_cfg = sections["features"]
         feat_cfg.batch_size, feat_cfg.num_workers, feat_cfg.dtype, feat_cfg.device = 8, 0, "fp32", "cpu"
-        run_cache_features(prepared, path, features, feat_cfg)
+        if not (features / "manifest.json").is_file():
+            run_cache_features(prepared, path, features, feat_cfg, resume=features.exists())
         data[(size, patch)] = (prepared, features)
     return data
 
@@ -177,9 +179,13 @@ def train_variant(name: str, data: dict, out: Path, epochs: int, seed: int, extr
     recipe = load_recipe(RECIPE, [f"train.epochs={epochs}", f"train.seed={seed}", "train.val_split=test",
                                   "train.val_samples=100000", f"model.input_size={size}", f"model.patch_size={patch}",
                                   f"model.heatmap_size={heatmap}", f"model.head={head}", *extra])
-    t0 = time.process_time()
-    run_train(recipe, prepared, features, out)
-    cpu_s = time.process_time() - t0
+    if (out / "manifest.json").is_file():                          # finished in an earlier run: its rows
+        cpu_s = sum(float(r["cpu_s"]) for r in read_results(out / "results.csv"))
+    else:
+        shutil.rmtree(out, ignore_errors=True)
+        t0 = time.process_time()
+        run_train(recipe, prepared, features, out)
+        cpu_s = time.process_time() - t0
     c = curve(out / "results.csv", recipe.train.epoch_length)
     samples = c["samples"][-1]
     return {"curve": c, "cpu_s": cpu_s, "cpu_s_per_sample": cpu_s / samples,
@@ -209,7 +215,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--backbone", type=Path, default=None, help="a DINOv3-layout .pth (default: the shipped one)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1, help="torch threads (CPU s/sample is measured with these)")
-    ap.add_argument("--out", type=Path, default=None, help="keep the artifacts here (default: a temporary folder)")
+    ap.add_argument("--out", type=Path, default=None, help="keep the artifacts here (default: a temporary folder); "
+                    "a rerun on the same --out keeps what finished")
     ap.add_argument("--png", type=Path, default=Path("docs/images/learning_curves.png"))
     ap.add_argument("--quick", action="store_true", help="a tiny budget: checks the script end to end")
     args = ap.parse_args(argv)

@@ -52,8 +52,7 @@ def _root(version: bool = o.VERSION, quiet: bool = o.QUIET, debug: bool = o.DEBU
 
 @command("config", epilog=o.EPILOG)
 def config_(recipe: str = o.CONFIG_RECIPE, overrides: Optional[List[str]] = o.CONFIG_OVERRIDES) -> None:
-    """Print a recipe fully resolved (its base chain and the overrides applied) as YAML: every section,
-    as a run records it."""
+    """Print a recipe fully resolved (its base chain and the overrides applied) as YAML, as a run records it."""
     from .stages.recipe import run_config
 
     run_config(recipe, list(overrides or []))
@@ -61,8 +60,7 @@ def config_(recipe: str = o.CONFIG_RECIPE, overrides: Optional[List[str]] = o.CO
 
 @command(epilog=o.EPILOG)
 def status(directory: Path = o.STATUS_DIR) -> None:
-    """Print the chain of an artifact, whether each link is fresh and whether its files are whole
-    (exit 1 if not)."""
+    """Print the chain of an artifact, whether each link is fresh and its files whole (exit 1 if not)."""
     from .stages.status import run_status
 
     if not run_status(directory):
@@ -210,14 +208,11 @@ def viz(prepared: Path = o.VIZ_PREPARED, ann_id: int = o.VIZ_ANN, out: Optional[
 
 @command(epilog=o.EPILOG)
 def demo(out: Path = o.DEMO_OUT, quick: bool = o.DEMO_QUICK, recipe: str = o.DEMO_RECIPE,
-         seed: int = o.opt(0, "--seed", "Seed of the synthetic scenes and of training, 0..999 (1000 on are the "
-                                        "pretrained backbone's scenes)."),
+         seed: int = o.DEMO_SEED,
          threads: Optional[int] = o.THREADS,
          overrides: Optional[List[str]] = o.overrides("demo", "; demo.images=N, demo.backbone=pretrained|random, "
                                                               "demo.backbone_depth=N, demo.backbone_heads=N")) -> None:
-    """The whole chain on synthetic data on a CPU: synth, prepare, cache-features, train, eval, predict.
-
-    An earlier demo's artifacts in --out are replaced; a folder holding anything else is refused."""
+    """The whole chain on synthetic data on a CPU: synth, prepare, cache-features, train, eval, predict."""
     _threads(threads)
     from .stages.demo import run_demo
 
@@ -226,17 +221,25 @@ def demo(out: Path = o.DEMO_OUT, quick: bool = o.DEMO_QUICK, recipe: str = o.DEM
 
 @command("pretrain-backbone", epilog=o.EPILOG)
 def pretrain_backbone(out: Path = o.opt(Path("demo_backbone"), "--out", "Folder for backbone.pth and report.json."),
-                      quick: bool = o.opt(False, "--quick", "A tiny run (seconds) for CI."),
+                      quick: bool = o.TINY_QUICK,
                       recipe: str = o.recipe("demo", "demo"), threads: Optional[int] = o.THREADS,
                       overrides: Optional[List[str]] = o.overrides("pretrain-backbone")) -> None:
-    """Train the demo's tiny DINOv3-layout ViT on synthetic renders (seed >= 1000; not DINOv3).
-
-    It writes OUT/backbone.pth in the original DINOv3 .pth layout, read back through the real loader,
-    and OUT/report.json (sha256, config, losses, this command)."""
+    """Train the demo's tiny DINOv3-layout ViT on synthetic renders (seed >= 1000; not DINOv3): OUT/backbone.pth."""
     _threads(threads)
     from .stages.pretrain_backbone import run_pretrain_command
 
     run_pretrain_command(out, quick=quick, recipe=recipe, overrides=list(overrides or []))
+
+
+@command("train-demo-model", epilog=o.EPILOG)
+def train_demo_model(out: Path = o.DEMO_MODEL_OUT, resume: bool = o.TRAIN_RESUME, quick: bool = o.TINY_QUICK,
+                     recipe: str = o.recipe("demo_model", "demo_model"), threads: Optional[int] = o.THREADS,
+                     overrides: Optional[List[str]] = o.overrides("train-demo-model")) -> None:
+    """Train the network `moca3d demo` fine-tunes, for hours, on synthetic scenes of seeds >= 1000 (resumable)."""
+    _threads(threads)
+    from .stages.demo_model import run_demo_model
+
+    run_demo_model(out, resume=resume, quick=quick, recipe_name=recipe, overrides=list(overrides or []))
 
 
 @command(epilog=o.EPILOG)

@@ -89,6 +89,11 @@ PREPARE_BOXES = opt(None, "--boxes", "boxes/ folder from moca3d boxfill for the 
 BOXFILL_OUT = opt(..., "--out", "Output boxes/ folder (with --merge: the folder of shards).")
 SAM2_CONFIG = opt(None, "--sam2-config", "Config YAML of an original checkpoint, read as plain YAML (default: "
                                          "<stem>.yaml beside it, if any).")
+TINY_QUICK = opt(False, "--quick", "A tiny run (seconds) for CI.")
+DEMO_SEED = opt(0, "--seed", "Seed of the synthetic scenes and of training, 0..999 (1000 on are the shipped "
+                                "backbone's and demo model's scenes).")
+DEMO_MODEL_OUT = opt(Path("demo_model"), "--out", "Folder for the run and the model (demo_model.safetensors, "
+                                                  "report.json).")
 BOXFILL_RESUME = opt(False, "--resume", "Continue a killed run after its last finished image.")
 BOXFILL_MERGE = opt(False, "--merge", "Join the complete shards in --out into boxes.h5.")
 # cache-features

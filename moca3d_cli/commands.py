@@ -35,6 +35,12 @@ SECTIONS = {
     "predict": "moca3d_cli.stages.predict_setup:PredictConfig",
     "serve": "moca3d_cli.serve.settings:ServeConfig",
 }
+# Sections only some recipes have: one stage's own settings (`moca3d config` prints them where present).
+OWN_SECTIONS = {
+    "demo": "moca3d_cli.stages.demo:DemoConfig",
+    "pretrain": "moca3d_cli.stages.pretrain_backbone:PretrainConfig",
+    "demo_model": "moca3d_cli.stages.demo_model:DemoModelConfig",
+}
 TRAIN_SECTIONS = ("model", "loss", "train", "aug", "cube", "cube_loss")
 
 
@@ -67,17 +73,18 @@ COMMANDS = {
                        flags={k: f"predict.{k}" for k in ("device", "dtype", "batch_size", "min_score", "categories",
                                                           "overlays", "heatmaps", "control", "ignore_exif")},
                        line_keys={"model.nhead": Optional[int]}),
-    "demo": Command(("prepare", *TRAIN_SECTIONS, "eval", "demo")),
+    "demo": Command(("prepare", "features", *TRAIN_SECTIONS, "eval", "demo")),
     "model-info": Command(("model",)),
     "serve": Command(("serve",), flags={k: f"serve.{k}" for k in ("host", "port", "workers", "device", "threads")}),
     "pretrain-backbone": Command(("pretrain",)),   # stages/pretrain_backbone.load_config reads it
+    "train-demo-model": Command(("demo_model", "prepare", "features", *TRAIN_SECTIONS)),   # stages/demo_model
 }
 
 _OVERRIDE = re.compile(r"([A-Za-z_]\w*)\.[\w.]+=.*", re.S)
 
 
 def section_class(name: str) -> type:
-    module, _, cls = SECTIONS[name].partition(":")
+    module, _, cls = {**SECTIONS, **OWN_SECTIONS}[name].partition(":")
     return getattr(importlib.import_module(module), cls)
 
 

@@ -144,6 +144,13 @@ def _nhd(gt_box: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return match_3d, dist_3d.mean(axis=1) / diagonal
 
 
+def to_paper_frame(pred_uv: np.ndarray, gt_uv: np.ndarray, letterbox: np.ndarray, frame_px: int):
+    """Corners (N, 8, 2) and letterbox params (N, 4) of a `frame_px` letterbox, scaled to the paper's 512 frame."""
+    k = PAPER_FRAME_PX / float(frame_px)
+    return (np.asarray(pred_uv, dtype=np.float64) * k, np.asarray(gt_uv, dtype=np.float64) * k,
+            np.asarray(letterbox, dtype=np.float64) * np.array([k, k, k, 1.0]))
+
+
 def instance_metrics(pred_uv_px512: np.ndarray, pred_depth_m: np.ndarray, gt_uv_px512: np.ndarray,
                      gt_depth_m: np.ndarray, K: np.ndarray, letterbox: np.ndarray, gt_bbox3d_cam: np.ndarray,
                      reference_yaw: bool = True, pred_box_cam: np.ndarray | None = None,
@@ -167,10 +174,7 @@ def instance_metrics(pred_uv_px512: np.ndarray, pred_depth_m: np.ndarray, gt_uv_
     caller passes its projection, which unprojects to the box itself; for our own export, the free
     corners the box was fitted to.
     """
-    to512 = PAPER_FRAME_PX / float(frame_px)
-    pred_uv = np.asarray(pred_uv_px512, dtype=np.float64) * to512
-    gt_uv = np.asarray(gt_uv_px512, dtype=np.float64) * to512
-    letterbox = np.asarray(letterbox, dtype=np.float64) * np.array([to512, to512, to512, 1.0])
+    pred_uv, gt_uv, letterbox = to_paper_frame(pred_uv_px512, gt_uv_px512, letterbox, frame_px)
     pred_z = np.asarray(pred_depth_m, dtype=np.float64)
     gt_z = np.maximum(np.asarray(gt_depth_m, dtype=np.float64), MIN_DEPTH_M)
     gt_box = np.asarray(gt_bbox3d_cam, dtype=np.float64)

@@ -28,21 +28,22 @@ train:
 aug:
   noise_start_epoch: 2
 
-# A small network for the tiny demo backbone (64-channel 16×16 features); everything else as the paper.
-# Sized for a 2-core CPU (`moca3d demo`): 32×32 heatmaps, one upsampling stage (a training step costs
-# 0.6× the 64×64 one's CPU time on one thread, about the same on two), three encoder and three
-# decoder layers (on 256 tokens nearly free beside the convolutions) and no dropout (attention dropout
-# doubles the step time).
+# A small network for the tiny demo backbone, at the paper's ratios on a 256 letterbox: 16-px tokens
+# (16×16 of the 64-channel backbone) and 64×64 heatmaps, 4-px cells, two upsampling stages as the paper
+# (docs/demo.md's resolution study: the 16-px cells of a 512 letterbox with 32-px tokens cap PAG_uv).
+# Three encoder and three decoder layers (on 256 tokens nearly free beside the convolutions) and no
+# dropout (attention dropout doubles the step time on a CPU).
 model:
   feature_channels: 64
-  patch_size: 32
+  input_size: 256
+  patch_size: 16
   d_model: 64
   nhead: 2
   encoder_layers: 3
   decoder_layers: 3
   dim_feedforward: 128
   dropout: 0.0
-  heatmap_size: 32
+  heatmap_size: 64
   # The box-prior gate open from the start (sigmoid 0.95; the paper's −3 gives 0.047): where the
   # box is is what a short run must learn first.
   box_prior_init_logit: 3.0
@@ -67,6 +68,9 @@ demo:
   backbone: pretrained
   backbone_depth: 2
   backbone_heads: 2
+  # shipped: fine-tune the packaged demo model (`moca3d train-demo-model`); none: train from scratch.
+  init: shipped
+  finetune_lr: 5.0e-4
 
 # moca3d pretrain-backbone: the demo's backbone, a tiny ViT in the DINOv3 original .pth layout trained
 # on `moca3d synth` scenes of seed 1000 (the demo refuses seeds >= 1000, so it never sees them) to carry
@@ -75,14 +79,14 @@ pretrain:
   seed: 1000
   images: 3000
   val_images: 100
-  image_size: 512
+  image_size: 256
   embed_dim: 64
   depth: 4
   num_heads: 2
-  patch_size: 32
+  patch_size: 16
   num_register_tokens: 4
   readout_up: 4
-  epochs: 4
+  epochs: 8
   batch_size: 16
   lr: 1.0e-3
   weight_decay: 0.02

@@ -37,7 +37,7 @@ def build_pipeline(root: Path, images: int = 48, seed: int = 0) -> Pipeline:
         synth, prepared, features = root / "synth", root / "prepared", root / "features"
         write_synth(SynthConfig(images=images, seed=seed), synth)
         cfg = load_sections("demo", None, {"prepare": PrepareConfig})["prepare"]
-        run_prepare(cfg, [synth / "Omni3D"], synth, prepared, letterbox_px=letterbox_px("demo"))
+        run_prepare(cfg, [synth / "Omni3D"], synth, prepared, letterbox_px=letterbox_px())   # the paper's 512
         backbone = make_random_original_checkpoint(root / "dinov3_tiny.pth", embed_dim=TINY_CHANNELS, depth=1,
                                                    num_heads=2, seed=seed)
         features_cfg = section("features", FeaturesConfig, num_workers=0, device="cpu")

@@ -68,7 +68,7 @@ def test_compare_refuses_other_splits_and_artifacts(three_runs, small_pipeline, 
 
     s = read_samples(p.prepared, split="val")
     lb = s.letterbox.astype(np.float64)
-    corners = (s.corners_norm * 512.0 - lb[:, None, 1:3]) / lb[:, None, 0:1]
+    corners = (s.corners_norm * s.letterbox_px - lb[:, None, 1:3]) / lb[:, None, 0:1]
     val.write_text("\n".join(json.dumps({"ann_id": int(a), "corners_px": c.tolist(), "depths_m": d.astype(float)
                                          .tolist()}) for a, c, d in zip(s.ann_id, corners, s.depth_m, strict=True)))
     run_eval(eval_config(split="val"), p.prepared, tmp_path / "val", predictions=val)

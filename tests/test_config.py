@@ -109,17 +109,19 @@ def test_demo_and_cube_resolve_as_before_inheritance(reference):
     is gone (the loss reads the letterbox side from `model.input_size`, its one definition), as are
     `prepare.area_image_size` and `features.image_size` (prepare and cache-features read it too). The
     demo changed since for its pretrained backbone (issue 20)."""
-    # The demo's pretrained backbone has 32-pixel patches (issue 20: a 16×16 grid fits a 2-core CPU);
-    # its head then got 32×32 heatmaps and 3+3 transformer layers (about the same CPU time per sample), and
-    # 4 epochs keep the demo within 4 min on a CPU 2x slower than the one that measured it.
-    demo = {"model": {"patch_size": 32, "heatmap_size": 32, "encoder_layers": 3, "decoder_layers": 3},
-            "train": {"epochs": 4}}
+    # The demo's network is at the paper's ratios on a 256 letterbox: 16-px tokens of the pretrained backbone (a
+    # 16×16 grid fits a 2-core CPU), 64×64 heatmaps (4-px cells) and 3+3 transformer layers; 4 epochs of
+    # fine-tuning the shipped demo model keep the demo within 4 min on a CPU 2x slower than the one that measured it.
+    # The letterbox was 512 before; prepare's area rule is measured in the 512 frame whatever the side.
+    demo = {"model": {"input_size": 256, "patch_size": 16, "heatmap_size": 64, "encoder_layers": 3,
+                      "decoder_layers": 3}, "train": {"epochs": 4}}
     for name, intended in (("demo", demo), ("moca3d_cube", {"aug": {"enabled": False}})):
         before = yaml.safe_load((reference / "recipes" / f"{name}_resolved_before_base.yaml").read_text())
         now = resolve_recipe(name, as_dict=True)
-        assert now["model"]["input_size"] == before["loss"].pop("input_size"), name
+        side = intended.get("model", {}).get("input_size", now["model"]["input_size"])
+        assert before["loss"].pop("input_size") == 512 and now["model"]["input_size"] == side, name
         merged = [before.get("prepare", {}).pop("area_image_size", None), before["features"].pop("image_size")]
-        assert {now["model"]["input_size"]} == {v for v in merged if v is not None}, name
+        assert {v for v in merged if v is not None} == {512}, name
         for section, values in before.items():
             expected = {**values, **intended.get(section, {})}
             # keys added since (new options) may join a section; every key that was there keeps its value
@@ -144,8 +146,10 @@ def test_every_packaged_recipe_resolves():
     names = sorted(p.stem for p in recipe_path("omni3d_paper").parent.glob("*.yaml"))
     assert {"omni3d_paper", "demo", "moca3d_cube", "omni3d_paper_3src", "ablation_direct",
             "ablation_no_box_prior"} <= set(names)
+    own = {"demo": {"demo", "pretrain"}, "demo_model": {"demo", "pretrain", "demo_model"}}
     for name in names:
-        assert set(resolve_recipe(name)) == set(RECIPE_SECTIONS), name
+        # a stage's own section (demo:, pretrain:, demo_model:) is there where the recipe has it
+        assert set(resolve_recipe(name)) == set(RECIPE_SECTIONS) | own.get(name, set()), name
 
 
 def test_config_command_prints_the_resolved_recipe(capsys, tmp_path):

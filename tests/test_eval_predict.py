@@ -62,7 +62,7 @@ def _oracle_lines(prepared, path, out):
     for i in range(len(s)):
         rows[str(s.file_path[s.image_index[i]])].append(i)
     lb = s.letterbox.astype(np.float64)
-    corners_px = (s.corners_norm.astype(np.float64) * 512.0 - lb[:, None, 1:3]) / lb[:, None, 0:1]
+    corners_px = (s.corners_norm.astype(np.float64) * s.letterbox_px - lb[:, None, 1:3]) / lb[:, None, 0:1]
     lines = [json.loads(line) for line in path.read_text().splitlines()]
     for line in lines:
         i = min(rows[line["file_name"]], key=lambda r: np.abs(s.box_px[r] - line["box_px"]).max())

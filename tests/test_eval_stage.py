@@ -20,7 +20,7 @@ from moca3d_cli.stages.evaluate import BASELINE, run_eval
 def gt_lines(prepared, form="corners"):
     s = read_samples(prepared, split="test")
     lb = s.letterbox.astype(np.float64)
-    corners_px = (s.corners_norm * 512.0 - lb[:, None, 1:3]) / lb[:, None, 0:1]
+    corners_px = (s.corners_norm * s.letterbox_px - lb[:, None, 1:3]) / lb[:, None, 0:1]
     lines = []
     for i in range(len(s)):
         rec = {"ann_id": int(s.ann_id[i])}

@@ -23,7 +23,7 @@ from moca3d_cli.stages.pretrain_backbone import (
 )
 
 # The shipped file's checksum, written here by hand: a changed file must change this line too.
-SHIPPED_SHA256 = "46dd117985d4dd098e77caea59e4f6c82dabad94953db3c4411e789155b09901"
+SHIPPED_SHA256 = "91349e790c6e41f15359943d24ed0c913ba265509f610d6ded4583d5235668b2"
 
 
 def test_the_shipped_backbone_is_the_recorded_file_and_loads_through_the_dinov3_loader(tmp_path):

@@ -10,8 +10,11 @@ folder so `moca3d status DIR/eval` or `DIR/predict` shows the chain:
                     real loader: by default the shipped tiny ViT that `moca3d pretrain-backbone` trained
                     on our own renders (seed 1000; not DINOv3), with `demo.backbone=random` a random one
   DIR/features/     moca3d cache-features
-  DIR/train/        moca3d train --recipe demo
-  DIR/eval/         moca3d eval on the test split (model and the box-corner baseline)
+  DIR/eval_shipped/ moca3d eval of the shipped demo model (`moca3d train-demo-model`, trained for hours on
+                    scenes of seed 1001) on the test split, before fine-tuning (demo.init=shipped)
+  DIR/train/        moca3d train --recipe demo: fine-tunes the shipped model on this seed's train split
+                    (demo.init=shipped, the default) or trains from scratch (demo.init=none)
+  DIR/eval/         moca3d eval on the test split (the final model and the baselines)
   DIR/predict/      moca3d predict on a test image (held out from training) with its K
 
 MoCA3D reads a frozen pretrained backbone whose features already carry geometry; the shipped one
@@ -38,10 +41,11 @@ from ..errors import MocaError
 from ..metrics import METRIC_TABLE
 from ..model.backbone import make_random_original_checkpoint
 from ..recipe_loader import load_sections, unknown_name
+from .demo_model import shipped_model
 from .pretrain_backbone import MIN_SEED, shipped_backbone
 
 RECIPE = "demo"
-PARTS = ("synth", "prepared", "dinov3_vit_tiny.pth", "features", "train", "eval", "predict")
+PARTS = ("synth", "prepared", "dinov3_vit_tiny.pth", "features", "eval_shipped", "train", "eval", "predict")
 
 
 @dataclass
@@ -52,6 +56,10 @@ class DemoConfig:
     backbone: Literal["pretrained", "random"]
     backbone_depth: int         # the random DINOv3 ViT's blocks and heads (its width is model.feature_channels)
     backbone_heads: int
+    # shipped: fine-tune the packaged demo model (weights/demo_model.safetensors) at `finetune_lr`;
+    # none: train the recipe's network from scratch at train.lr.
+    init: Literal["shipped", "none"]
+    finetune_lr: float
 
 
 @dataclass(frozen=True)
@@ -103,15 +111,20 @@ def _pick_image(prepared: Path) -> tuple[Path, np.ndarray, np.ndarray]:
     return Path(samples.images_root) / str(samples.file_path[image]), samples.box_px[rows], samples.K[rows[0]]
 
 
-def _final_table(metrics: dict, timings: dict):
+def _final_table(metrics: dict, shipped: dict | None, timings: dict):
     table = PlainTable(title=f"moca3d demo — test split, {metrics['total']['n']} boxes")
     cols = [(k, f"{METRIC_TABLE[k].column(' ')} {METRIC_TABLE[k].arrow()}")
             for k in ("pag_uv_px512", "pag_uv_px", "pag_d_pct", "nhd", "iou3d")]
     table.add_column("predictor")
     for _, label in cols:
         table.add_column(label, justify="right")
-    for name, block in (("MoCA3D (demo model)", metrics["total"]),
-                        (f"baseline: {metrics['baseline']['name']}", metrics["baseline"]["total"])):
+    rows = [(f"baseline: {name}", block["total"]) for name, block in metrics["baselines"].items()]
+    if shipped is not None:
+        rows += [("shipped demo model, before fine-tuning", shipped["total"]),
+                 ("MoCA3D, fine-tuned (final)", metrics["total"])]
+    else:
+        rows.append(("MoCA3D, trained from scratch (final)", metrics["total"]))
+    for name, block in rows:
         table.add_row(name, *[f"{block[k]:.3f}" for k, _ in cols])
     times = PlainTable(title="stage times (s)")
     for name in timings:
@@ -168,16 +181,18 @@ def run_demo(out: Path = Path("demo_out"), quick: bool = False, seed: int = 0, *
     _clear(out)
     paths = {name.split(".")[0]: out / name for name in PARTS}
     paths["backbone"] = paths.pop("dinov3_vit_tiny")
-    metrics, timings = _run_stages(recipe, sections, recipe_name, paths, seed)
-    for table in _final_table(metrics, timings):
+    metrics, shipped, timings = _run_stages(recipe, sections, recipe_name, paths, seed)
+    for table in _final_table(metrics, shipped, timings):
         print_table(table)
     log(f"overlay: {paths['predict'] / 'overlay.png'}\n"
         f"chain:   moca3d status {paths['predict']}   (and {paths['eval']})")
-    return {"metrics": metrics, "timings_s": timings, "paths": {k: str(v) for k, v in paths.items()}}
+    return {"metrics": metrics, "shipped_metrics": shipped, "timings_s": timings,
+            "paths": {k: str(v) for k, v in paths.items()}}
 
 
-def _run_stages(recipe, sections: dict, recipe_name: str, paths: dict, seed: int) -> tuple[dict, dict]:
-    """synth -> prepare -> cache-features -> train -> eval -> predict; eval's metrics and the stage times (s)."""
+def _run_stages(recipe, sections: dict, recipe_name: str, paths: dict, seed: int) -> tuple[dict, dict | None, dict]:
+    """synth -> prepare -> cache-features [-> eval of the shipped model] -> train -> eval -> predict; eval's
+    metrics, the shipped model's (None with demo.init=none) and the stage times (s)."""
     from ..stages.cache_features import run_cache_features
     from ..stages.evaluate import run_eval
     from ..stages.predict import run_predict
@@ -188,28 +203,38 @@ def _run_stages(recipe, sections: dict, recipe_name: str, paths: dict, seed: int
     demo = sections["demo"]
     marks: list[tuple[str, float]] = []
 
-    def stage(name: str, step: int, title: str) -> None:
-        log(f"\n[{step}/6] {title}")
+    steps = len(PARTS) - 1 - (demo.init != "shipped")     # the backbone file is no step of its own
+
+    def stage(name: str, title: str) -> None:
+        log(f"\n[{len(marks) + 1}/{steps}] {title}")
         marks.append((name, time.perf_counter()))
 
-    stage("synth", 1, f"synth: {demo.images} images, seed {seed}")
+    stage("synth", f"synth: {demo.images} images, seed {seed}")
     write_synth(SynthConfig(images=demo.images, seed=seed), paths["synth"])
-    stage("prepare", 2, "prepare")
+    stage("prepare", "prepare")
     run_prepare(sections["prepare"], [paths["synth"] / OMNI3D_DIR], paths["synth"], paths["prepared"],
                 letterbox_px=recipe.model.input_size, source=f"recipe {recipe_name}")
-    stage("cache-features", 3, "cache-features")
+    stage("cache-features", "cache-features")
     log(f"backbone: {write_backbone(demo, recipe.model, paths['backbone'], seed)}")
     # fp32 and no workers: on a 2-core CPU the tiny backbone is faster without either.
     run_cache_features(paths["prepared"], paths["backbone"], paths["features"],
                        dataclasses.replace(sections["features"], batch_size=8, num_workers=0, dtype="fp32",
                                            device="cpu"))
-    stage("train", 4, f"train (recipe {recipe_name})")
-    run_train(recipe, paths["prepared"], paths["features"], paths["train"])
-    stage("eval", 5, "eval (test split)")
+    init, shipped = None, None
+    if demo.init == "shipped":
+        init, info = shipped_model()
+        stage("eval_shipped", f"eval the shipped demo model (sha256 {info['sha256'][:12]}, trained on scenes of "
+                                 f"seed {info['data']['seed']}) before fine-tuning")
+        shipped = run_eval(sections["eval"], paths["prepared"], paths["eval_shipped"], checkpoint=init,
+                           features=paths["features"])
+        recipe = dataclasses.replace(recipe, train=dataclasses.replace(recipe.train, lr=demo.finetune_lr))
+    stage("train", f"train (recipe {recipe_name}, " + ("fine-tuning the shipped model)" if init else "from scratch)"))
+    run_train(recipe, paths["prepared"], paths["features"], paths["train"], init=init)
+    stage("eval", "eval (test split)")
     checkpoint = paths["train"] / BEST_WEIGHTS
     metrics = run_eval(sections["eval"], paths["prepared"], paths["eval"], checkpoint=checkpoint,
                        features=paths["features"])
-    stage("predict", 6, "predict (a test image, held out from training, with its K)")
+    stage("predict", "predict (a test image, held out from training, with its K)")
     image, boxes, K = _pick_image(paths["prepared"])
     predict_cfg = dataclasses.replace(load_sections(recipe_name, None, {"predict": PredictConfig})["predict"],
                                       device="cpu", dtype="fp32", heatmaps=True, control=True,
@@ -219,4 +244,4 @@ def _run_stages(recipe, sections: dict, recipe_name: str, paths: dict, seed: int
     marks.append(("end", time.perf_counter()))
     timings = {name: t1 - t0 for (name, t0), (_, t1) in zip(marks[:-1], marks[1:], strict=True)}
     timings["total"] = marks[-1][1] - marks[0][1]
-    return metrics, timings
+    return metrics, shipped, timings

@@ -37,6 +37,7 @@ from typing import Literal
 import numpy as np
 
 from ..artifacts import check_made_from, input_ref, publish
+from ..baselines import BASELINES
 from ..console import log, print_table, progress_bar
 from ..data.omni3d_predictions import (
     CATEGORY_META,
@@ -65,6 +66,13 @@ CUBE = "cube"
 MODEL = "model"
 BASELINE_DEFINITION = ("the 8 corners on the tight 2D box's corners (bottom 4 at its bottom-left/right, top 4 at "
                        "its top-left/right, two each), all at depth f_y * {h:g} m / box height in pixels")
+# Every baseline of baselines.BASELINES, defined for metrics.json ({h}: eval.baseline_height_m).
+BASELINE_DEFINITIONS = {
+    BASELINE: BASELINE_DEFINITION,
+    "category_size": ("the box_corners corners at depth f_y * H / box height in pixels, H the mean height of the "
+                      "annotation's category over the prepared train split (all its rows' mean for a category it "
+                      "lacks; {h:g} m where no categories are recorded)"),
+}
 EXPORT_FILE = "predictions_omni3d.json"
 
 
@@ -144,17 +152,6 @@ def ground_truth(samples: Samples) -> dict:
             "letterbox": samples.letterbox.astype(np.float64),
             "gt_bbox3d_cam": samples.bbox3d_cam.astype(np.float64),
             "frame_px": samples.letterbox_px}
-
-
-def box_corner_baseline(samples: Samples, height_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """The box_corners baseline (module docstring): corners (M, 8, 2) px512 and depths (M, 8) m."""
-    x1, y1, x2, y2 = (samples.box_norm.astype(np.float64) * samples.letterbox_px).T
-    bottom = [(x1, y2), (x1, y2), (x2, y2), (x2, y2)]
-    top = [(x1, y1), (x1, y1), (x2, y1), (x2, y1)]
-    uv = np.stack([np.stack(p, axis=-1) for p in bottom + top], axis=1)
-    box_h_px = np.maximum((y2 - y1) / samples.letterbox[:, 0].astype(np.float64), 1e-6)
-    depth = samples.K[:, 1, 1].astype(np.float64) * height_m / box_h_px
-    return uv, np.repeat(depth[:, None], 8, axis=1)
 
 
 def _to_px512(samples: Samples, corners_px: np.ndarray) -> np.ndarray:
@@ -296,8 +293,9 @@ def _run_model(samples: Samples, checkpoint: Path, features: Path, cfg: EvalConf
     return uv[order], depth[order], boxes[order] if cube else None, rows
 
 
-def score(samples: Samples, pred: Predicted, cfg: EvalConfig) -> dict[str, Scored]:
-    """The predictors of one run on the covered rows: model (+ cube) and the baseline."""
+def score(samples: Samples, pred: Predicted, cfg: EvalConfig, train: Samples | None = None) -> dict[str, Scored]:
+    """The predictors of one run on the covered rows: model (+ cube) and the baselines (`train`: the prepared
+    train split, the category-size prior's source)."""
     gt = ground_truth(samples)
     common = {"reference_yaw": cfg.rectify == "reference", "cuboid_tol_deg": cfg.cuboid_tol_deg}
     scored = {MODEL: Scored(pred.uv_px512, pred.depth_m,
@@ -306,9 +304,18 @@ def score(samples: Samples, pred: Predicted, cfg: EvalConfig) -> dict[str, Score
     if pred.cube_box_cam is not None:
         uv, depth = project_letterboxed(pred.cube_box_cam, gt["K"], gt["letterbox"])
         scored[CUBE] = Scored(uv, depth, instance_metrics(uv, depth, **gt, pred_box_cam=pred.cube_box_cam, **common))
-    uv, depth = box_corner_baseline(samples, cfg.baseline_height_m)
-    scored[BASELINE] = Scored(uv, depth, instance_metrics(uv, depth, **gt, **common))
+    for name, make in BASELINES.items():
+        uv, depth = make(samples, train, cfg.baseline_height_m)
+        scored[name] = Scored(uv, depth, instance_metrics(uv, depth, **gt, **common))
     return scored
+
+
+def train_split(prepared: Path) -> Samples | None:
+    """The prepared artifact's train rows (the category-size prior), or None where it has none."""
+    try:
+        return read_samples(prepared, split="train")
+    except MocaError:
+        return None
 
 
 def _check_scorable(summaries: dict, what: str) -> None:
@@ -410,6 +417,8 @@ def _metrics_record(cfg: EvalConfig, source: dict, pred: Predicted, summaries: d
                **summaries[MODEL],
                "baseline": {"name": BASELINE, "definition": BASELINE_DEFINITION.format(h=cfg.baseline_height_m),
                             **summaries[BASELINE]},
+               "baselines": {name: {"definition": BASELINE_DEFINITIONS[name].format(h=cfg.baseline_height_m),
+                                    **summaries[name]} for name in BASELINES},
                "nhd_thresholds": list(NHD_THRESHOLDS)}
     if pred.matching is not None:
         metrics["matching"] = pred.matching
@@ -423,7 +432,9 @@ def _tables(cfg: EvalConfig, source: dict, summaries: dict) -> list:
     tables = [report.table(f"moca3d eval — {source['kind']} {Path(source['path']).name}, split {cfg.split}",
                            summaries[MODEL]),
               report.table(f"baseline {BASELINE} (box corners, depth from a {cfg.baseline_height_m:g} m object)",
-                           summaries[BASELINE])]
+                           summaries[BASELINE]),
+              report.table("baseline category_size (box corners, depth from the category's mean train height)",
+                           summaries["category_size"])]
     if CUBE in summaries:
         tables.insert(1, report.table("MoCA3D-Cube parametric box (the model's corners, rectified, are the table "
                                       "above)", summaries[CUBE]))
@@ -455,7 +466,7 @@ def run_eval(cfg: EvalConfig, prepared: Path, out: Path, *, checkpoint: Path | N
     bad = int((~(np.isfinite(pred.uv_px512).all(axis=(1, 2)) & np.isfinite(pred.depth_m).all(axis=1))).sum())
     if bad:
         log(f"eval: {bad} instances have non-finite predicted corners or depths; they are counted in n_invalid")
-    scored = score(samples, pred, cfg)
+    scored = score(samples, pred, cfg, train_split(prepared))
     summaries = {name: summarize(s.values, samples.dataset, everything.dataset) for name, s in scored.items()}
     _check_scorable(summaries, source["path"])
     metrics = _metrics_record(cfg, source, pred, summaries)

@@ -1,11 +1,11 @@
 """`moca3d demo` as a user runs it: on the machine as it is (quiet) for each of three seeds, and next
 to one competing busy process (a `yes > /dev/null` burner this script starts and stops) for the
 first seed. Prints each run's wall time, the CPU time the demo used (its process and children,
-getrusage), and the test-split metrics from the demo's eval/metrics.json against the targets of
-issue 20: ≤ 4 min quiet and ≤ 5 min with one busy competitor on a slow 2-core machine (≤ 2 min quiet
-on a 2x faster one), PAG_uv ≤ 0.5× and PAG_d ≤ 0.3× the box-corner baseline's, IoU3D ≥ 0.20, on
-every seed. On a machine shared with other work the wall times measure the neighbours too; the CPU
-time does not (much).
+getrusage), and the test-split metrics from the demo's eval/metrics.json (the final model) and
+eval_shipped/metrics.json (the shipped demo model before fine-tuning) against the targets: ≤ 4 min quiet
+and ≤ 5 min with one busy competitor on a slow 2-core machine (≤ 2 min quiet on a 2x faster one),
+PAG_uv ≤ 0.5× the box-corner baseline's, PAG_d ≤ 12 %, IoU3D ≥ 0.20, on every seed. On a machine
+shared with other work the wall times measure the neighbours too; the CPU time does not (much).
 
     python benchmarks/demo.py [--runs quiet,busy] [--seeds 0,1,2] [--out DIR] [--threads N] [KEY=VALUE ...]
 
@@ -30,7 +30,7 @@ from moca3d_cli.console import log, print_table
 
 TARGETS_S = {"quiet": 240.0, "busy": 300.0}
 TARGET_PAG_UV_RATIO = 0.5
-TARGET_PAG_D_RATIO = 0.3
+TARGET_PAG_D_PCT = 12.0
 TARGET_IOU3D = 0.20
 
 
@@ -56,20 +56,27 @@ def run_demo(out: Path, busy: bool, overrides: list[str], threads: int | None, s
         raise SystemExit(f"moca3d demo failed ({run.returncode}):\n{run.stdout[-3000:]}\n{run.stderr[-3000:]}")
     metrics = json.loads((out / "eval" / "metrics.json").read_text())
     model, base = metrics["total"], metrics["baseline"]["total"]
+    size = metrics["baselines"]["category_size"]["total"]
+    shipped = out / "eval_shipped" / "metrics.json"
+    before = json.loads(shipped.read_text())["total"] if shipped.is_file() else None
     return {"wall_s": wall, "cpu_s": cpu, "pag_uv": model["pag_uv_px512"], "baseline_pag_uv": base["pag_uv_px512"],
-            "pag_d": model["pag_d_pct"], "baseline_pag_d": base["pag_d_pct"],
+            "pag_d": model["pag_d_pct"], "baseline_pag_d": base["pag_d_pct"], "category_size_pag_d": size["pag_d_pct"],
             "iou3d": model["iou3d"], "baseline_iou3d": base["iou3d"], "n": model["n"],
+            "shipped": None if before is None else {k: before[k] for k in ("pag_uv_px512", "pag_d_pct", "iou3d")},
             "stages": run.stdout.strip().splitlines()[-8:]}
 
 
 def _row(table: Table, name: str, res: dict) -> bool:
     """Add one run's row; True when it meets the metric targets."""
-    uv, d = res["pag_uv"] / res["baseline_pag_uv"], res["pag_d"] / res["baseline_pag_d"]
-    ok = uv <= TARGET_PAG_UV_RATIO and d <= TARGET_PAG_D_RATIO and res["iou3d"] >= TARGET_IOU3D
+    uv = res["pag_uv"] / res["baseline_pag_uv"]
+    ok = uv <= TARGET_PAG_UV_RATIO and res["pag_d"] <= TARGET_PAG_D_PCT and res["iou3d"] >= TARGET_IOU3D
+    before = res["shipped"]
     table.add_row(name, f"{res['wall_s']:.0f}", f"{res['cpu_s']:.0f}", f"{res['n']}",
                   f"{res['pag_uv']:.2f} / {res['baseline_pag_uv']:.2f} = {uv:.2f}",
-                  f"{res['pag_d']:.1f} / {res['baseline_pag_d']:.1f} = {d:.2f}", f"{res['iou3d']:.3f}",
-                  "yes" if ok else "NO")
+                  f"{res['pag_d']:.1f} ({res['baseline_pag_d']:.0f}, {res['category_size_pag_d']:.1f})",
+                  f"{res['iou3d']:.3f}",
+                  "" if before is None else f"{before['pag_uv_px512']:.2f} / {before['pag_d_pct']:.1f} / "
+                                            f"{before['iou3d']:.3f}", "yes" if ok else "NO")
     return ok
 
 
@@ -87,19 +94,23 @@ def main() -> None:
     table = Table(title=f"moca3d demo {' '.join(args.overrides)} — {cores} cores, load average "
                         f"{os.getloadavg()[0]:.1f} at start; targets: wall ≤ {TARGETS_S['quiet']:.0f} s quiet, "
                         f"≤ {TARGETS_S['busy']:.0f} s busy (slow 2-core CPU)")
-    for col in ("run", "wall s", "CPU s", "test boxes", "PAG_uv px512 / baseline", f"PAG_d % (≤ {TARGET_PAG_D_RATIO}×)",
-                f"IoU3D (≥ {TARGET_IOU3D})", "targets met"):
+    for col in ("run", "wall s", "CPU s", "test boxes", "PAG_uv px512 / box_corners",
+                f"PAG_d % ≤ {TARGET_PAG_D_PCT:g} (box_corners, category_size)", f"IoU3D (≥ {TARGET_IOU3D})",
+                "shipped, before: PAG_uv / PAG_d / IoU3D", "targets met"):
         table.add_column(col, justify="left" if col == "run" else "right")
     plan = [(name, seed) for name in args.runs.split(",") for seed in (seeds if name == "quiet" else seeds[:1])]
-    met = []
+    met, results = [], {}
     for name, seed in plan:
         log(f"demo, {name}, seed {seed} ...")
         res = run_demo(root / f"{name}_seed{seed}", name == "busy", args.overrides, args.threads, seed)
         log("\n".join(res["stages"]))
+        results[f"{name}_seed{seed}"] = {k: v for k, v in res.items() if k != "stages"}
         met.append(_row(table, f"{name}{' (+1 busy process)' if name == 'busy' else ''}, seed {seed}", res))
     print_table(table)
-    log(f"metric targets met on {sum(met)} of {len(met)} runs (PAG_uv ≤ {TARGET_PAG_UV_RATIO}×, "
-        f"PAG_d ≤ {TARGET_PAG_D_RATIO}× the box-corner baseline, IoU3D ≥ {TARGET_IOU3D})")
+    log(f"metric targets met on {sum(met)} of {len(met)} runs (PAG_uv ≤ {TARGET_PAG_UV_RATIO}× the box-corner "
+        f"baseline, PAG_d ≤ {TARGET_PAG_D_PCT:g} %, IoU3D ≥ {TARGET_IOU3D})")
+    (root / "demo_bench.json").write_text(json.dumps(results, indent=1))
+    log(f"every figure: {root / 'demo_bench.json'}")
 
 
 if __name__ == "__main__":

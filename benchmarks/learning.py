@@ -21,7 +21,7 @@ values, where the curve flattens, and the CPU seconds per training sample (`--th
 
     python benchmarks/learning.py [--budget-samples 4096] [--images 500,5000] [--variants a,b,...]
                                   [--seed 0] [--threads 1] [--out DIR] [--png docs/images/learning_curves.png]
-                                  [--quick]
+                                  [--quick] [--replot]
 """
 
 from __future__ import annotations
@@ -163,6 +163,8 @@ def plot(study: dict, png: Path, title: str) -> None:
             for (name, values), color in zip(study[images]["baselines"].items(), ("0.3", "0.6"), strict=False):
                 ax.axhline(values[key], color=color, linestyle=":", label=f"baseline: {name}")
             ax.set_xlabel("training samples seen")
+            if key != "iou3d":
+                ax.set_yscale("log")          # the first epochs are far above where the curves end
             ax.set_title(f"{label}, {images} images", fontsize=9)
             ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=7)
@@ -207,6 +209,21 @@ def print_study(study: dict) -> None:
     print_table(table)
 
 
+def markdown(study: dict) -> str:
+    """The table as docs/demo.md shows it."""
+    lines = ["| images | variant | PAG_uv px512 ↓ | PAG_d % ↓ | IoU3D ↑ | PAG_uv flat at (samples) | CPU s / sample |",
+             "|---|---|---|---|---|---|---|"]
+    for images, block in study.items():
+        for name, r in block["variants"].items():
+            lines.append(f"| {images} | `{name}` | {r['pag_uv_px512']['final']:.2f} | {r['pag_d_pct']['final']:.1f} | "
+                         f"{r['iou3d']['final']:.3f} | {r['pag_uv_px512']['flattens_at_samples']} | "
+                         f"{r['cpu_s_per_sample']:.4f} |")
+        for name, b in block["baselines"].items():
+            lines.append(f"| {images} | baseline `{name}` | {b['pag_uv_px512']:.2f} | {b['pag_d_pct']:.1f} | "
+                         f"{b['iou3d']:.3f} | | |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--budget-samples", type=int, default=4096, help="training samples per variant")
@@ -219,7 +236,15 @@ def main(argv: list[str] | None = None) -> dict:
                     "a rerun on the same --out keeps what finished")
     ap.add_argument("--png", type=Path, default=Path("docs/images/learning_curves.png"))
     ap.add_argument("--quick", action="store_true", help="a tiny budget: checks the script end to end")
+    ap.add_argument("--replot", action="store_true", help="only redraw the plot and table from --png's .json")
     args = ap.parse_args(argv)
+    if args.replot:
+        study = {int(k): v for k, v in json.loads(args.png.with_suffix(".json").read_text()).items()}
+        plot(study, args.png, f"demo recipe at several resolutions, synth seed {args.seed}, {args.budget_samples} "
+                              f"samples per run, {args.threads} thread(s); test split, EMA weights")
+        print_study(study)
+        print(markdown(study))
+        return study
     torch.set_num_threads(args.threads)
     out = args.out or Path(tempfile.mkdtemp(prefix="moca3d-learning-"))
     sizes = QUICK["images"] if args.quick else [int(x) for x in args.images.split(",")]
@@ -246,6 +271,7 @@ def main(argv: list[str] | None = None) -> dict:
     plot(study, args.png, f"demo recipe at several resolutions, synth seed {args.seed}, {budget} samples per run, "
                           f"{args.threads} thread(s); test split, EMA weights")
     print_study(study)
+    print(markdown(study))
     log(f"plot: {args.png}")
     return study
 

@@ -104,6 +104,19 @@ def test_resume_gives_identical_weights_and_losses(small_pipeline, tmp_path):
     read_manifest(split, "train")
 
 
+def test_a_resume_with_more_epochs_follows_the_new_cosine(small_pipeline, tmp_path):
+    # The LR schedule is restored with the resume state; its length must be the resumed recipe's, not the first
+    # run's (which, past its end, trained at LR 0).
+    p = small_pipeline
+    out = tmp_path / "run"
+    run_train(tiny_recipe(p.channels, epochs=2), p.prepared, p.features, out)
+    run_train(resume_recipe(out, ["train.epochs=4"]), p.prepared, p.features, out, resume=True)
+    lrs = [float(r["lr"]) for r in read_results(out / "results.csv")]
+    assert len(lrs) == 4 and lrs[1] == 0.0 and lrs[2] > 0.0      # the old end, then the new cosine
+    state = torch.load(out / "checkpoints" / "last.state.pt", weights_only=True)
+    assert state["scheduler"]["lr_lambdas"][0]["epochs"] == 4
+
+
 def test_noise_and_jitter_reach_persistent_workers(small_pipeline):
     """From `noise_start_epoch` on, items made in DataLoader workers carry noise; before, they do not."""
     p = small_pipeline

@@ -167,6 +167,13 @@ class _Trainer:
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
+        # LambdaLR restores its schedule object's fields too: a resume with another train.epochs would keep the
+        # old length (and, past it, train at LR 0). The cosine follows the recipe's epochs from here on.
+        sched = self.scheduler
+        for schedule, group, base_lr in zip(sched.lr_lambdas, self.optimizer.param_groups, sched.base_lrs, strict=True):
+            schedule.epochs = self.recipe.train.epochs
+            group["lr"] = base_lr * schedule(sched.last_epoch)
+        sched._last_lr = [group["lr"] for group in self.optimizer.param_groups]
         self.scaler.load_state_dict(state["scaler"])
         if self.ema is not None:
             self.ema.load_state_dict(state["ema"])

@@ -10,6 +10,12 @@ child's peak resident memory; then runs `moca3d prepare` as a user does, `--repe
 prints the best process start to exit (interpreter start, imports, input checksum, freeing, exit).
 Targets: >= 30,000 annotations/s process start to exit and >= 300,000/s for the vectorised phase
 on one core.
+
+The images exist (empty files: prepare only looks them up) behind a symlinked source folder, as in
+Omni3D's own `datasets/` set-up, so the per-image check (`data/paths.py image_file_faults`) is measured
+on the path users have: the table shows it, and prepare as a whole, against the JSON parse-only floor
+(reading the file and `orjson.loads`, in the same process), for symlinks followed (the default) and
+confined (`prepare.confine_symlinks=true`). Target: prepare (parse to written artifact) <= 2x that floor.
 """
 
 from __future__ import annotations
@@ -80,6 +86,44 @@ def build(path: Path, n_ann: int, per_image: int, seed: int = 0) -> None:
     path.write_bytes(orjson.dumps(data))
 
 
+def link_images(json_path: Path, n_img: int) -> Path:
+    """Empty image files in data/Bench/images, reached through datasets/Bench -> data/Bench: the images root."""
+    real = json_path.parent / "data" / "Bench" / "images"
+    real.mkdir(parents=True)
+    for i in range(n_img):
+        (real / f"{i:07d}.jpg").touch()
+    root = json_path.parent / "datasets"
+    root.mkdir()
+    (root / "Bench").symlink_to(real.parent, target_is_directory=True)
+    return root
+
+
+def _best(fn, repeat: int = 3) -> float:
+    """Best CPU seconds of `fn` (this process's CPU time: on a shared machine wall time measures the others)."""
+    times = []
+    for _ in range(repeat):
+        c = time.process_time()
+        fn()
+        times.append(time.process_time() - c)
+    return min(times)
+
+
+def floor_and_checks(json_path: str, root: Path) -> dict:
+    """Best-of-3 CPU seconds of the parse-only floor and of the per-image check, followed and confined."""
+    import gc
+
+    from moca3d_cli.data.paths import image_file_faults
+
+    gc.disable()      # as prepare parses (no_gc): a collection over millions of objects is not parsing
+    floor = _best(lambda: orjson.loads(Path(json_path).read_bytes()))
+    gc.enable()
+    paths = [i["file_path"] for i in orjson.loads(Path(json_path).read_bytes())["images"]]
+    follow = _best(lambda: image_file_faults(root, paths))
+    confine = _best(lambda: image_file_faults(root, paths, confine_symlinks=True))
+    assert not image_file_faults(root, paths)["image_outside_root"].any()
+    return {"floor": floor, "check_follow": follow, "check_confine": confine}
+
+
 def child(json_path: str, out: str) -> None:
     from moca3d_cli.console import set_quiet
     from moca3d_cli.model.model_config import MoCA3DConfig
@@ -91,12 +135,14 @@ def child(json_path: str, out: str) -> None:
     sections = load_sections("omni3d_paper", ["prepare.box_fill=none"],
                              {"prepare": PrepareConfig, "model": MoCA3DConfig})
     cfg, letterbox_px = sections["prepare"], sections["model"].input_size
+    root = Path(json_path).parent / "datasets"
+    measured = floor_and_checks(json_path, root)
     t0, c0 = time.perf_counter(), time.process_time()
     # the time includes freeing the parsed JSON
-    result = run_prepare(cfg, [json_path], Path(json_path).parent, out, letterbox_px=letterbox_px)
+    result = run_prepare(cfg, [json_path], root, out, letterbox_px=letterbox_px)
     total, total_cpu = time.perf_counter() - t0, time.process_time() - c0
     print(json.dumps({"timings": result.timings_s, "cpu": result.cpu_s, "total": total, "total_cpu": total_cpu,
-                      "kept": result.report["total"]["kept"],
+                      "kept": result.report["total"]["kept"], **measured,
                       "annotations": result.report["total"]["annotations"]}))
 
 
@@ -106,7 +152,7 @@ def end_to_end(src: Path, out: Path, env: dict) -> tuple[float, float]:
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t = time.perf_counter()
     proc = subprocess.run([sys.executable, "-m", "moca3d_cli.cli", "--quiet", "prepare", "--omni3d", str(src),
-                           "--images-root", str(src.parent), "--out", str(out), "--box-fill", "none"],
+                           "--images-root", str(src.parent / "datasets"), "--out", str(out), "--box-fill", "none"],
                           capture_output=True, text=True,
                           env=env)
     wall = time.perf_counter() - t
@@ -131,6 +177,7 @@ def main() -> None:
         src = Path(tmp) / "Bench_train.json"
         t = time.perf_counter()
         build(src, args.annotations, args.per_image)
+        link_images(src, -(-args.annotations // args.per_image))
         print(f"built {args.annotations} annotations ({src.stat().st_size / 1e6:.0f} MB JSON) in "
               f"{time.perf_counter() - t:.1f}s", flush=True)
         env = dict(os.environ, PYTHONHASHSEED="0")
@@ -160,6 +207,15 @@ def main() -> None:
     wall_best, cpu_best = min(w for w, _ in runs), min(c for _, c in runs)
     table.add_row(f"moca3d prepare, process start to exit (best of {len(runs)})", f"{wall_best:.2f}",
                   f"{n / wall_best:,.0f}", f"{cpu_best:.2f}", f"{n / cpu_best:,.0f}")
+    # in CPU seconds: the floor and the check are measured in the same process as prepare's phases
+    floor = res["floor"]
+    table.add_row("JSON parse-only floor (read + orjson.loads, best of 3)", "", "", f"{floor:.2f}", f"{n / floor:,.0f}")
+    for name, key in (("per-image check, symlinks followed (default)", "check_follow"),
+                      ("per-image check, prepare.confine_symlinks=true", "check_confine")):
+        table.add_row(f"{name}: {res[key] / floor:.2f}x the floor", "", "", f"{res[key]:.3f}", "")
+    in_process = cpu["parse"] + cpu["process"] + cpu["write"]
+    table.add_row(f"prepare, parse to written artifact: {in_process / floor:.2f}x the floor (target <= 2x)",
+                  "", "", f"{in_process:.2f}", f"{n / in_process:,.0f}")
     table.add_row("peak memory (RSS)", f"{peak_mb:,.0f} MB", "", "", "")
     Console().print(table)
     print(f"process start to exit: {n / wall_best:,.0f} annotations/s wall ({wall_best:.2f} s), "

@@ -30,6 +30,12 @@ MAX_SMALL_BYTES = 64 * MiB
 MAX_LINE_BYTES = 16 * MiB
 # orjson's own limit (its documents nest at most 1024 deep); Omni3D's nest 5 deep.
 MAX_DEPTH = 1024
+# Integers longer than this are read as floats, as orjson does: a 64-bit integer has at most 20 digits, and
+# Python's parser would turn 400 digits into an int no float or int64 holds (OverflowError later) and 5,000
+# into a ValueError.
+MAX_INT_DIGITS = 20
+# Reads grow their buffer this much at a time, so the bound is never allocated up front (under RLIMIT_AS).
+READ_CHUNK_BYTES = 16 * MiB
 # PyYAML composes a node in two Python frames per level, so YAML stays far below the recursion limit;
 # recipes nest 3 deep.
 MAX_YAML_DEPTH = 64
@@ -81,9 +87,22 @@ def read_bytes(path: Path | str, what: str, max_bytes: int = MAX_JSON_BYTES) -> 
     """The whole of a regular file of at most `max_bytes`."""
     with open_regular(path, what, max_bytes) as f:
         try:
-            return f.read(max_bytes + 1)[:max_bytes]
+            return read_at_most(f, max_bytes)
         except OSError as exc:
             raise MocaError(f"{path}: cannot read {what} ({exc.strerror or exc})") from None
+
+
+def read_at_most(f: IO[bytes], max_bytes: int) -> bytes:
+    """At most `max_bytes` of `f`, read in chunks: `f.read(max_bytes + 1)` would reserve the whole bound
+    first (8 GiB for a 124 KB file), which a process under `ulimit -v` cannot."""
+    parts, left = [], max_bytes
+    while left > 0:
+        block = f.read(min(READ_CHUNK_BYTES, left))
+        if not block:
+            break
+        parts.append(block)
+        left -= len(block)
+    return b"".join(parts)
 
 
 def read_text(path: Path | str, what: str, max_bytes: int = MAX_SMALL_BYTES) -> str:
@@ -116,8 +135,16 @@ class JSONError(ValueError):
         return f" at line {self.lineno} column {self.colno}" if self.lineno is not None else ""
 
 
+def _int_or_float(text: str) -> int | float:
+    """An integer literal as orjson reads it: an int up to MAX_INT_DIGITS digits, else a float (inf past
+    a float's range), which every later finiteness check sees."""
+    return int(text) if len(text.lstrip("-")) <= MAX_INT_DIGITS else float(text)
+
+
 def loads_json(raw: bytes | str, allow_nan: bool = True) -> Any:
-    """JSON text -> Python objects, nested at most MAX_DEPTH deep; JSONError (never RecursionError) otherwise.
+    """JSON text -> Python objects, nested at most MAX_DEPTH deep, integers of at most MAX_INT_DIGITS digits
+    (longer ones become floats; with `allow_nan=False` a number past a float's range is refused); JSONError
+    (never RecursionError, OverflowError or ValueError) otherwise. The one JSON reader of the CLI and the service.
 
     orjson reads it when it can (fast, and bounded to 1024 levels); Python's parser, which also reads the
     NaN / Infinity that Python's json writes, takes only what orjson refused for those."""
@@ -126,11 +153,13 @@ def loads_json(raw: bytes | str, allow_nan: bool = True) -> Any:
     except orjson.JSONDecodeError as exc:
         if "depth limit" in str(exc) or "recursion" in str(exc).lower():
             raise JSONError(f"nested deeper than {MAX_DEPTH} levels") from None
+        if "infinity when parsed" in str(exc) and not allow_nan:
+            raise JSONError("a number too large for a float", exc.lineno, exc.colno) from None
         first = exc
     if not allow_nan:
         raise JSONError(first.msg, first.lineno, first.colno) from None
     try:
-        return json.loads(raw)
+        return json.loads(raw, parse_int=_int_or_float)
     except json.JSONDecodeError as exc:
         raise JSONError(exc.msg, exc.lineno, exc.colno) from None
     except UnicodeDecodeError:

@@ -18,6 +18,7 @@ from . import cli_options as o
 from .commands import load, split_arguments
 from .console import set_quiet
 from .errors import MocaError
+from .text import printable
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="MoCA3D: 3D box corners from one image and a 2D box.\n\n"
@@ -243,14 +244,16 @@ def pretrain_backbone(out: Path = o.opt(Path("demo_backbone"), "--out", "Folder 
 def serve(checkpoint: str = o.PREDICT_CHECKPOINT, backbone: str = o.PREDICT_BACKBONE, host: Optional[str] = o.HOST,
           port: Optional[int] = o.PORT, token: Optional[str] = o.TOKEN, no_auth: bool = o.NO_AUTH,
           workers: Optional[int] = o.WORKERS, device: Optional[str] = o.DEVICE, recipe: str = o.RECIPE,
-          overrides: Optional[List[str]] = o.overrides("serve"), threads: Optional[int] = o.THREADS) -> None:
+          overrides: Optional[List[str]] = o.overrides("serve"), threads: Optional[int] = o.THREADS,
+          allowed_host: Optional[List[str]] = o.ALLOWED_HOST) -> None:
     """A local HTTP service and a page: POST an image and 2D boxes, get corners, depths and cuboids
     (docs/serve.md)."""
     from .stages.serve import run_serve
 
     cfg = load("serve", recipe, _overrides("serve", overrides),
                {"host": host, "port": port, "workers": workers, "device": device, "threads": threads})
-    run_serve(cfg["serve"], checkpoint, backbone, token=token, no_auth=no_auth, recipe=recipe)
+    run_serve(cfg["serve"], checkpoint, backbone, token=token, no_auth=no_auth, recipe=recipe,
+              allowed_hosts=allowed_host)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -263,7 +266,7 @@ def main(argv: list[str] | None = None) -> int:
     except MocaError as exc:
         if _flags["debug"]:
             raise
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"error: {printable(exc)}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
@@ -274,7 +277,7 @@ def main(argv: list[str] | None = None) -> int:
         line = filesystem_error(exc)
         if line is None or _flags["debug"]:
             raise
-        print(f"error: {line}", file=sys.stderr)
+        print(f"error: {printable(line)}", file=sys.stderr)
         return 1
     except typer.Exit as exc:
         return exc.exit_code

@@ -162,4 +162,6 @@ PORT = opt(None, "--port", "TCP port (default: the recipe's, 8000).")
 TOKEN = opt(None, "--token", "Bearer token clients must send to /v1/ (or MOCA3D_SERVE_TOKEN).",
             envvar="MOCA3D_SERVE_TOKEN")
 NO_AUTH = opt(False, "--no-auth", "Serve a non-loopback --host without a token.")
+ALLOWED_HOST = opt(None, "--allowed-host", "A Host name clients reach the server by, besides loopback names and "
+                                           "--host (repeat it; '*' for any).")
 WORKERS = opt(None, "--workers", "Processes, one model copy each (default: the recipe's, 1).", min=1)

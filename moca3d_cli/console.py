@@ -20,6 +20,8 @@ from rich.progress import (
 from rich.table import Table
 from rich.text import Text
 
+from .text import printable
+
 T = TypeVar("T")
 
 console = Console(stderr=False, highlight=False)
@@ -32,11 +34,12 @@ def set_quiet(quiet: bool) -> None:
 
 def log(message: str) -> None:
     if not _state["quiet"]:
-        console.print(message, markup=False, highlight=False)
+        # names in it come from users' files: their control characters escaped, the message's own lines kept
+        console.print("\n".join(map(printable, message.split("\n"))), markup=False, highlight=False)
 
 
 def _literal(value):
-    return Text(value) if isinstance(value, str) else value
+    return Text(printable(value)) if isinstance(value, str) else value
 
 
 class PlainTable(Table):

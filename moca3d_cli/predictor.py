@@ -38,12 +38,9 @@ from .devices import configure_threads, resolve_device
 from .draw import cuboid_edges, draw_results
 from .errors import MocaError
 from .geometry import Letterbox, letterbox, letterbox_image, unproject, virtual_to_depth
-from .geometry.camera import VIRTUAL_FOCAL_PX, VIRTUAL_HEIGHT_PX
+from .geometry.camera import VIRTUAL_FOCAL_PX, VIRTUAL_HEIGHT_PX, intrinsics_fault
 from .geometry.cuboid import infer_vertex_order, kabsch_cuboid
 
-# A focal length outside this multiple of the image height is a typo, not a lens (FOV 180° .. 0.06°):
-# it would push metric depths to overflow and the JSON to `Infinity`.
-FOCAL_PER_HEIGHT_RANGE = (0.01, 1000.0)
 DEFAULT_BATCH_SIZE = 8        # images per backbone pass
 COLORS = ("rgb", "bgr")
 
@@ -123,19 +120,12 @@ def check_boxes(boxes, width: int, height: int, image) -> np.ndarray:
 
 
 def check_K(K, width: int, height: int, what: str = "K") -> np.ndarray:
-    """A plausible 3x3 intrinsics matrix for a width x height image, else a MocaError saying what is wrong."""
-    K = np.asarray(K, dtype=np.float64)
-    if K.shape != (3, 3) or not np.isfinite(K).all():
-        raise MocaError(f"{what}: expected a finite 3x3 intrinsics matrix [[fx,0,cx],[0,fy,cy],[0,0,1]]")
-    lo, hi = FOCAL_PER_HEIGHT_RANGE
-    for name, f in (("fx", K[0, 0]), ("fy", K[1, 1])):
-        if not lo * height <= f <= hi * height:
-            raise MocaError(f"{what}: {name} = {f:g} px is not a camera's focal length for a {height} px high "
-                            f"image (expected {lo * height:g} .. {hi * height:g} px)")
-    for name, c, size in (("cx", K[0, 2], width), ("cy", K[1, 2], height)):
-        if not -10 * size <= c <= 11 * size:
-            raise MocaError(f"{what}: {name} = {c:g} px is far outside the {width}x{height} image")
-    return K
+    """A pinhole camera of a width x height image (geometry.camera.intrinsics_fault), else a MocaError saying
+    what is wrong."""
+    fault = intrinsics_fault(K, width, height)
+    if fault is not None:
+        raise MocaError(f"{what}: {fault}")
+    return np.asarray(K, dtype=np.float64)
 
 
 def camera(K: np.ndarray | None, width: int, height: int) -> tuple[np.ndarray, bool]:

@@ -74,9 +74,10 @@ RANGES: dict[str, dict[str, Range]] = {
                 "max_side_px": Range(64), "max_pixels": AT_LEAST_1, "max_file_mb": POSITIVE,
                 "head_memory_mb": POSITIVE},
     # A zero limit would refuse every request; a negative wait or Retry-After means nothing.
-    "serve": {"port": Range(1, 65535), "request_timeout_s": POSITIVE,
+    "serve": {"port": Range(1, 65535), "request_timeout_s": POSITIVE, "head_timeout_s": POSITIVE,
               **dict.fromkeys(("workers", "threads", "model_threads", "max_request_bytes", "max_image_pixels",
-                               "max_boxes", "max_queue", "max_batch_images", "max_batch_boxes"), AT_LEAST_1),
+                               "max_boxes", "max_queue", "max_batch_images", "max_batch_boxes",
+                               "max_decoded_pixels", "keep_alive_s"), AT_LEAST_1),
               **dict.fromkeys(("retry_after_s", "batch_wait_ms"), AT_LEAST_0)},
 }
 

@@ -23,6 +23,9 @@ prepare:
   sam2_checkpoint: sam2.1_hiera_large.pt
   device: null                   # SAM2's device; null: CUDA if available
   splits: [train, val, test]
+  # false: symlinks inside --images-root are followed wherever they point (Omni3D's datasets/ set-up links each
+  # source in); true: refuse a file_path whose symlinks lead out of the root (a root others can write to)
+  confine_symlinks: false
 
 # moca3d train: the paper's schedule (docs/train.md), with the LR schedule stepped per optimizer
 # step (the reference's runs at half speed) and batch × accumulation × GPUs kept at 192.
@@ -191,6 +194,11 @@ serve:
   model_threads: 1               # threads per worker running batches side by side on its one model copy
   max_request_bytes: 20000000    # the whole request body, checked while it arrives (413 beyond)
   max_image_pixels: 40000000     # width x height from the image header, before any decoding (413 beyond)
+  # decoded pixels all requests of a worker hold at once (an RGB pixel is 3 bytes, and decoding, letterbox and
+  # overlay take about 5 bytes more per pixel): a request past it waits, then 503 before decoding anything
+  max_decoded_pixels: 160000000
+  head_timeout_s: 10.0           # a connection's request head (its headers) must be in within this; closed otherwise
+  keep_alive_s: 5                # an idle keep-alive connection is closed after this
   max_boxes: 100                 # boxes (or detections) per request
   request_timeout_s: 30.0        # queue wait + network pass; 504 beyond
   max_queue: 64                  # requests waiting or running per worker; 503 with Retry-After beyond

@@ -134,3 +134,22 @@ def test_compare_escapes_names_for_every_format(three_runs):
     assert ("=HYPERLINK(1)|<b>x</b>\\_50\\%\\&\\$\\#\\{\\textasciitilde{}\\textasciicircum{}\\}"
             "\\textbackslash{}") in tex
     assert "<b>" not in texts["report.html"].split("<h2>")[1] and "&lt;b&gt;" in texts["report.html"]
+
+
+def test_control_characters_in_a_label_are_escaped_in_the_terminal_and_every_file(three_runs):
+    from rich.console import Console
+
+    from moca3d_cli import console
+
+    evil = "x\033]0;PWNED\007\033[2Jy\x9b\u202e"
+    buf = io.StringIO()
+    old = console.console
+    console.console = Console(file=buf, width=200, color_system=None)
+    try:
+        texts = run_compare(three_runs[:2], labels=[evil, "plain"])
+    finally:
+        console.console = old
+    for where, text in {"terminal": buf.getvalue(), **texts}.items():
+        assert not re.search("[\x00-\x08\x0b-\x1f\x7f-\x9f\u202e]", text), where
+    assert "x\\x1b]0;PWNED\\x07\\x1b[2Jy" in buf.getvalue()
+    assert "PWNED\\x07" in texts["compare.md"] and "PWNED\\x07" in texts["compare.csv"]

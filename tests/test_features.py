@@ -43,7 +43,7 @@ def _image(w, h, seed):
 
 
 def make_prepared(tmp_path: Path, sizes=SIZES, name="prepared", recorded=None, file_paths=None,
-                  side_px: int | None = None) -> Path:
+                  side_px: int | None = None, confine_symlinks: bool = False) -> Path:
     """A prepared artifact written by hand with the samples.h5 schema, one annotation per image
     (`file_paths` replaces the recorded paths of the images written)."""
     root = tmp_path / f"{name}_images"
@@ -65,7 +65,7 @@ def make_prepared(tmp_path: Path, sizes=SIZES, name="prepared", recorded=None, f
         bbox3d_cam=z((n, 8, 3), np.float32), corner_order=np.tile(np.arange(8, dtype=np.int8), (n, 1)),
         letterbox=z((n, 4), np.float32), box_px=z((n, 4), np.float32), box_source=np.array(["annotated"] * n),
         file_path=np.array(file_paths or files), width=widths, height=heights, image_id=np.arange(n, dtype=np.int64),
-        images_root=str(root), letterbox_px=side_px or letterbox_px())
+        images_root=str(root), letterbox_px=side_px or letterbox_px(), confine_symlinks=confine_symlinks)
     out = tmp_path / name
     with publish(out, "prepared", {"test": True}, []) as pub:
         write_samples(pub.path / SAMPLES_FILE, samples)
@@ -348,7 +348,9 @@ def test_file_path_outside_images_root_is_refused(tiny_ckpt, tmp_path, capsys, h
     cv2.imwrite(str(outside), _image(64, 48, 0))  # a real image: only the path is wrong
     escape = {"dotdot": "../outside.png", "absolute": str(outside), "symlink": "src/link.png",
               "fifo": "src/fifo.png"}[how]
-    prepared = make_prepared(tmp_path, [(64, 48), (64, 48)], file_paths=["src/000.png", escape])
+    # a symlink out is refused when prepare confined them (prepare.confine_symlinks); followed otherwise (below)
+    prepared = make_prepared(tmp_path, [(64, 48), (64, 48)], file_paths=["src/000.png", escape],
+                             confine_symlinks=how == "symlink")
     if how == "symlink":
         (root / escape).symlink_to(outside)
     elif how == "fifo":
@@ -361,3 +363,14 @@ def test_file_path_outside_images_root_is_refused(tiny_ckpt, tmp_path, capsys, h
     assert "samples.h5: image row 1" in err[0] and repr(escape) in err[0]
     assert ("not a regular file" if how == "fifo" else "outside the images root") in err[0]
     assert not out.exists()
+
+
+def test_a_symlink_inside_the_root_is_followed_unless_prepare_confined_them(tiny_ckpt, tmp_path):
+    outside = tmp_path / "elsewhere"
+    outside.mkdir()
+    cv2.imwrite(str(outside / "001.png"), _image(64, 48, 1))
+    prepared = make_prepared(tmp_path, [(64, 48), (64, 48)], file_paths=["src/000.png", "linked/001.png"])
+    (tmp_path / "prepared_images" / "linked").symlink_to(outside, target_is_directory=True)
+    assert main(["--quiet", "cache-features", "--prepared", str(prepared), "--backbone", str(tiny_ckpt),
+                 "--out", str(tmp_path / "features"), "--device", "cpu"]) == 0
+    assert len(FeatureReader(tmp_path / "features")) == 2

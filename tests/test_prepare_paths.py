@@ -1,14 +1,19 @@
-"""prepare writes inside --out only and lists only images inside --images-root (issue 23 items 2 and 5).
+"""prepare writes inside --out only and lists only images inside --images-root (issue 23 items 2 and 5,
+issue 32 item 1).
 
 `info.name` names the prepared `annotations/<name>_<split>.json`, so a name that is absolute, climbs or holds
-a `/` is refused; a `file_path` that leaves the root (`../`, absolute, a symlink out) or names no file is a
-counted drop; checksums of the inputs are cached under $XDG_CACHE_HOME/moca3d, never beside them.
+a `/` is refused; a `file_path` that leaves the root as written (`../`, absolute) or names no file is a
+counted drop; symlinks inside the root are followed (Omni3D's datasets/ of symlinked sources), unless
+`prepare.confine_symlinks` is on; checksums of the inputs are cached under $XDG_CACHE_HOME/moca3d, never
+beside them.
 """
 
 import copy
 import json
 import os
+from pathlib import Path
 
+import numpy as np
 import pytest
 from image_files import touch_images
 
@@ -78,9 +83,9 @@ def _escape(data, root, outside, how):
 
 
 @pytest.mark.parametrize("how, reason", [("dotdot", "image_outside_root"), ("absolute", "image_outside_root"),
-                                         ("symlink", "image_outside_root"), ("folder_symlink", "image_outside_root"),
                                          ("missing", "image_not_found")])
-def test_a_file_path_outside_the_root_or_missing_is_a_counted_drop(tmp_path, good, how, reason):
+@pytest.mark.parametrize("confine", [False, True])
+def test_a_file_path_outside_the_root_or_missing_is_a_counted_drop(tmp_path, good, how, reason, confine):
     data = copy.deepcopy(good)
     root = touch_images(data, tmp_path / "root")
     outside = tmp_path / "outside"
@@ -90,15 +95,57 @@ def test_a_file_path_outside_the_root_or_missing_is_a_counted_drop(tmp_path, goo
     src = tmp_path / "Synthetic_test.json"
     src.write_text(json.dumps(data))
     out = tmp_path / "out"
-    assert _prepare(src, root, out) == 0
+    assert _prepare(src, root, out, f"prepare.confine_symlinks={str(confine).lower()}") == 0
     report = json.loads((out / "report.json").read_text())
     assert 0 < report["total"]["dropped"][reason] <= n_on_image
     s = read_samples(out)
-    real_root = os.path.realpath(root)
     for file_path in s.file_path:
-        real = os.path.realpath(os.path.join(real_root, file_path))
-        assert real.startswith(real_root + os.sep) and os.path.isfile(real), file_path
+        assert os.path.isfile(os.path.join(root, file_path)) and not os.path.isabs(file_path), file_path
+        assert not os.path.normpath(file_path).startswith(".."), file_path
     assert data["images"][0]["file_path"] not in list(s.file_path)
+
+
+@pytest.mark.parametrize("how", ["symlink", "folder_symlink"])
+def test_symlinks_inside_the_root_are_followed_unless_confined(tmp_path, good, how):
+    data = copy.deepcopy(good)
+    root = touch_images(data, tmp_path / "root")
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    image_id = _escape(data, root, outside, how)
+    src = tmp_path / "Synthetic_test.json"
+    src.write_text(json.dumps(data))
+    assert _prepare(src, root, tmp_path / "followed") == 0
+    followed = read_samples(tmp_path / "followed")
+    written = data["images"][0]["file_path"]
+    assert written in list(followed.file_path)          # recorded as written, not as the link's target
+    row = int(np.flatnonzero(followed.image_id[followed.image_index] == image_id)[0])
+    assert followed.image_path(row) == root.resolve() / written
+    assert followed.image_path(row).read_bytes() == b"not yours"
+    assert _prepare(src, root, tmp_path / "confined", "prepare.confine_symlinks=true") == 0
+    report = json.loads((tmp_path / "confined" / "report.json").read_text())
+    assert report["total"]["dropped"]["image_outside_root"] > 0
+    assert written not in list(read_samples(tmp_path / "confined").file_path)
+
+
+def test_a_root_of_symlinked_source_folders_prepares_every_annotation(tmp_path, good):
+    """Omni3D's own set-up: `ln -s /data/Synthetic datasets/Synthetic` for each source."""
+    data = copy.deepcopy(good)
+    src = tmp_path / "Synthetic_test.json"
+    src.write_text(json.dumps(data))
+    real = touch_images(data, tmp_path / "data")
+    assert _prepare(src, real, tmp_path / "direct") == 0
+    linked = tmp_path / "datasets"
+    linked.mkdir()
+    for source in {Path(i["file_path"]).parts[0] for i in data["images"]}:
+        (linked / source).symlink_to(real / source, target_is_directory=True)
+    assert _prepare(src, linked, tmp_path / "linked") == 0
+    direct = json.loads((tmp_path / "direct" / "report.json").read_text())["total"]
+    via_links = json.loads((tmp_path / "linked" / "report.json").read_text())["total"]
+    assert via_links == direct and "image_outside_root" not in via_links["dropped"]
+    s = read_samples(tmp_path / "linked")
+    assert s.images_root == str(linked.resolve())
+    assert list(s.file_path) == list(read_samples(tmp_path / "direct").file_path)
+    assert all(s.image_path(r).is_file() for r in range(len(s)))
 
 
 def test_every_image_missing_is_one_line(tmp_path, capsys, good):

@@ -123,8 +123,10 @@ def test_file_path_outside_images_root_is_a_counted_drop(setup, tmp_path, capsys
     src = tmp_path / setup["file"].name
     src.write_text(json.dumps(data))
     out = tmp_path / "prepared"
+    # a symlink out is an escape only with prepare.confine_symlinks (by default prepare follows symlinks)
     rc = main(["--quiet", "prepare", "--omni3d", str(src), "--images-root", str(root), "--out", str(out),
-               "--recipe", "demo", "--box-fill", "sam2", "--sam2", str(setup["ckpt"]), "--device", "cpu"])
+               "--recipe", "demo", "--box-fill", "sam2", "--sam2", str(setup["ckpt"]), "--device", "cpu",
+               f"prepare.confine_symlinks={str(how == 'symlink').lower()}"])
     assert rc == 0, capsys.readouterr().err
     report = json.loads((out / "report.json").read_text())
     on_image = sum(a["image_id"] == needs_fill for a in data["annotations"])

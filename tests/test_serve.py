@@ -271,7 +271,7 @@ def test_every_bad_request_is_a_4xx_naming_its_field_and_the_server_keeps_servin
 def stalled_upload(server) -> socket.socket:
     """A request whose body never finishes arriving: it holds its place in the queue until it times out."""
     s = socket.create_connection(("127.0.0.1", server.port), timeout=10)
-    s.sendall(f"POST /v1/predict HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {TOKEN}\r\nContent-Type: "
+    s.sendall(f"POST /v1/predict HTTP/1.1\r\nHost: 127.0.0.1\r\nAuthorization: Bearer {TOKEN}\r\nContent-Type: "
               f"multipart/form-data; boundary=b\r\nContent-Length: 5000\r\n\r\n--b\r\n".encode())
     return s
 
@@ -375,7 +375,8 @@ def test_sigterm_drains_the_request_in_flight_and_exits_0(server, files):
     """Last: it ends the module's server."""
     body, kind = multipart({"boxes": "[[10, 20, 80, 100]]"}, {"image": ("x.png", files["png"])})
     s = socket.create_connection(("127.0.0.1", server.port), timeout=30)
-    head = (f"POST /v1/predict HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {TOKEN}\r\nContent-Type: {kind}\r\n"
+    head = (f"POST /v1/predict HTTP/1.1\r\nHost: 127.0.0.1\r\nAuthorization: Bearer {TOKEN}\r\n"
+            f"Content-Type: {kind}\r\n"
             f"Content-Length: {len(body)}\r\n\r\n").encode()
     s.sendall(head + body[:100])          # the request is in flight: headers read, body still arriving
     time.sleep(0.5)

@@ -74,6 +74,7 @@ class Samples:
     image_id: np.ndarray
     images_root: str
     letterbox_px: int   # the frame's side in pixels: the recipe's model.input_size at prepare time
+    confine_symlinks: bool = False   # prepare.confine_symlinks: image symlinks may not lead out of images_root
 
     def __len__(self) -> int:
         return int(self.ann_id.shape[0])
@@ -90,9 +91,10 @@ class Samples:
         return dataclasses.replace(self, **{name: getattr(self, name)[rows] for name in ROW_FIELDS})
 
     def image_path(self, row: int) -> Path:
-        """The image file of one row, resolved against `images_root` (never outside it)."""
+        """The image file of one row under `images_root` (its file_path never climbs out of it)."""
         image = int(self.image_index[row])
-        return image_path(self.images_root, str(self.file_path[image]), f"{SAMPLES_FILE}: image row {image}")
+        return image_path(self.images_root, str(self.file_path[image]), f"{SAMPLES_FILE}: image row {image}",
+                          self.confine_symlinks)
 
     def validate(self) -> None:
         m, i = len(self), self.num_images
@@ -135,6 +137,7 @@ def write_samples(path: Path, samples: Samples) -> None:
     with h5py.File(path, "w") as f:
         f.attrs["images_root"] = str(samples.images_root)
         f.attrs["letterbox_px"] = int(samples.letterbox_px)
+        f.attrs["confine_symlinks"] = bool(samples.confine_symlinks)
         for name, (dtype, _) in ROW_FIELDS.items():
             _write(f, name, getattr(samples, name), dtype)
         images = f.create_group("images")
@@ -175,10 +178,12 @@ def read_samples(prepared_dir_or_h5: str | Path, split: str | None = None) -> Sa
         if root is None:
             raise MocaError(f"{path}: root attribute 'images_root' missing; rebuild it with `moca3d prepare`")
         size = f.attrs.get("letterbox_px")
+        confine = f.attrs.get("confine_symlinks", False)    # absent: made before the option existed
         if size is None:
             raise MocaError(f"{path}: root attribute 'letterbox_px' missing (made before it was recorded); "
                             f"rebuild it with `moca3d prepare`")
-    samples = Samples(**rows, **images, images_root=str(root), letterbox_px=int(size))
+    samples = Samples(**rows, **images, images_root=str(root), letterbox_px=int(size),
+                      confine_symlinks=bool(confine))
     try:
         samples.validate()
     except ValueError as exc:

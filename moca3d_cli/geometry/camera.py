@@ -47,3 +47,40 @@ def virtual_to_depth(depth_virtual, height_px, fy_px):
     """Inverse of `depth_to_virtual` (without the clamp): virtual (…, N) -> metres."""
     scale = np.asarray(virtual_scale(height_px, fy_px))[..., None]
     return np.asarray(depth_virtual, dtype=np.float64) / scale
+
+
+# A focal length outside this multiple of the image height is a typo, not a lens (FOV 180° .. 0.06°):
+# it would push metric depths to overflow and the JSON to `Infinity`.
+FOCAL_PER_HEIGHT_RANGE = (0.01, 1000.0)
+# A principal point this many image sides outside the picture is no camera of it.
+PRINCIPAL_POINT_SIDES = 10.0
+# |skew| at most this multiple of fx (real sensors: 0); 1e300 would send corners to -1e298.
+MAX_SKEW_PER_FX = 1.0
+# How far the zeros and the 1 of K's pattern may stray (a rounding in a JSON writer, not another matrix).
+PATTERN_TOL = 1e-6
+
+
+def intrinsics_fault(K, width: int, height: int) -> str | None:
+    """What keeps `K` from being a pinhole camera of a width x height image, or None.
+
+    A camera is [[fx, s, cx], [0, fy, cy], [0, 0, 1]]: positive focal lengths within FOCAL_PER_HEIGHT_RANGE
+    of the height, a bounded skew, a principal point near the picture. A last row [0, 0, 0] gives no depth,
+    [0, 0, -1] a mirrored projection: both are refused, as is anything not finite."""
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3) or not np.isfinite(K).all():
+        return "expected a finite 3x3 intrinsics matrix [[fx,0,cx],[0,fy,cy],[0,0,1]]"
+    if np.abs(K[2] - (0.0, 0.0, 1.0)).max() > PATTERN_TOL:
+        return f"last row is {K[2].tolist()}, a camera's is [0, 0, 1]"
+    lo, hi = FOCAL_PER_HEIGHT_RANGE
+    for name, f in (("fx", K[0, 0]), ("fy", K[1, 1])):
+        if not lo * height <= f <= hi * height:
+            return (f"{name} = {f:g} px is not a camera's focal length for a {height} px high image "
+                    f"(expected {lo * height:g} .. {hi * height:g} px)")
+    if abs(K[1, 0]) > PATTERN_TOL * K[1, 1]:
+        return f"K[1][0] = {K[1, 0]:g}, a camera's is 0"
+    if abs(K[0, 1]) > MAX_SKEW_PER_FX * K[0, 0]:
+        return f"skew K[0][1] = {K[0, 1]:g} px is over {MAX_SKEW_PER_FX:g} x fx; a camera's is about 0"
+    for name, c, size in (("cx", K[0, 2], width), ("cy", K[1, 2], height)):
+        if not -PRINCIPAL_POINT_SIDES * size <= c <= (PRINCIPAL_POINT_SIDES + 1) * size:
+            return f"{name} = {c:g} px is far outside the {width}x{height} image"
+    return None

@@ -29,11 +29,15 @@ from ..draw import draw_results
 from ..errors import MocaError
 from ..predictor import Predictor, box_results
 from .batcher import Batcher, Busy
+from .connections import quiet_emfile
+from .guard import HostGuard
 from .limits import (
     BadRequest,
+    PixelBudget,
     check_inputs,
     decode_base64,
     decode_image,
+    header_size,
     parse_boxes,
     parse_detections,
     parse_flag,
@@ -143,7 +147,17 @@ async def handle(request: Request, taken: list) -> Response:
     """Read, check and decode one request, queue it for the model thread, answer its JSON."""
     state = request.app.state
     data, boxes, meta, K, overlay = await read_request(request, state.cfg)
+    width, height = header_size(data) if data else (0, 0)
+    # A picture over serve.max_image_pixels is refused by decode_image before any pixel: it costs nothing.
+    pixels = width * height if width * height <= state.cfg.max_image_pixels else 0
+    await state.pixels.take(pixels)
+    try:
+        return await _answer(state, data, boxes, meta, K, overlay, taken)
+    finally:
+        await state.pixels.give(pixels)
 
+
+async def _answer(state, data: bytes, boxes, meta, K, overlay: bool, taken: list) -> Response:
     def prepare():
         photo = decode_image(data, state.cfg.max_image_pixels)
         checked, K_checked = check_inputs(photo, boxes, K)
@@ -162,9 +176,10 @@ async def predict(request: Request) -> Response:
     try:
         with request.app.state.batcher.admit() as taken:
             return await asyncio.wait_for(handle(request, taken), timeout=cfg.request_timeout_s)
-    except Busy:
-        return error_response(503, f"server busy: {cfg.max_queue} requests in hand (serve.max_queue); retry after "
-                                   f"{cfg.retry_after_s} s", None, {"Retry-After": str(cfg.retry_after_s)})
+    except Busy as exc:
+        held = str(exc) or f"{cfg.max_queue} requests in hand (serve.max_queue)"
+        return error_response(503, f"server busy: {held}; retry after {cfg.retry_after_s} s", None,
+                              {"Retry-After": str(cfg.retry_after_s)})
     except TimeoutError:
         return error_response(504, f"request: not answered within {cfg.request_timeout_s:g} s "
                                    "(serve.request_timeout_s)", "request")
@@ -235,11 +250,15 @@ class BearerAuth:
         return await self.app(scope, receive, send)
 
 
-def create_app(predictor: Predictor, cfg: ServeConfig, model_info: dict, token: str | None = None) -> FastAPI:
+def create_app(predictor: Predictor, cfg: ServeConfig, model_info: dict, token: str | None = None,
+               allowed: frozenset[str] = frozenset(("127.0.0.1", "localhost", "::1"))) -> FastAPI:
+    """`allowed`: the `Host` names served (serve/guard.py `allowed_hosts`)."""
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         app.state.batcher = Batcher(predictor, cfg.max_batch_images, cfg.max_batch_boxes, cfg.batch_wait_ms / 1000.0,
                                     cfg.max_queue, cfg.model_threads)
+        app.state.pixels = PixelBudget(cfg.max_decoded_pixels, cfg.request_timeout_s / 2)
+        quiet_emfile(asyncio.get_running_loop())
         yield
         app.state.batcher.close()      # uvicorn has drained the requests in flight by now
 
@@ -253,11 +272,13 @@ def create_app(predictor: Predictor, cfg: ServeConfig, model_info: dict, token: 
     app.add_api_route("/v1/model", lambda: model_info, methods=["GET"],
                       summary="Checkpoint and backbone ids and sha256, recipe, device, dtype, limits")
     app.add_api_route("/v1/stats", lambda: {"batches": app.state.batcher.batches,
-                                            "images": app.state.batcher.images},
+                                            "images": app.state.batcher.images,
+                                            "decoded_pixels_peak": app.state.pixels.peak},
                       methods=["GET"], summary="Backbone passes run and the images in them (the batching achieved)")
     app.add_api_route("/", lambda: FileResponse(STATIC / "index.html"), methods=["GET"], include_in_schema=False)
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
     app.add_middleware(BodyLimit, limit=cfg.max_request_bytes)
     if token is not None:
-        app.add_middleware(BearerAuth, token=token)       # outermost: a refused client sends no body
+        app.add_middleware(BearerAuth, token=token)       # outside the body limit: a refused client sends no body
+    app.add_middleware(HostGuard, allowed=allowed, token=token, respond=error_response)   # outermost
     return app

@@ -8,19 +8,24 @@ request field named in the message.
 
 from __future__ import annotations
 
+import asyncio
 import base64
 import binascii
 import io
-import json
 import math
 
 import cv2
 import numpy as np
 
+from ..bounded import JSONError, loads_json, short
 from ..data import images
 from ..data.images import Photo
 from ..errors import MocaError
 from ..predictor import check_boxes, check_K
+from .batcher import Busy
+
+# A string field of a detection echoed back in the answer (an id, a category name).
+MAX_ECHO_CHARS = 256
 
 
 class BadRequest(Exception):
@@ -67,13 +72,29 @@ def decode_base64(text, field: str) -> bytes:
 
 
 def parse_json(text, field: str):
-    """A JSON form field (or a value already parsed from a JSON body)."""
+    """A JSON form field or body (or a value already parsed from a JSON body), through the CLI's one bounded
+    reader: nesting past MAX_DEPTH, NaN/Infinity and numbers past a float's range are a 400, not a 500."""
     if not isinstance(text, (str, bytes)):
         return text
     try:
-        return json.loads(text)
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise BadRequest(field, f"not valid JSON ({exc})") from None
+        return loads_json(text, allow_nan=False)
+    except JSONError as exc:
+        raise BadRequest(field, f"not valid JSON ({exc.msg}{exc.where})") from None
+
+
+def echoed(value, field: str):
+    """A detection's id / category_id / image_id / score, echoed in the answer: a number, a string or null
+    of bounded size (a 300-deep list or a 10**400 would break the answer's JSON writer)."""
+    if value is None or isinstance(value, bool):
+        return value
+    if isinstance(value, int) and -(1 << 63) <= value < (1 << 64):
+        return value
+    if isinstance(value, float) and math.isfinite(value):
+        return value
+    if isinstance(value, str) and len(value) <= MAX_ECHO_CHARS:
+        return value
+    raise BadRequest(field, f"expected a number or a string of at most {MAX_ECHO_CHARS} characters, "
+                            f"got {short(value, 40)}")
 
 
 def parse_boxes(value, max_boxes: int, field: str = "boxes") -> np.ndarray:
@@ -87,7 +108,7 @@ def parse_boxes(value, max_boxes: int, field: str = "boxes") -> np.ndarray:
         if (not isinstance(box, list) or len(box) != 4
                 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
                            for v in box)):
-            raise BadRequest(field, f"box {i}: expected 4 finite numbers x1, y1, x2, y2, got {json.dumps(box)[:80]}")
+            raise BadRequest(field, f"box {i}: expected 4 finite numbers x1, y1, x2, y2, got {short(box, 80)}")
     return np.asarray(value, dtype=np.float64)
 
 
@@ -104,12 +125,14 @@ def parse_detections(value, max_boxes: int, min_score: float, field: str = "dete
             raise BadRequest(field, f"detection {i}: expected an object with 'bbox': [x, y, w, h]")
         [(x, y, w, h)] = parse_boxes([det["bbox"]], 1, f"{field}[{i}].bbox")
         score = det.get("score")
-        if score is not None and (isinstance(score, bool) or not isinstance(score, (int, float))):
-            raise BadRequest(f"{field}[{i}].score", f"expected a number, got {json.dumps(score)[:40]}")
+        if score is not None and (isinstance(score, bool) or not isinstance(score, (int, float))
+                                  or not math.isfinite(score)):
+            raise BadRequest(f"{field}[{i}].score", f"expected a finite number, got {short(score, 40)}")
         if score is not None and score < min_score:
             continue
         boxes.append([x, y, x + w, y + h])
-        meta.append({"detection": i, **{k: det[k] for k in ("score", "category_id", "image_id", "id") if k in det}})
+        meta.append({"detection": i, **{k: echoed(det[k], f"{field}[{i}].{k}")
+                                        for k in ("score", "category_id", "image_id", "id") if k in det}})
     if not boxes:
         raise BadRequest(field, f"no detection scores at least {min_score:g} (serve.min_score)")
     return np.asarray(boxes, dtype=np.float64), meta
@@ -152,3 +175,33 @@ def parse_flag(value, field: str) -> bool:
     if text in ("1", "true", "yes", "on"):
         return True
     raise BadRequest(field, f"expected true or false, got {text[:40]!r}")
+
+
+class PixelsBusy(Busy):
+    """The decoded-pixel budget stayed full for the wait allowed: a 503 like a full queue."""
+
+
+class PixelBudget:
+    """The decoded pixels the whole worker may hold at once (`serve.max_decoded_pixels`): an 8000x5000 PNG of
+    39 KB costs 120 MB decoded, so `max_queue` of them could take gigabytes. A request takes its image's
+    pixels (from the header) before decoding and gives them back once answered; past the budget it waits,
+    and after `wait_s` it is a 503 (`Busy`) without having decoded anything."""
+
+    def __init__(self, total_pixels: int, wait_s: float):
+        self.total, self.wait_s, self.used, self.peak = int(total_pixels), float(wait_s), 0, 0
+        self._cond = asyncio.Condition()
+
+    async def take(self, pixels: int) -> None:
+        async with self._cond:
+            try:
+                await asyncio.wait_for(self._cond.wait_for(lambda: self.used + pixels <= self.total), self.wait_s)
+            except TimeoutError:
+                raise PixelsBusy(f"{self.used} decoded pixels in hand, the budget is {self.total} "
+                           f"(serve.max_decoded_pixels)") from None
+            self.used += pixels
+            self.peak = max(self.peak, self.used)
+
+    async def give(self, pixels: int) -> None:
+        async with self._cond:
+            self.used -= pixels
+            self._cond.notify_all()

@@ -20,6 +20,9 @@ class ServeConfig:
     model_threads: int   # threads per worker running batches, side by side on one model copy
     max_request_bytes: int   # the whole request body
     max_image_pixels: int   # width x height from the image header
+    max_decoded_pixels: int   # decoded pixels all requests of a worker hold at once; wait, then 503 beyond
+    head_timeout_s: float   # a connection's request head must be in within this (silent/slow-header clients)
+    keep_alive_s: int   # an idle keep-alive connection is closed after this
     max_boxes: int   # boxes or detections per request
     request_timeout_s: float   # queue wait + network pass
     max_queue: int   # requests admitted (decoding, waiting or running) per worker; 503 beyond

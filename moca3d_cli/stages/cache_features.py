@@ -195,7 +195,8 @@ def _run(prepared: Path, backbone_path: Path, out: Path, cfg: FeaturesConfig, sh
     index, count = shard
     start, stop = shard_rows(samples.num_images, index, count)
     # every image this shard reads, kept inside the images root, checked before the backbone loads
-    paths = image_paths(samples.images_root, samples.file_path[start:stop], str(prepared / SAMPLES_FILE))
+    paths = image_paths(samples.images_root, samples.file_path[start:stop], str(prepared / SAMPLES_FILE),
+                        samples.confine_symlinks)
     net, batch_size = _load_net(backbone_path, cfg)
     attrs = _attrs(net, prepared_manifest, cfg, samples)
 

@@ -29,6 +29,7 @@ from ..artifacts import read_manifest, write_atomic
 from ..console import PlainTable, print_table
 from ..errors import MocaError
 from ..metrics import METRIC_TABLE
+from ..text import printable
 from . import eval_report as report
 
 PAPER_SOURCES = {"KITTI": "KITTI", "nuScenes": "nuScenes", "Objectron": "Objectron", "ARKitScenes": "ARKitScenes",
@@ -104,7 +105,8 @@ def collect_rows(runs: list[Path], baseline: bool = True, labels: list[str] | No
         if first is None:
             first = (run, *key)
         _check_same(run, key, first)
-        name = labels[k] if labels else metrics.get("model_name") or Path(metrics["source"]["path"]).name
+        # a label or model name is shown in a terminal and written into .md/.tex/.csv: control characters escaped
+        name = printable(labels[k] if labels else metrics.get("model_name") or Path(metrics["source"]["path"]).name)
         extra = int((metrics.get("matching") or {}).get("n_extra", 0))
         rows.append(Row(name, run, {"datasets": metrics["datasets"], "total": metrics["total"]}, extra))
         if "cube" in metrics:
@@ -281,7 +283,7 @@ def csv_text(rows: list[Row]) -> str:
         for label, source in columns(rows):
             block = _block(r, source)
             if block is not None:
-                writer.writerow([_csv_cell(c) for c in [r.name, str(r.run), label, block.get("n"),
+                writer.writerow([_csv_cell(c) for c in [r.name, printable(r.run), label, block.get("n"),
                                                         block.get("n_missed", 0), r.extra if source is None else "",
                                                         *[_fmt(_value(r, source, k)) for k in keys]]])
     return buf.getvalue()

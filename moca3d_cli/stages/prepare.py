@@ -49,6 +49,9 @@ class PrepareConfig(FilterConfig):
     sam2_checkpoint: Optional[str]
     device: Optional[str]
     splits: list[str]
+    # true: a file_path whose symlinks lead out of --images-root is refused too (a root others can write to);
+    # false: symlinks inside the root are followed wherever they point (Omni3D's datasets/ set-up)
+    confine_symlinks: bool
 
 
 @dataclass
@@ -136,8 +139,8 @@ def process_file(file: Omni3DFile, cfg: PrepareConfig, filler=None, images_root:
     order = canonical_order(uv)
 
     reason = np.full(n, KEPT, dtype=np.int16)
-    image_faults = {**file.images.faults, **({} if images_root is None
-                                             else image_file_faults(images_root, file.images.file_path))}
+    image_faults = {**file.images.faults, **({} if images_root is None else image_file_faults(
+        images_root, file.images.file_path, cfg.confine_symlinks))}
     masks = {"missing_image": ~found, "bad_intrinsics": bad_intrinsics(K), "corner_z_le_0": corner_z_bad,
              **{name: np.append(bad, False)[lookup] for name, bad in image_faults.items()}, **ann.faults}
     apply_pre_box_rules(cfg, reason, masks, ann.category_name, quality)
@@ -189,7 +192,8 @@ def annotation_records(result: FileResult) -> list[dict]:
     return out
 
 
-def build_samples(results: list[FileResult], images_root: Path, letterbox_px: int) -> Samples:
+def build_samples(results: list[FileResult], images_root: Path, letterbox_px: int,
+                  confine_symlinks: bool = False) -> Samples:
     """Concatenate the kept rows of all files; the image table is the unique file paths, sorted."""
     paths = np.concatenate([np.asarray(r.file.images.file_path, dtype=object)[r.image_row]
                             for r in results]).astype(str)
@@ -235,7 +239,7 @@ def build_samples(results: list[FileResult], images_root: Path, letterbox_px: in
         box_source=cat(lambda r: r.box_source).astype(str),
         file_path=table,
         width=width[first], height=height[first], image_id=image_id[first],
-        images_root=str(images_root), letterbox_px=int(letterbox_px),
+        images_root=str(images_root), letterbox_px=int(letterbox_px), confine_symlinks=bool(confine_symlinks),
     )
 
 
@@ -386,7 +390,7 @@ def _prepare(cfg: PrepareConfig, omni3d: list, images_root: Path, out: Path, let
         results = [process_file(f, cfg, filler, images_root, letterbox_px=letterbox_px, boxes=table) for f in files]
         counts = [r.counts() for r in results]
         _check_kept(counts, images_root)
-        samples = build_samples(results, images_root, letterbox_px)
+        samples = build_samples(results, images_root, letterbox_px, cfg.confine_symlinks)
         report = {"reasons": list(REASONS), "files": counts, "total": _total(counts),
                   "images": samples.num_images, "samples": len(samples)}
         clock.lap("process")

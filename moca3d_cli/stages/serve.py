@@ -23,6 +23,7 @@ from ..console import log
 from ..devices import configure_threads, free_cores
 from ..errors import MocaError
 from ..recipe_loader import from_dict, to_dict
+from ..serve.guard import allowed_hosts as allowed
 from ..serve.settings import ServeConfig
 
 ENV_SETTINGS = "MOCA3D_SERVE_SETTINGS"     # JSON handed from `moca3d serve` to each worker process
@@ -46,6 +47,12 @@ def check_exposure(host: str, token: str | None, no_auth: bool) -> None:
     if not is_loopback(host) and token is None and not no_auth:
         raise MocaError(f"--host {host}: other machines can reach this address; pass --token SECRET (clients send "
                         f"'Authorization: Bearer SECRET') or --no-auth to serve it open")
+
+
+def check_budget(cfg: ServeConfig) -> None:
+    if cfg.max_decoded_pixels < cfg.max_image_pixels:
+        raise MocaError(f"serve.max_decoded_pixels = {cfg.max_decoded_pixels} is under serve.max_image_pixels = "
+                        f"{cfg.max_image_pixels}: the largest picture allowed could never be decoded; raise it")
 
 
 def check_port_free(host: str, port: int) -> None:
@@ -90,10 +97,12 @@ def load(settings: dict):
 def create_app_from_env():
     """uvicorn's factory in each worker process: load this worker's model copy, then serve it."""
     from ..serve.app import create_app
+    from ..serve.connections import configure
 
     settings = json.loads(os.environ[ENV_SETTINGS])
     predictor, cfg, info = load(settings)
-    return create_app(predictor, cfg, info, settings.get("token"))
+    configure(cfg.head_timeout_s)
+    return create_app(predictor, cfg, info, settings.get("token"), allowed(cfg.host, settings["allowed_hosts"]))
 
 
 def load_error(settings: dict) -> str | None:
@@ -113,16 +122,22 @@ def check_loads(settings: dict) -> None:
 
 
 def run_serve(cfg: ServeConfig, checkpoint: str, backbone: str, *, token: str | None = None, no_auth: bool = False,
-              recipe: str = "omni3d_paper") -> None:
-    """Serve until SIGTERM or Ctrl-C."""
+              recipe: str = "omni3d_paper", allowed_hosts: list[str] | None = None) -> None:
+    """Serve until SIGTERM or Ctrl-C; `allowed_hosts`: `Host` names served besides loopback ones (serve/guard.py)."""
     import uvicorn
 
+    from ..serve.connections import configure, raise_file_limit
+
     check_exposure(cfg.host, token, no_auth)
+    check_budget(cfg)
     check_port_free(cfg.host, cfg.port)
+    raise_file_limit()
     settings = {"cfg": to_dict(cfg), "checkpoint": str(checkpoint), "backbone": str(backbone), "token": token,
-                "recipe": recipe}
+                "recipe": recipe, "allowed_hosts": list(allowed_hosts or [])}
+    # h11 protocol with a deadline for each request head, uvicorn's keep-alive timeout for idle connections
+    # (serve/connections.py): neither a silent nor a one-byte-a-second client holds a socket for long.
     common = {"host": cfg.host, "port": cfg.port, "timeout_graceful_shutdown": int(cfg.request_timeout_s) + 5,
-              "log_level": "warning"}
+              "log_level": "warning", "http": configure(cfg.head_timeout_s), "timeout_keep_alive": cfg.keep_alive_s}
     if cfg.workers == 1:
         predictor, cfg, info = load(settings)
     else:
@@ -135,7 +150,8 @@ def run_serve(cfg: ServeConfig, checkpoint: str, backbone: str, *, token: str | 
     if cfg.workers == 1:
         from ..serve.app import create_app
 
-        uvicorn.run(create_app(predictor, cfg, info, token), **common)
+        app = create_app(predictor, cfg, info, token, allowed(cfg.host, settings["allowed_hosts"]))
+        uvicorn.run(app, **common)
         return
     os.environ[ENV_SETTINGS] = json.dumps(settings)
     uvicorn.run("moca3d_cli.stages.serve:create_app_from_env", factory=True, workers=cfg.workers, **common)

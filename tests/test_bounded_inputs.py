@@ -2,6 +2,7 @@
 JSON nested 200,000 deep (RecursionError before), `/dev/zero` (MemoryError), a FIFO (a hang), a sparse file
 claiming gigabytes."""
 
+import json
 import os
 import signal
 from contextlib import contextmanager
@@ -99,3 +100,37 @@ def test_a_jsonl_line_longer_than_a_record_is_refused(tmp_path):
     with open(path, "wb") as f:
         f.truncate(1 << 30)          # one 1 GiB "line" of NUL bytes
     assert "longer than" in _refused(read_predictions, path)
+
+
+def test_a_small_file_reads_under_an_address_space_limit(tmp_path):
+    """Batch schedulers set RLIMIT_AS (`ulimit -v 6000000`): reading a 124 KB JSON must not reserve the 8 GiB
+    bound up front, nor a JSON-lines file its 16 MiB line bound."""
+    import resource
+    import subprocess
+    import sys
+
+    doc = tmp_path / "small.json"
+    doc.write_text(json.dumps({"images": [{"id": i, "file_path": f"x/{i:06d}.jpg"} for i in range(3000)]}))
+    lines = tmp_path / "small.jsonl"
+    lines.write_text("".join(json.dumps({"id": i}) + "\n" for i in range(100)))
+    script = ("import sys\nfrom moca3d_cli.bounded import iter_lines, read_json\n"
+              "print(len(read_json(sys.argv[1], 'x')['images']), sum(1 for _ in iter_lines(sys.argv[2], 'y')))\n")
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_AS, (6_000_000 * 1024, 6_000_000 * 1024))
+
+    done = subprocess.run([sys.executable, "-c", script, str(doc), str(lines)], capture_output=True, text=True,
+                          preexec_fn=limit, timeout=120)
+    assert done.returncode == 0 and done.stdout.split() == ["3000", "100"], done.stderr[-2000:]
+
+
+@pytest.mark.parametrize("digits", [400, 5000])
+def test_huge_integers_are_floats_in_files_and_refused_in_strict_json(digits):
+    from moca3d_cli.bounded import JSONError, loads_json
+
+    text = '{"id": 1%s, "v": [-1%s]}' % ("0" * (digits - 1), "0" * (digits - 1))
+    got = loads_json(text.replace("}", ', "n": NaN}'))       # the Python-parser path (NaN) of a file
+    assert got["id"] == float("inf") and got["v"] == [float("-inf")]
+    with pytest.raises(JSONError, match="too large"):
+        loads_json(text, allow_nan=False)
+    assert loads_json('{"id": 123456789012345678901}') == {"id": 1.2345678901234568e20}

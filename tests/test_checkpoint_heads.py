@@ -47,3 +47,26 @@ def test_eval_takes_model_nhead_for_such_a_checkpoint(small_pipeline, tmp_path, 
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1
     assert "only model.nhead" in err[0]
+
+
+@pytest.mark.parametrize("dtype", [torch.int32, torch.int64, torch.bool])
+def test_a_float_weight_stored_as_an_integer_is_refused(tmp_path, one_thread, dtype):
+    """`box_embedding.id_embed.weight` as int32 loaded truncated before (exit 0, corner 0 moved 10 px)."""
+    from safetensors.torch import save_file
+
+    from moca3d_cli.model import save_checkpoint
+
+    cfg = model_config(feature_channels=32, **TWO_HEADS)
+    torch.manual_seed(0)
+    good = save_checkpoint(tmp_path / "good.safetensors", build_model(cfg).eval(), cfg)
+    from safetensors import safe_open
+    with safe_open(str(good), framework="pt") as f:
+        state, meta = {k: f.get_tensor(k) for k in f.keys()}, f.metadata()
+    key = next(k for k in state if k.startswith("box_embedding.") and k.endswith("weight"))
+    state[key] = (state[key] * 100).to(dtype)
+    save_file(state, str(tmp_path / "bad.safetensors"), metadata=meta)
+    with pytest.raises(MocaError, match=f"key '{key}' is stored as {str(dtype).removeprefix('torch.')}"):
+        load_model(tmp_path / "bad.safetensors")
+    state[key] = state[key].to(torch.float16)             # another float precision is the same weight
+    save_file(state, str(tmp_path / "half.safetensors"), metadata=meta)
+    load_model(tmp_path / "half.safetensors")

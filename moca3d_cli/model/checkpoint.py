@@ -21,6 +21,7 @@ import torch
 from torch import nn
 
 from ..artifacts import atomic_path
+from ..bounded import JSONError, loads_json
 from ..errors import MocaError
 from ..recipe_loader import from_dict, load_sections, to_dict
 from .cube import CubeConfig, MoCA3DCube
@@ -173,9 +174,9 @@ def load_model(path_or_state_dict, **config_overrides) -> MoCA3D:
 def _recorded_config(meta: dict, key: str, cls, source: str):
     """A config dataclass stored as JSON in the safetensors metadata under `key`."""
     try:
-        recorded = json.loads(meta[key])
-    except json.JSONDecodeError:
-        raise MocaError(f"{source}: metadata '{key}' is not valid JSON") from None
+        recorded = loads_json(meta[key], allow_nan=False)
+    except JSONError as exc:
+        raise MocaError(f"{source}: metadata '{key}' is not valid JSON ({exc.msg})") from None
     return from_dict(cls, recorded, f"{source} metadata")
 
 
@@ -249,4 +250,9 @@ def check_state_dict(model: nn.Module, state: Mapping[str, torch.Tensor], source
         if tuple(state[key].shape) != tuple(ref.shape):
             raise MocaError(f"{source}: key '{key}' has shape {list(state[key].shape)}, "
                             f"the model config expects {list(ref.shape)}")
+        # load_state_dict casts whatever it gets: a float weight stored as int32 would load truncated, and
+        # move corners by pixels without a word. Any float precision is a float weight; integers stay integers.
+        if state[key].is_floating_point() != ref.is_floating_point() or state[key].is_complex() != ref.is_complex():
+            raise MocaError(f"{source}: key '{key}' is stored as {str(state[key].dtype).removeprefix('torch.')}, "
+                            f"the model's is {str(ref.dtype).removeprefix('torch.')}; not a checkpoint of this model")
 

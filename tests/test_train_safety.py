@@ -207,3 +207,72 @@ def test_out_of_range_on_resume_is_refused_before_the_run_changes(small_pipeline
     assert main(_train_args(p, out, "--resume", "train.ema_decay=5")) == 1
     assert "train.ema_decay must be in [0, 1), got 5" in _one_line_error(capsys)
     assert sorted((q.relative_to(out), q.stat().st_mtime_ns) for q in out.rglob("*")) == before
+
+
+class _FillsUp:
+    """A file that takes `room` bytes, then fails as a full disk does."""
+
+    def __init__(self, f, room: int):
+        self.f, self.room = f, room
+
+    def write(self, data) -> int:
+        if self.room < len(data):
+            raise OSError(28, os.strerror(28))
+        self.room -= len(data)
+        return self.f.write(data)
+
+    def __getattr__(self, name):
+        return getattr(self.f, name)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.f.close()
+
+
+def _disk_fills_while_saving_the_state(monkeypatch):
+    from moca3d_cli.stages.train import rundir
+
+    monkeypatch.setattr(rundir, "open", lambda path, mode: _FillsUp(open(path, mode), 4096), raising=False)
+
+
+def test_a_full_disk_while_saving_the_state_is_one_oserror_and_no_temporary(tmp_path, monkeypatch):
+    from moca3d_cli.artifacts import filesystem_error
+    from moca3d_cli.stages.train.rundir import save_state
+
+    _disk_fills_while_saving_the_state(monkeypatch)
+    target = tmp_path / "last.state.pt"
+    with pytest.raises(OSError) as caught:
+        save_state({"weights": torch.zeros(100_000)}, target)
+    assert caught.value.errno == 28 and caught.value.filename == str(target)
+    assert "\n" not in filesystem_error(caught.value) and list(tmp_path.iterdir()) == []
+
+
+def test_train_on_a_full_disk_is_one_line_and_a_killed_writers_temporary_is_removed(small_pipeline, tmp_path,
+                                                                                    capsys, monkeypatch):
+    p = small_pipeline
+    out = tmp_path / "run"
+    _disk_fills_while_saving_the_state(monkeypatch)
+    assert main(_train_args(p, out, "--recipe", "omni3d_paper", *tiny_overrides(p.channels, epochs=1))) == 1
+    err = _one_line_error(capsys)
+    assert "last.state.pt: cannot write" in err and "free some space" in err, err
+    assert not [f for f in (out / "checkpoints").iterdir() if ".tmp-" in f.name]
+    monkeypatch.undo()
+    dead = out / "checkpoints" / ".last.state.pt.tmp-999999999"     # SIGKILL mid-write leaves one of these
+    dead.write_bytes(b"")
+    assert main(_train_args(p, out, "--recipe", "omni3d_paper", *tiny_overrides(p.channels, epochs=1))) == 0
+    assert not dead.exists()
+
+
+def test_only_the_temporaries_of_dead_writers_are_removed(tmp_path):
+    from moca3d_cli.stages.train.rundir import remove_dead_temporaries
+
+    dead = tmp_path / ".last.state.pt.tmp-999999999"
+    mine = tmp_path / f".last.safetensors.tmp-{os.getpid()}"
+    alive = tmp_path / f".best.safetensors.tmp-{os.getppid()}"
+    kept = tmp_path / "last.state.pt"
+    for f in (dead, mine, alive, kept):
+        f.write_bytes(b"")
+    remove_dead_temporaries(tmp_path)
+    assert sorted(f.name for f in tmp_path.iterdir()) == sorted([mine.name, alive.name, kept.name])

@@ -12,7 +12,9 @@ part of it, `load_cube_model` the whole.
 from __future__ import annotations
 
 import dataclasses
+import errno
 import json
+import os
 import re
 from pathlib import Path
 from typing import Any, Mapping
@@ -68,7 +70,13 @@ def save_checkpoint(path, model: nn.Module, config: MoCA3DConfig | None = None,
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path) as tmp:
-        save_file(state, str(tmp), metadata=meta)
+        try:
+            save_file(state, str(tmp), metadata=meta)
+        except Exception as exc:
+            # safetensors reports a full disk as its own error type: the OSError the CLI shows as one line
+            if "os error 28" in str(exc) or "No space left" in str(exc):
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path)) from None
+            raise
     return path
 
 

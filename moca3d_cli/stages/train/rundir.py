@@ -93,14 +93,59 @@ def start_out(out: Path, recipe: TrainRecipe, replace: bool) -> None:
             else:
                 child.unlink()
     (out / "checkpoints").mkdir(parents=True, exist_ok=True)
+    remove_dead_temporaries(out / "checkpoints")
     (out / MANIFEST_FILE).unlink(missing_ok=True)   # incomplete again until the schedule ends
     write_atomic(out / CONFIG_FILE, dump_yaml(recipe))
 
 
 # -- the resume state -----------------------------------------------------------------------------------
+class _KeepsWriteErrors:
+    """A file for torch.save that remembers the OSError its write raised: torch's zip writer turns it into a
+    RuntimeError (`basic_ios::clear: iostream error`, `unexpected pos`) that no longer says "disk full"."""
+
+    def __init__(self, f, name: Path):
+        self.f, self.name, self.error = f, name, None
+
+    def write(self, data) -> int:
+        try:
+            return self.f.write(data)
+        except OSError as exc:
+            self.error = OSError(exc.errno, exc.strerror, str(self.name))
+            raise
+
+    def flush(self) -> None:
+        self.f.flush()
+
+
 def save_state(state: dict, path: Path) -> None:
-    with atomic_path(path) as tmp:
-        torch.save(state, tmp)
+    """The resume state, atomically; a disk that fills meanwhile is the OSError naming `path` (one line from
+    the CLI), and the temporary file is gone."""
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        out = _KeepsWriteErrors(f, path)
+        try:
+            torch.save(state, out)
+        except RuntimeError:
+            if out.error is not None:
+                raise out.error from None
+            raise
+
+
+def remove_dead_temporaries(folder: Path) -> None:
+    """The `.NAME.tmp-PID` files of writers killed mid-write (SIGKILL leaves a 0-byte `.last.state.pt.tmp-PID`)."""
+    for tmp in folder.glob(".*.tmp-*"):
+        pid = tmp.name.rpartition(".tmp-")[2]
+        if pid.isdigit() and int(pid) != os.getpid() and not _alive(int(pid)):
+            tmp.unlink(missing_ok=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def load_state(path: Path, world_size: int, epochs: int) -> dict:

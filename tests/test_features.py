@@ -60,10 +60,12 @@ def make_prepared(tmp_path: Path, sizes=SIZES, name="prepared", recorded=None, f
     samples = Samples(
         ann_id=np.arange(n, dtype=np.int64), image_index=np.arange(n, dtype=np.int64),
         dataset=np.array(["SUNRGBD"] * n), split=np.array(["train"] * n),
-        corners_norm=z((n, 8, 2), np.float32), box_norm=z((n, 4), np.float32), depth_virtual=z((n, 8), np.float32),
-        depth_m=z((n, 8), np.float32), K=np.tile(np.eye(3, dtype=np.float32), (n, 1, 1)),
+        corners_norm=z((n, 8, 2), np.float32), box_norm=z((n, 4), np.float32),
+        depth_virtual=np.ones((n, 8), np.float32), depth_m=np.ones((n, 8), np.float32),
+        K=np.tile(np.eye(3, dtype=np.float32), (n, 1, 1)),
         bbox3d_cam=z((n, 8, 3), np.float32), corner_order=np.tile(np.arange(8, dtype=np.int8), (n, 1)),
-        letterbox=z((n, 4), np.float32), box_px=z((n, 4), np.float32), box_source=np.array(["annotated"] * n),
+        letterbox=np.tile(np.float32([1, 0, 0, 0]), (n, 1)), box_px=z((n, 4), np.float32),
+        box_source=np.array(["annotated"] * n),
         file_path=np.array(file_paths or files), width=widths, height=heights, image_id=np.arange(n, dtype=np.int64),
         images_root=str(root), letterbox_px=side_px or letterbox_px(), confine_symlinks=confine_symlinks)
     out = tmp_path / name

@@ -1,5 +1,6 @@
 """The samples.h5 writer and reader (`moca3d_cli.data.samples`)."""
 
+import h5py
 import numpy as np
 import pytest
 
@@ -16,12 +17,13 @@ def _random_samples(m=7, n_images=3, seed=0):
         split=np.array(["train", "test", "val"] * m)[:m],
         corners_norm=rng.random((m, 8, 2), dtype=np.float32),
         box_norm=rng.random((m, 4), dtype=np.float32),
-        depth_virtual=rng.random((m, 8), dtype=np.float32),
-        depth_m=rng.random((m, 8), dtype=np.float32),
-        K=rng.random((m, 3, 3), dtype=np.float32),
+        depth_virtual=rng.random((m, 8), dtype=np.float32) + 0.1,
+        depth_m=rng.random((m, 8), dtype=np.float32) + 0.1,
+        K=np.concatenate([rng.random((m, 2, 3), dtype=np.float32) + 0.5, np.tile(np.float32([[0, 0, 1]]), (m, 1, 1))],
+                         axis=1),
         bbox3d_cam=rng.random((m, 8, 3), dtype=np.float32),
         corner_order=np.tile(np.arange(8, dtype=np.int8), (m, 1)),
-        letterbox=rng.random((m, 4), dtype=np.float32),
+        letterbox=rng.random((m, 4), dtype=np.float32) + 0.1,
         box_px=rng.random((m, 4), dtype=np.float32),
         box_source=np.array(["annotated"] * m),
         file_path=np.array([f"KITTI/img_{i}.jpg" for i in range(n_images)]),
@@ -64,3 +66,30 @@ def test_errors_are_one_line(tmp_path):
         read_samples(tmp_path / "s.h5", split="nosuch")
     with pytest.raises(MocaError, match="incomplete artifact"):
         read_samples(tmp_path)
+
+
+def _edit(path, name, change):
+    with h5py.File(path, "r+") as f:
+        values = f[name][...]
+        del f[name]
+        f.create_dataset(name, data=change(values))
+
+
+@pytest.mark.parametrize("name, change, message", [
+    ("bbox3d_cam", lambda a: np.where(np.arange(len(a))[:, None, None] == 3, np.nan, a), "'bbox3d_cam' row 3"),
+    ("K", lambda a: np.where(np.arange(len(a))[:, None, None] == 2, np.nan, a), "'K' row 2"),
+    ("K", lambda a: np.where(np.arange(len(a))[:, None, None] == 4, 0, a).astype(np.float32), "'K' row 4"),
+    ("corners_norm", lambda a: np.where(np.arange(len(a))[:, None, None] == 1, np.inf, a), "'corners_norm' row 1"),
+    ("depth_m", lambda a: np.where(np.arange(len(a))[:, None] == 5, -5, a).astype(np.float32), "'depth_m' row 5"),
+    ("depth_m", lambda a: (a * 100).astype(np.int16), "'depth_m' is stored as int16"),
+    ("K", lambda a: a.astype(np.int32), "'K' is stored as int32"),
+])
+def test_values_no_prepare_writes_are_one_line_naming_field_and_row(tmp_path, name, change, message):
+    """NaN in samples.h5 crashed eval's drawing (ValueError: cannot convert float NaN to integer); depth_m as
+    int16 or a GT depth of -5 m scored 14,086 % and 21,890 % with exit 0."""
+    path = tmp_path / "samples.h5"
+    write_samples(path, _random_samples())
+    _edit(path, name, change)
+    with pytest.raises(MocaError) as caught:
+        read_samples(path)
+    assert message in str(caught.value) and "\n" not in str(caught.value), caught.value

@@ -146,12 +146,68 @@ def write_samples(path: Path, samples: Samples) -> None:
 
 
 def _read(group: h5py.Group, name: str, dtype, path: Path) -> np.ndarray:
+    """One dataset, its stored type checked: a float field stored as integers (depth_m as int16) would be
+    cast without a word and score 14,000 % depth errors; a number stored as text would not cast at all."""
+    where = f"{group.name.rstrip('/')}/{name}"
     if name not in group:
-        raise MocaError(f"{path}: dataset '{group.name.rstrip('/')}/{name}' missing; rebuild it with `moca3d prepare`")
+        raise MocaError(f"{path}: dataset '{where}' missing; rebuild it with `moca3d prepare`")
     ds = group[name]
+    stored, where = ds.dtype, where.lstrip("/")
     if dtype is str:
+        if h5py.check_string_dtype(stored) is None:
+            raise MocaError(f"{path}: field '{where}' is stored as {stored}, not text; rebuild it with "
+                            f"`moca3d prepare`")
         return np.asarray(ds.asstr()[...], dtype=str)
+    want = np.dtype(dtype).kind
+    if stored.kind != want and not (want == "i" and stored.kind == "u"):
+        raise MocaError(f"{path}: field '{where}' is stored as {stored}, expected {np.dtype(dtype).name}; "
+                        f"rebuild it with `moca3d prepare`")
     return np.asarray(ds[...], dtype=dtype)
+
+
+# Fields every value of which is > 0 in a prepared row (prepare drops the annotations that fail): name -> the fault.
+_POSITIVE = {
+    "depth_m": "a corner depth <= 0 (prepare drops corners at or behind the camera)",
+    "depth_virtual": "a virtual depth <= 0",
+}
+
+
+def _first_bad(samples: Samples) -> tuple[str, np.ndarray, str] | None:
+    """(field, bad-row mask, what is wrong) of the first field some row of which no prepare could write."""
+    for name, (dtype, _) in ROW_FIELDS.items():
+        if dtype is np.float32:
+            arr = getattr(samples, name)
+            bad = ~np.isfinite(arr.reshape(len(arr), -1)).all(axis=1)
+            if bad.any():
+                return name, bad, "not finite"
+    for name, what in _POSITIVE.items():
+        bad = (getattr(samples, name) <= 0).any(axis=1)
+        if bad.any():
+            return name, bad, what
+    K = samples.K
+    bad = (K[:, 0, 0] <= 0) | (K[:, 1, 1] <= 0) | (np.abs(K[:, 2] - (0, 0, 1)) > 1e-6).any(axis=1)
+    if bad.any():
+        return "K", bad, "not a camera (fx, fy > 0, last row [0, 0, 1])"
+    if (samples.letterbox[:, 0] <= 0).any():
+        return "letterbox", samples.letterbox[:, 0] <= 0, "a letterbox scale <= 0"
+    return None
+
+
+def check_values(samples: Samples, path: Path) -> None:
+    """One MocaError line naming the field and the first row (and its annotation) whose value no prepare
+    writes: not finite, a depth <= 0, a K that is no camera, an image size <= 0. NaN corners would crash
+    the eval drawing; a negative depth would score as a 22,000 % error."""
+    found = _first_bad(samples)
+    if found is not None:
+        name, bad, what = found
+        i = int(np.flatnonzero(bad)[0])
+        raise MocaError(f"{path}: field '{name}' row {i} (annotation {int(samples.ann_id[i])}) is {what}, and "
+                        f"{int(bad.sum())} rows in all; rebuild it with `moca3d prepare`")
+    for name in ("width", "height"):
+        bad = getattr(samples, name) <= 0
+        if bad.any():
+            raise MocaError(f"{path}: field 'images/{name}' row {int(np.flatnonzero(bad)[0])} is not a positive "
+                            f"size; rebuild it with `moca3d prepare`")
 
 
 def read_samples(prepared_dir_or_h5: str | Path, split: str | None = None) -> Samples:
@@ -188,6 +244,7 @@ def read_samples(prepared_dir_or_h5: str | Path, split: str | None = None) -> Sa
         samples.validate()
     except ValueError as exc:
         raise MocaError(f"{path}: {exc}") from None
+    check_values(samples, path)
     if split is not None:
         present = sorted(set(samples.split.tolist()))
         if split not in present:

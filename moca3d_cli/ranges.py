@@ -72,7 +72,7 @@ RANGES: dict[str, dict[str, Range]] = {
     # A picture reduced below 64 px is no picture (max_side_px=-5 once predicted from 1x1 pixels).
     "predict": {"batch_size": AT_LEAST_1, "decode_workers": AT_LEAST_0, "control_thickness_px": AT_LEAST_1,
                 "max_side_px": Range(64), "max_pixels": AT_LEAST_1, "max_file_mb": POSITIVE,
-                "head_memory_mb": POSITIVE},
+                "head_memory_mb": POSITIVE, "max_boxes_per_image": AT_LEAST_1},
     # A zero limit would refuse every request; a negative wait or Retry-After means nothing.
     "serve": {"port": Range(1, 65535), "request_timeout_s": POSITIVE, "head_timeout_s": POSITIVE,
               **dict.fromkeys(("workers", "threads", "model_threads", "max_request_bytes", "max_image_pixels",

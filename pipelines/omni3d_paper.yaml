@@ -180,6 +180,8 @@ predict:
   max_pixels: 100000000          # a header declaring more: a JPEG is decoded at 1/2..1/8, anything else refused
   max_file_mb: 512               # a larger picture file is refused before it is read
   head_memory_mb: 1024           # the head's working memory: boxes go through it in chunks that fit (docs/predict.md)
+  # detections of one picture beyond this: the highest-scoring are kept, with a line (typed boxes: an error)
+  max_boxes_per_image: 1000
   # warn below this letterbox-frame box area; null: prepare.min_area_px (the smallest box training saw)
   min_box_area_px: null
 

@@ -24,7 +24,14 @@ from ..errors import MocaError
 from ..geometry import letterbox_image
 from ..model.backbone import checkpoint_file
 from ..predictor import box_results, check_boxes
-from .predict_many import JSON_DIGITS, Detection, clip_detections, read_detections, run_predict_many
+from .predict_many import (
+    JSON_DIGITS,
+    Detection,
+    cap_detections,
+    clip_detections,
+    read_detections,
+    run_predict_many,
+)
 from .predict_output import detection_fields, overlay_labels, round_floats, write_control, write_png
 from .predict_setup import (
     PredictConfig,
@@ -91,6 +98,8 @@ def _image_boxes(cfg: PredictConfig, image: Path, photo, boxes, ids, detections:
     """(boxes (N, 4), their Detections, the box ids) of the one image: typed or from a box file, or its
     detections in a COCO results file (clipped to the picture, as a folder run does)."""
     if detections is None:
+        cap_detections([Detection(i, tuple(b), None, None) for i, b in enumerate(boxes)], cfg.max_boxes_per_image,
+                       str(image))
         check_boxes(boxes, photo.width, photo.height, image)
         ids = list(ids or []) or list(range(len(boxes)))
         dets = [Detection(i, tuple(b), None, None) for i, b in enumerate(boxes)]
@@ -98,7 +107,7 @@ def _image_boxes(cfg: PredictConfig, image: Path, photo, boxes, ids, detections:
     if boxes:
         raise MocaError("predict: give one source of boxes: --detections or --box/--boxes, not both")
     found = read_detections(detections, cfg.min_score, cfg.categories).lookup(image.name, image, None)
-    box_arr, kept = clip_detections(found, photo)
+    box_arr, kept = clip_detections(cap_detections(found, cfg.max_boxes_per_image, str(image)), photo)
     if not kept:
         raise MocaError(f"{detections}: no detection for {image} (matched by file_name or image_id = its stem"
                         f"{', after --min-score/--categories' if cfg.min_score or cfg.categories else ''})")

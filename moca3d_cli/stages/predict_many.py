@@ -15,6 +15,7 @@ and skips the images already there.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -44,6 +45,8 @@ VIDEO_OVERLAY_FILE = "overlay.mp4"
 # Two more decimals than predictions.json (1e-5 px, 1e-6 m): a batched run can be checked against single calls.
 JSONL_EXTRA_DIGITS = 2
 JSON_DIGITS = 3               # predictions.json: pixels to 3 decimals, metres to 4, rotations to 6
+# A file name's limit on Linux/macOS file systems (ext4, XFS, APFS): a 255-byte picture name + `.png` is over.
+NAME_MAX_BYTES = 255
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".jp2", ".pgm", ".ppm", ".pnm")
 
 
@@ -191,6 +194,37 @@ def overlay_names(inputs: list[Path], entries: list[tuple[Path, str]]) -> dict[P
     return {path: path.absolute().relative_to(base).as_posix() for path, _ in entries}
 
 
+def fit_name(rel: str, suffix: str) -> str:
+    """`rel + suffix`, its last component shortened to fit NAME_MAX_BYTES when it does not: the name's start
+    and a hash of the whole, so that two long names sharing a start still get two files (and --resume the same)."""
+    head, _, last = rel.rpartition("/")
+    raw = os.fsencode(last)
+    if len(raw) + len(os.fsencode(suffix)) <= NAME_MAX_BYTES:
+        return rel + suffix
+    digest = hashlib.sha256(raw).hexdigest()[:16]
+    keep = NAME_MAX_BYTES - len(os.fsencode(suffix)) - len(digest) - 1
+    short_name = raw[:keep].decode("utf-8", "ignore")      # a character cut in two is dropped, not mangled
+    return (head + "/" if head else "") + f"{short_name}-{digest}{suffix}"
+
+
+def overlay_file(rel: str) -> str:
+    return fit_name(rel, ".png")
+
+
+def cap_detections(found: list[Detection], cap: int, name: str) -> list[Detection]:
+    """At most `cap` of a picture's detections, the highest-scoring, with a line saying so (10^6 boxes for one
+    image ran for minutes at gigabytes); boxes without scores (typed or from a box file) over the cap are an
+    error, as dropping some of them would be a guess."""
+    if len(found) <= cap:
+        return found
+    if any(d.score is None for d in found):
+        raise MocaError(f"{name}: {len(found)} boxes, over predict.max_boxes_per_image={cap}; split them or raise "
+                        f"the cap (predict.max_boxes_per_image=N)")
+    log(f"predict: {name}: {len(found)} detections, over predict.max_boxes_per_image={cap}: the {cap} "
+        f"highest-scoring are predicted (raise the cap to keep more)")
+    return sorted(found, key=lambda d: -d.score)[:cap]
+
+
 def _frames(path: Path) -> Iterator[tuple[int, np.ndarray]]:
     cap = cv2.VideoCapture(str(path))
     if not cap.isOpened():
@@ -215,8 +249,9 @@ def _video_fps(path: Path) -> float:
     return fps if fps and np.isfinite(fps) and fps > 0 else 25.0
 
 
-def read_done(path: Path) -> set:
-    """(image, frame) keys complete in a JSONL of an interrupted run; the file is cut back to whole images."""
+def read_done(path: Path, keep=lambda key: True) -> set:
+    """(image, frame) keys complete in a JSONL of an interrupted run and passing `keep` (e.g. its overlay was
+    written); the file is cut back to those images' lines, so the others are predicted again."""
     if not path.is_file():
         return set()
     raw = path.read_bytes()
@@ -230,7 +265,7 @@ def read_done(path: Path) -> set:
             raise MocaError(f"{path}: a line is not a predict record; not resumable (use another --out)") from None
         records.append((key, n, line))
         counts[key] = counts.get(key, 0) + 1
-    done = {key for key, n, _ in records if counts[key] == n}
+    done = {key for key, n, _ in records if counts[key] == n and keep(key)}
     if len(whole) != len(raw) or len(done) != len(counts):
         write_atomic(path, b"".join(line + b"\n" for key, _, line in records if key in done))
     return done
@@ -335,7 +370,8 @@ class _VideoSink:
         self.path = video
         name = self.names[video]
         self.target = (self.out / VIDEO_OVERLAY_FILE if self.single else
-                       self.out / OVERLAY_DIR / (name if name.lower().endswith(".mp4") else name + ".mp4"))
+                       self.out / OVERLAY_DIR / (fit_name(name[:-4], name[-4:]) if name.lower().endswith(".mp4")
+                                                 else fit_name(name, ".mp4")))
         self.target.parent.mkdir(parents=True, exist_ok=True)
 
     def write(self, rgb: np.ndarray) -> None:
@@ -390,8 +426,9 @@ def run_predict_many(cfg: PredictConfig, inputs: list[Path], out: Path, *, check
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
     (out / MANIFEST).unlink(missing_ok=True)       # incomplete until this run finishes
-    done = read_done(out / JSONL_FILE) if resume else set()
     names = overlay_names(inputs, entries)
+    done = read_done(out / JSONL_FILE, _overlay_written(out, names) if cfg.overlays else (lambda key: True)) \
+        if resume else set()
     sink = _VideoSink(out, len(videos) == 1, names) if cfg.overlays and videos else None
     run = _Batches(cfg, predictor, out, sink, K, len(done), names)
     total = None if videos else len(entries)
@@ -421,6 +458,15 @@ def run_predict_many(cfg: PredictConfig, inputs: list[Path], out: Path, *, check
     return stats
 
 
+def _overlay_written(out: Path, names: dict[Path, str]):
+    """--resume --overlays: a picture is done only when its overlay is on disk too (a run that failed writing
+    it, or was killed between its line and its overlay, predicts it again)."""
+    def keep(key) -> bool:
+        name = names.get(Path(key[0]))
+        return key[1] is not None or (name is not None and (out / OVERLAY_DIR / overlay_file(name)).is_file())
+    return keep
+
+
 def _box_source(cfg: PredictConfig, boxes, boxes_dir: Path | None, detections: Path | None):
     """Exactly one source of boxes: (the detections or None, the source the pictures' boxes come from)."""
     given = [name for name, v in (("--detections", detections), ("--box/--boxes FILE", boxes),
@@ -431,6 +477,9 @@ def _box_source(cfg: PredictConfig, boxes, boxes_dir: Path | None, detections: P
                         "picture)" + (f"; got {' and '.join(given)}" if given else ""))
     if cfg.decode_workers < 0:
         raise MocaError(f"predict.decode_workers={cfg.decode_workers}: must be 0 or more (threads decoding ahead)")
+    if boxes and len(boxes) > cfg.max_boxes_per_image:
+        cap_detections([Detection(i, tuple(b), None, None) for i, b in enumerate(boxes)], cfg.max_boxes_per_image,
+                       "--box/--boxes FILE")
     dets = read_detections(detections, cfg.min_score, cfg.categories) if detections is not None else None
     return dets, dets if dets is not None else BoxFiles(boxes_dir) if boxes_dir is not None else FixedBoxes(boxes)
 
@@ -454,7 +503,8 @@ class _Batches:
                  names: dict[Path, str]):
         self.cfg, self.predictor, self.out, self.sink, self.K, self.names = cfg, predictor, out, sink, K, names
         self.stats = {"images": 0, "frames": 0, "boxes": 0, "invalid_boxes": 0, "skipped_done": skipped_done,
-                      "bad_images": 0, "without_boxes": 0, "clipped_or_empty_dropped": 0, "small_boxes": 0}
+                      "bad_images": 0, "without_boxes": 0, "clipped_or_empty_dropped": 0, "small_boxes": 0,
+                      "over_cap_dropped": 0}
         self.bad: list[str] = []
         self.pending: list = []   # (item, prepared or None, kept detections) in input order, flushed in batches
 
@@ -474,8 +524,14 @@ class _Batches:
             return
         prepared, kept = None, []
         if item.photo is not None and item.detections:
-            box_arr, kept = clip_detections(item.detections, item.photo)
-            stats["clipped_or_empty_dropped"] += len(item.detections) - len(kept)
+            try:
+                capped = cap_detections(item.detections, self.cfg.max_boxes_per_image, item.name)
+            except MocaError as exc:          # a box file of its own for this picture, over the cap
+                self._skip(item.name, str(exc))
+                return
+            stats["over_cap_dropped"] += len(item.detections) - len(capped)
+            box_arr, kept = clip_detections(capped, item.photo)
+            stats["clipped_or_empty_dropped"] += len(capped) - len(kept)
             if kept:
                 try:
                     prepared = self.predictor.prepare(item.photo, box_arr, self.K, name=item.name, warn=False,
@@ -503,11 +559,13 @@ class _Batches:
             if prepared is not None:
                 dec = results[i][0]
                 boxes = box_results(prepared.boxes_px, dec, prepared.K, prepared.K_assumed)
+            # the overlay before the lines: one that cannot be written leaves no line --resume would count done
+            if self.cfg.overlays and item.photo is not None:
+                self._overlay(item, boxes, kept)
+            if prepared is not None:
                 f.write(_lines(item, boxes, kept, prepared))
                 self.stats["boxes"] += len(kept)
                 self.stats["invalid_boxes"] += int((~dec["valid"]).sum())
-            if self.cfg.overlays and item.photo is not None:
-                self._overlay(item, boxes, kept)
         f.flush()
         os.fsync(f.fileno())
         self.pending.clear()
@@ -518,7 +576,7 @@ class _Batches:
         if item.frame is not None:
             self.sink.write(image)
         elif boxes is not None:
-            target = self.out / OVERLAY_DIR / (self.names[Path(item.name)] + ".png")
+            target = self.out / OVERLAY_DIR / overlay_file(self.names[Path(item.name)])
             target.parent.mkdir(parents=True, exist_ok=True)
             write_png(target, image)
 

@@ -40,6 +40,7 @@ class PredictConfig:
     max_pixels: int   # a picture whose header declares more is decoded reduced (JPEG) or refused, never decoded
     max_file_mb: float   # a bigger picture file is refused before it is read
     head_memory_mb: float   # the head's working-memory budget: it sets how many boxes go through it at once
+    max_boxes_per_image: int   # detections beyond this for one picture: the highest-scoring kept, with a line
     min_box_area_px: Optional[float]   # warn below this letterbox-frame area; None: the recipe's prepare.min_area_px
 
 

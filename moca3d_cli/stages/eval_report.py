@@ -51,7 +51,11 @@ def _cell(block: dict, key: str) -> str:
     value = block.get(key)
     if key in ("n", "n_missed"):
         return str(value)
-    return "–" if value is None or not math.isfinite(value) else f"{value:.4g}"
+    if value is None or not math.isfinite(value):
+        # every instance's value left out by the documented rule: say so, where a 0 or a dash would mislead
+        dropped = block.get("n", 0) and block.get("n_invalid", {}).get(key) == block.get("n")
+        return "n/a (all dropped)" if dropped else "–"
+    return f"{value:.4g}"
 
 
 def _extra_columns(summary: dict) -> list[tuple[str, str]]:

@@ -295,6 +295,9 @@ def _run_model(samples: Samples, checkpoint: Path, features: Path, cfg: EvalConf
     return uv[order], depth[order], boxes[order] if cube else None, rows
 
 
+# A 1e300 corner overflows the cross products and norms on its way to a value the documented rule then drops
+# (metrics.invalid_values): those steps are not errors, and their warnings were 12 lines of noise per run.
+@np.errstate(over="ignore", invalid="ignore", divide="ignore")
 def score(samples: Samples, pred: Predicted, cfg: EvalConfig) -> dict[str, Scored]:
     """The predictors of one run on the covered rows: model (+ cube) and the baseline."""
     gt = ground_truth(samples)

@@ -214,7 +214,8 @@ def main() -> None:
                       ("per-image check, prepare.confine_symlinks=true", "check_confine")):
         table.add_row(f"{name}: {res[key] / floor:.2f}x the floor", "", "", f"{res[key]:.3f}", "")
     in_process = cpu["parse"] + cpu["process"] + cpu["write"]
-    table.add_row(f"prepare, parse to written artifact: {in_process / floor:.2f}x the floor (target <= 2x)",
+    table.add_row(f"prepare, parse to written artifact: {in_process / floor:.2f}x the floor, "
+                  f"{in_process / cpu['parse']:.2f}x its own parse + validate phase (target <= 2x)",
                   "", "", f"{in_process:.2f}", f"{n / in_process:,.0f}")
     table.add_row("peak memory (RSS)", f"{peak_mb:,.0f} MB", "", "", "")
     Console().print(table)

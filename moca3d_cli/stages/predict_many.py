@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 
 from ..artifacts import MANIFEST, input_ref, sha256_file, write_atomic, write_manifest
-from ..bounded import read_json, short
+from ..bounded import loads_json, read_json, short
 from ..console import log, progress_bar
 from ..data.images import Photo, read_photo
 from ..draw import draw_results
@@ -259,7 +259,7 @@ def read_done(path: Path, keep=lambda key: True) -> set:
     records, counts = [], {}
     for line in whole.splitlines():
         try:
-            rec = json.loads(line)
+            rec = loads_json(line)                    # JSONError (a ValueError): never a RecursionError
             key, n = (rec["image"], rec.get("frame")), int(rec["boxes_in_image"])
         except (ValueError, KeyError, TypeError):
             raise MocaError(f"{path}: a line is not a predict record; not resumable (use another --out)") from None

@@ -78,6 +78,7 @@ class Samples:
     images_root: str
     letterbox_px: int   # the frame's side in pixels: the recipe's model.input_size at prepare time
     category: np.ndarray | None = None   # (M,) the annotation's category_name ("" where not recorded)
+    confine_symlinks: bool = False   # prepare.confine_symlinks: image symlinks may not lead out of images_root
 
     def __post_init__(self) -> None:
         if self.category is None:
@@ -98,9 +99,10 @@ class Samples:
         return dataclasses.replace(self, **{name: getattr(self, name)[rows] for name in ROW_FIELDS})
 
     def image_path(self, row: int) -> Path:
-        """The image file of one row, resolved against `images_root` (never outside it)."""
+        """The image file of one row under `images_root` (its file_path never climbs out of it)."""
         image = int(self.image_index[row])
-        return image_path(self.images_root, str(self.file_path[image]), f"{SAMPLES_FILE}: image row {image}")
+        return image_path(self.images_root, str(self.file_path[image]), f"{SAMPLES_FILE}: image row {image}",
+                          self.confine_symlinks)
 
     def validate(self) -> None:
         m, i = len(self), self.num_images
@@ -143,6 +145,7 @@ def write_samples(path: Path, samples: Samples) -> None:
     with h5py.File(path, "w") as f:
         f.attrs["images_root"] = str(samples.images_root)
         f.attrs["letterbox_px"] = int(samples.letterbox_px)
+        f.attrs["confine_symlinks"] = bool(samples.confine_symlinks)
         for name, (dtype, _) in ROW_FIELDS.items():
             _write(f, name, getattr(samples, name), dtype)
         images = f.create_group("images")
@@ -151,12 +154,68 @@ def write_samples(path: Path, samples: Samples) -> None:
 
 
 def _read(group: h5py.Group, name: str, dtype, path: Path) -> np.ndarray:
+    """One dataset, its stored type checked: a float field stored as integers (depth_m as int16) would be
+    cast without a word and score 14,000 % depth errors; a number stored as text would not cast at all."""
+    where = f"{group.name.rstrip('/')}/{name}"
     if name not in group:
-        raise MocaError(f"{path}: dataset '{group.name.rstrip('/')}/{name}' missing; rebuild it with `moca3d prepare`")
+        raise MocaError(f"{path}: dataset '{where}' missing; rebuild it with `moca3d prepare`")
     ds = group[name]
+    stored, where = ds.dtype, where.lstrip("/")
     if dtype is str:
+        if h5py.check_string_dtype(stored) is None:
+            raise MocaError(f"{path}: field '{where}' is stored as {stored}, not text; rebuild it with "
+                            f"`moca3d prepare`")
         return np.asarray(ds.asstr()[...], dtype=str)
+    want = np.dtype(dtype).kind
+    if stored.kind != want and not (want == "i" and stored.kind == "u"):
+        raise MocaError(f"{path}: field '{where}' is stored as {stored}, expected {np.dtype(dtype).name}; "
+                        f"rebuild it with `moca3d prepare`")
     return np.asarray(ds[...], dtype=dtype)
+
+
+# Fields every value of which is > 0 in a prepared row (prepare drops the annotations that fail): name -> the fault.
+_POSITIVE = {
+    "depth_m": "a corner depth <= 0 (prepare drops corners at or behind the camera)",
+    "depth_virtual": "a virtual depth <= 0",
+}
+
+
+def _first_bad(samples: Samples) -> tuple[str, np.ndarray, str] | None:
+    """(field, bad-row mask, what is wrong) of the first field some row of which no prepare could write."""
+    for name, (dtype, _) in ROW_FIELDS.items():
+        if dtype is np.float32:
+            arr = getattr(samples, name)
+            bad = ~np.isfinite(arr.reshape(len(arr), -1)).all(axis=1)
+            if bad.any():
+                return name, bad, "not finite"
+    for name, what in _POSITIVE.items():
+        bad = (getattr(samples, name) <= 0).any(axis=1)
+        if bad.any():
+            return name, bad, what
+    K = samples.K
+    bad = (K[:, 0, 0] <= 0) | (K[:, 1, 1] <= 0) | (np.abs(K[:, 2] - (0, 0, 1)) > 1e-6).any(axis=1)
+    if bad.any():
+        return "K", bad, "not a camera (fx, fy > 0, last row [0, 0, 1])"
+    if (samples.letterbox[:, 0] <= 0).any():
+        return "letterbox", samples.letterbox[:, 0] <= 0, "a letterbox scale <= 0"
+    return None
+
+
+def check_values(samples: Samples, path: Path) -> None:
+    """One MocaError line naming the field and the first row (and its annotation) whose value no prepare
+    writes: not finite, a depth <= 0, a K that is no camera, an image size <= 0. NaN corners would crash
+    the eval drawing; a negative depth would score as a 22,000 % error."""
+    found = _first_bad(samples)
+    if found is not None:
+        name, bad, what = found
+        i = int(np.flatnonzero(bad)[0])
+        raise MocaError(f"{path}: field '{name}' row {i} (annotation {int(samples.ann_id[i])}) is {what}, and "
+                        f"{int(bad.sum())} rows in all; rebuild it with `moca3d prepare`")
+    for name in ("width", "height"):
+        bad = getattr(samples, name) <= 0
+        if bad.any():
+            raise MocaError(f"{path}: field 'images/{name}' row {int(np.flatnonzero(bad)[0])} is not a positive "
+                            f"size; rebuild it with `moca3d prepare`")
 
 
 def read_samples(prepared_dir_or_h5: str | Path, split: str | None = None) -> Samples:
@@ -187,14 +246,17 @@ def read_samples(prepared_dir_or_h5: str | Path, split: str | None = None) -> Sa
         if root is None:
             raise MocaError(f"{path}: root attribute 'images_root' missing; rebuild it with `moca3d prepare`")
         size = f.attrs.get("letterbox_px")
+        confine = f.attrs.get("confine_symlinks", False)    # absent: made before the option existed
         if size is None:
             raise MocaError(f"{path}: root attribute 'letterbox_px' missing (made before it was recorded); "
                             f"rebuild it with `moca3d prepare`")
-    samples = Samples(**rows, **images, images_root=str(root), letterbox_px=int(size))
+    samples = Samples(**rows, **images, images_root=str(root), letterbox_px=int(size),
+                      confine_symlinks=bool(confine))
     try:
         samples.validate()
     except ValueError as exc:
         raise MocaError(f"{path}: {exc}") from None
+    check_values(samples, path)
     if split is not None:
         present = sorted(set(samples.split.tolist()))
         if split not in present:

@@ -14,7 +14,8 @@ results (every GT tight box moved by ~4 % of its size, its dataset category, a s
 with the move, and one low-score false box per image), and PEER, another 3D detector in the Omni3D
 evaluator's format on the same 2D boxes: the GT box, its centre moved 6 % of its distance along the
 ray and 3 % across, its edges scaled by 0.85-1.15, turned ~5° (s.d.) about the camera's y axis; a
-1 m cube 10 m away on each false box.
+1 m cube 10 m away on each false box; its category ids contiguous, named by the category_meta.json
+beside it, as Cube R-CNN writes them.
 """
 
 from __future__ import annotations
@@ -29,18 +30,20 @@ from pathlib import Path
 
 import numpy as np
 
+from moca3d_cli.data.omni3d_predictions import CATEGORY_META, category_meta
 from moca3d_cli.geometry.cuboid import TEMPLATE_SIGNS
 
 BEGIN, END = "<!-- eval_detector.py: begin -->", "<!-- eval_detector.py: end -->"
 
 
 def _split(prepared: Path, split: str = "test"):
-    images, anns = {}, []
+    images, anns, names = {}, [], {}
     for f in sorted((prepared / "annotations").glob(f"*_{split}.json")):
         d = json.loads(f.read_text())
         images.update((im["id"], im) for im in d["images"])
         anns += d["annotations"]
-    return images, anns
+        names.update((c["id"], c["name"]) for c in d["categories"])
+    return images, anns, names
 
 
 def _turned(box: np.ndarray, object_to_cam: np.ndarray, rng) -> np.ndarray:
@@ -58,7 +61,9 @@ def _turned(box: np.ndarray, object_to_cam: np.ndarray, rng) -> np.ndarray:
 
 def write_inputs(prepared: Path, detections: Path, peer: Path, seed: int) -> None:
     rng = np.random.default_rng(seed)
-    images, anns = _split(prepared)
+    images, anns, names = _split(prepared)
+    meta = category_meta(names)
+    contiguous = {int(k): v for k, v in meta["thing_dataset_id_to_contiguous_id"].items()}
     dets, entries = [], {}
     for a in anns:
         im = images[a["image_id"]]
@@ -70,7 +75,7 @@ def write_inputs(prepared: Path, detections: Path, peer: Path, seed: int) -> Non
                      "category_id": a["category_id"]})
         entry = entries.setdefault(im["id"], {"image_id": im["id"], "K": im["K"], "width": im["width"],
                                               "height": im["height"], "instances": []})
-        entry["instances"].append({"image_id": im["id"], "category_id": a["category_id"], "score": score,
+        entry["instances"].append({"image_id": im["id"], "category_id": contiguous[a["category_id"]], "score": score,
                                    "bbox": [x1, y1, x2 - x1, y2 - y1],
                                    "bbox3D": _turned(np.array(a["bbox3D_cam"]), np.array(a["R_cam"]), rng).tolist()})
     cube = 0.5 * TEMPLATE_SIGNS                     # a 1 m cube, Omni3D's vertex order
@@ -81,9 +86,11 @@ def write_inputs(prepared: Path, detections: Path, peer: Path, seed: int) -> Non
         dets.append({"file_name": im["file_path"], **false})
         ray = np.linalg.solve(np.array(im["K"]), [x + 0.05 * w, y + 0.05 * h, 1.0])
         entries.setdefault(im["id"], {"image_id": im["id"], "K": im["K"], "width": w, "height": h, "instances": []})
-        entries[im["id"]]["instances"].append({"image_id": im["id"], **false, "bbox3D": (cube + 10 * ray).tolist()})
+        entries[im["id"]]["instances"].append({"image_id": im["id"], **false, "bbox3D": (cube + 10 * ray).tolist(),
+                                               "category_id": contiguous[false["category_id"]]})
     detections.write_text(json.dumps(dets))
     peer.write_text(json.dumps(list(entries.values())))
+    (peer.parent / CATEGORY_META).write_text(json.dumps(meta))
 
 
 def _commands(demo: str) -> list[str]:

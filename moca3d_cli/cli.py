@@ -152,7 +152,7 @@ def model_info(args: Optional[List[str]] = o.INFO_ARGS, recipe: Optional[str] = 
 
 @command("eval", epilog=o.EPILOG)
 def eval_(prepared: Path = o.EVAL_PREPARED, out: Path = o.EVAL_OUT, checkpoint: Optional[Path] = o.EVAL_CHECKPOINT,
-          features: Optional[Path] = o.EVAL_FEATURES, predictions: Optional[Path] = o.EVAL_PREDICTIONS,
+          features: Optional[Path] = o.EVAL_FEATURES, predictions: Optional[List[Path]] = o.EVAL_PREDICTIONS,
           predictions_format: str = o.EVAL_FORMAT, export: Optional[str] = o.EVAL_EXPORT, ap: bool = o.EVAL_AP,
           split: Optional[str] = o.EVAL_SPLIT, device: Optional[str] = o.DEVICE, recipe: str = o.RECIPE,
           overwrite: bool = o.OVERWRITE, overrides: Optional[List[str]] = o.overrides("eval"),

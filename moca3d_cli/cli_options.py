@@ -120,7 +120,8 @@ EVAL_CHECKPOINT = opt(None, "--checkpoint", "MoCA3D weights to run (ours or the 
 EVAL_FEATURES = opt(None, "--features", "features/ folder of the prepared artifact (with --checkpoint).")
 EVAL_PREDICTIONS = opt(None, "--predictions", "JSON lines from any model: ann_id + corners_px + depths_m, or ann_id "
                                               "+ bbox3d_cam; or the Omni3D evaluator's per-image list (.json or "
-                                              ".pth).")
+                                              ".pth). Repeat it, or give a folder (Cube R-CNN's inference/ITER/), "
+                                              "to merge one file per test set.")
 EVAL_FORMAT = opt("auto", "--format", "Predictions format: auto, jsonl, omni3d or predict (predict's "
                                      "predictions.jsonl).")
 EVAL_EXPORT = opt(None, "--export", "Also write the predictions as omni3d (predictions_omni3d.json + "

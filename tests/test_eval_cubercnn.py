@@ -177,3 +177,59 @@ def test_xyxy_writers_and_min_score(small_pipeline, tmp_path):
     assert m["total"]["n"] == covered and m["total"]["iou3d"] == pytest.approx(1.0, abs=1e-6)
     # only the 0.9 detections and the three bad boxes (0.5, dropped as invalid before the score cut) pass
     assert m["matching"]["n_below_min_score"] == m["matching"]["n_detections"] - covered - 3
+
+
+def cubercnn_output(prepared, output, with_meta=True):
+    """Cube R-CNN's own layout: OUTPUT_DIR/inference/iter_final/<Source>_test/instances_predictions.pth, one
+    file per test set, category_meta.json in OUTPUT_DIR. Returns (per-set files, GT instances covered)."""
+    from moca3d_cli.data.omni3d_predictions import split_image_sources
+
+    whole, covered = cubercnn_file(prepared, output / "whole" / "inference", with_meta=False)
+    entries = torch.load(whole, weights_only=False)
+    sources = split_image_sources(prepared, "test")
+    files = []
+    for source in sorted(set(sources.values())):
+        folder = output / "inference" / "iter_final" / f"{source}_test"
+        folder.mkdir(parents=True)
+        torch.save([e for e in entries if sources[e["image_id"]] == source], folder / "instances_predictions.pth")
+        files.append(folder / "instances_predictions.pth")
+    if with_meta:
+        _, _, names = split_index(prepared, "test")
+        (output / "category_meta.json").write_text(json.dumps(model_meta(names)))
+    return files, covered
+
+
+def test_cubercnn_output_folder_two_test_sets_score_as_their_gt(small_pipeline, tmp_path, capsys):
+    p = small_pipeline
+    files, covered = cubercnn_output(p.prepared, tmp_path / "output")
+    assert len(files) >= 2
+    for given, name in ((tmp_path / "output" / "inference" / "iter_final", "dir"), (files, "files")):
+        m = run_eval(eval_config(match_category=True), p.prepared, tmp_path / name, predictions=given, ap=True)
+        assert m["total"]["n"] == covered and m["total"]["iou3d"] == pytest.approx(1.0, abs=1e-6)
+        assert m["model_name"] == "output" and len(m["source"]["files"]) == len(files)
+        ap = json.loads((tmp_path / name / AP_FILE).read_text())
+        assert ap["total"]["AP3D"] > 50 and set(ap["datasets"]) == {f.parent.name[:-5] for f in files}
+    capsys.readouterr()
+    # one test set alone: its categories still map, and the other sources' GT are said to count as missed
+    one = max(files, key=lambda f: sum(i["score"] == 0.9 for e in torch.load(f, weights_only=False)
+                                                  for i in e["instances"]))
+    m = run_eval(eval_config(), p.prepared, tmp_path / "one", predictions=one, ap=True)
+    said = " ".join(capsys.readouterr().out.split())
+    assert m["total"]["n_missed"] > 0 and "count as missed" in said and "eval.datasets" in said
+    assert json.loads((tmp_path / "one" / AP_FILE).read_text())["datasets"][one.parent.name[:-5]]["AP3D"] > 50
+
+
+def test_cubercnn_output_without_meta_names_where_it_looked(small_pipeline, tmp_path, capsys):
+    p = small_pipeline
+    files, _ = cubercnn_output(p.prepared, tmp_path / "output", with_meta=False)
+    rc = main(["eval", "--predictions", str(files[0]), "--predictions", str(files[1]), "--prepared", str(p.prepared),
+               "--out", str(tmp_path / "e"), "--ap"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 1 and len(err.splitlines()) == 1, err
+    assert "eval.omni3d_categories=FILE" in err and str((tmp_path / "output").resolve()) in err
+    assert str(files[0].parent.resolve()) in err and not (tmp_path / "e").exists()
+    # the same file twice, and a folder without Cube R-CNN's files, are one line each
+    for args in (["--predictions", str(files[0])] * 2, ["--predictions", str(tmp_path)]):
+        rc = main(["eval", *args, "--prepared", str(p.prepared), "--out", str(tmp_path / "e")])
+        err = capsys.readouterr().err.strip()
+        assert rc == 1 and len(err.splitlines()) == 1, err

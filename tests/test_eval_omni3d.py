@@ -95,7 +95,8 @@ def test_match_threshold_and_category(small_pipeline, tmp_path):
     pred = tmp_path / "peer.json"
     pred.write_text(json.dumps(entries))
     # the synthetic GT has varied categories; every detection says 0, so requiring the category misses the rest
-    m = run_eval(eval_config(match_category=True), p.prepared, tmp_path / "cat", predictions=pred)
+    m = run_eval(eval_config(match_category=True, omni3d_categories="dataset_ids"), p.prepared, tmp_path / "cat",
+                 predictions=pred)
     n_detected = sum(v is not None for v in expected.values())
     assert m["total"]["n"] < n_detected and m["total"]["n"] + m["total"]["n_missed"] == len(expected)
     # a shrunk 2D box (IoU 0.25 with GT) matches at 0.2 and not at the default 0.5

@@ -280,17 +280,71 @@ def match_to_ground_truth(preds: Omni3DPredictions, gt_image_id: np.ndarray, gt_
     return out
 
 
+DATASET_IDS = "dataset_ids"          # eval.omni3d_categories: the file writes the GT's own category ids
+PREDICTIONS_FILE = "instances_predictions.pth"
+
+
+def meta_search_folders(path: Path) -> list[Path]:
+    """Where a category_meta.json is looked for: the file's folder and each one above it up to Cube
+    R-CNN's output folder, the parent of the nearest `inference` folder (it writes OUTPUT_DIR/
+    inference/<iter>/<dataset>/instances_predictions.pth and, before, OUTPUT_DIR/inference/<dataset>/);
+    with no `inference` folder on the path, the file's folder and its parent (the flat layout)."""
+    parents = list(Path(path).resolve().parents)
+    names = [p.name for p in parents]
+    return parents[: names.index("inference") + 2] if "inference" in names else parents[:2]
+
+
 def find_category_meta(path: Path, given: str | None, search: bool = True) -> Path | None:
-    """`given`, else (with `search`) a category_meta.json beside the predictions or up to two folders
-    above (Cube R-CNN keeps it in OUTPUT_DIR and writes OUTPUT_DIR/inference/<dataset>/instances_predictions.pth)."""
+    """`given` (eval.omni3d_categories), else (with `search`) the first category_meta.json of
+    `meta_search_folders`; None when there is none or `given` is DATASET_IDS."""
+    if given == DATASET_IDS:
+        return None
     if given:
         if not Path(given).is_file():
-            raise MocaError(f"eval.omni3d_categories: {given} not found (Cube R-CNN's category_meta.json)")
+            raise MocaError(f"eval.omni3d_categories: {given} not found (Cube R-CNN's category_meta.json, or "
+                            f"{DATASET_IDS} for a file that writes the dataset's category ids)")
         return Path(given)
-    for folder in list(Path(path).resolve().parents)[:3] if search else []:
+    for folder in meta_search_folders(path) if search else []:
         if (folder / CATEGORY_META).is_file():
             return folder / CATEGORY_META
     return None
+
+
+def predictions_files(given: list[Path]) -> list[Path]:
+    """The files of `--predictions`: each file as given; a folder gives every instances_predictions.pth
+    under it (Cube R-CNN's inference/<iter>/ holds one per test set), in path order."""
+    files: list[Path] = []
+    for p in map(Path, given):
+        if p.is_dir():
+            found = sorted(p.rglob(PREDICTIONS_FILE))
+            if not found:
+                raise MocaError(f"{p}: a folder with no {PREDICTIONS_FILE} under it (Cube R-CNN writes "
+                                f"OUTPUT_DIR/inference/<iter>/<dataset>/{PREDICTIONS_FILE}); give the files")
+            files += found
+        elif p.is_file():
+            files.append(p)
+        else:
+            raise MocaError(f"{p}: predictions file not found")
+    if len({f.resolve() for f in files}) < len(files):
+        raise MocaError(f"--predictions: {files[0]} and the others name one file twice; give each once")
+    return files
+
+
+def merge_predictions(parts: list[Omni3DPredictions]) -> Omni3DPredictions:
+    """Several files' predictions (one per test set) as one: an image given by two files is an error."""
+    if len(parts) == 1:
+        return parts[0]
+    seen: dict[int, Path] = {}
+    for part in parts:
+        for img in part.entry_image_ids.tolist():
+            if img in seen:
+                raise MocaError(f"{part.path}: image_id {img} is also given by {seen[img]}; each image belongs to "
+                                f"one test set's file")
+            seen[img] = part.path
+    arrays = {k: np.concatenate([getattr(p, k) for p in parts]) for k, v in vars(parts[0]).items()
+              if isinstance(v, np.ndarray)}
+    n_invalid = {k: sum(p.n_invalid[k] for p in parts) for k in parts[0].n_invalid}
+    return Omni3DPredictions(path=parts[0].path, n_invalid=n_invalid, **arrays)
 
 
 def read_category_meta(path: Path) -> list[str]:
@@ -319,17 +373,24 @@ def map_categories(preds: Omni3DPredictions, names: list[str] | None, gt_ids_by_
     return lookup[preds.category_id]             # -1 (not given) reads the appended -1
 
 
-def check_categories(preds: Omni3DPredictions, category: np.ndarray, gt_ids: set[int], meta: Path | None) -> None:
-    """When categories matter (match_category, AP): ids as written must be GT category ids."""
+def check_categories(preds: Omni3DPredictions, category: np.ndarray, gt_ids: set[int], meta: Path | None,
+                     searched: list[Path] | None) -> None:
+    """When categories matter (match_category, AP). `searched`: the folders a category_meta.json was
+    looked for in and not found — the file's ids are then Cube R-CNN's contiguous ones with no names,
+    which are never read as dataset ids (most of them are one, of another category). Without a search
+    (eval.omni3d_categories=dataset_ids, predict's lines) the ids as written must be GT category ids."""
     if meta is not None:
         return
+    if searched:
+        raise MocaError(f"{preds.path}: its category_id are a model's contiguous ids (as Cube R-CNN writes them) "
+                        f"and no {CATEGORY_META} names them in {', '.join(map(str, searched))}; pass it with "
+                        f"eval.omni3d_categories=FILE (eval.omni3d_categories={DATASET_IDS} if the file writes the "
+                        f"dataset's category ids)")
     bad = np.flatnonzero(~np.isin(category, np.array(sorted(gt_ids), dtype=np.int64)))
     if bad.size:
         p = int(bad[0])
         raise MocaError(f"{where(preds.path, f'entry {preds.entry[p]} instance {preds.instance[p]}', 'category_id')}: "
-                        f"{category[p]} is no category id of the ground truth and no {CATEGORY_META} was found "
-                        f"beside the file; Cube R-CNN writes contiguous ids: pass its category_meta.json with "
-                        f"eval.omni3d_categories=FILE")
+                        f"{category[p]} is no category id of the ground truth")
 
 
 def category_meta(names_by_id: dict[int, str]) -> dict:

@@ -40,15 +40,20 @@ from ..artifacts import check_made_from, input_ref, publish
 from ..console import log, print_table, progress_bar
 from ..data.omni3d_predictions import (
     CATEGORY_META,
+    DATASET_IDS,
     category_meta,
     check_categories,
     find_category_meta,
     is_omni3d_file,
     map_categories,
     match_to_ground_truth,
+    merge_predictions,
+    meta_search_folders,
     omni3d_records,
+    predictions_files,
     read_category_meta,
     read_omni3d_predictions,
+    split_image_sources,
     split_index,
 )
 from ..data.predictions import align_predictions, read_predictions
@@ -171,42 +176,68 @@ def _omni3d_categories(preds, cfg: EvalConfig, names_by_id: dict[int, str], need
                        dataset_ids: bool = False) -> np.ndarray:
     """The detections' categories as GT category ids (contiguous ids through category_meta.json).
     `dataset_ids` (predict's lines, the detector's COCO ids): no category_meta.json is looked for."""
-    meta = find_category_meta(preds.path, cfg.omni3d_categories, search=not dataset_ids)
+    search = not dataset_ids and cfg.omni3d_categories != DATASET_IDS
+    meta = find_category_meta(preds.path, cfg.omni3d_categories, search=search)
     names = read_category_meta(meta) if meta is not None else None
     category = map_categories(preds, names, {n: i for i, n in names_by_id.items()}, meta)
     if needed:
-        check_categories(preds, category, set(names_by_id), meta)
+        check_categories(preds, category, set(names_by_id), meta, meta_search_folders(preds.path) if search else None)
     return category
 
 
-def _from_omni3d(samples: Samples, path: Path, cfg: EvalConfig, prepared: Path, ap: bool,
+def _read_detections(paths: list[Path], cfg: EvalConfig, prepared: Path, split_images: dict, names_by_id: dict,
+                     needed: bool, from_predict: bool):
+    """Every file's valid detections, checked against the split, categories mapped, merged (one file per
+    test set, as Cube R-CNN writes them)."""
+    parts = []
+    split_ids = np.array(sorted(split_images), dtype=np.int64)
+    for path in paths:
+        entries = predict_entries(path, split_images, cfg.split) if from_predict else None
+        preds = read_omni3d_predictions(path, bbox_xywh=cfg.omni3d_bbox == "xywh" or from_predict,
+                                        cuboid_tol_deg=cfg.cuboid_tol_deg, data=entries)
+        foreign = np.flatnonzero(~np.isin(preds.entry_image_ids, split_ids))
+        if foreign.size:
+            e = int(foreign[0])
+            raise MocaError(f"{path}: entry {e} field 'image_id': {preds.entry_image_ids[e]} is not an image of "
+                            f"split '{cfg.split}' of {prepared} ({foreign.size} of the file's "
+                            f"{preds.entry_image_ids.size} image ids are not); score it against the artifact and "
+                            f"split it was predicted on")
+        if sum(preds.n_invalid.values()):
+            log(f"eval: {path}: dropped detections that cannot be scored: "
+                + ", ".join(f"{n} {k.replace('_', ' ')}" for k, n in preds.n_invalid.items() if n))
+        preds.category_id = _omni3d_categories(preds, cfg, names_by_id, needed, from_predict)
+        parts.append(preds)
+    return merge_predictions(parts)
+
+
+def _note_uncovered(samples: Samples, preds, prepared: Path, split: str) -> None:
+    """Say so when whole sources have no image in the predictions (one file per test set given, not all)."""
+    sources = split_image_sources(prepared, split)
+    covered = {sources.get(int(i)) for i in preds.entry_image_ids.tolist()}
+    missing = sorted(set(samples.dataset.tolist()) - covered)
+    if missing and len(missing) < len(set(samples.dataset.tolist())):
+        n = int(np.isin(samples.dataset, missing).sum())
+        log(f"eval: the predictions have no image of {', '.join(missing)}: their {n} GT count as missed; give "
+            f"their files too (--predictions DIR or FILE...) or score the others alone (eval.datasets=[...])")
+
+
+def _from_omni3d(samples: Samples, paths: list[Path], cfg: EvalConfig, prepared: Path, ap: bool,
                  from_predict: bool = False) -> Predicted:
-    """Match the file's detections to the evaluated GT (module docstring); corners from `corners_px`
+    """Match the files' detections to the evaluated GT (module docstring); corners from `corners_px`
     where the file has them (our export), else the projection of `bbox3D`. `from_predict`: the file
     is predict's lines, turned into the evaluator's layout (bbox x, y, w, h) with the split's images."""
     split_images, category, names_by_id = split_index(prepared, cfg.split)
-    entries = predict_entries(path, split_images, cfg.split) if from_predict else None
-    preds = read_omni3d_predictions(path, bbox_xywh=cfg.omni3d_bbox == "xywh" or from_predict,
-                                    cuboid_tol_deg=cfg.cuboid_tol_deg, data=entries)
-    foreign = np.flatnonzero(~np.isin(preds.entry_image_ids, np.array(sorted(split_images), dtype=np.int64)))
-    if foreign.size:
-        e = int(foreign[0])
-        raise MocaError(f"{path}: entry {e} field 'image_id': {preds.entry_image_ids[e]} is not an image of split "
-                        f"'{cfg.split}' of {prepared} ({foreign.size} of the file's {preds.entry_image_ids.size} "
-                        f"image ids are not); score it against the artifact and split it was predicted on")
-    if sum(preds.n_invalid.values()):
-        log(f"eval: {path}: dropped detections that cannot be scored: "
-            + ", ".join(f"{n} {k.replace('_', ' ')}" for k, n in preds.n_invalid.items() if n))
-    preds.category_id = _omni3d_categories(preds, cfg, names_by_id, cfg.match_category or ap, from_predict)
+    preds = _read_detections(paths, cfg, prepared, split_images, names_by_id, cfg.match_category or ap, from_predict)
+    _note_uncovered(samples, preds, prepared, cfg.split)
     gt_image_id = samples.image_id[samples.image_index]
     gt_category = np.array([category.get(int(a), -1) for a in samples.ann_id], dtype=np.int64)
     match = match_to_ground_truth(preds, gt_image_id, samples.box_px.astype(np.float64), gt_category,
                                   cfg.match_iou, cfg.match_category, cfg.min_score)
     rows = np.flatnonzero(match >= 0)
     if not rows.size:
-        raise MocaError(f"{path}: none of its {preds.image_id.size} detections matches a ground-truth box of split "
-                        f"'{cfg.split}' at 2D IoU ≥ {cfg.match_iou:g}; check the bbox format (eval.omni3d_bbox), "
-                        f"the split and eval.min_score")
+        raise MocaError(f"{paths[0]}: none of its {preds.image_id.size} detections matches a ground-truth box of "
+                        f"split '{cfg.split}' at 2D IoU ≥ {cfg.match_iou:g}; check the bbox format "
+                        f"(eval.omni3d_bbox), the split and eval.min_score")
     sub = samples.select(rows)
     p = match[rows]
     box = preds.bbox3d_cam[p]
@@ -349,24 +380,38 @@ def _gather(cfg: EvalConfig, prepared: Path, samples: Samples, checkpoint, featu
     """Run or read the source: (Predicted or None off rank 0, the manifest inputs, the source record)."""
     inputs = [input_ref("prepared", prepared, "prepared")]
     if predictions is not None:
-        predictions = Path(predictions)
-        if not predictions.is_file():
-            raise MocaError(f"{predictions}: predictions file not found")
+        paths = predictions_files(predictions if isinstance(predictions, (list, tuple)) else [predictions])
         if fmt == "auto":
-            fmt = "omni3d" if is_omni3d_file(predictions) else "predict" if is_predict_file(predictions) else "jsonl"
+            found = {"omni3d" if is_omni3d_file(p) else "predict" if is_predict_file(p) else "jsonl" for p in paths}
+            if len(found) > 1:
+                raise MocaError(f"--predictions: {', '.join(map(str, paths))} are of different formats "
+                                f"({', '.join(sorted(found))}); give files of one format")
+            fmt = found.pop()
+        if fmt == "jsonl" and len(paths) > 1:
+            raise MocaError(f"--predictions: {paths[0]} and {len(paths) - 1} more: JSON lines are scored one file "
+                            f"at a time (several files are Omni3D-format test sets)")
         if ap and fmt == "jsonl":
-            raise MocaError(f"{predictions}: --ap scores detections; give a predictions file in the Omni3D "
+            raise MocaError(f"{paths[0]}: --ap scores detections; give a predictions file in the Omni3D "
                             f"evaluator's format (--format omni3d) or predict's output, not JSON lines")
         if fmt == "jsonl":
-            pred = _from_jsonl(samples, predictions, cfg)
+            pred = _from_jsonl(samples, paths[0], cfg)
         else:
-            pred = _from_omni3d(samples, predictions, cfg, prepared, ap, from_predict=fmt == "predict")
-        inputs.append(input_ref("predictions", predictions))   # after the checks: no sidecar for a bad file
-        return pred, inputs, {"kind": "predictions", "format": fmt, "path": str(predictions.resolve())}
+            pred = _from_omni3d(samples, paths, cfg, prepared, ap, from_predict=fmt == "predict")
+        inputs += [input_ref("predictions", p) for p in paths]   # after the checks: no sidecar for a bad file
+        return pred, inputs, _predictions_source(predictions, paths, fmt)
     check_made_from(Path(features), "features", prepared, "prepared")
     inputs += [input_ref("checkpoint", Path(checkpoint)), input_ref("features", Path(features), "features")]
     return (_from_checkpoint(samples, Path(checkpoint), Path(features), cfg, nhead), inputs,
             {"kind": "checkpoint", "path": str(Path(checkpoint).resolve())})
+
+
+def _predictions_source(given, paths: list[Path], fmt: str) -> dict:
+    """metrics.json's `source`: `path` the one file or folder given (the run's name in compare), else
+    the first file; `files` every file read."""
+    given = list(given) if isinstance(given, (list, tuple)) else [given]
+    main = Path(given[0]) if len(given) == 1 else paths[0]
+    return {"kind": "predictions", "format": fmt, "path": str(main.resolve()),
+            "files": [str(p.resolve()) for p in paths]}
 
 
 def _check_args(cfg: EvalConfig, out: Path, checkpoint, features, predictions, fmt, export, overwrite,
@@ -399,8 +444,13 @@ def _check_args(cfg: EvalConfig, out: Path, checkpoint, features, predictions, f
 
 def model_name(path: str) -> str:
     """A run's row label in `compare`: the file name, with the training run's name for a checkpoint
-    in runs/train/NAME/checkpoints/ (every run's best is best.safetensors)."""
+    in runs/train/NAME/checkpoints/ (every run's best is best.safetensors), and Cube R-CNN's output
+    folder's name for what it wrote under OUTPUT_DIR/inference/."""
     p = Path(path)
+    names = [q.name for q in p.parents]
+    if "inference" in [p.name, *names]:
+        up = [p, *p.parents]
+        return up[[q.name for q in up].index("inference") + 1].name or p.name
     return f"{p.parent.parent.name}/{p.name}" if p.parent.name == "checkpoints" and p.parent.parent.name else p.name
 
 
@@ -430,13 +480,14 @@ def _tables(cfg: EvalConfig, source: dict, summaries: dict) -> list:
 
 
 def run_eval(cfg: EvalConfig, prepared: Path, out: Path, *, checkpoint: Path | None = None,
-             features: Path | None = None, predictions: Path | None = None, format: str = "auto",
+             features: Path | None = None, predictions: Path | list[Path] | None = None, format: str = "auto",
              export: str | None = None, overwrite: bool = False, nhead: int | None = None,
              ap: bool = False) -> dict | None:
     """Evaluate into the artifact `out`; returns metrics.json's content (None on ranks other than 0).
 
     Give `checkpoint` and `features`, or `predictions` (JSON lines, data/predictions.py, or the
-    Omni3D evaluator's format, data/omni3d_predictions.py; `format` auto-detects). `export="omni3d"`
+    Omni3D evaluator's format, data/omni3d_predictions.py; `format` auto-detects): a file, or several
+    files and folders of Omni3D-format test sets (Cube R-CNN's inference/<iter>/), merged. `export="omni3d"`
     also writes the predictions in the Omni3D evaluator's format; `ap` (Omni3D-format predictions)
     adds Omni3D's AP2D/AP3D (stages/eval_ap.py) as ap.json. `checkpoint` may be a Hub id; `nhead`
     is the head count of a checkpoint that records no config (`model.nhead=N` on the command line).
@@ -444,6 +495,8 @@ def run_eval(cfg: EvalConfig, prepared: Path, out: Path, *, checkpoint: Path | N
     from ..hub import resolve_checkpoint
 
     prepared, out = Path(prepared), Path(out)
+    predictions = None if predictions is None or (isinstance(predictions, (list, tuple)) and not predictions) \
+        else predictions
     checkpoint = None if checkpoint is None else resolve_checkpoint(checkpoint)
     _check_args(cfg, out, checkpoint, features, predictions, format, export, overwrite, ap)
     everything = _select(read_samples(prepared, split=cfg.split), cfg, str(prepared))

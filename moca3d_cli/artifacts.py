@@ -427,14 +427,16 @@ def _outputs(directory: Path, hash_limit_bytes: int) -> list[dict]:
 
 
 def write_manifest(directory: Path, kind: str, params: Any, inputs: list[dict], stats: dict | None = None,
-                   hash_limit_bytes: int = 1 << 30, extra: dict | None = None) -> dict:
-    """Write `manifest.json` (atomically, last). Outputs larger than `hash_limit_bytes` get size only."""
+                   hash_limit_bytes: int = 1 << 30, extra: dict | None = None, identity: Any = None) -> dict:
+    """Write `manifest.json` (atomically, last). Outputs larger than `hash_limit_bytes` get size only.
+    `identity`: the params that shaped the outputs, when not all of `params` did (the id is of them;
+    `params` are recorded whole)."""
     directory = Path(directory)
     schema = SCHEMAS[kind]
     manifest = {
         "kind": kind,
         "schema": schema,
-        "id": artifact_id(kind, schema, params, inputs),
+        "id": artifact_id(kind, schema, params if identity is None else identity, inputs),
         "params": to_dict(params),
         "inputs": inputs,
         "outputs": _outputs(directory, hash_limit_bytes),
@@ -489,13 +491,14 @@ def publish_dir(out: Path, overwrite: bool = False) -> Iterator[Path]:
 
 
 @contextmanager
-def publish(out: Path, kind: str, params: Any, inputs: list[dict], overwrite: bool = False) -> Iterator[Publication]:
+def publish(out: Path, kind: str, params: Any, inputs: list[dict], overwrite: bool = False,
+            identity: Any = None) -> Iterator[Publication]:
     """Build an artifact in a temporary sibling and rename it into place, with its manifest, only if
-    the block succeeds (`publish_dir`: locked for the whole run)."""
+    the block succeeds (`publish_dir`: locked for the whole run). `identity`: write_manifest's."""
     with publish_dir(out, overwrite) as tmp:
         pub = Publication(tmp, Path(out), kind, params, inputs)
         yield pub
-        pub.manifest = write_manifest(tmp, kind, params, inputs, pub.stats)
+        pub.manifest = write_manifest(tmp, kind, params, inputs, pub.stats, identity=identity)
 
 
 def check_outputs(directory: Path, manifest: dict) -> str | None:

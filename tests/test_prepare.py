@@ -140,6 +140,20 @@ def test_same_input_same_manifest_id(case, prepared, tmp_path):
     assert other.manifest["id"] != first.manifest["id"]
 
 
+def test_keys_that_did_nothing_leave_the_id(case, prepared, tmp_path):
+    # the paper recipe names a SAM2 checkpoint and a device; under box_fill none/projected neither shapes the data
+    _, first = prepared
+    cfg = paper_config()
+    assert cfg.box_fill != "sam2"
+    same = prepare_case(dataclasses.replace(cfg, sam2_checkpoint="sam2.1_hiera_large.pt", device="cuda:3"),
+                        [case["input"]], case["input"].parent, tmp_path / "same")
+    assert same.manifest["id"] == first.manifest["id"]
+    assert same.manifest["params"]["sam2_checkpoint"] == "sam2.1_hiera_large.pt"     # still recorded
+    other = prepare_case(dataclasses.replace(cfg, box_fill="none" if cfg.box_fill == "projected" else "projected"),
+                         [case["input"]], case["input"].parent, tmp_path / "other")
+    assert other.manifest["id"] != first.manifest["id"]
+
+
 def test_box_fill_projected_and_none(case, tmp_path):
     none = prepare_case(paper_config(box_fill="none"), [case["input"]], case["input"].parent, tmp_path / "none")
     proj = prepare_case(paper_config(box_fill="projected"), [case["input"]], case["input"].parent, tmp_path / "proj")

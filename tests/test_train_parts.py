@@ -95,13 +95,18 @@ def test_ema_tracks_params_and_bn_buffers():
     assert not any(p.requires_grad for p in ema.module.parameters())
 
 
-def test_amp_choice():
+def test_amp_choice(capsys):
     cpu = torch.device("cpu")
     assert resolve_amp("auto", cpu).dtype is None
     assert resolve_amp("bf16", cpu).dtype is torch.bfloat16
+    assert capsys.readouterr().out == ""
+    # the reference recipe's fp16 on a laptop: fp32, no scaler, and one line saying so
     fp16 = resolve_amp("fp16", cpu)
-    assert fp16.needs_scaler and fp16.scaler().is_enabled()
+    assert fp16.dtype is None and not fp16.needs_scaler and not fp16.scaler().is_enabled()
+    said = capsys.readouterr()
+    assert len((said.out + said.err).strip().splitlines()) == 1 and "train.amp=fp16" in said.out + said.err
     assert not resolve_amp("auto", cpu).scaler().is_enabled()
+    assert resolve_amp("fp16", torch.device("cuda")).needs_scaler         # on a GPU fp16 stays as asked
 
 
 def test_param_groups_match_the_reference_table(reference):

@@ -360,6 +360,18 @@ def _write(pub, results: list[FileResult], samples: Samples, report: dict) -> No
                  "annotations": report["total"]["annotations"], "dropped": report["total"]["dropped"]}
 
 
+# Keys that shape the data only with SAM2 box completion: under any other box_fill they did nothing.
+SAM2_ONLY = ("sam2_checkpoint", "device")
+
+
+def identity_params(params: dict) -> dict:
+    """The params the prepared id is of: those that shaped the data (a SAM2 checkpoint path or a device
+    under box_fill none or projected did not, and would otherwise make identical data look different).
+    With SAM2 the checkpoint is an input by its sha256, so its path is left out there too."""
+    drop = SAM2_ONLY if params.get("box_fill") != "sam2" else ("sam2_checkpoint",)
+    return {k: v for k, v in params.items() if k not in drop}
+
+
 def run_prepare(cfg: PrepareConfig, omni3d: list, images_root: Path, out: Path, *, letterbox_px: int,
                 boxes: Path | None = None, overwrite: bool = False, source: str = "config") -> PrepareResult:
     """Build the prepared artifact at `out` from Omni3D annotation files/folders `omni3d`, its targets in
@@ -392,7 +404,8 @@ def _prepare(cfg: PrepareConfig, omni3d: list, images_root: Path, out: Path, let
         clock.lap("process")
 
         params = {**to_dict(cfg), "letterbox_px": letterbox_px, "images_root": str(images_root)}
-        with publish(out, "prepared", params, inputs + box_inputs, overwrite=overwrite) as pub:
+        with publish(out, "prepared", params, inputs + box_inputs, overwrite=overwrite,
+                     identity=identity_params(params)) as pub:
             _write(pub, results, samples, report)
         # Free the parsed JSON while collection is still off: re-enabled with millions of objects
         # alive, the first collection would walk them all (0.2-0.6 s) just before they are freed.

@@ -116,7 +116,12 @@ class Amp:
 
 
 def resolve_amp(mode: str, device: torch.device) -> Amp:
-    """auto: bf16 on CUDA where supported, else fp16 (with a scaler); fp32 on CPU."""
+    """auto: bf16 on CUDA where supported, else fp16 (with a scaler); fp32 on CPU, where fp16 asked for
+    runs in fp32 too (devices.cpu_half_to_fp32)."""
+    from ...devices import cpu_half_to_fp32
+
+    if cpu_half_to_fp32(mode, device.type, "train.amp"):
+        mode = "off"
     if mode == "auto":
         if device.type == "cuda":
             mode = "bf16" if torch.cuda.is_bf16_supported() else "fp16"

@@ -139,10 +139,13 @@ eval:
   min_score: 0.0                 # Omni3D-format detections scoring below this are left out (matching and --ap)
   omni3d_bbox: xywh              # how the file writes `bbox`: xywh (Cube R-CNN's instances_to_coco_json) or xyxy
   omni3d_categories: null        # Cube R-CNN's category_meta.json for contiguous ids; null: the one beside the file
+  # --ap scores against: omni3d (the split's raw Omni3D files that prepare read: Omni3D's test set, the number
+  # Cube R-CNN's evaluator prints) | prepared (only the annotations prepare kept)
+  ap_ground_truth: omni3d
   # --ap: Omni3D's test-time ignore rules (Base.yaml's TEST thresholds, is_ignore's fixed 1.5) and its proximity sources
   ap_truncation_max: 0.33333333  # GT with truncation >= this is ignored
   ap_visibility_min: 0.33333333  # GT with 0 <= visibility <= this is ignored
-  ap_min_height_frac: 0.05       # GT whose 2D box height <= this x image height is ignored
+  ap_min_height_frac: 0.0625     # GT whose 2D box height <= this x image height is ignored (Cube R-CNN's do_test)
   ap_max_height_frac: 1.5        # ... or >= this x image height
   ap_max_depth_m: 1.0e+8         # GT centre farther than this is ignored
   ap_proximity_sources: [Objectron, SUNRGBD]   # not exhaustively annotated: only detections near a GT count

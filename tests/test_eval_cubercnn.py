@@ -79,7 +79,9 @@ def test_cubercnn_file_scores_as_its_gt(small_pipeline, tmp_path):
     p = small_pipeline
     path, covered = cubercnn_file(p.prepared, tmp_path / "output" / "inference" / "omni3d_test")
     out = tmp_path / "eval"
-    m = run_eval(eval_config(match_category=True), p.prepared, out, predictions=path, ap=True)
+    # against the annotations prepare kept (the prepared-subset form, by name): every GT is one we made a box for
+    m = run_eval(eval_config(match_category=True, ap_ground_truth="prepared"), p.prepared, out, predictions=path,
+                 ap=True)
     total = m["total"]
     assert total["n"] == covered and total["n_missed"] > 0
     assert total["iou3d"] == pytest.approx(1.0, abs=1e-6) and total["pag_uv_px512"] == pytest.approx(0, abs=1e-3)
@@ -126,7 +128,7 @@ def test_cubercnn_file_with_every_image_predicted_reads_100_ap3d(small_pipeline,
                                        "bbox": _xywh(s.box_px[i]), "score": 0.9, "depth": float(box[:, 2].mean()),
                                        "bbox3D": box.tolist()})
     torch.save(entries, path)
-    m = run_eval(eval_config(), p.prepared, tmp_path / "eval", predictions=path, ap=True)
+    m = run_eval(eval_config(ap_ground_truth="prepared"), p.prepared, tmp_path / "eval", predictions=path, ap=True)
     assert m["total"]["n_missed"] == 0
     ap = json.loads((tmp_path / "eval" / AP_FILE).read_text())
     for key in ("AP3D", "AP3D@15", "AP3D@25", "AP3D@50"):

@@ -500,6 +500,97 @@ def ap_ground_truth(prepared: Path, split: str, ann_id: np.ndarray, rules: dict,
     return ignore, depth, box
 
 
+@dataclass
+class TestGroundTruth:
+    """N annotations of Omni3D's test files as its evaluator scores them (module `omni3d_test_gt`)."""
+
+    image: np.ndarray           # (N,) image id
+    category: np.ndarray        # (N,) category id
+    box_px: np.ndarray          # (N, 4) x1, y1, x2, y2: truncated projected, else projected, else tight
+    bbox3d_cam: np.ndarray      # (N, 8, 3) m, Omni3D vertex order; NaN where the file has none
+    depth_m: np.ndarray         # (N,) centre z
+    ignore: np.ndarray          # (N,) Omni3D's ignore flag
+    image_source: dict          # every image id of the files -> its source
+    files: list                 # the files read
+
+
+def raw_test_files(prepared: Path, split: str) -> list[tuple[str, Path]]:
+    """(source, path) of the Omni3D files prepare read for `split`, from its manifest's inputs (role
+    `<Source>_<split>`), each checked to be the file prepare read (its sha256)."""
+    from ..artifacts import fingerprint, read_manifest
+
+    manifest = read_manifest(Path(prepared), "prepared")
+    out = []
+    hint = "put it back, or score against the prepared subset (eval.ap_ground_truth=prepared)"
+    for inp in manifest.get("inputs", []):
+        role, path, rid = inp["role"], Path(inp["path"]), inp["id"]
+        if not role.endswith(f"_{split}") or not rid.startswith("sha256:"):
+            continue
+        if not path.is_file():
+            raise MocaError(f"{path}: the Omni3D file of split '{split}' that prepare read (input '{role}' of "
+                            f"{Path(prepared) / 'manifest.json'}) is not there; {hint}")
+        if "sha256:" + fingerprint(path) != rid:
+            raise MocaError(f"{path}: changed since prepare read it (input '{role}' of "
+                            f"{Path(prepared) / 'manifest.json'}); {hint}")
+        out.append((role[: -len(split) - 1], path))
+    if not out:
+        raise MocaError(f"{Path(prepared) / 'manifest.json'}: records no Omni3D file of split '{split}'; "
+                        f"score against the prepared subset (eval.ap_ground_truth=prepared)")
+    return out
+
+
+def _finite(value, n: int) -> np.ndarray | None:
+    try:
+        arr = np.asarray(value, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        return None
+    return arr if arr.size == n and np.isfinite(arr).all() else None
+
+
+def _test_annotation(ann: dict, name: str, height: float, rules: dict, ignore_names: set):
+    """(2D box, 3D box, centre depth, ignore) of one raw annotation; a value it cannot read is an
+    ignored GT (prepare dropped it as bad_<field>; Omni3D could not score it either)."""
+    box = _omni3d_box_xyxy(ann)
+    box = _finite(box, 4) if box is not None else None
+    box3d = _finite(ann.get("bbox3D_cam"), 24)
+    centre = _finite(ann.get("center_cam"), 3)
+    depth = centre[2] if centre is not None else (box3d.reshape(8, 3)[:, 2].mean() if box3d is not None else np.nan)
+    try:
+        ignored = name in ignore_names or box is None or box3d is None or _ignored(ann, list(box), height, rules)
+    except (TypeError, ValueError):
+        ignored = True
+    return (np.full(4, np.nan) if box is None else box, np.full((8, 3), np.nan) if box3d is None
+            else box3d.reshape(8, 3), float(depth), ignored)
+
+
+def omni3d_test_gt(files: list[tuple[str, Path]], rules: dict, ignore_names: list[str],
+                   categories: list[str] | None) -> TestGroundTruth:
+    """Every annotation of the raw files with Cube R-CNN's `is_ignore` under `rules` (an ignore name
+    is an ignored GT too); with `categories` (the model's thing_classes, Cube R-CNN's CATEGORY_NAMES)
+    annotations of other categories are left out, as its test loader drops them."""
+    cols: dict[str, list] = {k: [] for k in ("image", "category", "box", "box3d", "depth", "ignore")}
+    image_source: dict[int, str] = {}
+    ignore_set = set(ignore_names)
+    for source, path in files:
+        data = parse_json(path)
+        heights = {}
+        for im in data.get("images", []):
+            image_source[int(im["id"])] = source
+            heights[int(im["id"])] = float(im.get("height", np.inf))
+        cat_names = {int(c["id"]): str(c.get("name", c["id"])) for c in data.get("categories", [])}
+        for ann in data.get("annotations", []):
+            name = str(ann.get("category_name", cat_names.get(int(ann["category_id"]), "")))
+            if categories is not None and name not in categories and name not in ignore_set:
+                continue
+            values = _test_annotation(ann, name, heights.get(int(ann["image_id"]), np.inf), rules, ignore_set)
+            for key, v in zip(cols, (int(ann["image_id"]), int(ann["category_id"]), *values), strict=True):
+                cols[key].append(v)
+    return TestGroundTruth(np.array(cols["image"], np.int64), np.array(cols["category"], np.int64),
+                           np.array(cols["box"], np.float64).reshape(-1, 4),
+                           np.array(cols["box3d"], np.float64).reshape(-1, 8, 3), np.array(cols["depth"], np.float64),
+                           np.array(cols["ignore"], bool), image_source, [str(p) for _, p in files])
+
+
 def split_image_sources(prepared: Path, split: str) -> dict[int, str]:
     """Every image id of `split` with its source (the annotation file's <Source>_<split>.json)."""
     out: dict[int, str] = {}

@@ -23,7 +23,7 @@ from __future__ import annotations
 import numpy as np
 
 from .. import metrics_ap
-from ..data.omni3d_predictions import ap_ground_truth, split_image_sources
+from ..data.omni3d_predictions import ap_ground_truth, omni3d_test_gt, raw_test_files, split_image_sources
 from ..data.samples import Samples
 
 AP_FILE = "ap.json"
@@ -47,29 +47,46 @@ OMNI3D_ROWS = {"Omni3D_Out": (("KITTI", "nuScenes"), OMNI3D_OUT_CATEGORIES),
                "Omni3D": (None, OMNI3D_OUT_CATEGORIES | OMNI3D_IN_CATEGORIES | {"camera", "cereal box"})}
 
 
-def _boxes(samples: Samples, pred, cfg, prepared):
-    """(GT, detections) per mode, and the image sources."""
+def _ground_truth(samples: Samples, pred, cfg, prepared):
+    """(GT arrays image, category, 2D box, 3D box, depth, ignore; image id -> source; sources scored; files
+    read). `eval.ap_ground_truth`: omni3d, every annotation of the raw test files with Omni3D's ignore
+    rules; prepared, the annotations prepare kept (module docstring)."""
     rules = {"truncation_max": cfg.ap_truncation_max, "visibility_min": cfg.ap_visibility_min,
              "min_height_frac": cfg.ap_min_height_frac, "max_height_frac": cfg.ap_max_height_frac,
              "max_depth_m": cfg.ap_max_depth_m}
-    ignore, depth, box = ap_ground_truth(prepared, cfg.split, samples.ann_id, rules, samples.box_px)
-    box3d = samples.bbox3d_cam.astype(np.float64)
-    depth = np.where(np.isfinite(depth), depth, box3d[..., 2].mean(axis=1))
-    sources = split_image_sources(prepared, cfg.split)
-    wanted = set(samples.dataset.tolist())
+    if cfg.ap_ground_truth == "prepared":
+        ignore, depth, box = ap_ground_truth(prepared, cfg.split, samples.ann_id, rules, samples.box_px)
+        box3d = samples.bbox3d_cam.astype(np.float64)
+        depth = np.where(np.isfinite(depth), depth, box3d[..., 2].mean(axis=1))
+        arrays = (samples.image_id[samples.image_index].astype(np.int64), pred.gt_category, box, box3d, depth, ignore)
+        return arrays, split_image_sources(prepared, cfg.split), sorted(set(samples.dataset.tolist())), []
+    from ..artifacts import read_manifest
+
+    ignore_names = read_manifest(prepared, "prepared").get("params", {}).get("ignore_names", [])
+    gt = omni3d_test_gt(raw_test_files(prepared, cfg.split), rules, ignore_names, pred.model_categories)
+    wanted = sorted(cfg.datasets) if cfg.datasets else sorted(set(gt.image_source.values()))
+    keep = np.isin(gt.image, np.array([i for i, s in gt.image_source.items() if s in wanted], dtype=np.int64))
+    arrays = (gt.image[keep], gt.category[keep], gt.box_px[keep], gt.bbox3d_cam[keep], gt.depth_m[keep],
+              gt.ignore[keep])
+    return arrays, gt.image_source, wanted, gt.files
+
+
+def _boxes(samples: Samples, pred, cfg, prepared):
+    """(GT, detections) per mode, the image sources, the scored images, sources and GT files."""
+    (gt_image, gt_category, box, box3d, depth, ignore), sources, wanted, files = _ground_truth(samples, pred, cfg,
+                                                                                            prepared)
     images = np.array(sorted(i for i, s in sources.items() if s in wanted), dtype=np.int64)
     d = pred.detections
     keep = np.flatnonzero((d.score >= cfg.min_score) & np.isin(d.image_id, images) & (d.category_id >= 0))
-    gt_image = samples.image_id[samples.image_index].astype(np.int64)
     area = (box[:, 2] - box[:, 0]) * (box[:, 3] - box[:, 1])
     det_box = d.bbox_px[keep]
     det_area = (det_box[:, 2] - det_box[:, 0]) * (det_box[:, 3] - det_box[:, 1])
     out = {}
     for mode, gt_range, det_range in (("2D", area, det_area), ("3D", depth, d.depth_m[keep])):
-        out[mode] = (metrics_ap.Boxes(gt_image, pred.gt_category, box, box3d, gt_range, ignore=ignore),
+        out[mode] = (metrics_ap.Boxes(gt_image, gt_category, box, box3d, gt_range, ignore=ignore),
                      metrics_ap.Boxes(d.image_id[keep], d.category_id[keep], det_box, d.bbox3d_cam[keep], det_range,
                                       score=d.score[keep]))
-    return out, sources, images
+    return out, sources, images, wanted, files
 
 
 def _omni3d_row(summarize_images, members, wanted, names: dict, categories: np.ndarray, sources: dict,
@@ -100,8 +117,8 @@ def _percent(v: float):
 def ap_metrics(samples: Samples, pred, cfg, prepared) -> dict:
     """ap.json's content: {"total": {AP2D, AP3D, ...}, "datasets": {source: ...}, "categories": {name:
     {AP2D, AP3D}}, settings}."""
-    sides, sources, images = _boxes(samples, pred, cfg, prepared)
-    categories = np.array(sorted(c for c in set(pred.gt_category.tolist()) if c >= 0), dtype=np.int64)
+    sides, sources, images, wanted, files = _boxes(samples, pred, cfg, prepared)
+    categories = np.array(sorted(c for c in set(sides["3D"][0].category.tolist()) if c >= 0), dtype=np.int64)
     prox = np.array([i for i in images.tolist() if any(p in sources[i] for p in cfg.ap_proximity_sources)],
                     dtype=np.int64)
     matches = {mode: metrics_ap.match(gt, det, mode, proximity_images=prox) for mode, (gt, det) in sides.items()}
@@ -113,7 +130,7 @@ def ap_metrics(samples: Samples, pred, cfg, prepared) -> dict:
 
     total_summary, total = block(None)
     datasets = {name: block(np.array([i for i in images.tolist() if sources[i] == name], dtype=np.int64))[1]
-                for name in sorted(set(samples.dataset.tolist()))}
+                for name in wanted}
     names = pred.category_names or {}
     per_category = {names.get(int(c), str(c)): {"AP2D": _percent(total_summary["2D"]["per_category"][k]),
                                                  "AP3D": _percent(total_summary["3D"]["per_category"][k])}
@@ -123,7 +140,8 @@ def ap_metrics(samples: Samples, pred, cfg, prepared) -> dict:
     return {"total": total, "datasets": datasets, "categories": per_category, "omni3d": omni3d,
             "n_gt": int(sides["3D"][0].image.size), "n_gt_ignored": int(sides["3D"][0].ignore.sum()),
             "n_detections": int(sides["3D"][1].image.size), "n_images": int(images.size),
-            "proximity_sources": list(cfg.ap_proximity_sources), "min_score": cfg.min_score}
+            "proximity_sources": list(cfg.ap_proximity_sources), "min_score": cfg.min_score,
+            "ground_truth": cfg.ap_ground_truth, "ground_truth_files": files}
 
 
 def ap_table(ap: dict):

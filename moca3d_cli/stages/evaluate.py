@@ -96,7 +96,10 @@ class EvalConfig:
     omni3d_bbox: Literal["xyxy", "xywh"]
     # Cube R-CNN's category_meta.json naming the contiguous category ids; None: one found beside the file
     omni3d_categories: str | None
-    # `--ap`: Omni3D's GT ignore rules (its test filter settings) and the sources it scores by proximity
+    # `--ap`: the GT scored — omni3d: the raw Omni3D files of the split that prepare read (Omni3D's test
+    # set, what Cube R-CNN's evaluator scores), prepared: only the annotations prepare kept — Omni3D's
+    # GT ignore rules (its test filter settings) and the sources it scores by proximity
+    ap_ground_truth: Literal["omni3d", "prepared"]
     ap_truncation_max: float
     ap_visibility_min: float
     ap_min_height_frac: float
@@ -121,6 +124,7 @@ class Predicted:
     detections: object | None = None      # Omni3D format: the valid detections (for --ap)
     gt_category: np.ndarray | None = None  # Omni3D format: every evaluated sample's GT category id
     category_names: dict | None = None    # Omni3D format: GT category names by id
+    model_categories: list | None = None  # Omni3D format: the model's thing_classes (category_meta.json)
 
 
 @dataclass
@@ -182,14 +186,14 @@ def _omni3d_categories(preds, cfg: EvalConfig, names_by_id: dict[int, str], need
     category = map_categories(preds, names, {n: i for i, n in names_by_id.items()}, meta)
     if needed:
         check_categories(preds, category, set(names_by_id), meta, meta_search_folders(preds.path) if search else None)
-    return category
+    return category, names
 
 
 def _read_detections(paths: list[Path], cfg: EvalConfig, prepared: Path, split_images: dict, names_by_id: dict,
                      needed: bool, from_predict: bool):
     """Every file's valid detections, checked against the split, categories mapped, merged (one file per
-    test set, as Cube R-CNN writes them)."""
-    parts = []
+    test set, as Cube R-CNN writes them), and the model's category names (None without a category_meta.json)."""
+    parts, model_names = [], None
     split_ids = np.array(sorted(split_images), dtype=np.int64)
     for path in paths:
         entries = predict_entries(path, split_images, cfg.split) if from_predict else None
@@ -205,9 +209,11 @@ def _read_detections(paths: list[Path], cfg: EvalConfig, prepared: Path, split_i
         if sum(preds.n_invalid.values()):
             log(f"eval: {path}: dropped detections that cannot be scored: "
                 + ", ".join(f"{n} {k.replace('_', ' ')}" for k, n in preds.n_invalid.items() if n))
-        preds.category_id = _omni3d_categories(preds, cfg, names_by_id, needed, from_predict)
+        preds.category_id, names = _omni3d_categories(preds, cfg, names_by_id, needed, from_predict)
+        if names is not None:
+            model_names = sorted(set(model_names or []) | set(names))
         parts.append(preds)
-    return merge_predictions(parts)
+    return merge_predictions(parts), model_names
 
 
 def _note_uncovered(samples: Samples, preds, prepared: Path, split: str) -> None:
@@ -227,7 +233,8 @@ def _from_omni3d(samples: Samples, paths: list[Path], cfg: EvalConfig, prepared:
     where the file has them (our export), else the projection of `bbox3D`. `from_predict`: the file
     is predict's lines, turned into the evaluator's layout (bbox x, y, w, h) with the split's images."""
     split_images, category, names_by_id = split_index(prepared, cfg.split)
-    preds = _read_detections(paths, cfg, prepared, split_images, names_by_id, cfg.match_category or ap, from_predict)
+    preds, model_names = _read_detections(paths, cfg, prepared, split_images, names_by_id, cfg.match_category or ap,
+                                          from_predict)
     _note_uncovered(samples, preds, prepared, cfg.split)
     gt_image_id = samples.image_id[samples.image_index]
     gt_category = np.array([category.get(int(a), -1) for a in samples.ann_id], dtype=np.int64)
@@ -253,7 +260,8 @@ def _from_omni3d(samples: Samples, paths: list[Path], cfg: EvalConfig, prepared:
                 "n_extra": int(in_scope.sum() - rows.size), "n_missed": int(len(samples) - rows.size),
                 "images_without_entry": int(np.setdiff1d(gt_image_id, preds.entry_image_ids).size)}
     return Predicted(rows, uv_px512, depth_m, box, np.ones(rows.size, dtype=bool), matching=matching,
-                     detections=preds, gt_category=gt_category, category_names=names_by_id)
+                     detections=preds, gt_category=gt_category, category_names=names_by_id,
+                     model_categories=model_names)
 
 
 def _from_checkpoint(samples: Samples, checkpoint: Path, features: Path, cfg: EvalConfig,

@@ -167,13 +167,15 @@ def eval_(prepared: Path = o.EVAL_PREPARED, out: Path = o.EVAL_OUT, checkpoint: 
 
 
 @command(epilog=o.EPILOG)
-def compare(runs: List[Path] = o.COMPARE_RUNS, out: Optional[Path] = o.COMPARE_OUT,
+def compare(args: List[str] = o.COMPARE_RUNS, out: Optional[Path] = o.COMPARE_OUT,
             baseline: bool = o.COMPARE_BASELINE, label: Optional[List[str]] = o.COMPARE_LABEL,
-            overwrite: bool = o.OVERWRITE) -> None:
+            recipe: str = o.RECIPE, overwrite: bool = o.OVERWRITE) -> None:
     """Several eval runs in the paper's Table 1 / Table 2 layout, best and second best marked."""
     from .stages.compare import run_compare
 
-    run_compare(runs, out, baseline=baseline, overwrite=overwrite, labels=label)
+    overrides, runs = split_arguments("compare", list(args), paths=True)
+    cfg = load("compare", recipe, overrides)
+    run_compare(runs, out, baseline=baseline, overwrite=overwrite, labels=label, cfg=cfg["compare"])
 
 
 @command(epilog=o.EPILOG)

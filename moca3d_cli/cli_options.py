@@ -77,7 +77,8 @@ SYNTH_SEED = opt(0, "--seed", "Random seed; the same seed gives the same dataset
 VIZ_PREPARED = typer.Argument(..., help="prepared/ folder (moca3d prepare).")
 VIZ_ANN = opt(..., "--ann-id", "Annotation id (the Omni3D annotation 'id').")
 VIZ_OUT = opt(None, "--out", "PNG to write, or a folder for viz_ann<ID>.png (default: viz_ann<ID>.png).")
-COMPARE_RUNS = typer.Argument(..., help="Eval run directories (moca3d eval --out).")
+COMPARE_RUNS = typer.Argument(..., help="Eval run directories (moca3d eval --out), and compare.KEY=VALUE "
+                                        "overrides (compare.nhd=sum: the paper's NHD sum form).")
 COMPARE_OUT = opt(None, "--out", "Write compare.md, .csv, .tex, report.html here.")
 COMPARE_BASELINE = opt(True, "--baseline/--no-baseline", "Add the box-corner baseline row.")
 COMPARE_LABEL = opt(None, "--label", "Row name of each run, in order (repeat once per run).")

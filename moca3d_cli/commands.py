@@ -32,6 +32,7 @@ SECTIONS = {
     "cube": "moca3d_cli.model.cube:CubeConfig",
     "cube_loss": "moca3d_cli.cube_loss:CubeLossConfig",
     "eval": "moca3d_cli.stages.evaluate:EvalConfig",
+    "compare": "moca3d_cli.stages.compare:CompareConfig",
     "predict": "moca3d_cli.stages.predict_setup:PredictConfig",
     "serve": "moca3d_cli.serve.settings:ServeConfig",
 }
@@ -67,6 +68,7 @@ COMMANDS = {
                        flags={k: f"predict.{k}" for k in ("device", "dtype", "batch_size", "min_score", "categories",
                                                           "overlays", "heatmaps", "control", "ignore_exif")},
                        line_keys={"model.nhead": Optional[int]}),
+    "compare": Command(("compare",)),
     "demo": Command(("prepare", *TRAIN_SECTIONS, "eval", "demo")),
     "model-info": Command(("model",)),
     "serve": Command(("serve",), flags={k: f"serve.{k}" for k in ("host", "port", "workers", "device", "threads")}),

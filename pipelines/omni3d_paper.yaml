@@ -151,6 +151,10 @@ eval:
   ap_proximity_sources: [Objectron, SUNRGBD]   # not exhaustively annotated: only detections near a GT count
   cuboid_tol_deg: 1.0            # a predicted box whose corner angles stray further from 90° is no cuboid (IoU3D 0)
 
+# moca3d compare: Table 2's NHD, mean over the 8 corners (the reference's number) | sum (the paper's form, 8x)
+compare:
+  nhd: mean
+
 # moca3d cache-features: frozen DINOv3 ViT-L/16, last block after the final LayerNorm, patch tokens,
 # letterbox of the prepared artifact (model.input_size) -> (1024, 32, 32) float16 per image (2 MiB); the
 # reference computes fp32 and stores bf16.

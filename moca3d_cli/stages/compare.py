@@ -1,18 +1,26 @@
 """`moca3d compare RUN_DIR...`: several eval runs side by side in the paper's Table 1 / Table 2 layout.
 
 Table 1 holds the 2D numbers (PAG_uv in 512-letterbox pixels, the reference's number, and PAG_d
-in %), Table 2 the 3D ones (NHD in its mean form — the paper's sum form is 8× that, both in the
-CSV — and IoU3D); columns are the sources in the paper's order (KITTI, nuScenes, Objectron,
-ARKitScenes, SUN RGB-D, Hypersim; others after them) and the total, then each run's coverage
-(instances scored, GT missed, extra detections); rows the runs' models (their checkpoint or
-predictions file name, or `--label`; a Cube checkpoint adds its box row) and the box-corner
-baseline once. The best value of a column is bold, the second underlined (lower is better except
-for IoU3D), among the runs that scored the column's full instance set: a run that scored fewer
-(its detections missed some GT) is never ranked and its cells carry a dagger (†). Runs scored on
-different prepared artifacts or splits are refused.
+in %), Table 2 the 3D ones (NHD in the form `compare.nhd` names: mean, or the paper's sum form,
+8× the mean; IoU3D), and Table 3, when the runs were scored with `eval --ap`, Omni3D's AP2D, AP3D,
+AP3D@25 and AP3D@50 (%). Every header names its metric, its unit and its direction (↓ lower is
+better, ↑ higher); each metric has its fixed decimals (px and % 2, NHD and IoU3D 3, AP 2), the CSV
+its full precision. Columns are the sources under the names the data has (in the paper's order:
+KITTI, nuScenes, Objectron, ARKitScenes, SUN RGB-D, Hypersim, a synthetic `Syn<Name>` beside its
+name; others after them) and the total, then each run's coverage (instances scored, GT missed
+in the sources it scored, extra detections); rows the runs' models (their checkpoint or
+predictions file name, or `--label`; a Cube checkpoint adds its box row) and the baselines, shown
+for context and never ranked. The best value of a column is bold, the second underlined (`<u>` in
+Markdown, `\\underline` in LaTeX), among the runs that scored the column's full instance set: a run
+that missed GT there is not ranked and its cell carries a dagger (†); one that scored only some
+sources (eval.datasets) carries ‡ in the total, not ranked either (AP counts a miss in its number
+and is ranked as it is). Runs scored on different prepared data or splits are refused; two
+prepared artifacts whose files are byte-identical are the same data.
 
 Printed one metric per table, so that it reads at 80 columns; writes compare.md, compare.csv,
-compare.tex (booktabs) and report.html to `out` when given, every name escaped for its format.
+compare.tex (booktabs and graphicx; it compiles as written inside a document that loads them) and
+report.html to `out` when given, every name escaped for its format (`row_label` makes every row
+name, in one place).
 """
 
 from __future__ import annotations
@@ -24,6 +32,7 @@ import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 from ..artifacts import read_manifest, write_atomic
 from ..console import PlainTable, print_table
@@ -31,18 +40,62 @@ from ..errors import MocaError
 from ..metrics import METRIC_TABLE
 from . import eval_report as report
 
-PAPER_SOURCES = {"KITTI": "KITTI", "nuScenes": "nuScenes", "Objectron": "Objectron", "ARKitScenes": "ARKitScenes",
-                 "SUNRGBD": "SUN RGB-D", "Hypersim": "Hypersim"}
-# metric key, column label, higher is better (metrics.METRIC_TABLE); NHD's column names its form
-_LABELS = {"nhd": "NHD_mean"}
-TABLES = {title: [(k, _LABELS.get(k, METRIC_TABLE[k].label), METRIC_TABLE[k].higher_is_better) for k in keys]
-          for title, keys in
-          (("Table 1: projected corners (PAG_uv in 512-letterbox px, PAG_d in %)", ("pag_uv_px512", "pag_d_pct")),
-           ("Table 2: 3D box (NHD mean form, the paper's sum form is 8x; IoU3D)", ("nhd", "iou3d")))}
+PAPER_SOURCES = ("KITTI", "nuScenes", "Objectron", "ARKitScenes", "SUNRGBD", "Hypersim")
+AP_FILE = "ap.json"      # stages/eval_ap.AP_FILE (not imported: compare needs none of eval's dependencies)
+
+
+@dataclass
+class CompareConfig:
+    """The `compare:` recipe section."""
+
+    nhd: Literal["mean", "sum"]     # Table 2's NHD: the mean over the 8 corners, or the paper's sum (8x)
+
+
+@dataclass(frozen=True)
+class Column:
+    """One metric of a table: its key (metrics.json, or ap.json with `ap`), label, unit, direction, decimals."""
+
+    key: str
+    label: str
+    unit: str
+    higher: bool
+    decimals: int
+    ap: bool = False
+
+    @property
+    def arrow(self) -> str:
+        return "↑" if self.higher else "↓"
+
+    def head(self) -> str:
+        return f"{self.label} ({self.unit}) {self.arrow}" if self.unit else f"{self.label} {self.arrow}"
+
+
+def _metric(key: str, unit: str, decimals: int, label: str | None = None) -> Column:
+    m = METRIC_TABLE[key]
+    return Column(key, label or m.label, unit, m.higher_is_better, decimals)
+
+
+AP_COLUMNS = [Column(k, k, "%", True, 2, ap=True) for k in ("AP2D", "AP3D", "AP3D@25", "AP3D@50")]
+
+
+def tables(nhd: str = "mean", ap: bool = False) -> dict[str, list[Column]]:
+    """The tables by title: Table 1 and 2, and Table 3 (AP) with `ap`; NHD in the form `nhd` names."""
+    nhd_column = _metric("nhd", "", 3) if nhd == "mean" else _metric("nhd_sum", "", 3, "NHD (sum)")
+    out = {"Table 1: Projected corners": [_metric("pag_uv_px512", "px", 2), _metric("pag_d_pct", "%", 2)],
+           "Table 2: 3D boxes": [nhd_column, _metric("iou3d", "", 3)]}
+    if ap:
+        out["Table 3: Omni3D detection AP"] = AP_COLUMNS
+    return out
+
+
+TABLES = tables()
 TOTAL = "Total"
 DAGGER = "†"
-FOOTNOTE = (f"Bold: best in the column; underlined: second; {DAGGER}: scored fewer instances than the column's "
-            f"full set (missed GT), not ranked.")
+SUBSET = "‡"
+UNITS = "px: 512-letterbox pixels; ↓ lower is better, ↑ higher"
+FOOTNOTE = (f"Bold: best in the column; underlined: second; {DAGGER}: missed GT in the column (scored fewer "
+            f"instances than its full set), not ranked; {SUBSET}: scored only some sources, not ranked; baselines "
+            f"are not ranked.")
 COVERAGE = [("scored", "scored"), ("missed", "missed"), ("extra", "extra")]
 
 
@@ -52,16 +105,21 @@ class Row:
     run: Path
     summary: dict          # {"datasets": {...}, "total": {...}}
     extra: int = 0         # detections that matched no GT (Omni3D-format runs)
+    baseline: bool = False  # shown for context, never ranked
+    ap: dict | None = None  # ap.json's {"datasets", "total"} when the run was scored with --ap
 
 
-_BY_LOWER = {k.lower(): v for k, v in PAPER_SOURCES.items()}
+def row_label(text: str) -> str:
+    """A row's name as every format starts from it (a label, a file name): the one place names are made."""
+    return str(text)
 
 
-def _paper_name(source: str) -> str:
-    """KITTI, SynKITTI (the synthetic stand-in) -> KITTI; SynNuScenes -> nuScenes; SUNRGBD -> SUN RGB-D;
-    others as they are."""
-    bare = source[3:] if source.startswith("Syn") and source[3:].lower() in _BY_LOWER else source
-    return _BY_LOWER.get(bare.lower(), bare)
+def source_order(source: str) -> tuple[int, str]:
+    """The paper's order; `Syn<Name>` (the synthetic stand-in) sorts with <Name>; others after, by name."""
+    bare = source[3:] if source.startswith("Syn") and source[3:].lower() in {s.lower() for s in PAPER_SOURCES} \
+        else source
+    order = [s.lower() for s in PAPER_SOURCES]
+    return (order.index(bare.lower()) if bare.lower() in order else len(order), source)
 
 
 def _read_run(run: Path) -> tuple[dict, dict]:
@@ -74,20 +132,48 @@ def _read_run(run: Path) -> tuple[dict, dict]:
     return manifest, metrics
 
 
-def _prepared_id(run: Path, manifest: dict) -> str:
-    ids = [i.get("id") for i in manifest.get("inputs", []) if i.get("role") == "prepared"]
-    if not ids:
+def _read_ap(run: Path) -> dict | None:
+    path = run / AP_FILE
+    if not path.is_file():
+        return None
+    try:
+        ap = json.loads(path.read_text())
+        return {"datasets": ap["datasets"], "total": ap["total"]}
+    except (OSError, json.JSONDecodeError, KeyError, TypeError) as exc:
+        raise MocaError(f"{path}: cannot read the run's AP ({type(exc).__name__}: {exc})") from None
+
+
+def _prepared_ref(run: Path, manifest: dict) -> dict:
+    refs = [i for i in manifest.get("inputs", []) if i.get("role") == "prepared"]
+    if not refs:
         raise MocaError(f"{run / 'manifest.json'}: records no prepared input; not an eval run of this tool")
-    return str(ids[0])
+    return refs[0]
+
+
+def _prepared_data(ref: dict) -> tuple | None:
+    """The prepared artifact's files as its manifest lists them (path, sha256), when it is still the one
+    the run was scored on (its id) and every file has its checksum: two artifacts with the same files
+    are the same data, whatever params made them (report.json, the drop counts, aside)."""
+    try:
+        manifest = read_manifest(Path(ref["path"]), "prepared")
+    except MocaError:
+        return None
+    outputs = manifest.get("outputs", [])
+    if manifest.get("id") != ref["id"] or not outputs or any("sha256" not in o for o in outputs):
+        return None
+    return tuple(sorted((o["path"], o["sha256"]) for o in outputs if o["path"] != "report.json"))
 
 
 def _check_same(run: Path, key: tuple, first: tuple) -> None:
-    if key[0] != first[1]:
-        raise MocaError(f"compare: {run} was scored on prepared artifact {key[0]}, {first[0]} on {first[1]}; "
-                        f"compare runs of one prepared artifact")
-    if key[1] != first[2]:
-        raise MocaError(f"compare: {run} was scored on split '{key[1]}', {first[0]} on '{first[2]}' (prepared "
-                        f"artifact {key[0]}); compare runs of one split")
+    (ref, split), (first_run, first_ref, first_split) = key, first
+    data = _prepared_data(ref)
+    if ref["id"] != first_ref["id"] and (data is None or data != _prepared_data(first_ref)):
+        raise MocaError(f"compare: {run} was scored on prepared artifact {ref['id']}, {first_run} on "
+                        f"{first_ref['id']}, and their files differ (or are gone); compare runs of one prepared "
+                        f"artifact")
+    if split != first_split:
+        raise MocaError(f"compare: {run} was scored on split '{split}', {first_run} on '{first_split}' (prepared "
+                        f"artifact {ref['id']}); compare runs of one split")
 
 
 def collect_rows(runs: list[Path], baseline: bool = True, labels: list[str] | None = None) -> list[Row]:
@@ -100,40 +186,44 @@ def collect_rows(runs: list[Path], baseline: bool = True, labels: list[str] | No
     first = None
     for k, run in enumerate(map(Path, runs)):
         manifest, metrics = _read_run(run)
-        key = (_prepared_id(run, manifest), metrics.get("split"))
+        key = (_prepared_ref(run, manifest), metrics.get("split"))
         if first is None:
             first = (run, *key)
         _check_same(run, key, first)
-        name = labels[k] if labels else metrics.get("model_name") or Path(metrics["source"]["path"]).name
+        name = row_label(labels[k] if labels else metrics.get("model_name") or Path(metrics["source"]["path"]).name)
         extra = int((metrics.get("matching") or {}).get("n_extra", 0))
-        rows.append(Row(name, run, {"datasets": metrics["datasets"], "total": metrics["total"]}, extra))
+        rows.append(Row(name, run, {"datasets": metrics["datasets"], "total": metrics["total"]}, extra,
+                        ap=_read_ap(run)))
         if "cube" in metrics:
-            rows.append(Row(f"{name} (Cube box)", run, metrics["cube"], extra))
+            rows.append(Row(row_label(f"{name} (Cube box)"), run, metrics["cube"], extra))
     names = [r.name for r in rows]
     for r in rows:                               # two runs of checkpoints called best.safetensors
         if names.count(r.name) > 1:
-            r.name = f"{r.name} [{r.run.name}]"
+            r.name = row_label(f"{r.name} [{r.run.name}]")
     if baseline:
         _, metrics = _read_run(Path(runs[0]))
-        rows.append(Row(f"{metrics['baseline']['name']} baseline", Path(runs[0]), metrics["baseline"]))
+        rows.append(Row(row_label(f"{metrics['baseline']['name']} baseline"), Path(runs[0]), metrics["baseline"],
+                        baseline=True))
     return rows
 
 
 def columns(rows: list[Row]) -> list[tuple[str, str | None]]:
-    """(label, raw source name or None for the total), in the paper's order."""
-    raw = sorted({s for r in rows for s in r.summary["datasets"]})
-    order = list(PAPER_SOURCES.values())
-    raw.sort(key=lambda s: (order.index(_paper_name(s)) if _paper_name(s) in order else len(order), s))
-    return [(_paper_name(s), s) for s in raw] + [(TOTAL, None)]
+    """(label, source name or None for the total): the sources as the data names them, in the paper's order."""
+    raw = sorted({s for r in rows for s in r.summary["datasets"]} | {s for r in rows if r.ap for s in r.ap["datasets"]},
+                 key=source_order)
+    return [(s, s) for s in raw] + [(TOTAL, None)]
 
 
-def _block(row: Row, source: str | None) -> dict | None:
-    return row.summary["total"] if source is None else row.summary["datasets"].get(source)
+def _block(row: Row, source: str | None, ap: bool = False) -> dict | None:
+    summary = row.ap if ap else row.summary
+    if summary is None:
+        return None
+    return summary["total"] if source is None else summary["datasets"].get(source)
 
 
-def _value(row: Row, source: str | None, key: str) -> float:
-    block = _block(row, source)
-    v = None if block is None else block.get(key)
+def _value(row: Row, source: str | None, column: Column) -> float:
+    block = _block(row, source, column.ap)
+    v = None if block is None else block.get(column.key)
     return float("nan") if v is None else float(v)
 
 
@@ -142,23 +232,38 @@ def _scored(row: Row, source: str | None) -> int:
     return 0 if block is None else int(block.get("n", 0))
 
 
-def table_values(rows: list[Row], metrics: list[tuple[str, str, bool]]):
-    """Cells of one table: header [(source label, metric label)], values [row][col], ranks [row][col]
-    (1 best, 2 second, 0 otherwise) and partial [row][col] (the row scored fewer instances than the
-    column's full set: never ranked, shown with a dagger)."""
-    cols = [(label, source, key, m_label, higher) for label, source in columns(rows)
-            for key, m_label, higher in metrics]
-    values = [[_value(r, source, key) for _, source, key, _, _ in cols] for r in rows]
-    full = [max(_scored(r, c[1]) for r in rows) for c in cols]
-    partial = [[_scored(r, c[1]) < full[j] for j, c in enumerate(cols)] for r in rows]
+def _sources(row: Row) -> set:
+    return set(row.summary["datasets"])
+
+
+def _mark_of(rows: list[Row], i: int, source: str | None, full: int, every_source: set) -> str:
+    """'' (ranked), DAGGER (missed GT in the column) or SUBSET (the total over only some sources)."""
+    r = rows[i]
+    if _scored(r, source) >= full:
+        return ""
+    if source is None and _sources(r) < every_source and not int(r.summary["total"].get("n_missed", 0)):
+        return SUBSET
+    return DAGGER
+
+
+def table_values(rows: list[Row], metrics: list[Column]):
+    """Cells of one table: header [(source label, column)], values [row][col], ranks [row][col] (1 best,
+    2 second, 0 otherwise) and marks [row][col] ('' or DAGGER / SUBSET: not ranked, module docstring).
+    Baselines are never ranked; AP columns are ranked as they are (a miss is in the number)."""
+    cols = [(label, source, c) for label, source in columns(rows) for c in metrics]
+    values = [[_value(r, source, c) for _, source, c in cols] for r in rows]
+    every_source = set().union(*(_sources(r) for r in rows if not r.baseline)) if rows else set()
+    full = [max((_scored(r, source) for r in rows), default=0) for _, source, _ in cols]
+    marks = [["" if c.ap or r.baseline else _mark_of(rows, i, source, full[j], every_source)
+              for j, (_, source, c) in enumerate(cols)] for i, r in enumerate(rows)]
     ranks = [[0] * len(cols) for _ in rows]
-    for j, (*_, higher) in enumerate(cols):
-        ok = [i for i, v in enumerate(values) if math.isfinite(v[j]) and not partial[i][j]]
-        distinct = sorted({round(values[i][j], 12) for i in ok}, reverse=higher)
+    for j, (_, _, c) in enumerate(cols):
+        ok = [i for i, v in enumerate(values) if math.isfinite(v[j]) and not marks[i][j] and not rows[i].baseline]
+        distinct = sorted({round(values[i][j], 12) for i in ok}, reverse=c.higher)
         for i in ok:
             if round(values[i][j], 12) in distinct[:2]:
                 ranks[i][j] = distinct.index(round(values[i][j], 12)) + 1
-    return [(c[0], c[3]) for c in cols], values, ranks, partial
+    return [(label, c) for label, _, c in cols], values, ranks, marks
 
 
 def coverage(row: Row) -> list[str]:
@@ -166,41 +271,42 @@ def coverage(row: Row) -> list[str]:
     return [str(total.get("n", 0)), str(total.get("n_missed", 0)), str(row.extra)]
 
 
-def _fmt(v: float) -> str:
-    return "–" if not math.isfinite(v) else f"{v:.3g}" if abs(v) < 1 else f"{v:.2f}"
+def _fmt(v: float, column: Column) -> str:
+    return "–" if not math.isfinite(v) else f"{v:.{column.decimals}f}"
 
 
-def _mark(text: str, rank: int, partial: bool, bold: str, under: str) -> str:
-    text = text + DAGGER if partial else text
+def _mark(text: str, rank: int, mark: str, bold: str, under: str) -> str:
+    text = text + mark
     return bold.format(text) if rank == 1 else under.format(text) if rank == 2 else text
 
 
-def _styled(text: str, rank: int, partial: bool):
+def _styled(text: str, rank: int, mark: str):
     """A Rich cell styled as text (a run name holding `[bold]` stays a name, not markup)."""
     from rich.text import Text
 
-    text = text + DAGGER if partial else text
-    return Text(text, style="bold" if rank == 1 else "underline" if rank == 2 else "")
+    return Text(text + mark, style="bold" if rank == 1 else "underline" if rank == 2 else "")
 
 
-def rich_tables(title: str, rows: list[Row], metrics) -> list:
-    """One table per metric (sources as columns), then the coverage: each fits 80 columns."""
-    header, values, ranks, partial = table_values(rows, metrics)
+def rich_tables(title: str, rows: list[Row], metrics: list[Column], last: bool = False) -> list:
+    """One table per metric (sources as columns): each fits 80 columns."""
+    header, values, ranks, marks = table_values(rows, metrics)
     out = []
-    for key, m_label, _ in metrics:
-        t = PlainTable(title=f"{title}: {m_label}", caption=FOOTNOTE if key == metrics[-1][0] else None)
+    for c in metrics:
+        t = PlainTable(title=f"{title}: {c.head()}", caption=FOOTNOTE if last and c == metrics[-1] else None)
         t.add_column("model", overflow="fold", min_width=12, ratio=2)
-        idx = [j for j, (_, m) in enumerate(header) if m == m_label]
+        idx = [j for j, (_, col) in enumerate(header) if col == c]
         for j in idx:
             t.add_column(header[j][0], justify="right", overflow="fold", min_width=5)
         for i, r in enumerate(rows):
-            t.add_row(r.name, *[_styled(_fmt(values[i][j]), ranks[i][j], partial[i][j]) for j in idx])
+            if c.ap and r.ap is None:
+                continue
+            t.add_row(r.name, *[_styled(_fmt(values[i][j], c), ranks[i][j], marks[i][j]) for j in idx])
         out.append(t)
     return out
 
 
 def coverage_table(rows: list[Row]):
-    t = PlainTable(title="Coverage: instances scored, GT missed, extra detections (all sources)")
+    t = PlainTable(title="Coverage: instances scored, GT missed in the sources scored, extra detections")
     t.add_column("model", overflow="fold")
     for _, label in COVERAGE:
         t.add_column(label, justify="right")
@@ -215,48 +321,77 @@ def _md(text: str) -> str:
     return "".join("\\" + c if c in "|*_`[]\\" else c for c in text)
 
 
-def markdown(title: str, rows: list[Row], metrics) -> str:
-    header, values, ranks, partial = table_values(rows, metrics)
-    lines = [f"**{_md(title)}**", "", "| model | " + " | ".join(_md(f"{s} {m}") for s, m in header)
-             + " | " + " | ".join(label for _, label in COVERAGE) + " |",
-             "|---|" + "---:|" * (len(header) + len(COVERAGE))]
-    for i, r in enumerate(rows):
-        cells = [_mark(_fmt(v), k, p, "**{}**", "_{}_") for v, k, p in zip(values[i], ranks[i], partial[i],
-                                                                            strict=True)]
-        lines.append(f"| {_md(r.name)} | " + " | ".join(cells + coverage(r)) + " |")
-    return "\n".join(lines + ["", _md(FOOTNOTE)]) + "\n"
+def _shown(rows: list[Row], metrics: list[Column]) -> list[int]:
+    """The rows a table lists: an AP table only the runs that have AP."""
+    return [i for i, r in enumerate(rows) if not (metrics[0].ap and r.ap is None)]
+
+
+def markdown(title: str, rows: list[Row], metrics: list[Column]) -> str:
+    header, values, ranks, marks = table_values(rows, metrics)
+    cov = [] if metrics[0].ap else [label for _, label in COVERAGE]
+    lines = [f"**{_md(title)}**", "", "| model | " + " | ".join(_md(f"{s} {c.head()}") for s, c in header)
+             + "".join(f" | {label}" for label in cov) + " |", "|---|" + "---:|" * (len(header) + len(cov))]
+    for i in _shown(rows, metrics):
+        cells = [_mark(_fmt(v, c), k, m, "**{}**", "<u>{}</u>")
+                 for v, k, m, (_, c) in zip(values[i], ranks[i], marks[i], header, strict=True)]
+        lines.append(f"| {_md(rows[i].name)} | " + " | ".join(cells + (coverage(rows[i]) if cov else [])) + " |")
+    return "\n".join(lines + ["", _md(FOOTNOTE) + " " + _md(UNITS) + "."]) + "\n"
 
 
 _TEX = {"\\": "\\textbackslash{}", "^": "\\textasciicircum{}", "~": "\\textasciitilde{}",
         **{c: "\\" + c for c in "&%$#_{}"}}
+_TEX_MARKS = {DAGGER: "$^\\dagger$", SUBSET: "$^\\ddagger$", "↓": "$\\downarrow$", "↑": "$\\uparrow$", "–": "--"}
+# What compare.tex needs from the document that \input's it.
+TEX_PACKAGES = ("booktabs", "graphicx")
 
 
 def _tex(text: str) -> str:
-    return "".join(_TEX.get(c, c) for c in str(text)).replace(DAGGER, "$^\\dagger$")
+    return "".join(_TEX_MARKS.get(c, _TEX.get(c, c)) for c in str(text))
 
 
-def latex(title: str, rows: list[Row], metrics) -> str:
-    header, values, ranks, partial = table_values(rows, metrics)
+def _tex_head(c: Column) -> str:
+    """A metric's header on two lines (label; unit and arrow), so that a column is as wide as its numbers."""
+    second = f"({c.unit}) {c.arrow}" if c.unit else c.arrow
+    return f"\\shortstack{{{_tex(c.label)}\\\\{_tex(second)}}}"
+
+
+def _caption(title: str) -> str:
+    """A LaTeX caption: LaTeX numbers the table itself, so 'Table 1: ' is left out."""
+    head, sep, rest = title.partition(": ")
+    return rest if sep and head.startswith("Table ") else title
+
+
+def latex(title: str, rows: list[Row], metrics: list[Column]) -> str:
+    """One booktabs table (scaled to the line width with graphicx), sources as column groups."""
+    header, values, ranks, marks = table_values(rows, metrics)
     per = len(metrics)
     sources = [s for s, _ in header[::per]]
-    n_cov = len(COVERAGE)
-    out = ["\\begin{table}[t]", "\\centering", f"\\caption{{{_tex(title)}}}",
-           "\\begin{tabular}{l" + "r" * (len(header) + n_cov) + "}", "\\toprule",
+    cov = [] if metrics[0].ap else [label for _, label in COVERAGE]
+    n_cov = len(cov)
+    tag = "tab:moca3d-" + "-".join(c.key.replace("_", "").replace("@", "at") for c in metrics).lower()
+    out = ["\\begin{table}[t]", "\\centering", f"\\caption{{{_tex(_caption(title))}}}", f"\\label{{{tag}}}",
+           "\\resizebox{\\linewidth}{!}{%", "\\begin{tabular}{l" + "r" * (len(header) + n_cov) + "}", "\\toprule",
            " & " + " & ".join(f"\\multicolumn{{{per}}}{{c}}{{{_tex(s)}}}" for s in sources)
-           + f" & \\multicolumn{{{n_cov}}}{{c}}{{coverage}} \\\\",
+           + (f" & \\multicolumn{{{n_cov}}}{{c}}{{coverage}}" if cov else "") + " \\\\",
            " ".join(f"\\cmidrule(lr){{{2 + i * per}-{1 + (i + 1) * per}}}" for i in range(len(sources))),
-           "Model & " + " & ".join(_tex(m) for _, m in header) + " & "
-           + " & ".join(label for _, label in COVERAGE) + " \\\\", "\\midrule"]
-    for i, r in enumerate(rows):
-        cells = [_mark(_fmt(v), k, p, "\\textbf{{{}}}", "\\underline{{{}}}")
-                 for v, k, p in zip(values[i], ranks[i], partial[i], strict=True)]
-        out.append(f"{_tex(r.name)} & " + _tex_cells(cells + coverage(r)) + " \\\\")
-    out += ["\\bottomrule", "\\end{tabular}", "\\par\\smallskip{\\footnotesize " + _tex(FOOTNOTE) + "}", "\\end{table}"]
+           "Model & " + " & ".join(_tex_head(c) for _, c in header) + "".join(f" & {label}" for label in cov)
+           + " \\\\", "\\midrule"]
+    for i in _shown(rows, metrics):
+        if rows[i].baseline and i and not rows[i - 1].baseline:
+            out.append("\\midrule")
+        cells = [_mark(_tex(_fmt(v, c)), k, _tex(m), "\\textbf{{{}}}", "\\underline{{{}}}")
+                 for v, k, m, (_, c) in zip(values[i], ranks[i], marks[i], header, strict=True)]
+        out.append(f"{_tex(rows[i].name)} & " + " & ".join(cells + (coverage(rows[i]) if cov else [])) + " \\\\")
+    out += ["\\bottomrule", "\\end{tabular}}", "\\par\\smallskip{\\footnotesize " + _tex(FOOTNOTE) + " "
+            + _tex(UNITS) + ".\\par}", "\\end{table}"]
     return "\n".join(out) + "\n"
 
 
-def _tex_cells(cells: list[str]) -> str:
-    return " & ".join(cells).replace("–", "--").replace(DAGGER, "$^\\dagger$")
+def latex_file(rows: list[Row], table_specs: dict) -> str:
+    """compare.tex: the tables, after a comment naming the packages the document must load."""
+    need = "".join(f"\\usepackage{{{p}}}" for p in TEX_PACKAGES)
+    return (f"% moca3d compare: \\input{{compare.tex}} in a document that loads {need}\n"
+            + "\n".join(latex(t, rows, m) for t, m in table_specs.items()))
 
 
 def _csv_cell(value):
@@ -270,38 +405,45 @@ def _csv_cell(value):
     return value
 
 
+def _full(v: float) -> str:
+    """Full precision (the shortest text that reads back as the same float); empty for no value."""
+    return repr(v) if math.isfinite(v) else ""
+
+
 def csv_text(rows: list[Row]) -> str:
-    """Long form: one line per model and source (and Total) with the table metrics (NHD in both
-    forms) and counts."""
+    """Long form: one line per model and source (and Total) with every table metric at full precision (NHD
+    in both forms, the AP columns where the run has them) and counts."""
     buf = io.StringIO()
-    keys = [k for metrics in TABLES.values() for k, _, _ in metrics] + ["nhd_sum"]
+    cols = [_metric("pag_uv_px512", "px", 2), _metric("pag_d_pct", "%", 2), _metric("nhd", "", 3),
+            _metric("nhd_sum", "", 3), _metric("iou3d", "", 3), *AP_COLUMNS]
     writer = csv.writer(buf, lineterminator="\n")
-    writer.writerow(["model", "run", "source", "n", "n_missed", "n_extra", *keys])
+    writer.writerow(["model", "run", "source", "baseline", "n", "n_missed", "n_extra", *(c.key for c in cols)])
     for r in rows:
         for label, source in columns(rows):
             block = _block(r, source)
             if block is not None:
-                writer.writerow([_csv_cell(c) for c in [r.name, str(r.run), label, block.get("n"),
+                writer.writerow([_csv_cell(c) for c in [r.name, str(r.run), label, int(r.baseline), block.get("n"),
                                                         block.get("n_missed", 0), r.extra if source is None else "",
-                                                        *[_fmt(_value(r, source, k)) for k in keys]]])
+                                                        *[_full(_value(r, source, c)) for c in cols]]])
     return buf.getvalue()
 
 
-def html_table(title: str, rows: list[Row], metrics) -> str:
-    header, values, ranks, partial = table_values(rows, metrics)
-    head = "".join(f"<th>{html.escape(s)}<br>{html.escape(m)}</th>" for s, m in header)
-    head += "".join(f"<th>{label}</th>" for _, label in COVERAGE)
-    body = "".join(f"<tr><td>{html.escape(r.name)}</td>"
-                   + "".join(f"<td class=\"{('', 'best', 'second')[k]}\">{_fmt(v)}{DAGGER if p else ''}</td>"
-                             for v, k, p in zip(values[i], ranks[i], partial[i], strict=True))
-                   + "".join(f"<td>{c}</td>" for c in coverage(r)) + "</tr>"
-                   for i, r in enumerate(rows))
+def html_table(title: str, rows: list[Row], metrics: list[Column]) -> str:
+    header, values, ranks, marks = table_values(rows, metrics)
+    cov = [] if metrics[0].ap else [label for _, label in COVERAGE]
+    head = "".join(f"<th>{html.escape(s)}<br>{html.escape(c.head())}</th>" for s, c in header)
+    head += "".join(f"<th>{label}</th>" for label in cov)
+    body = "".join(f"<tr><td>{html.escape(rows[i].name)}</td>"
+                   + "".join(f"<td class=\"{('', 'best', 'second')[k]}\">{_fmt(v, c)}{m}</td>"
+                             for v, k, m, (_, c) in zip(values[i], ranks[i], marks[i], header, strict=True))
+                   + "".join(f"<td>{c}</td>" for c in (coverage(rows[i]) if cov else [])) + "</tr>"
+                   for i in _shown(rows, metrics))
     return f"<h2>{html.escape(title)}</h2><table><tr><th>model</th>{head}</tr>{body}</table>"
 
 
-def html_report(rows: list[Row]) -> str:
-    parts = [html_table(title, rows, metrics) for title, metrics in TABLES.items()]
-    parts.append(f"<p>{html.escape(FOOTNOTE)}</p><div class=\"runs\">")
+def html_report(rows: list[Row], table_specs: dict) -> str:
+    parts = [html_table(title, rows, metrics) for title, metrics in table_specs.items()]
+    parts.append(f"<p>{html.escape(FOOTNOTE)} {html.escape(UNITS)}.</p><div class=\"runs\">")
     for r in rows:
         plot = r.run / "plots" / "per_dataset.png"
         img = f"<img src=\"{report.file_data_uri(plot)}\" alt=\"per-dataset plot\">" if plot.is_file() else ""
@@ -311,17 +453,21 @@ def html_report(rows: list[Row]) -> str:
 
 
 def run_compare(runs: list[Path], out: Path | None = None, *, baseline: bool = True, overwrite: bool = False,
-                labels: list[str] | None = None) -> dict[str, str]:
+                labels: list[str] | None = None, cfg: CompareConfig | None = None) -> dict[str, str]:
     """Print the tables; with `out`, write them as Markdown, CSV, LaTeX and HTML. Returns the texts by file name."""
+    cfg = cfg or CompareConfig(nhd="mean")
+    if cfg.nhd not in ("mean", "sum"):
+        raise MocaError(f"compare.nhd is mean or sum, got {cfg.nhd}")
     rows = collect_rows(list(runs), baseline, labels)
     if out is not None and Path(out).exists() and not overwrite and (Path(out).is_file() or any(Path(out).iterdir())):
         raise MocaError(f"{out}: already exists; choose another --out or pass --overwrite")
-    texts = {"compare.md": "\n".join(markdown(t, rows, m) for t, m in TABLES.items()),
-             "compare.tex": "\n".join(latex(t, rows, m) for t, m in TABLES.items()),
+    specs = tables(cfg.nhd, ap=any(r.ap is not None for r in rows))
+    texts = {"compare.md": "\n".join(markdown(t, rows, m) for t, m in specs.items()),
+             "compare.tex": latex_file(rows, specs),
              "compare.csv": csv_text(rows),
-             "report.html": html_report(rows)}
-    for title, metrics in TABLES.items():
-        for t in rich_tables(title, rows, metrics):
+             "report.html": html_report(rows, specs)}
+    for k, (title, metrics) in enumerate(specs.items()):
+        for t in rich_tables(title, rows, metrics, last=k == len(specs) - 1):
             print_table(t)
     print_table(coverage_table(rows))
     if out is not None:

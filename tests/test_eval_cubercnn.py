@@ -205,12 +205,19 @@ def test_cubercnn_output_folder_two_test_sets_score_as_their_gt(small_pipeline, 
     p = small_pipeline
     files, covered = cubercnn_output(p.prepared, tmp_path / "output")
     assert len(files) >= 2
+    aps = []
     for given, name in ((tmp_path / "output" / "inference" / "iter_final", "dir"), (files, "files")):
         m = run_eval(eval_config(match_category=True), p.prepared, tmp_path / name, predictions=given, ap=True)
         assert m["total"]["n"] == covered and m["total"]["iou3d"] == pytest.approx(1.0, abs=1e-6)
         assert m["model_name"] == "output" and len(m["source"]["files"]) == len(files)
         ap = json.loads((tmp_path / name / AP_FILE).read_text())
-        assert ap["total"]["AP3D"] > 50 and set(ap["datasets"]) == {f.parent.name[:-5] for f in files}
+        assert set(ap["datasets"]) == {f.parent.name[:-5] for f in files}
+        aps.append(ap["total"])
+    # the folder and the files are one merged set; every kept GT found, so its AP is its share of Omni3D's GT
+    assert aps[0] == aps[1] and aps[0]["AP3D"] > 20
+    m = run_eval(eval_config(match_category=True, ap_ground_truth="prepared"), p.prepared, tmp_path / "sub",
+                 predictions=files, ap=True)
+    assert json.loads((tmp_path / "sub" / AP_FILE).read_text())["total"]["AP3D"] > 50
     capsys.readouterr()
     # one test set alone: its categories still map, and the other sources' GT are said to count as missed
     one = max(files, key=lambda f: sum(i["score"] == 0.9 for e in torch.load(f, weights_only=False)
@@ -218,7 +225,7 @@ def test_cubercnn_output_folder_two_test_sets_score_as_their_gt(small_pipeline, 
     m = run_eval(eval_config(), p.prepared, tmp_path / "one", predictions=one, ap=True)
     said = " ".join(capsys.readouterr().out.split())
     assert m["total"]["n_missed"] > 0 and "count as missed" in said and "eval.datasets" in said
-    assert json.loads((tmp_path / "one" / AP_FILE).read_text())["datasets"][one.parent.name[:-5]]["AP3D"] > 50
+    assert json.loads((tmp_path / "one" / AP_FILE).read_text())["datasets"][one.parent.name[:-5]]["AP3D"] > 0
 
 
 def test_cubercnn_output_without_meta_names_where_it_looked(small_pipeline, tmp_path, capsys):

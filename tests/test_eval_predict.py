@@ -78,7 +78,9 @@ def test_lines_with_the_gt_corners_score_as_the_gt(small_pipeline, predicted, tm
     path = _oracle_lines(small_pipeline.prepared, predicted[0], tmp_path / "predictions.jsonl")
     # predict's category ids are the detector's dataset ids: a Cube R-CNN category_meta.json nearby is not theirs
     (tmp_path / "category_meta.json").write_text(json.dumps({"thing_classes": ["chair"]}))
-    m = run_eval(eval_config(), small_pipeline.prepared, tmp_path / "eval", predictions=path, ap=True)
+    # the lines are the GT prepare kept: against that subset (by name) they are every GT, AP3D@50 100
+    m = run_eval(eval_config(ap_ground_truth="prepared"), small_pipeline.prepared, tmp_path / "eval", predictions=path,
+                 ap=True)
     total = m["total"]
     assert total["n_missed"] == 0 and m["matching"]["n_invalid_detections"]["non_finite"] == 1
     assert total["iou3d"] == pytest.approx(1.0, abs=1e-4) and total["nhd"] == pytest.approx(0.0, abs=1e-4)

@@ -31,8 +31,7 @@ _flags = {"debug": False}
 
 def _threads(requested: Optional[int]) -> None:
     from .devices import configure_threads
-
-    configure_threads(requested)
+    configure_threads(requested)      # imported when a command runs, not for --help
 
 
 def _overrides(name: str, args: Optional[List[str]]) -> list[str]:
@@ -63,8 +62,7 @@ def status(directory: Path = o.STATUS_DIR) -> None:
     """Print the chain of an artifact, whether each link is fresh and its files whole (exit 1 if not)."""
     from .stages.status import run_status
 
-    if not run_status(directory):
-        raise typer.Exit(1)
+    raise typer.Exit(0 if run_status(directory) else 1)
 
 
 @command(epilog=o.EPILOG)
@@ -150,7 +148,7 @@ def model_info(args: Optional[List[str]] = o.INFO_ARGS, recipe: Optional[str] = 
 
 @command("eval", epilog=o.EPILOG)
 def eval_(prepared: Path = o.EVAL_PREPARED, out: Path = o.EVAL_OUT, checkpoint: Optional[Path] = o.EVAL_CHECKPOINT,
-          features: Optional[Path] = o.EVAL_FEATURES, predictions: Optional[Path] = o.EVAL_PREDICTIONS,
+          features: Optional[Path] = o.EVAL_FEATURES, predictions: Optional[List[Path]] = o.EVAL_PREDICTIONS,
           predictions_format: str = o.EVAL_FORMAT, export: Optional[str] = o.EVAL_EXPORT, ap: bool = o.EVAL_AP,
           split: Optional[str] = o.EVAL_SPLIT, device: Optional[str] = o.DEVICE, recipe: str = o.RECIPE,
           overwrite: bool = o.OVERWRITE, overrides: Optional[List[str]] = o.overrides("eval"),
@@ -165,13 +163,15 @@ def eval_(prepared: Path = o.EVAL_PREPARED, out: Path = o.EVAL_OUT, checkpoint: 
 
 
 @command(epilog=o.EPILOG)
-def compare(runs: List[Path] = o.COMPARE_RUNS, out: Optional[Path] = o.COMPARE_OUT,
+def compare(args: List[str] = o.COMPARE_RUNS, out: Optional[Path] = o.COMPARE_OUT,
             baseline: bool = o.COMPARE_BASELINE, label: Optional[List[str]] = o.COMPARE_LABEL,
-            overwrite: bool = o.OVERWRITE) -> None:
+            recipe: str = o.RECIPE, overwrite: bool = o.OVERWRITE) -> None:
     """Several eval runs in the paper's Table 1 / Table 2 layout, best and second best marked."""
     from .stages.compare import run_compare
 
-    run_compare(runs, out, baseline=baseline, overwrite=overwrite, labels=label)
+    overrides, runs = split_arguments("compare", list(args), paths=True)
+    run_compare(runs, out, baseline=baseline, overwrite=overwrite, labels=label,
+                cfg=load("compare", recipe, overrides)["compare"])
 
 
 @command(epilog=o.EPILOG)

@@ -77,7 +77,8 @@ SYNTH_SEED = opt(0, "--seed", "Random seed; the same seed gives the same dataset
 VIZ_PREPARED = typer.Argument(..., help="prepared/ folder (moca3d prepare).")
 VIZ_ANN = opt(..., "--ann-id", "Annotation id (the Omni3D annotation 'id').")
 VIZ_OUT = opt(None, "--out", "PNG to write, or a folder for viz_ann<ID>.png (default: viz_ann<ID>.png).")
-COMPARE_RUNS = typer.Argument(..., help="Eval run directories (moca3d eval --out).")
+COMPARE_RUNS = typer.Argument(..., help="Eval run directories (moca3d eval --out), and compare.KEY=VALUE "
+                                        "overrides (compare.nhd=sum: the paper's NHD sum form).")
 COMPARE_OUT = opt(None, "--out", "Write compare.md, .csv, .tex, report.html here.")
 COMPARE_BASELINE = opt(True, "--baseline/--no-baseline", "Add the box-corner baseline row.")
 COMPARE_LABEL = opt(None, "--label", "Row name of each run, in order (repeat once per run).")
@@ -125,7 +126,8 @@ EVAL_CHECKPOINT = opt(None, "--checkpoint", "MoCA3D weights to run (ours or the 
 EVAL_FEATURES = opt(None, "--features", "features/ folder of the prepared artifact (with --checkpoint).")
 EVAL_PREDICTIONS = opt(None, "--predictions", "JSON lines from any model: ann_id + corners_px + depths_m, or ann_id "
                                               "+ bbox3d_cam; or the Omni3D evaluator's per-image list (.json or "
-                                              ".pth).")
+                                              ".pth). Repeat it, or give a folder (Cube R-CNN's inference/ITER/), "
+                                              "to merge one file per test set.")
 EVAL_FORMAT = opt("auto", "--format", "Predictions format: auto, jsonl, omni3d or predict (predict's "
                                      "predictions.jsonl).")
 EVAL_EXPORT = opt(None, "--export", "Also write the predictions as omni3d (predictions_omni3d.json + "

@@ -280,17 +280,71 @@ def match_to_ground_truth(preds: Omni3DPredictions, gt_image_id: np.ndarray, gt_
     return out
 
 
+DATASET_IDS = "dataset_ids"          # eval.omni3d_categories: the file writes the GT's own category ids
+PREDICTIONS_FILE = "instances_predictions.pth"
+
+
+def meta_search_folders(path: Path) -> list[Path]:
+    """Where a category_meta.json is looked for: the file's folder and each one above it up to Cube
+    R-CNN's output folder, the parent of the nearest `inference` folder (it writes OUTPUT_DIR/
+    inference/<iter>/<dataset>/instances_predictions.pth and, before, OUTPUT_DIR/inference/<dataset>/);
+    with no `inference` folder on the path, the file's folder and its parent (the flat layout)."""
+    parents = list(Path(path).resolve().parents)
+    names = [p.name for p in parents]
+    return parents[: names.index("inference") + 2] if "inference" in names else parents[:2]
+
+
 def find_category_meta(path: Path, given: str | None, search: bool = True) -> Path | None:
-    """`given`, else (with `search`) a category_meta.json beside the predictions or up to two folders
-    above (Cube R-CNN keeps it in OUTPUT_DIR and writes OUTPUT_DIR/inference/<dataset>/instances_predictions.pth)."""
+    """`given` (eval.omni3d_categories), else (with `search`) the first category_meta.json of
+    `meta_search_folders`; None when there is none or `given` is DATASET_IDS."""
+    if given == DATASET_IDS:
+        return None
     if given:
         if not Path(given).is_file():
-            raise MocaError(f"eval.omni3d_categories: {given} not found (Cube R-CNN's category_meta.json)")
+            raise MocaError(f"eval.omni3d_categories: {given} not found (Cube R-CNN's category_meta.json, or "
+                            f"{DATASET_IDS} for a file that writes the dataset's category ids)")
         return Path(given)
-    for folder in list(Path(path).resolve().parents)[:3] if search else []:
+    for folder in meta_search_folders(path) if search else []:
         if (folder / CATEGORY_META).is_file():
             return folder / CATEGORY_META
     return None
+
+
+def predictions_files(given: list[Path]) -> list[Path]:
+    """The files of `--predictions`: each file as given; a folder gives every instances_predictions.pth
+    under it (Cube R-CNN's inference/<iter>/ holds one per test set), in path order."""
+    files: list[Path] = []
+    for p in map(Path, given):
+        if p.is_dir():
+            found = sorted(p.rglob(PREDICTIONS_FILE))
+            if not found:
+                raise MocaError(f"{p}: a folder with no {PREDICTIONS_FILE} under it (Cube R-CNN writes "
+                                f"OUTPUT_DIR/inference/<iter>/<dataset>/{PREDICTIONS_FILE}); give the files")
+            files += found
+        elif p.is_file():
+            files.append(p)
+        else:
+            raise MocaError(f"{p}: predictions file not found")
+    if len({f.resolve() for f in files}) < len(files):
+        raise MocaError(f"--predictions: {files[0]} and the others name one file twice; give each once")
+    return files
+
+
+def merge_predictions(parts: list[Omni3DPredictions]) -> Omni3DPredictions:
+    """Several files' predictions (one per test set) as one: an image given by two files is an error."""
+    if len(parts) == 1:
+        return parts[0]
+    seen: dict[int, Path] = {}
+    for part in parts:
+        for img in part.entry_image_ids.tolist():
+            if img in seen:
+                raise MocaError(f"{part.path}: image_id {img} is also given by {seen[img]}; each image belongs to "
+                                f"one test set's file")
+            seen[img] = part.path
+    arrays = {k: np.concatenate([getattr(p, k) for p in parts]) for k, v in vars(parts[0]).items()
+              if isinstance(v, np.ndarray)}
+    n_invalid = {k: sum(p.n_invalid[k] for p in parts) for k in parts[0].n_invalid}
+    return Omni3DPredictions(path=parts[0].path, n_invalid=n_invalid, **arrays)
 
 
 def read_category_meta(path: Path) -> list[str]:
@@ -319,17 +373,24 @@ def map_categories(preds: Omni3DPredictions, names: list[str] | None, gt_ids_by_
     return lookup[preds.category_id]             # -1 (not given) reads the appended -1
 
 
-def check_categories(preds: Omni3DPredictions, category: np.ndarray, gt_ids: set[int], meta: Path | None) -> None:
-    """When categories matter (match_category, AP): ids as written must be GT category ids."""
+def check_categories(preds: Omni3DPredictions, category: np.ndarray, gt_ids: set[int], meta: Path | None,
+                     searched: list[Path] | None) -> None:
+    """When categories matter (match_category, AP). `searched`: the folders a category_meta.json was
+    looked for in and not found — the file's ids are then Cube R-CNN's contiguous ones with no names,
+    which are never read as dataset ids (most of them are one, of another category). Without a search
+    (eval.omni3d_categories=dataset_ids, predict's lines) the ids as written must be GT category ids."""
     if meta is not None:
         return
+    if searched:
+        raise MocaError(f"{preds.path}: its category_id are a model's contiguous ids (as Cube R-CNN writes them) "
+                        f"and no {CATEGORY_META} names them in {', '.join(map(str, searched))}; pass it with "
+                        f"eval.omni3d_categories=FILE (eval.omni3d_categories={DATASET_IDS} if the file writes the "
+                        f"dataset's category ids)")
     bad = np.flatnonzero(~np.isin(category, np.array(sorted(gt_ids), dtype=np.int64)))
     if bad.size:
         p = int(bad[0])
         raise MocaError(f"{where(preds.path, f'entry {preds.entry[p]} instance {preds.instance[p]}', 'category_id')}: "
-                        f"{category[p]} is no category id of the ground truth and no {CATEGORY_META} was found "
-                        f"beside the file; Cube R-CNN writes contiguous ids: pass its category_meta.json with "
-                        f"eval.omni3d_categories=FILE")
+                        f"{category[p]} is no category id of the ground truth")
 
 
 def category_meta(names_by_id: dict[int, str]) -> dict:
@@ -437,6 +498,97 @@ def ap_ground_truth(prepared: Path, split: str, ann_id: np.ndarray, rules: dict,
             if isinstance(ann.get("center_cam"), list):
                 depth[i] = float(ann["center_cam"][2])
     return ignore, depth, box
+
+
+@dataclass
+class TestGroundTruth:
+    """N annotations of Omni3D's test files as its evaluator scores them (module `omni3d_test_gt`)."""
+
+    image: np.ndarray           # (N,) image id
+    category: np.ndarray        # (N,) category id
+    box_px: np.ndarray          # (N, 4) x1, y1, x2, y2: truncated projected, else projected, else tight
+    bbox3d_cam: np.ndarray      # (N, 8, 3) m, Omni3D vertex order; NaN where the file has none
+    depth_m: np.ndarray         # (N,) centre z
+    ignore: np.ndarray          # (N,) Omni3D's ignore flag
+    image_source: dict          # every image id of the files -> its source
+    files: list                 # the files read
+
+
+def raw_test_files(prepared: Path, split: str) -> list[tuple[str, Path]]:
+    """(source, path) of the Omni3D files prepare read for `split`, from its manifest's inputs (role
+    `<Source>_<split>`), each checked to be the file prepare read (its sha256)."""
+    from ..artifacts import fingerprint, read_manifest
+
+    manifest = read_manifest(Path(prepared), "prepared")
+    out = []
+    hint = "put it back, or score against the prepared subset (eval.ap_ground_truth=prepared)"
+    for inp in manifest.get("inputs", []):
+        role, path, rid = inp["role"], Path(inp["path"]), inp["id"]
+        if not role.endswith(f"_{split}") or not rid.startswith("sha256:"):
+            continue
+        if not path.is_file():
+            raise MocaError(f"{path}: the Omni3D file of split '{split}' that prepare read (input '{role}' of "
+                            f"{Path(prepared) / 'manifest.json'}) is not there; {hint}")
+        if "sha256:" + fingerprint(path) != rid:
+            raise MocaError(f"{path}: changed since prepare read it (input '{role}' of "
+                            f"{Path(prepared) / 'manifest.json'}); {hint}")
+        out.append((role[: -len(split) - 1], path))
+    if not out:
+        raise MocaError(f"{Path(prepared) / 'manifest.json'}: records no Omni3D file of split '{split}'; "
+                        f"score against the prepared subset (eval.ap_ground_truth=prepared)")
+    return out
+
+
+def _finite(value, n: int) -> np.ndarray | None:
+    try:
+        arr = np.asarray(value, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        return None
+    return arr if arr.size == n and np.isfinite(arr).all() else None
+
+
+def _test_annotation(ann: dict, name: str, height: float, rules: dict, ignore_names: set):
+    """(2D box, 3D box, centre depth, ignore) of one raw annotation; a value it cannot read is an
+    ignored GT (prepare dropped it as bad_<field>; Omni3D could not score it either)."""
+    box = _omni3d_box_xyxy(ann)
+    box = _finite(box, 4) if box is not None else None
+    box3d = _finite(ann.get("bbox3D_cam"), 24)
+    centre = _finite(ann.get("center_cam"), 3)
+    depth = centre[2] if centre is not None else (box3d.reshape(8, 3)[:, 2].mean() if box3d is not None else np.nan)
+    try:
+        ignored = name in ignore_names or box is None or box3d is None or _ignored(ann, list(box), height, rules)
+    except (TypeError, ValueError):
+        ignored = True
+    return (np.full(4, np.nan) if box is None else box, np.full((8, 3), np.nan) if box3d is None
+            else box3d.reshape(8, 3), float(depth), ignored)
+
+
+def omni3d_test_gt(files: list[tuple[str, Path]], rules: dict, ignore_names: list[str],
+                   categories: list[str] | None) -> TestGroundTruth:
+    """Every annotation of the raw files with Cube R-CNN's `is_ignore` under `rules` (an ignore name
+    is an ignored GT too); with `categories` (the model's thing_classes, Cube R-CNN's CATEGORY_NAMES)
+    annotations of other categories are left out, as its test loader drops them."""
+    cols: dict[str, list] = {k: [] for k in ("image", "category", "box", "box3d", "depth", "ignore")}
+    image_source: dict[int, str] = {}
+    ignore_set = set(ignore_names)
+    for source, path in files:
+        data = parse_json(path)
+        heights = {}
+        for im in data.get("images", []):
+            image_source[int(im["id"])] = source
+            heights[int(im["id"])] = float(im.get("height", np.inf))
+        cat_names = {int(c["id"]): str(c.get("name", c["id"])) for c in data.get("categories", [])}
+        for ann in data.get("annotations", []):
+            name = str(ann.get("category_name", cat_names.get(int(ann["category_id"]), "")))
+            if categories is not None and name not in categories and name not in ignore_set:
+                continue
+            values = _test_annotation(ann, name, heights.get(int(ann["image_id"]), np.inf), rules, ignore_set)
+            for key, v in zip(cols, (int(ann["image_id"]), int(ann["category_id"]), *values), strict=True):
+                cols[key].append(v)
+    return TestGroundTruth(np.array(cols["image"], np.int64), np.array(cols["category"], np.int64),
+                           np.array(cols["box"], np.float64).reshape(-1, 4),
+                           np.array(cols["box3d"], np.float64).reshape(-1, 8, 3), np.array(cols["depth"], np.float64),
+                           np.array(cols["ignore"], bool), image_source, [str(p) for _, p in files])
 
 
 def split_image_sources(prepared: Path, split: str) -> dict[int, str]:

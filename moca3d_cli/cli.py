@@ -16,7 +16,7 @@ import typer
 
 from . import cli_options as o
 from .commands import load, split_arguments
-from .console import set_quiet
+from .console import interrupted, set_quiet
 from .errors import MocaError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
@@ -183,7 +183,7 @@ def predict(args: List[str] = o.PREDICT_ARGS, box: Optional[List[str]] = o.BOX, 
             backbone: str = o.PREDICT_BACKBONE, out: Path = o.PREDICT_OUT, overlays: bool = o.OVERLAYS,
             heatmaps: bool = o.HEATMAPS, control: bool = o.CONTROL, resume: bool = o.PREDICT_RESUME,
             ignore_exif: bool = o.IGNORE_EXIF, device: Optional[str] = o.DEVICE, dtype: Optional[str] = o.DTYPE,
-            batch_size: Optional[int] = o.BATCH_SIZE, recipe: str = o.RECIPE, overwrite: bool = o.OVERWRITE,
+            batch_size: Optional[int] = o.PREDICT_BATCH_SIZE, recipe: str = o.RECIPE, overwrite: bool = o.OVERWRITE,
             threads: Optional[int] = o.THREADS) -> None:
     """Corners, depths and a 3D box for each 2D box: one image, folders, or a video with a detector's boxes."""
     _threads(threads)
@@ -260,13 +260,15 @@ def main(argv: list[str] | None = None) -> int:
     args = [a for a in args if a not in ("--debug", "--quiet", "-q")]
     try:
         rc = app(args=args, prog_name="moca3d", standalone_mode=False)
+        if rc == 130:           # Typer answers Ctrl-C with 130, having said nothing
+            print(interrupted(args), file=sys.stderr)
     except MocaError as exc:
         if _flags["debug"]:
             raise
         print(f"error: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
+        print(interrupted(args), file=sys.stderr)
         return 130
     except OSError as exc:
         from .artifacts import filesystem_error

@@ -52,6 +52,8 @@ SPLITS = opt(None, "--splits", "Splits to read (repeatable; default: prepare: th
 SAM2 = opt(None, "--sam2", "SAM2 checkpoint (.pt or Hugging Face folder; prepare: for --box-fill sam2).")
 BATCH_SIZE = opt(None, "--batch-size", "Images per backbone pass (default: the recipe's; null there: 1 on CPU, 16 on "
                                        "CUDA).", min=1)
+PREDICT_BATCH_SIZE = opt(None, "--batch-size", "Images per backbone pass (default: the recipe's predict.batch_size).",
+                         min=1)
 DTYPE = opt(None, "--dtype", "Backbone compute dtype: auto | bf16 | fp16 | fp32 (default: the recipe's, auto: bf16 "
                              "where native).")
 

@@ -14,11 +14,12 @@ are rectified to a cuboid with the evaluation's geometry (PCA vertex order + Kab
 network output is not finite comes back with `valid` False and NaN arrays, never an exception.
 Nothing is written to disk.
 
-Colour: a path is read as RGB (as displayed, EXIF applied); a numpy colour array must say its order
-(`color="rgb"` or `"bgr"`, what `cv2.imread` gives), since a BGR picture taken as RGB still "works"
-and moves the corners; a gray array needs no order. The boxes of all images of a backbone batch go
-through the head together, at most `head_boxes` per pass (from the `head_memory_mb` budget), so
-the head's memory does not grow with the number of boxes.
+What an image, its boxes and K may be is the input contract of inputs.py, shared with `predict` and
+`serve`: a path is read as RGB (as displayed, EXIF applied), a PIL image as RGB; a numpy colour array
+must say its order (`color="rgb"` or `"bgr"`, what `cv2.imread` gives); boxes past the image's edge
+are clipped (flagged `clipped`), those wholly outside dropped and counted; no boxes, no results.
+The boxes of all images of a backbone batch go through the head together, at most `head_boxes` per
+pass (from the `head_memory_mb` budget), so the head's memory does not grow with the number of boxes.
 """
 
 from __future__ import annotations
@@ -33,19 +34,16 @@ import numpy as np
 import torch
 
 from .console import log
-from .data.images import IMAGENET_MEAN, IMAGENET_STD, Photo, ReadLimits, as_rgb8, read_photo
+from .data.images import IMAGENET_MEAN, IMAGENET_STD, Photo, ReadLimits, read_photo
 from .devices import configure_threads, resolve_device
 from .draw import cuboid_edges, draw_results
 from .errors import MocaError
 from .geometry import Letterbox, letterbox, letterbox_image, unproject, virtual_to_depth
 from .geometry.camera import VIRTUAL_FOCAL_PX, VIRTUAL_HEIGHT_PX
 from .geometry.cuboid import infer_vertex_order, kabsch_cuboid
+from .inputs import Boxes, check_K, image_boxes, image_rgb8
 
-# A focal length outside this multiple of the image height is a typo, not a lens (FOV 180° .. 0.06°):
-# it would push metric depths to overflow and the JSON to `Infinity`.
-FOCAL_PER_HEIGHT_RANGE = (0.01, 1000.0)
 DEFAULT_BATCH_SIZE = 8        # images per backbone pass
-COLORS = ("rgb", "bgr")
 
 
 @dataclass(frozen=True)
@@ -69,7 +67,7 @@ def _round(x, digits: int | None):
 class BoxResult:
     """One box's prediction; arrays in original-image pixels and metres (camera frame, x right, y down)."""
 
-    box_px: np.ndarray            # (4,) x1, y1, x2, y2 as given
+    box_px: np.ndarray            # (4,) x1, y1, x2, y2 as used: the box given, clipped to the image
     corners_px: np.ndarray        # (8, 2) canonical order: the 4 lowest corners in the image by u, then the 4 upper
     depths_m: np.ndarray          # (8,) metric depth of each corner (for K, or the assumed virtual camera)
     depths_virtual: np.ndarray    # (8,) the network's virtual depth Z·H/f_y
@@ -78,6 +76,8 @@ class BoxResult:
     K: np.ndarray                 # (3, 3) the intrinsics used
     K_assumed: bool               # True: no K given, MoCA3D's virtual camera (f = H, centred) was assumed
     valid: bool = True            # False: the network returned non-finite values (arrays are NaN)
+    clipped: bool = False         # True: the box given ran past the image's edge and was clipped to it
+    index: int = 0                # the box's position among those given (a box wholly outside has no result)
 
     def to_dict(self, digits: int | None = None) -> dict:
         """The box as JSON-ready lists, with the names `predict`'s files use (`digits`: pixels to
@@ -85,10 +85,10 @@ class BoxResult:
         A box whose outputs were not finite has nulls and valid false."""
         px, m, r = (None, None, None) if digits is None else (digits, digits + 1, digits + 3)
         if not self.valid:
-            return {"box_px": _round(self.box_px, px), "valid": False,
+            return {"box_px": _round(self.box_px, px), "clipped": self.clipped, "valid": False,
                     **dict.fromkeys(("corners_px", "depths_virtual", "depths_m", "corners_cam_m", "edges", "cuboid"))}
         c = self.cuboid
-        return {"box_px": _round(self.box_px, px), "valid": True,
+        return {"box_px": _round(self.box_px, px), "clipped": self.clipped, "valid": True,
                 "corners_px": _round(self.corners_px, px),
                 "depths_virtual": _round(self.depths_virtual, m),
                 "depths_m": _round(self.depths_m, m),
@@ -100,42 +100,6 @@ class BoxResult:
                            "center_cam_m": _round(c.center_cam_m, m),
                            "dimensions_m": _round(c.dimensions_m, m),
                            "R_cam": _round(c.R_cam, r)}}
-
-
-def check_boxes(boxes, width: int, height: int, image) -> np.ndarray:
-    """(B, 4) boxes inside the image with positive width and height, else a MocaError naming the box."""
-    out = np.asarray(boxes, dtype=np.float64)
-    if out.size == 0:
-        raise MocaError("no box given: pass --box X1,Y1,X2,Y2 (repeatable) or --boxes FILE.json")
-    if out.ndim > 2 or out.shape[-1] != 4:
-        raise MocaError(f"boxes for {image}: expected an (N, 4) array of x1,y1,x2,y2, got shape {out.shape}")
-    out = out.reshape(-1, 4)
-    for i, (x1, y1, x2, y2) in enumerate(out):
-        text = ",".join(f"{v:g}" for v in (x1, y1, x2, y2))
-        if not np.isfinite(out[i]).all():
-            raise MocaError(f"box {i} ({text}): coordinates must be finite")
-        if x2 <= x1 or y2 <= y1:
-            raise MocaError(f"box {i} ({text}): empty; need x1 < x2 and y1 < y2 (pixels, x1,y1 top-left)")
-        if x1 < 0 or y1 < 0 or x2 > width or y2 > height:
-            raise MocaError(f"box {i} ({text}): outside the {width}x{height} image {image}; "
-                            f"clip it to 0..{width}, 0..{height}")
-    return out
-
-
-def check_K(K, width: int, height: int, what: str = "K") -> np.ndarray:
-    """A plausible 3x3 intrinsics matrix for a width x height image, else a MocaError saying what is wrong."""
-    K = np.asarray(K, dtype=np.float64)
-    if K.shape != (3, 3) or not np.isfinite(K).all():
-        raise MocaError(f"{what}: expected a finite 3x3 intrinsics matrix [[fx,0,cx],[0,fy,cy],[0,0,1]]")
-    lo, hi = FOCAL_PER_HEIGHT_RANGE
-    for name, f in (("fx", K[0, 0]), ("fy", K[1, 1])):
-        if not lo * height <= f <= hi * height:
-            raise MocaError(f"{what}: {name} = {f:g} px is not a camera's focal length for a {height} px high "
-                            f"image (expected {lo * height:g} .. {hi * height:g} px)")
-    for name, c, size in (("cx", K[0, 2], width), ("cy", K[1, 2], height)):
-        if not -10 * size <= c <= 11 * size:
-            raise MocaError(f"{what}: {name} = {c:g} px is far outside the {width}x{height} image")
-    return K
 
 
 def camera(K: np.ndarray | None, width: int, height: int) -> tuple[np.ndarray, bool]:
@@ -194,29 +158,47 @@ def decode(corners_px512: np.ndarray, depths_virtual: np.ndarray, lb: Letterbox,
             "cuboid_px": cuboid_px, "center_cam_m": centre, "dimensions_m": dims, "R_cam": rot, "valid": valid}
 
 
-def box_results(boxes_px: np.ndarray, dec: dict, K: np.ndarray, assumed: bool) -> list[BoxResult]:
-    """`decode`'s arrays for one image -> one `BoxResult` per box."""
-    out = []
-    for i in range(len(boxes_px)):
+class ImageResults(list):
+    """One image's `BoxResult`s, one per box kept (in the order given), and how many boxes lay wholly outside it."""
+
+    def __init__(self, results=(), dropped_outside: int = 0):
+        super().__init__(results)
+        self.dropped_outside = dropped_outside
+
+
+def box_results(boxes, dec: dict, K: np.ndarray, assumed: bool) -> ImageResults:
+    """`decode`'s arrays for one image's `Boxes` (or a plain (B, 4) array: none clipped) -> one `BoxResult` per box."""
+    if not isinstance(boxes, Boxes):
+        boxes = Boxes(np.asarray(boxes, np.float64).reshape(-1, 4), np.arange(len(boxes)),
+                      np.zeros(len(boxes), bool), 0)
+    out = ImageResults(dropped_outside=boxes.dropped_outside)
+    for i in range(len(boxes)):
         cub = Cuboid(dec["center_cam_m"][i], dec["dimensions_m"][i], dec["R_cam"][i], dec["cuboid_cam_m"][i],
                      dec["cuboid_px"][i], dec["vertex_to_corner"][i])
-        out.append(BoxResult(boxes_px[i], dec["corners_px"][i], dec["depths_m"][i], dec["depths_virtual"][i],
-                             dec["corners_cam_m"][i], cub, K, assumed, bool(dec["valid"][i])))
+        out.append(BoxResult(boxes.boxes_px[i], dec["corners_px"][i], dec["depths_m"][i], dec["depths_virtual"][i],
+                             dec["corners_cam_m"][i], cub, K, assumed, bool(dec["valid"][i]),
+                             bool(boxes.clipped[i]), int(boxes.index[i])))
     return out
 
 
 @dataclass
 class Prepared:
-    """One image ready for the network: its photo, checked boxes, camera and letterbox."""
+    """One image ready for the network: its photo, its boxes after the input contract (inputs.py), camera
+    and letterbox."""
 
     photo: Photo
-    boxes_px: np.ndarray
+    boxes: Boxes
     K: np.ndarray
     K_assumed: bool
     lb: Letterbox
     box_norm: np.ndarray
     small: np.ndarray             # (B,) boxes under the training filter's smallest area: expect a rough answer
     boxed: np.ndarray | None = None   # (size, size, 3) uint8 network letterbox, if made ahead (`letterbox_photo`)
+
+    @property
+    def boxes_px(self) -> np.ndarray:
+        """(B, 4) the kept boxes, clipped to the image."""
+        return self.boxes.boxes_px
 
 
 @lru_cache(maxsize=1)
@@ -325,21 +307,14 @@ class Predictor:
 
     def photo(self, image, name: str, color: str | None = None, apply_exif: bool = True,
               max_side_px: int | None = None) -> Photo:
-        """A path (read as displayed, RGB, within `limits`), a `Photo`, or an array in the order `color` names."""
+        """A path (read as displayed, RGB, within `limits`), a `Photo`, a PIL image, or an array in the order
+        `color` names (inputs.py: the pixel types and ranges taken)."""
         if isinstance(image, Photo):
             return image
         if isinstance(image, (str, Path)):
             return read_photo(image, apply_exif, self.max_side_px if max_side_px is None else max_side_px,
                               self.limits)
-        rgb = as_rgb8(image, name)
-        if np.asarray(image).ndim == 3 and np.asarray(image).shape[2] >= 3:
-            if color not in COLORS:
-                raise MocaError(f"{name}: a colour array needs color='rgb' or color='bgr' (cv2.imread gives BGR); "
-                                f"got color={color!r}")
-            if color == "bgr":
-                rgb = np.ascontiguousarray(rgb[..., ::-1])
-        elif color is not None and color not in COLORS:
-            raise MocaError(f"{name}: color={color!r}: use 'rgb' or 'bgr'")
+        rgb = image_rgb8(image, name, color)
         return Photo(rgb, rgb.shape[1], rgb.shape[0])
 
     def letterbox_photo(self, photo: Photo) -> np.ndarray:
@@ -351,33 +326,35 @@ class Predictor:
     def prepare(self, image, boxes_xyxy, K=None, name: str | None = None, apply_exif: bool = True,
                 max_side_px: int | None = None, warn: bool = True, color: str | None = None,
                 boxed: np.ndarray | None = None) -> Prepared:
-        """Read and check one image's inputs (a MocaError names what is wrong); no network pass.
+        """Read and check one image's inputs by the input contract (inputs.py: boxes past the edge clipped,
+        wholly outside dropped; a MocaError names what is wrong); no network pass.
 
         `warn`: log each box smaller than training ever saw (else only flag it in `Prepared.small`);
         `boxed`: the image's `letterbox_photo`, if already made."""
         name = name or (str(image) if isinstance(image, (str, Path)) else "image")
         photo = self.photo(image, name, color, apply_exif, max_side_px)
         W, H = photo.width, photo.height
-        boxes_px = check_boxes(boxes_xyxy, W, H, name)
+        boxes = image_boxes(boxes_xyxy, W, H, f"boxes of {name}")
         K_used, assumed = camera(None if K is None else check_K(K, W, H, f"K of {name}"), W, H)
         lb = letterbox(W, H, self.input_size)
-        box_norm = lb.to_norm(boxes_px.reshape(-1, 2, 2)).reshape(-1, 4)
+        box_norm = lb.to_norm(boxes.boxes_px.reshape(-1, 2, 2)).reshape(-1, 4)
         area = (box_norm[:, 2] - box_norm[:, 0]) * (box_norm[:, 3] - box_norm[:, 1]) * self.input_size ** 2
         small = area < (self.min_box_area_px or 0.0)
         for i in np.flatnonzero(small) if warn else ():
-            log(f"predict: {name} box {i} covers less than {self.min_box_area_px:g} px² of the {self.input_size} "
-                f"frame; training saw no boxes that small, expect a rough answer")
-        return Prepared(photo, boxes_px, K_used, assumed, lb, box_norm, small, boxed)
+            log(f"predict: {name} box {boxes.index[i]} covers less than {self.min_box_area_px:g} px² of the "
+                f"{self.input_size} frame; training saw no boxes that small, expect a rough answer")
+        return Prepared(photo, boxes, K_used, assumed, lb, box_norm, small, boxed)
 
     def run(self, items: Sequence[Prepared], heatmaps: bool = False) -> list[tuple[dict, np.ndarray | None]]:
         """One backbone pass over all `items` (at most `batch_size` of them), the head over all their boxes.
 
-        -> per item `decode`'s dict and, with `heatmaps`, the (B, 8, h, w) heatmaps (else None).
+        -> per item `decode`'s dict and, with `heatmaps`, the (B, 8, h, w) heatmaps (else None). An item
+        without boxes needs no pass: its dict holds empty arrays.
         """
-        if not items:
-            return []
-        outputs = self.heads(items, self.features(self.pixels(items)), heatmaps)
-        return self.decode(items, *outputs)
+        work = [it for it in items if len(it.boxes)]
+        done = iter(self.decode(work, *self.heads(work, self.features(self.pixels(work)), heatmaps)) if work else ())
+        return [next(done) if len(it.boxes) else (decode(np.empty((0, 8, 2)), np.empty((0, 8)), it.lb, it.K), None)
+                for it in items]
 
     def pixels(self, items: Sequence[Prepared]) -> torch.Tensor:
         """(B, 3, size, size) letterboxed, normalised inputs, as `cache-features` makes them."""
@@ -425,15 +402,17 @@ class Predictor:
             out.append((decode(corners512[sl], depths[sl], it.lb, it.K), None if maps is None else maps[sl]))
         return out
 
-    def __call__(self, image, boxes_xyxy, K=None, *, color: str | None = None) -> list[BoxResult]:
-        """One image and its (N, 4) boxes -> N results. `image`: a path (read as RGB, EXIF applied) or an
-        array (gray, RGB/BGR, RGBA/BGRA; uint8, uint16 or float in [0, 1]); a colour array needs `color`."""
+    def __call__(self, image, boxes_xyxy, K=None, *, color: str | None = None) -> ImageResults:
+        """One image and its (N, 4) boxes -> one result per box (none for N = 0). `image`: a path (read as
+        RGB, EXIF applied), a PIL image, or an array (gray, RGB/BGR, RGBA/BGRA; uint8, uint16 or float in
+        [0, 1]); a colour array needs `color`. A box past the image's edge is clipped (`clipped`), one
+        wholly outside has no result (counted in the list's `dropped_outside`; `index` says which box each is)."""
         return self.batch([image], [boxes_xyxy], None if K is None else [K], color=color)[0]
 
     def batch(self, images: Sequence, boxes_list: Sequence, Ks: Sequence | None = None, *,
-              color: str | None = None) -> list[list[BoxResult]]:
+              color: str | None = None) -> list[ImageResults]:
         """Several images at once, `batch_size` per backbone pass, all their boxes through the head
-        together (`head_boxes` per pass) -> per image, one result per box."""
+        together (`head_boxes` per pass) -> per image, one result per box (an image without boxes: none)."""
         if len(boxes_list) != len(images) or (Ks is not None and len(Ks) != len(images)):
             raise MocaError(f"Predictor.batch: {len(images)} images, {len(boxes_list)} box arrays"
                             + ("" if Ks is None else f", {len(Ks)} K") + " (one per image needed)")
@@ -444,7 +423,7 @@ class Predictor:
                                   name=None if isinstance(images[i], (str, Path)) else f"image {i}", color=color)
                      for i in range(start, min(start + self.batch_size, len(images)))]
             for it, (dec, _) in zip(chunk, self.run(chunk), strict=True):
-                results.append(box_results(it.boxes_px, dec, it.K, it.K_assumed))
+                results.append(box_results(it.boxes, dec, it.K, it.K_assumed))
         return results
 
     def draw(self, image, results: Sequence[BoxResult], *, color: str | None = None,

@@ -171,7 +171,6 @@ def _bad_cases(p, tiny, image, tmp):
     return {
         "unreadable image": ([str(text)] + ok, "not a decodable image"),
         "missing image": ([str(tmp / "nope.png")] + ok, "cannot read image"),
-        "box outside": ([str(image), "--box", f"10,10,{W + 5},{H - 1}"], "outside"),
         "empty box": ([str(image), "--box", "50,40,50,90"], "empty"),
         "box not 4 numbers": ([str(image), "--box", "1,2,3"], "--box"),
         "no box": ([str(image)], "no box given"),
@@ -183,7 +182,29 @@ def _bad_cases(p, tiny, image, tmp):
     }
 
 
-@pytest.mark.parametrize("case", ["unreadable image", "missing image", "box outside", "empty box",
+def test_boxes_past_the_edge_clipped_outside_dropped_and_none_at_all(small_pipeline, tiny_model, tmp_path):
+    """The input contract on the command line: what the API and serve do with the same boxes."""
+    p = small_pipeline
+    image = _test_image(p)[0]
+    W, H = cv2.imread(str(image)).shape[1::-1]
+    common = ["--checkpoint", str(tiny_model), "--backbone", str(p.backbone), "--device", "cpu", "--quiet"]
+    out = tmp_path / "edge"
+    assert main(["predict", str(image), "--box", f"-3,10,{W + 5},{H - 1}", "--box", f"{W + 1},5,{W + 40},50",
+                 "--box", "10,10,60,60", "--out", str(out)] + common) == 0
+    pred = json.loads((out / "predictions.json").read_text())
+    assert [o["index"] for o in pred["objects"]] == [0, 2] and pred["dropped_outside"] == 1
+    assert [o["clipped"] for o in pred["objects"]] == [True, False]
+    assert pred["objects"][0]["box_px"] == [0, 10, W, H - 1]
+    stats = json.loads((out / "manifest.json").read_text())["stats"]
+    assert stats["clipped"] == 1 and stats["dropped_outside"] == 1
+    empty = tmp_path / "none.json"
+    empty.write_text("[]")
+    assert main(["predict", str(image), "--boxes", str(empty), "--out", str(tmp_path / "empty")] + common) == 0
+    assert json.loads((tmp_path / "empty" / "predictions.json").read_text())["objects"] == []
+    assert cv2.imread(str(tmp_path / "empty" / "overlay.png")).shape[:2] == (H, W)
+
+
+@pytest.mark.parametrize("case", ["unreadable image", "missing image", "empty box",
                                   "box not 4 numbers", "no box", "bad boxes file", "K three numbers", "K negative",
                                   "backbone as checkpoint", "checkpoint as backbone"])
 def test_bad_input_one_line_exit_1(small_pipeline, tiny_model, tmp_path, capsys, case):

@@ -416,3 +416,33 @@ def test_one_schema_for_box_detections_and_folder_runs(folder, tmp_path):
         assert shared <= set(o_box) and shared <= set(line)
         np.testing.assert_allclose(o_det["corners_px"], o_box["corners_px"], atol=2e-3)
         np.testing.assert_allclose(o_det["cuboid"]["center_cam_m"], line["cuboid"]["center_cam_m"], atol=2e-4)
+
+
+def test_detections_that_match_no_input_are_an_error_naming_the_first(folder, tmp_path, capsys):
+    """The synth JSON's own image_ids against a folder exited 0 with an empty predictions.jsonl."""
+    synth = json.loads(sorted((folder["images"] / "Omni3D").glob("Syn*.json"))[0].read_text())
+    by_id = [{"image_id": a["image_id"], "bbox": [10, 10, 40, 30], "score": 0.9, "category_id": 1}
+             for a in synth["annotations"]]
+    (tmp_path / "ids.json").write_text(json.dumps(by_id))
+    common = ["--checkpoint", str(folder["checkpoint"]), "--backbone", str(folder["backbone"]), "--device", "cpu"]
+    capsys.readouterr()
+    assert main(["predict", str(folder["images"]), "--detections", str(tmp_path / "ids.json"),
+                 "--out", str(tmp_path / "none")] + common) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert f"the first: image_id {by_id[0]['image_id']!r}" in err[0] and "'images' list" in err[0], err[0]
+    assert "the inputs are 'SynKITTI/images/" in err[0] or "the inputs are 'Syn" in err[0], err[0]
+    assert not (tmp_path / "none").exists()
+    # One picture named alone, its detections elsewhere: the same line.
+    picture = sorted(_by_image(folder["dets"], folder["images"]))[0]
+    assert main(["predict", str(picture), "--detections", str(tmp_path / "ids.json"),
+                 "--out", str(tmp_path / "one")] + common) == 1
+    assert "names an input" in capsys.readouterr().err
+    # Part of them matched: the run goes on and says how many.
+    good, dets = _small_folder(folder, tmp_path / "imgs", n=2)
+    (tmp_path / "part.json").write_text(json.dumps(dets + by_id[:3]))
+    assert main(["predict", str(tmp_path / "imgs"), "--detections", str(tmp_path / "part.json"),
+                 "--out", str(tmp_path / "part")] + common) == 0
+    out = capsys.readouterr().out
+    assert f"{len(dets)} of {len(dets) + 3} detection(s) matched the inputs; 3 name pictures not among them " \
+           f"(the first: image_id {by_id[0]['image_id']!r})" in out, out

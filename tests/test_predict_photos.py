@@ -12,8 +12,9 @@ from recipes import model_config
 
 from moca3d_cli import Predictor
 from moca3d_cli.cli import main
-from moca3d_cli.data.images import as_rgb8, load_image_rgb, read_photo
+from moca3d_cli.data.images import load_image_rgb, read_photo
 from moca3d_cli.errors import MocaError
+from moca3d_cli.inputs import as_rgb8
 from moca3d_cli.model import build_model, save_checkpoint
 from moca3d_cli.model.backbone import make_random_original_checkpoint
 
@@ -80,11 +81,11 @@ def test_exif6_photo_boxes_land_on_the_displayed_pixels(models, tmp_path, capsys
         np.testing.assert_allclose(obj["corners_px"], r.corners_px, atol=1.001e-3)
     assert cv2.imread(str(out / "overlay.png")).shape == (320, 480, 3)
 
-    # --ignore-exif: boxes refer to the stored 320 x 480 pixels, so box 1 (x up to 420) is outside.
-    capsys.readouterr()
-    assert main(args + ["--out", str(tmp_path / "stored"), "--ignore-exif"]) == 1
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "outside the 320x480 image" in err[0], err
+    # --ignore-exif: boxes refer to the stored 320 x 480 pixels, so box 1 (x from 300 to 420) is clipped.
+    assert main(args + ["--out", str(tmp_path / "stored"), "--ignore-exif"]) == 0
+    stored_pred = json.loads((tmp_path / "stored" / "predictions.json").read_text())
+    assert [o["clipped"] for o in stored_pred["objects"]] == [False, True]
+    assert stored_pred["objects"][1]["box_px"][2] == 320
 
 
 def test_colour_modes_are_converted(tmp_path):

@@ -73,20 +73,77 @@ def test_results_and_input_errors(predictor):
     np.testing.assert_allclose(many[2][0].corners_px, results[1].corners_px, rtol=1e-5)
     cases = [
         (lambda: predictor(rgb, [[10, 20, 80]], color="rgb"), "(N, 4)"),
-        (lambda: predictor(rgb, [[10, 20, 200, 100]], color="rgb"), "outside the 160x120 image"),
-        (lambda: predictor(rgb, [], color="rgb"), "no box given"),
+        (lambda: predictor(rgb, [[80, 20, 10, 100]], color="rgb"), "box 0 (80,20,10,100): empty"),
         (lambda: predictor(rgb[..., :2], boxes), "shape"),
         (lambda: predictor(rgb, boxes, K=np.eye(2), color="rgb"), "3x3"),
         (lambda: predictor(rgb, boxes, K=[[1e9, 0, 80], [0, 1e9, 60], [0, 0, 1]], color="rgb"), "focal length"),
         (lambda: predictor.batch([rgb, rgb], [boxes]), "one per image"),
         (lambda: predictor("/no/such/picture.jpg", boxes), "cannot read image"),
         (lambda: predictor(rgb, boxes), "needs color='rgb' or color='bgr'"),
-        (lambda: predictor(rgb, boxes, color="RGB"), "needs color='rgb' or color='bgr'"),
+        (lambda: predictor(rgb, boxes, color="RGB"), "color='RGB': use 'rgb' or 'bgr'"),
     ]
     for call, needle in cases:
         with pytest.raises(MocaError) as info:
             call()
         assert needle in str(info.value), (needle, str(info.value))
+
+
+def test_float_pixels_outside_0_1_are_refused_naming_dtype_and_range(predictor):
+    """A float picture in 0..255 (or 0..2, or negative) was taken silently and clipped to white: wrong corners."""
+    rgb = np.random.default_rng(1).integers(0, 255, (120, 160, 3), dtype=np.uint8)
+    box = [[10, 20, 80, 100]]
+    expected = predictor(rgb, box, color="rgb")[0].corners_px
+    np.testing.assert_allclose(predictor(rgb / 255.0, box, color="rgb")[0].corners_px, expected, rtol=1e-6)
+    # A resize's overshoot by less than half a level rounds into range: taken.
+    assert predictor((rgb / 255.0).astype(np.float32) + 1e-3, box, color="rgb")[0].valid
+    for bad, needle in ((rgb.astype(np.float32), "float32 pixels range 0 .. 254; a float image must lie in [0, 1] "
+                                                 "(divide by 255"),
+                        (rgb / 127.5, "a float image must lie in [0, 1]"),
+                        (rgb / 127.5 - 1.0, "pixels range -1 .. "),
+                        (rgb.astype(np.int32), "pixel type int32 not supported")):
+        with pytest.raises(MocaError) as info:
+            predictor(bad, box, color="rgb")
+        assert needle in str(info.value), str(info.value)
+    with pytest.raises(MocaError, match=r"^image 1: float64 pixels range"):
+        predictor.batch([rgb, rgb * 1.0], [box, box], color="rgb")
+
+
+def test_pil_images_need_no_color_and_errors_name_the_image_once(predictor):
+    from PIL import Image
+
+    rgb = np.random.default_rng(2).integers(0, 255, (120, 160, 3), dtype=np.uint8)
+    box = [[10, 20, 80, 100]]
+    expected = predictor(rgb, box, color="rgb")[0].corners_px
+    np.testing.assert_allclose(predictor(Image.fromarray(rgb), box)[0].corners_px, expected, rtol=1e-6)
+    np.testing.assert_allclose(predictor(Image.fromarray(rgb).convert("RGBA"), box)[0].corners_px, expected,
+                               rtol=1e-6)
+    with pytest.raises(MocaError) as info:
+        predictor.batch([rgb, rgb], [box, [[10, 20, 80]]], color="rgb")
+    assert str(info.value).startswith("boxes of image 1: expected an (N, 4)") and "image image" not in str(info.value)
+    with pytest.raises(MocaError) as info:
+        predictor(rgb, box)
+    assert "cv2" not in str(info.value) and "color='rgb' or color='bgr'" in str(info.value)
+
+
+def test_zero_boxes_give_an_empty_result_and_batch_keeps_the_other_images(predictor):
+    rgb = np.random.default_rng(4).integers(0, 255, (120, 160, 3), dtype=np.uint8)
+    box = [[10, 20, 80, 100]]
+    assert predictor(rgb, [], color="rgb") == [] and predictor(rgb, np.zeros((0, 4)), color="rgb") == []
+    many = predictor.batch([rgb, rgb, rgb], [box, [], box], color="rgb")
+    assert [len(x) for x in many] == [1, 0, 1]
+    np.testing.assert_allclose(many[2][0].corners_px, predictor(rgb, box, color="rgb")[0].corners_px, rtol=1e-5)
+
+
+def test_boxes_past_the_edge_are_clipped_and_flagged_outside_dropped_and_counted(predictor):
+    rgb = np.random.default_rng(5).integers(0, 255, (120, 160, 3), dtype=np.uint8)
+    inside, over = [10, 20, 80, 100], [-1, 20, 161, 100]
+    results = predictor(rgb, [over, [170, 10, 200, 50], inside, [10, -40, 50, 0]], color="rgb")
+    assert [r.index for r in results] == [0, 2] and results.dropped_outside == 2
+    assert [r.clipped for r in results] == [True, False]
+    np.testing.assert_array_equal(results[0].box_px, [0, 20, 160, 100])
+    clipped_given = predictor(rgb, [[0, 20, 160, 100]], color="rgb")[0]
+    np.testing.assert_allclose(results[0].corners_px, clipped_given.corners_px, rtol=1e-6)
+    assert results[0].to_dict()["clipped"] is True and results[1].to_dict()["clipped"] is False
 
 
 def _readme_python() -> str:

@@ -147,7 +147,8 @@ def test_health_model_and_the_predictors_numbers(server, files, predictor):
     # dtype auto: bf16 on a CPU with native bf16 (AVX512-BF16, AMX), else fp32
     auto = str(resolve_dtype("auto", torch.device("cpu"))).removeprefix("torch.")
     assert len(info["backbone"]["sha256"]) == 64 and info["device"] == "cpu" and info["dtype"] == auto
-    assert info["recipe"] == "omni3d_paper" and info["limits"]["max_boxes"] == 5
+    assert info["serve_recipe"] == "omni3d_paper" and info["limits"]["max_boxes"] == 5
+    assert "recipe" not in info      # it named the serve settings' recipe, read as the model's (the demo's too)
     status, schema = c.json("GET", "/openapi.json")
     assert status == 200 and "multipart/form-data" in schema["paths"]["/v1/predict"]["post"]["requestBody"]["content"]
     boxes = [[10, 20, 80, 100], [90, 10, 150, 60]]
@@ -169,6 +170,25 @@ def test_health_model_and_the_predictors_numbers(server, files, predictor):
     assert_same(body, predictor(files["rgb"], boxes, K, color="rgb"))
     assert body["results"][0]["score"] == 0.9 and body["results"][0]["category_id"] == 3
     assert body["results"][1]["detection"] == 1
+
+
+def test_the_input_contract_clipping_dropping_and_no_boxes_as_the_predictor(server, files, predictor):
+    """Past the edge: clipped and flagged, as the API and predict do; wholly outside: dropped and counted;
+    no boxes or detections: an empty answer, not a 400."""
+    c = client(server)
+    boxes = [[-1, 20, 161, 100], [170, 10, 200, 50], [10, 20, 80, 100]]
+    status, body = c.predict(files["png"], boxes)
+    assert status == 200, body
+    expected = predictor(files["rgb"], boxes, color="rgb")
+    assert_same(body, expected)
+    assert [r["index"] for r in body["results"]] == [0, 2] and body["dropped_outside"] == 1
+    assert [r["clipped"] for r in body["results"]] == [True, False]
+    png64 = base64.b64encode(files["png"]).decode()
+    for payload in ({"image": png64, "boxes": []}, {"image": png64, "detections": []}):
+        status, body = c.json("POST", "/v1/predict", payload)
+        assert status == 200 and body["results"] == [] and body["dropped_outside"] == 0, (payload, body)
+    status, body = c.predict(files["png"], [])
+    assert status == 200 and body["results"] == []
 
 
 def test_exif_orientation_applied_as_predict_does(server, files, predictor, tmp_path):
@@ -208,7 +228,6 @@ def bad_cases(files) -> list:
         ("no boxes", form({}), 400, "boxes"),
         ("boxes not JSON", form({"boxes": "[[1,2"}), 400, "boxes"),
         ("box of 3 numbers", form({"boxes": "[[10, 20, 80]]"}), 400, "boxes"),
-        ("box outside", form({"boxes": "[[10, 20, 800, 100]]"}), 400, "boxes"),
         ("empty box", form({"boxes": "[[80, 20, 10, 100]]"}), 400, "boxes"),
         ("too many boxes", form({"boxes": json.dumps([[10, 20, 80, 100]] * 6)}), 413, "boxes"),
         ("K not 3x3", form({"boxes": ok, "K": "[[1, 0], [0, 1]]"}), 400, "K"),

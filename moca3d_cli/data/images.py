@@ -58,27 +58,6 @@ class Photo:
         return replace(lb, width=w, height=h, scale=lb.new_w / w)
 
 
-def as_rgb8(array: np.ndarray, what: str = "image") -> np.ndarray:
-    """Grayscale (H, W), (H, W, 1), RGB or RGBA, uint8 or uint16 or float in [0, 1] -> (H, W, 3) uint8 RGB."""
-    a = np.asarray(array)
-    if a.ndim == 3 and a.shape[2] == 1:
-        a = a[..., 0]
-    if a.ndim == 2:
-        a = a[..., None]
-    if a.ndim != 3 or a.shape[2] not in (1, 3, 4) or a.shape[0] < 1 or a.shape[1] < 1:
-        raise MocaError(f"{what}: expected an H x W, H x W x 3 (RGB) or H x W x 4 (RGBA) array, got shape {a.shape}")
-    a = a[..., :3] if a.shape[2] == 4 else a     # the colour under the alpha is what the picture shows
-    if a.dtype == np.uint16:
-        a = (a.astype(np.float32) / 257.0 + 0.5).astype(np.uint8)    # 65535 -> 255
-    elif np.issubdtype(a.dtype, np.floating):
-        if not np.isfinite(a).all():
-            raise MocaError(f"{what}: the float image holds NaN or infinite pixels")
-        a = (np.clip(a, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
-    elif a.dtype != np.uint8:
-        raise MocaError(f"{what}: pixel type {a.dtype} not supported (use uint8, uint16 or float in [0, 1])")
-    return np.ascontiguousarray(np.broadcast_to(a, a.shape[:2] + (3,)))
-
-
 # OpenCV decodes JPEGs at 1/2, 1/4, 1/8 scale directly (DCT scaling), never holding the full-size pixels.
 _REDUCED = ((2, cv2.IMREAD_REDUCED_COLOR_2), (4, cv2.IMREAD_REDUCED_COLOR_4), (8, cv2.IMREAD_REDUCED_COLOR_8))
 _HEADER_LOCK = threading.Lock()     # Pillow's bomb limit is a module global, lifted only around a header read

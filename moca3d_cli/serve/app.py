@@ -84,16 +84,18 @@ class BodyLimit:
 
 
 def result_json(r, meta: dict | None) -> dict:
-    """One `BoxResult` as JSON in `predict`'s names, full float precision (the Predictor's numbers, bit for bit)."""
-    return {**(meta or {}), **r.to_dict(), "K_assumed": r.K_assumed}
+    """One `BoxResult` as JSON in `predict`'s names, full float precision (the Predictor's numbers, bit for bit);
+    `index`: the box's position among those sent."""
+    return {"index": r.index, **(meta or {}), **r.to_dict(), "K_assumed": r.K_assumed}
 
 
 def answer(item, dec: dict, meta: list | None, overlay: bool) -> dict:
-    """The response body for one image: its camera, one entry per box, the overlay PNG if asked."""
-    results = box_results(item.boxes_px, dec, item.K, item.K_assumed)
+    """The response body for one image: its camera, one entry per box kept (clipped ones flagged), how many
+    lay wholly outside it, the overlay PNG if asked."""
+    results = box_results(item.boxes, dec, item.K, item.K_assumed)
     body = {"width": item.photo.width, "height": item.photo.height, "K": item.K.tolist(),
-            "K_assumed": item.K_assumed,
-            "results": [result_json(r, None if meta is None else meta[i]) for i, r in enumerate(results)]}
+            "K_assumed": item.K_assumed, "dropped_outside": results.dropped_outside,
+            "results": [result_json(r, None if meta is None else meta[r.index]) for r in results]}
     if overlay:
         picture = draw_results(item.photo.rgb, results, scale=item.photo.scale)
         ok, png = cv2.imencode(".png", np.ascontiguousarray(picture[..., ::-1]))

@@ -20,7 +20,7 @@ import numpy as np
 from ..data import images
 from ..data.images import Photo
 from ..errors import MocaError
-from ..predictor import check_boxes, check_K
+from ..inputs import check_K, image_boxes
 
 
 class BadRequest(Exception):
@@ -79,8 +79,8 @@ def parse_json(text, field: str):
 def parse_boxes(value, max_boxes: int, field: str = "boxes") -> np.ndarray:
     """[[x1, y1, x2, y2], ...] finite numbers in original pixels -> (N, 4); the image bounds come later."""
     value = parse_json(value, field)
-    if not isinstance(value, list) or not value:
-        raise BadRequest(field, "expected a non-empty JSON list of boxes [[x1, y1, x2, y2], ...]")
+    if not isinstance(value, list):         # [] is a picture without boxes: answered with no results
+        raise BadRequest(field, "expected a JSON list of boxes [[x1, y1, x2, y2], ...]")
     if len(value) > max_boxes:
         raise BadRequest(field, f"{len(value)} boxes, over the limit of {max_boxes} (serve.max_boxes)", 413)
     for i, box in enumerate(value):
@@ -94,8 +94,8 @@ def parse_boxes(value, max_boxes: int, field: str = "boxes") -> np.ndarray:
 def parse_detections(value, max_boxes: int, min_score: float, field: str = "detections") -> tuple[np.ndarray, list]:
     """COCO results [{"bbox": [x, y, w, h], "score", "category_id", ...}] -> (N, 4) x1,y1,x2,y2 and their
     fields (echoed in the answer), those under `min_score` dropped."""
-    if not isinstance(value, list) or not value:
-        raise BadRequest(field, 'expected a non-empty list of COCO detections [{"bbox": [x, y, w, h], ...}]')
+    if not isinstance(value, list):
+        raise BadRequest(field, 'expected a list of COCO detections [{"bbox": [x, y, w, h], ...}]')
     if len(value) > max_boxes:
         raise BadRequest(field, f"{len(value)} detections, over the limit of {max_boxes} (serve.max_boxes)", 413)
     boxes, meta = [], []
@@ -110,9 +110,7 @@ def parse_detections(value, max_boxes: int, min_score: float, field: str = "dete
             continue
         boxes.append([x, y, x + w, y + h])
         meta.append({"detection": i, **{k: det[k] for k in ("score", "category_id", "image_id", "id") if k in det}})
-    if not boxes:
-        raise BadRequest(field, f"no detection scores at least {min_score:g} (serve.min_score)")
-    return np.asarray(boxes, dtype=np.float64), meta
+    return np.asarray(boxes, dtype=np.float64).reshape(-1, 4), meta
 
 
 def parse_K(value, field: str = "K") -> np.ndarray | None:
@@ -131,11 +129,12 @@ def parse_K(value, field: str = "K") -> np.ndarray | None:
 
 def check_inputs(photo: Photo, boxes: np.ndarray, K: np.ndarray | None, box_field: str = "boxes"
                  ) -> tuple[np.ndarray, np.ndarray | None]:
-    """The Predictor's box and intrinsics checks against this image, their message under the request's field."""
+    """The input contract's box and intrinsics checks (inputs.py) against this image, their message under the
+    request's field; the boxes come back as sent (the Predictor clips them, flagging each)."""
     try:
-        boxes = check_boxes(boxes, photo.width, photo.height, "'image'")
+        image_boxes(boxes, photo.width, photo.height, box_field)
     except MocaError as exc:
-        raise BadRequest(box_field, str(exc)) from None
+        raise BadRequest(box_field, str(exc).removeprefix(f"{box_field}: ")) from None
     try:
         K = None if K is None else check_K(K, photo.width, photo.height, "K")
     except MocaError as exc:

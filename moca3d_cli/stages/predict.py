@@ -22,10 +22,11 @@ from ..console import log
 from ..data.images import read_photo
 from ..errors import MocaError
 from ..geometry import letterbox_image
+from ..inputs import image_boxes
 from ..model.backbone import checkpoint_file
-from ..predictor import box_results, check_boxes
-from .predict_many import JSON_DIGITS, Detection, clip_detections, read_detections, run_predict_many
-from .predict_output import detection_fields, overlay_labels, round_floats, write_control, write_png
+from ..predictor import box_results
+from .predict_many import JSON_DIGITS, Detection, read_detections, run_predict_many, unmatched_error
+from .predict_output import box_counts, detection_fields, overlay_labels, round_floats, write_control, write_png
 from .predict_setup import (
     PredictConfig,
     is_video,
@@ -59,7 +60,9 @@ def run_predict_command(sections: dict, inputs: list[Path], out: Path, *, checkp
         more, more_ids = read_boxes_file(boxes)
         given += more
         ids += more_ids
-    return run_predict(cfg, inputs, out, checkpoint=checkpoint, backbone=backbone, boxes=given or None, ids=ids,
+    named = bool(box) or (boxes is not None and boxes_dir is None)     # a box file may hold no boxes
+    return run_predict(cfg, inputs, out, checkpoint=checkpoint, backbone=backbone, boxes=given if named else None,
+                       ids=ids,
                        boxes_dir=boxes_dir, detections=detections, K=parse_K(K), resume=resume, overwrite=overwrite,
                        nhead=sections["model.nhead"])
 
@@ -83,30 +86,35 @@ def run_predict(cfg: PredictConfig, inputs: list[Path], out: Path, *, checkpoint
             return run_predict_many(cfg, inputs, out, checkpoint=checkpoint, backbone=backbone, boxes=boxes,
                                     boxes_dir=boxes_dir, detections=detections, K=K, resume=resume,
                                     overwrite=overwrite, nhead=nhead)
-    return run_predict_image(cfg, inputs[0], boxes or [], out, checkpoint=checkpoint, backbone=backbone, ids=ids,
+    return run_predict_image(cfg, inputs[0], boxes, out, checkpoint=checkpoint, backbone=backbone, ids=ids,
                              K=K, overwrite=overwrite, detections=detections, nhead=nhead)
 
 
 def _image_boxes(cfg: PredictConfig, image: Path, photo, boxes, ids, detections: Path | None):
-    """(boxes (N, 4), their Detections, the box ids) of the one image: typed or from a box file, or its
-    detections in a COCO results file (clipped to the picture, as a folder run does)."""
+    """(boxes (N, 4) as given, their Detections, the box ids) of the one image: typed or from a box file, or
+    its detections in a COCO results file. Checked here by the input contract (inputs.py), before the
+    model loads; `Predictor.prepare` clips them."""
     if detections is None:
-        check_boxes(boxes, photo.width, photo.height, image)
+        if boxes is None:
+            raise MocaError("no box given: pass --box X1,Y1,X2,Y2 (repeatable), --boxes FILE.json or "
+                            "--detections COCO_RESULTS.json")
         ids = list(ids or []) or list(range(len(boxes)))
         dets = [Detection(i, tuple(b), None, None) for i, b in enumerate(boxes)]
-        return np.asarray(boxes, dtype=np.float64).reshape(-1, 4), dets, ids
-    if boxes:
-        raise MocaError("predict: give one source of boxes: --detections or --box/--boxes, not both")
-    found = read_detections(detections, cfg.min_score, cfg.categories).lookup(image.name, image, None)
-    box_arr, kept = clip_detections(found, photo)
-    if not kept:
-        raise MocaError(f"{detections}: no detection for {image} (matched by file_name or image_id = its stem"
-                        f"{', after --min-score/--categories' if cfg.min_score or cfg.categories else ''})")
-    return box_arr, kept, [d.index for d in kept]
+    else:
+        if boxes:
+            raise MocaError("predict: give one source of boxes: --detections or --box/--boxes, not both")
+        found = read_detections(detections, cfg.min_score, cfg.categories)
+        dets = found.lookup(image.name, image, None)
+        if not found.used:
+            raise MocaError(unmatched_error(detections, found, [image.name]))
+        ids = [d.index for d in dets]
+    box_arr = np.asarray([d.box_px for d in dets], dtype=np.float64).reshape(-1, 4)
+    image_boxes(box_arr, photo.width, photo.height, f"boxes of {image}")
+    return box_arr, dets, ids
 
 
-def run_predict_image(cfg: PredictConfig, image: Path, boxes: list[list[float]], out: Path, *, checkpoint, backbone,
-                      ids: list | None = None, K: np.ndarray | None = None, overwrite: bool = False,
+def run_predict_image(cfg: PredictConfig, image: Path, boxes: list[list[float]] | None, out: Path, *, checkpoint,
+                      backbone, ids: list | None = None, K: np.ndarray | None = None, overwrite: bool = False,
                       detections: Path | None = None, nhead: int | None = None) -> dict:
     """Predict the cuboid of every box of `image` into `out`; returns the predictions.json content."""
     image, out = Path(image), Path(out)
@@ -120,10 +128,13 @@ def run_predict_image(cfg: PredictConfig, image: Path, boxes: list[list[float]],
     if not dec["valid"].all():
         raise MocaError(f"{predictor.checkpoint}: the model returned non-finite corners or depths for box(es) "
                         f"{np.flatnonzero(~dec['valid']).tolist()} (a broken checkpoint?)")
-    results = box_results(item.boxes_px, dec, item.K, item.K_assumed)
+    results = box_results(item.boxes, dec, item.K, item.K_assumed)
+    dets = [dets[r.index] for r in results]      # a box wholly outside the picture has no result
+    ids = [ids[r.index] if r.index < len(ids) else r.index for r in results]
     result = _predictions_json(image, item, predictor, [
-        {"index": i, "id": ids[i] if i < len(ids) else i, **detection_fields(d, image.name), **r.to_dict(JSON_DIGITS)}
-        for i, (r, d) in enumerate(zip(results, dets, strict=True))])
+        {"index": r.index, "id": i, **detection_fields(d, image.name), **r.to_dict(JSON_DIGITS)}
+        for r, d, i in zip(results, dets, ids, strict=True)])
+    result["dropped_outside"] = results.dropped_outside
     params = {"boxes_px": round_floats(item.boxes_px, 3), "K": None if item.K_assumed else round_floats(item.K, 6),
               "detections": None if detections is None else str(detections),
               "heatmaps": cfg.heatmaps, "control": cfg.control, "dtype": cfg.dtype, "exif": not cfg.ignore_exif}
@@ -141,9 +152,10 @@ def run_predict_image(cfg: PredictConfig, image: Path, boxes: list[list[float]],
         write_png(pub.path / OVERLAY_FILE, draw.draw_results(photo.rgb, results, overlay_labels(dets), photo.scale,
                                                                     cfg.free_corners))
         _extras(cfg, pub.path, photo, item, predictor, dec, heatmaps, ids)
-        pub.stats = {"boxes": len(results), "K_assumed": item.K_assumed}
+        pub.stats = {"boxes": len(results), "K_assumed": item.K_assumed, **box_counts(results)}
     log(f"predict: {len(results)} box(es) -> {out / PREDICTIONS_FILE}, {out / OVERLAY_FILE}"
-        + (f", {out / HEATMAPS_FILE}" if cfg.heatmaps else "") + (f", {out / CONTROL_DIR}/" if cfg.control else ""))
+        + (f", {out / HEATMAPS_FILE}" if cfg.heatmaps and len(results) else "")
+        + (f", {out / CONTROL_DIR}/" if cfg.control else ""))
     return result
 
 
@@ -168,7 +180,7 @@ def _predictions_json(image: Path, item, predictor, objects: list[dict]) -> dict
 
 def _extras(cfg: PredictConfig, folder: Path, photo, item, predictor, dec: dict, heatmaps, ids: list) -> None:
     """heatmaps.png and control/, when asked for."""
-    if cfg.heatmaps:
+    if cfg.heatmaps and heatmaps is not None:        # None: no box, so no heatmap
         lb = item.lb
         boxes512 = item.box_norm * predictor.input_size
         corners512 = lb.to_letterbox_px(dec["corners_px"])

@@ -64,6 +64,7 @@ class Detections:
     by_file: dict = field(default_factory=dict)
     by_id: dict = field(default_factory=dict)
     dropped: int = 0              # below --min-score or outside --categories
+    filtered: set = field(default_factory=set)    # the ("file" | "id", key) of those dropped: a match all the same
     used: set = field(default_factory=set)
     _base: dict | None = None     # file names by their last component, for `lookup`'s suffix match
 
@@ -81,9 +82,9 @@ class Detections:
             keys += [("file", k) for k in self._by_base().get(path.name, ()) if whole.endswith("/" + k)]
         for kind, key in keys:
             table = self.by_file if kind == "file" else self.by_id
-            if key in table:
+            if key in table or (kind, key) in self.filtered:
                 self.used.add((kind, key))
-                return table[key]
+                return table.get(key, [])
         return []
 
     def _by_base(self) -> dict:
@@ -96,6 +97,27 @@ class Detections:
     def unused(self) -> int:
         return sum(len(v) for k, v in self.by_file.items() if ("file", k) not in self.used) + sum(
             len(v) for k, v in self.by_id.items() if ("id", k) not in self.used)
+
+    def total(self) -> int:
+        return sum(map(len, self.by_file.values())) + sum(map(len, self.by_id.values()))
+
+    def first_unused(self) -> str:
+        """The first detection (in file order) that names no input, as its image_id or file_name."""
+        first = min(((v[0].index, kind, k) for kind, table in (("file", self.by_file), ("id", self.by_id))
+                     for k, v in table.items() if (kind, k) not in self.used), default=None)
+        if first is None:           # every detection filtered out: one of those
+            first = (0, *next(iter(self.filtered), ("id", None)))
+        return f"file_name {first[2]!r}" if first[1] == "file" else f"image_id {first[2]!r}"
+
+
+def unmatched_error(path: Path, dets: Detections, names: list[str]) -> str:
+    """The line for detections of which not one names an input: the first name, what the inputs are called."""
+    shown = ", ".join(repr(n) for n in names[:2]) + (", ..." if len(names) > 2 else "")
+    stem = Path(names[0]).stem if names else "000001"
+    return (f"{path}: not one of its {dets.total()} detection(s) names an input (the first: {dets.first_unused()}); "
+            f"the inputs are {shown}, matched by file_name (that path, relative to the folder given, or one ending "
+            f"it) or by image_id = the file's stem (e.g. {stem!r}); a detector's image_ids that are not file stems "
+            f"need a COCO 'images' list of {{id, file_name}} in the same file, the detections under 'annotations'")
 
 
 def _number(value) -> bool:
@@ -135,12 +157,13 @@ def read_detections(path: Path, min_score: float = 0.0, categories: list | None 
         if score is not None and not _number(score):
             raise MocaError(f"{where} field 'score': expected a number, got {short(score, 40)}")
         category = d.get("category_id")
-        if (score is not None and score < min_score) or (wanted and str(category) not in wanted):
-            out.dropped += 1
-            continue
-        x, y, w, h = (float(v) for v in bbox)
         image_id = d.get("image_id") if isinstance(d.get("image_id"), (int, str)) else None
         file_name = d["file_name"] if isinstance(d.get("file_name"), str) else images.get(image_id)
+        if (score is not None and score < min_score) or (wanted and str(category) not in wanted):
+            out.dropped += 1
+            out.filtered.add(("file", file_name.removeprefix("./")) if file_name is not None else ("id", image_id))
+            continue
+        x, y, w, h = (float(v) for v in bbox)
         det = Detection(i, (x, y, x + w, y + h), None if score is None else float(score), category,
                         None if isinstance(image_id, bool) else image_id, file_name)
         if isinstance(d.get("file_name"), str):
@@ -353,19 +376,6 @@ class _VideoSink:
             self.writer = None
 
 
-def clip_detections(found: list[Detection], photo: Photo) -> tuple[np.ndarray, list[Detection]]:
-    """Detector boxes clipped to the picture (detectors overshoot the border by a pixel or so); empty ones dropped."""
-    kept, boxes = [], []
-    for d in found:
-        x1, y1, x2, y2 = d.box_px
-        b = (min(max(x1, 0.0), photo.width), min(max(y1, 0.0), photo.height),
-             min(max(x2, 0.0), photo.width), min(max(y2, 0.0), photo.height))
-        if b[2] > b[0] and b[3] > b[1]:
-            kept.append(d)
-            boxes.append(b)
-    return np.asarray(boxes, dtype=np.float64).reshape(-1, 4), kept
-
-
 def _lines(item: Item, results: list, kept: list[Detection], prepared) -> str:
     base = {"image": item.name, "frame": item.frame, "width": prepared.photo.width, "height": prepared.photo.height,
             "K": round_floats(prepared.K, 6), "K_assumed": prepared.K_assumed, "boxes_in_image": len(kept)}
@@ -383,6 +393,8 @@ def run_predict_many(cfg: PredictConfig, inputs: list[Path], out: Path, *, check
     dets, source = _box_source(cfg, boxes, boxes_dir, detections)
     entries = _list_inputs(inputs)
     videos = [p for p, _ in entries if is_video(p)]
+    if dets is not None and not videos:
+        _check_matches(dets, detections, entries)
     _check_out(out, cfg, bool(videos), resume, overwrite)
     predictor = load_predictor(cfg, checkpoint, backbone, nhead)
 
@@ -398,8 +410,7 @@ def run_predict_many(cfg: PredictConfig, inputs: list[Path], out: Path, *, check
     with open(out / JSONL_FILE, "a") as f, progress_bar(total, "predict", "images") as bar:
         try:
             for item in _items(entries, source, cfg, done, sink, predictor.letterbox_photo):
-                run.add(item, f)
-                bar.advance(1)
+                bar.advance(1, worked=int(run.add(item, f)))
             run.flush(f)
         finally:
             if sink is not None:
@@ -424,7 +435,7 @@ def run_predict_many(cfg: PredictConfig, inputs: list[Path], out: Path, *, check
 def _box_source(cfg: PredictConfig, boxes, boxes_dir: Path | None, detections: Path | None):
     """Exactly one source of boxes: (the detections or None, the source the pictures' boxes come from)."""
     given = [name for name, v in (("--detections", detections), ("--box/--boxes FILE", boxes),
-                                  ("--boxes DIR", boxes_dir)) if v]
+                                  ("--boxes DIR", boxes_dir)) if v is not None]
     if len(given) != 1:
         raise MocaError("predict: give one source of boxes for the pictures: --detections COCO_RESULTS.json, "
                         "--boxes DIR (a box file per picture), or --box/--boxes FILE (the same boxes for every "
@@ -433,6 +444,14 @@ def _box_source(cfg: PredictConfig, boxes, boxes_dir: Path | None, detections: P
         raise MocaError(f"predict.decode_workers={cfg.decode_workers}: must be 0 or more (threads decoding ahead)")
     dets = read_detections(detections, cfg.min_score, cfg.categories) if detections is not None else None
     return dets, dets if dets is not None else BoxFiles(boxes_dir) if boxes_dir is not None else FixedBoxes(boxes)
+
+
+def _check_matches(dets: Detections, path: Path, entries: list[tuple[Path, str]]) -> None:
+    """Detections of which not one names an input picture are an error (a run would predict nothing)."""
+    for p, rel in entries:
+        dets.lookup(rel, p, None)
+    if not dets.used:
+        raise MocaError(unmatched_error(path, dets, [rel for _, rel in entries]))
 
 
 def _check_out(out: Path, cfg: PredictConfig, videos: bool, resume: bool, overwrite: bool) -> None:
@@ -454,7 +473,8 @@ class _Batches:
                  names: dict[Path, str]):
         self.cfg, self.predictor, self.out, self.sink, self.K, self.names = cfg, predictor, out, sink, K, names
         self.stats = {"images": 0, "frames": 0, "boxes": 0, "invalid_boxes": 0, "skipped_done": skipped_done,
-                      "bad_images": 0, "without_boxes": 0, "clipped_or_empty_dropped": 0, "small_boxes": 0}
+                      "bad_images": 0, "without_boxes": 0, "clipped": 0, "dropped_outside": 0,
+                      "small_boxes": 0}
         self.bad: list[str] = []
         self.pending: list = []   # (item, prepared or None, kept detections) in input order, flushed in batches
 
@@ -463,28 +483,30 @@ class _Batches:
         self.bad.append(name)
         log(f"predict: skipped {error}")
 
-    def add(self, item: Item, f) -> None:
-        """One picture (or frame): counted, prepared for the network and queued; a full batch is flushed."""
+    def add(self, item: Item, f) -> bool:
+        """One picture (or frame): counted, prepared for the network and queued; a full batch is flushed.
+        -> whether it goes through the network (else it was skipped: done, unreadable, no boxes)."""
         stats = self.stats
         if item.error or item.skipped:
             if item.error:
                 self._skip(item.name, item.error)
             elif item.skipped == "no boxes":
                 stats["without_boxes"] += 1
-            return
+            return False
         prepared, kept = None, []
         if item.photo is not None and item.detections:
-            box_arr, kept = clip_detections(item.detections, item.photo)
-            stats["clipped_or_empty_dropped"] += len(item.detections) - len(kept)
-            if kept:
-                try:
-                    prepared = self.predictor.prepare(item.photo, box_arr, self.K, name=item.name, warn=False,
-                                                      boxed=item.boxed)
-                except MocaError as exc:      # e.g. a --K that is no camera for this picture's size
-                    item.error = str(exc)
-                    self._skip(item.name, f"{item.name}: {exc}")
-                    return
-                stats["small_boxes"] += int(prepared.small.sum())
+            try:      # the input contract (inputs.py): past the edge clipped, wholly outside dropped
+                prepared = self.predictor.prepare(item.photo, [d.box_px for d in item.detections], self.K,
+                                                  name=item.name, warn=False, boxed=item.boxed)
+            except MocaError as exc:      # e.g. a --K that is no camera for this picture's size
+                item.error = str(exc)
+                self._skip(item.name, f"{item.name}: {exc}")
+                return False
+            kept = [item.detections[i] for i in prepared.boxes.index]
+            stats["clipped"] += int(prepared.boxes.clipped.sum())
+            stats["dropped_outside"] += prepared.boxes.dropped_outside
+            stats["small_boxes"] += int(prepared.small.sum())
+            prepared = prepared if kept else None
         if prepared is None and item.photo is not None:
             stats["without_boxes"] += 1
         stats["frames" if item.frame is not None else "images"] += prepared is not None
@@ -493,6 +515,7 @@ class _Batches:
         batch = self.predictor.batch_size
         if sum(p is not None for _, p, _ in self.pending) >= batch or len(self.pending) >= 4 * batch:
             self.flush(f)
+        return prepared is not None
 
     def flush(self, f) -> None:
         """Run the network on the queued pictures and write their lines and overlays, durably."""
@@ -502,7 +525,7 @@ class _Batches:
             boxes = None
             if prepared is not None:
                 dec = results[i][0]
-                boxes = box_results(prepared.boxes_px, dec, prepared.K, prepared.K_assumed)
+                boxes = box_results(prepared.boxes, dec, prepared.K, prepared.K_assumed)
                 f.write(_lines(item, boxes, kept, prepared))
                 self.stats["boxes"] += len(kept)
                 self.stats["invalid_boxes"] += int((~dec["valid"]).sum())
@@ -529,7 +552,9 @@ def _check_results(stats: dict, bad: list[str], dets, predictor, out: Path) -> N
         stats["detections_unmatched"] = dets.unused()
         stats["detections_filtered"] = dets.dropped
         if stats["detections_unmatched"]:
-            log(f"predict: {stats['detections_unmatched']} detection(s) name pictures that are not among the inputs")
+            log(f"predict: {dets.total() - stats['detections_unmatched']} of {dets.total()} detection(s) matched "
+                f"the inputs; {stats['detections_unmatched']} name pictures not among them (the first: "
+                f"{dets.first_unused()})")
     if bad:
         log(f"predict: {len(bad)} picture(s) could not be read and were skipped: {', '.join(bad[:5])}"
             + (" ..." if len(bad) > 5 else ""))

@@ -27,6 +27,11 @@ def detection_fields(det, file_name: str) -> dict:
             "file_name": det.file_name if det.file_name is not None else file_name}
 
 
+def box_counts(results) -> dict:
+    """How many of an image's boxes the input contract clipped to the picture, and dropped as wholly outside it."""
+    return {"clipped": sum(r.clipped for r in results), "dropped_outside": results.dropped_outside}
+
+
 def overlay_labels(dets) -> list[str]:
     """`#detection score category` per box: the overlay's numbers are the output's."""
     return [" ".join([f"#{d.index}"] + ([f"{d.score:.2f}"] if d.score is not None else [])

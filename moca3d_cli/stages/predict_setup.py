@@ -71,8 +71,8 @@ def read_boxes_file(path: Path) -> tuple[list[list[float]], list]:
     data = read_json(path, "--boxes file", MAX_SMALL_BYTES)
     if isinstance(data, dict) and "boxes" in data:
         data = data["boxes"]
-    if not isinstance(data, list) or not data:
-        raise MocaError(f"{path}: expected a non-empty JSON list of boxes [x1,y1,x2,y2] "
+    if not isinstance(data, list):         # an empty list is a picture without boxes: no results
+        raise MocaError(f"{path}: expected a JSON list of boxes [x1,y1,x2,y2] "
                         f"or {{\"box\": [...], \"id\": ...}}")
     boxes, ids = [], []
     for i, item in enumerate(data):

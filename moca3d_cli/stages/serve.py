@@ -80,7 +80,8 @@ def load(settings: dict):
                        "sha256": cached_sha256(predictor.checkpoint), "head": mc.head, "input_size": mc.input_size},
         "backbone": {"id": settings["backbone"], "name": net.name, "sha256": net.checkpoint_sha256,
                      "format": net.source_format},
-        "recipe": settings["recipe"], "device": str(predictor.device),
+        # the recipe the serve: settings came from, not the model's (a checkpoint does not record its recipe's name)
+        "serve_recipe": settings["recipe"], "device": str(predictor.device),
         "dtype": str(net.dtype).removeprefix("torch."), "workers": cfg.workers, "version": __version__,
         "limits": {k: v for k, v in to_dict(cfg).items() if k not in ("host", "port")},
     }

@@ -19,5 +19,5 @@ def run_status(directory: Path) -> bool:
     for r in rows:
         table.add_row("  " * r["depth"] + r["path"], r["kind"], r["role"] or "", r["id"].removeprefix("sha256:")[:12],
                       r["state"])
-    print_table(table)
+    print_table(table, whole=True)       # paths whole: a folded path cannot be copied or grepped
     return not any(r["state"].startswith(BAD_STATES) for r in rows)

@@ -24,6 +24,7 @@ from test_serve import Server, tiny_model
 
 from moca3d_cli.serve.client import Client
 
+STATIC = Path(__file__).resolve().parents[1] / "moca3d_cli" / "serve" / "static"
 BROWSER = shutil.which("chromium") or shutil.which("chromium-browser")
 pytestmark = pytest.mark.skipif(BROWSER is None, reason="no chromium on PATH (Debian: apt-get install -y chromium; "
                                                         ".ci/run installs it)")
@@ -105,6 +106,11 @@ class DevTools:
             time.sleep(0.1)
         raise AssertionError(f"not true within {timeout_s} s: {expression}; status: {self.js(STATUS)!r}")
 
+    def viewport(self, width: int, height: int, mobile: bool) -> None:
+        """The window of a phone (mobile: touch, narrow) or a desktop."""
+        self.send("Emulation.setDeviceMetricsOverride", {"width": width, "height": height, "deviceScaleFactor": 1,
+                                                         "mobile": mobile})
+
     def mouse(self, kind: str, x: float, y: float, buttons: int = 1) -> None:
         self.send("Input.dispatchMouseEvent", {"type": kind, "x": x, "y": y, "button": "left",
                                                "buttons": buttons, "clickCount": 1})
@@ -145,15 +151,24 @@ def synthetic_photo(path: Path) -> np.ndarray:
 class Page:
     """The page as a person uses it: pick a photo, drag boxes, press Predict."""
 
-    def __init__(self, browser: DevTools, url: str, photo: Path):
+    def __init__(self, browser: DevTools, url: str, photo: Path | None):
         self.browser = browser
         browser.send("Page.navigate", {"url": url + "/"})
         browser.wait_for("document.readyState === 'complete' && !!document.getElementById('file')")
-        node = browser.send("Runtime.evaluate", {"expression": "document.getElementById('file')"})["result"]
-        browser.send("DOM.setFileInputFiles", {"files": [str(photo)], "objectId": node["objectId"]})
-        browser.wait_for(f"{STATUS}.includes('Drag a box')")
-        self.rect = json.loads(browser.js("JSON.stringify(document.getElementById('canvas').getBoundingClientRect())"))
-        self.scale = self.rect["width"] / browser.js("document.getElementById('canvas').width")
+        if photo is not None:
+            self.choose(photo)
+            browser.wait_for(f"{STATUS}.includes('Drag a box')")
+            self.measure()
+
+    def choose(self, path: Path) -> None:
+        """Pick a file in the page's file input, as the file dialog would."""
+        node = self.browser.send("Runtime.evaluate", {"expression": "document.getElementById('file')"})["result"]
+        self.browser.send("DOM.setFileInputFiles", {"files": [str(path)], "objectId": node["objectId"]})
+
+    def measure(self) -> None:
+        self.rect = json.loads(self.browser.js(
+            "JSON.stringify(document.getElementById('canvas').getBoundingClientRect())"))
+        self.scale = self.rect["width"] / self.browser.js("document.getElementById('canvas').width")
 
     def screen(self, x: float, y: float) -> tuple[float, float]:
         """Image pixels -> viewport (CSS) pixels."""
@@ -181,14 +196,20 @@ class Page:
         self.click(selector)
         self.browser.send("Input.insertText", {"text": text})
 
-    def predict(self) -> list[list[str]]:
-        """Click Predict; -> the results table's cells once the answer is drawn."""
+    def predict(self, expect: str = "cuboid") -> list[list[str]]:
+        """Click Predict; -> the results table's cells once the answer is drawn (`expect`: the status awaited)."""
         self.browser.js("document.getElementById('status').textContent = ''")
         self.click("#predict")
         self.browser.wait_for(f"{STATUS}.includes('cuboid') || {STATUS}.includes('error')")
-        assert "cuboid" in self.browser.js(STATUS), self.browser.js(STATUS)
+        assert expect in self.browser.js(STATUS), self.browser.js(STATUS)
         return self.browser.js("[...document.querySelectorAll('#results tbody tr')].map("
                                "r => [...r.children].map(c => c.textContent))")
+
+    def results_shown(self) -> bool:
+        return not self.browser.js("document.getElementById('results').hidden")
+
+    def boxes(self) -> list:
+        return self.browser.js("[...document.querySelectorAll('#boxes li')].map(li => JSON.parse(li.dataset.box))")
 
 
 def test_page_draws_the_cuboid_and_tabulates_the_servers_numbers(tmp_path):
@@ -230,13 +251,15 @@ def test_page_draws_the_cuboid_and_tabulates_the_servers_numbers(tmp_path):
     assert status_k == 200 and note.startswith("Metric sizes and distances for the K given")
     assert [row[0] for row in cells_k] == ["#0", "#1"]
     for row, res in zip(cells_k, answer_k["results"], strict=True):
-        np.testing.assert_allclose([float(v) for v in row[2:5]], res["cuboid"]["dimensions_m"], atol=6e-4)
+        np.testing.assert_allclose([float(v) for v in row[1:4]], res["cuboid"]["dimensions_m"], atol=6e-4)
     [result] = answer["results"]
-    # The table: one row, the server's size and distance to the 3 decimals it shows.
-    assert len(cells) == 1 and cells[0][:2] == ["#0", "yes"]
-    dims = [float(v) for v in cells[0][2:5]]
+    # The table: one row, the server's size, distance and centre to the 3 decimals it shows.
+    assert len(cells) == 1 and cells[0][0] == "#0"
+    dims = [float(v) for v in cells[0][1:4]]
     np.testing.assert_allclose(dims, result["cuboid"]["dimensions_m"], atol=6e-4)
-    assert abs(float(cells[0][5]) - float(np.linalg.norm(result["cuboid"]["center_cam_m"]))) < 6e-4
+    assert abs(float(cells[0][4]) - float(np.linalg.norm(result["cuboid"]["center_cam_m"]))) < 6e-4
+    np.testing.assert_allclose([float(v) for v in cells[0][5].split(",")], result["cuboid"]["center_cam_m"],
+                               atol=6e-4)
     # The drawing: pixels inside the box change, and they change where the server put the corners.
     changed = (np.abs(after.astype(int) - before.astype(int)).sum(axis=2) > 60)
 
@@ -249,20 +272,133 @@ def test_page_draws_the_cuboid_and_tabulates_the_servers_numbers(tmp_path):
         assert region(u - 6, v - 6, u + 6, v + 6).any(), f"no mark near the corner ({u:.1f}, {v:.1f})"
 
 
-if __name__ == "__main__":
-    # The screenshot in docs/serve.md, taken by the driver above against a running server:
-    #   python tests/test_serve_browser.py URL PHOTO OUT.png X1,Y1,X2,Y2 [X1,Y1,X2,Y2 ...]
-    import sys
+# What a person sees of the layout: widths, the canvas's size, and how many lines each text takes.
+FITS = """(() => {
+  const t = document.getElementById('results'), c = document.getElementById('canvas');
+  const lines = (el) => { const r = document.createRange(); r.selectNodeContents(el);
+                          return new Set([...r.getClientRects()].map(q => Math.round(q.top))).size; };
+  return JSON.stringify({view: document.documentElement.clientWidth, page: document.documentElement.scrollWidth,
+    table: t.getBoundingClientRect().right, table_scroll: t.scrollWidth, table_w: t.getBoundingClientRect().width,
+    canvas: [c.getBoundingClientRect().width, c.getBoundingClientRect().height],
+    legend: document.getElementById('legend').getBoundingClientRect().height,
+    cell_lines: [...t.querySelector('tbody tr').children].map(lines),
+    note_lines: lines(document.getElementById('camera-note'))});
+})()"""
+
+
+@pytest.mark.parametrize("width,height,mobile", [(390, 844, True), (1280, 1000, False)])
+def test_the_example_on_a_phone_and_a_desktop(tmp_path, width, height, mobile):
+    """At 390 px the canvas was 10 x 3 px and the table wrapped a word per line; a first visit was an empty box."""
+    ckpt, backbone = tiny_model(tmp_path)
+    server = Server(ckpt, backbone, log=tmp_path / "server.log")
+    try:
+        browser = DevTools(tmp_path / "profile", tmp_path / "chromium.log")
+        try:
+            browser.viewport(width, height, mobile)
+            page = Page(browser, server.url, None)
+            page.click("#example")
+            browser.wait_for(f"{STATUS}.includes('Press Predict')")
+            example = json.loads((STATIC / "example.json").read_text())
+            assert len(page.boxes()) == len(example["detections"])
+            cells = page.predict()
+            fit = json.loads(browser.js(FITS))
+            picture = browser.screenshot()
+        finally:
+            browser.close()
+    finally:
+        server.stop()
+    assert len(cells) == len(example["detections"])
+    # The picture takes the width (less the margins) at its own aspect; nothing is wider than the window.
+    assert fit["canvas"][0] >= 0.85 * min(width, 900) - 40, fit
+    assert abs(fit["canvas"][1] - fit["canvas"][0] * example["height"] / example["width"]) < 2, fit
+    assert fit["page"] <= fit["view"] and fit["table"] <= fit["view"] and fit["table_scroll"] <= fit["table_w"] + 1, fit
+    # The numbers stay on one line each (a centre coordinate a line), the note reads as a sentence, not a word
+    # per line.
+    assert fit["cell_lines"] == [1, 1, 1, 1, 1, 3] and fit["note_lines"] <= 4, fit
+    assert fit["legend"] > 0 and picture.shape[1] == width
+
+
+def test_results_cleared_on_error_and_new_file_pasted_detections_clipped(tmp_path):
+    ckpt, backbone = tiny_model(tmp_path)
+    photo = tmp_path / "scene.png"
+    synthetic_photo(photo)                                  # 320 x 240
+    (tmp_path / "notes.png").write_text("not a picture at all")
+    server = Server(ckpt, backbone, log=tmp_path / "server.log")
+    try:
+        browser = DevTools(tmp_path / "profile", tmp_path / "chromium.log")
+        try:
+            page = Page(browser, server.url, photo)
+            page.click("#detections-toggle")
+            page.type("#detections", json.dumps([{"bbox": [300, 200, 40, 60], "score": 0.9},
+                                                 {"bbox": [400, 10, 20, 20], "score": 0.8},
+                                                 {"bbox": [20, 30, 50, 40], "score": 0.7}]))
+            page.click("#use-detections")
+            taken = browser.js(STATUS)
+            clipped = page.boxes()
+            page.predict()
+            first = page.results_shown()
+            page.type("#fx", "1e9")             # a K that is no camera: the server refuses it
+            page.type("#fy", "1e9")
+            page.predict(expect="error")
+            after_error = page.results_shown()
+            for field in ("fx", "fy"):
+                browser.js(f"document.getElementById('{field}').value = ''")
+            page.predict()
+            page.choose(tmp_path / "notes.png")
+            browser.wait_for(f"{STATUS}.includes('not a picture')")
+            after_bad_file = {"boxes": page.boxes(), "results": page.results_shown(),
+                              "predict_disabled": browser.js("document.getElementById('predict').disabled")}
+        finally:
+            browser.close()
+    finally:
+        server.stop()
+    assert clipped == [[300, 200, 320, 240], [20, 30, 70, 70]], clipped
+    assert "2 detection(s) taken, 1 clipped to the picture, 1 outside it left out" in taken, taken
+    assert first and not after_error
+    assert after_bad_file == {"boxes": [], "results": False, "predict_disabled": True}, after_bad_file
+
+
+def screenshots(url: str, out_dir: Path, sizes=((390, 844, True), (1280, 1000, False))) -> list[Path]:
+    """docs/serve.md's pictures: the example button pressed and predicted, on a phone and on a desktop, each the
+    whole page tall (`serve_<width>.png`)."""
     import tempfile
 
-    url, photo, out = sys.argv[1], Path(sys.argv[2]).resolve(), Path(sys.argv[3])
+    written = []
     with tempfile.TemporaryDirectory() as tmp:
         browser = DevTools(Path(tmp) / "profile", Path(tmp) / "chromium.log")
         try:
-            page = Page(browser, url, photo)
-            for text in sys.argv[4:]:
-                page.drag_box([float(v) for v in text.split(",")])
-            page.predict()
-            out.write_bytes(cv2.imencode(".png", browser.screenshot())[1].tobytes())
+            for width, height, mobile in sizes:
+                browser.viewport(width, height, mobile)
+                page = Page(browser, url, None)
+                page.click("#example")
+                browser.wait_for(f"{STATUS}.includes('Press Predict')")
+                page.predict()
+                tall = browser.js("document.documentElement.scrollHeight")
+                browser.viewport(width, max(height, int(tall)), mobile)
+                browser.js("window.scrollTo(0, 0)")
+                path = out_dir / f"serve_{width}.png"
+                path.write_bytes(cv2.imencode(".png", browser.screenshot())[1].tobytes())
+                written.append(path)
         finally:
             browser.close()
+    return written
+
+
+def test_the_screenshot_script_writes_both_widths(tmp_path):
+    ckpt, backbone = tiny_model(tmp_path)
+    server = Server(ckpt, backbone, log=tmp_path / "server.log")
+    try:
+        paths = screenshots(server.url, tmp_path, sizes=((390, 844, True),))
+    finally:
+        server.stop()
+    shot = cv2.imread(str(paths[0]))
+    assert paths[0].name == "serve_390.png" and shot.shape[1] == 390 and shot.shape[0] >= 844
+
+
+if __name__ == "__main__":
+    # The screenshots in docs/serve.md, against a running server (the demo model):
+    #   python tests/test_serve_browser.py URL OUT_DIR      -> OUT_DIR/serve_390.png, OUT_DIR/serve_1280.png
+    import sys
+
+    for written in screenshots(sys.argv[1], Path(sys.argv[2])):
+        print(written)

@@ -1,12 +1,17 @@
-// The moca3d serve page: a photo, boxes drawn with the mouse (or a detector's COCO list), optional K,
+// The moca3d serve page: a photo, boxes drawn with a mouse or a finger (or a detector's COCO list), optional K,
 // then POST /v1/predict and draw what comes back. Plain JS, no build step, nothing fetched from outside.
 "use strict";
 
 // draw.py's palette, so that the page and `moca3d predict`'s overlays colour box k alike.
 const PALETTE = ["#ff4646", "#3cc8ff", "#ffd200", "#50e664", "#ff78e6", "#ff9628", "#9682ff", "#00e6c8",
                  "#d2ff5a", "#ffffff"];
-// The 12 edges of the Omni3D vertex order that the rectified cuboid's corners_px come in.
+// The 12 edges of the Omni3D vertex order that the rectified cuboid's corners_px come in, its 6 faces and
+// each face's opposite (geometry/corners.py FACES, draw.py OPPOSITE_FACE): drawn as `predict`'s overlays are,
+// the face nearest the camera solid and shaded, the far face dashed.
 const EDGES = [[0, 1], [1, 2], [2, 3], [3, 0], [4, 5], [5, 6], [6, 7], [7, 4], [0, 4], [1, 5], [2, 6], [3, 7]];
+const FACES = [[0, 1, 2, 3], [3, 2, 6, 7], [0, 1, 5, 4], [0, 3, 7, 4], [1, 2, 6, 5], [4, 5, 6, 7]];
+const OPPOSITE_FACE = [5, 2, 1, 4, 3, 0];
+const EXAMPLE = "/static/example.json";     // a picture the package ships, with its boxes and camera
 
 const $ = (id) => document.getElementById(id);
 const canvas = $("canvas");
@@ -20,7 +25,7 @@ function setStatus(text, isError) {
   $("status").classList.toggle("error", Boolean(isError));
 }
 
-// Canvas pixels are image pixels; the mouse is in CSS pixels of the (possibly scaled) canvas.
+// Canvas pixels are image pixels; the pointer is in CSS pixels of the (possibly scaled) canvas.
 function imagePoint(event) {
   const r = canvas.getBoundingClientRect();
   const x = (event.clientX - r.left) * canvas.width / r.width;
@@ -42,18 +47,37 @@ function drawBox(box, k, dashed) {
   ctx.restore();
 }
 
+function nearestFace(cuboid) {
+  const z = cuboid.corners_cam_m.map((p) => p[2]);
+  const mean = FACES.map((f) => f.reduce((s, v) => s + z[v], 0) / 4);
+  return mean.indexOf(Math.min(...mean));
+}
+
 function drawResult(result, k) {
   if (!result.valid) return;
   const cub = result.cuboid.corners_px;
+  const near = FACES[nearestFace(result.cuboid)], far = FACES[OPPOSITE_FACE[nearestFace(result.cuboid)]];
   ctx.save();
   ctx.strokeStyle = colour(k);
-  ctx.lineWidth = 2 * lineWidth();
+  ctx.fillStyle = colour(k);
+  ctx.globalAlpha = 0.18;
   ctx.beginPath();
+  near.forEach((v, i) => (i ? ctx.lineTo(cub[v][0], cub[v][1]) : ctx.moveTo(cub[v][0], cub[v][1])));
+  ctx.closePath();
+  ctx.fill();
+  ctx.globalAlpha = 1;
+  ctx.lineWidth = 2 * lineWidth();
   for (const [a, b] of EDGES) {
+    const onFar = far.includes(a) && far.includes(b);
+    ctx.setLineDash(onFar ? [6, 5] : []);
+    ctx.globalAlpha = onFar ? 0.7 : 1;
+    ctx.beginPath();
     ctx.moveTo(cub[a][0], cub[a][1]);
     ctx.lineTo(cub[b][0], cub[b][1]);
+    ctx.stroke();
   }
-  ctx.stroke();
+  ctx.setLineDash([]);
+  ctx.globalAlpha = 1;
   // The network's own corners, numbered in MoCA3D's canonical order (bottom 4 by u, then top 4 by u).
   ctx.font = `bold ${10 + 3 * lineWidth()}px sans-serif`;
   result.corners_px.forEach(([u, v], i) => {
@@ -95,46 +119,58 @@ function listBoxes() {
   $("predict").disabled = !state.image || state.boxes.length === 0;
 }
 
+// Any change to the photo or its boxes makes the last answer stale: its table, drawing and download go.
 function changed() {
   state.answer = null;
   $("results").hidden = true;
   $("download").hidden = true;
+  $("camera-note").textContent = "";
   listBoxes();
   redraw();
 }
 
-function loadFile(file) {
+// A new photo replaces everything at once, so that a picture the browser cannot show leaves nothing of
+// the previous one (photo, boxes, results) behind.
+function reset() {
+  Object.assign(state, { file: null, image: null, boxes: [], meta: null, drag: null });
+  ctx.clearRect(0, 0, canvas.width, canvas.height);
+  changed();
+}
+
+function loadFile(file, then) {
   if (!file) return;
+  reset();
   const url = URL.createObjectURL(file);
   const img = new Image();
   img.onload = () => {
     state.file = file;
     state.image = img;
-    state.boxes = [];
-    state.meta = null;
     canvas.width = img.naturalWidth;
     canvas.height = img.naturalHeight;
     setStatus(`${file.name}: ${img.naturalWidth} x ${img.naturalHeight}. Drag a box around an object.`);
     changed();
+    if (then) then();
   };
-  img.onerror = () => setStatus(`${file.name}: this browser cannot show the picture`, true);
+  img.onerror = () => setStatus(`${file.name}: not a picture this browser can show; choose another`, true);
   img.src = url;
 }
 
-canvas.addEventListener("mousedown", (e) => {
+// Pointer events: a mouse, a pen or a finger (the canvas takes no touch scrolling: touch-action none).
+canvas.addEventListener("pointerdown", (e) => {
   if (!state.image) return;
+  canvas.setPointerCapture(e.pointerId);
   const [x, y] = imagePoint(e);
   state.drag = [x, y, x, y];
   state.start = [x, y];
 });
-window.addEventListener("mousemove", (e) => {
+canvas.addEventListener("pointermove", (e) => {
   if (!state.drag) return;
   const [x, y] = imagePoint(e);
   const [x0, y0] = state.start;
   state.drag = [Math.min(x0, x), Math.min(y0, y), Math.max(x0, x), Math.max(y0, y)];
   redraw();
 });
-window.addEventListener("mouseup", () => {
+canvas.addEventListener("pointerup", () => {
   if (!state.drag) return;
   const b = state.drag;
   state.drag = null;
@@ -156,7 +192,30 @@ drop.addEventListener("drop", (e) => {
 });
 $("clear").onclick = () => { state.boxes = []; state.meta = null; changed(); };
 
+// A detector's boxes, clipped to the picture as the server would (one past the edge is clipped, one
+// wholly outside left out), so that what is drawn is what is sent.
+function takeDetections(dets) {
+  const W = canvas.width, H = canvas.height;
+  const boxes = [], meta = [];
+  let clipped = 0, outside = 0;
+  for (const d of dets) {
+    if (!d || !Array.isArray(d.bbox) || d.bbox.length !== 4 || !d.bbox.every(Number.isFinite)) continue;
+    const [x, y, w, h] = d.bbox;
+    const b = [Math.max(0, x), Math.max(0, y), Math.min(W, x + w), Math.min(H, y + h)];
+    if (!(b[2] > b[0] && b[3] > b[1])) { outside += 1; continue; }
+    if (b[0] !== x || b[1] !== y || b[2] !== x + w || b[3] !== y + h) clipped += 1;
+    boxes.push(b);
+    meta.push(d);
+  }
+  state.boxes = boxes;
+  state.meta = meta;
+  changed();
+  setStatus(`${boxes.length} detection(s) taken` + (clipped ? `, ${clipped} clipped to the picture` : "")
+            + (outside ? `, ${outside} outside it left out` : "") + ".");
+}
+
 $("use-detections").onclick = () => {
+  if (!state.image) { setStatus("detections: choose a photo first", true); return; }
   let dets;
   try {
     dets = JSON.parse($("detections").value);
@@ -165,17 +224,24 @@ $("use-detections").onclick = () => {
     setStatus(`detections: not a JSON list (${err.message})`, true);
     return;
   }
-  const boxes = [], meta = [];
-  for (const d of dets) {
-    if (!d || !Array.isArray(d.bbox) || d.bbox.length !== 4) continue;
-    const [x, y, w, h] = d.bbox.map(Number);
-    boxes.push([x, y, x + w, y + h]);
-    meta.push(d);
+  takeDetections(dets);
+};
+
+$("example").onclick = async () => {
+  try {
+    const about = await (await fetch(EXAMPLE)).json();
+    const blob = await (await fetch(`/static/${about.image}`)).blob();
+    const file = new File([blob], about.image, { type: blob.type || "image/jpeg" });
+    loadFile(file, () => {
+      const K = about.K;
+      [["fx", K[0][0]], ["fy", K[1][1]], ["cx", K[0][2]], ["cy", K[1][2]]].forEach(([id, v]) => { $(id).value = v; });
+      $("detections").value = JSON.stringify(about.detections);
+      takeDetections(about.detections);
+      setStatus(`The example: ${about.detections.length} boxes and its camera. Press Predict.`);
+    });
+  } catch (err) {
+    setStatus(`example: cannot load it (${err.message})`, true);
   }
-  state.boxes = boxes;
-  state.meta = meta;
-  setStatus(`${boxes.length} detections taken.`);
-  changed();
 };
 
 function intrinsics() {
@@ -194,14 +260,17 @@ function showTable(answer) {
     const row = document.createElement("tr");
     const c = r.valid ? r.cuboid : null;
     const distance = c ? Math.hypot(...c.center_cam_m) : null;
-    const cells = [`#${k}`, r.valid ? "yes" : "no", c && c.dimensions_m[0], c && c.dimensions_m[1],
-                   c && c.dimensions_m[2], distance, c ? c.center_cam_m.map((v) => fmt(v)).join(", ") : "—"];
+    // Each centre coordinate on its own line: the table fits a phone's width.
+    const cells = [`#${k}`, c && c.dimensions_m[0], c && c.dimensions_m[1], c && c.dimensions_m[2], distance,
+                   c ? c.center_cam_m.map((v) => fmt(v)).join(",\n") : "no finite output"];
     cells.forEach((v, i) => {
       const td = document.createElement("td");
-      td.textContent = i === 0 || i === 1 || i === 6 ? v : fmt(v);
+      td.textContent = i === 0 || i === 5 ? v : fmt(v);
       if (i === 0) { td.className = "swatch"; td.style.color = colour(k) === "#ffffff" ? "#000" : colour(k); }
+      if (i === 5) td.className = "centre";
       row.append(td);
     });
+    if (r.clipped) row.title = "the box ran past the picture's edge and was clipped to it";
     body.append(row);
   });
   $("results").hidden = false;
@@ -228,12 +297,15 @@ $("predict").onclick = async () => {
     const response = await fetch("/v1/predict", { method: "POST", body: form, headers });
     const answer = await response.json();
     if (!response.ok) throw new Error(answer.error || `HTTP ${response.status}`);
-    if (state.meta) answer.results.forEach((r, i) => Object.assign(r, { detection: state.meta[i] }));
+    if (state.meta) answer.results.forEach((r) => Object.assign(r, { detection: state.meta[r.index] }));
     state.answer = answer;
     redraw();
     showTable(answer);
     setStatus(`${answer.results.length} cuboid(s).`);
+    // One column (a phone): the picture is below the controls, so bring it into view.
+    if (window.matchMedia("(max-width: 899px)").matches) canvas.scrollIntoView({ block: "start" });
   } catch (err) {
+    changed();            // an error leaves no earlier answer standing beside it
     setStatus(`error: ${err.message}`, true);
   } finally {
     $("predict").disabled = false;

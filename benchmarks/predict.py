@@ -24,6 +24,13 @@ check), a 2 GiB sparse .jpg, and one picture with `--boxes` detections.
     python benchmarks/predict.py [--images 50] [--batch-size 8] [--threads 1] [--overlays]
     python benchmarks/predict.py --against c47bd92 [--rounds 3] [--images 50] [--same-model]
     python benchmarks/predict.py --worst-case [--boxes 5000]
+    python benchmarks/predict.py --threads-table [--threads-list 1,2,4] [--images 10] [--rounds 3]
+
+`--threads-table`: `Predictor.batch` over the pictures (their detections, 3 a picture at most) with
+`threads=N` for each N, each run in a fresh process, the counts interleaved round by round; it prints
+the median wall time, images/s and the ratio to one thread, and the cores free when it started (the
+Predictor takes at most the free cores: an OpenMP team on a core another process holds stalls at
+every barrier, which made `threads=2` 9x slower than one thread on a loaded 2-core machine).
 """
 
 from __future__ import annotations
@@ -362,6 +369,54 @@ def worst_case(n_boxes: int) -> None:
         print_table(table)
 
 
+def threads_run(root: Path, threads: int) -> dict:
+    """One fresh process: `Predictor.batch` on every picture (3 boxes at most), after one warm-up image."""
+    from moca3d_cli.devices import free_cores
+    from moca3d_cli.predictor import Predictor
+
+    free = free_cores()
+    predictor = Predictor.from_files(root / "demo_random.safetensors", root / "dinov3_tiny.pth", device="cpu",
+                                     threads=threads)
+    per_file: dict = {}
+    for d in json.loads((root / "dets.json").read_text()):
+        x, y, w, h = d["bbox"]
+        per_file.setdefault(root / "synth" / d["file_name"], []).append([x, y, x + w, y + h])
+    paths = sorted(per_file)
+    boxes = [per_file[p][:3] for p in paths]
+    predictor.batch(paths[:1], boxes[:1])
+    w0, c0 = _clock()
+    predictor.batch(paths, boxes)
+    w1, c1 = _clock()
+    return {"threads": predictor.threads, "asked": threads, "free": free, "wall_s": w1 - w0, "cpu_s": c1 - c0,
+            "images": len(paths)}
+
+
+def threads_table(args) -> None:
+    counts = [int(v) for v in args.threads_list.split(",")]
+    rows: dict = {n: [] for n in counts}
+    with tempfile.TemporaryDirectory() as tmp:
+        root = build(Path(tmp), args.images)
+        for _ in range(args.rounds):
+            for n in counts:
+                env = {**os.environ, "PYTHONPATH": str(ROOT)}
+                env.pop("OMP_NUM_THREADS", None)
+                done = subprocess.run([sys.executable, __file__, "--threads-run", str(n), "--models", str(root)],
+                                      capture_output=True, text=True, env=env, check=True)
+                rows[n].append(json.loads(done.stdout.strip().splitlines()[-1]))
+    base = statistics.median(r["wall_s"] for r in rows[counts[0]])
+    load = os.getloadavg()[0]
+    table = Table(title=f"Predictor.batch: {rows[counts[0]][0]['images']} images, <= 3 boxes each, demo network, "
+                        f"tiny backbone, cpu, {os.cpu_count()} cores, load {load:.1f}; median of {args.rounds}")
+    for col in ("threads asked", "threads used", "cores free", "wall s", "images/s", f"wall / {counts[0]} thread"):
+        table.add_column(col, justify="right")
+    for n in counts:
+        wall = statistics.median(r["wall_s"] for r in rows[n])
+        table.add_row(str(n), "/".join(sorted({str(r["threads"]) for r in rows[n]})),
+                      "/".join(sorted({str(r["free"]) for r in rows[n]})), f"{wall:.2f}",
+                      f"{rows[n][0]['images'] / wall:.1f}", f"{wall / base:.2f}")
+    print_table(table)
+
+
 def plain(args) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         root = build(Path(tmp), args.images)
@@ -391,6 +446,9 @@ if __name__ == "__main__":
     ap.add_argument("--boxes", type=int, default=5000, help="with --worst-case: detections on one picture")
     ap.add_argument("--same-model", action="store_true",
                     help="with --against: both sides run this tree's demo network (the code's effect alone)")
+    ap.add_argument("--threads-table", action="store_true", help="Predictor throughput against threads")
+    ap.add_argument("--threads-list", default="1,2,4", help="with --threads-table: the thread counts")
+    ap.add_argument("--threads-run", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--measure", help=argparse.SUPPRESS)
     ap.add_argument("--models", help=argparse.SUPPRESS)
     ap.add_argument("--build-models", help=argparse.SUPPRESS)
@@ -399,6 +457,10 @@ if __name__ == "__main__":
     if args.measure:
         torch.set_num_threads(1)
         print(json.dumps(measure(Path(args.measure), Path(args.models), args.batch_size, args.overlays)))
+    elif args.threads_run:
+        print(json.dumps(threads_run(Path(args.models), args.threads_run)))
+    elif args.threads_table:
+        threads_table(args)
     elif args.build_models:
         build_models(Path(args.build_models))
     elif args.against:

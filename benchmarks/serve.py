@@ -10,12 +10,17 @@ worker process summed), the mean images per backbone pass the batcher achieved, 
 server's threads were runnable without getting one (a neighbour's load: then the ratio measures it),
 and this process's own CPU per request (the clients share the machine's cores with the server).
 
-The default server is the 2-core throughput setting (docs/serve.md): `serve.model_threads=2` with one
-torch thread each, two single-threaded batches side by side; `--model-threads 1 --threads 2` is the
-recipe's default (one batch at a time on two OpenMP threads).
+The default server is the recipe's (`serve.threads: null`, the free cores; `serve.model_threads: 1`);
+`--threads N` and `--model-threads M` set `--threads` and `serve.model_threads`.
 
-    python benchmarks/serve.py [--clients 16] [--requests 200] [--seconds 60] [--rounds 2] [--threads 1]
-                               [--workers 1] [--model-threads 2] [--images 24]
+`--threads-table` starts one server per setting (the recipe's defaults, then `--threads T
+serve.model_threads=M` for each T/M in `--settings`), the settings interleaved round by round, and
+prints for each the `--clients` phase's requests/s, p50 latency and images per backbone pass, with the
+ratio to the defaults: what docs/serve.md's advice rests on.
+
+    python benchmarks/serve.py [--clients 16] [--requests 200] [--seconds 60] [--rounds 2] [--threads T]
+                               [--workers 1] [--model-threads 1] [--images 24]
+    python benchmarks/serve.py --threads-table [--settings 1/1,1/2,2/1] [--clients 16] [--requests 120]
 """
 
 from __future__ import annotations
@@ -101,11 +106,14 @@ def workers_loaded(pid: int, workers: int) -> bool:
         abs(a - b) < 2**20 for a, b in zip(before, after, strict=True))
 
 
-def start_server(data: dict, port: int, args, log: Path) -> subprocess.Popen:
+def start_server(data: dict, port: int, args, log: Path, threads: int | None = None,
+                 model_threads: int | None = None) -> subprocess.Popen:
+    """`moca3d serve` with `threads` (None: the recipe's, the free cores) and `model_threads` (None: the recipe's)."""
     cmd = [sys.executable, "-m", "moca3d_cli.cli", "serve", "--checkpoint", str(data["checkpoint"]),
-           "--backbone", str(data["backbone"]), "--port", str(port), "--threads", str(args.threads),
-           "--workers", str(args.workers), "--device", "cpu", "serve.max_queue=256",
-           f"serve.model_threads={args.model_threads}"]
+           "--backbone", str(data["backbone"]), "--port", str(port), "--workers", str(args.workers), "--device",
+           "cpu", "serve.max_queue=256"]
+    cmd += [] if threads is None else ["--threads", str(threads)]
+    cmd += [] if model_threads is None else [f"serve.model_threads={model_threads}"]
     proc = subprocess.Popen(cmd, stdout=open(log, "wb"), stderr=subprocess.STDOUT, cwd=ROOT,
                             env={**os.environ, "PYTHONPATH": str(ROOT)})
     deadline = time.monotonic() + 180
@@ -177,18 +185,22 @@ def main() -> None:
     ap.add_argument("--requests", type=int, default=200, help="per phase, at most")
     ap.add_argument("--seconds", type=float, default=60.0, help="per phase, at most")
     ap.add_argument("--rounds", type=int, default=2, help="one-client and N-client phases, alternating")
-    ap.add_argument("--threads", type=int, default=1, help="torch threads per model thread")
+    ap.add_argument("--threads", type=int, default=None, help="--threads (default: the recipe's, the free cores)")
     ap.add_argument("--workers", type=int, default=1)
-    ap.add_argument("--model-threads", type=int, default=2, help="serve.model_threads: batches side by side")
+    ap.add_argument("--model-threads", type=int, default=None, help="serve.model_threads (default: the recipe's)")
     ap.add_argument("--images", type=int, default=24, help="synthetic pictures the clients cycle through")
+    ap.add_argument("--threads-table", action="store_true", help="requests/s against --threads and model_threads")
+    ap.add_argument("--settings", default="1/1,1/2,2/1", help="with --threads-table: THREADS/MODEL_THREADS, ...")
     args = ap.parse_args()
+    if args.threads_table:
+        return threads_table(args)
     with tempfile.TemporaryDirectory() as tmp:
         root = build(Path(tmp), args.images)
         data = {"checkpoint": root / "demo_random.safetensors", "backbone": root / "dinov3_tiny.pth",
                 "dets": json.loads((root / "dets.json").read_text()), "images": root / "synth"}
         jobs = requests_of(data)
         port = free_port()
-        proc = start_server(data, port, args, Path(tmp) / "server.log")
+        proc = start_server(data, port, args, Path(tmp) / "server.log", args.threads, args.model_threads)
         url = f"http://127.0.0.1:{port}"
         try:
             loaded = [proc_status(p, "VmRSS") for p in processes(proc.pid)]     # models loaded, no request yet
@@ -199,6 +211,49 @@ def main() -> None:
             proc.send_signal(signal.SIGTERM)
             code = proc.wait(timeout=120)
     report(rows, loaded, peak, args, code)
+
+
+def one_setting(data: dict, jobs: list, args, log: Path, threads, model_threads) -> dict:
+    """A fresh server with these settings: a warm-up, then one `--clients` phase; -> its figures."""
+    port = free_port()
+    proc = start_server(data, port, args, log, threads, model_threads)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        phase(url, jobs, 1, 5, 30)
+        _, before = Client(url).json("GET", "/v1/stats")
+        row = phase(url, jobs, args.clients, args.requests, args.seconds)
+        _, after = Client(url).json("GET", "/v1/stats")
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=120)
+    row["images_per_pass"] = (after["images"] - before["images"]) / max(after["batches"] - before["batches"], 1)
+    return row
+
+
+def threads_table(args) -> None:
+    settings = [(None, None)] + [tuple(int(v) for v in s.split("/")) for s in args.settings.split(",")]
+    rows: dict = {s: [] for s in settings}
+    with tempfile.TemporaryDirectory() as tmp:
+        root = build(Path(tmp), args.images)
+        data = {"checkpoint": root / "demo_random.safetensors", "backbone": root / "dinov3_tiny.pth",
+                "dets": json.loads((root / "dets.json").read_text()), "images": root / "synth"}
+        jobs = requests_of(data)
+        for _ in range(args.rounds):
+            for s in settings:
+                rows[s].append(one_setting(data, jobs, args, Path(tmp) / "server.log", *s))
+    base = np.median([r["rps"] for r in rows[settings[0]]])
+    table = Table(title=f"moca3d serve, {args.clients} clients, demo network + tiny DINOv3, cpu, {os.cpu_count()} "
+                        f"cores, load {os.getloadavg()[0]:.1f}; median of {args.rounds} interleaved rounds")
+    for col in ("setting", "req/s", "p50 ms", "images/pass", "errors", "req/s / defaults"):
+        table.add_column(col, justify="right" if col != "setting" else "left")
+    for s in settings:
+        name = "defaults (threads: free cores, model_threads 1)" if s[0] is None else \
+            f"--threads {s[0]} serve.model_threads={s[1]}"
+        rps = np.median([r["rps"] for r in rows[s]])
+        table.add_row(name, f"{rps:.1f}", f"{np.median([r['p50'] for r in rows[s]]):.0f}",
+                      f"{np.median([r['images_per_pass'] for r in rows[s]]):.1f}",
+                      str(sum(r["errors"] for r in rows[s])), f"{rps / base:.2f}")
+    print_table(table)
 
 
 def run_rounds(url: str, jobs: list, proc: subprocess.Popen, args) -> list[dict]:
@@ -227,7 +282,8 @@ def run_rounds(url: str, jobs: list, proc: subprocess.Popen, args) -> list[dict]
 
 def report(rows: list[dict], loaded: list[int], peak: list[int], args, exit_code: int) -> None:
     table = Table(title=f"moca3d serve, demo network + tiny DINOv3, {args.workers} worker(s) x "
-                        f"{args.model_threads} model thread(s) x {args.threads} torch thread(s), {os.cpu_count()} CPUs")
+                        f"{args.model_threads or 'default'} model thread(s) x {args.threads or 'auto'} torch "
+                        f"thread(s), {os.cpu_count()} CPUs")
     for col in ("round", "clients", "requests", "errors", "req/s", "p50 ms", "p99 ms", "server CPU ms/req",
                 "server cores busy", "cores runnable, no CPU", "client CPU ms/req", "images/pass"):
         table.add_column(col, justify="right")

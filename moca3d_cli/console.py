@@ -61,14 +61,17 @@ class PlainTable(Table):
 
 def print_table(table, whole: bool = False) -> None:
     """The table at the terminal's width; off a terminal, or `whole` (cells that must stay whole, such as
-    paths), at the table's own width, so that no cell is folded or cut."""
+    paths), at the table's own width, so that no cell is folded or cut (Rich caps a print's width at its
+    console's, hence a console of that width)."""
     if _state["quiet"]:
         return
-    width = None
-    if whole or not console.is_terminal:
-        natural = Measurement.get(console, console.options.update(width=1 << 16), table).maximum
-        width = max(natural, console.width) if console.is_terminal else natural
-    console.print(table, width=width, soft_wrap=width is not None)
+    if not (whole or not console.is_terminal):
+        console.print(table)
+        return
+    natural = Measurement.get(console, console.options.update(width=1 << 16), table).maximum
+    wide = Console(file=console.file, width=max(natural, console.width) if console.is_terminal else natural,
+                   highlight=False, force_terminal=console.is_terminal, soft_wrap=True)
+    wide.print(table)
 
 
 # Stages that continue a killed run with --resume (predict: over folders, videos or several images).

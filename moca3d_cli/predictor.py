@@ -33,6 +33,7 @@ import cv2
 import numpy as np
 import torch
 
+from . import devices
 from .console import log
 from .data.images import IMAGENET_MEAN, IMAGENET_STD, Photo, ReadLimits, read_photo
 from .devices import configure_threads, resolve_device
@@ -231,6 +232,20 @@ def head_box_bytes(mc) -> int:
     return 4 * 8 * maps + 9 * mc.input_size ** 2
 
 
+def within_free_cores(threads: int | None) -> int | None:
+    """`threads` asked for, at most the cores other processes leave free: an OpenMP thread on a core another
+    process holds stalls its whole team at every barrier, which made threads=2 nine times slower than one
+    thread on a 2-core machine with one core busy (benchmarks/predict.py --threads-table). None stays None
+    (the CLI's choice: the free cores)."""
+    if threads is None or threads <= 1:
+        return threads
+    free = devices.free_cores()
+    if threads > free:
+        log(f"threads={threads}: {free} core(s) free (other processes hold the rest); using {free}")
+        return free
+    return threads
+
+
 def _recipe_predict() -> dict:
     """The paper recipe's `predict:` section: the Python API's defaults are the CLI's."""
     from .recipe_loader import read_recipe
@@ -244,7 +259,8 @@ class Predictor:
     `limits`: what a picture may claim before it is decoded (file size, pixels; data/images.py; None:
     the recipe's predict.max_pixels and predict.max_file_mb);
     `head_memory_mb`: the head's working-memory budget, which sets how many boxes go through it at once;
-    `threads`: torch's CPU threads (None: the CLI's choice, the cores other processes leave free)."""
+    `threads`: torch's CPU threads, at most the cores other processes leave free (None: all of those, the
+    CLI's choice)."""
 
     def __init__(self, model, backbone, device: torch.device, batch_size: int = DEFAULT_BATCH_SIZE,
                  checkpoint: Path | None = None, backbone_path: Path | None = None,
@@ -262,7 +278,7 @@ class Predictor:
             raise MocaError(f"batch_size {batch_size}: must be at least 1 image per backbone pass")
         if head_memory_mb is not None and not head_memory_mb > 0:
             raise MocaError(f"head_memory_mb {head_memory_mb}: must be a positive number of MB")
-        self.threads = configure_threads(threads)
+        self.threads = configure_threads(within_free_cores(threads))
         self.model, self.backbone, self.device = model.eval(), backbone, device
         self.batch_size = batch_size
         self.checkpoint, self.backbone_path = checkpoint, backbone_path
@@ -294,6 +310,7 @@ class Predictor:
         if not checkpoint.is_file():
             raise MocaError(f"{checkpoint}: checkpoint not found (a MoCA3D .safetensors or torch.save'd state dict)")
         backbone = resolve_backbone(backbone)
+        threads = within_free_cores(threads)
         configure_threads(threads)         # before the first torch work, as the CLI does
         dev = resolve_device(device)
         model = load_model(checkpoint, **(model_overrides or {})).to(dev)

@@ -76,3 +76,15 @@ def test_status_prints_paths_whole(tmp_path, capsys):
     out = capsys.readouterr().out
     assert any(str(deep) in line for line in out.splitlines()), out
     assert json.loads((deep / "manifest.json").read_text())["kind"] == "predict"
+
+
+def test_a_table_off_a_terminal_is_laid_out_at_its_own_width(capsys):
+    """Rich capped a table at 80 columns off a terminal, folding its headers and cells."""
+    table = console.PlainTable(title="a table wider than eighty columns once all of its headers are set")
+    for name in ("threads asked", "threads used", "cores free", "wall s", "images/s", "wall / 1 thread", "note"):
+        table.add_column(name)
+    table.add_row("1", "1", "1", "14.28", "0.7", "1.00", "/a/path/that/must/stay/whole/in/the/log/file.jpg")
+    console.print_table(table)
+    lines = capsys.readouterr().out.splitlines()
+    assert any("wall / 1 thread" in line and "threads asked" in line for line in lines), lines
+    assert any("/a/path/that/must/stay/whole/in/the/log/file.jpg" in line for line in lines), lines

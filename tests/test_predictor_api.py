@@ -154,28 +154,28 @@ def _readme_python() -> str:
 
 
 def _demo_like(root: Path) -> None:
-    """The files `make demo` leaves that the README's example names: a demo-recipe model, the tiny
-    .pth backbone and a KITTI-sized test picture."""
+    """The files `make demo` leaves that the README's example names: a demo-recipe model and the tiny
+    .pth backbone (the picture is the package's own)."""
     cfg = section("model", MoCA3DConfig, recipe="demo")
     torch.manual_seed(0)
     save_checkpoint(root / "demo_out/train/checkpoints/best.safetensors", build_model(cfg).eval(), cfg)
     make_random_original_checkpoint(root / "demo_out/dinov3_vit_tiny.pth", embed_dim=cfg.feature_channels, depth=1,
                                     num_heads=2, patch_size=cfg.patch_size)
-    image = root / "demo_out/synth/SynKITTI/images/test/000002.jpg"
-    image.parent.mkdir(parents=True)
-    cv2.imwrite(str(image), np.random.default_rng(0).integers(0, 255, (375, 1242, 3), dtype=np.uint8))
 
 
 def test_readme_example_runs_as_written(tmp_path, monkeypatch, capsys, one_thread):
-    """The README's Python block, executed unchanged beside demo-like files."""
+    """The README's Python block, executed unchanged beside demo-like files: it wrote overlay.png into the
+    current folder and read its picture from the repository's demo_out/; now the picture is the package's
+    and the overlay goes where it says, into demo_out/."""
     _demo_like(tmp_path)
     monkeypatch.chdir(tmp_path)
     monkeypatch.setenv("OMP_NUM_THREADS", "1")
     scope: dict = {}
     exec(compile(_readme_python(), "README.md", "exec"), scope)
     printed = capsys.readouterr().out
-    assert printed.count("(8, 2)") == 2 and "True" in printed
-    assert [len(r) for r in scope["per_image"]] == [2, 1]
+    assert printed.count("(8, 2)") == 3 and "True" in printed
+    assert not (tmp_path / "overlay.png").exists() and sorted(p.name for p in tmp_path.iterdir()) == ["demo_out"]
+    assert [len(r) for r in scope["per_image"]] == [3, 1]
     first = scope["per_image"][0][0]
     assert first.K_assumed is False and first.corners_cam_m.shape == (8, 3)
     np.testing.assert_allclose(first.K, np.array(scope["K"], dtype=float))
@@ -185,9 +185,9 @@ def test_readme_example_runs_as_written(tmp_path, monkeypatch, capsys, one_threa
         np.testing.assert_allclose(a.corners_px, b.corners_px, rtol=1e-5, atol=1e-4)
     # Same picture and box, assumed vs given camera: identical pixels, depths scaled by f_y / H.
     np.testing.assert_allclose(first.corners_px, path_results[0].corners_px, rtol=1e-5, atol=1e-4)
-    np.testing.assert_allclose(first.depths_m, path_results[0].depths_m * 721.5 / 375, rtol=1e-5)
-    overlay = cv2.imread(str(tmp_path / "overlay.png"))
-    assert overlay.shape == (375, 1242, 3)
+    np.testing.assert_allclose(first.depths_m, path_results[0].depths_m * 537.5 / 530, rtol=1e-5)
+    overlay = cv2.imread(str(tmp_path / "demo_out" / "overlay.png"))
+    assert overlay.shape == (530, 730, 3)
 
 
 def test_bgr_arrays_to_dict_and_draw(predictor):
@@ -225,6 +225,22 @@ def test_threads_default_to_the_clis_choice(predictor, monkeypatch):
     try:
         again = Predictor(predictor.model, predictor.backbone, predictor.device)
         assert again.threads == 2 and torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(1)
+
+
+def test_threads_never_exceed_the_free_cores(predictor, monkeypatch, capsys):
+    """threads=2 on a 2-core machine with one core busy took 9x one thread's time: an OpenMP team on a busy
+    core stalls at every barrier. Asked for more than the free cores, the Predictor takes the free cores."""
+    import moca3d_cli.devices as devices
+
+    monkeypatch.setattr(devices, "free_cores", lambda: 1)
+    try:
+        again = Predictor(predictor.model, predictor.backbone, predictor.device, threads=4)
+        assert again.threads == 1 and torch.get_num_threads() == 1
+        assert "threads=4: 1 core(s) free" in capsys.readouterr().out
+        monkeypatch.setattr(devices, "free_cores", lambda: 3)
+        assert Predictor(predictor.model, predictor.backbone, predictor.device, threads=2).threads == 2
     finally:
         torch.set_num_threads(1)
 

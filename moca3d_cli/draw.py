@@ -275,9 +275,29 @@ def draw_results(image_rgb: np.ndarray, results, labels=None, scale: float = 1.0
         if r.valid:
             draw_cuboid(out, np.asarray(r.cuboid.corners_px) * scale, np.arange(8), r.cuboid.corners_cam_m[:, 2],
                         rgb, t)
+    taken: list = []
     for i, r in enumerate(results):
         box = np.asarray(r.box_px) * scale
         if r.valid and free_corners:
             draw_corner_labels(out, np.asarray(r.corners_px) * scale, color(i), scale=0.8 * s)
-        draw_text(out, labels[i], (box[0] + 2, box[1] - 4 if box[1] > 20 * s else box[3] + 18 * s), color(i), s)
+        draw_text(out, labels[i], label_origin(out, labels[i], box, s, taken), color(i), s)
     return out
+
+
+def label_origin(image: np.ndarray, text: str, box, scale: float, taken: list) -> tuple[float, float]:
+    """Where a box's label goes: above its top-left corner, else below its bottom, else stepped down inside
+    the box, the first place clear of the labels already placed (`taken`, their rectangles, extended by
+    this one's), so that a crowded scene's labels do not print over each other."""
+    (w, h), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, max(1, int(round(scale * 1.6))))
+    h += base + 2
+    x = float(np.clip(box[0] + 2, 0, max(0, image.shape[1] - w)))
+    candidates = [box[1] - 4, box[3] + h] + [box[1] + h * (k + 1) for k in range(max(1, int((box[3] - box[1]) // h)))]
+    candidates = [y for y in candidates if h <= y <= image.shape[0]] or [float(min(max(box[1] - 4, h),
+                                                                                   image.shape[0]))]
+
+    def clear(y: float) -> bool:
+        return all(x + w < a or a + aw < x or y < b - bh or b < y - h for a, b, aw, bh in taken)
+
+    y = next((y for y in candidates if clear(y)), candidates[0])
+    taken.append((x, y, w, h))
+    return x, y

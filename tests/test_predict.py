@@ -222,3 +222,14 @@ def test_bad_input_one_line_exit_1(small_pipeline, tiny_model, tmp_path, capsys,
     assert len(err) == 1 and err[0].startswith("error: ") and needle in err[0], err
     assert not out.exists()
     assert not [q for q in tmp_path.iterdir() if q.name.startswith(".out")]
+
+
+def test_batch_size_help_says_what_predict_does(capsys):
+    """predict --batch-size said "null there: 1 on CPU, 16 on CUDA" (cache-features' rule); the recipe has 8."""
+    def help_text(command: str) -> str:
+        assert main([command, "--help"]) == 0
+        return " ".join(capsys.readouterr().out.replace("\u2502", " ").split())       # Rich's box sides out
+
+    text = help_text("predict")
+    assert "predict.batch_size" in text and "null there" not in text
+    assert "null there: 1 on CPU" in help_text("cache-features")

@@ -60,12 +60,14 @@ class PlainTable(Table):
 
 
 def print_table(table, whole: bool = False) -> None:
-    """The table at the terminal's width; off a terminal, or `whole` (cells that must stay whole, such as
-    paths), at the table's own width, so that no cell is folded or cut (Rich caps a print's width at its
-    console's, hence a console of that width)."""
+    """The table at the terminal's width (or the width asked for: COLUMNS, or a console made with one);
+    off a terminal with no width asked for, or `whole` (cells that must stay whole, such as paths), at
+    the table's own width, so that no cell is folded or cut (Rich caps a print's width at its console's,
+    hence a console of that width)."""
     if _state["quiet"]:
         return
-    if not (whole or not console.is_terminal):
+    asked = getattr(console, "_width", None) is not None
+    if not whole and (console.is_terminal or asked):
         console.print(table)
         return
     natural = Measurement.get(console, console.options.update(width=1 << 16), table).maximum

@@ -25,8 +25,9 @@ def test_a_long_log_line_is_not_wrapped_off_a_terminal():
     assert done.stdout.count("\n") == 1 and name in done.stdout, done.stdout
 
 
-def test_the_rate_counts_work_only(capsys):
+def test_the_rate_counts_work_only(capsys, monkeypatch):
     """A run that skipped every picture (no boxes) said "34264.2 images/s"."""
+    monkeypatch.setitem(console._state, "quiet", False)
     with console.progress_bar(3, "predict", "images", log_every_s=0.0) as bar:
         for _ in range(3):
             bar.advance(1, worked=0)
@@ -66,7 +67,8 @@ def test_ctrl_c_elsewhere_is_one_word():
     assert console.interrupted(["train", "--out", "r", "--resume"]).endswith("moca3d train --out r --resume")
 
 
-def test_status_prints_paths_whole(tmp_path, capsys):
+def test_status_prints_paths_whole(tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(console._state, "quiet", False)
     deep = tmp_path / ("a-long-folder-name-for-a-run/" * 5) / "predict-out"
     deep.mkdir(parents=True)
     (deep / "predictions.jsonl").write_text("")
@@ -78,13 +80,26 @@ def test_status_prints_paths_whole(tmp_path, capsys):
     assert json.loads((deep / "manifest.json").read_text())["kind"] == "predict"
 
 
-def test_a_table_off_a_terminal_is_laid_out_at_its_own_width(capsys):
-    """Rich capped a table at 80 columns off a terminal, folding its headers and cells."""
+def test_a_table_off_a_terminal_is_laid_out_at_its_own_width(monkeypatch):
+    """Rich capped a table at 80 columns off a terminal, folding its headers and cells (a width asked for,
+    COLUMNS or a console's own, is kept: `compare` lays its tables out for 80)."""
+    import io
+
+    from rich.console import Console
+
+    monkeypatch.setitem(console._state, "quiet", False)
+    monkeypatch.delenv("COLUMNS", raising=False)
+    buf = io.StringIO()
+    monkeypatch.setattr(console, "console", Console(file=buf))
     table = console.PlainTable(title="a table wider than eighty columns once all of its headers are set")
     for name in ("threads asked", "threads used", "cores free", "wall s", "images/s", "wall / 1 thread", "note"):
         table.add_column(name)
     table.add_row("1", "1", "1", "14.28", "0.7", "1.00", "/a/path/that/must/stay/whole/in/the/log/file.jpg")
     console.print_table(table)
-    lines = capsys.readouterr().out.splitlines()
+    lines = buf.getvalue().splitlines()
     assert any("wall / 1 thread" in line and "threads asked" in line for line in lines), lines
     assert any("/a/path/that/must/stay/whole/in/the/log/file.jpg" in line for line in lines), lines
+    narrow = io.StringIO()
+    monkeypatch.setattr(console, "console", Console(file=narrow, width=80))
+    console.print_table(table)
+    assert max(map(len, narrow.getvalue().splitlines())) <= 80

@@ -233,7 +233,9 @@ def test_threads_never_exceed_the_free_cores(predictor, monkeypatch, capsys):
     """threads=2 on a 2-core machine with one core busy took 9x one thread's time: an OpenMP team on a busy
     core stalls at every barrier. Asked for more than the free cores, the Predictor takes the free cores."""
     import moca3d_cli.devices as devices
+    from moca3d_cli import console
 
+    monkeypatch.setitem(console._state, "quiet", False)      # an earlier test's --quiet
     monkeypatch.setattr(devices, "free_cores", lambda: 1)
     try:
         again = Predictor(predictor.model, predictor.backbone, predictor.device, threads=4)

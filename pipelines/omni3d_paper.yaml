@@ -189,7 +189,7 @@ predict:
   head_memory_mb: 1024           # the head's working memory: boxes go through it in chunks that fit (docs/predict.md)
   # detections of one picture beyond this: the highest-scoring are kept, with a line (typed boxes: an error)
   max_boxes_per_image: 1000
-  # warn below this letterbox-frame box area; null: prepare.min_area_px (the smallest box training saw)
+  # warn below this box area in the 512 frame; null: prepare.min_area_px (the smallest box training saw)
   min_box_area_px: null
 
 # moca3d serve: a local HTTP service (docs/serve.md); its limits bound what one request may cost.

@@ -7,7 +7,7 @@ import pytest
 
 from moca3d_cli.errors import MocaError
 from moca3d_cli.geometry.camera import intrinsics_fault
-from moca3d_cli.predictor import check_K
+from moca3d_cli.inputs import check_K
 
 GOOD = [[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]]
 

@@ -73,20 +73,77 @@ def test_results_and_input_errors(predictor):
     np.testing.assert_allclose(many[2][0].corners_px, results[1].corners_px, rtol=1e-5)
     cases = [
         (lambda: predictor(rgb, [[10, 20, 80]], color="rgb"), "(N, 4)"),
-        (lambda: predictor(rgb, [[10, 20, 200, 100]], color="rgb"), "outside the 160x120 image"),
-        (lambda: predictor(rgb, [], color="rgb"), "no box given"),
+        (lambda: predictor(rgb, [[80, 20, 10, 100]], color="rgb"), "box 0 (80,20,10,100): empty"),
         (lambda: predictor(rgb[..., :2], boxes), "shape"),
         (lambda: predictor(rgb, boxes, K=np.eye(2), color="rgb"), "3x3"),
         (lambda: predictor(rgb, boxes, K=[[1e9, 0, 80], [0, 1e9, 60], [0, 0, 1]], color="rgb"), "focal length"),
         (lambda: predictor.batch([rgb, rgb], [boxes]), "one per image"),
         (lambda: predictor("/no/such/picture.jpg", boxes), "cannot read image"),
         (lambda: predictor(rgb, boxes), "needs color='rgb' or color='bgr'"),
-        (lambda: predictor(rgb, boxes, color="RGB"), "needs color='rgb' or color='bgr'"),
+        (lambda: predictor(rgb, boxes, color="RGB"), "color='RGB': use 'rgb' or 'bgr'"),
     ]
     for call, needle in cases:
         with pytest.raises(MocaError) as info:
             call()
         assert needle in str(info.value), (needle, str(info.value))
+
+
+def test_float_pixels_outside_0_1_are_refused_naming_dtype_and_range(predictor):
+    """A float picture in 0..255 (or 0..2, or negative) was taken silently and clipped to white: wrong corners."""
+    rgb = np.random.default_rng(1).integers(0, 255, (120, 160, 3), dtype=np.uint8)
+    box = [[10, 20, 80, 100]]
+    expected = predictor(rgb, box, color="rgb")[0].corners_px
+    np.testing.assert_allclose(predictor(rgb / 255.0, box, color="rgb")[0].corners_px, expected, rtol=1e-6)
+    # A resize's overshoot by less than half a level rounds into range: taken.
+    assert predictor((rgb / 255.0).astype(np.float32) + 1e-3, box, color="rgb")[0].valid
+    for bad, needle in ((rgb.astype(np.float32), "float32 pixels range 0 .. 254; a float image must lie in [0, 1] "
+                                                 "(divide by 255"),
+                        (rgb / 127.5, "a float image must lie in [0, 1]"),
+                        (rgb / 127.5 - 1.0, "pixels range -1 .. "),
+                        (rgb.astype(np.int32), "pixel type int32 not supported")):
+        with pytest.raises(MocaError) as info:
+            predictor(bad, box, color="rgb")
+        assert needle in str(info.value), str(info.value)
+    with pytest.raises(MocaError, match=r"^image 1: float64 pixels range"):
+        predictor.batch([rgb, rgb * 1.0], [box, box], color="rgb")
+
+
+def test_pil_images_need_no_color_and_errors_name_the_image_once(predictor):
+    from PIL import Image
+
+    rgb = np.random.default_rng(2).integers(0, 255, (120, 160, 3), dtype=np.uint8)
+    box = [[10, 20, 80, 100]]
+    expected = predictor(rgb, box, color="rgb")[0].corners_px
+    np.testing.assert_allclose(predictor(Image.fromarray(rgb), box)[0].corners_px, expected, rtol=1e-6)
+    np.testing.assert_allclose(predictor(Image.fromarray(rgb).convert("RGBA"), box)[0].corners_px, expected,
+                               rtol=1e-6)
+    with pytest.raises(MocaError) as info:
+        predictor.batch([rgb, rgb], [box, [[10, 20, 80]]], color="rgb")
+    assert str(info.value).startswith("boxes of image 1: expected an (N, 4)") and "image image" not in str(info.value)
+    with pytest.raises(MocaError) as info:
+        predictor(rgb, box)
+    assert "cv2" not in str(info.value) and "color='rgb' or color='bgr'" in str(info.value)
+
+
+def test_zero_boxes_give_an_empty_result_and_batch_keeps_the_other_images(predictor):
+    rgb = np.random.default_rng(4).integers(0, 255, (120, 160, 3), dtype=np.uint8)
+    box = [[10, 20, 80, 100]]
+    assert predictor(rgb, [], color="rgb") == [] and predictor(rgb, np.zeros((0, 4)), color="rgb") == []
+    many = predictor.batch([rgb, rgb, rgb], [box, [], box], color="rgb")
+    assert [len(x) for x in many] == [1, 0, 1]
+    np.testing.assert_allclose(many[2][0].corners_px, predictor(rgb, box, color="rgb")[0].corners_px, rtol=1e-5)
+
+
+def test_boxes_past_the_edge_are_clipped_and_flagged_outside_dropped_and_counted(predictor):
+    rgb = np.random.default_rng(5).integers(0, 255, (120, 160, 3), dtype=np.uint8)
+    inside, over = [10, 20, 80, 100], [-1, 20, 161, 100]
+    results = predictor(rgb, [over, [170, 10, 200, 50], inside, [10, -40, 50, 0]], color="rgb")
+    assert [r.index for r in results] == [0, 2] and results.dropped_outside == 2
+    assert [r.clipped for r in results] == [True, False]
+    np.testing.assert_array_equal(results[0].box_px, [0, 20, 160, 100])
+    clipped_given = predictor(rgb, [[0, 20, 160, 100]], color="rgb")[0]
+    np.testing.assert_allclose(results[0].corners_px, clipped_given.corners_px, rtol=1e-6)
+    assert results[0].to_dict()["clipped"] is True and results[1].to_dict()["clipped"] is False
 
 
 def _readme_python() -> str:
@@ -97,28 +154,28 @@ def _readme_python() -> str:
 
 
 def _demo_like(root: Path) -> None:
-    """The files `make demo` leaves that the README's example names: a demo-recipe model, the tiny
-    .pth backbone and a KITTI-sized test picture."""
+    """The files `make demo` leaves that the README's example names: a demo-recipe model and the tiny
+    .pth backbone (the picture is the package's own)."""
     cfg = section("model", MoCA3DConfig, recipe="demo")
     torch.manual_seed(0)
     save_checkpoint(root / "demo_out/train/checkpoints/best.safetensors", build_model(cfg).eval(), cfg)
     make_random_original_checkpoint(root / "demo_out/dinov3_vit_tiny.pth", embed_dim=cfg.feature_channels, depth=1,
                                     num_heads=2, patch_size=cfg.patch_size)
-    image = root / "demo_out/synth/SynKITTI/images/test/000002.jpg"
-    image.parent.mkdir(parents=True)
-    cv2.imwrite(str(image), np.random.default_rng(0).integers(0, 255, (375, 1242, 3), dtype=np.uint8))
 
 
 def test_readme_example_runs_as_written(tmp_path, monkeypatch, capsys, one_thread):
-    """The README's Python block, executed unchanged beside demo-like files."""
+    """The README's Python block, executed unchanged beside demo-like files: it wrote overlay.png into the
+    current folder and read its picture from the repository's demo_out/; now the picture is the package's
+    and the overlay goes where it says, into demo_out/."""
     _demo_like(tmp_path)
     monkeypatch.chdir(tmp_path)
     monkeypatch.setenv("OMP_NUM_THREADS", "1")
     scope: dict = {}
     exec(compile(_readme_python(), "README.md", "exec"), scope)
     printed = capsys.readouterr().out
-    assert printed.count("(8, 2)") == 2 and "True" in printed
-    assert [len(r) for r in scope["per_image"]] == [2, 1]
+    assert printed.count("(8, 2)") == 3 and "True" in printed
+    assert not (tmp_path / "overlay.png").exists() and sorted(p.name for p in tmp_path.iterdir()) == ["demo_out"]
+    assert [len(r) for r in scope["per_image"]] == [3, 1]
     first = scope["per_image"][0][0]
     assert first.K_assumed is False and first.corners_cam_m.shape == (8, 3)
     np.testing.assert_allclose(first.K, np.array(scope["K"], dtype=float))
@@ -128,9 +185,9 @@ def test_readme_example_runs_as_written(tmp_path, monkeypatch, capsys, one_threa
         np.testing.assert_allclose(a.corners_px, b.corners_px, rtol=1e-5, atol=1e-4)
     # Same picture and box, assumed vs given camera: identical pixels, depths scaled by f_y / H.
     np.testing.assert_allclose(first.corners_px, path_results[0].corners_px, rtol=1e-5, atol=1e-4)
-    np.testing.assert_allclose(first.depths_m, path_results[0].depths_m * 721.5 / 375, rtol=1e-5)
-    overlay = cv2.imread(str(tmp_path / "overlay.png"))
-    assert overlay.shape == (375, 1242, 3)
+    np.testing.assert_allclose(first.depths_m, path_results[0].depths_m * 537.5 / 530, rtol=1e-5)
+    overlay = cv2.imread(str(tmp_path / "demo_out" / "overlay.png"))
+    assert overlay.shape == (530, 730, 3)
 
 
 def test_bgr_arrays_to_dict_and_draw(predictor):
@@ -168,6 +225,24 @@ def test_threads_default_to_the_clis_choice(predictor, monkeypatch):
     try:
         again = Predictor(predictor.model, predictor.backbone, predictor.device)
         assert again.threads == 2 and torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(1)
+
+
+def test_threads_never_exceed_the_free_cores(predictor, monkeypatch, capsys):
+    """threads=2 on a 2-core machine with one core busy took 9x one thread's time: an OpenMP team on a busy
+    core stalls at every barrier. Asked for more than the free cores, the Predictor takes the free cores."""
+    import moca3d_cli.devices as devices
+    from moca3d_cli import console
+
+    monkeypatch.setitem(console._state, "quiet", False)      # an earlier test's --quiet
+    monkeypatch.setattr(devices, "free_cores", lambda: 1)
+    try:
+        again = Predictor(predictor.model, predictor.backbone, predictor.device, threads=4)
+        assert again.threads == 1 and torch.get_num_threads() == 1
+        assert "threads=4: 1 core(s) free" in capsys.readouterr().out
+        monkeypatch.setattr(devices, "free_cores", lambda: 3)
+        assert Predictor(predictor.model, predictor.backbone, predictor.device, threads=2).threads == 2
     finally:
         torch.set_num_threads(1)
 

@@ -41,7 +41,7 @@ class PredictConfig:
     max_file_mb: float   # a bigger picture file is refused before it is read
     head_memory_mb: float   # the head's working-memory budget: it sets how many boxes go through it at once
     max_boxes_per_image: int   # detections beyond this for one picture: the highest-scoring kept, with a line
-    min_box_area_px: Optional[float]   # warn below this letterbox-frame area; None: the recipe's prepare.min_area_px
+    min_box_area_px: Optional[float]   # warn below this area in the 512 frame; None: the recipe's prepare.min_area_px
 
 
 def parse_numbers(text: str, count: int, what: str) -> list[float]:
@@ -72,8 +72,8 @@ def read_boxes_file(path: Path) -> tuple[list[list[float]], list]:
     data = read_json(path, "--boxes file", MAX_SMALL_BYTES)
     if isinstance(data, dict) and "boxes" in data:
         data = data["boxes"]
-    if not isinstance(data, list) or not data:
-        raise MocaError(f"{path}: expected a non-empty JSON list of boxes [x1,y1,x2,y2] "
+    if not isinstance(data, list):         # an empty list is a picture without boxes: no results
+        raise MocaError(f"{path}: expected a JSON list of boxes [x1,y1,x2,y2] "
                         f"or {{\"box\": [...], \"id\": ...}}")
     boxes, ids = [], []
     for i, item in enumerate(data):

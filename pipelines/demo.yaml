@@ -9,13 +9,13 @@ prepare:
   box_fill: projected
   sam2_checkpoint: null
 
-# moca3d train: a short schedule for a CPU (`moca3d demo`: 2048 samples, 4 epochs, so that the whole demo
-# stays within 2 min on a quiet 2-core EPYC whose speed varies 1.5x from run to run, 4 min on a CPU 2x
-# slower; 6 epochs took 125-144 s there, 9 epochs 137-183 s for ~1.3 px PAG_uv). Small batches without
-# accumulation give more optimizer steps for the same CPU time, which is what a short run needs.
+# moca3d train: 2 epochs of 512 samples, which fine-tune the shipped demo model (demo.init=shipped) within the
+# demo's 2 min on a 2-core EPYC (73-79 s whole demo beside a test suite; 4 epochs took 105-129 s quiet and changed
+# PAG_uv by under 0.1 px), 4 min on a CPU 2x slower. Small batches without accumulation give more optimizer steps
+# for the same CPU time. With demo.init=none the same schedule trains from scratch (far from converged).
 train:
   seed: 0
-  epochs: 4
+  epochs: 2
   epoch_length: 512
   warmup_epochs: 0.25
   batch_size: 8

@@ -110,11 +110,11 @@ def test_demo_and_cube_resolve_as_before_inheritance(reference):
     `prepare.area_image_size` and `features.image_size` (prepare and cache-features read it too). The
     demo changed since for its pretrained backbone (issue 20)."""
     # The demo's network is at the paper's ratios on a 256 letterbox: 16-px tokens of the pretrained backbone (a
-    # 16×16 grid fits a 2-core CPU), 64×64 heatmaps (4-px cells) and 3+3 transformer layers; 4 epochs of
+    # 16×16 grid fits a 2-core CPU), 64×64 heatmaps (4-px cells) and 3+3 transformer layers; 2 epochs of
     # fine-tuning the shipped demo model keep the demo within 4 min on a CPU 2x slower than the one that measured it.
     # The letterbox was 512 before; prepare's area rule is measured in the 512 frame whatever the side.
     demo = {"model": {"input_size": 256, "patch_size": 16, "heatmap_size": 64, "encoder_layers": 3,
-                      "decoder_layers": 3}, "train": {"epochs": 4}}
+                      "decoder_layers": 3}, "train": {"epochs": 2}}
     for name, intended in (("demo", demo), ("moca3d_cube", {"aug": {"enabled": False}})):
         before = yaml.safe_load((reference / "recipes" / f"{name}_resolved_before_base.yaml").read_text())
         now = resolve_recipe(name, as_dict=True)

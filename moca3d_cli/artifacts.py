@@ -231,6 +231,20 @@ def sha256_file(path: Path, chunk: int = 1 << 22) -> str:
     return h.hexdigest()
 
 
+def shipped_file(weights: Path, report: Path, missing: str) -> tuple[Path, dict]:
+    """A file the package ships and its report, after checking the file's sha256 against the report's;
+    `missing` says what the user can do when either is gone."""
+    for path in (weights, report):
+        if not path.is_file():
+            raise MocaError(f"{path}: {missing}")
+    info = json.loads(report.read_text())
+    digest = sha256_file(weights)
+    if digest != info.get("sha256"):
+        raise MocaError(f"{weights}: sha256 {digest} is not the {info.get('sha256')} that {report.name} records "
+                        f"(a changed file)")
+    return weights, info
+
+
 def checksum_cache_dir() -> Path:
     """Where checksums of large inputs are cached: `$XDG_CACHE_HOME/moca3d/sha256` (default ~/.cache), never
     beside the inputs themselves (users' dataset folders and Hub caches are not ours to write in)."""

@@ -25,7 +25,7 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..artifacts import atomic_path, sha256_file, write_atomic
+from ..artifacts import atomic_path, sha256_file, shipped_file, write_atomic
 from ..console import log
 from ..data.synth_scenes import OMNI3D_DIR, SynthConfig, write_synth
 from ..errors import MocaError
@@ -51,16 +51,8 @@ class DemoModelConfig:
 
 def shipped_model() -> tuple[Path, dict]:
     """The packaged demo model and its report, after checking the file's sha256 against the report."""
-    for path in (SHIPPED_WEIGHTS, SHIPPED_REPORT):
-        if not path.is_file():
-            raise MocaError(f"{path}: the packaged demo model is missing (reinstall moca3d, or run "
-                            f"`moca3d train-demo-model` and use demo.init=none meanwhile)")
-    info = json.loads(SHIPPED_REPORT.read_text())
-    digest = sha256_file(SHIPPED_WEIGHTS)
-    if digest != info.get("sha256"):
-        raise MocaError(f"{SHIPPED_WEIGHTS}: sha256 {digest} is not the {info.get('sha256')} "
-                        f"that {SHIPPED_REPORT.name} records (a changed file)")
-    return SHIPPED_WEIGHTS, info
+    return shipped_file(SHIPPED_WEIGHTS, SHIPPED_REPORT, "the packaged demo model is missing (reinstall moca3d, or run "
+                        "`moca3d train-demo-model` and use demo.init=none meanwhile)")
 
 
 def cpu_name() -> str:

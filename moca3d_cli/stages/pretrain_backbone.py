@@ -27,7 +27,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ..artifacts import atomic_path, sha256_file, write_atomic
+from ..artifacts import atomic_path, sha256_file, shipped_file, write_atomic
 from ..console import log, progress_bar
 from ..data.images import IMAGENET_MEAN, IMAGENET_STD, load_image_rgb
 from ..data.synth_scenes import OMNI3D_DIR, SynthConfig, write_synth
@@ -85,16 +85,8 @@ class PretrainConfig:
 
 def shipped_backbone() -> tuple[Path, dict]:
     """The packaged demo backbone and its report, after checking the file's sha256 against the report."""
-    for path in (SHIPPED_WEIGHTS, SHIPPED_REPORT):
-        if not path.is_file():
-            raise MocaError(f"{path}: the packaged demo backbone is missing (reinstall moca3d, or run "
-                            f"`moca3d pretrain-backbone` and use demo.backbone=random meanwhile)")
-    info = json.loads(SHIPPED_REPORT.read_text())
-    digest = sha256_file(SHIPPED_WEIGHTS)
-    if digest != info.get("sha256"):
-        raise MocaError(f"{SHIPPED_WEIGHTS}: sha256 {digest} is not the {info.get('sha256')} "
-                        f"that {SHIPPED_REPORT.name} records (a changed file)")
-    return SHIPPED_WEIGHTS, info
+    return shipped_file(SHIPPED_WEIGHTS, SHIPPED_REPORT, "the packaged demo backbone is missing (reinstall moca3d, or "
+                        "run `moca3d pretrain-backbone` and use demo.backbone=random meanwhile)")
 
 
 def load_config(recipe: str | Path = RECIPE, overrides: list[str] | None = None) -> PretrainConfig:

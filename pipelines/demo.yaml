@@ -10,7 +10,7 @@ prepare:
   sam2_checkpoint: null
 
 # moca3d train: 2 epochs of 512 samples, which fine-tune the shipped demo model (demo.init=shipped) within the
-# demo's 2 min on a 2-core EPYC (73-79 s whole demo beside a test suite; 4 epochs took 105-129 s quiet and changed
+# demo's 2 min on a 2-core EPYC (73-79 s whole demo beside a test suite; 4 epochs took 109-129 s quiet and changed
 # PAG_uv by under 0.1 px), 4 min on a CPU 2x slower. Small batches without accumulation give more optimizer steps
 # for the same CPU time. With demo.init=none the same schedule trains from scratch (far from converged).
 train:

@@ -87,7 +87,7 @@ def write_backbone(src: Path, patch_size: int, out: Path) -> Path:
     return out
 
 
-def build_data(out: Path, images: int, seed: int, variants: list[str], backbone: Path, threads: int) -> dict:
+def build_data(out: Path, images: int, seed: int, variants: list[str], backbone: Path) -> dict:
     """synth once; prepared per letterbox; features per (letterbox, patch): {(size, patch): (prepared, features)}."""
     synth = out / "synth"
     if not (synth / OMNI3D_DIR / "stats.json").is_file():          # a finished part of an earlier run is kept
@@ -258,7 +258,7 @@ def main(argv: list[str] | None = None) -> dict:
     try:
         for images in sizes:
             base = out / f"images{images}"
-            data = build_data(base, images, args.seed, variants, backbone, args.threads)
+            data = build_data(base, images, args.seed, variants, backbone)
             study[images] = {"baselines": baselines(next(iter(data.values()))[0]), "variants": {}}
             for name in variants:
                 study[images]["variants"][name] = train_variant(name, data, base / f"train_{name}",

@@ -36,7 +36,7 @@ from moca3d_cli.model import load_model
 from moca3d_cli.recipe_loader import load_sections
 from moca3d_cli.stages.cache_features import FeaturesConfig, run_cache_features
 from moca3d_cli.stages.demo import DemoConfig, write_backbone
-from moca3d_cli.stages.evaluate import EvalConfig, run_eval
+from moca3d_cli.stages.eval.evaluate import EvalConfig, run_eval
 from moca3d_cli.stages.prepare import PrepareConfig, run_prepare
 from moca3d_cli.stages.train import BEST_WEIGHTS, load_recipe, run_train
 

@@ -23,7 +23,7 @@ from rich.table import Table
 from moca3d_cli.console import print_table
 from moca3d_cli.data.samples import read_samples
 from moca3d_cli.metrics import instance_metrics, pooled
-from moca3d_cli.stages.evaluate import ground_truth
+from moca3d_cli.stages.eval.evaluate import ground_truth
 
 DEPTH_ERRORS = (0.05, 0.10, 0.20)
 PIXEL_NOISE_PX512 = (5.0, 10.0)

@@ -19,9 +19,9 @@ import numpy as np
 import torch
 from rich.table import Table
 
+from moca3d_cli.boxfill.sam2 import RELEASED_SIZES, Sam2Predictor, load_sam2
 from moca3d_cli.console import print_table
 from moca3d_cli.devices import resolve_device
-from moca3d_cli.model.sam2 import RELEASED_SIZES, Sam2Predictor, load_sam2
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -40,8 +40,8 @@ from moca3d_cli.data.dataset import EpochSampler, FeatureSamples  # noqa: E402
 from moca3d_cli.data.features import FeatureReader, StoreWriter  # noqa: E402
 from moca3d_cli.data.samples import read_samples  # noqa: E402
 from moca3d_cli.devices import resolve_device  # noqa: E402
-from moca3d_cli.losses import MoCA3DLoss  # noqa: E402
 from moca3d_cli.model import build_model  # noqa: E402
+from moca3d_cli.model.losses import MoCA3DLoss  # noqa: E402
 from moca3d_cli.stages.train import load_recipe  # noqa: E402
 from moca3d_cli.stages.train.optim import param_groups, resolve_amp  # noqa: E402
 

@@ -155,7 +155,7 @@ def eval_(prepared: Path = o.EVAL_PREPARED, out: Path = o.EVAL_OUT, checkpoint: 
           threads: Optional[int] = o.THREADS) -> None:
     """Score a checkpoint or a predictions file: PAG_uv, PAG_d, NHD, IoU3D per dataset and pooled."""
     _threads(threads)
-    from .stages.evaluate import run_eval
+    from .stages.eval.evaluate import run_eval
 
     cfg = load("eval", recipe, _overrides("eval", overrides), {"split": split, "device": device})
     run_eval(cfg["eval"], prepared, out, checkpoint=checkpoint, features=features, predictions=predictions,
@@ -167,7 +167,7 @@ def compare(args: List[str] = o.COMPARE_RUNS, out: Optional[Path] = o.COMPARE_OU
             baseline: bool = o.COMPARE_BASELINE, label: Optional[List[str]] = o.COMPARE_LABEL,
             recipe: str = o.RECIPE, overwrite: bool = o.OVERWRITE) -> None:
     """Several eval runs in the paper's Table 1 / Table 2 layout, best and second best marked."""
-    from .stages.compare import run_compare
+    from .stages.eval.compare import run_compare
 
     overrides, runs = split_arguments("compare", list(args), paths=True)
     run_compare(runs, out, baseline=baseline, overwrite=overwrite, labels=label,
@@ -186,7 +186,7 @@ def predict(args: List[str] = o.PREDICT_ARGS, box: Optional[List[str]] = o.BOX, 
     """Corners, depths and a 3D box for each 2D box: one image, folders, or a video with a detector's boxes."""
     _threads(threads)
     from .recipe_loader import parse_value
-    from .stages.predict import run_predict_command
+    from .stages.predict.single import run_predict_command
 
     overrides, inputs = split_arguments("predict", args, paths=True)
     flags = {"device": device, "dtype": dtype, "batch_size": batch_size, "min_score": min_score,

@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 from moca3d_cli.artifacts import read_manifest
+from moca3d_cli.boxfill.boxes import BOXES_FILE, read_box_table
 from moca3d_cli.cli import main
 from moca3d_cli.console import set_quiet
-from moca3d_cli.data.sam2_boxes import BOXES_FILE, read_box_table
 from moca3d_cli.data.samples import read_samples
 from moca3d_cli.data.synth_scenes import SynthConfig, write_synth
 from moca3d_cli.errors import MocaError

@@ -14,8 +14,8 @@ from test_eval_omni3d import perturbed_omni3d
 from test_eval_stage import gt_lines, noisy_gt_lines
 
 from moca3d_cli.cli import main
-from moca3d_cli.stages.compare import TABLES, CompareConfig, collect_rows, run_compare, table_values
-from moca3d_cli.stages.evaluate import run_eval
+from moca3d_cli.stages.eval.compare import TABLES, CompareConfig, collect_rows, run_compare, table_values
+from moca3d_cli.stages.eval.evaluate import run_eval
 
 
 @pytest.fixture(scope="module")
@@ -204,7 +204,7 @@ def test_tables_are_ready_to_paste(three_runs, tmp_path):
 def test_latex_compiles_and_markdown_underlines(three_runs, tmp_path):
     import subprocess
 
-    from moca3d_cli.stages.compare import TEX_PACKAGES
+    from moca3d_cli.stages.eval.compare import TEX_PACKAGES
 
     texts = run_compare(three_runs, tmp_path / "cmp", labels=["GT corners", "noisy corners", "perturbed peer"])
     assert "<u>" in texts["compare.md"] and "underlined" in texts["compare.md"]

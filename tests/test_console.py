@@ -44,7 +44,7 @@ def test_the_rate_counts_work_only(capsys, monkeypatch):
      "run_cache_features_command"),
     (["train", "--prepared", "p", "--features", "f", "--out", "r"], "moca3d_cli.stages.train", "run_train"),
     (["predict", "pics/", "--detections", "d.json", "--checkpoint", "c", "--backbone", "b", "--out", "o"],
-     "moca3d_cli.stages.predict",
+     "moca3d_cli.stages.predict.single",
      "run_predict_command"),
 ])
 def test_ctrl_c_in_a_resumable_stage_says_how_to_continue(command, module, function, monkeypatch, capsys):

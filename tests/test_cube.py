@@ -9,7 +9,6 @@ from oracles import egocentric_to_allocentric, matrix_to_rotation_6d
 from recipes import model_config, section
 from safetensors.torch import load_file
 
-from moca3d_cli.cube_loss import CubeLoss, CubeLossConfig, chamfer
 from moca3d_cli.data.synth_scenes import cuboid_corners, rotation
 from moca3d_cli.errors import MocaError
 from moca3d_cli.geometry import box3d_iou
@@ -32,6 +31,7 @@ from moca3d_cli.model import (
     save_checkpoint,
 )
 from moca3d_cli.model.cube import CubeHead, erase_rois, geometric_priors, hand_features, to_image_frame
+from moca3d_cli.model.cube_loss import CubeLoss, CubeLossConfig, chamfer
 
 TINY = model_config(feature_channels=8, d_model=16, nhead=2, encoder_layers=1, decoder_layers=1, dim_feedforward=32,
                     heatmap_size=64)

@@ -19,7 +19,7 @@ from moca3d_cli.model import (
     read_metadata,
     save_checkpoint,
 )
-from moca3d_cli.stages.evaluate import CUBE, run_eval
+from moca3d_cli.stages.eval.evaluate import CUBE, run_eval
 from moca3d_cli.stages.train import load_recipe, read_results, resume_recipe, run_train
 
 

@@ -8,8 +8,8 @@ from pathlib import Path
 
 from recipes import eval_config
 
-from moca3d_cli.stages.eval_ap import AP_FILE
-from moca3d_cli.stages.evaluate import run_eval
+from moca3d_cli.stages.eval.ap import AP_FILE
+from moca3d_cli.stages.eval.evaluate import run_eval
 
 SCRIPT = Path(__file__).resolve().parent.parent / "docs" / "eval_detector.py"
 

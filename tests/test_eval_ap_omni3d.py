@@ -14,8 +14,8 @@ from test_metrics_ap import cocoeval
 
 from moca3d_cli.cli import main
 from moca3d_cli.data.omni3d_predictions import category_meta
-from moca3d_cli.stages.eval_ap import AP_FILE
-from moca3d_cli.stages.evaluate import run_eval
+from moca3d_cli.stages.eval.ap import AP_FILE
+from moca3d_cli.stages.eval.evaluate import run_eval
 
 IGNORE_NAMES = ("dontcare", "ignore", "void")
 

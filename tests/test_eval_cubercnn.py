@@ -15,8 +15,8 @@ from recipes import eval_config
 from moca3d_cli.cli import main
 from moca3d_cli.data.omni3d_predictions import category_meta, split_index
 from moca3d_cli.data.samples import read_samples
-from moca3d_cli.stages.eval_ap import AP_FILE, OMNI3D_ROWS
-from moca3d_cli.stages.evaluate import run_eval
+from moca3d_cli.stages.eval.ap import AP_FILE, OMNI3D_ROWS
+from moca3d_cli.stages.eval.evaluate import run_eval
 
 
 def _xywh(b):

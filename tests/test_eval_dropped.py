@@ -12,7 +12,7 @@ from test_eval_stage import gt_lines
 
 from moca3d_cli.cli import main
 from moca3d_cli.metrics import METRICS
-from moca3d_cli.stages.eval_report import table
+from moca3d_cli.stages.eval.report import table
 
 
 def test_a_1e300_corner_is_dropped_without_runtime_warnings(small_pipeline, tmp_path):

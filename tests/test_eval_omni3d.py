@@ -14,7 +14,7 @@ from moca3d_cli.cli import main
 from moca3d_cli.data.samples import read_samples
 from moca3d_cli.metrics import METRICS
 from moca3d_cli.model import build_model, save_checkpoint
-from moca3d_cli.stages.evaluate import EXPORT_FILE, run_eval
+from moca3d_cli.stages.eval.evaluate import EXPORT_FILE, run_eval
 
 
 def _per_instance(out, key="iou3d", group="model"):

@@ -13,8 +13,8 @@ from test_predict_many import tiny_checkpoint
 from moca3d_cli.cli import main
 from moca3d_cli.data.omni3d_predictions import split_index
 from moca3d_cli.data.samples import read_samples
-from moca3d_cli.stages.eval_ap import AP_FILE
-from moca3d_cli.stages.evaluate import run_eval
+from moca3d_cli.stages.eval.ap import AP_FILE
+from moca3d_cli.stages.eval.evaluate import run_eval
 
 
 def detections(prepared):

@@ -14,7 +14,7 @@ from moca3d_cli.cli import main
 from moca3d_cli.data.samples import read_samples
 from moca3d_cli.metrics import METRICS
 from moca3d_cli.model import build_model, save_checkpoint
-from moca3d_cli.stages.evaluate import BASELINE, run_eval
+from moca3d_cli.stages.eval.evaluate import BASELINE, run_eval
 
 
 def gt_lines(prepared, form="corners"):

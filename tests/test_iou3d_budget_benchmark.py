@@ -9,7 +9,7 @@ from recipes import eval_config
 from test_eval_stage import noisy_gt_lines
 
 from moca3d_cli.console import set_quiet
-from moca3d_cli.stages.evaluate import run_eval
+from moca3d_cli.stages.eval.evaluate import run_eval
 
 
 def test_budget_rows(small_pipeline, tmp_path):

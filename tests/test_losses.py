@@ -7,7 +7,7 @@ import torch
 from recipes import letterbox_px, loss_config
 from safetensors.torch import load_file
 
-from moca3d_cli.losses import MoCA3DLoss, loss_weights, target_heatmaps
+from moca3d_cli.model.losses import MoCA3DLoss, loss_weights, target_heatmaps
 
 LOSS_KEYS = {"total": "total_loss", "loss_corners": "loss_corners", "loss_depths": "loss_depths",
              "loss_coarse": "loss_coarse", "loss_fine": "loss_fine",

@@ -4,8 +4,8 @@ import pytest
 import torch
 from recipes import letterbox_px, loss_config, model_config
 
-from moca3d_cli.losses import MoCA3DLoss
 from moca3d_cli.model import build_model, load_model, save_checkpoint
+from moca3d_cli.model.losses import MoCA3DLoss
 
 SMALL = dict(feature_channels=32, d_model=64, nhead=4, encoder_layers=1, decoder_layers=1, dim_feedforward=64,
              heatmap_size=64)  # one upsampling stage keeps the steps fast

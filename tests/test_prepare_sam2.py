@@ -7,9 +7,9 @@ import shutil
 import numpy as np
 import pytest
 
+from moca3d_cli.boxfill.boxes import Sam2BoxFiller
 from moca3d_cli.cli import main
 from moca3d_cli.data.omni3d import read_omni3d
-from moca3d_cli.data.sam2_boxes import Sam2BoxFiller
 from moca3d_cli.data.samples import read_samples
 from moca3d_cli.data.synth_scenes import SynthConfig, write_synth
 from moca3d_cli.recipe_loader import load_sections

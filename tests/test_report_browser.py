@@ -10,7 +10,7 @@ import pytest
 from recipes import eval_config
 from test_eval_omni3d import perturbed_omni3d
 
-from moca3d_cli.stages.evaluate import run_eval
+from moca3d_cli.stages.eval.evaluate import run_eval
 
 
 @pytest.mark.slow

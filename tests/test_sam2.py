@@ -13,10 +13,9 @@ import yaml
 from oracles import sam2_hf_folder
 from safetensors.torch import load_file, save_file
 
-from moca3d_cli.data.sam2_boxes import Sam2BoxFiller, mask_boxes
-from moca3d_cli.errors import MocaError
-from moca3d_cli.model import sam2 as sam2_module
-from moca3d_cli.model.sam2 import (
+from moca3d_cli.boxfill import sam2 as sam2_module
+from moca3d_cli.boxfill.boxes import Sam2BoxFiller, mask_boxes
+from moca3d_cli.boxfill.sam2 import (
     RELEASED_SIZES,
     Sam2Arch,
     Sam2Predictor,
@@ -25,6 +24,7 @@ from moca3d_cli.model.sam2 import (
     original_state_dict_from_hf,
     preprocess,
 )
+from moca3d_cli.errors import MocaError
 
 ATOL = 1e-5
 

@@ -21,11 +21,7 @@ from typing import Optional
 import numpy as np
 
 from ..artifacts import MANIFEST, input_ref, read_manifest, write_json_atomic, write_manifest
-from ..console import log, progress_bar
-from ..data.features import last_shard_merges, shard_manifests, shard_rows
-from ..data.omni3d import SPLITS, no_gc
-from ..data.paths import image_path
-from ..data.sam2_boxes import (
+from ..boxfill.boxes import (
     BOXES_FILE,
     PROMPT_RULE,
     BoxTable,
@@ -35,6 +31,10 @@ from ..data.sam2_boxes import (
     missing_box_work,
     write_box_table,
 )
+from ..console import log, progress_bar
+from ..data.features import last_shard_merges, shard_manifests, shard_rows
+from ..data.omni3d import SPLITS, no_gc
+from ..data.paths import image_path
 from ..errors import MocaError
 from .cache_features import _launcher_shard
 from .prepare import read_inputs

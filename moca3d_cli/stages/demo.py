@@ -164,10 +164,10 @@ def run_demo(out: Path = Path("demo_out"), quick: bool = False, seed: int = 0, *
     `seed` (0..999) seeds the synthetic scenes and the training. `overrides`: key=value on top of the
     recipe (and of --quick's sizes), e.g. `train.epochs=12`, `model.d_model=96`, `demo.images=800`,
     `demo.backbone=random`."""
-    from ..stages.cache_features import FeaturesConfig
-    from ..stages.evaluate import EvalConfig
-    from ..stages.prepare import PrepareConfig
-    from ..stages.train import SECTIONS, load_recipe
+    from .cache_features import FeaturesConfig
+    from .eval.evaluate import EvalConfig
+    from .prepare import PrepareConfig
+    from .train import SECTIONS, load_recipe
 
     _check_seed(seed)
     out = Path(out)
@@ -193,12 +193,12 @@ def run_demo(out: Path = Path("demo_out"), quick: bool = False, seed: int = 0, *
 def _run_stages(recipe, sections: dict, recipe_name: str, paths: dict, seed: int) -> tuple[dict, dict | None, dict]:
     """synth -> prepare -> cache-features [-> eval of the shipped model] -> train -> eval -> predict; eval's
     metrics, the shipped model's (None with demo.init=none) and the stage times (s)."""
-    from ..stages.cache_features import run_cache_features
-    from ..stages.evaluate import run_eval
-    from ..stages.predict import run_predict
-    from ..stages.predict_setup import PredictConfig
-    from ..stages.prepare import run_prepare
-    from ..stages.train import BEST_WEIGHTS, run_train
+    from .cache_features import run_cache_features
+    from .eval.evaluate import run_eval
+    from .predict.settings import PredictConfig
+    from .predict.single import run_predict
+    from .prepare import run_prepare
+    from .train import BEST_WEIGHTS, run_train
 
     demo = sections["demo"]
     marks: list[tuple[str, float]] = []

@@ -16,6 +16,7 @@ from typing import Literal, Optional
 import numpy as np
 
 from ..artifacts import input_ref, out_lock, publish
+from ..boxfill.boxes import BoxTable, fill_file, image_rows, projected_boxes, read_boxes_artifact
 from ..console import PlainTable, log, print_table
 from ..data.filters import (
     KEPT,
@@ -32,7 +33,6 @@ from ..data.filters import (
 from ..data.omni3d import FILE_NAME, SPLITS, Omni3DFile, dumps, find_json_files, no_gc, read_omni3d
 from ..data.paths import image_file_faults
 from ..data.reference_counts import reference_kept
-from ..data.sam2_boxes import BoxTable, fill_file, image_rows, projected_boxes, read_boxes_artifact
 from ..data.samples import SAMPLES_FILE, Samples, write_samples
 from ..errors import MocaError
 from ..geometry import canonical_order, depth_to_virtual, letterbox_arrays, project
@@ -346,7 +346,7 @@ def _box_source(cfg: PrepareConfig, files: list[Omni3DFile], boxes: Path | None)
     if boxes is not None:
         table, ref = read_boxes_artifact(boxes, files)
         return None, table, [ref]
-    from ..data.sam2_boxes import Sam2BoxFiller
+    from ..boxfill.boxes import Sam2BoxFiller
 
     ref = input_ref("sam2", Path(cfg.sam2_checkpoint))
     return Sam2BoxFiller(cfg.sam2_checkpoint, device=cfg.device), None, [ref]

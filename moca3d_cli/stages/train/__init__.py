@@ -11,7 +11,7 @@ RNG of every rank, sampler, epoch) — the state file is the commit point. `best
 the better of EMA and online weights by validation PAG_uv. `manifest.json` comes last, when the
 schedule is complete. Under `torchrun` every rank trains on its shard of each epoch; rank 0 writes.
 
-`train.task: cube` fine-tunes MoCA3D-Cube instead (model/cube.py, cube_loss.py): the network of the
+`train.task: cube` fine-tunes MoCA3D-Cube instead (model/cube.py, model/cube_loss.py): the network of the
 `--init` checkpoint (its architecture, the recipe's training behaviour) with the Cube adapter on top,
 trained on the Cube loss only; checkpoints hold both (the adapter under `cube.`), and the best one is
 picked by validation IoU3D of the parametric box.

@@ -15,16 +15,16 @@ import torch.distributed as dist
 
 from ...artifacts import check_made_from, out_lock
 from ...console import log, progress_bar
-from ...cube_loss import CubeLoss
 from ...data.augment import apply_batch
 from ...distributed import Dist, init_distributed, shutdown_distributed
 from ...errors import MocaError
 from ...hub import resolve_checkpoint
 from ...inference import model_inputs, run_batch
-from ...losses import MoCA3DLoss
 from ...metrics import METRIC_TABLE, instance_metrics, project_letterboxed
 from ...model import MoCA3DCube, build_model, has_cube_head, load_cube_model, load_model, unwrap
 from ...model.checkpoint import check_state_dict
+from ...model.cube_loss import CubeLoss
+from ...model.losses import MoCA3DLoss
 from ...recipe_loader import dump_yaml
 from . import rundir
 from .optim import ModelEma, build_scheduler, param_groups, resolve_amp, rng_state, seed_everything, set_rng_state

@@ -12,12 +12,12 @@ from pathlib import Path
 from typing import Literal
 
 from ...commands import COMMANDS, TRAIN_SECTIONS
-from ...cube_loss import CubeLossConfig
 from ...data.augment import AugConfig
 from ...errors import MocaError
-from ...losses import LossConfig
 from ...model import CubeConfig, MoCA3DConfig, load_model
 from ...model.cube import fine_tune_config
+from ...model.cube_loss import CubeLossConfig
+from ...model.losses import LossConfig
 from ...recipe_loader import load_sections, recipe_path
 
 CONFIG_FILE = "config.yaml"

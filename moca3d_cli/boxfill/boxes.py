@@ -51,7 +51,7 @@ class Sam2BoxFiller:
 
     def __init__(self, checkpoint_path, device=None, config_path=None, dynamic_multimask: bool | None = None,
                  inclusive_end: bool = True):
-        from ..model.sam2 import load_sam2
+        from .sam2 import load_sam2
 
         self.checkpoint_path = Path(checkpoint_path)
         self.predictor = load_sam2(self.checkpoint_path, device=device, config_path=config_path,
@@ -150,8 +150,8 @@ def missing_box_work(file, wanted: np.ndarray | None = None) -> list[ImageWork]:
 def fill_image(filler: "Sam2BoxFiller", images_root: Path, work: ImageWork,
                annotation_file: Path | str = "") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """SAM2 on one image for all its valid prompts (one encoder pass, batched decoder) -> boxes, ok, scores."""
-    from .images import load_image_rgb
-    from .paths import image_path
+    from ..data.images import load_image_rgb
+    from ..data.paths import image_path
 
     n = len(work.ann_id)
     boxes, ok, scores = np.full((n, 4), -1.0), np.zeros(n, dtype=bool), np.full(n, np.nan, dtype=np.float32)

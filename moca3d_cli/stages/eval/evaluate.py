@@ -13,7 +13,7 @@ trivial baseline for context:
 
 Sources: a checkpoint on cached features; a JSON-lines file (data/predictions.py, one line per
 annotation); an Omni3D evaluator file (data/omni3d_predictions.py) or `predict`'s predictions.jsonl
-(stages/eval_predict.py, turned into one), whose instances are matched to
+(stages/eval/from_predict.py, turned into one), whose instances are matched to
 the ground truth by 2D IoU — GT left unmatched is counted per source as `n_missed` and the metrics
 are over the matched instances (the paper's oracle-2D protocol). Boxes (`bbox3d_cam`, Omni3D
 `bbox3D`, the Cube head) are scored as the boxes they are; free corners are rectified for IoU3D.
@@ -21,7 +21,7 @@ A MoCA3D-Cube checkpoint (one with `cube.` adapter weights) is scored twice: `mo
 corners, rectified as any model's, and `cube` its parametric box.
 
 Output (an artifact of kind "eval"): metrics.json, metrics.csv, predictions.h5, plots/, table.txt
-and report.html (stages/eval_report.py), and with `export="omni3d"` predictions_omni3d.json.
+and report.html (stages/eval/report.py), and with `export="omni3d"` predictions_omni3d.json.
 Under torchrun every rank runs the model on its own rows (rank::world, no padding) and rank 0
 gathers, so each instance is counted once.
 """
@@ -36,10 +36,10 @@ from typing import Literal
 
 import numpy as np
 
-from ..artifacts import check_made_from, input_ref, publish
-from ..baselines import BASELINES
-from ..console import log, print_table, progress_bar
-from ..data.omni3d_predictions import (
+from ...artifacts import check_made_from, input_ref, publish
+from ...baselines import BASELINES
+from ...console import log, print_table, progress_bar
+from ...data.omni3d_predictions import (
     CATEGORY_META,
     DATASET_IDS,
     category_meta,
@@ -57,14 +57,14 @@ from ..data.omni3d_predictions import (
     split_image_sources,
     split_index,
 )
-from ..data.predictions import align_predictions, read_predictions
-from ..data.samples import Samples, read_samples
-from ..errors import MocaError
-from ..metrics import METRICS, NHD_THRESHOLDS, instance_metrics, project_letterboxed, summarize
-from ..recipe_loader import to_dict
-from . import eval_report as report
-from .eval_ap import AP_FILE, ap_metrics, ap_table, omni3d_table
-from .eval_predict import is_predict_file, predict_entries
+from ...data.predictions import align_predictions, read_predictions
+from ...data.samples import Samples, read_samples
+from ...errors import MocaError
+from ...metrics import METRICS, NHD_THRESHOLDS, instance_metrics, project_letterboxed, summarize
+from ...recipe_loader import to_dict
+from . import report
+from .ap import AP_FILE, ap_metrics, ap_table, omni3d_table
+from .from_predict import is_predict_file, predict_entries
 
 BASELINE = "box_corners"
 CUBE = "cube"
@@ -278,11 +278,11 @@ def _run_model(samples: Samples, checkpoint: Path, features: Path, cfg: EvalConf
     import torch.distributed as dist
     from torch.utils.data import DataLoader, Subset
 
-    from ..data.dataset import FeatureSamples, check_features_fit
-    from ..data.features import FeatureReader
-    from ..distributed import init_distributed, shutdown_distributed
-    from ..inference import run_batch
-    from ..model import has_cube_head, load_cube_model, load_model
+    from ...data.dataset import FeatureSamples, check_features_fit
+    from ...data.features import FeatureReader
+    from ...distributed import init_distributed, shutdown_distributed
+    from ...inference import run_batch
+    from ...model import has_cube_head, load_cube_model, load_model
 
     reader = FeatureReader(features)
     cube = has_cube_head(checkpoint)
@@ -512,10 +512,10 @@ def run_eval(cfg: EvalConfig, prepared: Path, out: Path, *, checkpoint: Path | N
     Omni3D evaluator's format, data/omni3d_predictions.py; `format` auto-detects): a file, or several
     files and folders of Omni3D-format test sets (Cube R-CNN's inference/<iter>/), merged. `export="omni3d"`
     also writes the predictions in the Omni3D evaluator's format; `ap` (Omni3D-format predictions)
-    adds Omni3D's AP2D/AP3D (stages/eval_ap.py) as ap.json. `checkpoint` may be a Hub id; `nhead`
+    adds Omni3D's AP2D/AP3D (stages/eval/ap.py) as ap.json. `checkpoint` may be a Hub id; `nhead`
     is the head count of a checkpoint that records no config (`model.nhead=N` on the command line).
     """
-    from ..hub import resolve_checkpoint
+    from ...hub import resolve_checkpoint
 
     prepared, out = Path(prepared), Path(out)
     predictions = None if predictions is None or (isinstance(predictions, (list, tuple)) and not predictions) \

@@ -4,7 +4,7 @@ A thin layer over `moca3d_cli.Predictor` (predictor.py holds the network side: l
 decoding of corners and depths, the cuboid). One image with boxes typed or in a box file writes
 `predictions.json` + `overlay.png` (+ heatmaps.png, control/), built in a temporary sibling and
 renamed into place with its manifest. Many images, folders or videos with a detector's COCO
-results go through `stages/predict_many.py` (one `predictions.jsonl`, resumable).
+results go through `stages/predict/many.py` (one `predictions.jsonl`, resumable).
 Pictures are read as displayed (EXIF orientation applied, data/images.py `read_photo`).
 """
 
@@ -16,18 +16,18 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import draw
-from ..artifacts import input_ref, out_lock, publish, sha256_file
-from ..console import log
-from ..data.images import read_photo
-from ..errors import MocaError
-from ..geometry import letterbox_image
-from ..inputs import image_boxes
-from ..model.backbone import checkpoint_file
-from ..predictor import box_results
-from .predict_many import JSON_DIGITS, Detection, cap_detections, read_detections, run_predict_many, unmatched_error
-from .predict_output import box_counts, detection_fields, overlay_labels, round_floats, write_control, write_png
-from .predict_setup import (
+from ... import draw
+from ...artifacts import input_ref, out_lock, publish, sha256_file
+from ...console import log
+from ...data.images import read_photo
+from ...errors import MocaError
+from ...geometry import letterbox_image
+from ...inputs import image_boxes
+from ...model.backbone import checkpoint_file
+from ...predictor import box_results
+from .many import JSON_DIGITS, Detection, cap_detections, read_detections, run_predict_many, unmatched_error
+from .output import box_counts, detection_fields, overlay_labels, round_floats, write_control, write_png
+from .settings import (
     PredictConfig,
     is_video,
     load_predictor,

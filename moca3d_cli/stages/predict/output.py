@@ -8,8 +8,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .. import draw
-from ..errors import MocaError
+from ... import draw
+from ...errors import MocaError
 
 CONTROL_FILE = "control.json"
 

@@ -1,5 +1,5 @@
 """What every `moca3d predict` run sets up: the `predict:` recipe section, the flags' parsers and the
-network. The one-image path (predict.py) and the many-images path (predict_many.py) both read it."""
+network. The one-image path (single.py) and the many-images path (many.py) both read it."""
 
 from __future__ import annotations
 
@@ -11,11 +11,11 @@ from typing import Optional
 
 import numpy as np
 
-from ..artifacts import MANIFEST
-from ..bounded import MAX_SMALL_BYTES, read_json, short
-from ..data.images import ReadLimits
-from ..errors import MocaError
-from ..predictor import Predictor
+from ...artifacts import MANIFEST
+from ...bounded import MAX_SMALL_BYTES, read_json, short
+from ...data.images import ReadLimits
+from ...errors import MocaError
+from ...predictor import Predictor
 
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v")
 

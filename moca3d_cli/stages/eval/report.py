@@ -16,10 +16,10 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from .. import artifacts
-from ..console import PlainTable
-from ..data.samples import Samples
-from ..metrics import METRIC_TABLE, METRICS, nhd_threshold_key
+from ... import artifacts
+from ...console import PlainTable
+from ...data.samples import Samples
+from ...metrics import METRIC_TABLE, METRICS, nhd_threshold_key
 
 # Per-instance arrays written to predictions.h5 besides the metrics themselves.
 INSTANCE_ARRAYS = ("match_uv", "match_3d", "pred_points_cam", "pred_cuboid_cam", "iou3d_valid")
@@ -228,10 +228,10 @@ def _crop(image: np.ndarray, points_px: np.ndarray, max_side: int = 320) -> np.n
 def overlay(samples: Samples, row: int, scored_one, i: int) -> np.ndarray:
     """Instance `i` (row `row` of samples): GT cuboid dashed, the prediction's cuboid solid, both
     boxes' corners numbered (GT in canonical order, the prediction in its own), cropped around them."""
-    from ..data.images import load_image_rgb
-    from ..draw import draw_corner_labels, draw_wireframe
-    from ..errors import MocaError
-    from ..geometry import project
+    from ...data.images import load_image_rgb
+    from ...draw import draw_corner_labels, draw_wireframe
+    from ...errors import MocaError
+    from ...geometry import project
 
     lb = samples.letterbox[row].astype(np.float64)
     K = samples.K[row].astype(np.float64)

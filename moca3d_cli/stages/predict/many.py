@@ -28,16 +28,16 @@ from typing import Iterator
 import cv2
 import numpy as np
 
-from ..artifacts import MANIFEST, input_ref, sha256_file, write_atomic, write_manifest
-from ..bounded import loads_json, read_json, short
-from ..console import log, progress_bar
-from ..data.images import Photo, read_photo
-from ..draw import draw_results
-from ..errors import MocaError
-from ..model.backbone import checkpoint_file
-from ..predictor import box_results
-from .predict_output import detection_fields, overlay_labels, round_floats, write_png
-from .predict_setup import PredictConfig, is_video, load_predictor, read_boxes_file, read_limits
+from ...artifacts import MANIFEST, input_ref, sha256_file, write_atomic, write_manifest
+from ...bounded import loads_json, read_json, short
+from ...console import log, progress_bar
+from ...data.images import Photo, read_photo
+from ...draw import draw_results
+from ...errors import MocaError
+from ...model.backbone import checkpoint_file
+from ...predictor import box_results
+from .output import detection_fields, overlay_labels, round_floats, write_png
+from .settings import PredictConfig, is_video, load_predictor, read_boxes_file, read_limits
 
 JSONL_FILE = "predictions.jsonl"
 OVERLAY_DIR = "overlays"

@@ -24,9 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..bounded import JSONError, iter_lines, loads_json
-from ..errors import MocaError, where
-from ..geometry import rectify_cuboid, unproject
+from ...bounded import JSONError, iter_lines, loads_json
+from ...errors import MocaError, where
+from ...geometry import rectify_cuboid, unproject
 
 # Keys of every predict line (docs/formats.md#predict); their presence on the first line tells the format.
 SIGNATURE = ("boxes_in_image", "depths_virtual", "box_px", "valid")

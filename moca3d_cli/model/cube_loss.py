@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from .geometry.rotation import allocentric_to_egocentric, box_corners, box_parameters
+from ..geometry.rotation import allocentric_to_egocentric, box_corners, box_parameters
 
 
 @dataclass

@@ -22,9 +22,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .. import metrics_ap
-from ..data.omni3d_predictions import ap_ground_truth, omni3d_test_gt, raw_test_files, split_image_sources
-from ..data.samples import Samples
+from ... import metrics_ap
+from ...data.omni3d_predictions import ap_ground_truth, omni3d_test_gt, raw_test_files, split_image_sources
+from ...data.samples import Samples
 
 AP_FILE = "ap.json"
 # key in ap.json, (mode, summary key)
@@ -60,7 +60,7 @@ def _ground_truth(samples: Samples, pred, cfg, prepared):
         depth = np.where(np.isfinite(depth), depth, box3d[..., 2].mean(axis=1))
         arrays = (samples.image_id[samples.image_index].astype(np.int64), pred.gt_category, box, box3d, depth, ignore)
         return arrays, split_image_sources(prepared, cfg.split), sorted(set(samples.dataset.tolist())), []
-    from ..artifacts import read_manifest
+    from ...artifacts import read_manifest
 
     ignore_names = read_manifest(prepared, "prepared").get("params", {}).get("ignore_names", [])
     gt = omni3d_test_gt(raw_test_files(prepared, cfg.split), rules, ignore_names, pred.model_categories)

@@ -34,15 +34,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from ..artifacts import read_manifest, write_atomic
-from ..console import PlainTable, print_table
-from ..errors import MocaError
-from ..metrics import METRIC_TABLE
-from ..text import printable
-from . import eval_report as report
+from ...artifacts import read_manifest, write_atomic
+from ...console import PlainTable, print_table
+from ...errors import MocaError
+from ...metrics import METRIC_TABLE
+from ...text import printable
+from . import report as report
 
 PAPER_SOURCES = ("KITTI", "nuScenes", "Objectron", "ARKitScenes", "SUNRGBD", "Hypersim")
-AP_FILE = "ap.json"      # stages/eval_ap.AP_FILE (not imported: compare needs none of eval's dependencies)
+AP_FILE = "ap.json"      # ap.AP_FILE (not imported: compare needs none of eval's dependencies)
 
 
 @dataclass

@@ -1,0 +1,1 @@
+"""SAM2 box completion: the network and the tight boxes it gives for annotations without one."""

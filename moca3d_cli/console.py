@@ -81,7 +81,8 @@ def print_table(table, whole: bool = False) -> None:
 
 
 # Stages that continue a killed run with --resume (predict: over folders, videos or several images).
-RESUMABLE = {"cache-features": "", "train": "", "boxfill": "", "predict": " (folders, videos or several images)"}
+RESUMABLE = {"cache-features": "", "train": "", "boxfill": "", "train-demo-model": "",
+             "predict": " (folders, videos or several images)"}
 
 
 def interrupted(args: list[str]) -> str:

@@ -62,6 +62,17 @@ def test_ctrl_c_in_a_resumable_stage_says_how_to_continue(command, module, funct
         "moca3d " + " ".join(command) + " --resume"), err
 
 
+def test_every_command_with_resume_names_it_on_ctrl_c():
+    # a command that takes --resume and is not in RESUMABLE would say only "interrupted"
+    import inspect
+
+    from moca3d_cli.cli import app
+
+    with_resume = {c.name or c.callback.__name__.replace("_", "-") for c in app.registered_commands
+                   if "resume" in inspect.signature(c.callback).parameters}
+    assert with_resume == set(console.RESUMABLE)
+
+
 def test_ctrl_c_elsewhere_is_one_word():
     assert console.interrupted(["eval", "--predictions", "x"]) == "interrupted"
     assert console.interrupted(["train", "--out", "r", "--resume"]).endswith("moca3d train --out r --resume")

@@ -94,7 +94,7 @@ def build_models(root: Path) -> None:
     """`demo_model()` and its tiny backbone under `root` (in a --against side's process: its own recipe, the
     demo model of its day)."""
     from moca3d_cli.model import save_checkpoint
-    from moca3d_cli.model.backbone import make_random_original_checkpoint
+    from moca3d_cli.model.random_backbone import make_random_original_checkpoint
 
     model = demo_model()
     root.mkdir(parents=True, exist_ok=True)
@@ -338,7 +338,7 @@ def worst_case(n_boxes: int) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         from moca3d_cli.model import build_model, save_checkpoint
-        from moca3d_cli.model.backbone import make_random_original_checkpoint
+        from moca3d_cli.model.random_backbone import make_random_original_checkpoint
         from moca3d_cli.stages.train import load_recipe
 
         mc = load_recipe("demo", []).model

@@ -24,7 +24,8 @@ from moca3d_cli.data.images import load_image_rgb, to_model_input
 from moca3d_cli.data.samples import SAMPLES_FILE, Samples, write_samples
 from moca3d_cli.errors import MocaError
 from moca3d_cli.geometry import letterbox
-from moca3d_cli.model.backbone import load_backbone, make_random_original_checkpoint
+from moca3d_cli.model.backbone import load_backbone
+from moca3d_cli.model.random_backbone import make_random_original_checkpoint
 from moca3d_cli.stages.cache_features import FeaturesConfig, merge, run_cache_features
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -17,7 +17,7 @@ from test_features import _KILLED_RUN, FP32, ROOT, _all, make_prepared
 from moca3d_cli.artifacts import read_manifest
 from moca3d_cli.data.features import FeatureReader
 from moca3d_cli.errors import MocaError
-from moca3d_cli.model.backbone import make_random_original_checkpoint
+from moca3d_cli.model.random_backbone import make_random_original_checkpoint
 from moca3d_cli.stages.cache_features import run_cache_features
 
 pytestmark = pytest.mark.usefixtures("one_thread")

@@ -9,7 +9,7 @@ import pytest
 from moca3d_cli.cli import main
 from moca3d_cli.data.samples import read_samples
 from moca3d_cli.data.synth_scenes import SynthConfig, write_synth
-from moca3d_cli.model.backbone import make_random_original_checkpoint
+from moca3d_cli.model.random_backbone import make_random_original_checkpoint
 
 SIDE = "model.input_size=256"
 SHORT = ["model.feature_channels=32", "train.epochs=1", "train.epoch_length=16", "train.batch_size=4",

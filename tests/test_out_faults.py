@@ -115,7 +115,7 @@ def test_a_full_disk_during_cache_features_is_one_line_and_resumable(tmp_path, c
     from test_features import FP32, make_prepared
 
     from moca3d_cli.data.features import FeatureReader
-    from moca3d_cli.model.backbone import make_random_original_checkpoint
+    from moca3d_cli.model.random_backbone import make_random_original_checkpoint
     from moca3d_cli.stages.cache_features import run_cache_features
 
     ckpt = make_random_original_checkpoint(tmp_path / "dinov3_tiny.pth", seed=3)

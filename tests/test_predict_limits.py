@@ -20,7 +20,7 @@ from moca3d_cli.cli import main
 from moca3d_cli.data.images import read_photo
 from moca3d_cli.errors import MocaError
 from moca3d_cli.model import build_model, save_checkpoint
-from moca3d_cli.model.backbone import make_random_original_checkpoint
+from moca3d_cli.model.random_backbone import make_random_original_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.usefixtures("one_thread")

@@ -22,7 +22,7 @@ from moca3d_cli.cli import main
 from moca3d_cli.console import set_quiet
 from moca3d_cli.data.synth_scenes import SynthConfig, write_synth
 from moca3d_cli.model import build_model, save_checkpoint
-from moca3d_cli.model.backbone import make_random_original_checkpoint
+from moca3d_cli.model.random_backbone import make_random_original_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 CHANNELS = 32

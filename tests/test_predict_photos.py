@@ -16,7 +16,7 @@ from moca3d_cli.data.images import load_image_rgb, read_photo
 from moca3d_cli.errors import MocaError
 from moca3d_cli.inputs import as_rgb8
 from moca3d_cli.model import build_model, save_checkpoint
-from moca3d_cli.model.backbone import make_random_original_checkpoint
+from moca3d_cli.model.random_backbone import make_random_original_checkpoint
 
 CHANNELS = 32
 

@@ -27,7 +27,8 @@ from recipes import model_config
 
 from moca3d_cli.cli import main
 from moca3d_cli.model import build_model, save_checkpoint
-from moca3d_cli.model.backbone import make_random_original_checkpoint, resolve_dtype
+from moca3d_cli.model.backbone import resolve_dtype
+from moca3d_cli.model.random_backbone import make_random_original_checkpoint
 from moca3d_cli.predictor import Predictor
 from moca3d_cli.serve.client import Client, multipart
 

@@ -10,14 +10,13 @@ layerscale, RoPE base) is read from the checkpoint, so any DINOv3 ViT size loads
 from __future__ import annotations
 
 import json
-import math
 import re
 from pathlib import Path
 
 import torch
 from torch import nn
 
-from ..artifacts import atomic_path, cached_sha256
+from ..artifacts import cached_sha256
 from ..devices import resolve_device
 from ..errors import MocaError
 
@@ -346,63 +345,4 @@ def checkpoint_file(path: str | Path) -> Path:
     path = Path(path)
     if path.is_dir() or path.name in (HF_CONFIG, HF_WEIGHTS):
         return _hf_files(path)[1]
-    return path
-
-
-def make_random_original_checkpoint(path: str | Path, embed_dim: int = 64, depth: int = 2, num_heads: int = 2,
-                                    num_register_tokens: int = 4, patch_size: int = 16, ffn: str = "mlp",
-                                    ffn_ratio: float = 4.0, rope_base: float = 100.0, seed: int = 0) -> Path:
-    """Write a random DINOv3 ViT in the original hub `.pth` layout (packed qkv, bias_mask, RoPE periods).
-
-    The values follow the reference fixture's recipe: layerscale U(0.2, 1), norm weights 1 + 0.2·N,
-    biases 0.1·N, matrices N/sqrt(fan_in), tokens 0.5·N, and a large k bias that the mask must cancel.
-    """
-    if embed_dim % num_heads or (embed_dim // num_heads) % 4:
-        raise ValueError(f"embed_dim {embed_dim} / num_heads {num_heads} must be a multiple of 4")
-    g = torch.Generator().manual_seed(seed)
-    d, head_dim = embed_dim, embed_dim // num_heads
-    hidden = int(d * ffn_ratio)
-    if ffn == "swiglu":
-        hidden = (int(hidden * 2 / 3) + 7) // 8 * 8
-
-    def randn(*shape):
-        return torch.randn(shape, generator=g)
-
-    def matrix(out_f, in_f):
-        return randn(out_f, in_f) / math.sqrt(in_f)
-
-    sd = {"cls_token": 0.5 * randn(1, 1, d)}
-    if num_register_tokens:
-        sd["storage_tokens"] = 0.5 * randn(1, num_register_tokens, d)
-    sd["mask_token"] = 0.5 * randn(1, d)
-    sd["patch_embed.proj.weight"] = randn(d, 3, patch_size, patch_size) / math.sqrt(3 * patch_size ** 2)
-    sd["patch_embed.proj.bias"] = 0.1 * randn(d)
-    n = head_dim // 4
-    sd["rope_embed.periods"] = rope_base ** (torch.arange(n, dtype=torch.float32) / n)
-    for i in range(depth):
-        p = f"blocks.{i}."
-        sd[p + "norm1.weight"], sd[p + "norm1.bias"] = 1 + 0.2 * randn(d), 0.1 * randn(d)
-        sd[p + "attn.qkv.weight"] = matrix(3 * d, d)
-        bias = 0.1 * randn(3 * d)
-        bias[d:2 * d] = 1 + randn(d)
-        sd[p + "attn.qkv.bias"] = bias
-        sd[p + "attn.qkv.bias_mask"] = torch.cat([torch.ones(d), torch.zeros(d), torch.ones(d)])
-        sd[p + "attn.proj.weight"], sd[p + "attn.proj.bias"] = matrix(d, d), 0.1 * randn(d)
-        sd[p + "ls1.gamma"] = 0.2 + 0.8 * torch.rand(d, generator=g)
-        sd[p + "norm2.weight"], sd[p + "norm2.bias"] = 1 + 0.2 * randn(d), 0.1 * randn(d)
-        if ffn == "mlp":
-            sd[p + "mlp.fc1.weight"], sd[p + "mlp.fc1.bias"] = matrix(hidden, d), 0.1 * randn(hidden)
-            sd[p + "mlp.fc2.weight"], sd[p + "mlp.fc2.bias"] = matrix(d, hidden), 0.1 * randn(d)
-        elif ffn == "swiglu":
-            sd[p + "mlp.w1.weight"], sd[p + "mlp.w1.bias"] = matrix(hidden, d), 0.1 * randn(hidden)
-            sd[p + "mlp.w2.weight"], sd[p + "mlp.w2.bias"] = matrix(hidden, d), 0.1 * randn(hidden)
-            sd[p + "mlp.w3.weight"], sd[p + "mlp.w3.bias"] = matrix(d, hidden), 0.1 * randn(d)
-        else:
-            raise ValueError(f"ffn '{ffn}': use mlp or swiglu")
-        sd[p + "ls2.gamma"] = 0.2 + 0.8 * torch.rand(d, generator=g)
-    sd["norm.weight"], sd["norm.bias"] = 1 + 0.2 * randn(d), 0.1 * randn(d)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_path(path) as tmp:
-        torch.save(sd, tmp)
     return path

@@ -39,7 +39,7 @@ from ..data.samples import read_samples
 from ..data.synth_scenes import OMNI3D_DIR, SynthConfig, write_synth
 from ..errors import MocaError
 from ..metrics import METRIC_TABLE
-from ..model.backbone import make_random_original_checkpoint
+from ..model.random_backbone import make_random_original_checkpoint
 from ..recipe_loader import load_sections, unknown_name
 from .demo_model import shipped_model
 from .pretrain_backbone import MIN_SEED, shipped_backbone

@@ -35,7 +35,7 @@ import torch
 
 from . import devices
 from .console import log
-from .data.images import IMAGENET_MEAN, IMAGENET_STD, Photo, ReadLimits, read_photo
+from .data.images import Photo, ReadLimits, normalise_pixels, read_photo
 from .devices import configure_threads, resolve_device
 from .draw import cuboid_edges, draw_results
 from .errors import MocaError
@@ -203,22 +203,21 @@ class Prepared:
         return self.boxes.boxes_px
 
 
-@lru_cache(maxsize=1)
-def _input_table() -> np.ndarray:
-    """(1, 256, 3) float32: each channel's 8-bit value -> network input, with `to_model_input`'s float32 arithmetic."""
-    values = torch.arange(256, dtype=torch.float32)[:, None].div(255.0)
-    mean, std = torch.tensor(IMAGENET_MEAN, dtype=torch.float32), torch.tensor(IMAGENET_STD, dtype=torch.float32)
-    return values.sub(mean).div(std).numpy()[None]
+@lru_cache(maxsize=4)
+def _input_table(family) -> np.ndarray:
+    """(1, 256, 3) float32: each channel's 8-bit value -> network input, by `to_model_input`'s own arithmetic."""
+    levels = torch.arange(256, dtype=torch.uint8).view(1, 256, 1).expand(3, 256, 1)
+    return normalise_pixels(levels, family).permute(2, 1, 0).contiguous().numpy()
 
 
-def normalise(boxed: Sequence[np.ndarray]) -> torch.Tensor:
+def normalise(boxed: Sequence[np.ndarray], family) -> torch.Tensor:
     """(size, size, 3) uint8 letterboxes -> (B, 3, size, size) float inputs: data/images.py `to_model_input`'s
-    values (/255, then ImageNet mean and std, in float32), element for element. Looked up from a 256-entry
-    table per channel: one pass over the pixels instead of four float passes (a quarter of the time)."""
+    values (/255, then the backbone family's mean and std, in float32), element for element. Looked up from a
+    256-entry table per channel: one pass over the pixels instead of four float passes (a quarter of the time)."""
     out = torch.empty((len(boxed), 3, *boxed[0].shape[:2]), dtype=torch.float32)
     planes = out.numpy()
     for i, image in enumerate(boxed):
-        for c, plane in enumerate(cv2.split(cv2.LUT(image, _input_table()))):
+        for c, plane in enumerate(cv2.split(cv2.LUT(image, _input_table(family)))):
             planes[i, c] = plane
     return out
 
@@ -377,7 +376,8 @@ class Predictor:
 
     def pixels(self, items: Sequence[Prepared]) -> torch.Tensor:
         """(B, 3, size, size) letterboxed, normalised inputs, as `cache-features` makes them."""
-        return normalise([self.letterbox_photo(it.photo) if it.boxed is None else it.boxed for it in items])
+        return normalise([self.letterbox_photo(it.photo) if it.boxed is None else it.boxed for it in items],
+                         self.backbone.family)
 
     def features(self, pixels: torch.Tensor) -> torch.Tensor:
         """The frozen backbone's patch tokens, one pass for the whole batch."""

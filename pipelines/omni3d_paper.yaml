@@ -162,6 +162,8 @@ compare:
 # letterbox of the prepared artifact (model.input_size) -> (1024, 32, 32) float16 per image (2 MiB); the
 # reference computes fp32 and stores bf16.
 features:
+  backbone_family: dinov3        # model/backbone_families.py: the checkpoints --backbone may be, the layer read,
+                                 # the image normalisation (mean/std); recorded in the store
   batch_size: null               # null: 1 on CPU (no batching gain on few cores), 16 on CUDA
   num_workers: 2                 # decoding/letterboxing processes, overlapped with the forward pass
   dtype: auto                    # autocast: bf16 on CUDA (fp16 without bf16) and on CPUs with native bf16, else fp32

@@ -9,7 +9,8 @@ from safetensors.torch import load_file, save_file
 
 from moca3d_cli.artifacts import sha256_file
 from moca3d_cli.errors import MocaError
-from moca3d_cli.model.backbone import convert_original, load_backbone
+from moca3d_cli.model.backbone import load_backbone
+from moca3d_cli.model.dinov3_checkpoint import convert_original
 from moca3d_cli.model.random_backbone import make_random_original_checkpoint
 
 pytestmark = pytest.mark.usefixtures("one_thread")

@@ -106,11 +106,13 @@ def test_store_layout_and_features_equal_a_direct_forward(single, tiny_ckpt):
     a = reader.attrs
     assert a["checkpoint_sha256"] == backbone.checkpoint_sha256 and a["image_size"] == 512
     assert a["prepared_id"] == read_manifest(prepared)["id"] and a["mean"] == pytest.approx([0.485, 0.456, 0.406])
+    assert a["backbone_family"] == "dinov3" and manifest["params"]["backbone_family"] == "dinov3"
     with h5py.File(out / "features.h5") as f:
         assert f["features"].chunks == (1, 64, 32, 32) and f["features"].compression is None
     root = Path(h5py.File(prepared / SAMPLES_FILE)["/"].attrs["images_root"])
     for i, (w, h) in enumerate(SIZES):
-        x = to_model_input(load_image_rgb(root / reader.file_paths[i]), letterbox(w, h, letterbox_px()))
+        x = to_model_input(load_image_rgb(root / reader.file_paths[i]), letterbox(w, h, letterbox_px()),
+                           backbone.family)
         direct = backbone.features(x[None])[0].numpy().astype(np.float16)
         np.testing.assert_array_equal(reader[i], direct)
 

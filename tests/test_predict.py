@@ -112,7 +112,7 @@ def test_predict_end_to_end(small_pipeline, tiny_model, tmp_path, capsys):
     # in original pixels through the same letterbox.
     lb = letterbox(W, H, read_samples(p.prepared).letterbox_px)
     net = load_backbone(p.backbone, "cpu", "auto")
-    feats = net.features(to_model_input(rgb, lb)[None])
+    feats = net.features(to_model_input(rgb, lb, net.family)[None])
     cached = torch.from_numpy(FeatureReader(p.features)[image_index].astype(np.float32))
     torch.testing.assert_close(feats[0], cached, atol=2e-2, rtol=1e-2)
     model = load_model(tiny_model)

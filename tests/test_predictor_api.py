@@ -266,7 +266,8 @@ def test_pixels_are_cache_features_inputs_with_or_without_a_letterbox_made_ahead
     items = [predictor.prepare(im, [[5, 5, 40, 40]], color="rgb") for im in images]
     ahead = [predictor.prepare(im, [[5, 5, 40, 40]], color="rgb", boxed=predictor.letterbox_photo(it.photo))
              for im, it in zip(images, items, strict=True)]
-    expected = torch.stack([to_model_input(im, letterbox(im.shape[1], im.shape[0], predictor.input_size))
+    expected = torch.stack([to_model_input(im, letterbox(im.shape[1], im.shape[0], predictor.input_size),
+                                           predictor.backbone.family)
                             for im in images])
     assert torch.equal(predictor.pixels(items), expected)
     assert torch.equal(predictor.pixels(ahead), expected)

@@ -33,8 +33,10 @@ FEATURES_FILE = "features.h5"
 FP16_MAX = float(np.finfo(np.float16).max)
 _SHARD_RE = re.compile(r"^features-(\d{5})-of-(\d{5})\.json$")
 # Attributes that must agree between a store and a run resuming or joining it.
-COMPAT_ATTRS = ("backbone", "checkpoint_sha256", "layer", "image_size", "grid", "mean", "std", "letterbox",
-                "prepared_id", "compute_dtype", "num_images", "compression")
+COMPAT_ATTRS = ("backbone", "backbone_family", "checkpoint_sha256", "layer", "image_size", "grid", "mean", "std",
+                "letterbox", "prepared_id", "compute_dtype", "num_images", "compression")
+# What a store made before an attribute was recorded holds: every store before the family was named is DINOv3's.
+LEGACY_ATTRS = {"backbone_family": "dinov3"}
 
 
 def shard_stem(index: int, count: int) -> str:
@@ -61,10 +63,11 @@ def _plain(value):
 
 
 def read_attrs(f: h5py.File) -> dict:
-    return {k: _plain(v) for k, v in f.attrs.items()}
+    return {**LEGACY_ATTRS, **{k: _plain(v) for k, v in f.attrs.items()}}
 
 
 def check_compatible(path: Path, stored: dict, wanted: dict) -> None:
+    stored = {**LEGACY_ATTRS, **stored}
     for key in COMPAT_ATTRS:
         if key in wanted and _plain(stored.get(key)) != _plain(wanted[key]):
             raise MocaError(f"{path}: attribute '{key}' is {stored.get(key)!r} but this run has {wanted[key]!r}; "
@@ -264,7 +267,7 @@ def merge_shards(directory: Path, count: int) -> dict:
             valid.append(f["valid"][...])
         # Relative source name: resolved next to features.h5, so the directory can move.
         layout[start:stop] = h5py.VirtualSource(s["file"], "features", shape=(stop - start, channels) + grid)
-    attrs = {k: v for k, v in first["attrs"].items() if k not in ("row_start", "row_stop")}
+    attrs = {**LEGACY_ATTRS, **{k: v for k, v in first["attrs"].items() if k not in ("row_start", "row_stop")}}
     attrs["num_shards"] = count
     out = directory / FEATURES_FILE
     with atomic_path(out) as tmp, h5py.File(tmp, "w") as f:

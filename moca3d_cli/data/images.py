@@ -1,4 +1,4 @@
-"""Image -> backbone input: decode, letterbox to 512, ImageNet-normalise.
+"""Image -> backbone input: decode, letterbox to 512, normalise with the backbone family's mean and std.
 
 Shared by `cache-features` and `predict`, so cached features and live predictions see the same pixels.
 Two readers: `load_image_rgb` decodes as stored (Omni3D annotations refer to the stored pixels), and
@@ -20,8 +20,6 @@ from ..console import log
 from ..errors import MocaError
 from ..geometry import Letterbox, letterbox, letterbox_image
 
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
 LETTERBOX_RULE = ("scale = size/max(W,H); new = round-half-even(W*scale, H*scale); cv2 INTER_CUBIC up, INTER_AREA "
                   "down; centred black (0,0,0) RGB padding, odd pixel right/bottom; then /255 and ImageNet mean/std")
 
@@ -180,24 +178,29 @@ def _decode(path: Path, flags: int) -> np.ndarray:
     return image
 
 
-def to_model_input(image_rgb: np.ndarray, lb: Letterbox, mean=IMAGENET_MEAN, std=IMAGENET_STD) -> torch.Tensor:
-    """(3, size, size) float32: the letterboxed image, /255, normalised (padding becomes -mean/std)."""
-    boxed = letterbox_image(image_rgb, lb)
-    x = torch.from_numpy(boxed).permute(2, 0, 1).float().div_(255.0)
-    m = torch.tensor(mean, dtype=torch.float32).view(3, 1, 1)
-    s = torch.tensor(std, dtype=torch.float32).view(3, 1, 1)
-    return x.sub_(m).div_(s)
+def normalise_pixels(pixels_u8: torch.Tensor, family) -> torch.Tensor:
+    """(..., 3, H, W) uint8 -> float32: /255, then `family`'s mean and std (model/backbone_families.py)."""
+    m = torch.tensor(family.mean, dtype=torch.float32).view(3, 1, 1)
+    s = torch.tensor(family.std, dtype=torch.float32).view(3, 1, 1)
+    return pixels_u8.float().div_(255.0).sub_(m).div_(s)
+
+
+def to_model_input(image_rgb: np.ndarray, lb: Letterbox, family) -> torch.Tensor:
+    """(3, size, size) float32: the letterboxed image normalised for the backbone `family` (padding becomes
+    -mean/std)."""
+    return normalise_pixels(torch.from_numpy(letterbox_image(image_rgb, lb)).permute(2, 0, 1), family)
 
 
 class LetterboxedImages(torch.utils.data.Dataset):
     """Index -> (index, (3, size, size) input or None, error message); a bad image never stops a DataLoader.
 
     `widths`/`heights` are the sizes the annotations were made for: a decoded image of another size
-    is reported, because every target was letterboxed with the recorded size.
+    is reported, because every target was letterboxed with the recorded size. `family`: the backbone's
+    (its mean and std).
     """
 
-    def __init__(self, paths: list[Path], widths: np.ndarray, heights: np.ndarray, size: int):
-        self.paths, self.widths, self.heights, self.size = paths, widths, heights, size
+    def __init__(self, paths: list[Path], widths: np.ndarray, heights: np.ndarray, size: int, family):
+        self.paths, self.widths, self.heights, self.size, self.family = paths, widths, heights, size, family
 
     def __len__(self) -> int:
         return len(self.paths)
@@ -210,7 +213,7 @@ class LetterboxedImages(torch.utils.data.Dataset):
             if image.shape[1] != w or image.shape[0] != h:
                 raise MocaError(f"{path}: decoded size {image.shape[1]}x{image.shape[0]} differs from the "
                                 f"annotation's width x height {w}x{h}")
-            return index, to_model_input(image, letterbox(w, h, self.size)), ""
+            return index, to_model_input(image, letterbox(w, h, self.size), self.family), ""
         except MocaError as exc:
             return index, None, str(exc)
 

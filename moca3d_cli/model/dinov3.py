@@ -1,7 +1,7 @@
 """DINOv3 ViT in plain torch, for original `.pth` checkpoints: no `transformers` import (seconds of start-up).
 
 The same computation as transformers' `DINOv3ViTModel` in eval mode (its state-dict names too, so
-`backbone.convert_original` feeds either): patch embedding, CLS + register tokens, pre-norm blocks
+`dinov3_checkpoint.convert_original` feeds either): patch embedding, CLS + register tokens, pre-norm blocks
 with 2D RoPE on the patch tokens' queries and keys, layerscale, MLP or SwiGLU, final LayerNorm.
 The RoPE coordinate augmentation is a training-time device and is left out: the backbone is frozen.
 """
@@ -21,7 +21,7 @@ _ACTIVATIONS = {"gelu": F.gelu, "silu": F.silu}
 
 @dataclass(frozen=True)
 class DINOv3Config:
-    """The architecture, as `backbone.original_config` reads it from a checkpoint (transformers' field names)."""
+    """The architecture, as `dinov3_checkpoint.original_config` reads it (transformers' field names)."""
 
     hidden_size: int
     num_hidden_layers: int

@@ -66,7 +66,7 @@ class PretrainNet(nn.Module):
 
 
 def to_original_state_dict(vit, dtype: torch.dtype = torch.float32) -> dict[str, torch.Tensor]:
-    """transformers DINOv3ViTModel -> the original hub layout (`backbone.convert_original`'s inverse)."""
+    """transformers DINOv3ViTModel -> the original hub layout (`dinov3_checkpoint.convert_original`'s inverse)."""
     cfg = vit.config
     sd = {k: v.detach().cpu() for k, v in vit.state_dict().items()}
     d = cfg.hidden_size

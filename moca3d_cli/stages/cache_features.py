@@ -39,12 +39,13 @@ from ..data.features import (
     to_float16,
     write_shard_manifest,
 )
-from ..data.images import IMAGENET_MEAN, IMAGENET_STD, LETTERBOX_RULE, LetterboxedImages, collate_images, worker_init
+from ..data.images import LETTERBOX_RULE, LetterboxedImages, collate_images, worker_init
 from ..data.paths import image_paths
 from ..data.samples import SAMPLES_FILE, read_samples
 from ..data.workers import exit_with
 from ..errors import MocaError
-from ..model.backbone import LAYER, dtype_name, load_backbone
+from ..model.backbone import dtype_name, load_backbone
+from ..model.backbone_families import DEFAULT_FAMILY, FamilyName
 
 CUDA_BATCH = 16
 MERGE_LOCK = ".merge.lock"
@@ -62,6 +63,8 @@ class FeaturesConfig:
     compression: Literal["none", "lzf", "gzip"]
     skip_bad_images: bool
     device: Optional[str]
+    # model/backbone_families.py: which checkpoints --backbone may be, the layer read, the normalisation
+    backbone_family: FamilyName = DEFAULT_FAMILY
 
 
 def parse_shard(text: str | None) -> tuple[int, int] | None:
@@ -105,9 +108,10 @@ def _attrs(backbone, prepared_manifest: dict, cfg: FeaturesConfig, samples) -> d
                         f"not a multiple of the backbone's patch size {backbone.patch_size}")
     grid = samples.letterbox_px // backbone.patch_size
     return {
-        "schema": 1, "backbone": backbone.name, "backbone_format": backbone.source_format,
-        "checkpoint_sha256": backbone.checkpoint_sha256, "layer": LAYER, "image_size": samples.letterbox_px,
-        "patch_size": backbone.patch_size, "grid": [grid, grid], "mean": list(IMAGENET_MEAN), "std": list(IMAGENET_STD),
+        "schema": 1, "backbone": backbone.name, "backbone_family": backbone.family.name,
+        "backbone_format": backbone.source_format, "checkpoint_sha256": backbone.checkpoint_sha256,
+        "layer": backbone.family.layer, "image_size": samples.letterbox_px, "patch_size": backbone.patch_size,
+        "grid": [grid, grid], "mean": list(backbone.family.mean), "std": list(backbone.family.std),
         "letterbox": LETTERBOX_RULE, "prepared_id": prepared_manifest["id"],
         "compute_dtype": dtype_name(backbone.dtype),
         "num_images": samples.num_images, "compression": cfg.compression,
@@ -116,7 +120,8 @@ def _attrs(backbone, prepared_manifest: dict, cfg: FeaturesConfig, samples) -> d
 
 def _params(attrs: dict, skip_bad_images: bool) -> dict:
     """What decides the content of the store (not device, batch size, workers or sharding)."""
-    keep = ("backbone", "layer", "image_size", "mean", "std", "letterbox", "compute_dtype", "compression")
+    keep = ("backbone", "backbone_family", "layer", "image_size", "mean", "std", "letterbox", "compute_dtype",
+            "compression")
     return {**{k: attrs[k] for k in keep}, "skip_bad_images": skip_bad_images}
 
 
@@ -244,7 +249,7 @@ def _load_net(backbone_path: Path, cfg: FeaturesConfig):
     device = cfg.device
     if device is None and "LOCAL_RANK" in os.environ and torch.cuda.is_available():
         device = f"cuda:{os.environ['LOCAL_RANK']}"
-    net = load_backbone(backbone_path, device, cfg.dtype)
+    net = load_backbone(backbone_path, device, cfg.dtype, cfg.backbone_family)
     batch_size = cfg.batch_size or (CUDA_BATCH if net.device.type == "cuda" else 1)
     log(f"backbone {net.name} ({net.source_format}, sha256 {net.checkpoint_sha256[:12]}) on {net.device}, "
         f"{dtype_name(net.dtype)}, batch {batch_size}")
@@ -325,7 +330,7 @@ def _compute(store_path: Path, net, samples, paths: list[Path], start: int, stop
              cfg: FeaturesConfig) -> dict:
     pending = pending_rows(store_path, stop - start)
     dataset = LetterboxedImages(paths, samples.width[start:stop], samples.height[start:stop],
-                                samples.letterbox_px)
+                                samples.letterbox_px, net.family)
     loader = torch.utils.data.DataLoader(
         dataset, batch_sampler=_batches(pending, batch_size), collate_fn=collate_images, num_workers=cfg.num_workers,
         worker_init_fn=functools.partial(_worker_init, os.getpid()) if cfg.num_workers else None,

@@ -29,11 +29,12 @@ import torch.nn.functional as F
 
 from ..artifacts import atomic_path, sha256_file, shipped_file, write_atomic
 from ..console import log, progress_bar
-from ..data.images import IMAGENET_MEAN, IMAGENET_STD, load_image_rgb
+from ..data.images import load_image_rgb, normalise_pixels
 from ..data.synth_scenes import OMNI3D_DIR, SynthConfig, write_synth
 from ..errors import MocaError
 from ..geometry import letterbox, letterbox_image
 from ..geometry.surface_maps import NUM_CHANNELS, channel_slices, scene_targets
+from ..model.backbone_families import DINOV3
 from ..recipe_loader import load_sections
 
 RECIPE = "demo"
@@ -123,10 +124,9 @@ def build_arrays(cfg: PretrainConfig, root: Path) -> tuple[torch.Tensor, torch.T
 
 
 def normalise(pixels_u8: torch.Tensor) -> torch.Tensor:
-    """uint8 letterboxed batch -> the backbone input (as data/images.to_model_input)."""
-    mean = torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)
-    std = torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
-    return (pixels_u8.float() / 255.0 - mean) / std
+    """uint8 letterboxed batch -> the backbone input: the ViT is written in DINOv3's layout and read back as
+    one, so it is trained on DINOv3's normalisation."""
+    return normalise_pixels(pixels_u8, DINOV3)
 
 
 def dense_loss(pred: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:

@@ -26,10 +26,15 @@ the total is instance-weighted, not a mean of dataset means. A per-instance valu
 finite or above ABSURD (a prediction at 1e300, a NaN model) is left out of that metric's mean and
 counted in the block's `n_invalid[metric]`, never silently. IoU3D keeps the reference's rule: an
 invalid box scores 0 and stays in the mean; `n_invalid["iou3d"]` counts those boxes.
+
+A metric is one entry of METRIC_TABLE: how it is computed from the matched errors and pooled, its
+name, and the views that show it (eval's table and plots, compare's tables, validation's columns,
+the demo's table), which all read it from there.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -39,16 +44,48 @@ from .geometry.cuboid import linear_assignment, pairwise_distances, rectify_cubo
 from .geometry.iou3d import box3d_overlap, box3d_validity, box3d_vertex_order
 from .geometry.letterbox import PAPER_FRAME_PX
 
+# The views a metric can be shown in (Metric.views); compare's tables are Metric.paper_table.
+EVAL = "eval"              # eval's printed table, table.txt and the summary tables of report.html (and compare's)
+PLOTS = "plots"            # eval's plots/: the error histograms and the per-dataset bars
+WORST = "worst"            # report.html's galleries of the worst instances (ranked by it, captioned with it)
+DEMO = "demo"              # the demo's final table
+VAL = "val"                # validation: results.csv's val_<key>_<weights> columns
+CUBE_VAL = "cube_val"      # validation of MoCA3D-Cube's box: val_cube_<key>_<weights>
+NHD_THRESHOLDS = (0.05, 0.1, 0.2, 0.5, 1.0, 2.0)
+
+
+@dataclass(frozen=True)
+class Matched:
+    """N instances' errors after matching, from which every per-instance metric is computed."""
+
+    uv_px512: np.ndarray        # (N, 8) 2D distance of each GT corner to its Hungarian match, 512 frame
+    naive_uv_px512: np.ndarray  # (N, 8) 2D distance of prediction i to GT i, 512 frame
+    dz_m: np.ndarray            # (N, 8) |Δz| of each GT corner's 2D match
+    gt_z_m: np.ndarray          # (N, 8) GT depth, clamped at MIN_DEPTH_M
+    scale: np.ndarray           # (N,) 512-frame pixels per original-image pixel
+    nhd: np.ndarray             # (N,) NHD's mean form
+    iou3d: np.ndarray           # (N,) IoU3D, NaN where either box is invalid
+
 
 @dataclass(frozen=True)
 class Metric:
-    """A per-instance metric's name as eval, the report, compare, training logs and the demo print it."""
+    """A per-instance metric: how it is computed and pooled, its name, and the views that show it."""
 
     key: str
     label: str                  # as the paper names it
     unit: str                   # short, for table headers ("" for a ratio)
     unit_text: str              # in words, for plot axes
     higher_is_better: bool
+    of: Callable[[Matched], np.ndarray]     # the (N,) values
+    views: frozenset = frozenset()
+    paper_table: int = 0        # compare's Table 1 (projected corners) or 2 (3D boxes); 0: in neither
+    paper_unit: str | None = None   # the unit as the paper's tables print it, where not `unit`
+    decimals: int = 3           # compare's fixed decimals
+    pooled_max: bool = False    # pooled() also gives <key>_max
+    at_most: tuple = ()         # pooled() also gives <key>_le_<t>, the fraction of instances at most t
+    table_at_most: tuple = ()   # those of `at_most` eval's table shows, right after the metric
+    zero_frac: bool = False     # pooled() also gives <key>_zero_frac, the fraction of instances at 0
+    bound: float | None = None  # the largest value it can take (a plot's range), if any
 
     def column(self, sep: str = "\n") -> str:
         return f"{self.label}{sep}{self.unit}" if self.unit else self.label
@@ -60,19 +97,26 @@ class Metric:
         return "↑" if self.higher_is_better else "↓"
 
 
-# The one table of metric names, labels and directions (the letterbox's pixels are px512 by the paper's frame).
+# The one table of metrics: a new one is one entry here, and every view that names it shows it.
+# The letterbox's pixels are px512 by the paper's frame.
 METRIC_TABLE = {m.key: m for m in (
-    Metric("pag_uv_px512", "PAG_uv", "px512", "512-letterbox px", False),
-    Metric("pag_uv_px", "PAG_uv", "px", "image px", False),
-    Metric("pag_uv_naive_px512", "PAG_uv naive", "px512", "512-letterbox px", False),
-    Metric("pag_d_pct", "PAG_d", "%", "%", False),
-    Metric("depth_abs_m", "|Δz|", "m", "m", False),
-    Metric("nhd", "NHD", "", "", False),
-    Metric("nhd_sum", "NHD sum", "", "", False),
-    Metric("iou3d", "IoU3D", "", "", True),
+    Metric("pag_uv_px512", "PAG_uv", "px512", "512-letterbox px", False, lambda e: e.uv_px512.mean(axis=1),
+           frozenset({EVAL, PLOTS, WORST, DEMO, VAL}), paper_table=1, paper_unit="px", decimals=2),
+    Metric("pag_uv_px", "PAG_uv", "px", "image px", False, lambda e: e.uv_px512.mean(axis=1) / e.scale,
+           frozenset({EVAL, DEMO})),
+    Metric("pag_uv_naive_px512", "PAG_uv naive", "px512", "512-letterbox px", False,
+           lambda e: e.naive_uv_px512.mean(axis=1)),
+    Metric("pag_d_pct", "PAG_d", "%", "%", False, lambda e: 100.0 * (e.dz_m / e.gt_z_m).mean(axis=1),
+           frozenset({EVAL, PLOTS, DEMO, VAL}), paper_table=1, decimals=2),
+    Metric("depth_abs_m", "|Δz|", "m", "m", False, lambda e: e.dz_m.mean(axis=1), frozenset({EVAL})),
+    Metric("nhd", "NHD", "", "", False, lambda e: e.nhd, frozenset({EVAL, PLOTS, DEMO, VAL, CUBE_VAL}),
+           paper_table=2, pooled_max=True, at_most=NHD_THRESHOLDS, table_at_most=(0.1,)),
+    Metric("nhd_sum", "NHD (sum)", "", "", False, lambda e: 8.0 * e.nhd, paper_table=2),
+    Metric("iou3d", "IoU3D", "", "", True, lambda e: np.where(np.isnan(e.iou3d), 0.0, np.minimum(e.iou3d, 1.0)),
+           frozenset({EVAL, PLOTS, WORST, DEMO, VAL, CUBE_VAL}), paper_table=2, pooled_max=True, zero_frac=True,
+           bound=1.0),
 )}
 METRICS = tuple(METRIC_TABLE)
-NHD_THRESHOLDS = (0.05, 0.1, 0.2, 0.5, 1.0, 2.0)
 MIN_DEPTH_M = 1e-3
 # Larger per-instance errors (px, %, m, diagonals) are no measurement: no image-scale predictor is
 # that far off unless it is broken, and a few such values would overflow or swamp a mean.
@@ -80,8 +124,13 @@ ABSURD = 1e15
 CUBOID_TOL_DEG = 1.0
 
 
-def nhd_threshold_key(t: float) -> str:
-    return f"nhd_le_{t:g}"
+def shown(view: str) -> list[Metric]:
+    """The metrics `view` shows, in the table's order (read when called, so that the table is the one place)."""
+    return [m for m in METRIC_TABLE.values() if view in m.views]
+
+
+def at_most_key(key: str, t: float) -> str:
+    return f"{key}_le_{t:g}"
 
 
 def unproject_letterboxed(uv_px512: np.ndarray, depth_m: np.ndarray, K: np.ndarray,
@@ -164,7 +213,7 @@ def instance_metrics(pred_uv_px512: np.ndarray, pred_depth_m: np.ndarray, gt_uv_
     (N, 8, 3) in Omni3D vertex order. Whatever `frame_px`, the `*_px512` metrics are measured after
     scaling to the paper's 512×512 frame, so a model run at 256 is scored on the paper's scale.
 
-    Returns each name in METRICS as an (N,) array, plus `match_uv` (N, 8) (GT corner i ↔ predicted
+    Returns each metric of METRIC_TABLE as an (N,) array, plus `match_uv` (N, 8) (GT corner i ↔ predicted
     corner match_uv[i]), `match_3d` (N, 8) (GT vertex i ↔ predicted corner match_3d[i]),
     `pred_points_cam` (N, 8, 3) the unprojected corners, `pred_cuboid_cam` (N, 8, 3) the rectified
     box (Omni3D order), and `iou3d_valid` (N,) / `iou3d_invalid_reason` (N,) for that box vs GT.
@@ -178,37 +227,21 @@ def instance_metrics(pred_uv_px512: np.ndarray, pred_depth_m: np.ndarray, gt_uv_
     pred_z = np.asarray(pred_depth_m, dtype=np.float64)
     gt_z = np.maximum(np.asarray(gt_depth_m, dtype=np.float64), MIN_DEPTH_M)
     gt_box = np.asarray(gt_bbox3d_cam, dtype=np.float64)
-    scale = np.asarray(letterbox, dtype=np.float64)[:, 0]
 
     cost_uv = pairwise_distances(gt_uv, pred_uv)
     match_uv = linear_assignment(cost_uv)
-    dist_uv = np.take_along_axis(cost_uv, match_uv[..., None], axis=2)[..., 0]
-    naive_uv = np.linalg.norm(pred_uv - gt_uv, axis=-1)
-    dz = np.abs(_gather(pred_z, match_uv) - gt_z)
-
     points = unproject_letterboxed(pred_uv, pred_z, K, letterbox)
     box_rows = np.zeros(len(points), dtype=bool) if pred_box_cam is None else (
         np.ones(len(points), dtype=bool) if is_box is None else np.asarray(is_box, dtype=bool))
     match_3d, nhd = _nhd(gt_box, points)
-
     cuboid, iou, valid, reason = _cuboid_iou(points, gt_box, pred_box_cam, box_rows, reference_yaw, cuboid_tol_deg)
-
-    return {
-        "pag_uv_px512": dist_uv.mean(axis=1),
-        "pag_uv_px": dist_uv.mean(axis=1) / scale,
-        "pag_uv_naive_px512": naive_uv.mean(axis=1),
-        "pag_d_pct": 100.0 * (dz / gt_z).mean(axis=1),
-        "depth_abs_m": dz.mean(axis=1),
-        "nhd": nhd,
-        "nhd_sum": 8.0 * nhd,
-        "iou3d": np.where(np.isnan(iou), 0.0, np.minimum(iou, 1.0)),
-        "match_uv": match_uv,
-        "match_3d": match_3d,
-        "pred_points_cam": points,
-        "pred_cuboid_cam": cuboid,
-        "iou3d_valid": valid,
-        "iou3d_invalid_reason": reason.astype(str),
-    }
+    matched = Matched(uv_px512=np.take_along_axis(cost_uv, match_uv[..., None], axis=2)[..., 0],
+                      naive_uv_px512=np.linalg.norm(pred_uv - gt_uv, axis=-1),
+                      dz_m=np.abs(_gather(pred_z, match_uv) - gt_z), gt_z_m=gt_z, scale=letterbox[:, 0], nhd=nhd,
+                      iou3d=iou)
+    return {**{m.key: m.of(matched) for m in METRIC_TABLE.values()},
+            "match_uv": match_uv, "match_3d": match_3d, "pred_points_cam": points, "pred_cuboid_cam": cuboid,
+            "iou3d_valid": valid, "iou3d_invalid_reason": reason.astype(str)}
 
 
 def invalid_values(values: np.ndarray) -> np.ndarray:
@@ -221,35 +254,30 @@ def invalid_values(values: np.ndarray) -> np.ndarray:
 def pooled(values: dict, rows: np.ndarray | None = None) -> dict:
     """Means over instances of each metric (those in `rows`, default all) with medians and rates.
 
-    Keys: `n`; each metric's mean and `<metric>_median`; `nhd_max`, `iou3d_max`;
-    `nhd_le_<t>` for t in NHD_THRESHOLDS (fraction of all n instances); `iou3d_zero_frac`;
+    Keys: `n`; each metric's mean and `<metric>_median`; where its entry asks, `<metric>_max`,
+    `<metric>_le_<t>` (fraction of all n instances at most t: `nhd_le_<t>` for t in NHD_THRESHOLDS)
+    and `<metric>_zero_frac` (`iou3d_zero_frac`);
     `iou3d_invalid` (instances whose rectified or GT box is not a valid hexahedron, or whose
     predicted box is not a cuboid); `n_invalid` {metric: instances left out of its mean (module
     docstring)}. A mean over no valid instance is NaN (null in metrics.json).
     """
     sel = slice(None) if rows is None else rows
     out: dict = {"n": int(np.asarray(values["nhd"])[sel].shape[0])}
-    n_invalid = {}
-    for key in METRICS:
-        v = np.asarray(values[key], dtype=np.float64)[sel]
-        bad = invalid_values(v)
-        v = v[~bad]
-        n_invalid[key] = int(bad.sum())
+    n = out["n"] if out["n"] else float("nan")       # no instance (all missed): no rate either
+    table = list(METRIC_TABLE.values())
+    every = {m.key: np.asarray(values[m.key], dtype=np.float64)[sel] for m in table}
+    ok = {key: v[~invalid_values(v)] for key, v in every.items()}
+    for key, v in ok.items():
         out[key] = float(v.mean()) if v.size else float("nan")
         out[f"{key}_median"] = float(np.median(v)) if v.size else float("nan")
-    nhd = np.asarray(values["nhd"], dtype=np.float64)[sel]
-    iou = np.asarray(values["iou3d"], dtype=np.float64)[sel]
-    n = out["n"] if out["n"] else float("nan")       # no instance (all missed): no rate either
-    nhd_ok = nhd[~invalid_values(nhd)]
-    out["nhd_max"] = float(nhd_ok.max()) if nhd_ok.size else float("nan")
-    iou_ok = iou[~invalid_values(iou)]
-    out["iou3d_max"] = float(iou_ok.max()) if iou_ok.size else float("nan")
-    for t in NHD_THRESHOLDS:
-        out[nhd_threshold_key(t)] = float((nhd <= t).sum() / n)
-    out["iou3d_zero_frac"] = float((iou == 0).sum() / n)
+    for m in (m for m in table if m.pooled_max):
+        out[f"{m.key}_max"] = float(ok[m.key].max()) if ok[m.key].size else float("nan")
+    for m in table:
+        out.update({at_most_key(m.key, t): float((every[m.key] <= t).sum() / n) for t in m.at_most})
+    for m in (m for m in table if m.zero_frac):
+        out[f"{m.key}_zero_frac"] = float((every[m.key] == 0).sum() / n)
     out["iou3d_invalid"] = int((~np.asarray(values["iou3d_valid"], dtype=bool)[sel]).sum())
-    n_invalid["iou3d"] = out["iou3d_invalid"]
-    out["n_invalid"] = n_invalid
+    out["n_invalid"] = {key: int(every[key].size - v.size) for key, v in ok.items()} | {"iou3d": out["iou3d_invalid"]}
     return out
 
 

@@ -9,7 +9,7 @@ from scipy.spatial.transform import Rotation
 
 from moca3d_cli.geometry import linear_assignment, project, rectify_cuboid
 from moca3d_cli.geometry.cuboid import TEMPLATE_SIGNS, kabsch_cuboid
-from moca3d_cli.metrics import METRICS, NHD_THRESHOLDS, instance_metrics, nhd_threshold_key, pooled, summarize
+from moca3d_cli.metrics import METRICS, NHD_THRESHOLDS, at_most_key, instance_metrics, pooled, summarize
 
 
 def metric_cases(reference):
@@ -146,11 +146,11 @@ def test_pooling_is_instance_weighted():
     assert total["n"] == 4 and kitti["n"] == 3
     assert total["pag_uv_px512"] == pytest.approx(4.0)                 # not (2 + 10) / 2
     assert kitti["pag_uv_px512_median"] == pytest.approx(2.0)
-    assert total[nhd_threshold_key(0.05)] == 0.25 and total[nhd_threshold_key(0.5)] == 0.5
-    assert total[nhd_threshold_key(2)] == 0.75
+    assert total[at_most_key("nhd", 0.05)] == 0.25 and total[at_most_key("nhd", 0.5)] == 0.5
+    assert total[at_most_key("nhd", 2)] == 0.75
     assert total["iou3d_zero_frac"] == 0.5 and total["iou3d_invalid"] == 1
     assert total["nhd_max"] == 3.0
-    for key in list(METRICS) + ["n"] + [nhd_threshold_key(t) for t in NHD_THRESHOLDS]:
+    for key in list(METRICS) + ["n"] + [at_most_key("nhd", t) for t in NHD_THRESHOLDS]:
         assert key in total
     assert pooled(values, np.array([False, False, False, True]))["pag_d_pct"] == 10.0
 

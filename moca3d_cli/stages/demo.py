@@ -38,7 +38,7 @@ from ..console import PlainTable, log, print_table
 from ..data.samples import read_samples
 from ..data.synth_scenes import OMNI3D_DIR, SynthConfig, write_synth
 from ..errors import MocaError
-from ..metrics import METRIC_TABLE
+from ..metrics import DEMO, shown
 from ..model.backbone import make_random_original_checkpoint
 from ..recipe_loader import load_sections, unknown_name
 from .demo_model import shipped_model
@@ -113,8 +113,7 @@ def _pick_image(prepared: Path) -> tuple[Path, np.ndarray, np.ndarray]:
 
 def _final_table(metrics: dict, shipped: dict | None, timings: dict):
     table = PlainTable(title=f"moca3d demo — test split, {metrics['total']['n']} boxes")
-    cols = [(k, f"{METRIC_TABLE[k].column(' ')} {METRIC_TABLE[k].arrow()}")
-            for k in ("pag_uv_px512", "pag_uv_px", "pag_d_pct", "nhd", "iou3d")]
+    cols = [(m.key, f"{m.column(' ')} {m.arrow()}") for m in shown(DEMO)]
     table.add_column("predictor")
     for _, label in cols:
         table.add_column(label, justify="right")

@@ -5,10 +5,11 @@ in %), Table 2 the 3D ones (NHD in the form `compare.nhd` names: mean, or the pa
 8× the mean; IoU3D), and Table 3, when the runs were scored with `eval --ap`, Omni3D's AP2D, AP3D,
 AP3D@25 and AP3D@50 (%). Every header names its metric, its unit and its direction (↓ lower is
 better, ↑ higher); each metric has its fixed decimals (px and % 2, NHD and IoU3D 3, AP 2), the CSV
-its full precision. Columns are the sources under the names the data has (in the paper's order:
-KITTI, nuScenes, Objectron, ARKitScenes, SUN RGB-D, Hypersim, a synthetic `Syn<Name>` beside its
-name; others after them) and the total, then each run's coverage (instances scored, GT missed
-in the sources it scored, extra detections); rows the runs' models (their checkpoint or
+its full precision; a metric's table, unit and decimals are its entry in metrics.METRIC_TABLE.
+Columns are the sources under the names the data has (in the paper's order: KITTI, nuScenes,
+Objectron, ARKitScenes, SUN RGB-D, Hypersim, a synthetic `Syn<Name>` beside its name; others after
+them) and the total, then each run's coverage (instances scored, GT missed in the sources it
+scored, extra detections); rows the runs' models (their checkpoint or
 predictions file name, or `--label`; a Cube checkpoint adds its box row) and the baselines, shown
 for context and never ranked. The best value of a column is bold, the second underlined (`<u>` in
 Markdown, `\\underline` in LaTeX), among the runs that scored the column's full instance set: a run
@@ -71,19 +72,25 @@ class Column:
         return f"{self.label} ({self.unit}) {self.arrow}" if self.unit else f"{self.label} {self.arrow}"
 
 
-def _metric(key: str, unit: str, decimals: int, label: str | None = None) -> Column:
-    m = METRIC_TABLE[key]
-    return Column(key, label or m.label, unit, m.higher_is_better, decimals)
-
-
 AP_COLUMNS = [Column(k, k, "%", True, 2, ap=True) for k in ("AP2D", "AP3D", "AP3D@25", "AP3D@50")]
+# The paper's tables by Metric.paper_table, and the metric of each form `compare.nhd` names.
+PAPER_TABLES = {1: "Table 1: Projected corners", 2: "Table 2: 3D boxes"}
+NHD_FORMS = {"mean": "nhd", "sum": "nhd_sum"}
+
+
+def paper_metrics(nhd: str | None = None) -> list[tuple[int, Column]]:
+    """(paper table, column) of each metric the paper's tables hold; NHD only in the form `nhd` names, or both."""
+    left_out = set(NHD_FORMS.values()) - {NHD_FORMS[nhd]} if nhd else set()
+    return [(m.paper_table, Column(m.key, m.label, m.unit if m.paper_unit is None else m.paper_unit,
+                                   m.higher_is_better, m.decimals))
+            for m in METRIC_TABLE.values() if m.paper_table and m.key not in left_out]
 
 
 def tables(nhd: str = "mean", ap: bool = False) -> dict[str, list[Column]]:
     """The tables by title: Table 1 and 2, and Table 3 (AP) with `ap`; NHD in the form `nhd` names."""
-    nhd_column = _metric("nhd", "", 3) if nhd == "mean" else _metric("nhd_sum", "", 3, "NHD (sum)")
-    out = {"Table 1: Projected corners": [_metric("pag_uv_px512", "px", 2), _metric("pag_d_pct", "%", 2)],
-           "Table 2: 3D boxes": [nhd_column, _metric("iou3d", "", 3)]}
+    held = paper_metrics(nhd)
+    out = {title: [c for k, c in held if k == number] for number, title in PAPER_TABLES.items()}
+    out = {title: cols for title, cols in out.items() if cols}
     if ap:
         out["Table 3: Omni3D detection AP"] = AP_COLUMNS
     return out
@@ -416,8 +423,7 @@ def csv_text(rows: list[Row]) -> str:
     """Long form: one line per model and source (and Total) with every table metric at full precision (NHD
     in both forms, the AP columns where the run has them) and counts."""
     buf = io.StringIO()
-    cols = [_metric("pag_uv_px512", "px", 2), _metric("pag_d_pct", "%", 2), _metric("nhd", "", 3),
-            _metric("nhd_sum", "", 3), _metric("iou3d", "", 3), *AP_COLUMNS]
+    cols = [c for _, c in paper_metrics()] + AP_COLUMNS
     writer = csv.writer(buf, lineterminator="\n")
     writer.writerow(["model", "run", "source", "baseline", "n", "n_missed", "n_extra", *(c.key for c in cols)])
     for r in rows:

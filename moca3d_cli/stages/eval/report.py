@@ -19,15 +19,20 @@ import numpy as np
 from ... import artifacts
 from ...console import PlainTable
 from ...data.samples import Samples
-from ...metrics import METRIC_TABLE, METRICS, nhd_threshold_key
+from ...metrics import EVAL, METRIC_TABLE, PLOTS, WORST, at_most_key, shown
 
 # Per-instance arrays written to predictions.h5 besides the metrics themselves.
 INSTANCE_ARRAYS = ("match_uv", "match_3d", "pred_points_cam", "pred_cuboid_cam", "iou3d_valid")
-# Columns of the printed and HTML tables: summary key, label.
-TABLE_COLUMNS = [("n", "n"), *[(k, METRIC_TABLE[k].column()) for k in ("pag_uv_px512", "pag_uv_px", "pag_d_pct",
-                                                                        "depth_abs_m", "nhd")],
-                 (nhd_threshold_key(0.1), "NHD\n≤0.1"), ("iou3d", METRIC_TABLE["iou3d"].column())]
-WORST = 12
+WORST_SHOWN = 12
+
+
+def table_columns() -> list[tuple[str, str]]:
+    """Columns of the printed and HTML tables (summary key, label): n, then the metrics eval shows, each
+    followed by the rates at most a threshold that its entry shows."""
+    out = [("n", "n")]
+    for m in shown(EVAL):
+        out += [(m.key, m.column()), *[(at_most_key(m.key, t), f"{m.label}\n≤{t:g}") for t in m.table_at_most]]
+    return out
 
 
 def json_safe(obj):
@@ -74,7 +79,7 @@ def _invalid_cell(block: dict) -> str:
 
 def table(title: str, summary: dict):
     out = PlainTable(title=title)
-    heads = TABLE_COLUMNS + _extra_columns(summary)
+    heads = table_columns() + _extra_columns(summary)
     out.add_column("dataset", overflow="fold")
     for _, label in heads:
         out.add_column(label, justify="right", overflow="fold")
@@ -120,26 +125,28 @@ def write_h5(path: Path, samples: Samples, scored: dict) -> None:
             g = f.create_group(name)
             g.create_dataset("pred_corners_px512", data=s.pred_uv_px512)
             g.create_dataset("pred_depth_m", data=s.pred_depth_m)
-            for key in METRICS + INSTANCE_ARRAYS:
+            for key in (*METRIC_TABLE, *INSTANCE_ARRAYS):
                 g.create_dataset(key, data=s.values[key])
             g.create_dataset("iou3d_invalid_reason", data=s.values["iou3d_invalid_reason"].astype(object),
                              dtype=h5py.string_dtype("utf-8"))
 
 
-_SHOWN = [(k, METRIC_TABLE[k].axis()) for k in ("pag_uv_px512", "pag_d_pct", "nhd", "iou3d")]
-
-
 def _histograms(path: Path, scored: dict) -> None:
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(2, 2, figsize=(10, 7))
-    for ax, (key, label) in zip(axes.ravel(), _SHOWN, strict=True):
-        values = {name: s.values[key][np.isfinite(s.values[key])] for name, s in scored.items()}
+    metrics = shown(PLOTS)
+    rows = math.ceil(len(metrics) / 2)
+    fig, axes = plt.subplots(rows, 2, figsize=(10, 3.5 * rows), squeeze=False)
+    for ax in axes.ravel()[len(metrics):]:
+        ax.set_visible(False)
+    for ax, m in zip(axes.ravel(), metrics, strict=False):
+        values = {name: s.values[m.key][np.isfinite(s.values[m.key])] for name, s in scored.items()}
         # one range for all predictors (the 99th percentile of the largest), so the bars compare
-        hi = 1.0 if key == "iou3d" else max([np.percentile(v, 99) for v in values.values() if v.size] + [1e-9])
+        hi = m.bound if m.bound is not None else max([np.percentile(v, 99) for v in values.values() if v.size]
+                                                      + [1e-9])
         for name, v in values.items():
             ax.hist(np.clip(v, 0, hi), bins=50, range=(0, hi), alpha=0.6, label=name)
-        ax.set_xlabel(label)
+        ax.set_xlabel(m.axis())
         ax.set_ylabel("instances")
         ax.legend()
     fig.tight_layout()
@@ -151,14 +158,15 @@ def _per_dataset(path: Path, summaries: dict) -> None:
     import matplotlib.pyplot as plt
 
     names = list(next(iter(summaries.values()))["datasets"]) + ["TOTAL"]
-    fig, axes = plt.subplots(1, 4, figsize=(16, 4))
+    metrics = shown(PLOTS)
+    fig, axes = plt.subplots(1, len(metrics), figsize=(4 * len(metrics), 4), squeeze=False)
     width = 0.8 / len(summaries)
-    for ax, (key, label) in zip(axes, _SHOWN, strict=True):
+    for ax, m in zip(axes[0], metrics, strict=True):
         for i, (pred, summary) in enumerate(summaries.items()):
             bars = [summary["datasets"][n] if n != "TOTAL" else summary["total"] for n in names]
-            ax.bar(np.arange(len(names)) + i * width, [b[key] for b in bars], width, label=pred)
+            ax.bar(np.arange(len(names)) + i * width, [b[m.key] for b in bars], width, label=pred)
         ax.set_xticks(np.arange(len(names)) + width * (len(summaries) - 1) / 2, names, rotation=30, ha="right")
-        ax.set_title(label)
+        ax.set_title(m.axis())
         ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=100)
@@ -195,7 +203,7 @@ def file_data_uri(path: Path) -> str:
 
 
 def html_summary_table(summary: dict) -> str:
-    heads = TABLE_COLUMNS + _extra_columns(summary)
+    heads = table_columns() + _extra_columns(summary)
     head = "".join(f"<th>{html.escape(label.replace(chr(10), ' '))}</th>" for _, label in heads)
     body = []
     for name, block in blocks(summary):
@@ -262,9 +270,9 @@ def _worst_figures(samples: Samples, rows: np.ndarray, scored_one, key: str, lar
     order = np.argsort(np.where(np.isfinite(v), -v if largest else v, -np.inf if largest else np.inf),
                        kind="stable")
     figures = []
-    for i in rows[order[:WORST]]:
-        caption = (f"ann {int(samples.ann_id[i])}: PAG_uv {scored_one.values['pag_uv_px512'][i]:.3g} px512, "
-                   f"IoU3D {scored_one.values['iou3d'][i]:.3g}")
+    for i in rows[order[:WORST_SHOWN]]:
+        caption = f"ann {int(samples.ann_id[i])}: " + ", ".join(
+            f"{m.label} {scored_one.values[m.key][i]:.3g}" + (f" {m.unit}" if m.unit else "") for m in shown(WORST))
         figures.append(f"<figure><img src=\"{png_data_uri(overlay(samples, i, scored_one, i))}\" alt=\"ann "
                        f"{int(samples.ann_id[i])}\"><figcaption>{html.escape(caption)}</figcaption></figure>")
     return "".join(figures)
@@ -278,10 +286,9 @@ def report_body(title: str, samples: Samples, scored: dict, summaries: dict, plo
                  "GT corners numbered in canonical order, predicted corners in the prediction's own order.</p>")
     for source in sorted(set(samples.dataset.tolist())):
         rows = np.flatnonzero(samples.dataset == source)
-        parts.append(f"<h3>{html.escape(source)}: {WORST} worst by PAG_uv</h3>"
-                     + _worst_figures(samples, rows, scored[predictor], "pag_uv_px512", largest=True))
-        parts.append(f"<h3>{html.escape(source)}: {WORST} worst by IoU3D</h3>"
-                     + _worst_figures(samples, rows, scored[predictor], "iou3d", largest=False))
+        parts += [f"<h3>{html.escape(source)}: {WORST_SHOWN} worst by {html.escape(m.label)}</h3>"
+                  + _worst_figures(samples, rows, scored[predictor], m.key, largest=not m.higher_is_better)
+                  for m in shown(WORST)]
     return "".join(parts)
 
 

@@ -20,7 +20,7 @@ from ...distributed import Dist, init_distributed, shutdown_distributed
 from ...errors import MocaError
 from ...hub import resolve_checkpoint
 from ...inference import model_inputs, run_batch
-from ...metrics import METRIC_TABLE, instance_metrics, project_letterboxed
+from ...metrics import CUBE_VAL, METRIC_TABLE, VAL, instance_metrics, project_letterboxed, shown
 from ...model import MoCA3DCube, build_model, has_cube_head, load_cube_model, load_model, unwrap
 from ...model.checkpoint import check_state_dict
 from ...model.cube_loss import CubeLoss
@@ -31,8 +31,10 @@ from .optim import ModelEma, build_scheduler, param_groups, resolve_amp, rng_sta
 from .plan import loaders, plan, read_data
 from .train_recipe import TrainRecipe, cube_recipe
 
-VAL_METRICS = ("pag_uv_px512", "pag_d_pct", "nhd", "iou3d")
-CUBE_VAL_METRICS = ("cube_nhd", "cube_iou3d")    # of MoCA3D-Cube's parametric box
+
+def val_metrics(cube: bool) -> tuple[str, ...]:
+    """What validation computes (results.csv's val_<key>_<weights>), for MoCA3D-Cube also of its box (cube_<key>)."""
+    return tuple(m.key for m in shown(VAL)) + tuple(f"cube_{m.key}" for m in shown(CUBE_VAL) if cube)
 
 
 def build_criterion(model, recipe: TrainRecipe):
@@ -50,12 +52,11 @@ def best_metric(model) -> tuple[str, float]:
 
 @torch.inference_mode()
 def _validate(model, loader, device: torch.device, d: Dist) -> dict:
-    """PAG_uv (Hungarian, 512 px), PAG_d (relative metric depth error, %), NHD and IoU3D, pooled
-    over the instances of every rank; for MoCA3D-Cube also NHD and IoU3D of its box."""
+    """The means of val_metrics' metrics over the instances of every rank (for MoCA3D-Cube also of its box)."""
     was_training = model.training
     model.eval()
     cube = isinstance(unwrap(model), MoCA3DCube)
-    keys = VAL_METRICS + (CUBE_VAL_METRICS if cube else ())
+    keys = val_metrics(cube)
     sums = torch.zeros(len(keys) + 1, dtype=torch.float64)
     for batch in loader:
         out = run_batch(model, batch, device)
@@ -66,7 +67,7 @@ def _validate(model, loader, device: torch.device, d: Dist) -> dict:
         if cube:
             box = out["box_cam_m"]
             mc = instance_metrics(*project_letterboxed(box, gt[2], gt[3]), *gt, pred_box_cam=box, frame_px=frame_px)
-            m = {**m, **{f"cube_{k}": mc[k] for k in ("nhd", "iou3d")}}
+            m = {**m, **{f"cube_{k}": v for k, v in mc.items()}}
         sums += torch.tensor([float(m[k].sum()) for k in keys] + [len(batch["row"])], dtype=torch.float64)
     model.train(was_training)
     sums = d.all_reduce_sum(sums)

@@ -45,8 +45,10 @@ def log(message: str) -> None:
                       soft_wrap=not console.is_terminal)
 
 
-def _literal(value):
-    return Text(printable(value)) if isinstance(value, str) else value
+def _literal(value, keep_lines: bool = False):
+    if not isinstance(value, str):
+        return value
+    return Text("\n".join(map(printable, value.split("\n"))) if keep_lines else printable(value))
 
 
 class PlainTable(Table):
@@ -54,10 +56,13 @@ class PlainTable(Table):
     not markup (which would raise, or swallow the name). Style a cell by passing a `Text` with a style."""
 
     def __init__(self, *headers, title=None, **kwargs):
-        super().__init__(*map(_literal, headers), title=_literal(title), **kwargs)
+        # headers and titles are the program's own text, whose line breaks are meant; cells may hold users' names
+        super().__init__(title=_literal(title, True), **kwargs)
+        for header in headers:
+            self.add_column(header)
 
     def add_column(self, header="", *args, **kwargs) -> None:
-        super().add_column(_literal(header), *args, **kwargs)
+        super().add_column(_literal(header, True), *args, **kwargs)
 
     def add_row(self, *renderables, **kwargs) -> None:
         super().add_row(*map(_literal, renderables), **kwargs)

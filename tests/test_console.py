@@ -114,3 +114,11 @@ def test_a_table_off_a_terminal_is_laid_out_at_its_own_width(monkeypatch):
     monkeypatch.setattr(console, "console", Console(file=narrow, width=80))
     console.print_table(table)
     assert max(map(len, narrow.getvalue().splitlines())) <= 80
+
+
+def test_a_two_line_header_breaks_a_cell_keeps_its_escape(capsys):
+    table = console.PlainTable("PAG_uv\npx512", "name")
+    table.add_row("1.0", "a\nb")
+    console.print_table(table)
+    out = capsys.readouterr().out
+    assert "\\x0a" not in out.split("a\\x0ab")[0] and "px512" in out and "a\\x0ab" in out

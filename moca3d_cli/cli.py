@@ -270,7 +270,7 @@ def main(argv: list[str] | None = None) -> int:
         print(interrupted(args), file=sys.stderr)
         return 130
     except (MocaError, OSError) as exc:      # a user's error, or a file system's that says which file
-        from .artifacts import filesystem_error
+        from .artifacts.writers import filesystem_error
 
         line = str(exc) if isinstance(exc, MocaError) else filesystem_error(exc)
         if line is None or _flags["debug"]:

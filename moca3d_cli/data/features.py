@@ -24,7 +24,7 @@ from typing import Callable
 import h5py
 import numpy as np
 
-from ..artifacts import atomic_path, write_json_atomic
+from ..artifacts.writers import atomic_path, write_json
 from ..bounded import MAX_SMALL_BYTES, JSONError, loads_json, read_bytes, short
 from ..console import log
 from ..errors import MocaError
@@ -207,7 +207,7 @@ class StoreWriter:
         tail = [r for r in attempted if r >= self.progress["next"]]
         if tail:
             self.progress["next"] = max(tail) + 1
-        write_json_atomic(self.progress_path, self.progress)
+        write_json(self.progress_path, self.progress)
 
     def close(self) -> None:
         if self._file.id.valid:
@@ -215,7 +215,7 @@ class StoreWriter:
 
 
 def write_shard_manifest(directory: Path, stem: str, info: dict) -> None:
-    write_json_atomic(Path(directory) / f"{stem}.json", info)
+    write_json(Path(directory) / f"{stem}.json", info)
 
 
 def shard_manifests(directory: Path, pattern: re.Pattern = _SHARD_RE) -> dict[int, dict]:

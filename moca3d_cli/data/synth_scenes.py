@@ -23,7 +23,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..artifacts import publish_dir
+from ..artifacts.manifest import publish_dir
 from ..console import log, progress_bar
 from ..errors import MocaError
 

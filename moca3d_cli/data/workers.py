@@ -13,7 +13,7 @@ import os
 import threading
 import time
 
-from ..artifacts import pid_alive, process_start
+from ..artifacts.locks import pid_alive, process_start
 
 POLL_SECONDS = 0.5
 

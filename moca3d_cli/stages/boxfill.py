@@ -20,7 +20,8 @@ from typing import Optional
 
 import numpy as np
 
-from ..artifacts import MANIFEST, input_ref, read_manifest, write_json_atomic, write_manifest
+from ..artifacts import MANIFEST, input_ref, read_manifest, write_manifest
+from ..artifacts.writers import write_json
 from ..boxfill.boxes import (
     BOXES_FILE,
     PROMPT_RULE,
@@ -208,8 +209,8 @@ def run_boxfill(cfg: BoxfillConfig, omni3d: list, images_root: Path, sam2: Path,
         log(f"boxfill: {manifest['stats']['ok']} of {manifest['stats']['annotations']} boxes from "
             f"{len(records)} images -> {out}")
         return manifest["stats"]
-    write_json_atomic(out / f"{stem}.json",
-                      {**header, "inputs_full": inputs, "seconds": seconds, "images": len(records)})
+    write_json(out / f"{stem}.json",
+               {**header, "inputs_full": inputs, "seconds": seconds, "images": len(records)})
     return _maybe_merge(out, count)
 
 

@@ -25,7 +25,8 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..artifacts import atomic_path, sha256_file, shipped_file, write_atomic
+from ..artifacts.provenance import sha256_file, shipped_file
+from ..artifacts.writers import atomic_path, write_atomic
 from ..console import log
 from ..data.synth_scenes import OMNI3D_DIR, SynthConfig, write_synth
 from ..errors import MocaError

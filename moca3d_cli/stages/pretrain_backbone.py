@@ -27,7 +27,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ..artifacts import atomic_path, sha256_file, shipped_file, write_atomic
+from ..artifacts.provenance import sha256_file, shipped_file
+from ..artifacts.writers import atomic_path, write_atomic
 from ..console import log, progress_bar
 from ..data.images import IMAGENET_MEAN, IMAGENET_STD, load_image_rgb
 from ..data.synth_scenes import OMNI3D_DIR, SynthConfig, write_synth

@@ -8,12 +8,13 @@ import signal
 import subprocess
 import sys
 import time
+from contextlib import contextmanager
 
 import pytest
 import torch
 from test_train import tiny_overrides, tiny_recipe
 
-from moca3d_cli.artifacts import read_manifest
+from moca3d_cli.artifacts import atomic_write, read_manifest
 from moca3d_cli.cli import main
 from moca3d_cli.errors import MocaError
 from moca3d_cli.recipe_loader import dump_yaml, recipe_path
@@ -234,7 +235,12 @@ class _FillsUp:
 def _disk_fills_while_saving_the_state(monkeypatch):
     from moca3d_cli.stages.train import rundir
 
-    monkeypatch.setattr(rundir, "open", lambda path, mode: _FillsUp(open(path, mode), 4096), raising=False)
+    @contextmanager
+    def fills_up(path, mode="wb", **kwargs):
+        with atomic_write(path, mode, **kwargs) as f:
+            yield _FillsUp(f, 4096)
+
+    monkeypatch.setattr(rundir, "atomic_write", fills_up)
 
 
 def test_a_full_disk_while_saving_the_state_is_one_oserror_and_no_temporary(tmp_path, monkeypatch):

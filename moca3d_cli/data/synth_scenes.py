@@ -15,7 +15,6 @@ also carry the faces' orientation, as edges and windows do in a photo.
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +23,7 @@ import cv2
 import numpy as np
 
 from ..artifacts.manifest import publish_dir
+from ..artifacts.writers import write_json
 from ..console import log, progress_bar
 from ..errors import MocaError
 
@@ -409,8 +409,8 @@ def _write(cfg: SynthConfig, root: Path) -> dict:
         data = {"info": {"id": f"{name}_{split}", "source": src.dataset_id, "name": name, "split": split,
                          "version": "synth-2", "url": "", "seed": cfg.seed},
                 "images": entry["images"], "categories": CATEGORIES, "annotations": entry["annotations"]}
-        (root / OMNI3D_DIR / f"{name}_{split}.json").write_text(json.dumps(data))
+        write_json(root / OMNI3D_DIR / f"{name}_{split}.json", data, indent=None)
         counts[f"{name}_{split}"] = {"images": len(entry["images"]), "annotations": len(entry["annotations"])}
     stats = {"categories": CATEGORIES, "files": counts}
-    (root / OMNI3D_DIR / "stats.json").write_text(json.dumps(stats, indent=1))
+    write_json(root / OMNI3D_DIR / "stats.json", stats)
     return counts

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import errno
-import json
 import os
 import re
 from pathlib import Path
@@ -22,7 +21,7 @@ from typing import Any, Mapping
 import torch
 from torch import nn
 
-from ..artifacts import atomic_path
+from ..artifacts.writers import atomic_path, json_text
 from ..bounded import JSONError, loads_json
 from ..errors import MocaError
 from ..recipe_loader import from_dict, load_sections, to_dict
@@ -59,13 +58,13 @@ def save_checkpoint(path, model: nn.Module, config: MoCA3DConfig | None = None,
     config = config or getattr(net, "config", None)
     if config is None:
         raise ValueError("save_checkpoint needs the model's MoCA3DConfig")
-    meta = {str(k): v if isinstance(v, str) else json.dumps(v) for k, v in (metadata or {}).items()}
-    meta.update({FORMAT_KEY: FORMAT_VERSION, CONFIG_KEY: json.dumps(to_dict(config))})
+    meta = {str(k): v if isinstance(v, str) else json_text(v, indent=None) for k, v in (metadata or {}).items()}
+    meta.update({FORMAT_KEY: FORMAT_VERSION, CONFIG_KEY: json_text(to_dict(config), indent=None)})
     state = net.state_dict()
     if isinstance(net, MoCA3DCube):
         # MoCA3D's keys unprefixed, as the reference names them; the adapter beside them.
         state = {**net.moca.state_dict(), **{CUBE_PREFIX + k: v for k, v in net.cube.state_dict().items()}}
-        meta[CUBE_CONFIG_KEY] = json.dumps(to_dict(net.cube.config))
+        meta[CUBE_CONFIG_KEY] = json_text(to_dict(net.cube.config), indent=None)
     state = {k: v.detach().to("cpu").contiguous() for k, v in state.items()}
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

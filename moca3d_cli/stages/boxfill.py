@@ -21,7 +21,7 @@ from typing import Optional
 import numpy as np
 
 from ..artifacts import MANIFEST, input_ref, read_manifest, write_manifest
-from ..artifacts.writers import write_json
+from ..artifacts.writers import json_line, json_text, open_append, write_atomic, write_json
 from ..boxfill.boxes import (
     BOXES_FILE,
     PROMPT_RULE,
@@ -80,14 +80,14 @@ def _params(filler: Sam2BoxFiller) -> dict:
 def _header(params: dict, inputs: list[dict], shard: tuple[int, int], rows: tuple[int, int]) -> dict:
     header = {"params": params, "inputs": sorted([i["role"], i["id"]] for i in inputs), "shard": list(shard),
               "rows": list(rows)}
-    return json.loads(json.dumps(header))  # as a part file gives it back, to compare on resume
+    return json.loads(json_text(header, indent=None))  # as a part file gives it back, to compare on resume
 
 
 def _record(index: int, work: ImageWork, boxes, ok, scores) -> bytes:
     rec = {"i": index, "file": work.file_name, "file_path": work.file_path, "image_id": work.image_id,
            "ann_id": work.ann_id.tolist(), "box": np.asarray(boxes).tolist(), "ok": np.asarray(ok).tolist(),
            "score": [None if np.isnan(s) else float(s) for s in scores]}
-    return (json.dumps(rec, separators=(",", ":")) + "\n").encode()
+    return json_line(rec).encode()
 
 
 def read_part(path: Path) -> tuple[dict, list[dict], int]:
@@ -225,13 +225,12 @@ def _compute(part: Path, header: dict, work: list[ImageWork], start: int, stop: 
                             "use the same ones with --resume, or another --out")
         if [r["i"] for r in records] != list(range(start, start + len(records))):
             raise MocaError(f"{part}: its records are not the images {start}.. in order; remove it and rerun")
-        with open(part, "r+b") as fh:
-            fh.truncate(end)
+        os.truncate(part, end)
         log(f"{part.name}: resuming after {len(records)} of {stop - start} images")
     else:
-        part.write_bytes((json.dumps({"header": header}) + "\n").encode())
+        write_atomic(part, json_text({"header": header}, indent=None) + "\n")
     t0 = time.perf_counter()
-    with open(part, "ab") as fh, progress_bar(stop - start - len(records), "boxfill", unit="img") as bar:
+    with open_append(part, binary=True) as fh, progress_bar(stop - start - len(records), "boxfill", unit="img") as bar:
         for k in range(start + len(records), stop):
             w = work[k]
             line = _record(k, w, *fill_image(filler, images_root, w))

@@ -19,14 +19,13 @@ small checkpoints. The recipe `pipelines/demo_model.yaml` (`demo_model:` its dat
 from __future__ import annotations
 
 import dataclasses
-import json
 import platform
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
 from ..artifacts.provenance import sha256_file, shipped_file
-from ..artifacts.writers import atomic_path, write_atomic
+from ..artifacts.writers import atomic_path, write_json
 from ..console import log
 from ..data.synth_scenes import OMNI3D_DIR, SynthConfig, write_synth
 from ..errors import MocaError
@@ -122,7 +121,7 @@ def export_model(out: Path, recipe_name: str = RECIPE, given: list[str] | None =
               "train_wall_s": sum(float(r["seconds"]) for r in history), "history": history,
               "what": "MoCA3D (the demo recipe's network) trained on moca3d synth scenes of seed "
                       f"{sections['demo_model'].seed}; features of the shipped demo backbone (not DINOv3)"}
-    write_atomic(out / REPORT_FILE, json.dumps(report, indent=1))
+    write_json(out / REPORT_FILE, report)
     log(f"demo model: {weights} ({report['bytes']} bytes, sha256 {report['sha256']}), epoch {len(history)}"
         f"/{recipe.train.epochs}")
     return report

@@ -7,7 +7,6 @@ and virtual depth. Only box completion (per image, SAM2) and the JSON write touc
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,6 +15,7 @@ from typing import Literal, Optional
 import numpy as np
 
 from ..artifacts import input_ref, out_lock, publish
+from ..artifacts.writers import write_atomic, write_json
 from ..boxfill.boxes import BoxTable, fill_file, image_rows, projected_boxes, read_boxes_artifact
 from ..console import PlainTable, log, print_table
 from ..data.filters import (
@@ -357,9 +357,9 @@ def _write(pub, results: list[FileResult], samples: Samples, report: dict) -> No
     for r in results:
         data = dict(r.file.data)
         data["annotations"] = annotation_records(r)
-        (pub.path / "annotations" / f"{r.file.name}.json").write_bytes(dumps(data))
+        write_atomic(pub.path / "annotations" / f"{r.file.name}.json", dumps(data))
     write_samples(pub.path / SAMPLES_FILE, samples)
-    (pub.path / "report.json").write_text(json.dumps(report, indent=2) + "\n")
+    write_json(pub.path / "report.json", report, indent=2)
     pub.stats = {"samples": len(samples), "images": samples.num_images,
                  "annotations": report["total"]["annotations"], "dropped": report["total"]["dropped"]}
 

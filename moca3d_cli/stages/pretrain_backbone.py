@@ -28,7 +28,7 @@ import torch
 import torch.nn.functional as F
 
 from ..artifacts.provenance import sha256_file, shipped_file
-from ..artifacts.writers import atomic_path, write_atomic
+from ..artifacts.writers import atomic_path, write_json
 from ..console import log, progress_bar
 from ..data.images import IMAGENET_MEAN, IMAGENET_STD, load_image_rgb
 from ..data.synth_scenes import OMNI3D_DIR, SynthConfig, write_synth
@@ -233,7 +233,7 @@ def run_pretrain(cfg: PretrainConfig, out: Path, command: str = "") -> dict:
               "read_back_max_rel_error": error, "cpu_s": time.process_time() - t0,
               "what": "a tiny ViT in the DINOv3 original .pth layout trained on moca3d synth renders "
                       f"(seed {cfg.seed}); not DINOv3"}
-    write_atomic(out / REPORT_FILE, json.dumps(report, indent=1))
+    write_json(out / REPORT_FILE, report)
     log(f"backbone: {weights} ({report['bytes']} bytes, sha256 {report['sha256']})")
     return report
 

@@ -25,16 +25,14 @@ name, in one place).
 
 from __future__ import annotations
 
-import csv
 import html
-import io
 import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from ...artifacts import read_manifest, write_atomic
+from ...artifacts import read_manifest, write_atomic, writers
 from ...console import PlainTable, print_table
 from ...errors import MocaError
 from ...metrics import METRIC_TABLE
@@ -415,19 +413,18 @@ def _full(v: float) -> str:
 def csv_text(rows: list[Row]) -> str:
     """Long form: one line per model and source (and Total) with every table metric at full precision (NHD
     in both forms, the AP columns where the run has them) and counts."""
-    buf = io.StringIO()
     cols = [_metric("pag_uv_px512", "px", 2), _metric("pag_d_pct", "%", 2), _metric("nhd", "", 3),
             _metric("nhd_sum", "", 3), _metric("iou3d", "", 3), *AP_COLUMNS]
-    writer = csv.writer(buf, lineterminator="\n")
-    writer.writerow(["model", "run", "source", "baseline", "n", "n_missed", "n_extra", *(c.key for c in cols)])
+    lines = []
     for r in rows:
         for label, source in columns(rows):
             block = _block(r, source)
             if block is not None:
                 cells = [r.name, printable(r.run), label, int(r.baseline), block.get("n"), block.get("n_missed", 0),
                          r.extra if source is None else "", *[_full(_value(r, source, c)) for c in cols]]
-                writer.writerow([_csv_cell(c) for c in cells])
-    return buf.getvalue()
+                lines.append([_csv_cell(c) for c in cells])
+    header = ["model", "run", "source", "baseline", "n", "n_missed", "n_extra", *(c.key for c in cols)]
+    return writers.csv_text(header, lines, line_end="\n")
 
 
 def html_table(title: str, rows: list[Row], metrics: list[Column]) -> str:

@@ -28,7 +28,6 @@ gathers, so each instance is counted once.
 
 from __future__ import annotations
 
-import json
 from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,6 +36,7 @@ from typing import Literal
 import numpy as np
 
 from ...artifacts import check_made_from, input_ref, publish
+from ...artifacts.writers import write_atomic, write_json
 from ...baselines import BASELINES
 from ...console import log, print_table, progress_bar
 from ...data.omni3d_predictions import (
@@ -540,18 +540,18 @@ def run_eval(cfg: EvalConfig, prepared: Path, out: Path, *, checkpoint: Path | N
         tables += [ap_table(ap_record), omni3d_table(ap_record)]
     title = f"moca3d eval — {metrics['model_name']}, split {cfg.split}"
     with publish(out, "eval", to_dict(cfg), inputs, overwrite=overwrite) as pub:
-        report.write_json(pub.path / "metrics.json", metrics)
+        write_json(pub.path / "metrics.json", report.json_safe(metrics), indent=2, allow_nan=False)
         if ap_record is not None:
-            report.write_json(pub.path / AP_FILE, ap_record)
+            write_json(pub.path / AP_FILE, report.json_safe(ap_record), indent=2, allow_nan=False)
         report.write_csv(pub.path / "metrics.csv", summaries)
         report.write_h5(pub.path / "predictions.h5", samples, scored)
         report.plots(pub.path / "plots", scored, summaries)
-        (pub.path / "table.txt").write_text(report.render(tables))
+        write_atomic(pub.path / "table.txt", report.render(tables))
         report.write_report(pub.path / "report.html", title, samples, scored, summaries, pub.path / "plots", MODEL)
         if export == "omni3d":
             records, meta = export_omni3d(samples, scored, prepared, cfg.split)
-            (pub.path / EXPORT_FILE).write_text(json.dumps(records, allow_nan=False) + "\n")
-            (pub.path / CATEGORY_META).write_text(json.dumps(meta, indent=2) + "\n")
+            write_json(pub.path / EXPORT_FILE, records, indent=None, allow_nan=False)
+            write_json(pub.path / CATEGORY_META, meta, indent=2)
         total = summaries[MODEL]["total"]
         pub.stats = report.json_safe({"n": total["n"], "n_missed": total["n_missed"], **{k: total[k] for k in METRICS},
                                       "datasets": {k: v["n"] for k, v in summaries[MODEL]["datasets"].items()}})

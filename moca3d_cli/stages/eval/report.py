@@ -9,7 +9,6 @@ from __future__ import annotations
 import base64
 import html
 import io
-import json
 import math
 from pathlib import Path
 
@@ -37,10 +36,6 @@ def json_safe(obj):
     if isinstance(obj, list):
         return [json_safe(v) for v in obj]
     return None if isinstance(obj, float) and not math.isfinite(obj) else obj
-
-
-def write_json(path: Path, obj) -> None:
-    path.write_text(json.dumps(json_safe(obj), indent=2, allow_nan=False) + "\n")
 
 
 def blocks(summary: dict) -> list[tuple[str, dict]]:
@@ -287,5 +282,4 @@ def report_body(title: str, samples: Samples, scored: dict, summaries: dict, plo
 
 def write_report(path: Path, title: str, samples: Samples, scored: dict, summaries: dict, plot_dir: Path,
                  predictor: str) -> None:
-    path.write_text(html_page(title, report_body(title, samples, scored, summaries, plot_dir, predictor)),
-                    encoding="utf-8")
+    artifacts.write_atomic(path, html_page(title, report_body(title, samples, scored, summaries, plot_dir, predictor)))

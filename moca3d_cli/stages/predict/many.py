@@ -16,7 +16,6 @@ and skips the images already there.
 from __future__ import annotations
 
 import hashlib
-import json
 import os
 import shutil
 from collections import deque
@@ -29,6 +28,7 @@ import cv2
 import numpy as np
 
 from ...artifacts import MANIFEST, input_ref, sha256_file, write_atomic, write_manifest
+from ...artifacts.writers import json_line, open_append
 from ...bounded import loads_json, read_json, short
 from ...console import log, progress_bar
 from ...data.images import Photo, read_photo
@@ -417,7 +417,7 @@ def _lines(item: Item, results: list, kept: list[Detection], prepared) -> str:
             "K": round_floats(prepared.K, 6), "K_assumed": prepared.K_assumed, "boxes_in_image": len(kept)}
     rows = [{**base, **detection_fields(d, item.rel), **r.to_dict(JSON_DIGITS + JSONL_EXTRA_DIGITS)}
             for r, d in zip(results, kept, strict=True)]
-    return "".join(json.dumps(r, allow_nan=False, separators=(",", ":")) + "\n" for r in rows)
+    return "".join(json_line(r, allow_nan=False) for r in rows)
 
 
 def run_predict_many(cfg: PredictConfig, inputs: list[Path], out: Path, *, checkpoint, backbone,
@@ -444,7 +444,7 @@ def run_predict_many(cfg: PredictConfig, inputs: list[Path], out: Path, *, check
     sink = _VideoSink(out, len(videos) == 1, names) if cfg.overlays and videos else None
     run = _Batches(cfg, predictor, out, sink, K, len(done), names)
     total = None if videos else len(entries)
-    with open(out / JSONL_FILE, "a") as f, progress_bar(total, "predict", "images") as bar:
+    with open_append(out / JSONL_FILE) as f, progress_bar(total, "predict", "images") as bar:
         try:
             for item in _items(entries, source, cfg, done, sink, predictor.letterbox_photo):
                 bar.advance(1, worked=int(run.add(item, f)))

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from ... import draw
+from ...artifacts.writers import write_json
 from ...errors import MocaError
 
 CONTROL_FILE = "control.json"
@@ -77,5 +77,5 @@ def write_control(directory: Path, shape: tuple[int, int], boxes: np.ndarray, id
         "edges": "12 pairs of corner indices", "near_face": "the 4 corner indices of the face nearest the camera",
         "scene": {"edges_png": "edges.png", "depth_png": "depth.png"}, "objects": objects,
     }
-    (directory / CONTROL_FILE).write_text(json.dumps(meta, indent=1, allow_nan=False) + "\n")
+    write_json(directory / CONTROL_FILE, meta, allow_nan=False)
     return meta

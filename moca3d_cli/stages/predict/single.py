@@ -11,13 +11,13 @@ Pictures are read as displayed (EXIF orientation applied, data/images.py `read_p
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 
 import numpy as np
 
 from ... import draw
 from ...artifacts import input_ref, out_lock, publish, sha256_file
+from ...artifacts.writers import write_json
 from ...console import log
 from ...data.images import read_photo
 from ...errors import MocaError
@@ -150,7 +150,7 @@ def run_predict_image(cfg: PredictConfig, image: Path, boxes: list[list[float]] 
     if run is not None:
         inputs.append(input_ref("train", run, "train"))
     with publish(out, "predict", params, inputs, overwrite=overwrite) as pub:
-        (pub.path / PREDICTIONS_FILE).write_text(json.dumps(result, indent=1, allow_nan=False) + "\n")
+        write_json(pub.path / PREDICTIONS_FILE, result, allow_nan=False)
         write_png(pub.path / OVERLAY_FILE, draw.draw_results(photo.rgb, results, overlay_labels(dets), photo.scale,
                                                                     cfg.free_corners))
         _extras(cfg, pub.path, photo, item, predictor, dec, heatmaps, ids)

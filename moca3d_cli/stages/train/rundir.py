@@ -21,7 +21,8 @@ from pathlib import Path
 
 import torch
 
-from ...artifacts import atomic_path, input_ref, write_atomic, write_csv, write_manifest
+from ...artifacts import input_ref, write_manifest
+from ...artifacts.writers import atomic_path, atomic_write, write_atomic, write_csv
 from ...bounded import read_text
 from ...console import log
 from ...errors import MocaError
@@ -120,7 +121,7 @@ class _KeepsWriteErrors:
 def save_state(state: dict, path: Path) -> None:
     """The resume state, atomically; a disk that fills meanwhile is the OSError naming `path` (one line from
     the CLI), and the temporary file is gone."""
-    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+    with atomic_write(path, "wb") as f:
         out = _KeepsWriteErrors(f, path)
         try:
             torch.save(state, out)

@@ -116,6 +116,29 @@ def _sam2_boxes(file: Omni3DFile, candidates: np.ndarray, filler, table: BoxTabl
     return boxes, ok
 
 
+def _complete_boxes(cfg: PrepareConfig, file: Omni3DFile, reason: np.ndarray, uv: np.ndarray, size: tuple,
+                    filler, boxes: BoxTable | None, images_root: Path | None) -> tuple[np.ndarray, np.ndarray]:
+    """(tight box in pixels, its source) per annotation: its own, else the one `cfg.box_fill` completes it with
+    among those still kept; one it cannot complete is marked in `reason` and has source ""."""
+    ann = file.annotations
+    W, H = size
+    box_px = ann.tight_px.copy()
+    source = np.where(ann.has_tight, "annotated", "").astype("<U9")
+    candidates = np.flatnonzero(~ann.has_tight & (reason == KEPT))
+    if cfg.box_fill == "none":
+        assign(reason, "no_tight_box", ~ann.has_tight)
+        return box_px, source
+    if cfg.box_fill == "projected":
+        filled, ok = projected_boxes(uv[candidates], W[candidates].astype(np.float64),
+                                     H[candidates].astype(np.float64), 0.0, 0.0)
+    else:
+        filled, ok = _sam2_boxes(file, candidates, filler, boxes, images_root)
+    box_px[candidates[ok]] = filled[ok]
+    source[candidates[ok]] = cfg.box_fill
+    assign(reason, "box_fill_failed", source == "")
+    return box_px, source
+
+
 def process_file(file: Omni3DFile, cfg: PrepareConfig, filler=None, images_root: Path | None = None, *,
                  boxes: BoxTable | None = None) -> FileResult:
     """Project, order, complete boxes and filter one file's annotations (all vectorised but SAM2).
@@ -144,20 +167,7 @@ def process_file(file: Omni3DFile, cfg: PrepareConfig, filler=None, images_root:
              **{name: np.append(bad, False)[lookup] for name, bad in image_faults.items()}, **ann.faults}
     apply_pre_box_rules(cfg, reason, masks, ann.category_name, quality)
 
-    box_px = ann.tight_px.copy()
-    source = np.where(ann.has_tight, "annotated", "").astype("<U9")
-    candidates = np.flatnonzero(~ann.has_tight & (reason == KEPT))
-    if cfg.box_fill == "none":
-        assign(reason, "no_tight_box", ~ann.has_tight)
-    else:
-        if cfg.box_fill == "projected":
-            filled, ok = projected_boxes(uv[candidates], W[candidates].astype(np.float64),
-                                         H[candidates].astype(np.float64), 0.0, 0.0)
-        else:
-            filled, ok = _sam2_boxes(file, candidates, filler, boxes, images_root)
-        box_px[candidates[ok]] = filled[ok]
-        source[candidates[ok]] = cfg.box_fill
-        assign(reason, "box_fill_failed", source == "")
+    box_px, source = _complete_boxes(cfg, file, reason, uv, (W, H), filler, boxes, images_root)
     box_px = clip_to_image(reason, box_px, W, H)
     apply_post_box_rules(cfg, reason, ann, box_px, W, H)
 

@@ -109,3 +109,99 @@ def test_no_line_is_over_120_characters():
         if path.suffix in {".py", ".yaml", ".yml", ".toml", ".sh", ".cfg"} or path.name == "Makefile":
             long += [f"{name}:{i}" for i, line in enumerate(path.read_text().splitlines(), 1) if len(line) > 120]
     assert long == []
+
+
+# Calls that write a file by themselves; outside moca3d_cli/artifacts/ every file goes through its writers
+# (atomic: a failed run leaves no half file that reads as done). (module, call) -> why it may.
+FILE_WRITE_EXCEPTIONS: dict[tuple[str, str], str] = {}
+# Calls that make JSON text; the package's files get theirs from artifacts.writers.json_text. (module, call) -> why.
+JSON_ENCODE_EXCEPTIONS = {
+    ("moca3d_cli/serve/client.py", "json.dumps"): "the HTTP client's request bodies: client.py imports only the "
+                                                  "standard library, so users can copy it beside their code",
+    ("moca3d_cli/stages/serve.py", "json.dumps"): "serve's settings handed to its worker processes in an "
+                                                  "environment variable",
+    ("moca3d_cli/serve/app.py", "orjson.dumps"): "HTTP answers: orjson writes NaN as null, so an answer is "
+                                                 "always strict JSON",
+    ("moca3d_cli/data/omni3d.py", "orjson.dumps"): "prepare's annotation files, which can be gigabytes: orjson "
+                                                   "with numpy arrays as they are",
+}
+_WRITE_MODE = set("wax+")
+_OPENERS = ("open", "io.open", "os.fdopen")  # the mode second; any other `.open` takes it first
+
+
+_MODULE_CALLS = {"write": ("json.dump", "csv.writer", "csv.DictWriter"), "json": ("json.dump", "json.dumps",
+                                                                                 "orjson.dumps")}
+_METHOD_CALLS = {"write": (".write_text", ".write_bytes"), "json": ()}
+
+
+def _dotted(func: ast.expr) -> str:
+    """`json.dump` for a module's function, `open` for a builtin, `x.write_text` for a method of any object."""
+    if isinstance(func, ast.Name):
+        return func.id
+    if isinstance(func, ast.Attribute):
+        return f"{func.value.id if isinstance(func.value, ast.Name) else ''}.{func.attr}"
+    return ""
+
+
+def _opens_for_writing(call: ast.Call, name: str) -> bool:
+    """`open(p, "w")` or `path.open("a")`; a mode that is not a literal counts as writing (nobody can tell)."""
+    if name not in _OPENERS and not name.endswith(".open"):
+        return False
+    mode = next((k.value for k in call.keywords if k.arg == "mode"), None)
+    if mode is None and name in _OPENERS and len(call.args) > 1:
+        mode = call.args[1]
+    elif mode is None and name not in _OPENERS and call.args and isinstance(call.args[0], ast.Constant):
+        mode = call.args[0]  # Path.open's mode; another object's `open(video)` (a video sink) is no file write
+    return mode is not None and (not isinstance(mode, ast.Constant) or bool(_WRITE_MODE & set(str(mode.value))))
+
+
+def _calls(source: str, kinds: str) -> list[tuple[int, str]]:
+    """(line, call) of the file writes (`kinds="write"`) or JSON encodings (`"json"`) in `source`; a method
+    is named by its attribute alone (`.write_text`)."""
+    found = []
+    for node in ast.walk(ast.parse(source)):
+        if not isinstance(node, ast.Call):
+            continue
+        name = _dotted(node.func)
+        method = "." + name.rpartition(".")[2]
+        if name in _MODULE_CALLS[kinds]:
+            found.append((node.lineno, name))
+        elif method in _METHOD_CALLS[kinds] or (kinds == "write" and _opens_for_writing(node, name)):
+            found.append((node.lineno, name if name in _OPENERS else method))
+    return sorted(found)
+
+
+def _outside_artifacts(kinds: str, allowed: dict) -> tuple[list[str], set]:
+    found, used = [], set()
+    for path in sorted(PACKAGE.rglob("*.py")):
+        rel = path.relative_to(ROOT).as_posix()
+        if rel.startswith("moca3d_cli/artifacts/"):
+            continue
+        for line, name in _calls(path.read_text(), kinds):
+            if (rel, name) in allowed:
+                used.add((rel, name))
+            else:
+                found.append(f"{rel}:{line} {name}")
+    return found, set(allowed) - used
+
+
+def test_the_write_finder_sees_every_form():
+    source = ("import csv, json\nfrom pathlib import Path\n"
+              "json.dump({}, f)\nPath('a').write_text('x')\np.write_bytes(b'')\ncsv.writer(f)\n"
+              "open(p, 'w')\nopen(p, mode='ab')\nopen(p, 'r+b')\nopen(p, m)\np.open('a')\nos.fdopen(fd, 'wb')\n"
+              "open(p)\nopen(p, 'rb')\nopen('/tmp/a')\np.open()\nsink.open(video)\njson.loads(s)\n")
+    assert [line for line, _ in _calls(source, "write")] == [3, 4, 5, 6, 7, 8, 9, 10, 11, 12]
+    assert _calls("import json, orjson\njson.dumps(1)\norjson.dumps(1)\njson.loads('1')\n", "json") == [
+        (2, "json.dumps"), (3, "orjson.dumps")]
+
+
+def test_files_are_written_by_the_artifacts_writers():
+    found, stale = _outside_artifacts("write", FILE_WRITE_EXCEPTIONS)
+    assert found == [], "write through moca3d_cli.artifacts.writers (write_atomic, write_json, write_csv, ...)"
+    assert stale == set(), "allowed writes that no longer happen"
+
+
+def test_json_is_encoded_by_the_artifacts_writers():
+    found, stale = _outside_artifacts("json", JSON_ENCODE_EXCEPTIONS)
+    assert found == [], "encode with moca3d_cli.artifacts.writers.json_text / json_line"
+    assert stale == set(), "allowed encodings that no longer happen"

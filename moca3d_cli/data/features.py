@@ -14,12 +14,10 @@ middle of a write leaves its metadata intact — prefer the default for runs tha
 from __future__ import annotations
 
 import errno
-import json
 import os
 import re
 import shutil
 from pathlib import Path
-from typing import Callable
 
 import h5py
 import numpy as np
@@ -28,22 +26,14 @@ from ..artifacts import atomic_path, write_json_atomic
 from ..bounded import MAX_SMALL_BYTES, JSONError, loads_json, read_bytes, short
 from ..console import log
 from ..errors import MocaError
+from ..sharding import shard_manifests
 
 FEATURES_FILE = "features.h5"
 FP16_MAX = float(np.finfo(np.float16).max)
-_SHARD_RE = re.compile(r"^features-(\d{5})-of-(\d{5})\.json$")
+STORE_NAME = "features"          # its shards: features-0000i-of-0000N.h5 (sharding.shard_stem)
 # Attributes that must agree between a store and a run resuming or joining it.
 COMPAT_ATTRS = ("backbone", "checkpoint_sha256", "layer", "image_size", "grid", "mean", "std", "letterbox",
                 "prepared_id", "compute_dtype", "num_images", "compression")
-
-
-def shard_stem(index: int, count: int) -> str:
-    return "features" if count == 1 else f"features-{index:05d}-of-{count:05d}"
-
-
-def shard_rows(num_images: int, index: int, count: int) -> tuple[int, int]:
-    """The contiguous slice [start, stop) of the image table that shard `index` of `count` owns."""
-    return num_images * index // count, num_images * (index + 1) // count
 
 
 def store_bytes(num_images: int, channels: int, grid: tuple[int, int]) -> int:
@@ -214,29 +204,10 @@ class StoreWriter:
             self._file.close()
 
 
-def write_shard_manifest(directory: Path, stem: str, info: dict) -> None:
-    write_json_atomic(Path(directory) / f"{stem}.json", info)
-
-
-def shard_manifests(directory: Path, pattern: re.Pattern = _SHARD_RE) -> dict[int, dict]:
-    """{index: shard manifest} for the complete shards in `directory` (all of one shard count); `pattern`
-    matches a shard's marker file name with its index and count as groups 1 and 2."""
-    found: dict[int, dict] = {}
-    counts = set()
-    for p in Path(directory).iterdir():
-        m = pattern.match(p.name)
-        if m:
-            found[int(m.group(1))] = json.loads(p.read_text())
-            counts.add(int(m.group(2)))
-    if len(counts) > 1:
-        raise MocaError(f"{directory}: shards of different counts ({sorted(counts)}) in one directory")
-    return found
-
-
 def merge_shards(directory: Path, count: int) -> dict:
     """Join complete shards into `features.h5` (virtual dataset, relative paths). Returns the merged attrs."""
     directory = Path(directory)
-    shards = shard_manifests(directory)
+    shards = shard_manifests(directory, STORE_NAME)
     missing = [i for i in range(count) if i not in shards]
     if missing:
         listed = ", ".join(str(i) for i in missing[:10]) + (" ..." if len(missing) > 10 else "")
@@ -328,20 +299,3 @@ class FeatureReader:
         if self._file is not None and self._pid == os.getpid():
             self._file.close()
         self._file = self._dataset = self._pid = None
-
-
-def last_shard_merges(out: Path, count: int, done: dict, lock: Path, merge: Callable[[], dict]) -> dict:
-    """Called by each shard as it finishes (`done`: the complete shards): the last one runs `merge`; an
-    O_EXCL `lock` file keeps two that finish together from both merging."""
-    if len(done) < count:
-        log(f"{len(done)}/{count} shards complete; the last one to finish merges (or run --merge)")
-        return {"shards_complete": len(done), "shards": count}
-    try:
-        os.close(os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
-    except FileExistsError:
-        log(f"{out}: another process is merging the shards (if none is, run --merge)")
-        return {"shards_complete": len(done), "shards": count}
-    try:
-        return merge()
-    finally:
-        lock.unlink(missing_ok=True)

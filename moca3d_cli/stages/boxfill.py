@@ -20,7 +20,7 @@ from typing import Optional
 
 import numpy as np
 
-from ..artifacts import MANIFEST, input_ref, read_manifest, write_json_atomic, write_manifest
+from ..artifacts import MANIFEST, input_ref, read_manifest, write_manifest
 from ..boxfill.boxes import (
     BOXES_FILE,
     PROMPT_RULE,
@@ -32,14 +32,21 @@ from ..boxfill.boxes import (
     write_box_table,
 )
 from ..console import log, progress_bar
-from ..data.features import last_shard_merges, shard_manifests, shard_rows
 from ..data.omni3d import SPLITS, no_gc
 from ..data.paths import image_path
 from ..errors import MocaError
-from .cache_features import _launcher_shard
+from ..sharding import (
+    last_shard_merges,
+    launcher_shard,
+    parse_shard,
+    shard_manifests,
+    shard_rows,
+    shard_stem,
+    write_shard_manifest,
+)
 from .prepare import read_inputs
 
-_DONE_RE = re.compile(r"^boxes-(\d{5})-of-(\d{5})\.json$")
+NAME = "boxes"          # a shard's files: boxes-0000i-of-0000N.part.jsonl, its marker boxes-0000i-of-0000N.json
 
 
 @dataclass
@@ -50,10 +57,6 @@ class BoxfillConfig:
     splits: list[str] = field(default_factory=lambda: list(SPLITS))
     sam2_config: Optional[str] = None          # plain-YAML config of an original checkpoint, if not `<stem>.yaml`
     dry_run_images: int = 3
-
-
-def _stem(index: int, count: int) -> str:
-    return "boxes" if count == 1 else f"boxes-{index:05d}-of-{count:05d}"
 
 
 def _part(out: Path, stem: str) -> Path:
@@ -156,8 +159,6 @@ def run_boxfill_command(omni3d: list | None, images_root: Path | None, sam2: Pat
                         device: str | None, sam2_config: Path | None, splits: list[str] | None, shard: str | None,
                         resume: bool, dry_run: bool, merge_only: bool) -> dict:
     """`moca3d boxfill`: `merge_only` joins the shards in `out`; otherwise complete the boxes (shard `I/N`)."""
-    from .cache_features import parse_shard
-
     if merge_only:
         return merge(out)
     if not omni3d or images_root is None or sam2 is None:
@@ -178,8 +179,8 @@ def run_boxfill(cfg: BoxfillConfig, omni3d: list, images_root: Path, sam2: Path,
         raise MocaError(f"{images_root}: --images-root is not a folder (the folder file_path is relative to)")
     if not sam2.exists():  # before reading the annotation files, which takes minutes at Omni3D scale
         raise MocaError(f"{sam2}: --sam2 checkpoint not found")
-    index, count = shard or _launcher_shard() or (0, 1)
-    stem = _stem(index, count)
+    index, count = shard or launcher_shard() or (0, 1)
+    stem = shard_stem(NAME, index, count)
     if not dry_run:
         if (out / MANIFEST).exists():
             if resume:
@@ -208,8 +209,7 @@ def run_boxfill(cfg: BoxfillConfig, omni3d: list, images_root: Path, sam2: Path,
         log(f"boxfill: {manifest['stats']['ok']} of {manifest['stats']['annotations']} boxes from "
             f"{len(records)} images -> {out}")
         return manifest["stats"]
-    write_json_atomic(out / f"{stem}.json",
-                      {**header, "inputs_full": inputs, "seconds": seconds, "images": len(records)})
+    write_shard_manifest(out, stem, {**header, "inputs_full": inputs, "seconds": seconds, "images": len(records)})
     return _maybe_merge(out, count)
 
 
@@ -268,7 +268,7 @@ def merge(out: Path) -> dict:
     out = Path(out)
     if not out.is_dir():
         raise MocaError(f"{out}: no such boxes directory")
-    shards = shard_manifests(out, _DONE_RE)
+    shards = shard_manifests(out, NAME)
     if not shards:
         raise MocaError(f"{out}: no complete shards (boxes-0000i-of-0000N.json) to merge")
     count = next(iter(shards.values()))["shard"][1]
@@ -279,13 +279,12 @@ def merge(out: Path) -> dict:
     first = shards[0]
     records, expect = [], 0
     for i in range(count):
-        s = shards[i]
+        s, stem = shards[i], shard_stem(NAME, i, count)
         if s["params"] != first["params"] or s["inputs"] != first["inputs"]:
-            raise MocaError(f"{out / f'{_stem(i, count)}.json'}: made with other inputs or SAM2 settings than shard 0")
-        _, recs, _ = read_part(_part(out, _stem(i, count)))
+            raise MocaError(f"{out / f'{stem}.json'}: made with other inputs or SAM2 settings than shard 0")
+        _, recs, _ = read_part(_part(out, stem))
         if s["rows"][0] != expect or len(recs) != s["rows"][1] - s["rows"][0]:
-            raise MocaError(f"{_part(out, _stem(i, count))}: holds {len(recs)} images for rows {s['rows']}; "
-                            "rerun that shard")
+            raise MocaError(f"{_part(out, stem)}: holds {len(recs)} images for rows {s['rows']}; rerun that shard")
         records += recs
         expect = s["rows"][1]
     seconds = sum(s["seconds"] for s in shards.values())
@@ -301,6 +300,6 @@ def _maybe_merge(out: Path, count: int) -> dict:
         return merge(out)
 
     # the lock sits beside, not in, the artifact: its manifest lists what is in it
-    return last_shard_merges(out, count, shard_manifests(out, _DONE_RE), out.parent / f".{out.name}.merge.lock",
+    return last_shard_merges(out, count, shard_manifests(out, NAME), out.parent / f".{out.name}.merge.lock",
                              merged)
 

@@ -25,19 +25,15 @@ from ..artifacts import MANIFEST, input_ref, out_lock, read_manifest, write_mani
 from ..console import log, progress_bar
 from ..data.features import (
     FEATURES_FILE,
+    STORE_NAME,
     StoreWriter,
     check_compatible,
-    last_shard_merges,
     merge_shards,
     pending_rows,
     progress_path,
     read_attrs,
-    shard_manifests,
-    shard_rows,
-    shard_stem,
     store_bytes,
     to_float16,
-    write_shard_manifest,
 )
 from ..data.images import IMAGENET_MEAN, IMAGENET_STD, LETTERBOX_RULE, LetterboxedImages, collate_images, worker_init
 from ..data.paths import image_paths
@@ -45,6 +41,15 @@ from ..data.samples import SAMPLES_FILE, read_samples
 from ..data.workers import exit_with
 from ..errors import MocaError
 from ..model.backbone import LAYER, dtype_name, load_backbone
+from ..sharding import (
+    last_shard_merges,
+    launcher_shard,
+    parse_shard,
+    shard_manifests,
+    shard_rows,
+    shard_stem,
+    write_shard_manifest,
+)
 
 CUDA_BATCH = 16
 MERGE_LOCK = ".merge.lock"
@@ -62,25 +67,6 @@ class FeaturesConfig:
     compression: Literal["none", "lzf", "gzip"]
     skip_bad_images: bool
     device: Optional[str]
-
-
-def parse_shard(text: str | None) -> tuple[int, int] | None:
-    """`I/N` (0 <= I < N) -> (I, N)."""
-    if text is None:
-        return None
-    try:
-        i, n = (int(v) for v in text.split("/"))
-    except ValueError:
-        raise MocaError(f"--shard '{text}': expected I/N, e.g. 0/4") from None
-    if n < 1 or not 0 <= i < n:
-        raise MocaError(f"--shard '{text}': need 0 <= I < N")
-    return i, n
-
-
-def _launcher_shard() -> tuple[int, int] | None:
-    """torchrun (or any launcher setting RANK/WORLD_SIZE): one shard per process."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    return (int(os.environ.get("RANK", "0")), world) if world > 1 else None
 
 
 def _worker_context() -> str:
@@ -140,7 +126,7 @@ def merge(out: Path) -> dict:
     out = Path(out)
     if not out.is_dir():
         raise MocaError(f"{out}: no such features directory")
-    shards = shard_manifests(out)
+    shards = shard_manifests(out, STORE_NAME)
     if not shards:
         raise MocaError(f"{out}: no complete shards (features-0000i-of-0000N.json) to merge")
     first = next(iter(shards.values()))
@@ -180,10 +166,10 @@ def run_cache_features(prepared: Path, backbone: Path, out: Path, cfg: FeaturesC
                        shard: tuple[int, int] | None = None, resume: bool = False, dry_run: bool = False) -> dict:
     """Compute the features of every unique image of `prepared` (or of one shard). Returns the stats."""
     prepared, backbone_path, out = Path(prepared), Path(backbone), Path(out)
-    shard = shard or _launcher_shard() or (0, 1)
+    shard = shard or launcher_shard() or (0, 1)
     # One writer per store: a second run on the same store (two --resume) stops at once, naming the first.
     # Shards of one store are written side by side, so each takes the lock of its own file, beside --out.
-    lock = out if shard[1] == 1 else out.with_name(f"{out.name}.{shard_stem(*shard)}")
+    lock = out if shard[1] == 1 else out.with_name(f"{out.name}.{shard_stem(STORE_NAME, *shard)}")
     with contextlib.nullcontext() if dry_run else out_lock(lock):
         return _run(prepared, backbone_path, out, cfg, shard, resume, dry_run)
 
@@ -214,7 +200,7 @@ def _run(prepared: Path, backbone_path: Path, out: Path, cfg: FeaturesConfig, sh
 def _fill(out: Path, prepared: Path, samples, net, paths: list[Path], attrs: dict, cfg: FeaturesConfig,
           shard: tuple[int, int], resume: bool, batch_size: int) -> dict:
     """Compute (or continue) this shard's store under its lock, then publish it or its shard marker."""
-    (index, count), stem = shard, shard_stem(*shard)
+    (index, count), stem = shard, shard_stem(STORE_NAME, *shard)
     start, stop = shard_rows(samples.num_images, index, count)
     store_path = out / f"{stem}.h5"
     _check_out(out, store_path, count, resume, attrs)
@@ -318,7 +304,8 @@ def _sibling_attrs(store_path: Path) -> dict | None:
 
 
 def _maybe_merge(out: Path, count: int) -> dict:
-    return last_shard_merges(out, count, shard_manifests(out), out / MERGE_LOCK, lambda: merge(out)["stats"])
+    return last_shard_merges(out, count, shard_manifests(out, STORE_NAME), out / MERGE_LOCK,
+                             lambda: merge(out)["stats"])
 
 
 def _compute(store_path: Path, net, samples, paths: list[Path], start: int, stop: int, batch_size: int,

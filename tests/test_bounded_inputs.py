@@ -10,11 +10,11 @@ from contextlib import contextmanager
 import pytest
 
 from moca3d_cli.artifacts import read_manifest
+from moca3d_cli.data.detections import read_detections
 from moca3d_cli.data.omni3d import read_omni3d
 from moca3d_cli.data.omni3d_predictions import read_omni3d_predictions
 from moca3d_cli.data.predictions import read_predictions
 from moca3d_cli.errors import MocaError
-from moca3d_cli.stages.predict.many import read_detections
 from moca3d_cli.stages.predict.settings import read_boxes_file
 from moca3d_cli.stages.train import load_recipe
 

@@ -10,7 +10,7 @@ from test_predict_many import _lines, _small_folder, folder  # noqa: F401  (the 
 
 from moca3d_cli.artifacts import read_manifest
 from moca3d_cli.cli import main
-from moca3d_cli.stages.predict.many import NAME_MAX_BYTES, fit_name
+from moca3d_cli.stages.predict.folder import NAME_MAX_BYTES, fit_name
 
 
 def _common(folder):  # noqa: F811

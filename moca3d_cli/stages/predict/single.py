@@ -19,13 +19,14 @@ import numpy as np
 from ... import draw
 from ...artifacts import input_ref, out_lock, publish, sha256_file
 from ...console import log
+from ...data.detections import Detection, read_detections, unmatched_error
 from ...data.images import read_photo
 from ...errors import MocaError
 from ...geometry import letterbox_image
 from ...inputs import image_boxes
 from ...model.backbone import checkpoint_file
 from ...predictor import box_results
-from .many import JSON_DIGITS, Detection, cap_detections, read_detections, run_predict_many, unmatched_error
+from .many import JSON_DIGITS, run_predict_many
 from .output import box_counts, detection_fields, overlay_labels, round_floats, write_control, write_png
 from .settings import (
     PredictConfig,
@@ -37,6 +38,7 @@ from .settings import (
     read_limits,
     train_run,
 )
+from .sources import cap_detections
 
 PREDICTIONS_FILE = "predictions.json"
 OVERLAY_FILE = "overlay.png"

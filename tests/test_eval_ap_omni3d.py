@@ -13,7 +13,7 @@ from recipes import eval_config
 from test_metrics_ap import cocoeval
 
 from moca3d_cli.cli import main
-from moca3d_cli.data.omni3d_predictions import category_meta
+from moca3d_cli.data.cubercnn_outputs import category_meta
 from moca3d_cli.stages.eval.ap import AP_FILE
 from moca3d_cli.stages.eval.evaluate import run_eval
 

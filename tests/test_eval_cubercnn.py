@@ -13,7 +13,8 @@ import torch
 from recipes import eval_config
 
 from moca3d_cli.cli import main
-from moca3d_cli.data.omni3d_predictions import category_meta, split_index
+from moca3d_cli.data.cubercnn_outputs import category_meta
+from moca3d_cli.data.omni3d_ground_truth import split_index
 from moca3d_cli.data.samples import read_samples
 from moca3d_cli.stages.eval.ap import AP_FILE, OMNI3D_ROWS
 from moca3d_cli.stages.eval.evaluate import run_eval
@@ -184,7 +185,7 @@ def test_xyxy_writers_and_min_score(small_pipeline, tmp_path):
 def cubercnn_output(prepared, output, with_meta=True):
     """Cube R-CNN's own layout: OUTPUT_DIR/inference/iter_final/<Source>_test/instances_predictions.pth, one
     file per test set, category_meta.json in OUTPUT_DIR. Returns (per-set files, GT instances covered)."""
-    from moca3d_cli.data.omni3d_predictions import split_image_sources
+    from moca3d_cli.data.omni3d_ground_truth import split_image_sources
 
     whole, covered = cubercnn_file(prepared, output / "whole" / "inference", with_meta=False)
     entries = torch.load(whole, weights_only=False)

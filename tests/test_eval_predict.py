@@ -11,7 +11,7 @@ from recipes import eval_config
 from test_predict_many import tiny_checkpoint
 
 from moca3d_cli.cli import main
-from moca3d_cli.data.omni3d_predictions import split_index
+from moca3d_cli.data.omni3d_ground_truth import split_index
 from moca3d_cli.data.samples import read_samples
 from moca3d_cli.stages.eval.ap import AP_FILE
 from moca3d_cli.stages.eval.evaluate import run_eval

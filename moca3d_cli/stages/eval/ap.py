@@ -23,7 +23,7 @@ from __future__ import annotations
 import numpy as np
 
 from ... import metrics_ap
-from ...data.omni3d_predictions import ap_ground_truth, omni3d_test_gt, raw_test_files, split_image_sources
+from ...data.omni3d_ground_truth import ap_ground_truth, omni3d_test_gt, raw_test_files, split_image_sources
 from ...data.samples import Samples
 
 AP_FILE = "ap.json"

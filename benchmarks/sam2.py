@@ -19,7 +19,8 @@ import numpy as np
 import torch
 from rich.table import Table
 
-from moca3d_cli.boxfill.sam2 import RELEASED_SIZES, Sam2Predictor, load_sam2
+from moca3d_cli.boxfill.sam2 import Sam2Predictor, load_sam2
+from moca3d_cli.boxfill.sam2_checkpoint import RELEASED_SIZES
 from moca3d_cli.console import print_table
 from moca3d_cli.devices import resolve_device
 

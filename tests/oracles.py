@@ -28,7 +28,7 @@ def hflip(sample: dict) -> dict:
 
 def sam2_hf_folder(original_pt, out_dir):
     """An original SAM2 checkpoint written as the Hugging Face folder `Sam2Model.from_pretrained` loads."""
-    from moca3d_cli.boxfill.sam2 import hf_model_from_original
+    from moca3d_cli.boxfill.sam2_checkpoint import hf_model_from_original
 
     hf_model_from_original(original_pt).save_pretrained(out_dir)
     return out_dir

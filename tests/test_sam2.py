@@ -15,14 +15,12 @@ from safetensors.torch import load_file, save_file
 
 from moca3d_cli.boxfill import sam2 as sam2_module
 from moca3d_cli.boxfill.boxes import Sam2BoxFiller, mask_boxes
-from moca3d_cli.boxfill.sam2 import (
+from moca3d_cli.boxfill.sam2 import Sam2Predictor, load_sam2, preprocess
+from moca3d_cli.boxfill.sam2_checkpoint import (
     RELEASED_SIZES,
     Sam2Arch,
-    Sam2Predictor,
     infer_architecture,
-    load_sam2,
     original_state_dict_from_hf,
-    preprocess,
 )
 from moca3d_cli.errors import MocaError
 

@@ -22,7 +22,7 @@ from .errors import MocaError
 
 GiB = 1 << 30
 MiB = 1 << 20
-# Omni3D's largest annotation file is about 1.3 GB; a JSON document above this is refused before reading.
+# Several times Omni3D's largest annotation file; a JSON document above this is refused before reading.
 MAX_JSON_BYTES = 8 * GiB
 # Recipes, manifests, progress records: a few KB; a megabyte-sized one is not ours.
 MAX_SMALL_BYTES = 64 * MiB
@@ -94,7 +94,7 @@ def read_bytes(path: Path | str, what: str, max_bytes: int = MAX_JSON_BYTES) -> 
 
 def read_at_most(f: IO[bytes], max_bytes: int) -> bytes:
     """At most `max_bytes` of `f`, read in chunks: `f.read(max_bytes + 1)` would reserve the whole bound
-    first (8 GiB for a 124 KB file), which a process under `ulimit -v` cannot."""
+    first (gigabytes for a small file), which a process under `ulimit -v` cannot."""
     parts, left = [], max_bytes
     while left > 0:
         block = f.read(min(READ_CHUNK_BYTES, left))

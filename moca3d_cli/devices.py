@@ -85,10 +85,10 @@ def configure_threads(requested: int | None = None) -> int:
 def cpu_half_to_fp32(precision: str, device_type: str, where: str) -> bool:
     """True (and one line said) when fp16 was asked for on a CPU, where it runs in fp32 instead.
 
-    A CPU has no fast fp16 kernels: autocast to fp16 there runs many times slower than fp32 (11x for
-    a training step of the reference recipe, which asks for fp16 as the reference trains on GPUs) and
-    needs a GradScaler for nothing, so a laptop user of that recipe gets fp32 and is told; `auto` never
-    picks fp16 on a CPU. bf16 is left as asked (CPUs with AMX/AVX512-BF16 run it fast)."""
+    A CPU has no fast fp16 kernels: autocast to fp16 there runs many times slower than fp32 and needs
+    a GradScaler for nothing. The reference recipe asks for fp16 (the reference trains on GPUs), so a
+    laptop user of that recipe gets fp32 and is told; `auto` never picks fp16 on a CPU. bf16 is left
+    as asked (CPUs with AMX/AVX512-BF16 run it fast)."""
     if precision != "fp16" or device_type != "cpu":
         return False
     from .console import log

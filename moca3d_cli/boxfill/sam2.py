@@ -31,7 +31,7 @@ IMAGE_MEAN = (0.485, 0.456, 0.406)
 IMAGE_STD = (0.229, 0.224, 0.225)
 LOGIT_CLAMP = 32.0  # the predictor returns low-res logits clamped to ±32
 # Prompts of one image are decoded together, up to this many per batch: the decoder repeats the
-# image embedding per prompt, so a Hiera-L batch of 32 already takes ~0.9 GiB more on CPU.
+# image embedding per prompt, so its memory grows with the batch.
 DECODE_BATCH = 32
 _UPSAMPLE_CHUNK = 16  # masks upsampled to full size this many at a time, to bound memory
 

@@ -339,7 +339,7 @@ def hf_model_from_original(ckpt_path, config_path=None) -> torch.nn.Module:
 
     sd = read_original_state_dict(ckpt_path)
     arch = infer_architecture(sd, ckpt_path, config_path)
-    with torch.device("meta"):  # every tensor comes from the checkpoint: skip the random init (seconds for Hiera-L)
+    with torch.device("meta"):  # every tensor comes from the checkpoint: skip the random init it would overwrite
         model = Sam2Model(arch.hf_config())
     model.load_state_dict(hf_state_dict_from_original(sd, model, ckpt_path, arch), strict=True, assign=True)
     return model.float().eval()

@@ -250,7 +250,7 @@ _CPU_POOL: ThreadPoolExecutor | None = None
 def _augment_cpu(feats: torch.Tensor, pad_box: torch.Tensor, *params: list) -> tuple[torch.Tensor, torch.Tensor]:
     """`_augment` on a CPU, one sample per task over torch's intra-op thread count.
 
-    Whole-batch passes over B × 4 MB maps run from main memory; one sample's map stays in cache
+    Whole-batch passes over B feature maps run from main memory; one sample's map stays in cache
     through cast, turn and noise, and the per-sample generators run in parallel (torch releases
     the GIL). The results are the same as one `_augment` call over the batch.
     """

@@ -148,14 +148,14 @@ _NUMBER = {int, float}
 
 
 def _all_numbers(values: list) -> bool:
-    """Every value an int or a float (not a bool): counting type objects beats a set of them by ~30 %."""
+    """Every value an int or a float (not a bool): counting type objects is quicker than a set of them."""
     types = list(map(type, values))
     n_float = types.count(float)
     return n_float == len(types) or n_float + types.count(int) == len(types)
 
 
 def _column(items: list, field: str, default) -> list:
-    try:    # itemgetter in C is ~2x a .get() per record; a field absent somewhere takes the .get path
+    try:    # itemgetter runs in C, quicker than a .get() per record; a field absent somewhere takes the .get path
         return list(map(operator.itemgetter(field), items))
     except KeyError:
         return [item.get(field, default) for item in items]

@@ -1,8 +1,8 @@
 """The reference's kept-sample counts, so `prepare` can show whether a user's data matches the paper's.
 
 Source: the MoCA3D reference's per-source training counts (Good quality, tight box annotated or completed
-with SAM2.1 Hiera-L, min area 32² in the 512 letterbox), quoted in issue 13 from the paper's data. The
-reference publishes no val/test counts, so those have none here rather than a guess.
+with SAM2.1 Hiera-L, min area 32² in the 512 letterbox), from the paper's data. The reference
+publishes no val/test counts, so those have none here rather than a guess.
 """
 
 from __future__ import annotations

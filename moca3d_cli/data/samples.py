@@ -155,7 +155,7 @@ def write_samples(path: Path, samples: Samples) -> None:
 
 def _read(group: h5py.Group, name: str, dtype, path: Path) -> np.ndarray:
     """One dataset, its stored type checked: a float field stored as integers (depth_m as int16) would be
-    cast without a word and score 14,000 % depth errors; a number stored as text would not cast at all."""
+    cast without a word and score absurd depth errors; a number stored as text would not cast at all."""
     where = f"{group.name.rstrip('/')}/{name}"
     if name not in group:
         raise MocaError(f"{path}: dataset '{where}' missing; rebuild it with `moca3d prepare`")
@@ -204,7 +204,7 @@ def _first_bad(samples: Samples) -> tuple[str, np.ndarray, str] | None:
 def check_values(samples: Samples, path: Path) -> None:
     """One MocaError line naming the field and the first row (and its annotation) whose value no prepare
     writes: not finite, a depth <= 0, a K that is no camera, an image size <= 0. NaN corners would crash
-    the eval drawing; a negative depth would score as a 22,000 % error."""
+    the eval drawing; a negative depth would score as an absurd error."""
     found = _first_bad(samples)
     if found is not None:
         name, bad, what = found

@@ -1,16 +1,15 @@
 """Which batches run compiled (geometry/kernels.py, numba) and which in numpy.
 
-Importing numba and loading the kernels' cached machine code costs ~0.7 s of CPU once per process;
-the numpy paths cost ~80 µs an IoU3D pair, ~8 µs a box check and ~5 µs an 8×8 matching (scipy,
-one call per instance), the compiled ones ~6, ~0.5 and ~2.5 µs. So a batch of at least
-COMPILED_MIN_ROWS rows (boxes, pairs or matchings) is worth the kernels, and smaller ones —
-predict, serve, small test sets — stay on numpy and never import numba. Both paths give the same
-results to rounding (tests/test_geometry_compiled.py).
+Importing numba and loading the kernels' cached machine code is paid once per process; the kernels
+then save a little on every IoU3D pair, box check and 8×8 matching (numpy and scipy take one call per
+instance). So a batch of at least COMPILED_MIN_ROWS rows (boxes, pairs or matchings) is worth the
+kernels, and smaller ones — predict, serve, small test sets — stay on numpy and never import numba.
+Both paths give the same results to rounding (tests/test_geometry_compiled.py); benchmarks/eval.py
+times both and the one-off cost.
 
 Where numba has no writable cache folder (a read-only install and home), every process compiles the
-three kernels anew: ~9 s of CPU (a 2-core machine under load), against the ~90 µs an instance the
-kernels save (an IoU3D pair, two box checks, two matchings). There only batches of at least
-UNCACHED_MIN_ROWS rows run compiled; the question costs numba's import, not the compile (numba
+three kernels anew, which costs far more than loading them; there only batches of at least
+UNCACHED_MIN_ROWS rows run compiled. The question costs numba's import, not the compile (numba
 compiles at the first call).
 """
 

@@ -41,7 +41,7 @@ def linear_assignment(cost: np.ndarray) -> np.ndarray:
     if kernels is not None:
         kernels.linear_assignment(cost, perm)
         return perm
-    # Imported here: scipy.optimize costs ~0.3-1 s of start-up, and prepare imports geometry without matching.
+    # Imported here: scipy.optimize is slow to import, and prepare imports geometry without matching.
     from scipy.optimize import linear_sum_assignment
 
     for i in range(cost.shape[0]):
@@ -53,7 +53,7 @@ def pairwise_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(N, n, d), (N, m, d) -> (N, n, m) Euclidean distances.
 
     Summed one coordinate at a time, in place: the same sums in the same order as
-    np.linalg.norm of the (N, n, m, d) differences, without that array (4x faster at N = 50,000).
+    np.linalg.norm of the (N, n, m, d) differences, without building that array.
     """
     a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
     total = np.zeros((a.shape[0], a.shape[1], b.shape[1]))

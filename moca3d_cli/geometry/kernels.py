@@ -42,7 +42,7 @@ def _cross(a0, a1, a2, b0, b1, b2):
 @_jit
 def _esum(p0, p1, p2):
     """p0 + p1 + p2 in the order numpy's einsum sums a length-3 contraction, so that both paths round
-    alike: nearly coincident faces (float32 ground truth) amplify a last-bit difference ~10⁸ times."""
+    alike: nearly coincident faces (float32 ground truth) amplify a last-bit difference enormously."""
     return (p0 + p2) + p1
 
 

@@ -99,7 +99,7 @@ def compact_keys(key_padding_mask: torch.Tensor, dtype) -> Keys:
     """(B, N) bool (True = padding or masked) -> the kept keys gathered to the front, K = the batch's
     largest kept count. Dropped keys only ever get weight exp(−inf) = 0, so leaving them out of
     the projections and the N×K score matrices changes no output; with letterbox padding and token
-    masking that is 10–35% of the keys."""
+    masking that is a good share of the keys."""
     N = key_padding_mask.shape[1]
     K = int((~key_padding_mask).sum(dim=1).max())
     if K == N:

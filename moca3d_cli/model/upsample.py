@@ -15,8 +15,8 @@ _ACTIVATIONS = {"relu": nn.ReLU, "gelu": nn.GELU}
 
 
 def map_format() -> torch.memory_format:
-    """Channels-last without autograd, NCHW with it: on an AVX2 CPU (one thread, oneDNN) the
-    convolution stack runs ~5% faster channels-last forward, but its backward ~40% slower."""
+    """Channels-last without autograd, NCHW with it: on a CPU (oneDNN) the convolution stack runs its
+    forward faster channels-last, but its backward slower."""
     return torch.contiguous_format if torch.is_grad_enabled() else torch.channels_last
 
 

@@ -177,7 +177,7 @@ def run_boxfill(cfg: BoxfillConfig, omni3d: list, images_root: Path, sam2: Path,
         raise MocaError(f"--splits {' '.join(cfg.splits)}: choose among {', '.join(SPLITS)}")
     if not images_root.is_dir():
         raise MocaError(f"{images_root}: --images-root is not a folder (the folder file_path is relative to)")
-    if not sam2.exists():  # before reading the annotation files, which takes minutes at Omni3D scale
+    if not sam2.exists():  # before reading the annotation files, which is long at Omni3D scale
         raise MocaError(f"{sam2}: --sam2 checkpoint not found")
     index, count = shard or launcher_shard() or (0, 1)
     stem = shard_stem(NAME, index, count)

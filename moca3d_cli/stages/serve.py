@@ -76,8 +76,8 @@ def load(settings: dict):
     cfg = from_dict(ServeConfig, settings["cfg"], "serve settings")
     configure_threads(cfg.threads or max(1, free_cores() // (cfg.workers * cfg.model_threads)))
     # Requests decode and letterbox in threads of their own, side by side; OpenCV's pool on top (a thread per
-    # core, spinning after each call) only queued for the cores the model threads need: one client at a time,
-    # the request threads sat runnable without a CPU 57-73 ms per request with it, 7-15 ms without.
+    # core, spinning after each call) only queued for the cores the model threads need: even with one client,
+    # the request threads sat runnable waiting for a CPU several times longer with it than without.
     cv2.setNumThreads(1)
     predictor = Predictor.from_files(settings["checkpoint"], settings["backbone"], device=cfg.device or "auto",
                                      dtype=cfg.dtype, batch_size=cfg.max_batch_images)

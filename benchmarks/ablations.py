@@ -30,14 +30,17 @@ from pathlib import Path
 
 from rich.table import Table
 
+from moca3d_cli.config.data import FeaturesConfig, PrepareConfig
+from moca3d_cli.config.demo import DemoConfig
+from moca3d_cli.config.eval import EvalConfig
 from moca3d_cli.console import log, print_table, set_quiet
 from moca3d_cli.data.synth_scenes import OMNI3D_DIR, SynthConfig, write_synth
 from moca3d_cli.model import load_model
 from moca3d_cli.recipe_loader import load_sections
-from moca3d_cli.stages.cache_features import FeaturesConfig, run_cache_features
-from moca3d_cli.stages.demo import DemoConfig, write_backbone
-from moca3d_cli.stages.eval.evaluate import EvalConfig, run_eval
-from moca3d_cli.stages.prepare import PrepareConfig, run_prepare
+from moca3d_cli.stages.cache_features import run_cache_features
+from moca3d_cli.stages.demo import write_backbone
+from moca3d_cli.stages.eval.evaluate import run_eval
+from moca3d_cli.stages.prepare import run_prepare
 from moca3d_cli.stages.train import BEST_WEIGHTS, load_recipe, run_train
 
 RECIPE = "demo"

@@ -25,12 +25,13 @@ from rich.table import Table
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from moca3d_cli.config.model import MoCA3DConfig
 from moca3d_cli.console import print_table  # noqa: E402
 from moca3d_cli.data.synth_scenes import cuboid_corners, rotation  # noqa: E402
 from moca3d_cli.devices import resolve_device  # noqa: E402
 from moca3d_cli.inference import model_inputs  # noqa: E402
 from moca3d_cli.metrics import instance_metrics, project_letterboxed  # noqa: E402
-from moca3d_cli.model import MoCA3DConfig, MoCA3DCube, build_model  # noqa: E402
+from moca3d_cli.model import MoCA3DCube, build_model  # noqa: E402
 from moca3d_cli.model.cube import CubeHead  # noqa: E402
 from moca3d_cli.model.cube_loss import CubeLoss  # noqa: E402
 from moca3d_cli.model.losses import MoCA3DLoss  # noqa: E402

@@ -28,6 +28,7 @@ import time
 
 import numpy as np
 
+from moca3d_cli.config.model import paper_config
 from moca3d_cli.geometry import (
     box3d_overlap,
     box3d_validity,
@@ -39,7 +40,6 @@ from moca3d_cli.geometry import (
 )
 from moca3d_cli.geometry.cuboid import TEMPLATE_SIGNS, pairwise_distances
 from moca3d_cli.metrics import instance_metrics, summarize, unproject_letterboxed
-from moca3d_cli.model.model_config import paper_config
 
 CAMERAS = ((1242, 375, 721.5), (1600, 900, 1266.4), (640, 480, 518.9), (730, 530, 529.5), (480, 640, 590.0),
            (1440, 1920, 1708.0))

@@ -26,13 +26,14 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from moca3d_cli.artifacts import publish  # noqa: E402
+from moca3d_cli.config.data import FeaturesConfig
+from moca3d_cli.config.model import paper_config  # noqa: E402
 from moca3d_cli.console import set_quiet  # noqa: E402
 from moca3d_cli.data.features import FeatureReader, StoreWriter  # noqa: E402
 from moca3d_cli.data.samples import SAMPLES_FILE, Samples, write_samples  # noqa: E402
 from moca3d_cli.model.backbone import load_backbone, make_random_original_checkpoint  # noqa: E402
-from moca3d_cli.model.model_config import paper_config  # noqa: E402
 from moca3d_cli.recipe_loader import load_sections  # noqa: E402
-from moca3d_cli.stages.cache_features import FeaturesConfig, run_cache_features  # noqa: E402
+from moca3d_cli.stages.cache_features import run_cache_features  # noqa: E402
 
 
 def write_images_prepared(tmp: Path, n: int) -> Path:

@@ -38,14 +38,15 @@ import numpy as np
 import torch
 
 from moca3d_cli.baselines import BASELINES
+from moca3d_cli.config.data import FeaturesConfig, PrepareConfig
 from moca3d_cli.console import PlainTable, log, print_table, set_quiet
 from moca3d_cli.data.samples import read_samples
 from moca3d_cli.data.synth_scenes import OMNI3D_DIR, SynthConfig, write_synth
 from moca3d_cli.metrics import instance_metrics
 from moca3d_cli.recipe_loader import load_sections
-from moca3d_cli.stages.cache_features import FeaturesConfig, run_cache_features
+from moca3d_cli.stages.cache_features import run_cache_features
 from moca3d_cli.stages.eval.evaluate import ground_truth
-from moca3d_cli.stages.prepare import PrepareConfig, run_prepare
+from moca3d_cli.stages.prepare import run_prepare
 from moca3d_cli.stages.pretrain_backbone import shipped_backbone
 from moca3d_cli.stages.train import load_recipe, read_results, run_train
 

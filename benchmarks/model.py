@@ -37,10 +37,12 @@ from pathlib import Path
 import torch
 from rich.table import Table
 
+from moca3d_cli.config.model import MoCA3DConfig
+from moca3d_cli.config.train import LossConfig
 from moca3d_cli.console import log, print_table
 from moca3d_cli.devices import resolve_device
-from moca3d_cli.model import MoCA3DConfig, build_model
-from moca3d_cli.model.losses import LossConfig, MoCA3DLoss
+from moca3d_cli.model import build_model
+from moca3d_cli.model.losses import MoCA3DLoss
 from moca3d_cli.recipe_loader import load_sections
 
 ROOT = Path(__file__).resolve().parents[1]

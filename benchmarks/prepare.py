@@ -125,10 +125,11 @@ def floor_and_checks(json_path: str, root: Path) -> dict:
 
 
 def child(json_path: str, out: str) -> None:
+    from moca3d_cli.config.data import PrepareConfig
+    from moca3d_cli.config.model import MoCA3DConfig
     from moca3d_cli.console import set_quiet
-    from moca3d_cli.model.model_config import MoCA3DConfig
     from moca3d_cli.recipe_loader import load_sections
-    from moca3d_cli.stages.prepare import PrepareConfig, run_prepare
+    from moca3d_cli.stages.prepare import run_prepare
 
     set_quiet(True)
     # the paper's filters without SAM2 completion: this measures prepare itself

@@ -1,10 +1,11 @@
 """What each command reads from a recipe, the one table the CLI, its --help and `moca3d config` use.
 
-`SECTIONS` names every recipe section and the dataclass that reads it (imported only when a command
-loads it, so `moca3d prepare` never imports torch). `COMMANDS` says which sections a command reads
-whole, which single keys of other sections it reads, which of its flags sets which key, and which
-keys only its command line may set (eval and predict run a checkpoint's own network: `model.nhead`
-names the head count of one that records no config and is never taken from a recipe).
+`SECTIONS` names every recipe section and the dataclass that reads it, `OWN_SECTIONS` the sections only
+some recipes have (all in config/, which imports no torch: `moca3d prepare` never imports it). `COMMANDS`
+says which sections a command reads whole, which single keys of other sections it reads, which of its
+flags sets which key, and which keys only its command line may set (eval and predict run a checkpoint's
+own network: `model.nhead` names the head count of one that records no config and is never taken from a
+recipe).
 
 The override grammar: an argument shaped `section.key=value` is an override, and its section must be
 a recipe section (one the command reads: load() says so otherwise); any other argument is a path, or,
@@ -14,34 +15,28 @@ named `./NAME`, which no override matches.
 
 from __future__ import annotations
 
-import importlib
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional
 
+from .config.data import FeaturesConfig, PrepareConfig
+from .config.demo import DemoConfig, DemoModelConfig, PretrainConfig
+from .config.eval import CompareConfig, EvalConfig
+from .config.model import CubeConfig, MoCA3DConfig
+from .config.predict import PredictConfig
+from .config.serve import ServeConfig
+from .config.train import AugConfig, CubeLossConfig, LossConfig, TrainConfig
 from .errors import MocaError
 
-SECTIONS = {
-    "prepare": "moca3d_cli.stages.prepare:PrepareConfig",
-    "features": "moca3d_cli.stages.cache_features:FeaturesConfig",
-    "model": "moca3d_cli.model.model_config:MoCA3DConfig",
-    "loss": "moca3d_cli.model.losses:LossConfig",
-    "train": "moca3d_cli.stages.train.train_recipe:TrainConfig",
-    "aug": "moca3d_cli.data.augment:AugConfig",
-    "cube": "moca3d_cli.model.cube:CubeConfig",
-    "cube_loss": "moca3d_cli.model.cube_loss:CubeLossConfig",
-    "eval": "moca3d_cli.stages.eval.evaluate:EvalConfig",
-    "compare": "moca3d_cli.stages.eval.compare:CompareConfig",
-    "predict": "moca3d_cli.stages.predict.settings:PredictConfig",
-    "serve": "moca3d_cli.serve.settings:ServeConfig",
+SECTIONS: dict[str, type] = {
+    "prepare": PrepareConfig, "features": FeaturesConfig, "model": MoCA3DConfig, "loss": LossConfig,
+    "train": TrainConfig, "aug": AugConfig, "cube": CubeConfig, "cube_loss": CubeLossConfig, "eval": EvalConfig,
+    "compare": CompareConfig, "predict": PredictConfig, "serve": ServeConfig,
 }
 # Sections only some recipes have: one stage's own settings (`moca3d config` prints them where present).
-OWN_SECTIONS = {
-    "demo": "moca3d_cli.stages.demo:DemoConfig",
-    "pretrain": "moca3d_cli.stages.pretrain_backbone:PretrainConfig",
-    "demo_model": "moca3d_cli.stages.demo_model:DemoModelConfig",
-}
+OWN_SECTIONS: dict[str, type] = {"demo": DemoConfig, "pretrain": PretrainConfig, "demo_model": DemoModelConfig}
+ALL_SECTIONS = {**SECTIONS, **OWN_SECTIONS}
 TRAIN_SECTIONS = ("model", "loss", "train", "aug", "cube", "cube_loss")
 
 
@@ -83,11 +78,6 @@ COMMANDS = {
 }
 
 _OVERRIDE = re.compile(r"([A-Za-z_]\w*)\.[\w.]+=.*", re.S)
-
-
-def section_class(name: str) -> type:
-    module, _, cls = {**SECTIONS, **OWN_SECTIONS}[name].partition(":")
-    return getattr(importlib.import_module(module), cls)
 
 
 def split_arguments(command: str, args: list[str], *, paths: bool) -> tuple[list[str], list[Path]]:
@@ -139,6 +129,6 @@ def load(command: str, recipe, overrides: list[str], flags: dict[str, Any] | Non
     given = {name: str(v) if isinstance(v, Path) else v for name, v in (flags or {}).items() if v is not None}
     values = {k: v for name in given for k, v in spec.implies.get(name, {}).items()}
     values.update({spec.flags[name]: v for name, v in given.items() if name in spec.flags})
-    sections = load_sections(recipe, rest, {name: section_class(name) for name in spec.sections}, keys=spec.keys,
+    sections = load_sections(recipe, rest, {name: ALL_SECTIONS[name] for name in spec.sections}, keys=spec.keys,
                              values=values)
     return {**sections, **_line_values(command, line)} if spec.line_keys else sections

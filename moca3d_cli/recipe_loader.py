@@ -259,7 +259,7 @@ def _check_override_sections(over: dict, sections: dict[str, type], keys: dict[s
 
 def load_sections(recipe: str | Path | None, overrides: list[str] | None, sections: dict[str, type], *,
                   keys: dict[str, type] | None = None, values: dict[str, Any] | None = None) -> dict:
-    """Several sections of one recipe, e.g. {"model": ModelConfig, "train": TrainConfig}, each checked
+    """Several sections of one recipe, e.g. {"model": MoCA3DConfig, "train": TrainConfig}, each checked
     against its ranges (ranges.py); `keys` adds single keys of other sections ({"model.input_size": int},
     returned under their dotted name). `values` are typed settings (a command's flags, by dotted key)
     under the overrides.

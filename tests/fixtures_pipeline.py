@@ -25,12 +25,13 @@ class Pipeline:
 
 
 def build_pipeline(root: Path, images: int = 48, seed: int = 0) -> Pipeline:
+    from moca3d_cli.config.data import FeaturesConfig, PrepareConfig
     from moca3d_cli.console import set_quiet
     from moca3d_cli.data.synth_scenes import SynthConfig, write_synth
     from moca3d_cli.model.backbone import make_random_original_checkpoint
     from moca3d_cli.recipe_loader import load_sections
-    from moca3d_cli.stages.cache_features import FeaturesConfig, run_cache_features
-    from moca3d_cli.stages.prepare import PrepareConfig, run_prepare
+    from moca3d_cli.stages.cache_features import run_cache_features
+    from moca3d_cli.stages.prepare import run_prepare
 
     set_quiet(True)
     try:

@@ -3,8 +3,8 @@ is the paper's `model:` section with the given keys changed."""
 
 import dataclasses
 
-from moca3d_cli.model.losses import LossConfig
-from moca3d_cli.model.model_config import MoCA3DConfig
+from moca3d_cli.config.model import MoCA3DConfig
+from moca3d_cli.config.train import LossConfig
 from moca3d_cli.recipe_loader import load_sections
 
 
@@ -28,6 +28,6 @@ def loss_config(**changes) -> LossConfig:
 
 def eval_config(**changes):
     """The recipe's `eval:` section without loader processes (test splits are a few dozen boxes)."""
-    from moca3d_cli.stages.eval.evaluate import EvalConfig
+    from moca3d_cli.config.eval import EvalConfig
 
     return section("eval", EvalConfig, **{"num_workers": 0, **changes})

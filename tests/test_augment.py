@@ -5,8 +5,8 @@ import torch
 from oracles import hflip
 from recipes import letterbox_px, section
 
+from moca3d_cli.config.train import AugConfig
 from moca3d_cli.data.augment import (
-    AugConfig,
     FeatureAugment,
     apply_batch,
     augment_sample,

@@ -3,7 +3,8 @@
 import torch
 from recipes import section
 
-from moca3d_cli.data.augment import AugConfig, FeatureAugment, rotate_labels, rotate_points
+from moca3d_cli.config.train import AugConfig
+from moca3d_cli.data.augment import FeatureAugment, rotate_labels, rotate_points
 from moca3d_cli.geometry import canonical_order
 from moca3d_cli.recipe_loader import load_sections
 from moca3d_cli.stages.train import SECTIONS

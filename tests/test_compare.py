@@ -14,7 +14,8 @@ from test_eval_omni3d import perturbed_omni3d
 from test_eval_stage import gt_lines, noisy_gt_lines
 
 from moca3d_cli.cli import main
-from moca3d_cli.stages.eval.compare import TABLES, CompareConfig, collect_rows, run_compare, table_values
+from moca3d_cli.config.eval import CompareConfig
+from moca3d_cli.stages.eval.compare import TABLES, collect_rows, run_compare, table_values
 from moca3d_cli.stages.eval.evaluate import run_eval
 
 

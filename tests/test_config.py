@@ -8,9 +8,10 @@ import pytest
 import yaml
 
 from moca3d_cli.cli import main
+from moca3d_cli.commands import SECTIONS
 from moca3d_cli.errors import MocaError
 from moca3d_cli.recipe_loader import load_sections, parse_overrides, recipe_path
-from moca3d_cli.stages.recipe import RECIPE_SECTIONS, resolve_recipe
+from moca3d_cli.stages.recipe import resolve_recipe
 
 
 @dataclass
@@ -47,7 +48,7 @@ def test_unknown_key_names_the_closest_valid_key():
     with pytest.raises(MocaError, match=r"unknown key 'o.inner.lrr' — did you mean 'o.inner.lr'\?"):
         load_sections(None, ["o.inner.lrr=1"], {"o": Outer})
     with pytest.raises(MocaError, match=r"unknown key 'train.lrr' — did you mean 'train.lr'\?"):
-        load_sections("omni3d_paper", ["train.lrr=1"], {"train": RECIPE_SECTIONS["train"]})
+        load_sections("omni3d_paper", ["train.lrr=1"], {"train": SECTIONS["train"]})
     with pytest.raises(MocaError, match=r"unknown key 'o.zzz' \(valid: o.name, o.inner\)"):
         load_sections(None, ["o.zzz=1"], {"o": Outer})
     with pytest.raises(MocaError, match="unknown section 'trian' — did you mean 'train'"):
@@ -149,7 +150,7 @@ def test_every_packaged_recipe_resolves():
     own = {"demo": {"demo", "pretrain"}, "demo_model": {"demo", "pretrain", "demo_model"}}
     for name in names:
         # a stage's own section (demo:, pretrain:, demo_model:) is there where the recipe has it
-        assert set(resolve_recipe(name)) == set(RECIPE_SECTIONS) | own.get(name, set()), name
+        assert set(resolve_recipe(name)) == set(SECTIONS) | own.get(name, set()), name
 
 
 def test_config_command_prints_the_resolved_recipe(capsys, tmp_path):
@@ -158,7 +159,7 @@ def test_config_command_prints_the_resolved_recipe(capsys, tmp_path):
     printed = yaml.safe_load(text)
     again = write(tmp_path / "resolved.yaml", text)
     assert resolve_recipe(again, as_dict=True) == printed, "the printed recipe is itself a recipe for the same run"
-    assert set(printed) == set(RECIPE_SECTIONS)
+    assert set(printed) == set(SECTIONS)
     assert printed["train"]["lr"] == 1e-3
     assert printed["prepare"]["box_fill"] == "sam2"
     assert printed["train"]["datasets"] == []

@@ -9,6 +9,8 @@ from oracles import egocentric_to_allocentric, matrix_to_rotation_6d
 from recipes import model_config, section
 from safetensors.torch import load_file
 
+from moca3d_cli.config.model import CubeConfig
+from moca3d_cli.config.train import CubeLossConfig
 from moca3d_cli.data.synth_scenes import cuboid_corners, rotation
 from moca3d_cli.errors import MocaError
 from moca3d_cli.geometry import box3d_iou
@@ -21,7 +23,6 @@ from moca3d_cli.geometry.rotation import (
     yaw_matrix,
 )
 from moca3d_cli.model import (
-    CubeConfig,
     MoCA3DCube,
     build_model,
     has_cube_head,
@@ -31,7 +32,7 @@ from moca3d_cli.model import (
     save_checkpoint,
 )
 from moca3d_cli.model.cube import CubeHead, erase_rois, geometric_priors, hand_features, to_image_frame
-from moca3d_cli.model.cube_loss import CubeLoss, CubeLossConfig, chamfer
+from moca3d_cli.model.cube_loss import CubeLoss, chamfer
 
 TINY = model_config(feature_channels=8, d_model=16, nhead=2, encoder_layers=1, decoder_layers=1, dim_feedforward=32,
                     heatmap_size=64)

@@ -9,9 +9,9 @@ from recipes import eval_config, model_config, section
 from safetensors.torch import load_file
 
 from moca3d_cli.artifacts import read_manifest
+from moca3d_cli.config.model import CubeConfig
 from moca3d_cli.errors import MocaError
 from moca3d_cli.model import (
-    CubeConfig,
     MoCA3DCube,
     build_model,
     load_cube_model,

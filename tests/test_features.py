@@ -19,13 +19,14 @@ from recipes import letterbox_px, section
 
 from moca3d_cli.artifacts import publish, read_manifest
 from moca3d_cli.cli import main
+from moca3d_cli.config.data import FeaturesConfig
 from moca3d_cli.data.features import FeatureReader
 from moca3d_cli.data.images import load_image_rgb, to_model_input
 from moca3d_cli.data.samples import SAMPLES_FILE, Samples, write_samples
 from moca3d_cli.errors import MocaError
 from moca3d_cli.geometry import letterbox
 from moca3d_cli.model.backbone import load_backbone, make_random_original_checkpoint
-from moca3d_cli.stages.cache_features import FeaturesConfig, merge, run_cache_features
+from moca3d_cli.stages.cache_features import merge, run_cache_features
 
 ROOT = Path(__file__).resolve().parents[1]
 SIZES = [(640, 480), (300, 500), (512, 512), (100, 40), (800, 600), (1242, 375), (37, 61)]
@@ -180,7 +181,8 @@ def test_compressed_store_holds_the_same_features(single, tiny_ckpt, tmp_path):
 _RUN = """
 import dataclasses, sys
 from moca3d_cli.recipe_loader import load_sections
-from moca3d_cli.stages.cache_features import FeaturesConfig, run_cache_features
+from moca3d_cli.stages.cache_features import run_cache_features
+from moca3d_cli.config.data import FeaturesConfig
 cfg = load_sections("omni3d_paper", None, {{"features": FeaturesConfig}})["features"]
 cfg = dataclasses.replace(cfg, dtype="fp32", num_workers={workers}, device="cpu")
 run_cache_features(sys.argv[1], sys.argv[2], sys.argv[3], cfg)

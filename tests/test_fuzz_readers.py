@@ -14,6 +14,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from moca3d_cli.artifacts import chain, read_manifest
+from moca3d_cli.config.data import PrepareConfig
 from moca3d_cli.data.omni3d import read_omni3d
 from moca3d_cli.data.omni3d_predictions import read_omni3d_predictions
 from moca3d_cli.data.predictions import read_predictions
@@ -21,7 +22,7 @@ from moca3d_cli.errors import MocaError
 from moca3d_cli.recipe_loader import load_sections
 from moca3d_cli.stages.predict.many import read_detections
 from moca3d_cli.stages.predict.settings import read_boxes_file
-from moca3d_cli.stages.prepare import PrepareConfig, process_file
+from moca3d_cli.stages.prepare import process_file
 from moca3d_cli.stages.train import load_recipe
 
 DEFAULT = settings(max_examples=30, deadline=None, suppress_health_check=list(HealthCheck), database=None)

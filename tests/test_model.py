@@ -8,8 +8,9 @@ import torch
 from recipes import model_config
 from safetensors.torch import load_file, save_file
 
+from moca3d_cli.config.model import MoCA3DConfig
 from moca3d_cli.errors import MocaError
-from moca3d_cli.model import MoCA3DConfig, build_model, load_model, read_metadata, save_checkpoint
+from moca3d_cli.model import build_model, load_model, read_metadata, save_checkpoint
 
 # The reference's output names -> ours; tolerances from reference/README.md (CPU float32).
 REFERENCE_OUTPUTS = {

@@ -18,11 +18,12 @@ import pytest
 from image_files import touch_images
 
 from moca3d_cli.cli import main
+from moca3d_cli.config.data import PrepareConfig
 from moca3d_cli.data.filters import REASONS
 from moca3d_cli.data.omni3d import read_omni3d
 from moca3d_cli.data.samples import read_samples, write_samples
 from moca3d_cli.recipe_loader import load_sections
-from moca3d_cli.stages.prepare import PrepareConfig, process_file
+from moca3d_cli.stages.prepare import process_file
 
 ANN, IMAGE = 2, 1                       # list positions of annotation 100003 and of its image 1001
 W, H = 640, 480

@@ -13,8 +13,9 @@ import torch
 from recipes import model_config, section
 
 from moca3d_cli import BoxResult, Predictor
+from moca3d_cli.config.model import MoCA3DConfig
 from moca3d_cli.errors import MocaError
-from moca3d_cli.model import MoCA3DConfig, build_model, save_checkpoint
+from moca3d_cli.model import build_model, save_checkpoint
 from moca3d_cli.model.backbone import make_random_original_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -4,6 +4,8 @@ import dataclasses
 import functools
 import json
 import shutil
+import subprocess
+import sys
 
 import h5py
 import numpy as np
@@ -12,11 +14,12 @@ from image_files import touch_images
 from recipes import letterbox_px
 
 from moca3d_cli.cli import main
-from moca3d_cli.data.filters import QUALITIES, quality_index
+from moca3d_cli.config.data import QUALITIES, PrepareConfig
+from moca3d_cli.data.filters import quality_index
 from moca3d_cli.data.omni3d import read_omni3d
 from moca3d_cli.data.samples import read_samples
 from moca3d_cli.recipe_loader import load_sections
-from moca3d_cli.stages.prepare import PrepareConfig, process_file, run_prepare
+from moca3d_cli.stages.prepare import process_file, run_prepare
 
 LETTERBOX_PX = letterbox_px("omni3d_paper_3src")
 prepare_case = functools.partial(run_prepare, letterbox_px=LETTERBOX_PX)
@@ -204,6 +207,18 @@ def test_cli_prepare_and_existing_out(case, tmp_path, capsys):
     assert main(["--quiet", *args[:-1], "--overwrite", "prepare.nope=1"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "unknown key 'prepare.nope'" in err[0]
+
+
+def test_prepare_never_imports_torch(case, tmp_path):
+    # commands.py reads every section's dataclass (config/) for every command: none of them may need torch
+    root = touch_images(case["input"], tmp_path)
+    args = ["--quiet", "prepare", "--omni3d", str(case["input"]), "--images-root", str(root), "--out",
+            str(tmp_path / "p"), "--box-fill", "projected"]
+    script = ("import sys\nfrom moca3d_cli.cli import main\n"
+              f"assert main({args!r}) == 0\nassert main(['--quiet', 'config', 'demo_model']) == 0\n"
+              "assert 'torch' not in sys.modules, 'torch imported'\n")
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
 
 
 def test_recipe_thresholds_are_required():

@@ -9,11 +9,12 @@ import pytest
 
 from moca3d_cli.boxfill.boxes import Sam2BoxFiller
 from moca3d_cli.cli import main
+from moca3d_cli.config.data import PrepareConfig
 from moca3d_cli.data.omni3d import read_omni3d
 from moca3d_cli.data.samples import read_samples
 from moca3d_cli.data.synth_scenes import SynthConfig, write_synth
 from moca3d_cli.recipe_loader import load_sections
-from moca3d_cli.stages.prepare import PrepareConfig, process_file
+from moca3d_cli.stages.prepare import process_file
 
 
 @pytest.fixture(scope="module")

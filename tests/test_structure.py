@@ -1,5 +1,6 @@
 """The code's shape: every package in the wheel, no import cycle, no over-long function or line."""
 import ast
+import re
 import subprocess
 import sys
 import tomllib
@@ -26,8 +27,29 @@ def test_the_wheel_lists_every_package():
     assert setuptools["package-dir"]["moca3d_cli.pipelines"] == "pipelines"
 
 
+# "moca3d_cli.stages.serve:create_app" (uvicorn's, importlib's entry-point form): an import by its text
+_MODULE_ATTR = re.compile(r"(moca3d_cli(?:\.\w+)*):\w+")
+
+
+def _string_import(node: ast.Call, module: str) -> str | None:
+    """The module a call `importlib.import_module("x")` or `__import__("x", ...)` with a literal name imports."""
+    name = node.func.attr if isinstance(node.func, ast.Attribute) else getattr(node.func, "id", None)
+    if name not in ("import_module", "__import__") or not node.args or not isinstance(node.args[0], ast.Constant) \
+            or not isinstance(node.args[0].value, str):
+        return None
+    target = node.args[0].value
+    if name == "import_module" and target.startswith("."):
+        # relative to the package argument: `__name__`, or a literal name
+        anchor = node.args[1] if len(node.args) > 1 else None
+        base = anchor.value if isinstance(anchor, ast.Constant) else module
+        level = len(target) - len(target.lstrip("."))
+        target = ".".join(base.split(".")[: len(base.split(".")) - level + 1] + [target.lstrip(".")])
+    return target
+
+
 def _imported(module: str, path: Path) -> set[str]:
-    """The moca3d_cli modules `module` imports anywhere in its text (function-level imports included)."""
+    """The moca3d_cli modules `module` imports anywhere in its text (function-level imports included, and
+    those by a literal name: `importlib.import_module("x")`, `__import__("x")`, a "module:attr" string)."""
     package = module if path.name == "__init__.py" else module.rpartition(".")[0]
     known = set(_modules())
     found = set()
@@ -42,7 +64,22 @@ def _imported(module: str, path: Path) -> set[str]:
                 found.add(target if target in known else base)
         elif isinstance(node, ast.Import):
             found.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.Call):
+            found.add(_string_import(node, module))
+        elif isinstance(node, ast.Constant) and isinstance(node.value, str):
+            found.update(m[1] for m in _MODULE_ATTR.finditer(node.value))
     return {m for m in found if m in known and m != module}
+
+
+def test_string_imports_count_as_edges(tmp_path):
+    source = tmp_path / "probe.py"
+    source.write_text("import importlib\n"
+                      "importlib.import_module('moca3d_cli.commands')\n"
+                      "__import__('moca3d_cli.errors', fromlist=['MocaError'])\n"
+                      "importlib.import_module('.recipe', 'moca3d_cli.stages')\n"
+                      "TABLE = {'prepare': 'moca3d_cli.stages.prepare:run_prepare'}\n")
+    assert _imported("moca3d_cli.probe", source) == {"moca3d_cli.commands", "moca3d_cli.errors",
+                                                     "moca3d_cli.stages.recipe", "moca3d_cli.stages.prepare"}
 
 
 def test_no_import_cycle():

@@ -9,11 +9,12 @@ import pytest
 from recipes import letterbox_px
 
 from moca3d_cli.cli import main
+from moca3d_cli.config.data import PrepareConfig
 from moca3d_cli.data.samples import read_samples
 from moca3d_cli.data.synth_scenes import SOURCES, SynthConfig, cuboid_corners, write_synth
 from moca3d_cli.geometry import canonical_order, letterbox, project
 from moca3d_cli.recipe_loader import load_sections
-from moca3d_cli.stages.prepare import PrepareConfig, run_prepare
+from moca3d_cli.stages.prepare import run_prepare
 
 LETTERBOX_PX = letterbox_px("demo")
 

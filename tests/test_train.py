@@ -12,7 +12,8 @@ from safetensors.torch import load_file
 
 from moca3d_cli.artifacts import read_manifest
 from moca3d_cli.cli import main
-from moca3d_cli.data.augment import AugConfig, FeatureAugment, apply_batch
+from moca3d_cli.config.train import AugConfig
+from moca3d_cli.data.augment import FeatureAugment, apply_batch
 from moca3d_cli.data.dataset import EpochSampler, FeatureSamples
 from moca3d_cli.data.features import FeatureReader
 from moca3d_cli.data.samples import read_samples

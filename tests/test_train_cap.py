@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 from recipes import section
 
+from moca3d_cli.config.train import TrainConfig
 from moca3d_cli.data.dataset import EpochSampler
 from moca3d_cli.errors import MocaError
-from moca3d_cli.stages.train.train_recipe import TrainConfig, load_recipe
+from moca3d_cli.stages.train.train_recipe import load_recipe
 
 
 def _crowded():

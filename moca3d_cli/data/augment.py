@@ -26,27 +26,16 @@ from __future__ import annotations
 
 import math
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 
+from ..config.train import AugConfig
 from ..geometry import FLIP_INDEX, canonical_order
 
 _FLIP = torch.as_tensor(FLIP_INDEX)
 # Fields `FeatureAugment` adds for `apply_batch`; they never reach the model or the loss.
 AUG_KEYS = ("aug_rotate", "aug_angle", "aug_flip", "aug_noise_seed", "aug_noise_sigma")
-
-
-@dataclass
-class AugConfig:
-    enabled: bool
-    flip_prob: float
-    rotation_deg: float  # angle uniform in ±rotation_deg, positive = counter-clockwise on screen
-    feature_noise_sigma: float  # N(0, σ²) on the raw features
-    box_jitter_sigma: float  # N(0, σ²) on each normalised box coordinate
-    noise_start_epoch: int  # noise and jitter from this (0-indexed) epoch on
-    clamp_corners: bool  # rotated corner labels clamped to [0, 1] as the reference (L_fine target)
 
 
 def hflip_labels(sample: dict) -> dict:

@@ -7,14 +7,10 @@ Every dropped annotation gets exactly one reason, the first rule it fails in `RE
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
-from ..errors import MocaError
+from ..config.data import QUALITIES, FilterConfig
 from ..geometry.letterbox import PAPER_FRAME_PX
-
-QUALITIES = ("Good", "Moderate", "Poor")
 
 REASONS = (
     "missing_image",       # image_id not in the file's images
@@ -61,27 +57,6 @@ KEPT = -1
 # Annotated boxes a little past the border (rounding, inclusive pixel ends) are clipped to the image;
 # beyond this fraction of the image side the box does not describe this image.
 BOX_TOLERANCE_FRAC = 0.02
-
-
-@dataclass
-class FilterConfig:
-    """The thresholds (Cube R-CNN Base.yaml values in MoCA3D's rule set for the paper recipe)."""
-
-    qualities: list[str]        # quality groups kept ("Good" only in the reference)
-    ignore_names: list[str]     # category names dropped (dontcare, ignore, void)
-    max_depth_m: float          # drop if center_cam z > this
-    max_depth_error: float      # drop if depth_error > this
-    truncation_thres: float     # drop if truncation >= this
-    visibility_thres: float     # drop if 0 <= visibility <= this
-    min_height_frac: float      # drop if tight-box height <= this · H
-    max_height_frac: float      # drop if tight-box height >= this · H
-    min_area_px: float          # keep if the tight box covers at least this many px² in the paper's 512 frame
-
-    def check(self, source: str) -> None:
-        bad = [q for q in self.qualities if q not in QUALITIES]
-        if bad or not self.qualities:
-            raise MocaError(f"{source}: 'prepare.qualities' must list some of {', '.join(QUALITIES)}, "
-                            f"got {self.qualities}")
 
 
 def quality_index(uv_px: np.ndarray, width: np.ndarray, height: np.ndarray) -> np.ndarray:

@@ -24,11 +24,11 @@ from torch import nn
 
 from ..artifacts import atomic_path
 from ..bounded import JSONError, loads_json
+from ..config.model import PAPER_RECIPE, CubeConfig, MoCA3DConfig, paper_config
 from ..errors import MocaError
 from ..recipe_loader import from_dict, load_sections, to_dict
-from .cube import CubeConfig, MoCA3DCube
+from .cube import MoCA3DCube
 from .moca3d import MoCA3D, build_model
-from .model_config import PAPER_RECIPE, MoCA3DConfig, paper_config
 
 FORMAT_KEY = "moca3d.format"
 CONFIG_KEY = "moca3d.model_config"

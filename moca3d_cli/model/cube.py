@@ -23,47 +23,19 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..errors import MocaError
+from ..config.model import CubeConfig, MoCA3DConfig
 from ..geometry.rotation import allocentric_to_egocentric, box_corners, rotation_6d_to_matrix
-from ..ranges import check_ranges
 from .moca3d import MoCA3D
-from .model_config import MoCA3DConfig
 from .roi_align import roi_align
 
 NUM_OUTPUTS = 13
 NUM_HAND_FEATURES = 8 * 3 + 5
 _IDENTITY_6D = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0)
-
-
-@dataclass
-class CubeConfig:
-    """The recipe's `cube:` section (the reference's MoCA_cube_config values)."""
-
-    roi_size: int
-    roi_sampling_ratio: int
-    roi_channels: int
-    hidden: int
-    dropout: float
-    roi_erase_prob: float   # training only: one rectangle of the RoI zeroed, the rest rescaled
-    roi_erase_min: float   # its sides, as fractions of the RoI's
-    roi_erase_max: float
-    max_log_residual: float   # clamp on dlog z and the log-size residuals
-    min_depth_m: float
-    min_size_m: float
-    min_uncertainty: float   # μ = softplus(·) + this
-
-    def validate(self, source: str = "cube") -> "CubeConfig":
-        check_ranges(self, "cube", source)
-        if not self.roi_erase_min <= self.roi_erase_max:
-            raise MocaError(f"{source}: need 0 < roi_erase_min ≤ roi_erase_max ≤ 1, got "
-                            f"{self.roi_erase_min}, {self.roi_erase_max}")
-        return self
 
 
 # MoCA3DConfig fields that only act in training; the rest of a fine-tuned network's config is its checkpoint's.

@@ -17,21 +17,11 @@ tilts the "ground truth" in the centre and size terms by the predicted centre's 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 from torch import nn
 
+from ..config.train import CubeLossConfig
 from ..geometry.rotation import allocentric_to_egocentric, box_corners, box_parameters
-
-
-@dataclass
-class CubeLossConfig:
-    uncertainty_scale: float  # the reference's √2 on e^(−μ)·L
-    center_weight: float
-    size_weight: float
-    rotation_weight: float
-    chamfer_weight: float
 
 
 def chamfer(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:

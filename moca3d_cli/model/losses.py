@@ -18,38 +18,11 @@ fine to start_fine and depth to start_depth, then ramps both linearly towards th
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Literal
-
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-
-@dataclass
-class LossConfig:
-    """The recipe's `loss:` section (values in `pipelines/omni3d_paper.yaml`)."""
-
-    schedule: Literal["reference", "paper"]
-    start_coarse: float
-    end_coarse: float
-    start_fine: float
-    end_fine: float
-    start_depth: float
-    end_depth: float
-    warmup_threshold: float
-    peak: float                   # weight of target-heatmap cells above `threshold`
-    threshold: float
-    sigma_scale: float            # Gaussian σ·√2 = sigma_scale × distance to the corners' mean …
-    min_denom: float              # … with 2σ² floored at this (σ ≥ 1 heatmap cell)
-    max_depth: float              # virtual-depth targets are clamped to [1e-4, max_depth]
-    coarse_beta: float            # SmoothL1 β of each term
-    fine_beta: float
-    depth_beta: float
-    # direct-regression head
-    direct_weight_fine: float
-    direct_weight_depth: float
-    direct_beta: float
+from ..config.train import LossConfig
 
 
 def loss_weights(cfg: LossConfig, epoch: int, num_epochs: int) -> tuple[float, float, float]:

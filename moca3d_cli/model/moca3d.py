@@ -14,12 +14,12 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..config.model import MoCA3DConfig, paper_config
 from ..errors import MocaError
 from .box_embedding import BoxEmbedding
 from .box_prior import PRIOR_CHANNELS, box_prior_map
 from .direct import DirectHead
 from .heads import DEPTHS, HEATMAPS, DenseHeads
-from .model_config import MoCA3DConfig, paper_config
 from .position_encoding import PositionEmbeddingSine
 from .soft_argmax import SoftArgmax2D, sample_depths
 from .token_masking import sample_keep_mask

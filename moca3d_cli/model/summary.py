@@ -4,12 +4,12 @@ from __future__ import annotations
 
 from torch import nn
 
+from ..config.model import PAPER_RECIPE, MoCA3DConfig
 from ..console import PlainTable, print_table
 from ..errors import MocaError
 from ..recipe_loader import load_sections, parse_overrides
 from .checkpoint import load_model
 from .moca3d import build_model
-from .model_config import PAPER_RECIPE, MoCA3DConfig
 from .upsample import ResBlock
 
 # Parts shown with their children, as in the paper's module table.

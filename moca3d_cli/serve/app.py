@@ -25,6 +25,7 @@ from starlette.exceptions import HTTPException
 from starlette.requests import ClientDisconnect
 
 from .. import __version__
+from ..config.serve import ServeConfig
 from ..draw import draw_results
 from ..errors import MocaError
 from ..predictor import Predictor, box_results
@@ -44,7 +45,6 @@ from .limits import (
     parse_json,
     parse_K,
 )
-from .settings import ServeConfig
 
 STATIC = Path(__file__).resolve().parent / "static"
 FORM_FIELDS = ("image", "boxes", "K", "overlay")

@@ -14,14 +14,13 @@ import multiprocessing as mp
 import os
 import re
 import time
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, Optional
 
 import h5py
 import torch
 
 from ..artifacts import MANIFEST, input_ref, out_lock, read_manifest, write_manifest
+from ..config.data import FeaturesConfig
 from ..console import log, progress_bar
 from ..data.features import (
     FEATURES_FILE,
@@ -48,20 +47,6 @@ from ..model.backbone import LAYER, dtype_name, load_backbone
 
 CUDA_BATCH = 16
 MERGE_LOCK = ".merge.lock"
-
-
-@dataclass
-class FeaturesConfig:
-    """The recipe's `features:` section. The images are letterboxed to the prepared artifact's side (the
-    recipe's model.input_size when it was prepared), so the features and the targets share one frame."""
-
-    # None: 1 on CPU (batching gives nothing on a few cores), 16 on CUDA.
-    batch_size: Optional[int]
-    num_workers: int
-    dtype: Literal["auto", "bf16", "fp16", "fp32"]
-    compression: Literal["none", "lzf", "gzip"]
-    skip_bad_images: bool
-    device: Optional[str]
 
 
 def parse_shard(text: str | None) -> tuple[int, int] | None:

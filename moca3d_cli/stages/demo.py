@@ -29,11 +29,11 @@ import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 
 from ..artifacts import LOCK_SUFFIX
+from ..config.demo import MIN_SEED, DemoConfig
 from ..console import PlainTable, log, print_table
 from ..data.samples import read_samples
 from ..data.synth_scenes import OMNI3D_DIR, SynthConfig, write_synth
@@ -42,24 +42,10 @@ from ..metrics import METRIC_TABLE
 from ..model.backbone import make_random_original_checkpoint
 from ..recipe_loader import load_sections, unknown_name
 from .demo_model import shipped_model
-from .pretrain_backbone import MIN_SEED, shipped_backbone
+from .pretrain_backbone import shipped_backbone
 
 RECIPE = "demo"
 PARTS = ("synth", "prepared", "dinov3_vit_tiny.pth", "features", "eval_shipped", "train", "eval", "predict")
-
-
-@dataclass
-class DemoConfig:
-    """The recipe's `demo:` section: the parts of the demo that are not a stage's section."""
-
-    images: int                 # synthetic images over all sources and splits
-    backbone: Literal["pretrained", "random"]
-    backbone_depth: int         # the random DINOv3 ViT's blocks and heads (its width is model.feature_channels)
-    backbone_heads: int
-    # shipped: fine-tune the packaged demo model (weights/demo_model.safetensors) at `finetune_lr`;
-    # none: train the recipe's network from scratch at train.lr.
-    init: Literal["shipped", "none"]
-    finetune_lr: float
 
 
 @dataclass(frozen=True)
@@ -164,9 +150,8 @@ def run_demo(out: Path = Path("demo_out"), quick: bool = False, seed: int = 0, *
     `seed` (0..999) seeds the synthetic scenes and the training. `overrides`: key=value on top of the
     recipe (and of --quick's sizes), e.g. `train.epochs=12`, `model.d_model=96`, `demo.images=800`,
     `demo.backbone=random`."""
-    from .cache_features import FeaturesConfig
-    from .eval.evaluate import EvalConfig
-    from .prepare import PrepareConfig
+    from ..config.data import FeaturesConfig, PrepareConfig
+    from ..config.eval import EvalConfig
     from .train import SECTIONS, load_recipe
 
     _check_seed(seed)
@@ -193,9 +178,9 @@ def run_demo(out: Path = Path("demo_out"), quick: bool = False, seed: int = 0, *
 def _run_stages(recipe, sections: dict, recipe_name: str, paths: dict, seed: int) -> tuple[dict, dict | None, dict]:
     """synth -> prepare -> cache-features [-> eval of the shipped model] -> train -> eval -> predict; eval's
     metrics, the shipped model's (None with demo.init=none) and the stage times (s)."""
+    from ..config.predict import PredictConfig
     from .cache_features import run_cache_features
     from .eval.evaluate import run_eval
-    from .predict.settings import PredictConfig
     from .predict.single import run_predict
     from .prepare import run_prepare
     from .train import BEST_WEIGHTS, run_train

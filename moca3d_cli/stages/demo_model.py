@@ -22,15 +22,16 @@ import dataclasses
 import json
 import platform
 import shutil
-from dataclasses import dataclass
 from pathlib import Path
 
 from ..artifacts import atomic_path, sha256_file, shipped_file, write_atomic
+from ..config.data import FeaturesConfig, PrepareConfig
+from ..config.demo import MIN_SEED, DemoModelConfig
 from ..console import log
 from ..data.synth_scenes import OMNI3D_DIR, SynthConfig, write_synth
 from ..errors import MocaError
 from ..recipe_loader import load_sections
-from .pretrain_backbone import MIN_SEED, shipped_backbone
+from .pretrain_backbone import shipped_backbone
 
 RECIPE = "demo_model"
 WEIGHTS_FILE = "demo_model.safetensors"
@@ -39,14 +40,6 @@ SHIPPED_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / WEIGHTS_F
 SHIPPED_REPORT = SHIPPED_WEIGHTS.with_suffix(".json")
 # CI: the same path end to end, tiny (it learns nothing useful).
 QUICK = ("demo_model.images=40", "train.epochs=1", "train.epoch_length=32", "train.val_samples=16")
-
-
-@dataclass
-class DemoModelConfig:
-    """The recipe's `demo_model:` section."""
-
-    seed: int       # synth seed of the training scenes (>= 1000, never a demo's)
-    images: int     # synthetic images over all sources and splits
 
 
 def shipped_model() -> tuple[Path, dict]:
@@ -88,8 +81,6 @@ def _data(cfg: DemoModelConfig, sections: dict, recipe, out: Path) -> tuple[Path
 
 def _setup(recipe_name: str, given: list[str]):
     """The recipe's training sections and its demo_model/prepare/features sections, with `given` overrides."""
-    from .cache_features import FeaturesConfig
-    from .prepare import PrepareConfig
     from .train import load_recipe
 
     own = [o for o in given if o.startswith("demo_model.")]

@@ -11,18 +11,16 @@ import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, Optional
 
 import numpy as np
 
 from ..artifacts import input_ref, out_lock, publish
 from ..boxfill.boxes import BoxTable, fill_file, image_rows, projected_boxes, read_boxes_artifact
+from ..config.data import QUALITIES, PrepareConfig
 from ..console import PlainTable, log, print_table
 from ..data.filters import (
     KEPT,
-    QUALITIES,
     REASONS,
-    FilterConfig,
     apply_post_box_rules,
     apply_pre_box_rules,
     assign,
@@ -39,19 +37,6 @@ from ..geometry import canonical_order, depth_to_virtual, letterbox_arrays, proj
 from ..recipe_loader import to_dict
 
 BOX_SOURCES = ("annotated", "projected", "sam2")
-
-
-@dataclass
-class PrepareConfig(FilterConfig):
-    """The recipe's `prepare:` section: the filter thresholds (required) and how to complete boxes."""
-
-    box_fill: Literal["none", "projected", "sam2"]
-    sam2_checkpoint: Optional[str]
-    device: Optional[str]
-    splits: list[str]
-    # true: a file_path whose symlinks lead out of --images-root is refused too (a root others can write to);
-    # false: symlinks inside the root are followed wherever they point (Omni3D's datasets/ set-up)
-    confine_symlinks: bool
 
 
 @dataclass

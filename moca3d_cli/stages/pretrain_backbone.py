@@ -20,7 +20,7 @@ import json
 import math
 import tempfile
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +28,7 @@ import torch
 import torch.nn.functional as F
 
 from ..artifacts import atomic_path, sha256_file, shipped_file, write_atomic
+from ..config.demo import PretrainConfig
 from ..console import log, progress_bar
 from ..data.images import IMAGENET_MEAN, IMAGENET_STD, load_image_rgb
 from ..data.synth_scenes import OMNI3D_DIR, SynthConfig, write_synth
@@ -42,45 +43,8 @@ REPORT_FILE = "report.json"
 # The one `pipelines/demo.yaml` made, shipped in the package: OUT/backbone.pth and OUT/report.json renamed.
 SHIPPED_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / "demo_backbone.pth"
 SHIPPED_REPORT = SHIPPED_WEIGHTS.with_suffix(".json")
-MIN_SEED = 1000          # the demo's scenes use seeds below this
 # The loss weight of each target group (geometry/surface_maps.CHANNELS).
 LOSS_WEIGHTS = {"fg": 1.0, "offsets": 4.0, "depths": 1.0, "normal": 1.0, "heat": 20.0}
-
-
-@dataclass
-class PretrainConfig:
-    """The recipe's `pretrain:` section."""
-
-    seed: int                 # synth seed of the training scenes (>= 1000) and of the initialisation
-    images: int               # synthetic images rendered; the last `val_images` are held out
-    val_images: int
-    image_size: int           # the letterbox side (the demo's model.input_size)
-    embed_dim: int            # the ViT: width (the demo model's feature_channels), blocks, heads, patch
-    depth: int
-    num_heads: int
-    patch_size: int
-    num_register_tokens: int
-    readout_up: int           # target cells per patch side
-    epochs: int
-    batch_size: int
-    lr: float
-    weight_decay: float
-    warmup_steps: int
-
-    def validate(self, source: str = "pretrain") -> "PretrainConfig":
-        if self.seed < MIN_SEED:
-            raise MocaError(f"{source}: seed {self.seed} must be >= {MIN_SEED} (seeds below are the demo's scenes)")
-        if not 1 <= self.val_images < self.images:
-            raise MocaError(f"{source}: val_images {self.val_images} must be in [1, images={self.images})")
-        if self.embed_dim % self.num_heads or (self.embed_dim // self.num_heads) % 4:
-            raise MocaError(f"{source}: embed_dim {self.embed_dim} / num_heads {self.num_heads} must be a "
-                            f"multiple of 4 (DINOv3's RoPE)")
-        if self.image_size % self.patch_size:
-            raise MocaError(f"{source}: image_size {self.image_size} is not a multiple of patch_size {self.patch_size}")
-        for key in ("depth", "epochs", "batch_size", "readout_up"):
-            if getattr(self, key) < 1:
-                raise MocaError(f"{source}: {key} must be >= 1, got {getattr(self, key)}")
-        return self
 
 
 def shipped_backbone() -> tuple[Path, dict]:

@@ -1,7 +1,7 @@
 """`moca3d config`: a recipe resolved (its `base:` chain, then overrides), every section a stage reads.
 
-`RECIPE_SECTIONS`: every recipe section and the dataclass that reads it (commands.py's `SECTIONS`); a stage's
-own section (`OWN_SECTIONS`: demo, pretrain, demo_model) is printed where the recipe has it.
+Every recipe section (commands.py's `SECTIONS`) is printed; a stage's own section (`OWN_SECTIONS`: demo,
+pretrain, demo_model) where the recipe has it.
 """
 
 from __future__ import annotations
@@ -11,17 +11,15 @@ from pathlib import Path
 
 import yaml
 
-from ..commands import OWN_SECTIONS, SECTIONS, section_class
+from ..commands import OWN_SECTIONS, SECTIONS
 from ..recipe_loader import load_sections, read_recipe, recipe_path, to_dict
-
-RECIPE_SECTIONS: dict[str, type] = {name: section_class(name) for name in SECTIONS}
 
 
 def resolve_recipe(recipe: str | Path, overrides: list[str] | None = None, *, as_dict: bool = False) -> dict:
     """Every section of `recipe` with `overrides` applied, as dataclasses (or plain data)."""
     present = read_recipe(recipe)[0]
-    own = {name: section_class(name) for name in OWN_SECTIONS if name in present}
-    sections = load_sections(recipe, overrides, {**RECIPE_SECTIONS, **own})
+    own = {name: cls for name, cls in OWN_SECTIONS.items() if name in present}
+    sections = load_sections(recipe, overrides, {**SECTIONS, **own})
     return {name: to_dict(cfg) for name, cfg in sections.items()} if as_dict else sections
 
 

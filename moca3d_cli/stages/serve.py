@@ -19,12 +19,12 @@ from pathlib import Path
 
 from .. import __version__
 from ..artifacts import cached_sha256
+from ..config.serve import ServeConfig
 from ..console import log
 from ..devices import configure_threads, free_cores
 from ..errors import MocaError
 from ..recipe_loader import from_dict, to_dict
 from ..serve.guard import allowed_hosts as allowed
-from ..serve.settings import ServeConfig
 
 ENV_SETTINGS = "MOCA3D_SERVE_SETTINGS"     # JSON handed from `moca3d serve` to each worker process
 

@@ -32,9 +32,9 @@ import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
 
 from ...artifacts import read_manifest, write_atomic
+from ...config.eval import CompareConfig
 from ...console import PlainTable, print_table
 from ...errors import MocaError
 from ...metrics import METRIC_TABLE
@@ -43,13 +43,6 @@ from . import report as report
 
 PAPER_SOURCES = ("KITTI", "nuScenes", "Objectron", "ARKitScenes", "SUNRGBD", "Hypersim")
 AP_FILE = "ap.json"      # ap.AP_FILE (not imported: compare needs none of eval's dependencies)
-
-
-@dataclass
-class CompareConfig:
-    """The `compare:` recipe section."""
-
-    nhd: Literal["mean", "sum"]     # Table 2's NHD: the mean over the 8 corners, or the paper's sum (8x)
 
 
 @dataclass(frozen=True)

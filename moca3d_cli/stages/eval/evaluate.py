@@ -32,12 +32,12 @@ import json
 from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 
 from ...artifacts import check_made_from, input_ref, publish
 from ...baselines import BASELINES
+from ...config.eval import EvalConfig
 from ...console import log, print_table, progress_bar
 from ...data.omni3d_predictions import (
     CATEGORY_META,
@@ -79,43 +79,6 @@ BASELINE_DEFINITIONS = {
                       "lacks; {h:g} m where no categories are recorded)"),
 }
 EXPORT_FILE = "predictions_omni3d.json"
-
-
-@dataclass
-class EvalConfig:
-    """The `eval:` recipe section (values in `pipelines/omni3d_paper.yaml`)."""
-
-    split: str
-    datasets: list[str]            # sources to score; empty = all in the split
-    batch_size: int
-    device: str
-    num_workers: int
-    # reference: the published rectification, bug included (the PCA order inference mirrors the
-    # yaw, see geometry/cuboid.py); corrected: it uses the principal axes themselves.
-    rectify: Literal["reference", "corrected"]
-    baseline_height_m: float
-    # Omni3D-format predictions: detections in descending score each take the unmatched GT of highest
-    # 2D IoU ≥ match_iou (as Omni3D's evaluator), of any category unless match_category; below
-    # min_score they are left out (of the matching and of AP).
-    match_iou: float
-    match_category: bool
-    min_score: float
-    # how an Omni3D-format `bbox` is written: Cube R-CNN's x, y, w, h, or x1, y1, x2, y2 (other writers)
-    omni3d_bbox: Literal["xyxy", "xywh"]
-    # Cube R-CNN's category_meta.json naming the contiguous category ids; None: one found beside the file
-    omni3d_categories: str | None
-    # `--ap`: the GT scored — omni3d: the raw Omni3D files of the split that prepare read (Omni3D's test
-    # set, what Cube R-CNN's evaluator scores), prepared: only the annotations prepare kept — Omni3D's
-    # GT ignore rules (its test filter settings) and the sources it scores by proximity
-    ap_ground_truth: Literal["omni3d", "prepared"]
-    ap_truncation_max: float
-    ap_visibility_min: float
-    ap_min_height_frac: float
-    ap_max_height_frac: float
-    ap_max_depth_m: float
-    ap_proximity_sources: list[str]
-    # a predicted box whose corner angles are further than this from 90° is no cuboid (IoU3D 0)
-    cuboid_tol_deg: float
 
 
 @dataclass

@@ -30,6 +30,7 @@ import numpy as np
 
 from ...artifacts import MANIFEST, input_ref, sha256_file, write_atomic, write_manifest
 from ...bounded import loads_json, read_json, short
+from ...config.predict import PredictConfig
 from ...console import log, progress_bar
 from ...data.images import Photo, read_photo
 from ...draw import draw_results
@@ -37,7 +38,7 @@ from ...errors import MocaError
 from ...model.backbone import checkpoint_file
 from ...predictor import box_results
 from .output import detection_fields, overlay_labels, round_floats, write_png
-from .settings import PredictConfig, is_video, load_predictor, read_boxes_file, read_limits
+from .settings import is_video, load_predictor, read_boxes_file, read_limits
 
 JSONL_FILE = "predictions.jsonl"
 OVERLAY_DIR = "overlays"

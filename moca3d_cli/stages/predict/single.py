@@ -18,6 +18,7 @@ import numpy as np
 
 from ... import draw
 from ...artifacts import input_ref, out_lock, publish, sha256_file
+from ...config.predict import PredictConfig
 from ...console import log
 from ...data.images import read_photo
 from ...errors import MocaError
@@ -28,7 +29,6 @@ from ...predictor import box_results
 from .many import JSON_DIGITS, Detection, cap_detections, read_detections, run_predict_many, unmatched_error
 from .output import box_counts, detection_fields, overlay_labels, round_floats, write_control, write_png
 from .settings import (
-    PredictConfig,
     is_video,
     load_predictor,
     parse_K,

@@ -11,6 +11,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
+from ...config.train import TrainConfig
 from ...console import log
 from ...data.augment import FeatureAugment
 from ...data.dataset import EpochSampler, FeatureSamples, check_features_fit, validation_rows
@@ -18,7 +19,7 @@ from ...data.features import FeatureReader
 from ...data.samples import Samples, read_samples
 from ...distributed import Dist
 from ...errors import MocaError
-from .train_recipe import TrainConfig, TrainRecipe
+from .train_recipe import TrainRecipe
 
 
 @dataclass

@@ -1,4 +1,4 @@
-"""The settings `moca3d train` reads: the `train:` section, the recipe of all its sections, and loading
+"""The settings `moca3d train` reads: the recipe of all its sections (each a dataclass of config/), and loading
 one (from a recipe, or from a run's own `config.yaml` to resume it) with every value range-checked
 (ranges.py), so a bad value ends at load time in one line naming `section.KEY` and the allowed range.
 """
@@ -9,64 +9,17 @@ import dataclasses
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
 
 from ...commands import COMMANDS, TRAIN_SECTIONS
-from ...data.augment import AugConfig
+from ...config.model import CubeConfig, MoCA3DConfig
+from ...config.train import AugConfig, CubeLossConfig, LossConfig, TrainConfig
 from ...errors import MocaError
-from ...model import CubeConfig, MoCA3DConfig, load_model
+from ...model import load_model
 from ...model.cube import fine_tune_config
-from ...model.cube_loss import CubeLossConfig
-from ...model.losses import LossConfig
 from ...recipe_loader import load_sections, recipe_path
 
 CONFIG_FILE = "config.yaml"
 PAPER = "omni3d_paper"
-
-
-@dataclass
-class TrainConfig:
-    seed: int
-    epochs: int
-    epoch_length: int  # annotations drawn per epoch (rounded up to whole optimizer steps)
-    warmup_epochs: float
-    batch_size: int  # per process and micro-batch
-    effective_batch_size: int  # batch_size × accumulation × world size; accumulation follows
-    lr: float
-    weight_decay: float
-    # First key that is a substring of a parameter name sets its LR multiplier.
-    lr_multipliers: dict[str, float]
-    # Besides 1-D tensors and biases, names containing these are not decayed (the reference's list).
-    no_decay: list[str]
-    clip_grad_norm: float
-    ema_decay: float  # 0 disables the EMA
-    amp: Literal["auto", "off", "bf16", "fp16"]
-    device: str
-    num_workers: int
-    datasets: list[str]  # sources to use; empty = all
-    # per epoch at most this many annotations of one image can be drawn (a random subset, new every
-    # epoch; the reference's feature training caps at 4, `--max-cap`); None: no cap
-    max_annotations_per_image: int | None
-    train_split: str
-    val_split: str
-    val_samples: int
-    val_batch_size: int
-    # moca3d: the network on its own losses; cube: MoCA3D-Cube fine-tuned from --init on the Cube loss.
-    task: Literal["moca3d", "cube"]
-
-    def validate(self, source: str = "train") -> TrainConfig:
-        """Raise a MocaError naming the first value the ranges (ranges.py, checked at load) do not cover."""
-        cap = self.max_annotations_per_image
-        if cap is not None and (isinstance(cap, bool) or not isinstance(cap, int) or cap < 1):
-            raise MocaError(f"{source}: train.max_annotations_per_image must be an integer ≥ 1 or null, got {cap!r}")
-        for name, scale in self.lr_multipliers.items():
-            if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not scale > 0:
-                raise MocaError(f"{source}: train.lr_multipliers.{name} must be > 0, got {scale!r}")
-        # The world-size half of this rule is checked when the run starts (plan.py).
-        if self.effective_batch_size % self.batch_size:
-            raise MocaError(f"{source}: train.effective_batch_size {self.effective_batch_size} is not a multiple of "
-                            f"train.batch_size {self.batch_size}; change one of them")
-        return self
 
 
 @dataclass

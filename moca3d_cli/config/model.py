@@ -1,5 +1,6 @@
-"""`MoCA3DConfig`: the recipe's `model:` section. Its values live in the recipes only (the paper's and
-the released model's in `pipelines/omni3d_paper.yaml`); `paper_config()` reads them."""
+"""The network's sections: `model:` (`MoCA3DConfig`; its values live in the recipes only, the paper's
+and the released model's in `pipelines/omni3d_paper.yaml`, and `paper_config()` reads them) and
+`cube:` (the MoCA3D-Cube adapter)."""
 
 from __future__ import annotations
 
@@ -17,6 +18,8 @@ PAPER_RECIPE = "omni3d_paper"
 
 @dataclass
 class MoCA3DConfig:
+    """The recipe's `model:` section."""
+
     # `heatmap` is MoCA3D; `direct` is the regression ablation (RoI-Align + MLP on the fused feature).
     head: Literal["heatmap", "direct"]
 
@@ -91,8 +94,34 @@ class MoCA3DConfig:
                             f"(each upsampling stage halves the channels)")
         return self
 
+
 def paper_config(**changes) -> MoCA3DConfig:
     """The paper's network (the recipe's `model:` section), with `changes` on top; what a checkpoint
     without our metadata (the reference's) is read with beyond what its tensor shapes tell."""
     cfg = load_sections(PAPER_RECIPE, None, {"model": MoCA3DConfig})["model"]
     return dataclasses.replace(cfg, **changes)
+
+
+@dataclass
+class CubeConfig:
+    """The recipe's `cube:` section (the reference's MoCA_cube_config values)."""
+
+    roi_size: int
+    roi_sampling_ratio: int
+    roi_channels: int
+    hidden: int
+    dropout: float
+    roi_erase_prob: float   # training only: one rectangle of the RoI zeroed, the rest rescaled
+    roi_erase_min: float   # its sides, as fractions of the RoI's
+    roi_erase_max: float
+    max_log_residual: float   # clamp on dlog z and the log-size residuals
+    min_depth_m: float
+    min_size_m: float
+    min_uncertainty: float   # μ = softplus(·) + this
+
+    def validate(self, source: str = "cube") -> "CubeConfig":
+        check_ranges(self, "cube", source)
+        if not self.roi_erase_min <= self.roi_erase_max:
+            raise MocaError(f"{source}: need 0 < roi_erase_min ≤ roi_erase_max ≤ 1, got "
+                            f"{self.roi_erase_min}, {self.roi_erase_max}")
+        return self

@@ -10,7 +10,7 @@ import yaml
 from moca3d_cli.cli import main
 from moca3d_cli.commands import SECTIONS
 from moca3d_cli.errors import MocaError
-from moca3d_cli.recipe_loader import load_sections, parse_overrides, recipe_path
+from moca3d_cli.recipe_loader import load_sections, parse_overrides, read_recipe, recipe_path
 from moca3d_cli.stages.recipe import resolve_recipe
 
 
@@ -143,14 +143,30 @@ def test_paper_recipe_is_the_papers_data():
     assert resolve_recipe("ablation_no_box_prior")["model"].use_box_prior is False
 
 
+PACKAGED = sorted(p.stem for p in recipe_path("omni3d_paper").parent.glob("*.yaml"))
+
+
 def test_every_packaged_recipe_resolves():
-    names = sorted(p.stem for p in recipe_path("omni3d_paper").parent.glob("*.yaml"))
-    assert {"omni3d_paper", "demo", "moca3d_cube", "omni3d_paper_3src", "ablation_direct",
-            "ablation_no_box_prior"} <= set(names)
+    assert {"omni3d_paper", "demo", "demo_model", "moca3d_cube", "omni3d_paper_3src", "ablation_direct",
+            "ablation_no_box_prior"} <= set(PACKAGED)
     own = {"demo": {"demo", "pretrain"}, "demo_model": {"demo", "pretrain", "demo_model"}}
-    for name in names:
+    for name in PACKAGED:
         # a stage's own section (demo:, pretrain:, demo_model:) is there where the recipe has it
         assert set(resolve_recipe(name)) == set(SECTIONS) | own.get(name, set()), name
+
+
+@pytest.mark.parametrize("name", PACKAGED)
+def test_config_prints_every_section_a_packaged_recipe_has(capsys, name):
+    assert main(["config", name]) == 0
+    printed = yaml.safe_load(capsys.readouterr().out)
+    assert set(read_recipe(name)[0]) <= set(printed), f"{name}: a section the recipe has is not printed"
+
+
+def test_a_top_level_key_that_is_no_section_is_one_line(tmp_path, capsys):
+    bad = write(tmp_path / "bad.yaml", "base: demo\ntrian:\n  lr: 1\n")
+    assert main(["config", str(bad)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "bad.yaml: unknown recipe section 'trian' — did you mean 'train'" in err[0], err
 
 
 def test_config_command_prints_the_resolved_recipe(capsys, tmp_path):

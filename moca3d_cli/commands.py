@@ -70,7 +70,8 @@ COMMANDS = {
                                                           "overlays", "heatmaps", "control", "ignore_exif")},
                        line_keys={"model.nhead": Optional[int]}),
     "compare": Command(("compare",)),
-    "demo": Command(("prepare", "features", *TRAIN_SECTIONS, "eval", "demo")),
+    # --seed seeds the synthetic scenes and the training (train.seed; an override of it still wins)
+    "demo": Command(("prepare", "features", *TRAIN_SECTIONS, "eval", "predict", "demo"), flags={"seed": "train.seed"}),
     "model-info": Command(("model",)),
     "serve": Command(("serve",), flags={k: f"serve.{k}" for k in ("host", "port", "workers", "device", "threads")}),
     "pretrain-backbone": Command(("pretrain",)),   # stages/pretrain_backbone.load_config reads it

@@ -27,12 +27,12 @@ from __future__ import annotations
 import dataclasses
 import shutil
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from ..artifacts import LOCK_SUFFIX
+from ..commands import load
 from ..config.demo import MIN_SEED, DemoConfig
 from ..console import PlainTable, log, print_table
 from ..data.samples import read_samples
@@ -40,38 +40,13 @@ from ..data.synth_scenes import OMNI3D_DIR, SynthConfig, write_synth
 from ..errors import MocaError
 from ..metrics import METRIC_TABLE
 from ..model.backbone import make_random_original_checkpoint
-from ..recipe_loader import load_sections, unknown_name
 from .demo_model import shipped_model
 from .pretrain_backbone import shipped_backbone
 
 RECIPE = "demo"
 PARTS = ("synth", "prepared", "dinov3_vit_tiny.pth", "features", "eval_shipped", "train", "eval", "predict")
-
-
-@dataclass(frozen=True)
-class DemoSize:
-    demo: tuple[str, ...]       # demo.* overrides
-    train: tuple[str, ...]      # overrides on top of the demo recipe
-
-
-FULL = DemoSize(demo=(), train=())
 # CI: the same chain, smaller; it runs end to end but is not expected to learn much.
-QUICK = DemoSize(demo=("demo.images=60",), train=("train.epochs=2", "train.epoch_length=96", "train.val_samples=32"))
-
-
-def _split_overrides(overrides: list[str], train_sections) -> dict[str, list[str]]:
-    """key=value overrides by who reads them: `demo`, `prepare`, `eval`, or the train recipe."""
-    groups: dict[str, list[str]] = {"demo": [], "prepare": [], "eval": [], "train": []}
-    for pair in overrides:
-        section = pair.split("=", 1)[0].split(".", 1)[0]
-        if section in ("demo", "prepare", "eval"):
-            groups[section].append(pair)
-        elif section in train_sections:
-            groups["train"].append(pair)
-        else:
-            known = ["demo", "prepare", "eval", *train_sections]
-            raise MocaError(f"override '{pair}': {unknown_name('section', section, known)}")
-    return groups
+QUICK = ("demo.images=60", "train.epochs=2", "train.epoch_length=96", "train.val_samples=32")
 
 
 def _clear(out: Path) -> None:
@@ -144,25 +119,19 @@ def _check_seed(seed: int) -> None:
 
 def run_demo(out: Path = Path("demo_out"), quick: bool = False, seed: int = 0, *, recipe_name: str = RECIPE,
              overrides: list[str] | None = None) -> dict:
-    """Run the chain into `out` with `recipe_name` (its demo, prepare, train and eval sections); returns
+    """Run the chain into `out` with `recipe_name` (the sections commands.COMMANDS["demo"] lists); returns
     {"metrics": eval's metrics.json, "timings_s", "paths"}.
 
     `seed` (0..999) seeds the synthetic scenes and the training. `overrides`: key=value on top of the
     recipe (and of --quick's sizes), e.g. `train.epochs=12`, `model.d_model=96`, `demo.images=800`,
     `demo.backbone=random`."""
-    from ..config.data import FeaturesConfig, PrepareConfig
-    from ..config.eval import EvalConfig
-    from .train import SECTIONS, load_recipe
+    from .train import checked_recipe
 
     _check_seed(seed)
     out = Path(out)
-    size = QUICK if quick else FULL
-    given = _split_overrides(list(overrides or []), SECTIONS)
     # Every override is checked before anything is removed or written.
-    recipe = load_recipe(recipe_name, [f"train.seed={seed}"] + list(size.train) + given["train"])
-    sections = load_sections(recipe_name, given["prepare"] + given["eval"] + list(size.demo) + given["demo"],
-                             {"prepare": PrepareConfig, "eval": EvalConfig, "features": FeaturesConfig,
-                              "demo": DemoConfig})
+    sections = load("demo", recipe_name, [*(QUICK if quick else ()), *(overrides or [])], {"seed": seed})
+    recipe = checked_recipe(sections, recipe_name)
     _clear(out)
     paths = {name.split(".")[0]: out / name for name in PARTS}
     paths["backbone"] = paths.pop("dinov3_vit_tiny")
@@ -178,10 +147,8 @@ def run_demo(out: Path = Path("demo_out"), quick: bool = False, seed: int = 0, *
 def _run_stages(recipe, sections: dict, recipe_name: str, paths: dict, seed: int) -> tuple[dict, dict | None, dict]:
     """synth -> prepare -> cache-features [-> eval of the shipped model] -> train -> eval -> predict; eval's
     metrics, the shipped model's (None with demo.init=none) and the stage times (s)."""
-    from ..config.predict import PredictConfig
     from .cache_features import run_cache_features
     from .eval.evaluate import run_eval
-    from .predict.single import run_predict
     from .prepare import run_prepare
     from .train import BEST_WEIGHTS, run_train
 
@@ -220,13 +187,19 @@ def _run_stages(recipe, sections: dict, recipe_name: str, paths: dict, seed: int
     metrics = run_eval(sections["eval"], paths["prepared"], paths["eval"], checkpoint=checkpoint,
                        features=paths["features"])
     stage("predict", "predict (a test image, held out from training, with its K)")
-    image, boxes, K = _pick_image(paths["prepared"])
-    predict_cfg = dataclasses.replace(load_sections(recipe_name, None, {"predict": PredictConfig})["predict"],
-                                      device="cpu", dtype="fp32", heatmaps=True, control=True,
-                                      min_box_area_px=sections["prepare"].min_area_px)
-    run_predict(predict_cfg, [image], paths["predict"],
-                checkpoint=checkpoint, backbone=paths["backbone"], boxes=boxes.tolist(), K=K.astype(np.float64))
+    _predict(sections, paths, checkpoint)
     marks.append(("end", time.perf_counter()))
     timings = {name: t1 - t0 for (name, t0), (_, t1) in zip(marks[:-1], marks[1:], strict=True)}
     timings["total"] = marks[-1][1] - marks[0][1]
     return metrics, shipped, timings
+
+
+def _predict(sections: dict, paths: dict, checkpoint: Path) -> None:
+    """predict on the test image with the most boxes, with its K and its boxes; every output drawn."""
+    from .predict.single import run_predict
+
+    image, boxes, K = _pick_image(paths["prepared"])
+    cfg = dataclasses.replace(sections["predict"], device="cpu", dtype="fp32", heatmaps=True, control=True,
+                              min_box_area_px=sections["prepare"].min_area_px)
+    run_predict(cfg, [image], paths["predict"], checkpoint=checkpoint, backbone=paths["backbone"],
+                boxes=boxes.tolist(), K=K.astype(np.float64))

@@ -19,8 +19,8 @@ picked by validation IoU3D of the parametric box.
 
 from .loop import run_train
 from .rundir import BEST_WEIGHTS, LAST_STATE, LAST_WEIGHTS, read_results
-from .train_recipe import SECTIONS, TrainRecipe, default_out, load_recipe, resolve_run, resume_recipe
+from .train_recipe import SECTIONS, TrainRecipe, checked_recipe, default_out, load_recipe, resolve_run, resume_recipe
 
 __all__ = ["BEST_WEIGHTS", "LAST_STATE", "LAST_WEIGHTS", "SECTIONS",
-           "TrainRecipe", "default_out", "load_recipe",
+           "TrainRecipe", "checked_recipe", "default_out", "load_recipe",
            "read_results", "resolve_run", "resume_recipe", "run_train"]

@@ -43,7 +43,13 @@ def load_recipe(recipe: str | Path | None, overrides: list[str] | None = None,
     """The train sections of `recipe` with `values` (typed, by dotted key) and `overrides` on top, checked."""
     sections = load_sections(recipe_path(recipe) if recipe is not None else None, overrides, SECTIONS,
                              values=values)
-    out = TrainRecipe(**sections)
+    return checked_recipe(sections, recipe)
+
+
+def checked_recipe(sections: dict, recipe: str | Path | None) -> TrainRecipe:
+    """The train sections of loaded `sections` (other sections in it are left out) as one recipe, with the
+    rules that tie their keys together checked."""
+    out = TrainRecipe(**{name: sections[name] for name in TRAIN_SECTIONS})
     source = str(recipe or "recipe")
     out.model.validate(str(recipe or "model"))
     out.train.validate(source)

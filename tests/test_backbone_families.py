@@ -75,3 +75,12 @@ def test_a_store_made_before_the_family_was_recorded_reads_as_dinov3(tmp_path):
     check_compatible(tmp_path / "old.h5", {"backbone": "dinov3_vitl16"}, {"backbone_family": "dinov3"})
     with pytest.raises(MocaError, match="attribute 'backbone_family' is 'dinov3' but this run has 'half'"):
         check_compatible(tmp_path / "old.h5", {"backbone": "dinov3_vitl16"}, {"backbone_family": "half"})
+
+
+def test_the_recipe_names_the_registered_families():
+    import typing
+
+    from moca3d_cli.config.data import DEFAULT_BACKBONE_FAMILY, BackboneFamilyName
+    from moca3d_cli.model.backbone_families import FAMILIES
+
+    assert set(typing.get_args(BackboneFamilyName)) == set(FAMILIES) and DEFAULT_BACKBONE_FAMILY in FAMILIES

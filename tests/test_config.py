@@ -8,9 +8,10 @@ import pytest
 import yaml
 
 from moca3d_cli.cli import main
+from moca3d_cli.commands import SECTIONS
 from moca3d_cli.errors import MocaError
-from moca3d_cli.recipe_loader import load_sections, parse_overrides, recipe_path
-from moca3d_cli.stages.recipe import RECIPE_SECTIONS, resolve_recipe
+from moca3d_cli.recipe_loader import load_sections, parse_overrides, read_recipe, recipe_path
+from moca3d_cli.stages.recipe import resolve_recipe
 
 
 @dataclass
@@ -47,7 +48,7 @@ def test_unknown_key_names_the_closest_valid_key():
     with pytest.raises(MocaError, match=r"unknown key 'o.inner.lrr' — did you mean 'o.inner.lr'\?"):
         load_sections(None, ["o.inner.lrr=1"], {"o": Outer})
     with pytest.raises(MocaError, match=r"unknown key 'train.lrr' — did you mean 'train.lr'\?"):
-        load_sections("omni3d_paper", ["train.lrr=1"], {"train": RECIPE_SECTIONS["train"]})
+        load_sections("omni3d_paper", ["train.lrr=1"], {"train": SECTIONS["train"]})
     with pytest.raises(MocaError, match=r"unknown key 'o.zzz' \(valid: o.name, o.inner\)"):
         load_sections(None, ["o.zzz=1"], {"o": Outer})
     with pytest.raises(MocaError, match="unknown section 'trian' — did you mean 'train'"):
@@ -142,14 +143,30 @@ def test_paper_recipe_is_the_papers_data():
     assert resolve_recipe("ablation_no_box_prior")["model"].use_box_prior is False
 
 
+PACKAGED = sorted(p.stem for p in recipe_path("omni3d_paper").parent.glob("*.yaml"))
+
+
 def test_every_packaged_recipe_resolves():
-    names = sorted(p.stem for p in recipe_path("omni3d_paper").parent.glob("*.yaml"))
-    assert {"omni3d_paper", "demo", "moca3d_cube", "omni3d_paper_3src", "ablation_direct",
-            "ablation_no_box_prior"} <= set(names)
+    assert {"omni3d_paper", "demo", "demo_model", "moca3d_cube", "omni3d_paper_3src", "ablation_direct",
+            "ablation_no_box_prior"} <= set(PACKAGED)
     own = {"demo": {"demo", "pretrain"}, "demo_model": {"demo", "pretrain", "demo_model"}}
-    for name in names:
+    for name in PACKAGED:
         # a stage's own section (demo:, pretrain:, demo_model:) is there where the recipe has it
-        assert set(resolve_recipe(name)) == set(RECIPE_SECTIONS) | own.get(name, set()), name
+        assert set(resolve_recipe(name)) == set(SECTIONS) | own.get(name, set()), name
+
+
+@pytest.mark.parametrize("name", PACKAGED)
+def test_config_prints_every_section_a_packaged_recipe_has(capsys, name):
+    assert main(["config", name]) == 0
+    printed = yaml.safe_load(capsys.readouterr().out)
+    assert set(read_recipe(name)[0]) <= set(printed), f"{name}: a section the recipe has is not printed"
+
+
+def test_a_top_level_key_that_is_no_section_is_one_line(tmp_path, capsys):
+    bad = write(tmp_path / "bad.yaml", "base: demo\ntrian:\n  lr: 1\n")
+    assert main(["config", str(bad)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "bad.yaml: unknown recipe section 'trian' — did you mean 'train'" in err[0], err
 
 
 def test_config_command_prints_the_resolved_recipe(capsys, tmp_path):
@@ -158,7 +175,7 @@ def test_config_command_prints_the_resolved_recipe(capsys, tmp_path):
     printed = yaml.safe_load(text)
     again = write(tmp_path / "resolved.yaml", text)
     assert resolve_recipe(again, as_dict=True) == printed, "the printed recipe is itself a recipe for the same run"
-    assert set(printed) == set(RECIPE_SECTIONS)
+    assert set(printed) == set(SECTIONS)
     assert printed["train"]["lr"] == 1e-3
     assert printed["prepare"]["box_fill"] == "sam2"
     assert printed["train"]["datasets"] == []

@@ -16,10 +16,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Literal
+from typing import Callable
 
 from torch import nn
 
+from ..config.data import DEFAULT_BACKBONE_FAMILY
 from ..errors import MocaError
 from . import dinov3_checkpoint
 
@@ -69,9 +70,8 @@ DINOV3 = BackboneFamily(
     load=_load_dinov3, weights_file=dinov3_checkpoint.weights_file)
 
 FAMILIES = {f.name: f for f in (DINOV3,)}
-DEFAULT_FAMILY = DINOV3.name
+DEFAULT_FAMILY = DEFAULT_BACKBONE_FAMILY
 # The recipe's features.backbone_family: the loader rejects any other name, naming the key.
-FamilyName = Literal[tuple(FAMILIES)]
 
 
 def backbone_family(name: str) -> BackboneFamily:

@@ -30,9 +30,9 @@ import html
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
 
 from ...artifacts import write_atomic, writers
+from ...config.eval import CompareConfig
 from ...console import PlainTable, print_table
 from ...errors import MocaError
 from ...metrics import METRIC_TABLE
@@ -41,13 +41,6 @@ from . import report as report
 from .compare_runs import Row, collect_rows
 
 PAPER_SOURCES = ("KITTI", "nuScenes", "Objectron", "ARKitScenes", "SUNRGBD", "Hypersim")
-
-
-@dataclass
-class CompareConfig:
-    """The `compare:` recipe section."""
-
-    nhd: Literal["mean", "sum"]     # Table 2's NHD: the mean over the 8 corners, or the paper's sum (8x)
 
 
 @dataclass(frozen=True)

@@ -20,6 +20,7 @@ import numpy as np
 
 from ...artifacts import MANIFEST, input_ref, sha256_file, write_manifest
 from ...artifacts.writers import json_line, open_append
+from ...config.predict import PredictConfig
 from ...console import log, progress_bar
 from ...data.detections import Detection
 from ...draw import draw_results
@@ -38,7 +39,7 @@ from .folder import (
 )
 from .output import detection_fields, overlay_labels, round_floats, write_png
 from .pictures import Item, iter_items, list_inputs
-from .settings import PredictConfig, is_video, load_predictor
+from .settings import is_video, load_predictor
 from .sources import box_source, cap_detections, check_matches
 
 # Two more decimals than predictions.json (1e-5 px, 1e-6 m): a batched run can be checked against single calls.

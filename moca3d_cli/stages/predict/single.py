@@ -18,6 +18,7 @@ import numpy as np
 from ... import draw
 from ...artifacts import input_ref, out_lock, publish, sha256_file
 from ...artifacts.writers import write_json
+from ...config.predict import PredictConfig
 from ...console import log
 from ...data.detections import Detection, read_detections, unmatched_error
 from ...data.images import read_photo
@@ -29,7 +30,6 @@ from ...predictor import box_results
 from .many import JSON_DIGITS, run_predict_many
 from .output import box_counts, detection_fields, overlay_labels, round_floats, write_control, write_png
 from .settings import (
-    PredictConfig,
     is_video,
     load_predictor,
     parse_K,

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+from moca3d_cli.config.data import FeaturesConfig
 from moca3d_cli.data.features import check_compatible, read_attrs
 from moca3d_cli.data.images import to_model_input
 from moca3d_cli.errors import MocaError
@@ -18,7 +19,6 @@ from moca3d_cli.model.backbone_families import DEFAULT_FAMILY, DINOV3, FAMILIES
 from moca3d_cli.model.random_backbone import make_random_original_checkpoint
 from moca3d_cli.predictor import normalise
 from moca3d_cli.recipe_loader import load_sections
-from moca3d_cli.stages.cache_features import FeaturesConfig
 
 PACKAGE = Path(__file__).resolve().parents[1] / "moca3d_cli"
 # A family that is not DINOv3 in the one way that reaches the pixels.

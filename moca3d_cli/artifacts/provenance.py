@@ -83,7 +83,7 @@ def git_revision() -> str | None:
 
 
 def environment() -> dict:
-    """Versions of what produced an artifact (read from package metadata: importing torch costs ~1 s)."""
+    """Versions of what produced an artifact (read from package metadata: stages without torch never import it)."""
     import sys
     from importlib import metadata
 

@@ -199,7 +199,7 @@ def _build_strict(make, state: dict, origin, source: str):
 
 
 def _load_original(path: Path):
-    # Our own DINOv3 (model/dinov3.py): importing transformers costs seconds that a .pth never needs.
+    # Our own DINOv3 (model/dinov3.py): a .pth never needs transformers' slow import.
     from .dinov3 import DINOv3Config, DINOv3ViT
 
     try:

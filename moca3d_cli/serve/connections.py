@@ -2,9 +2,9 @@
 out of file descriptors.
 
 uvicorn closes a connection idle between requests after `timeout_keep_alive`, but a connection that never
-sends a complete request head (silent, or one header byte a second) is held forever: 1,100 of them against a
-1,024-file limit stopped `/healthz`, and asyncio's accept loop logged `Too many open files` with a traceback
-on every try (16 MB of log in 12 s). `HeadTimeoutProtocol` closes a connection whose request head is not in
+sends a complete request head (silent, or one header byte a second) is held forever: enough of them use up
+the process's file limit, `/healthz` stops answering, and asyncio's accept loop logs `Too many open files`
+with a traceback on every try, filling the log. `HeadTimeoutProtocol` closes a connection whose request head is not in
 within `head_timeout_s` of its opening (or of its previous response); `quiet_emfile` logs the first EMFILE
 and a count every minute, never a traceback.
 """

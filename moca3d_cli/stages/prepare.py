@@ -407,7 +407,7 @@ def _prepare(cfg: PrepareConfig, omni3d: list, images_root: Path, out: Path, let
                      identity=identity_params(params)) as pub:
             _write(pub, results, samples, report)
         # Free the parsed JSON while collection is still off: re-enabled with millions of objects
-        # alive, the first collection would walk them all (0.2-0.6 s) just before they are freed.
+        # alive, the first collection would walk them all just before they are freed.
         files = results = None
         clock.lap("write")
 

@@ -30,10 +30,9 @@ from moca3d_cli.data.synth_scenes import cuboid_corners, rotation  # noqa: E402
 from moca3d_cli.devices import resolve_device  # noqa: E402
 from moca3d_cli.inference import model_inputs  # noqa: E402
 from moca3d_cli.metrics import instance_metrics, project_letterboxed  # noqa: E402
-from moca3d_cli.model import MoCA3DConfig, MoCA3DCube, build_model  # noqa: E402
+from moca3d_cli.model import MoCA3DConfig, MoCA3DCube, build_criterion, build_model  # noqa: E402
 from moca3d_cli.model.cube import CubeHead  # noqa: E402
 from moca3d_cli.model.cube_loss import CubeLoss  # noqa: E402
-from moca3d_cli.model.losses import MoCA3DLoss  # noqa: E402
 from moca3d_cli.stages.train import load_recipe  # noqa: E402
 from moca3d_cli.stages.train.optim import param_groups  # noqa: E402
 
@@ -99,7 +98,7 @@ def train_step(config: MoCA3DConfig, cube: bool, n: int, steps: int, device):
     mult = {"moca.": 0.02} if cube else {"transformer_decoder": 1.5, "box_embedding": 2.0}
     groups = param_groups(model, 1e-4, 2e-3, mult, [])
     opt = torch.optim.AdamW([{k: v for k, v in g.items() if k != "names"} for g in groups], lr=1e-4)
-    criterion = CubeLoss(PAPER.cube_loss) if cube else MoCA3DLoss(PAPER.loss, config.input_size)
+    criterion = build_criterion(model, PAPER.loss, PAPER.cube_loss)
     b = batch(n, config.feature_channels, device)
 
     def step():

@@ -6,7 +6,7 @@ use so that `import moca3d_cli` (and `moca3d --help`) stays free of torch.
 
 __version__ = "0.1.0"
 
-_LAZY = {"Predictor": "predictor", "BoxResult": "predictor", "Cuboid": "predictor"}
+_LAZY = {"Predictor": "predictor", "BoxResult": "results", "Cuboid": "results", "CubeBox": "results"}
 __all__ = ["__version__", *_LAZY]
 
 

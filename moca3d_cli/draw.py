@@ -260,7 +260,7 @@ def draw_results(image_rgb: np.ndarray, results, labels=None, scale: float = 1.0
                  free_corners: bool = False) -> np.ndarray:
     """A copy of the image with each result's box (dashed), rectified cuboid (near face solid, far face
     dashed) and label (`labels[i]`, default `#i`); `free_corners`: also the network's 8 corners with
-    their canonical indices. `results`: `predictor.BoxResult`s; `scale`: the image's size over their
+    their canonical indices. `results`: `results.BoxResult`s; `scale`: the image's size over their
     pixel frame (a picture decoded reduced). A box whose outputs were not finite gets its 2D box only.
     """
     out = image_rgb.copy()

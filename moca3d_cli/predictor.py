@@ -6,13 +6,14 @@
         print(r.corners_px, r.depths_m, r.cuboid.center_cam_m, r.K_assumed, r.to_dict())
 
 The image is letterboxed exactly as `cache-features` does (data/images.py), so a model trained on
-cached features sees the same pixels; the network's 512-frame corners are un-letterboxed back to
-original-image pixels. Virtual depth (Z·H/f_y) becomes metric depth with K — the given one, or,
-without K, the virtual camera the depth is defined for (f = 512 px at a 512 px image height, i.e.
-f = H for this image, principal point at the image centre), flagged as assumed. Unprojected corners
-are rectified to a cuboid with the evaluation's geometry (PCA vertex order + Kabsch). A box whose
-network output is not finite comes back with `valid` False and NaN arrays, never an exception.
-Nothing is written to disk.
+cached features sees the same pixels. The network's outputs are decoded by the post-processor that
+validation and eval use (model/postprocess.py): its letterbox-frame corners un-letterboxed back to
+original-image pixels, virtual depth (Z·H/f_y) made metric with K — the given one, or, without K, the
+virtual camera the depth is defined for (f = 512 px at a 512 px image height, i.e. f = H for this
+image, principal point at the image centre), flagged as assumed — and the unprojected corners
+rectified to a cuboid (PCA vertex order + Kabsch). A MoCA3D-Cube checkpoint also gives its adapter's
+own box (`BoxResult.cube`). A box whose network output is not finite comes back with `valid` False and
+NaN arrays, never an exception. Nothing is written to disk.
 
 What an image, its boxes and K may be is the input contract of inputs.py, shared with `predict` and
 `serve`: a path is read as RGB (as displayed, EXIF applied), a PIL image as RGB; a numpy colour array
@@ -33,75 +34,21 @@ import cv2
 import numpy as np
 import torch
 
-from . import devices
+from .budget import head_box_bytes, within_free_cores
 from .console import log
 from .data.images import IMAGENET_MEAN, IMAGENET_STD, Photo, ReadLimits, read_photo
 from .devices import configure_threads, resolve_device
-from .draw import cuboid_edges, draw_results
+from .draw import draw_results
 from .errors import MocaError
-from .geometry import Letterbox, letterbox, letterbox_image, unproject, virtual_to_depth
+from .geometry import Letterbox, letterbox, letterbox_image, virtual_scale
 from .geometry.camera import VIRTUAL_FOCAL_PX, VIRTUAL_HEIGHT_PX
-from .geometry.cuboid import infer_vertex_order, kabsch_cuboid
 from .geometry.letterbox import PAPER_FRAME_PX
 from .inputs import Boxes, check_K, image_boxes, image_rgb8
+from .model import MoCA3DCube, load_network
+from .model.postprocess import output_shapes, postprocess
+from .results import BoxResult, ImageResults, box_results
 
 DEFAULT_BATCH_SIZE = 8        # images per backbone pass
-
-
-@dataclass(frozen=True)
-class Cuboid:
-    """The rectified 3D box in the camera frame (metres), in Omni3D vertex order."""
-
-    center_cam_m: np.ndarray      # (3,)
-    dimensions_m: np.ndarray      # (3,) [w, h, l] as Omni3D
-    R_cam: np.ndarray             # (3, 3) object -> camera rotation
-    corners_cam_m: np.ndarray     # (8, 3) metres, Omni3D vertex order
-    corners_px: np.ndarray        # (8, 2) its projection, original pixels
-    vertex_to_corner: np.ndarray  # (8,) the predicted canonical corner at each Omni3D vertex
-
-
-def _round(x, digits: int | None):
-    a = np.asarray(x, dtype=np.float64)
-    return (a if digits is None else np.round(a, digits)).tolist()
-
-
-@dataclass(frozen=True)
-class BoxResult:
-    """One box's prediction; arrays in original-image pixels and metres (camera frame, x right, y down)."""
-
-    box_px: np.ndarray            # (4,) x1, y1, x2, y2 as used: the box given, clipped to the image
-    corners_px: np.ndarray        # (8, 2) canonical order: the 4 lowest corners in the image by u, then the 4 upper
-    depths_m: np.ndarray          # (8,) metric depth of each corner (for K, or the assumed virtual camera)
-    depths_virtual: np.ndarray    # (8,) the network's virtual depth Z·H/f_y
-    corners_cam_m: np.ndarray     # (8, 3) metres, the corners unprojected with K
-    cuboid: Cuboid
-    K: np.ndarray                 # (3, 3) the intrinsics used
-    K_assumed: bool               # True: no K given, MoCA3D's virtual camera (f = H, centred) was assumed
-    valid: bool = True            # False: the network returned non-finite values (arrays are NaN)
-    clipped: bool = False         # True: the box given ran past the image's edge and was clipped to it
-    index: int = 0                # the box's position among those given (a box wholly outside has no result)
-
-    def to_dict(self, digits: int | None = None) -> dict:
-        """The box as JSON-ready lists, with the names `predict`'s files use (`digits`: pixels to
-        `digits` decimals, metres to one more, rotations to three more; None: full precision).
-        A box whose outputs were not finite has nulls and valid false."""
-        px, m, r = (None, None, None) if digits is None else (digits, digits + 1, digits + 3)
-        if not self.valid:
-            return {"box_px": _round(self.box_px, px), "clipped": self.clipped, "valid": False,
-                    **dict.fromkeys(("corners_px", "depths_virtual", "depths_m", "corners_cam_m", "edges", "cuboid"))}
-        c = self.cuboid
-        return {"box_px": _round(self.box_px, px), "clipped": self.clipped, "valid": True,
-                "corners_px": _round(self.corners_px, px),
-                "depths_virtual": _round(self.depths_virtual, m),
-                "depths_m": _round(self.depths_m, m),
-                "corners_cam_m": _round(self.corners_cam_m, m),
-                "edges": cuboid_edges(c.vertex_to_corner).tolist(),
-                "cuboid": {"vertex_to_corner": np.asarray(c.vertex_to_corner).tolist(),
-                           "corners_cam_m": _round(c.corners_cam_m, m),
-                           "corners_px": _round(c.corners_px, px),
-                           "center_cam_m": _round(c.center_cam_m, m),
-                           "dimensions_m": _round(c.dimensions_m, m),
-                           "R_cam": _round(c.R_cam, r)}}
 
 
 def camera(K: np.ndarray | None, width: int, height: int) -> tuple[np.ndarray, bool]:
@@ -110,77 +57,6 @@ def camera(K: np.ndarray | None, width: int, height: int) -> tuple[np.ndarray, b
         return K, False
     f = VIRTUAL_FOCAL_PX * height / VIRTUAL_HEIGHT_PX
     return np.array([[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]]), True
-
-
-def cuboid_pose(cuboid_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(N, 8, 3) cuboids in Omni3D vertex order -> centre (N, 3), dimensions [w, h, l] (N, 3), R_cam (N, 3, 3).
-
-    The inverse of Omni3D's box construction R·(±l/2, ±h/2, ±w/2) + centre: local x runs v0→v1
-    (length l), y v0→v3 (height h), z v0→v4 (width w). R is the nearest rotation to the edge frame.
-    """
-    c = np.asarray(cuboid_cam, dtype=np.float64)
-    axes = np.stack([c[:, 1] - c[:, 0], c[:, 3] - c[:, 0], c[:, 4] - c[:, 0]], axis=-1)   # columns x, y, z
-    lengths = np.linalg.norm(axes, axis=1)
-    u, _, vh = np.linalg.svd(axes / np.maximum(lengths[:, None, :], 1e-12))
-    rot = u @ vh
-    flip = np.linalg.det(rot) < 0          # a mirrored frame: keep x and y, turn z around
-    rot[flip, :, 2] *= -1
-    return c.mean(axis=1), lengths[:, [2, 1, 0]], rot
-
-
-def decode(corners_px512: np.ndarray, depths_virtual: np.ndarray, lb: Letterbox, K: np.ndarray) -> dict:
-    """Network outputs for B boxes of one image -> image-space and camera-space predictions.
-
-    corners_px512 (B, 8, 2) letterbox pixels, depths_virtual (B, 8) -> `corners_px` (B, 8, 2) original
-    pixels, `depths_m` (B, 8), `corners_cam_m` (B, 8, 3), `vertex_to_corner` (B, 8) (the corner at
-    each Omni3D vertex), `cuboid_cam_m` (B, 8, 3) rectified, Omni3D order, `cuboid_px` its projection,
-    `center_cam_m`, `dimensions_m` ([w, h, l]), `R_cam`, `valid` (B,). Boxes whose outputs are not
-    finite are not rectified (the SVDs would fail): their entries are NaN (order: identity) and `valid` False.
-    """
-    corners_px = lb.from_letterbox_px(np.asarray(corners_px512, dtype=np.float64))
-    depths_m = virtual_to_depth(np.asarray(depths_virtual, dtype=np.float64), lb.height, K[1, 1])
-    with np.errstate(over="ignore", invalid="ignore"):
-        points = unproject(corners_px, depths_m, K)
-    valid = (np.isfinite(corners_px).all(axis=(1, 2)) & np.isfinite(depths_m).all(axis=1)
-             & np.isfinite(points).all(axis=(1, 2)))
-    n = len(corners_px)
-    order = np.tile(np.arange(8), (n, 1))
-    cuboid = np.full((n, 8, 3), np.nan)
-    centre, dims, rot = np.full((n, 3), np.nan), np.full((n, 3), np.nan), np.full((n, 3, 3), np.nan)
-    if valid.any():
-        # The principal axes themselves (not the reference's mirrored yaw, which can spoil the fit).
-        order[valid] = infer_vertex_order(points[valid], reference_yaw=False)
-        cuboid[valid] = kabsch_cuboid(np.take_along_axis(points[valid], order[valid][..., None], axis=1))
-        centre[valid], dims[valid], rot[valid] = cuboid_pose(cuboid[valid])
-    proj = cuboid @ K.T
-    with np.errstate(divide="ignore", invalid="ignore"):
-        cuboid_px = proj[..., :2] / proj[..., 2:3]
-    return {"corners_px": corners_px, "depths_virtual": np.asarray(depths_virtual, dtype=np.float64),
-            "depths_m": depths_m, "corners_cam_m": points, "vertex_to_corner": order, "cuboid_cam_m": cuboid,
-            "cuboid_px": cuboid_px, "center_cam_m": centre, "dimensions_m": dims, "R_cam": rot, "valid": valid}
-
-
-class ImageResults(list):
-    """One image's `BoxResult`s, one per box kept (in the order given), and how many boxes lay wholly outside it."""
-
-    def __init__(self, results=(), dropped_outside: int = 0):
-        super().__init__(results)
-        self.dropped_outside = dropped_outside
-
-
-def box_results(boxes, dec: dict, K: np.ndarray, assumed: bool) -> ImageResults:
-    """`decode`'s arrays for one image's `Boxes` (or a plain (B, 4) array: none clipped) -> one `BoxResult` per box."""
-    if not isinstance(boxes, Boxes):
-        boxes = Boxes(np.asarray(boxes, np.float64).reshape(-1, 4), np.arange(len(boxes)),
-                      np.zeros(len(boxes), bool), 0)
-    out = ImageResults(dropped_outside=boxes.dropped_outside)
-    for i in range(len(boxes)):
-        cub = Cuboid(dec["center_cam_m"][i], dec["dimensions_m"][i], dec["R_cam"][i], dec["cuboid_cam_m"][i],
-                     dec["cuboid_px"][i], dec["vertex_to_corner"][i])
-        out.append(BoxResult(boxes.boxes_px[i], dec["corners_px"][i], dec["depths_m"][i], dec["depths_virtual"][i],
-                             dec["corners_cam_m"][i], cub, K, assumed, bool(dec["valid"][i]),
-                             bool(boxes.clipped[i]), int(boxes.index[i])))
-    return out
 
 
 @dataclass
@@ -203,6 +79,14 @@ class Prepared:
         return self.boxes.boxes_px
 
 
+def _per_box(items: Sequence[Prepared]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each box's letterbox row (B, 4), image height (B,) and K (B, 3, 3), over all boxes of `items` in order."""
+    counts = [len(it.boxes_px) for it in items]
+    return (np.repeat(np.stack([it.lb.row for it in items]), counts, axis=0),
+            np.repeat(np.array([float(it.lb.height) for it in items]), counts),
+            np.repeat(np.stack([np.asarray(it.K, np.float64) for it in items]), counts, axis=0))
+
+
 @lru_cache(maxsize=1)
 def _input_table() -> np.ndarray:
     """(1, 256, 3) float32: each channel's 8-bit value -> network input, with `to_model_input`'s float32 arithmetic."""
@@ -221,30 +105,6 @@ def normalise(boxed: Sequence[np.ndarray]) -> torch.Tensor:
         for c, plane in enumerate(cv2.split(cv2.LUT(image, _input_table()))):
             planes[i, c] = plane
     return out
-
-
-def head_box_bytes(mc) -> int:
-    """An upper bound of the head's working memory per box: the padding mask at 512 (bool + two float
-    copies) and about eight float maps of the last upsampling stage at heatmap size. Measured peak
-    RSS growth per box: 4.3 MB demo, 43 MB paper model (estimate: 6.6 and 53; benchmarks/predict.py)."""
-    grid = mc.input_size // mc.patch_size
-    maps = (grid << mc.upsample_stages) ** 2 * max(mc.d_model >> mc.upsample_stages, 16) if mc.head == "heatmap" \
-        else grid ** 2 * mc.d_model
-    return 4 * 8 * maps + 9 * mc.input_size ** 2
-
-
-def within_free_cores(threads: int | None) -> int | None:
-    """`threads` asked for, at most the cores other processes leave free: an OpenMP thread on a core another
-    process holds stalls its whole team at every barrier, which made threads=2 nine times slower than one
-    thread on a 2-core machine with one core busy (benchmarks/predict.py --threads-table). None stays None
-    (the CLI's choice: the free cores)."""
-    if threads is None or threads <= 1:
-        return threads
-    free = devices.free_cores()
-    if threads > free:
-        log(f"threads={threads}: {free} core(s) free (other processes hold the rest); using {free}")
-        return free
-    return threads
 
 
 def _recipe_predict() -> dict:
@@ -299,11 +159,10 @@ class Predictor:
                    batch_size: int = DEFAULT_BATCH_SIZE, min_box_area_px: float | None = None,
                    model_overrides: dict | None = None, *, limits: ReadLimits | None = None,
                    head_memory_mb: float | None = None, threads: int | None = None) -> "Predictor":
-        """Load a MoCA3D checkpoint and its DINOv3 (paths, or Hugging Face Hub ids `ORG/NAME[:file]`).
+        """Load a MoCA3D or MoCA3D-Cube checkpoint and its DINOv3 (paths, or Hugging Face Hub ids `ORG/NAME[:file]`).
 
         `model_overrides`: architecture a checkpoint without a recorded config cannot tell, e.g. {"nhead": 2}."""
         from .hub import resolve_backbone, resolve_checkpoint
-        from .model import load_model
         from .model.backbone import load_backbone
 
         # The checkpoint first: a missing model is the first error, before any backbone download.
@@ -314,7 +173,7 @@ class Predictor:
         threads = within_free_cores(threads)
         configure_threads(threads)         # before the first torch work, as the CLI does
         dev = resolve_device(device)
-        model = load_model(checkpoint, **(model_overrides or {})).to(dev)
+        model = load_network(checkpoint, **(model_overrides or {})).to(dev)
         net = load_backbone(backbone, dev, dtype)
         return cls(model, net, dev, batch_size, checkpoint, backbone, min_box_area_px, limits=limits,
                    head_memory_mb=head_memory_mb, threads=threads)
@@ -364,16 +223,21 @@ class Predictor:
                 f"{PAPER_FRAME_PX} letterbox; training saw no boxes that small, expect a rough answer")
         return Prepared(photo, boxes, K_used, assumed, lb, box_norm, small, boxed)
 
+    @property
+    def cube(self) -> bool:
+        """Whether the network is MoCA3D-Cube (its results carry the adapter's box)."""
+        return isinstance(self.model, MoCA3DCube)
+
     def run(self, items: Sequence[Prepared], heatmaps: bool = False) -> list[tuple[dict, np.ndarray | None]]:
         """One backbone pass over all `items` (at most `batch_size` of them), the head over all their boxes.
 
-        -> per item `decode`'s dict and, with `heatmaps`, the (B, 8, h, w) heatmaps (else None). An item
-        without boxes needs no pass: its dict holds empty arrays.
+        -> per item the post-processor's dict (model/postprocess.py, cuboids included) and, with `heatmaps`,
+        the (B, 8, h, w) heatmaps (else None). An item without boxes needs no pass: its dict holds empty arrays.
         """
         work = [it for it in items if len(it.boxes)]
-        done = iter(self.decode(work, *self.heads(work, self.features(self.pixels(work)), heatmaps)) if work else ())
-        return [next(done) if len(it.boxes) else (decode(np.empty((0, 8, 2)), np.empty((0, 8)), it.lb, it.K), None)
-                for it in items]
+        outputs, maps = self.heads(work, self.features(self.pixels(work)), heatmaps) if work else \
+            ({k: np.empty((0, *shape), np.float32) for k, shape in output_shapes(self.cube).items()}, None)
+        return self.decode(items, outputs, maps) if items else []
 
     def pixels(self, items: Sequence[Prepared]) -> torch.Tensor:
         """(B, 3, size, size) letterboxed, normalised inputs, as `cache-features` makes them."""
@@ -385,40 +249,51 @@ class Predictor:
             return self.backbone.features(pixels.to(self.device)).float()
 
     def heads(self, items: Sequence[Prepared], feats: torch.Tensor, heatmaps: bool = False):
-        """The MoCA3D network over every box of every item, `head_boxes` boxes per pass
-        -> (corners_px512, depths_virtual, heatmaps or None), each over all boxes in item order."""
+        """The network over every box of every item, `head_boxes` boxes per pass -> (its outputs that the
+        post-processor reads, each over all boxes in item order; heatmaps or None)."""
         dev = self.device
         counts = torch.tensor([len(it.boxes_px) for it in items], device=dev)
         owner = torch.repeat_interleave(torch.arange(len(items), device=dev), counts)
         masks = torch.from_numpy(np.stack([it.lb.padding_mask() for it in items])).to(dev)
         box_norm = torch.as_tensor(np.concatenate([it.box_norm for it in items]), dtype=torch.float32, device=dev)
+        camera = self._cube_inputs(items) if self.cube else {}
         n = len(owner)
         # Filled in place: a small array kept per chunk would pin the heap between the chunks' large maps
         # (glibc's dynamic mmap threshold) and let the process grow with the box count after all.
-        corners, depths = np.empty((n, 8, 2), np.float32), np.empty((n, 8), np.float32)
+        outputs = {k: np.empty((n, *shape), np.float32) for k, shape in output_shapes(self.cube).items()}
         maps = None
         with torch.inference_mode():
             context = self.model.image_context(feats, masks)     # once per image, not per box
             for start in range(0, n, self.head_boxes):
                 sl = slice(start, start + self.head_boxes)
-                out = self.model.boxes(context, box_norm[sl], owner[sl], depth_maps=False)
-                corners[sl] = out["corners_px"].float().cpu().numpy()
-                depths[sl] = out["depths_virtual"].float().cpu().numpy()
+                out = self.model.boxes(context, box_norm[sl], owner[sl], depth_maps=False,
+                                       **{k: v[sl] for k, v in camera.items()})
+                for key, values in outputs.items():
+                    values[sl] = out[key].float().cpu().numpy()
                 if heatmaps and "heatmaps" in out:
                     if maps is None:
                         maps = np.empty((n, *out["heatmaps"].shape[1:]), np.float32)
                     maps[sl] = out["heatmaps"].float().cpu().numpy()
                 del out
-        return corners, depths, maps
+        return outputs, maps
 
-    def decode(self, items: Sequence[Prepared], corners512: np.ndarray, depths: np.ndarray,
-               maps: np.ndarray | None = None) -> list[tuple[dict, np.ndarray | None]]:
-        """The heads' outputs, split per item and decoded to pixels, metres and cuboids."""
+    def _cube_inputs(self, items: Sequence[Prepared]) -> dict[str, torch.Tensor]:
+        """MoCA3D-Cube's inputs per box, as eval's dataset items hold them (float32): K, the letterbox row and
+        virtual depth per metre H / f_y."""
+        rows, height, K = _per_box(items)
+        as_tensor = lambda a: torch.as_tensor(a, dtype=torch.float32, device=self.device)  # noqa: E731
+        return {"K": as_tensor(K), "letterbox": as_tensor(rows),
+                "virtual_per_m": as_tensor(virtual_scale(height, K[:, 1, 1]).astype(np.float32))}
+
+    def decode(self, items: Sequence[Prepared], outputs: dict, maps: np.ndarray | None = None
+               ) -> list[tuple[dict, np.ndarray | None]]:
+        """The heads' outputs for all boxes of `items` through the post-processor, split per item."""
+        dec = postprocess(outputs, *_per_box(items))
         out, start = [], 0
         for it in items:
             sl = slice(start, start + len(it.boxes_px))
             start = sl.stop
-            out.append((decode(corners512[sl], depths[sl], it.lb, it.K), None if maps is None else maps[sl]))
+            out.append(({k: v[sl] for k, v in dec.items()}, None if maps is None else maps[sl]))
         return out
 
     def __call__(self, image, boxes_xyxy, K=None, *, color: str | None = None) -> ImageResults:

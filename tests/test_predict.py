@@ -1,5 +1,5 @@
-"""`moca3d predict`: the un-letterbox / depth / cuboid decoding against ground truth, the command end to
-end with a tiny random model and backbone written in their real formats, and bad inputs."""
+"""`moca3d predict`: the assumed camera, the command end to end with a tiny random model and backbone written
+in their real formats, and bad inputs (the decoding itself: tests/test_postprocess.py)."""
 
 import json
 
@@ -9,52 +9,15 @@ import pytest
 import torch
 from recipes import model_config
 
-from moca3d_cli import draw
 from moca3d_cli.artifacts import chain, read_manifest
 from moca3d_cli.cli import main
 from moca3d_cli.data.features import FeatureReader
 from moca3d_cli.data.images import load_image_rgb, to_model_input
 from moca3d_cli.data.samples import read_samples
-from moca3d_cli.data.synth_scenes import cuboid_corners, rotation
-from moca3d_cli.geometry import box3d_iou, letterbox, project
+from moca3d_cli.geometry import letterbox
 from moca3d_cli.model import build_model, load_model, save_checkpoint
 from moca3d_cli.model.backbone import load_backbone
-from moca3d_cli.predictor import camera, cuboid_pose, decode
-
-
-def _gt(samples, rows):
-    """Per row: letterbox, K, and the network outputs a perfect model would give."""
-    for r in rows:
-        i = samples.image_index[r]
-        lb = letterbox(samples.width[i], samples.height[i], samples.letterbox_px)
-        yield lb, samples.K[r].astype(np.float64), samples.corners_norm[r][None] * 512.0, samples.depth_virtual[r][None]
-
-
-def test_decode_recovers_ground_truth(small_pipeline):
-    """Perfect 512-frame outputs decode to the annotation's projected corners, metric depths and 3D box."""
-    s = read_samples(small_pipeline.prepared)
-    rows = np.arange(0, len(s), max(1, len(s) // 12))
-    for r, (lb, K, corners512, virtual) in zip(rows, _gt(s, rows), strict=True):
-        dec = decode(corners512.astype(np.float64), virtual, lb, K)
-        canonical_3d = s.bbox3d_cam[r][s.corner_order[r]].astype(np.float64)
-        np.testing.assert_allclose(dec["corners_px"][0], project(canonical_3d, K), atol=2e-2)
-        np.testing.assert_allclose(dec["depths_m"][0], s.depth_m[r], rtol=1e-4)
-        np.testing.assert_allclose(dec["corners_cam_m"][0], canonical_3d, atol=1e-3 * canonical_3d[:, 2].max())
-        assert box3d_iou(dec["cuboid_cam_m"], s.bbox3d_cam[r][None].astype(np.float64))[0] > 0.99
-        # The drawn topology is the annotation's: the same 12 edges between canonical corners.
-        gt_edges = {frozenset(e) for e in draw.cuboid_edges(np.argsort(s.corner_order[r])).tolist()}
-        assert {frozenset(e) for e in draw.cuboid_edges(dec["vertex_to_corner"][0]).tolist()} == gt_edges
-        np.testing.assert_allclose(dec["cuboid_px"][0][dec["vertex_to_corner"][0].argsort()], dec["corners_px"][0],
-                                   atol=0.05 * (s.box_px[r][2] - s.box_px[r][0]))
-
-
-def test_cuboid_pose_inverts_omni3d_construction():
-    center, dims = np.array([0.4, 1.2, 9.0]), np.array([1.8, 1.5, 4.3])
-    R = rotation(0.7, 0.1, -0.05)
-    c, d, rot = cuboid_pose(cuboid_corners(center, dims, R)[None])
-    np.testing.assert_allclose(c[0], center, atol=1e-12)
-    np.testing.assert_allclose(d[0], dims, atol=1e-12)
-    np.testing.assert_allclose(rot[0], R, atol=1e-12)
+from moca3d_cli.predictor import camera
 
 
 def test_assumed_camera_is_the_virtual_one():

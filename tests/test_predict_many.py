@@ -95,11 +95,11 @@ def _by_image(dets, images: Path):
 
 
 def test_folder_matches_single_image_calls_and_loads_once(folder, tmp_path, monkeypatch):
-    import moca3d_cli.model as model_pkg
     import moca3d_cli.model.backbone as backbone_mod
+    import moca3d_cli.predictor as predictor_mod
 
     calls = {"model": 0, "backbone": 0}
-    real_model, real_backbone = model_pkg.load_model, backbone_mod.load_backbone
+    real_model, real_backbone = predictor_mod.load_network, backbone_mod.load_backbone
 
     def count_model(*a, **k):
         calls["model"] += 1
@@ -109,7 +109,7 @@ def test_folder_matches_single_image_calls_and_loads_once(folder, tmp_path, monk
         calls["backbone"] += 1
         return real_backbone(*a, **k)
 
-    monkeypatch.setattr(model_pkg, "load_model", count_model)
+    monkeypatch.setattr(predictor_mod, "load_network", count_model)
     monkeypatch.setattr(backbone_mod, "load_backbone", count_backbone)
     out = tmp_path / "pred"
     assert main(["predict", str(folder["images"]), "--detections", str(folder["dets_file"]), "--checkpoint",

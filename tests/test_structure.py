@@ -109,3 +109,45 @@ def test_no_line_is_over_120_characters():
         if path.suffix in {".py", ".yaml", ".yml", ".toml", ".sh", ".cfg"} or path.name == "Makefile":
             long += [f"{name}:{i}" for i, line in enumerate(path.read_text().splitlines(), 1) if len(line) > 120]
     assert long == []
+
+
+# The calls that decode a network's outputs (letterbox-frame corners and virtual depths) into original pixels,
+# metres, camera points and cuboids. They live in geometry/, and model/postprocess.py is the one place that
+# applies them to network outputs; every other caller is named here with what it applies them to, which is not
+# a network's outputs. Matched by the name called: the same arithmetic written out inline is not caught.
+DECODE_PRIMITIVES = {"virtual_to_depth", "from_letterbox_px", "from_letterbox_rows", "from_norm", "unproject",
+                     "unproject_letterboxed", "infer_vertex_order", "kabsch_cuboid", "rectify_cuboid", "cuboid_pose",
+                     "to_image_frame"}
+DECODERS = ("moca3d_cli/geometry/", "moca3d_cli/model/postprocess.py")
+DECODE_ELSEWHERE = {
+    # the metrics' own definitions, for any source's predictions and the ground truth alike: NHD's unprojected
+    # points, IoU3D's rectified cuboid
+    "moca3d_cli/metrics.py": {"unproject", "unproject_letterboxed", "rectify_cuboid"},
+    # the same metric steps timed on an eval run's stored predictions
+    "benchmarks/eval.py": {"unproject_letterboxed", "rectify_cuboid"},
+    # predict's written lines (a file) rebuilt into boxes with the prepared artifact's K
+    "moca3d_cli/stages/eval/from_predict.py": {"unproject", "rectify_cuboid"},
+    # the Omni3D export: the scored corners of whichever source back to the pixels the evaluator's file holds
+    "moca3d_cli/stages/eval/evaluate.py": {"from_letterbox_rows"},
+    # the prepared annotations (ground truth) drawn
+    "moca3d_cli/stages/viz.py": {"from_norm"},
+    # MoCA3D-Cube's own input inside the network (torch, differentiable), not a decoding of what it reports
+    "moca3d_cli/model/cube.py": {"to_image_frame"},
+}
+
+
+def test_network_outputs_are_decoded_only_by_the_postprocessor():
+    found: dict[str, set[str]] = {}
+    for path in sorted([*PACKAGE.rglob("*.py"), *(ROOT / "benchmarks").glob("*.py")]):
+        rel = str(path.relative_to(ROOT))
+        if rel.startswith(DECODERS):
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Call):
+                func = node.func
+                name = func.id if isinstance(func, ast.Name) else getattr(func, "attr", None)
+                if name in DECODE_PRIMITIVES:
+                    found.setdefault(rel, set()).add(name)
+    stray = {rel: sorted(names - DECODE_ELSEWHERE.get(rel, set())) for rel, names in found.items()}
+    assert {rel: names for rel, names in stray.items() if names} == {}, "decode through model/postprocess.py"
+    assert found == DECODE_ELSEWHERE, "DECODE_ELSEWHERE names a call that is gone: drop it"

@@ -3,9 +3,17 @@
 from .box2d import box2d_iou
 from .camera import depth_to_virtual, project, unproject, virtual_scale, virtual_to_depth
 from .corners import FLIP_INDEX, canonical_order
-from .cuboid import infer_vertex_order, kabsch_cuboid, linear_assignment, pca_cuboid, rectify_cuboid
+from .cuboid import cuboid_pose, infer_vertex_order, kabsch_cuboid, linear_assignment, pca_cuboid, rectify_cuboid
 from .iou3d import box3d_iou, box3d_overlap, box3d_validity, box3d_vertex_order, box3d_volume, corner_angle_error_deg
-from .letterbox import Letterbox, letterbox, letterbox_arrays, letterbox_image, padding_masks
+from .letterbox import (
+    Letterbox,
+    from_letterbox_rows,
+    letterbox,
+    letterbox_arrays,
+    letterbox_image,
+    padding_masks,
+    to_letterbox_rows,
+)
 
 __all__ = [
     "depth_to_virtual",
@@ -20,6 +28,9 @@ __all__ = [
     "letterbox_arrays",
     "letterbox_image",
     "padding_masks",
+    "from_letterbox_rows",
+    "to_letterbox_rows",
+    "cuboid_pose",
     "infer_vertex_order",
     "kabsch_cuboid",
     "linear_assignment",

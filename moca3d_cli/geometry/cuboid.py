@@ -7,7 +7,8 @@ cuboid in Omni3D / pytorch3d vertex order:
 1. order inference: a reference cuboid is fitted by PCA (`pca_cuboid`), and a Hungarian matching
    on 3D distance assigns each of the 8 points to one of its vertices (`infer_vertex_order`);
 2. Kabsch/Procrustes onto the unit-cube template with a per-axis least-squares scale
-   (`kabsch_cuboid`), which gives the rectified box in template (= Omni3D) vertex order.
+   (`kabsch_cuboid`), which gives the rectified box in template (= Omni3D) vertex order;
+3. its pose: centre, dimensions and rotation (`cuboid_pose`).
 
 All functions are batched over a leading axis N and work in float64.
 """
@@ -144,3 +145,19 @@ def rectify_cuboid(points: np.ndarray, reference_yaw: bool = True) -> np.ndarray
     p = np.asarray(points, dtype=np.float64)
     order = infer_vertex_order(p, reference_yaw)
     return kabsch_cuboid(np.take_along_axis(p, order[..., None], axis=1))
+
+
+def cuboid_pose(cuboid_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(N, 8, 3) cuboids in Omni3D vertex order -> centre (N, 3), dimensions [w, h, l] (N, 3), R_cam (N, 3, 3).
+
+    The inverse of Omni3D's box construction R·(±l/2, ±h/2, ±w/2) + centre: local x runs v0→v1
+    (length l), y v0→v3 (height h), z v0→v4 (width w). R is the nearest rotation to the edge frame.
+    """
+    c = np.asarray(cuboid_cam, dtype=np.float64)
+    axes = np.stack([c[:, 1] - c[:, 0], c[:, 3] - c[:, 0], c[:, 4] - c[:, 0]], axis=-1)   # columns x, y, z
+    lengths = np.linalg.norm(axes, axis=1)
+    u, _, vh = np.linalg.svd(axes / np.maximum(lengths[:, None, :], 1e-12))
+    rot = u @ vh
+    flip = np.linalg.det(rot) < 0          # a mirrored frame: keep x and y, turn z around
+    rot[flip, :, 2] *= -1
+    return c.mean(axis=1), lengths[:, [2, 1, 0]], rot

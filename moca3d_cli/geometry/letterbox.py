@@ -46,6 +46,11 @@ class Letterbox:
     def from_norm(self, uv_norm: np.ndarray) -> np.ndarray:
         return self.from_letterbox_px(np.asarray(uv_norm, dtype=np.float64) * self.size)
 
+    @property
+    def row(self) -> np.ndarray:
+        """(4,) float64 (scale, pad_left, pad_top, 0): this letterbox as samples.h5 stores one per annotation."""
+        return np.array([self.scale, self.pad_left, self.pad_top, 0.0])
+
     def padding_mask(self) -> np.ndarray:
         """(size, size) bool, True = padding."""
         mask = np.ones((self.size, self.size), dtype=bool)
@@ -61,6 +66,23 @@ def letterbox(width: int, height: int, size: int) -> Letterbox:
     new_w = max(1, int(round(width * scale)))   # Python round: half to even, as the reference
     new_h = max(1, int(round(height * scale)))
     return Letterbox(width, height, scale, new_w, new_h, (size - new_w) // 2, (size - new_h) // 2, size)
+
+
+def from_letterbox_rows(uv_lb: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """Letterbox pixels (N, …, 2) -> original-image pixels, each of the N with its own letterbox `rows` (N, 4)
+    (scale, pad_left, pad_top, ·) as samples.h5 stores them: `Letterbox.from_letterbox_px` row by row."""
+    lb = np.asarray(rows, dtype=np.float64)
+    uv = np.asarray(uv_lb, dtype=np.float64)
+    shape = (len(lb),) + (1,) * (uv.ndim - 2)
+    return (uv - lb[:, 1:3].reshape(*shape, 2)) / lb[:, 0].reshape(*shape, 1)
+
+
+def to_letterbox_rows(uv_px: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """The inverse of `from_letterbox_rows`: original-image pixels (N, …, 2) -> letterbox pixels."""
+    lb = np.asarray(rows, dtype=np.float64)
+    uv = np.asarray(uv_px, dtype=np.float64)
+    shape = (len(lb),) + (1,) * (uv.ndim - 2)
+    return uv * lb[:, 0].reshape(*shape, 1) + lb[:, 1:3].reshape(*shape, 2)
 
 
 def letterbox_arrays(width: np.ndarray, height: np.ndarray, size: int):

@@ -6,7 +6,7 @@ for everything else; keys and shapes are then checked strictly.
 
 A MoCA3D-Cube checkpoint is a MoCA3D one (the same 203 keys) plus the adapter's weights under
 `cube.` and its config under the metadata key `moca3d.cube_config`: `load_model` reads the MoCA3D
-part of it, `load_cube_model` the whole.
+part of it, `load_cube_model` the whole, `load_network` whichever network the file holds.
 """
 
 from __future__ import annotations
@@ -222,10 +222,23 @@ def load_cube_model(path_or_state_dict, **config_overrides) -> MoCA3DCube:
     adapter's config metadata gets its sizes from the tensor shapes.
     """
     state, meta, source = _read(path_or_state_dict)
-    cube_state = {k[len(CUBE_PREFIX):]: v for k, v in state.items() if k.startswith(CUBE_PREFIX)}
-    if not cube_state:
+    if not any(k.startswith(CUBE_PREFIX) for k in state):
         raise MocaError(f"{source}: no MoCA3D-Cube adapter weights ('{CUBE_PREFIX}' keys); this is a plain "
                         f"MoCA3D checkpoint — train the adapter with `moca3d train --recipe moca3d_cube --init` it")
+    return _load_cube(state, meta, source, config_overrides)
+
+
+def load_network(path_or_state_dict, **config_overrides) -> MoCA3D | MoCA3DCube:
+    """Whichever network a checkpoint holds, in eval mode: MoCA3D-Cube where it has `cube.` keys (`load_cube_model`),
+    else MoCA3D (`load_model`); the file is read once."""
+    state, meta, source = _read(path_or_state_dict)
+    if any(k.startswith(CUBE_PREFIX) for k in state):
+        return _load_cube(state, meta, source, config_overrides)
+    return _load_moca(state, meta, source, config_overrides)
+
+
+def _load_cube(state, meta: dict, source: str, config_overrides: dict) -> MoCA3DCube:
+    cube_state = {k[len(CUBE_PREFIX):]: v for k, v in state.items() if k.startswith(CUBE_PREFIX)}
     moca = _load_moca({k: v for k, v in state.items() if not k.startswith(CUBE_PREFIX)}, meta, source,
                       config_overrides)
     if CUBE_CONFIG_KEY in meta:

@@ -76,13 +76,14 @@ def fine_tune_config(checkpoint: MoCA3DConfig, recipe: MoCA3DConfig) -> MoCA3DCo
     return dataclasses.replace(checkpoint, **{k: getattr(recipe, k) for k in TRAINING_FIELDS})
 
 
-def to_image_frame(corners_px512: torch.Tensor, depths_virtual: torch.Tensor, letterbox: torch.Tensor,
+def to_image_frame(corners_letterbox_px: torch.Tensor, depths_virtual: torch.Tensor, letterbox: torch.Tensor,
                    virtual_per_m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """MoCA3D's corners (B, 8, 2) in 512-letterbox pixels and virtual depths (B, 8) -> original-image
+    """MoCA3D's corners (B, 8, 2) in its letterbox frame's pixels and virtual depths (B, 8) -> original-image
     pixels and metres, with samples.h5's letterbox rows (scale, pad_left, pad_top, ·) and
-    virtual_per_m (B,) = H / f_y."""
+    virtual_per_m (B,) = H / f_y. The adapter's input inside the network, differentiable; what is reported
+    of the outputs is model/postprocess.py's."""
     lb = letterbox.float()
-    corners_px = (corners_px512.float() - lb[:, None, 1:3]) / lb[:, 0, None, None]
+    corners_px = (corners_letterbox_px.float() - lb[:, None, 1:3]) / lb[:, 0, None, None]
     return corners_px, depths_virtual.float() / virtual_per_m.float()[:, None]
 
 
@@ -223,6 +224,22 @@ class MoCA3DCube(nn.Module):
         `cube_rotation_6d` (B, 6), `cube_uncertainty` (B,), `cube_centre_prior_m` (B, 3),
         `cube_size_prior_m` (B,)."""
         out = self.moca(features, box_norm, padding_mask, return_decoder_feat=True)
+        return self.adapt(out, box_norm, K, letterbox, virtual_per_m)
+
+    def image_context(self, features: torch.Tensor, padding_mask: torch.Tensor):
+        """MoCA3D's per-image part (`MoCA3D.image_context`): the adapter needs nothing per image."""
+        return self.moca.image_context(features, padding_mask)
+
+    def boxes(self, ctx, box_norm: torch.Tensor, owner: torch.Tensor | None = None, *, K: torch.Tensor,
+              letterbox: torch.Tensor, virtual_per_m: torch.Tensor, depth_maps: bool = True) -> dict[str, torch.Tensor]:
+        """`forward` for B boxes on the images of `ctx` (`MoCA3D.boxes`), with each box's K, letterbox row and
+        virtual_per_m."""
+        out = self.moca.boxes(ctx, box_norm, owner, return_decoder_feat=True, depth_maps=depth_maps)
+        return self.adapt(out, box_norm, K, letterbox, virtual_per_m)
+
+    def adapt(self, out: dict[str, torch.Tensor], box_norm: torch.Tensor, K: torch.Tensor, letterbox: torch.Tensor,
+              virtual_per_m: torch.Tensor) -> dict[str, torch.Tensor]:
+        """MoCA3D's outputs `out` (with `decoder_feat`) with the adapter's box added (`forward`'s keys)."""
         corners_px, depths_m = to_image_frame(out["corners_px"], out["depths_virtual"], letterbox, virtual_per_m)
         out.update(self.cube(corners_px, depths_m, K, out["decoder_feat"], box_norm))
         return out

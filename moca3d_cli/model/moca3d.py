@@ -76,7 +76,8 @@ class MoCA3D(nn.Module):
                 return_decoder_feat: bool = False) -> dict[str, torch.Tensor]:
         """features (B, C, 32, 32), box_norm (B, 4) x1,y1,x2,y2 in [0, 1] of the letterbox,
         padding_mask (B, 512, 512) bool (True = padding) -> dict of `heatmaps` (B,8,128,128),
-        `depth_maps` (B,8,128,128), `corners_px` (B,8,2) letterbox pixels, `depths_virtual` (B,8)
+        `depth_maps` (B,8,128,128), `corners_px` (B,8,2) in the letterbox frame's pixels (model/postprocess.py
+        decodes them), `depths_virtual` (B,8)
         [+ `decoder_feat` (B,d,32,32)]. The direct head returns corners_px and depths_virtual only."""
         self._check_inputs(features, box_norm, padding_mask)
         return self.boxes(self.image_context(features, padding_mask), box_norm, None, return_decoder_feat)
@@ -134,20 +135,24 @@ class MoCA3D(nn.Module):
         tokens = self.transformer_decoder(tokens, box_tokens, keys, pos)
         decoder_feat = tokens.view(B, H, W, C).permute(0, 3, 1, 2)           # channels-last (B, C, H, W)
 
-        fused = self.upsample(decoder_feat, skip)
-        if cfg.head == "direct":
-            out = self.direct_head(fused, box_norm)
-        else:
-            maps = self.prediction_heads(fused) if depth_maps else {HEATMAPS: self.prediction_heads.heatmaps(fused)}
-            heatmaps = maps[HEATMAPS] * valid
-            coords = self.soft_argmax(heatmaps, valid)
-            out = {"heatmaps": heatmaps, "corners_px": coords * (cfg.input_size / heatmaps.shape[-1])}
-            if depth_maps:
-                out.update(depth_maps=maps[DEPTHS], depths_virtual=sample_depths(maps[DEPTHS], coords))
-            else:
-                out["depths_virtual"] = self.prediction_heads.depths_at(fused, coords)
+        out = self._heads(self.upsample(decoder_feat, skip), box_norm, valid, depth_maps)
         if return_decoder_feat:
             out["decoder_feat"] = decoder_feat
+        return out
+
+    def _heads(self, fused: torch.Tensor, box_norm: torch.Tensor, valid: torch.Tensor | None,
+               depth_maps: bool) -> dict[str, torch.Tensor]:
+        """The fused, upsampled map -> corners in the letterbox frame's pixels and virtual depths (+ the maps)."""
+        if self.config.head == "direct":
+            return self.direct_head(fused, box_norm)
+        maps = self.prediction_heads(fused) if depth_maps else {HEATMAPS: self.prediction_heads.heatmaps(fused)}
+        heatmaps = maps[HEATMAPS] * valid
+        coords = self.soft_argmax(heatmaps, valid)
+        out = {"heatmaps": heatmaps, "corners_px": coords * (self.config.input_size / heatmaps.shape[-1])}
+        if depth_maps:
+            out.update(depth_maps=maps[DEPTHS], depths_virtual=sample_depths(maps[DEPTHS], coords))
+        else:
+            out["depths_virtual"] = self.prediction_heads.depths_at(fused, coords)
         return out
 
     def _check_inputs(self, features, box_norm, padding_mask) -> None:

@@ -27,7 +27,8 @@ from starlette.requests import ClientDisconnect
 from .. import __version__
 from ..draw import draw_results
 from ..errors import MocaError
-from ..predictor import Predictor, box_results
+from ..predictor import Predictor
+from ..results import box_results
 from .batcher import Batcher, Busy
 from .connections import quiet_emfile
 from .guard import HostGuard
@@ -204,8 +205,8 @@ PREDICT_DOC = {
                            "items": {"type": "object"}},
             "K": {"type": "array"}, "overlay": {"type": "boolean"}}}}}},
     "responses": {"200": {"description": '{"width", "height", "K", "K_assumed", "results": [{"corners_px", '
-                                         '"depths_m", "corners_cam_m", "cuboid", "K_assumed", "valid", ...}], '
-                                         '"overlay_png"?}'},
+                                         '"depths_m", "corners_cam_m", "cuboid", "cube"? (a MoCA3D-Cube model), '
+                                         '"K_assumed", "valid", ...}], "overlay_png"?}'},
                   "4XX": {"description": '{"error": "FIELD: what is wrong", "field": "FIELD"}'},
                   "503": {"description": "queue full; Retry-After says when to come back"}},
 }

@@ -65,7 +65,8 @@ class Batcher:
                     self._unqueued -= 1
 
     def submit(self, item: Prepared, taken: list) -> Future:
-        """Queue one prepared image (its letterbox made: `Prepared.boxed`); the future gets its `decode` dict."""
+        """Queue one prepared image (its letterbox made: `Prepared.boxed`); the future gets its post-processed
+        dict (`Predictor.run`)."""
         future: Future = Future()
         taken[0] = True
         self._queue.put((item, future))

@@ -1,7 +1,8 @@
 """`moca3d eval`: score a checkpoint (on cached features) or another model's predictions file.
 
-Every source is turned into the same thing — 8 corners in the 512 letterbox frame and a metric
-depth per corner for every scored annotation, plus a box where the source predicts one — and
+Every source is turned into the same thing (stages/eval/predicted.py) — 8 corners in the prepared
+letterbox frame (the model's input_size px square, 512 in the paper) and a metric depth per corner for
+every scored annotation, plus a box where the source predicts one — and
 scored with `metrics.instance_metrics` against the prepared artifact's ground truth, next to a
 trivial baseline for context:
 
@@ -11,25 +12,23 @@ trivial baseline for context:
   fills the box). It uses only the box and K, nothing of the GT 3D box or depths; its corners are
   coplanar, so its IoU3D is 0 by construction.
 
-Sources: a checkpoint on cached features; a JSON-lines file (data/predictions.py, one line per
-annotation); an Omni3D evaluator file (data/omni3d_predictions.py) or `predict`'s predictions.jsonl
-(stages/eval/from_predict.py, turned into one), whose instances are matched to
-the ground truth by 2D IoU — GT left unmatched is counted per source as `n_missed` and the metrics
-are over the matched instances (the paper's oracle-2D protocol). Boxes (`bbox3d_cam`, Omni3D
+Sources: a checkpoint on cached features (stages/eval/from_checkpoint.py, decoded by the post-processor
+predict and serve use); a JSON-lines file (data/predictions.py, one line per annotation); an Omni3D
+evaluator file (data/omni3d_predictions.py) or `predict`'s predictions.jsonl (stages/eval/from_predict.py,
+turned into one), whose instances are matched to the ground truth by 2D IoU (stages/eval/from_files.py) —
+GT left unmatched is counted per source as `n_missed` and the metrics are over the matched instances
+(the paper's oracle-2D protocol). Boxes (`bbox3d_cam`, Omni3D
 `bbox3D`, the Cube head) are scored as the boxes they are; free corners are rectified for IoU3D.
 A MoCA3D-Cube checkpoint (one with `cube.` adapter weights) is scored twice: `model` is its
 corners, rectified as any model's, and `cube` its parametric box.
 
 Output (an artifact of kind "eval"): metrics.json, metrics.csv, predictions.h5, plots/, table.txt
 and report.html (stages/eval/report.py), and with `export="omni3d"` predictions_omni3d.json.
-Under torchrun every rank runs the model on its own rows (rank::world, no padding) and rank 0
-gathers, so each instance is counted once.
 """
 
 from __future__ import annotations
 
 import json
-from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -38,33 +37,23 @@ import numpy as np
 
 from ...artifacts import check_made_from, input_ref, publish
 from ...baselines import BASELINES
-from ...console import log, print_table, progress_bar
+from ...console import log, print_table
 from ...data.omni3d_predictions import (
     CATEGORY_META,
-    DATASET_IDS,
     category_meta,
-    check_categories,
-    find_category_meta,
-    is_omni3d_file,
-    map_categories,
-    match_to_ground_truth,
-    merge_predictions,
-    meta_search_folders,
     omni3d_records,
-    predictions_files,
-    read_category_meta,
-    read_omni3d_predictions,
-    split_image_sources,
     split_index,
 )
-from ...data.predictions import align_predictions, read_predictions
 from ...data.samples import Samples, read_samples
 from ...errors import MocaError
+from ...geometry import from_letterbox_rows
 from ...metrics import METRICS, NHD_THRESHOLDS, instance_metrics, project_letterboxed, summarize
 from ...recipe_loader import to_dict
 from . import report
 from .ap import AP_FILE, ap_metrics, ap_table, omni3d_table
-from .from_predict import is_predict_file, predict_entries
+from .from_checkpoint import from_checkpoint
+from .from_files import from_predictions
+from .predicted import Predicted
 
 BASELINE = "box_corners"
 CUBE = "cube"
@@ -119,23 +108,6 @@ class EvalConfig:
 
 
 @dataclass
-class Predicted:
-    """A source's predictions for the rows of the evaluated samples it covers."""
-
-    rows: np.ndarray                      # (M,) indices into the evaluated samples
-    uv_px512: np.ndarray                  # (M, 8, 2)
-    depth_m: np.ndarray                   # (M, 8)
-    box_cam: np.ndarray | None = None     # (M, 8, 3) on the is_box rows (NaN elsewhere)
-    is_box: np.ndarray | None = None      # (M,)
-    cube_box_cam: np.ndarray | None = None  # MoCA3D-Cube's own box, scored as predictor `cube`
-    matching: dict | None = None          # Omni3D format: how the detections matched
-    detections: object | None = None      # Omni3D format: the valid detections (for --ap)
-    gt_category: np.ndarray | None = None  # Omni3D format: every evaluated sample's GT category id
-    category_names: dict | None = None    # Omni3D format: GT category names by id
-    model_categories: list | None = None  # Omni3D format: the model's thing_classes (category_meta.json)
-
-
-@dataclass
 class Scored:
     pred_uv_px512: np.ndarray
     pred_depth_m: np.ndarray
@@ -163,175 +135,6 @@ def ground_truth(samples: Samples) -> dict:
             "frame_px": samples.letterbox_px}
 
 
-def _to_px512(samples: Samples, corners_px: np.ndarray) -> np.ndarray:
-    lb = samples.letterbox.astype(np.float64)
-    return corners_px * lb[:, None, 0:1] + lb[:, None, 1:3]
-
-
-def _from_jsonl(samples: Samples, path: Path, cfg: EvalConfig) -> Predicted:
-    preds = read_predictions(path)
-    corners_px, depth_m, box_cam, is_box = align_predictions(preds, samples.ann_id, samples.K, cfg.split)
-    return Predicted(np.arange(len(samples)), _to_px512(samples, corners_px), depth_m, box_cam, is_box)
-
-
-def _omni3d_categories(preds, cfg: EvalConfig, names_by_id: dict[int, str], needed: bool,
-                       dataset_ids: bool = False) -> np.ndarray:
-    """The detections' categories as GT category ids (contiguous ids through category_meta.json).
-    `dataset_ids` (predict's lines, the detector's COCO ids): no category_meta.json is looked for."""
-    search = not dataset_ids and cfg.omni3d_categories != DATASET_IDS
-    meta = find_category_meta(preds.path, cfg.omni3d_categories, search=search)
-    names = read_category_meta(meta) if meta is not None else None
-    category = map_categories(preds, names, {n: i for i, n in names_by_id.items()}, meta)
-    if needed:
-        check_categories(preds, category, set(names_by_id), meta, meta_search_folders(preds.path) if search else None)
-    return category, names
-
-
-def _read_detections(paths: list[Path], cfg: EvalConfig, prepared: Path, split_images: dict, names_by_id: dict,
-                     needed: bool, from_predict: bool):
-    """Every file's valid detections, checked against the split, categories mapped, merged (one file per
-    test set, as Cube R-CNN writes them), and the model's category names (None without a category_meta.json)."""
-    parts, model_names = [], None
-    split_ids = np.array(sorted(split_images), dtype=np.int64)
-    for path in paths:
-        entries = predict_entries(path, split_images, cfg.split) if from_predict else None
-        preds = read_omni3d_predictions(path, bbox_xywh=cfg.omni3d_bbox == "xywh" or from_predict,
-                                        cuboid_tol_deg=cfg.cuboid_tol_deg, data=entries)
-        foreign = np.flatnonzero(~np.isin(preds.entry_image_ids, split_ids))
-        if foreign.size:
-            e = int(foreign[0])
-            raise MocaError(f"{path}: entry {e} field 'image_id': {preds.entry_image_ids[e]} is not an image of "
-                            f"split '{cfg.split}' of {prepared} ({foreign.size} of the file's "
-                            f"{preds.entry_image_ids.size} image ids are not); score it against the artifact and "
-                            f"split it was predicted on")
-        if sum(preds.n_invalid.values()):
-            log(f"eval: {path}: dropped detections that cannot be scored: "
-                + ", ".join(f"{n} {k.replace('_', ' ')}" for k, n in preds.n_invalid.items() if n))
-        preds.category_id, names = _omni3d_categories(preds, cfg, names_by_id, needed, from_predict)
-        if names is not None:
-            model_names = sorted(set(model_names or []) | set(names))
-        parts.append(preds)
-    return merge_predictions(parts), model_names
-
-
-def _note_uncovered(samples: Samples, preds, prepared: Path, split: str) -> None:
-    """Say so when whole sources have no image in the predictions (one file per test set given, not all)."""
-    sources = split_image_sources(prepared, split)
-    covered = {sources.get(int(i)) for i in preds.entry_image_ids.tolist()}
-    missing = sorted(set(samples.dataset.tolist()) - covered)
-    if missing and len(missing) < len(set(samples.dataset.tolist())):
-        n = int(np.isin(samples.dataset, missing).sum())
-        log(f"eval: the predictions have no image of {', '.join(missing)}: their {n} GT count as missed; give "
-            f"their files too (--predictions DIR or FILE...) or score the others alone (eval.datasets=[...])")
-
-
-def _from_omni3d(samples: Samples, paths: list[Path], cfg: EvalConfig, prepared: Path, ap: bool,
-                 from_predict: bool = False) -> Predicted:
-    """Match the files' detections to the evaluated GT (module docstring); corners from `corners_px`
-    where the file has them (our export), else the projection of `bbox3D`. `from_predict`: the file
-    is predict's lines, turned into the evaluator's layout (bbox x, y, w, h) with the split's images."""
-    split_images, category, names_by_id = split_index(prepared, cfg.split)
-    preds, model_names = _read_detections(paths, cfg, prepared, split_images, names_by_id, cfg.match_category or ap,
-                                          from_predict)
-    _note_uncovered(samples, preds, prepared, cfg.split)
-    gt_image_id = samples.image_id[samples.image_index]
-    gt_category = np.array([category.get(int(a), -1) for a in samples.ann_id], dtype=np.int64)
-    match = match_to_ground_truth(preds, gt_image_id, samples.box_px.astype(np.float64), gt_category,
-                                  cfg.match_iou, cfg.match_category, cfg.min_score)
-    rows = np.flatnonzero(match >= 0)
-    if not rows.size:
-        raise MocaError(f"{paths[0]}: none of its {preds.image_id.size} detections matches a ground-truth box of "
-                        f"split '{cfg.split}' at 2D IoU ≥ {cfg.match_iou:g}; check the bbox format "
-                        f"(eval.omni3d_bbox), the split and eval.min_score")
-    sub = samples.select(rows)
-    p = match[rows]
-    box = preds.bbox3d_cam[p]
-    uv_px512, depth_m = project_letterboxed(box, sub.K.astype(np.float64), sub.letterbox.astype(np.float64))
-    own = np.isfinite(preds.corners_px[p]).all(axis=(1, 2))
-    uv_px512[own] = _to_px512(sub, preds.corners_px[p])[own]
-    depth_m[own] = preds.depths_m[p][own]
-    in_scope = np.isin(preds.image_id, gt_image_id) & (preds.score >= cfg.min_score)
-    matching = {"match_iou": cfg.match_iou, "match_category": cfg.match_category, "min_score": cfg.min_score,
-                "n_detections": int(preds.image_id.size + sum(preds.n_invalid.values())),
-                "n_invalid_detections": dict(preds.n_invalid),
-                "n_below_min_score": int((preds.score < cfg.min_score).sum()), "n_matched": int(rows.size),
-                "n_extra": int(in_scope.sum() - rows.size), "n_missed": int(len(samples) - rows.size),
-                "images_without_entry": int(np.setdiff1d(gt_image_id, preds.entry_image_ids).size)}
-    return Predicted(rows, uv_px512, depth_m, box, np.ones(rows.size, dtype=bool), matching=matching,
-                     detections=preds, gt_category=gt_category, category_names=names_by_id,
-                     model_categories=model_names)
-
-
-def _from_checkpoint(samples: Samples, checkpoint: Path, features: Path, cfg: EvalConfig,
-                     nhead: int | None) -> Predicted | None:
-    uv, depth, boxes, rows = _run_model(samples, checkpoint, features, cfg, nhead)
-    if uv is None:
-        return None
-    return Predicted(rows, uv, depth, cube_box_cam=boxes)
-
-
-def _run_model(samples: Samples, checkpoint: Path, features: Path, cfg: EvalConfig, nhead: int | None):
-    """Model corners (M, 8, 2) px512, depths (M, 8) m and, for a MoCA3D-Cube checkpoint, its boxes
-    (M, 8, 3) camera frame (else None), on rank 0 (None elsewhere), and the rows that were scored
-    (images without features are skipped)."""
-    import torch
-    import torch.distributed as dist
-    from torch.utils.data import DataLoader, Subset
-
-    from ...data.dataset import FeatureSamples, check_features_fit
-    from ...data.features import FeatureReader
-    from ...distributed import init_distributed, shutdown_distributed
-    from ...inference import run_batch
-    from ...model import has_cube_head, load_cube_model, load_model
-
-    reader = FeatureReader(features)
-    cube = has_cube_head(checkpoint)
-    arch = {} if nhead is None else {"nhead": nhead}
-    model = load_cube_model(checkpoint, **arch) if cube else load_model(checkpoint, **arch)
-    check_features_fit(samples, reader, model.config.input_size, model.config.feature_channels,
-                       prepared="the prepared artifact", features=features, network=str(checkpoint),
-                       channels_hint="use the features it was trained on")
-    rows = np.flatnonzero(reader.valid[samples.image_index])
-    if not rows.size:
-        raise MocaError(f"{features}: none of the {len(samples)} annotations to evaluate has features "
-                        f"(their images failed in cache-features); nothing to score")
-    d, device = init_distributed(cfg.device)
-    try:
-        if rows.size < len(samples) and d.is_main:
-            log(f"eval: {len(samples) - rows.size} annotations skipped: their images have no features in {features}")
-        mine = rows[d.rank::d.world_size]
-        model = model.to(device)
-        loader = DataLoader(Subset(FeatureSamples(samples, reader), mine.tolist()), batch_size=cfg.batch_size,
-                            shuffle=False, num_workers=cfg.num_workers)
-        uv, depth, boxes = [], [], []
-        bar_ctx = progress_bar(len(mine), "eval", "samples") if d.is_main else nullcontext()
-        with torch.inference_mode(), bar_ctx as bar:
-            for batch in loader:
-                out = run_batch(model, batch, device)
-                uv.append(out["corners_px512"])
-                depth.append(out["depth_m"])
-                if cube:
-                    boxes.append(out["box_cam_m"])
-                if bar is not None:
-                    bar.advance(len(batch["row"]))
-        uv = np.concatenate(uv) if uv else np.zeros((0, 8, 2))
-        depth = np.concatenate(depth) if depth else np.zeros((0, 8))
-        boxes = np.concatenate(boxes) if boxes else np.zeros((0, 8, 3))
-        if d.enabled:
-            gathered = [None] * d.world_size
-            dist.all_gather_object(gathered, (mine, uv, depth, boxes))
-            if not d.is_main:
-                return None, None, None, rows
-            mine = np.concatenate([g[0] for g in gathered])
-            uv = np.concatenate([g[1] for g in gathered])
-            depth = np.concatenate([g[2] for g in gathered])
-            boxes = np.concatenate([g[3] for g in gathered])
-    finally:
-        shutdown_distributed(d)
-    order = np.argsort(mine)                      # back to the rows' order: deterministic output
-    return uv[order], depth[order], boxes[order] if cube else None, rows
-
-
 # A 1e300 corner overflows the cross products and norms on its way to a value the documented rule then drops
 # (metrics.invalid_values): those steps are not errors, and their warnings were 12 lines of noise per run.
 @np.errstate(over="ignore", invalid="ignore", divide="ignore")
@@ -340,8 +143,8 @@ def score(samples: Samples, pred: Predicted, cfg: EvalConfig, train: Samples | N
     train split, the category-size prior's source)."""
     gt = ground_truth(samples)
     common = {"reference_yaw": cfg.rectify == "reference", "cuboid_tol_deg": cfg.cuboid_tol_deg}
-    scored = {MODEL: Scored(pred.uv_px512, pred.depth_m,
-                            instance_metrics(pred.uv_px512, pred.depth_m, **gt, pred_box_cam=pred.box_cam,
+    scored = {MODEL: Scored(pred.uv_letterbox_px, pred.depth_m,
+                            instance_metrics(pred.uv_letterbox_px, pred.depth_m, **gt, pred_box_cam=pred.box_cam,
                                              is_box=pred.is_box, **common))}
     if pred.cube_box_cam is not None:
         uv, depth = project_letterboxed(pred.cube_box_cam, gt["K"], gt["letterbox"])
@@ -380,8 +183,7 @@ def export_omni3d(samples: Samples, scored: dict, prepared: Path, split: str) ->
     _, category, names_by_id = split_index(prepared, split)
     meta = category_meta(names_by_id)
     contiguous = {int(k): v for k, v in meta["thing_dataset_id_to_contiguous_id"].items()}
-    lb = samples.letterbox.astype(np.float64)
-    corners_px = (s.pred_uv_px512 - lb[:, None, 1:3]) / lb[:, None, 0:1]
+    corners_px = from_letterbox_rows(s.pred_uv_px512, samples.letterbox)
     box = s.values["pred_cuboid_cam"]
     # A NaN prediction has no box to write (the evaluator's JSON has no NaN); it reads back as a miss.
     ok = np.flatnonzero(np.isfinite(box).all(axis=(1, 2)) & np.isfinite(corners_px).all(axis=(1, 2))
@@ -399,38 +201,14 @@ def _gather(cfg: EvalConfig, prepared: Path, samples: Samples, checkpoint, featu
     """Run or read the source: (Predicted or None off rank 0, the manifest inputs, the source record)."""
     inputs = [input_ref("prepared", prepared, "prepared")]
     if predictions is not None:
-        paths = predictions_files(predictions if isinstance(predictions, (list, tuple)) else [predictions])
-        if fmt == "auto":
-            found = {"omni3d" if is_omni3d_file(p) else "predict" if is_predict_file(p) else "jsonl" for p in paths}
-            if len(found) > 1:
-                raise MocaError(f"--predictions: {', '.join(map(str, paths))} are of different formats "
-                                f"({', '.join(sorted(found))}); give files of one format")
-            fmt = found.pop()
-        if fmt == "jsonl" and len(paths) > 1:
-            raise MocaError(f"--predictions: {paths[0]} and {len(paths) - 1} more: JSON lines are scored one file "
-                            f"at a time (several files are Omni3D-format test sets)")
-        if ap and fmt == "jsonl":
-            raise MocaError(f"{paths[0]}: --ap scores detections; give a predictions file in the Omni3D "
-                            f"evaluator's format (--format omni3d) or predict's output, not JSON lines")
-        if fmt == "jsonl":
-            pred = _from_jsonl(samples, paths[0], cfg)
-        else:
-            pred = _from_omni3d(samples, paths, cfg, prepared, ap, from_predict=fmt == "predict")
+        pred, paths, source = from_predictions(samples, predictions, fmt, cfg, prepared, ap)
         inputs += [input_ref("predictions", p) for p in paths]   # after the checks: no sidecar for a bad file
-        return pred, inputs, _predictions_source(predictions, paths, fmt)
+        return pred, inputs, source
     check_made_from(Path(features), "features", prepared, "prepared")
     inputs += [input_ref("checkpoint", Path(checkpoint)), input_ref("features", Path(features), "features")]
-    return (_from_checkpoint(samples, Path(checkpoint), Path(features), cfg, nhead), inputs,
-            {"kind": "checkpoint", "path": str(Path(checkpoint).resolve())})
-
-
-def _predictions_source(given, paths: list[Path], fmt: str) -> dict:
-    """metrics.json's `source`: `path` the one file or folder given (the run's name in compare), else
-    the first file; `files` every file read."""
-    given = list(given) if isinstance(given, (list, tuple)) else [given]
-    main = Path(given[0]) if len(given) == 1 else paths[0]
-    return {"kind": "predictions", "format": fmt, "path": str(main.resolve()),
-            "files": [str(p.resolve()) for p in paths]}
+    pred = from_checkpoint(samples, Path(checkpoint), Path(features), device=cfg.device, batch_size=cfg.batch_size,
+                           num_workers=cfg.num_workers, nhead=nhead)
+    return pred, inputs, {"kind": "checkpoint", "path": str(Path(checkpoint).resolve())}
 
 
 def _check_args(cfg: EvalConfig, out: Path, checkpoint, features, predictions, fmt, export, overwrite,
@@ -502,6 +280,24 @@ def _tables(cfg: EvalConfig, source: dict, summaries: dict) -> list:
     return tables
 
 
+def _evaluate(cfg: EvalConfig, prepared: Path, everything: Samples, pred: Predicted, source: dict, ap: bool):
+    """Score the source on the rows it covers -> (those samples, the scored predictors, their summaries,
+    metrics.json's content, the tables, the AP record or None)."""
+    samples = everything.select(pred.rows)
+    bad = int((~(np.isfinite(pred.uv_letterbox_px).all(axis=(1, 2)) & np.isfinite(pred.depth_m).all(axis=1))).sum())
+    if bad:
+        log(f"eval: {bad} instances have non-finite predicted corners or depths; they are counted in n_invalid")
+    scored = score(samples, pred, cfg, train_split(prepared))
+    summaries = {name: summarize(s.values, samples.dataset, everything.dataset) for name, s in scored.items()}
+    _check_scorable(summaries, source["path"])
+    metrics = _metrics_record(cfg, source, pred, summaries)
+    tables = _tables(cfg, source, summaries)
+    ap_record = ap_metrics(everything, pred, cfg, prepared) if ap else None
+    if ap_record is not None:
+        tables += [ap_table(ap_record), omni3d_table(ap_record)]
+    return samples, scored, summaries, metrics, tables, ap_record
+
+
 def run_eval(cfg: EvalConfig, prepared: Path, out: Path, *, checkpoint: Path | None = None,
              features: Path | None = None, predictions: Path | list[Path] | None = None, format: str = "auto",
              export: str | None = None, overwrite: bool = False, nhead: int | None = None,
@@ -526,18 +322,7 @@ def run_eval(cfg: EvalConfig, prepared: Path, out: Path, *, checkpoint: Path | N
     pred, inputs, source = _gather(cfg, prepared, everything, checkpoint, features, predictions, format, nhead, ap)
     if pred is None:
         return None
-    samples = everything.select(pred.rows)
-    bad = int((~(np.isfinite(pred.uv_px512).all(axis=(1, 2)) & np.isfinite(pred.depth_m).all(axis=1))).sum())
-    if bad:
-        log(f"eval: {bad} instances have non-finite predicted corners or depths; they are counted in n_invalid")
-    scored = score(samples, pred, cfg, train_split(prepared))
-    summaries = {name: summarize(s.values, samples.dataset, everything.dataset) for name, s in scored.items()}
-    _check_scorable(summaries, source["path"])
-    metrics = _metrics_record(cfg, source, pred, summaries)
-    tables = _tables(cfg, source, summaries)
-    ap_record = ap_metrics(everything, pred, cfg, prepared) if ap else None
-    if ap_record is not None:
-        tables += [ap_table(ap_record), omni3d_table(ap_record)]
+    samples, scored, summaries, metrics, tables, ap_record = _evaluate(cfg, prepared, everything, pred, source, ap)
     title = f"moca3d eval — {metrics['model_name']}, split {cfg.split}"
     with publish(out, "eval", to_dict(cfg), inputs, overwrite=overwrite) as pub:
         report.write_json(pub.path / "metrics.json", metrics)

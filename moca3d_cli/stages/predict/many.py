@@ -35,7 +35,7 @@ from ...data.images import Photo, read_photo
 from ...draw import draw_results
 from ...errors import MocaError
 from ...model.backbone import checkpoint_file
-from ...predictor import box_results
+from ...results import box_results
 from .output import detection_fields, overlay_labels, round_floats, write_png
 from .settings import PredictConfig, is_video, load_predictor, read_boxes_file, read_limits
 

@@ -1,10 +1,10 @@
 """`moca3d predict`: images + 2D boxes (+ K) -> corners, depths and a 3D box per box, with pictures.
 
-A thin layer over `moca3d_cli.Predictor` (predictor.py holds the network side: letterbox, the
-decoding of corners and depths, the cuboid). One image with boxes typed or in a box file writes
-`predictions.json` + `overlay.png` (+ heatmaps.png, control/), built in a temporary sibling and
-renamed into place with its manifest. Many images, folders or videos with a detector's COCO
-results go through `stages/predict/many.py` (one `predictions.jsonl`, resumable).
+A thin layer over `moca3d_cli.Predictor` (predictor.py holds the network side, model/postprocess.py the
+decoding of corners and depths and the cuboid, results.py the JSON of a box). One image with boxes typed
+or in a box file writes `predictions.json` + `overlay.png` (+ heatmaps.png, control/), built in a
+temporary sibling and renamed into place with its manifest. Many images, folders or videos with a
+detector's COCO results go through `stages/predict/many.py` (one `predictions.jsonl`, resumable).
 Pictures are read as displayed (EXIF orientation applied, data/images.py `read_photo`).
 """
 
@@ -24,7 +24,7 @@ from ...errors import MocaError
 from ...geometry import letterbox_image
 from ...inputs import image_boxes
 from ...model.backbone import checkpoint_file
-from ...predictor import box_results
+from ...results import box_results
 from .many import JSON_DIGITS, Detection, cap_detections, read_detections, run_predict_many, unmatched_error
 from .output import box_counts, detection_fields, overlay_labels, round_floats, write_control, write_png
 from .settings import (
@@ -183,11 +183,10 @@ def _predictions_json(image: Path, item, predictor, objects: list[dict]) -> dict
 def _extras(cfg: PredictConfig, folder: Path, photo, item, predictor, dec: dict, heatmaps, ids: list) -> None:
     """heatmaps.png and control/, when asked for."""
     if cfg.heatmaps and heatmaps is not None:        # None: no box, so no heatmap
-        lb = item.lb
-        boxes512 = item.box_norm * predictor.input_size
-        corners512 = lb.to_letterbox_px(dec["corners_px"])
-        image512 = letterbox_image(photo.rgb, photo.letterbox_of_pixels(lb))
-        write_png(folder / HEATMAPS_FILE, draw.heatmap_montage(image512, heatmaps, boxes512, corners512))
+        boxes_lb = item.box_norm * predictor.input_size
+        image_lb = letterbox_image(photo.rgb, photo.letterbox_of_pixels(item.lb))
+        write_png(folder / HEATMAPS_FILE,
+                  draw.heatmap_montage(image_lb, heatmaps, boxes_lb, dec["corners_letterbox_px"]))
     if cfg.control:
         write_control(folder / CONTROL_DIR, (photo.height, photo.width), item.boxes_px, ids, dec, item.K,
                       item.K_assumed, cfg.control_thickness_px)

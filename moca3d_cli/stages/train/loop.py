@@ -21,10 +21,8 @@ from ...errors import MocaError
 from ...hub import resolve_checkpoint
 from ...inference import model_inputs, run_batch
 from ...metrics import METRIC_TABLE, instance_metrics, project_letterboxed
-from ...model import MoCA3DCube, build_model, has_cube_head, load_cube_model, load_model, unwrap
+from ...model import MoCA3DCube, build_criterion, build_model, has_cube_head, load_cube_model, load_model, unwrap
 from ...model.checkpoint import check_state_dict
-from ...model.cube_loss import CubeLoss
-from ...model.losses import MoCA3DLoss
 from ...recipe_loader import dump_yaml
 from . import rundir
 from .optim import ModelEma, build_scheduler, param_groups, resolve_amp, rng_state, seed_everything, set_rng_state
@@ -33,12 +31,6 @@ from .train_recipe import TrainRecipe, cube_recipe
 
 VAL_METRICS = ("pag_uv_px512", "pag_d_pct", "nhd", "iou3d")
 CUBE_VAL_METRICS = ("cube_nhd", "cube_iou3d")    # of MoCA3D-Cube's parametric box
-
-
-def build_criterion(model, recipe: TrainRecipe):
-    """The loss for this network: MoCA3D-Cube's box loss, or MoCA3D's corner and depth losses in its frame."""
-    net = unwrap(model)
-    return CubeLoss(recipe.cube_loss) if isinstance(net, MoCA3DCube) else MoCA3DLoss(recipe.loss, net.config.input_size)
 
 
 def best_metric(model) -> tuple[str, float]:
@@ -62,9 +54,9 @@ def _validate(model, loader, device: torch.device, d: Dist) -> dict:
         frame_px = unwrap(model).config.input_size
         gt = (batch["corners_norm"].numpy() * frame_px, batch["depth_m"].numpy(),
               batch["K"].numpy(), batch["letterbox"].numpy(), batch["bbox3d_cam"].numpy())
-        m = instance_metrics(out["corners_px512"], out["depth_m"], *gt, frame_px=frame_px)
+        m = instance_metrics(out["corners_letterbox_px"], out["depths_m"], *gt, frame_px=frame_px)
         if cube:
-            box = out["box_cam_m"]
+            box = out["cube_corners_m"]
             mc = instance_metrics(*project_letterboxed(box, gt[2], gt[3]), *gt, pred_box_cam=box, frame_px=frame_px)
             m = {**m, **{f"cube_{k}": mc[k] for k in ("nhd", "iou3d")}}
         sums += torch.tensor([float(m[k].sum()) for k in keys] + [len(batch["row"])], dtype=torch.float64)
@@ -150,7 +142,7 @@ class _Trainer:
         self.scheduler = build_scheduler(self.optimizer, self.plan.steps_per_epoch, cfg.warmup_epochs, cfg.epochs)
         self.amp = resolve_amp(cfg.amp, self.device)
         self.scaler = self.amp.scaler()
-        self.criterion = build_criterion(self.model, self.recipe)
+        self.criterion = build_criterion(self.model, self.recipe.loss, self.recipe.cube_loss)
 
     def _load_init(self, model, init: Path) -> None:
         net = model.moca if self.cube else model

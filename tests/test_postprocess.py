@@ -170,14 +170,16 @@ def test_a_cube_checkpoint_predicts_its_box_through_the_api_the_cli_and_serve(sm
     api = [r.to_dict()["cube"] for r in results]
     for box in api:
         _check_cube(box, K)
-    # The head's box-by-box pass (image context once, boxes in chunks) is the network's forward.
+    # The head's box-by-box pass (image context once, boxes in chunks) is the network's forward, with K, the
+    # letterbox row and H / f_y as eval's dataset items give them.
     item = predictor.prepare(image, boxes, K)
     feats = predictor.features(predictor.pixels([item]))
     n = len(boxes)
-    cam = predictor._cube_inputs([item])
+    per_box = [torch.tensor(np.repeat(a[None], n, axis=0), dtype=torch.float32)
+               for a in (K, item.lb.row, np.array(item.lb.height / K[1, 1]))]
     with torch.inference_mode():
         forward = predictor.model(feats.expand(n, -1, -1, -1), torch.as_tensor(item.box_norm, dtype=torch.float32),
-                                  torch.from_numpy(item.lb.padding_mask())[None].expand(n, -1, -1), **cam)
+                                  torch.from_numpy(item.lb.padding_mask())[None].expand(n, -1, -1), *per_box)
     np.testing.assert_allclose([b["corners_cam_m"] for b in api], forward["cube_corners_m"].numpy(), rtol=1e-4,
                                atol=1e-5)
 

@@ -89,6 +89,7 @@ def rectified(points: np.ndarray, valid: np.ndarray, K: np.ndarray) -> dict[str,
     cuboid = np.full((n, 8, 3), np.nan)
     centre, dims, rot = np.full((n, 3), np.nan), np.full((n, 3), np.nan), np.full((n, 3, 3), np.nan)
     if valid.any():
+        # The principal axes themselves (not the reference's mirrored yaw, which can spoil the fit).
         order[valid] = infer_vertex_order(points[valid], reference_yaw=False)
         cuboid[valid] = kabsch_cuboid(np.take_along_axis(points[valid], order[valid][..., None], axis=1))
         centre[valid], dims[valid], rot[valid] = cuboid_pose(cuboid[valid])

@@ -26,7 +26,7 @@ from ...data.detections import Detection
 from ...draw import draw_results
 from ...errors import MocaError
 from ...model.backbone import checkpoint_file
-from ...predictor import box_results
+from ...results import box_results
 from .folder import (
     JSONL_FILE,
     OVERLAY_DIR,

@@ -113,10 +113,10 @@ def train(prepared: Path = o.PREPARED, features: Path = o.TRAIN_FEATURES, out: O
           threads: Optional[int] = o.THREADS) -> None:
     """Train MoCA3D on cached features; under torchrun --nproc-per-node K it runs DDP."""
     _threads(threads)
-    from .stages.train import resolve_run, run_train
+    from .stages.train import run_train_command
 
-    cfg, out = resolve_run(recipe, _overrides("train", overrides), {"device": device}, out, resume)
-    run_train(cfg, prepared, features, out, init=init, resume=resume, stop_after=stop_after)
+    run_train_command(recipe, _overrides("train", overrides), {"device": device}, out, prepared=prepared,
+                      features=features, init=init, resume=resume, stop_after=stop_after)
 
 
 @command("cache-features", epilog=o.EPILOG)

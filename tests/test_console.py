@@ -42,7 +42,7 @@ def test_the_rate_counts_work_only(capsys, monkeypatch):
 @pytest.mark.parametrize("command,module,function", [
     (["cache-features", "--prepared", "p", "--backbone", "b.pth", "--out", "f"], "moca3d_cli.stages.cache_features",
      "run_cache_features_command"),
-    (["train", "--prepared", "p", "--features", "f", "--out", "r"], "moca3d_cli.stages.train", "run_train"),
+    (["train", "--prepared", "p", "--features", "f", "--out", "r"], "moca3d_cli.stages.train", "run_train_command"),
     (["predict", "pics/", "--detections", "d.json", "--checkpoint", "c", "--backbone", "b", "--out", "o"],
      "moca3d_cli.stages.predict.single",
      "run_predict_command"),
@@ -54,8 +54,6 @@ def test_ctrl_c_in_a_resumable_stage_says_how_to_continue(command, module, funct
         raise KeyboardInterrupt
 
     monkeypatch.setattr(importlib.import_module(module), function, interrupt)
-    if command[0] == "train":
-        monkeypatch.setattr(importlib.import_module(module), "resolve_run", lambda *a: (None, Path("r")))
     assert main(command) == 130
     err = capsys.readouterr().err.strip()
     assert err.startswith("interrupted; continue where it stopped") and err.endswith(

@@ -91,6 +91,18 @@ class Samples:
     def num_images(self) -> int:
         return int(self.file_path.shape[0])
 
+    def of_sources(self, datasets: list[str], key: str, source: str) -> np.ndarray:
+        """(N,) bool: the rows of the sources a recipe's `key` (e.g. `eval.datasets`) names, all for an empty
+        list; a name with no rows here is an error naming `source` and `key`, not an empty run."""
+        if not datasets:
+            return np.ones(len(self), dtype=bool)
+        present = sorted(set(self.dataset.tolist()))
+        missing = [d for d in datasets if d not in present]
+        if missing:
+            raise MocaError(f"{source}: {key} names '{missing[0]}', which has no samples here "
+                            f"(sources present: {', '.join(present)})")
+        return np.isin(self.dataset, datasets)
+
     def select(self, rows) -> "Samples":
         """Rows by boolean mask or indices; the image table is kept whole so image_index stays valid."""
         rows = np.asarray(rows)

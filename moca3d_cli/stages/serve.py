@@ -84,7 +84,8 @@ def load(settings: dict):
     net, mc = predictor.backbone, predictor.model.config
     info = {
         "checkpoint": {"id": settings["checkpoint"], "file": Path(predictor.checkpoint).name,
-                       "sha256": cached_sha256(predictor.checkpoint), "head": mc.head, "input_size": mc.input_size},
+                       "sha256": cached_sha256(predictor.checkpoint), "head": mc.head, "input_size": mc.input_size,
+                       "cube": predictor.cube},
         "backbone": {"id": settings["backbone"], "name": net.name, "sha256": net.checkpoint_sha256,
                      "format": net.source_format},
         # the recipe the serve: settings came from, not the model's (a checkpoint does not record its recipe's name)

@@ -78,14 +78,7 @@ class Scored:
 
 
 def _select(samples: Samples, cfg: EvalConfig, source: str) -> Samples:
-    if not cfg.datasets:
-        return samples
-    present = sorted(set(samples.dataset.tolist()))
-    unknown = [d for d in cfg.datasets if d not in present]
-    if unknown:
-        raise MocaError(f"{source}: eval.datasets names '{unknown[0]}', which has no samples in split "
-                        f"'{cfg.split}' (present: {', '.join(present)})")
-    return samples.select(np.isin(samples.dataset, cfg.datasets))
+    return samples.select(samples.of_sources(cfg.datasets, "eval.datasets", f"{source} (split '{cfg.split}')"))
 
 
 def ground_truth(samples: Samples) -> dict:

@@ -18,14 +18,13 @@ from pathlib import Path
 
 import numpy as np
 
-from ...artifacts import MANIFEST, input_ref, sha256_file, write_manifest
+from ...artifacts import MANIFEST, write_manifest
 from ...artifacts.writers import json_line, open_append
 from ...config.predict import PredictConfig
 from ...console import log, progress_bar
 from ...data.detections import Detection
 from ...draw import draw_results
 from ...errors import MocaError
-from ...model.backbone import checkpoint_file
 from ...results import box_results
 from .folder import (
     JSONL_FILE,
@@ -39,7 +38,7 @@ from .folder import (
 )
 from .output import detection_fields, overlay_labels, round_floats, write_png
 from .pictures import Item, iter_items, list_inputs
-from .settings import is_video, load_predictor
+from .settings import is_video, load_predictor, model_refs
 from .sources import box_source, cap_detections, check_matches
 
 # Two more decimals than predictions.json (1e-5 px, 1e-6 m): a batched run can be checked against single calls.
@@ -94,12 +93,7 @@ def run_predict_many(cfg: PredictConfig, inputs: list[Path], out: Path, *, check
               "boxes_px": None if not boxes else round_floats(boxes, 3), "K": None if K is None else round_floats(K, 6),
               "min_score": cfg.min_score, "categories": list(cfg.categories), "overlays": cfg.overlays,
               "dtype": cfg.dtype, "exif": not cfg.ignore_exif}
-    refs = [input_ref("checkpoint", predictor.checkpoint),
-            input_ref("backbone", checkpoint_file(predictor.backbone.checkpoint))]
-    if detections is not None:
-        refs.append({"role": "detections", "path": str(Path(detections).resolve()),
-                     "id": "sha256:" + sha256_file(Path(detections))})
-    write_manifest(out, "predict", params, refs, stats)
+    write_manifest(out, "predict", params, model_refs(predictor, detections), stats)
     _report(stats, cfg, out, bool(videos))
     return stats
 

@@ -9,11 +9,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ...artifacts import MANIFEST
+from ...artifacts import MANIFEST, input_ref, sha256_file
 from ...bounded import MAX_SMALL_BYTES, read_json, short
 from ...config.predict import PredictConfig
 from ...data.images import ReadLimits
 from ...errors import MocaError
+from ...model.backbone import checkpoint_file
 from ...predictor import Predictor
 
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v")
@@ -92,3 +93,15 @@ def load_predictor(cfg: PredictConfig, checkpoint, backbone, nhead: int | None =
         raise MocaError(f"--heatmaps: {predictor.checkpoint} is a '{predictor.model.config.head}' model, "
                         f"which predicts no heatmaps")
     return predictor
+
+
+def model_refs(predictor: Predictor, detections: Path | None) -> list[dict]:
+    """The manifest's inputs every predict run shares: the checkpoint, the backbone's weights (its family's
+    file) and, if given, the detections file."""
+    bb = predictor.backbone
+    refs = [input_ref("checkpoint", predictor.checkpoint),
+            input_ref("backbone", checkpoint_file(bb.checkpoint, bb.family.name))]
+    if detections is not None:
+        refs.append({"role": "detections", "path": str(Path(detections).resolve()),
+                     "id": "sha256:" + sha256_file(Path(detections))})
+    return refs

@@ -25,13 +25,13 @@ from ...data.images import read_photo
 from ...errors import MocaError
 from ...geometry import letterbox_image
 from ...inputs import image_boxes
-from ...model.backbone import checkpoint_file
 from ...results import box_results
 from .many import JSON_DIGITS, run_predict_many
 from .output import box_counts, detection_fields, overlay_labels, round_floats, write_control, write_png
 from .settings import (
     is_video,
     load_predictor,
+    model_refs,
     parse_K,
     parse_numbers,
     read_boxes_file,
@@ -143,11 +143,7 @@ def run_predict_image(cfg: PredictConfig, image: Path, boxes: list[list[float]] 
               "detections": None if detections is None else str(detections),
               "heatmaps": cfg.heatmaps, "control": cfg.control, "dtype": cfg.dtype, "exif": not cfg.ignore_exif}
     inputs = [{"role": "image", "path": str(image.resolve()), "id": "sha256:" + sha256_file(image)},
-              input_ref("checkpoint", predictor.checkpoint),
-              input_ref("backbone", checkpoint_file(predictor.backbone.checkpoint))]
-    if detections is not None:
-        inputs.append({"role": "detections", "path": str(Path(detections).resolve()),
-                       "id": "sha256:" + sha256_file(Path(detections))})
+              *model_refs(predictor, detections)]
     run = train_run(predictor.checkpoint)
     if run is not None:
         inputs.append(input_ref("train", run, "train"))

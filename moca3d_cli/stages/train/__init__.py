@@ -17,10 +17,10 @@ trained on the Cube loss only; checkpoints hold both (the adapter under `cube.`)
 picked by validation IoU3D of the parametric box.
 """
 
-from .loop import run_train
+from .loop import run_train, run_train_command
 from .rundir import BEST_WEIGHTS, LAST_STATE, LAST_WEIGHTS, read_results
 from .train_recipe import SECTIONS, TrainRecipe, checked_recipe, default_out, load_recipe, resolve_run, resume_recipe
 
 __all__ = ["BEST_WEIGHTS", "LAST_STATE", "LAST_WEIGHTS", "SECTIONS",
            "TrainRecipe", "checked_recipe", "default_out", "load_recipe",
-           "read_results", "resolve_run", "resume_recipe", "run_train"]
+           "read_results", "resolve_run", "resume_recipe", "run_train", "run_train_command"]

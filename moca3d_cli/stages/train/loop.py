@@ -27,7 +27,7 @@ from ...recipe_loader import dump_yaml
 from . import rundir
 from .optim import ModelEma, build_scheduler, param_groups, resolve_amp, rng_state, seed_everything, set_rng_state
 from .plan import loaders, plan, read_data
-from .train_recipe import TrainRecipe, cube_recipe
+from .train_recipe import TrainRecipe, cube_recipe, resolve_run
 
 
 def val_metrics(cube: bool) -> tuple[str, ...]:
@@ -86,6 +86,13 @@ def run_train(recipe: TrainRecipe, prepared: Path, features: Path, out: Path, *,
             trainer.reader.close()
         shutdown_distributed(d)
     return Path(out)
+
+
+def run_train_command(recipe: str | None, overrides: list[str], flags: dict, out: Path | None, *, prepared: Path,
+                      features: Path, init: Path | None, resume: bool, stop_after: int | None) -> Path:
+    """`moca3d train`: the recipe and run folder its line names (train_recipe.resolve_run), then `run_train`."""
+    cfg, out = resolve_run(recipe, overrides, flags, out, resume)
+    return run_train(cfg, prepared, features, out, init=init, resume=resume, stop_after=stop_after)
 
 
 class _Trainer:

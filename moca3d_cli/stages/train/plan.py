@@ -7,7 +7,6 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
@@ -72,14 +71,7 @@ def read_data(prepared: Path, features: Path, recipe: TrainRecipe, d: Dist) -> D
 
 
 def subset(samples, cfg: TrainConfig, split: str, source: str):
-    keep = samples.split == split
-    if cfg.datasets:
-        present = sorted(set(samples.dataset.tolist()))
-        missing = [d for d in cfg.datasets if d not in present]
-        if missing:
-            raise MocaError(f"{source}: train.datasets names '{missing[0]}', which is not in the data "
-                            f"(sources present: {', '.join(present)})")
-        keep &= np.isin(samples.dataset, cfg.datasets)
+    keep = (samples.split == split) & samples.of_sources(cfg.datasets, "train.datasets", source)
     if not keep.any():
         present = sorted(set(samples.split.tolist()))
         raise MocaError(f"{source}: no samples in split '{split}' (splits present: {', '.join(present)}); "

@@ -60,7 +60,7 @@ def camera(K: np.ndarray | None, width: int, height: int) -> tuple[np.ndarray, b
 
 
 @dataclass
-class Prepared:
+class ImageInput:
     """One image ready for the network: its photo, its boxes after the input contract (inputs.py), camera
     and letterbox."""
 
@@ -79,7 +79,7 @@ class Prepared:
         return self.boxes.boxes_px
 
 
-def _per_box(items: Sequence[Prepared]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _per_box(items: Sequence[ImageInput]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Each box's letterbox row (B, 4), image height (B,) and K (B, 3, 3), over all boxes of `items` in order."""
     counts = [len(it.boxes_px) for it in items]
     return (np.repeat(np.stack([it.lb.row for it in items]), counts, axis=0),
@@ -201,11 +201,11 @@ class Predictor:
 
     def prepare(self, image, boxes_xyxy, K=None, name: str | None = None, apply_exif: bool = True,
                 max_side_px: int | None = None, warn: bool = True, color: str | None = None,
-                boxed: np.ndarray | None = None) -> Prepared:
+                boxed: np.ndarray | None = None) -> ImageInput:
         """Read and check one image's inputs by the input contract (inputs.py: boxes past the edge clipped,
         wholly outside dropped; a MocaError names what is wrong); no network pass.
 
-        `warn`: log each box smaller than training ever saw (else only flag it in `Prepared.small`);
+        `warn`: log each box smaller than training ever saw (else only flag it in `ImageInput.small`);
         `boxed`: the image's `letterbox_photo`, if already made."""
         name = name or (str(image) if isinstance(image, (str, Path)) else "image")
         photo = self.photo(image, name, color, apply_exif, max_side_px)
@@ -220,14 +220,14 @@ class Predictor:
         for i in np.flatnonzero(small) if warn else ():
             log(f"predict: {name} box {boxes.index[i]} covers less than {self.min_box_area_px:g} px² of the "
                 f"{PAPER_FRAME_PX} letterbox; training saw no boxes that small, expect a rough answer")
-        return Prepared(photo, boxes, K_used, assumed, lb, box_norm, small, boxed)
+        return ImageInput(photo, boxes, K_used, assumed, lb, box_norm, small, boxed)
 
     @property
     def cube(self) -> bool:
         """Whether the network is MoCA3D-Cube (its results carry the adapter's box)."""
         return isinstance(self.model, MoCA3DCube)
 
-    def run(self, items: Sequence[Prepared], heatmaps: bool = False) -> list[tuple[dict, np.ndarray | None]]:
+    def run(self, items: Sequence[ImageInput], heatmaps: bool = False) -> list[tuple[dict, np.ndarray | None]]:
         """One backbone pass over all `items` (at most `batch_size` of them), the head over all their boxes.
 
         -> per item the post-processor's dict (model/postprocess.py, cuboids included) and, with `heatmaps`,
@@ -238,7 +238,7 @@ class Predictor:
             ({k: np.empty((0, *shape), np.float32) for k, shape in output_shapes(self.cube).items()}, None)
         return self.decode(items, outputs, maps) if items else []
 
-    def pixels(self, items: Sequence[Prepared]) -> torch.Tensor:
+    def pixels(self, items: Sequence[ImageInput]) -> torch.Tensor:
         """(B, 3, size, size) letterboxed, normalised inputs, as `cache-features` makes them."""
         return normalise([self.letterbox_photo(it.photo) if it.boxed is None else it.boxed for it in items],
                          self.backbone.family)
@@ -248,7 +248,7 @@ class Predictor:
         with torch.inference_mode():
             return self.backbone.features(pixels.to(self.device)).float()
 
-    def heads(self, items: Sequence[Prepared], feats: torch.Tensor, heatmaps: bool = False):
+    def heads(self, items: Sequence[ImageInput], feats: torch.Tensor, heatmaps: bool = False):
         """The network over every box of every item, `head_boxes` boxes per pass -> (its outputs that the
         post-processor reads, each over all boxes in item order; heatmaps or None)."""
         dev = self.device
@@ -277,7 +277,7 @@ class Predictor:
                 del out
         return outputs, maps
 
-    def _cube_inputs(self, items: Sequence[Prepared]) -> dict[str, torch.Tensor]:
+    def _cube_inputs(self, items: Sequence[ImageInput]) -> dict[str, torch.Tensor]:
         """MoCA3D-Cube's inputs per box, as eval's dataset items hold them (float32): K, the letterbox row and
         virtual depth per metre H / f_y."""
         rows, height, K = _per_box(items)
@@ -285,7 +285,7 @@ class Predictor:
         return {"K": as_tensor(K), "letterbox": as_tensor(rows),
                 "virtual_per_m": as_tensor(virtual_scale(height, K[:, 1, 1]).astype(np.float32))}
 
-    def decode(self, items: Sequence[Prepared], outputs: dict, maps: np.ndarray | None = None
+    def decode(self, items: Sequence[ImageInput], outputs: dict, maps: np.ndarray | None = None
                ) -> list[tuple[dict, np.ndarray | None]]:
         """The heads' outputs for all boxes of `items` through the post-processor, split per item."""
         dec = postprocess(outputs, *_per_box(items))

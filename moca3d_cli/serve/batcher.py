@@ -24,7 +24,7 @@ import time
 from concurrent.futures import Future
 from contextlib import contextmanager
 
-from ..predictor import Predictor, Prepared
+from ..predictor import ImageInput, Predictor
 
 
 class Busy(Exception):
@@ -64,8 +64,8 @@ class Batcher:
                 if not taken[0]:        # refused before it reached the model thread
                     self._unqueued -= 1
 
-    def submit(self, item: Prepared, taken: list) -> Future:
-        """Queue one prepared image (its letterbox made: `Prepared.boxed`); the future gets its post-processed
+    def submit(self, item: ImageInput, taken: list) -> Future:
+        """Queue one checked image (its letterbox made: `ImageInput.boxed`); the future gets its post-processed
         dict (`Predictor.run`)."""
         future: Future = Future()
         taken[0] = True
@@ -102,7 +102,7 @@ class Batcher:
             self._unqueued -= len(batch)
         return batch, held
 
-    def _run(self, items: list[Prepared]) -> list[dict]:
+    def _run(self, items: list[ImageInput]) -> list[dict]:
         return [dec for dec, _ in self.predictor.run(items)]
 
     def _loop(self) -> None:

@@ -118,16 +118,26 @@ def test_each_module_imports_alone():
     assert done.returncode == 0, done.stderr[-2000:]
 
 
-def test_no_function_is_over_60_lines():
+MAX_FUNCTION_LINES = 50
+MAX_FILE_LINES = 450
+
+
+def test_no_function_is_over_the_limit():
     long = []
     for path in sorted(PACKAGE.rglob("*.py")):
         rel = str(path.relative_to(ROOT))
         for node in ast.walk(ast.parse(path.read_text())):
             if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
                 lines = node.end_lineno - node.lineno + 1
-                if lines > 60:
+                if lines > MAX_FUNCTION_LINES:
                     long.append(f"{rel}:{node.lineno} {node.name} ({lines} lines)")
     assert long == []
+
+
+def test_no_module_is_over_the_limit():
+    long = [f"{p.relative_to(ROOT)} ({n} lines)" for p in sorted(PACKAGE.rglob("*.py"))
+            if (n := len(p.read_text().splitlines())) > MAX_FILE_LINES]
+    assert long == [], "split by concern"
 
 
 def test_cli_is_thin():

@@ -9,8 +9,8 @@ from .console import log
 
 def head_box_bytes(mc) -> int:
     """An upper bound of the head's working memory per box: the padding mask at 512 (bool + two float
-    copies) and about eight float maps of the last upsampling stage at heatmap size. Measured peak
-    RSS growth per box: 4.3 MB demo, 43 MB paper model (estimate: 6.6 and 53; benchmarks/predict.py)."""
+    copies) and about eight float maps of the last upsampling stage at heatmap size. It errs high, so a
+    budget is never exceeded (benchmarks/predict.py measures the real growth per box)."""
     grid = mc.input_size // mc.patch_size
     maps = (grid << mc.upsample_stages) ** 2 * max(mc.d_model >> mc.upsample_stages, 16) if mc.head == "heatmap" \
         else grid ** 2 * mc.d_model
@@ -19,9 +19,9 @@ def head_box_bytes(mc) -> int:
 
 def within_free_cores(threads: int | None) -> int | None:
     """`threads` asked for, at most the cores other processes leave free: an OpenMP thread on a core another
-    process holds stalls its whole team at every barrier, which made threads=2 nine times slower than one
-    thread on a 2-core machine with one core busy (benchmarks/predict.py --threads-table). None stays None
-    (the CLI's choice: the free cores)."""
+    process holds stalls its whole team at every barrier, so
+    a team larger than the free cores is slower than one thread (benchmarks/predict.py --threads-table). None
+    stays None (the CLI's choice: the free cores)."""
     if threads is None or threads <= 1:
         return threads
     free = devices.free_cores()

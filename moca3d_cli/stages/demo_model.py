@@ -25,12 +25,10 @@ from pathlib import Path
 
 from ..artifacts.provenance import sha256_file, shipped_file
 from ..artifacts.writers import atomic_path, write_json
-from ..config.data import FeaturesConfig, PrepareConfig
 from ..config.demo import MIN_SEED, DemoModelConfig
 from ..console import log
 from ..data.synth_scenes import OMNI3D_DIR, SynthConfig, write_synth
 from ..errors import MocaError
-from ..recipe_loader import load_sections
 from .pretrain_backbone import shipped_backbone
 
 RECIPE = "demo_model"
@@ -81,12 +79,11 @@ def _data(cfg: DemoModelConfig, sections: dict, recipe, out: Path) -> tuple[Path
 
 def _setup(recipe_name: str, given: list[str]):
     """The recipe's training sections and its demo_model/prepare/features sections, with `given` overrides."""
-    from .train import load_recipe
+    from ..commands import load
+    from .train import checked_recipe
 
-    own = [o for o in given if o.startswith("demo_model.")]
-    recipe = load_recipe(recipe_name, [o for o in given if not o.startswith("demo_model.")])
-    sections = load_sections(recipe_name, own, {"demo_model": DemoModelConfig, "prepare": PrepareConfig,
-                                                "features": FeaturesConfig})
+    sections = load("train-demo-model", recipe_name, list(given))
+    recipe = checked_recipe(sections, recipe_name)
     if sections["demo_model"].seed < MIN_SEED:
         raise MocaError(f"demo_model.seed {sections['demo_model'].seed} must be >= {MIN_SEED} (seeds below are the "
                         f"demo's scenes)")

@@ -82,9 +82,12 @@ from moca3d_cli.console import set_quiet  # noqa: E402
 from moca3d_cli.data.features import FeatureReader  # noqa: E402
 from moca3d_cli.data.samples import read_samples  # noqa: E402
 from moca3d_cli.devices import configure_threads, resolve_device  # noqa: E402
-from moca3d_cli.model.backbone import make_random_original_checkpoint, resolve_dtype  # noqa: E402
-from moca3d_cli.stages.cache_features import FeaturesConfig, run_cache_features  # noqa: E402
-from moca3d_cli.stages.evaluate import EvalConfig, run_eval  # noqa: E402
+from moca3d_cli.model.backbone import resolve_dtype  # noqa: E402
+from moca3d_cli.model.random_backbone import make_random_original_checkpoint  # noqa: E402
+from moca3d_cli.config.data import FeaturesConfig  # noqa: E402
+from moca3d_cli.config.eval import EvalConfig  # noqa: E402
+from moca3d_cli.stages.cache_features import run_cache_features  # noqa: E402
+from moca3d_cli.stages.eval.evaluate import run_eval  # noqa: E402
 from moca3d_cli.stages.train import BEST_WEIGHTS, load_recipe, run_train  # noqa: E402
 from train import loader, time_loader  # noqa: E402  (benchmarks/train.py: the loader alone)
 

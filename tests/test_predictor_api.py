@@ -10,10 +10,9 @@ import cv2
 import numpy as np
 import pytest
 import torch
-from recipes import model_config, section
+from recipes import model_config
 
 from moca3d_cli import BoxResult, Predictor
-from moca3d_cli.config.model import MoCA3DConfig
 from moca3d_cli.errors import MocaError
 from moca3d_cli.model import build_model, save_checkpoint
 from moca3d_cli.model.random_backbone import make_random_original_checkpoint
@@ -154,28 +153,16 @@ def _readme_python() -> str:
     return example[0]
 
 
-def _demo_like(root: Path) -> None:
-    """The files `make demo` leaves that the README's example names: a demo-recipe model and the tiny
-    .pth backbone (the picture is the package's own)."""
-    cfg = section("model", MoCA3DConfig, recipe="demo")
-    torch.manual_seed(0)
-    save_checkpoint(root / "demo_out/train/checkpoints/best.safetensors", build_model(cfg).eval(), cfg)
-    make_random_original_checkpoint(root / "demo_out/dinov3_vit_tiny.pth", embed_dim=cfg.feature_channels, depth=1,
-                                    num_heads=2, patch_size=cfg.patch_size)
-
-
 def test_readme_example_runs_as_written(tmp_path, monkeypatch, capsys, one_thread):
-    """The README's Python block, executed unchanged beside demo-like files: it wrote overlay.png into the
-    current folder and read its picture from the repository's demo_out/; now the picture is the package's
-    and the overlay goes where it says, into demo_out/."""
-    _demo_like(tmp_path)
+    """The README's Python block, executed unchanged in an empty folder: the model, backbone and picture are
+    the package's own, and the overlay goes where it says, into the current folder (and nothing else)."""
     monkeypatch.chdir(tmp_path)
     monkeypatch.setenv("OMP_NUM_THREADS", "1")
     scope: dict = {}
     exec(compile(_readme_python(), "README.md", "exec"), scope)
     printed = capsys.readouterr().out
     assert printed.count("(8, 2)") == 3 and "True" in printed
-    assert not (tmp_path / "overlay.png").exists() and sorted(p.name for p in tmp_path.iterdir()) == ["demo_out"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["overlay.png"]
     assert [len(r) for r in scope["per_image"]] == [3, 1]
     first = scope["per_image"][0][0]
     assert first.K_assumed is False and first.corners_cam_m.shape == (8, 3)
@@ -187,7 +174,7 @@ def test_readme_example_runs_as_written(tmp_path, monkeypatch, capsys, one_threa
     # Same picture and box, assumed vs given camera: identical pixels, depths scaled by f_y / H.
     np.testing.assert_allclose(first.corners_px, path_results[0].corners_px, rtol=1e-5, atol=1e-4)
     np.testing.assert_allclose(first.depths_m, path_results[0].depths_m * 537.5 / 530, rtol=1e-5)
-    overlay = cv2.imread(str(tmp_path / "demo_out" / "overlay.png"))
+    overlay = cv2.imread(str(tmp_path / "overlay.png"))
     assert overlay.shape == (530, 730, 3)
 
 

@@ -16,6 +16,16 @@ def reference() -> Path:
     return FIXTURES
 
 
+@pytest.fixture(autouse=True)
+def not_quiet():
+    """Every test starts with logs and tables on: `main(["--quiet", ...])` leaves the process quiet, and a
+    test that reads what a stage printed must not depend on which test ran before it."""
+    from moca3d_cli.console import set_quiet
+
+    set_quiet(False)
+    yield
+
+
 @pytest.fixture(scope="module")
 def one_thread():
     """Torch on one thread for a module of tiny-model tests: they are latency-bound, and on a busy

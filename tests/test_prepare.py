@@ -228,10 +228,8 @@ def test_recipe_thresholds_are_required():
 
 def test_kept_counts_next_to_the_reference(case, tmp_path, capsys):
     """A file named as one of the reference's training sources is shown against its count; others have none."""
-    from moca3d_cli.console import set_quiet
     from moca3d_cli.data.reference_counts import REFERENCE_KEPT
 
-    set_quiet(False)    # an earlier `main(["--quiet", ...])` leaves it on
     assert sum(REFERENCE_KEPT["train"].values()) == 363_943
     folder = tmp_path / "in"
     folder.mkdir()

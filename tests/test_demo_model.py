@@ -14,7 +14,7 @@ from moca3d_cli.stages.pretrain_backbone import sha256_file
 from moca3d_cli.stages.train import load_recipe
 
 # The shipped file's checksum, written here by hand: a changed file must change this line too.
-SHIPPED_SHA256 = "cfb4979230c1dcf0f60a4e98ccd746c555bb96b466d93ee5678df88c741ad134"
+SHIPPED_SHA256 = "05606561d4fd65cfe45ea24ce6b41e895afebc6bf6fcb79162a330847b94e25f"
 
 
 def test_the_shipped_model_is_the_recorded_file_and_is_the_demo_recipes_network():
